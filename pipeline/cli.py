@@ -1,0 +1,91 @@
+"""`capsprep`: the staged preprocessing pipeline. Every stage takes --dataroot, --version and --out."""
+
+from __future__ import annotations
+
+import functools
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS, SynthConfig
+from .errors import CapsprepError
+
+
+def common_options(f):
+    """--dataroot / --version / --out, shared by every stage so that stages chain without glue."""
+
+    @click.option("--dataroot", type=click.Path(path_type=Path), default=DEFAULT_DATAROOT, show_default=True,
+                  help="nuScenes dataroot (env CAPSPREP_DATAROOT); default: the embedded synthetic one.")
+    @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
+                  help="nuScenes version folder inside the dataroot, e.g. v1.0-trainval.")
+    @click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
+                  help="Directory of processed outputs (env CAPSPREP_OUT).")
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        return f(*args, **kwargs)
+
+    return wrapper
+
+
+split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
+                            help="Prediction-challenge split.")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "-V", "--version-info", prog_name="capsprep")
+def cli() -> None:
+    """Preprocess nuScenes for map-aware motion prediction (Dulian & Murray, Capsule Networks).
+
+    Stages, in order: synth (only for the embedded dataset) -> tracks -> states -> render -> baselines.
+    """
+
+
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path), default=DEFAULT_DATAROOT)
+@click.option("--seed", type=click.IntRange(min=0), default=SynthConfig.seed, show_default=True)
+@click.option("--scenes", type=click.IntRange(min=3, max=850), default=SynthConfig.scenes, show_default=True,
+              help="Number of 20 s scenes (>= 3 so that every split gets one).")
+@click.option("--city", is_flag=True, help="Make boston-seaport a city-sized grid (thousands of lanes).")
+@click.option("--overwrite", is_flag=True, help="Replace a non-empty OUT.")
+def synth(out: Path, seed: int, scenes: int, city: bool, overwrite: bool) -> None:
+    """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
+    from tqdm import tqdm
+
+    from .atomic import atomic_dir
+    from .synth import write_dataroot
+
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise CapsprepError(f"{out} exists and is not empty; pass --overwrite to replace it")
+    cfg = SynthConfig(seed=seed, scenes=scenes, city=city)
+    t0 = time.perf_counter()
+    with tqdm(total=scenes, desc="synth scenes", unit="scene", disable=None) as bar, \
+            atomic_dir(out, overwrite=True) as tmp:
+        summary = write_dataroot(tmp, cfg, progress=bar.update)
+    dt = time.perf_counter() - t0
+    click.echo(f"wrote {out}: {summary['scenes']} scenes, {summary['instances']} instances, "
+               f"{summary['annotations']} annotations in {dt:.1f} s")
+    for split in SPLITS:
+        click.echo(f"  {split:<10} {summary['scenes_per_split'].get(split, 0):>4} scenes "
+                   f"{summary['entries_per_split'].get(split, 0):>6} challenge entries")
+    click.echo("  lanes (graph): " + ", ".join(f"{k} {v}" for k, v in summary["lanes"].items()))
+
+
+def main() -> None:
+    """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
+    try:
+        rc = cli.main(standalone_mode=False, prog_name="capsprep")
+        sys.exit(rc if isinstance(rc, int) else 0)
+    except click.exceptions.Exit as e:
+        sys.exit(e.exit_code)
+    except click.ClickException as e:
+        click.echo(f"capsprep: error: {e.format_message()}", err=True)
+        sys.exit(e.exit_code)
+    except (click.exceptions.Abort, KeyboardInterrupt):
+        click.echo("capsprep: interrupted", err=True)
+        sys.exit(130)
+    except CapsprepError as e:
+        click.echo(f"capsprep: error: {e}", err=True)
+        sys.exit(2)

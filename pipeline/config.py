@@ -1,0 +1,94 @@
+"""One typed configuration dataclass per stage; defaults are the paper's values (or ours, marked)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+# The embedded default dataroot (written by `capsprep synth`); CAPSPREP_DATAROOT points elsewhere.
+DEFAULT_DATAROOT = Path(os.environ.get("CAPSPREP_DATAROOT", REPO_ROOT / "data" / "nuscenes-synth"))
+DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-mini")
+DEFAULT_OUT = Path(os.environ.get("CAPSPREP_OUT", REPO_ROOT / "data" / "processed"))
+
+SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """The embedded nuScenes-format dataset. All choices here are ours: the paper uses real nuScenes."""
+
+    seed: int = 0
+    scenes: int = 60  # 10 real mini scene names + 3:1:1 train / train_val / val
+    samples_per_scene: int = 40  # 20 s at 2 Hz, as in nuScenes
+    vehicles_per_scene: int = 22
+    pedestrians_per_scene: int = 6
+    parked_per_scene: int = 4
+    ghost_every: int = 4  # about one scene in k gets a car on unmapped ground (broken-map filter work)
+    entry_stride: int = 2  # challenge entries every k-th eligible sample of a track
+    city: bool = False  # boston-seaport becomes a city-sized grid (thousands of lanes)
+    lane_width: float = 3.5
+    lanes_per_direction: int = 2
+    junction_half: float = 12.0  # half side of an intersection box (m)
+    lane_record_length: float = 25.0  # straights are split into lane records of about this length
+    annotate_radius: float = 75.0  # objects are annotated within this distance of the ego car
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class TracksConfig:
+    """Stage 1. [ours] 2 s of history at 2 Hz = current + 4 past annotations; 6 s of future."""
+
+    history_s: float = 2.0
+    future_s: float = 6.0
+    hz: float = 2.0
+    max_gap_s: float = 1.5  # consecutive annotations further apart than this break a track
+
+    @property
+    def n_past(self) -> int:
+        return int(round(self.history_s * self.hz))
+
+    @property
+    def n_future(self) -> int:
+        return int(round(self.future_s * self.hz))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class StatesConfig:
+    """Stage 2. State rows s_t = [v_x, v_y, a_x, a_y, yaw] in the global frame."""
+
+    features: tuple[str, ...] = ("vx", "vy", "ax", "ay", "yaw")
+    std_floor: float = 1e-6  # a feature with (near) zero spread is left unscaled, not divided by ~0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Stage 3. Paper: λ = 10 m offset, 3 px/m → 60×60 px over 20 m × 20 m, resized to 64×64."""
+
+    map_layers: tuple[str, ...] = ("road_segment", "drivable_area", "lane", "walkway")
+    extent_m: float = 10.0  # λ: half side of the chunk
+    px_per_m: float = 3.0
+    out_px: int = 64
+    rotate_to_heading: bool = False  # paper: global orientation; [ours] rotation kept for ablation
+    shard_samples: int = 256  # samples per Zarr shard (one-sample chunks inside)
+    codec: str = "zstd"
+    codec_level: int = 3
+    min_drivable_frac: float = 0.0  # a vehicle chunk with drivable share <= this is flagged
+    layer_names_out: tuple[str, ...] = field(default=("road_segment", "drivable_area", "lane", "walkway", "agent"))
+
+    @property
+    def raw_px(self) -> int:
+        return int(round(2 * self.extent_m * self.px_per_m))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

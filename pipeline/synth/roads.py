@@ -1,0 +1,293 @@
+"""Map geometry of the embedded dataset: a grid road network with lanes, junctions and curves.
+
+Pure geometry (numpy + shapely): `build_network` turns a `MapSpec` into simulation lanes (the
+graph cars drive on) and polygons per nuScenes map layer. `tables.py` writes them in the
+map-expansion v1.3 schema.
+
+Layout: nodes on a grid; an edge between grid neighbours is a straight two-way road with
+`lanes_per_direction` lanes each way. A node with 3 or 4 arms is a junction (a square box with
+lane connectors going straight / turning near-side / far-side); a grid corner is a curve of its
+own radius, so the map holds curves of several radii. Lane k (0 = next to the centre line) keeps
+its index through a junction, which makes every turn a quarter circle tangent to both lanes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+from shapely.geometry import LineString, MultiPolygon, Polygon, box
+from shapely.ops import unary_union
+
+
+@dataclass(frozen=True)
+class MapSpec:
+    name: str
+    xs: tuple[float, ...]  # grid node x coordinates (m)
+    ys: tuple[float, ...]
+    corner_radii: tuple[float, float, float, float]  # SW, SE, NE, NW curve radii (road centre)
+    drive_on_left: bool = False
+    lanes_per_direction: int = 2
+    lane_width: float = 3.5
+    junction_half: float = 12.0
+    walkway_width: float = 3.0
+    margin: float = 80.0
+    carpark_blocks: tuple[int, ...] = (0,)
+
+
+@dataclass
+class SimLane:
+    """One drivable path of the lane graph: a centre line with arc length, and what follows it."""
+
+    id: int
+    kind: str  # "straight" | "curve" | "connector"
+    points: np.ndarray  # (M, 2) centre line
+    successors: list[int] = field(default_factory=list)
+    predecessors: list[int] = field(default_factory=list)
+    turn: str = "straight"  # for connectors: "straight" | "near" | "far"
+    neighbours: tuple[int | None, int | None] = (None, None)  # (inner, outer) same-direction lanes
+    stop_s: float | None = None  # station of a stop line before the junction this lane enters
+    arc: dict | None = None  # arc geometry: {"center", "radius", "start_angle", "sweep"}
+
+    def __post_init__(self) -> None:
+        seg = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        self.cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(self.cum[-1])
+
+    def pose_at(self, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, y, heading) at station(s) s along the centre line."""
+        s = np.clip(s, 0.0, self.length)
+        x = np.interp(s, self.cum, self.points[:, 0])
+        y = np.interp(s, self.cum, self.points[:, 1])
+        i = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.points) - 2)
+        d = self.points[i + 1] - self.points[i]
+        return x, y, np.arctan2(d[..., 1], d[..., 0])
+
+    def curvature(self) -> float:
+        return 0.0 if self.arc is None else 1.0 / self.arc["radius"]
+
+
+@dataclass
+class RoadNetwork:
+    spec: MapSpec
+    lanes: list[SimLane]
+    # layer name -> list of (polygon, attributes); attributes link records (e.g. is_intersection)
+    layers: dict[str, list[tuple[Polygon, dict]]]
+    drivable: Polygon | MultiPolygon
+    blocks: list[Polygon]  # block interiors (off the road, inside the grid)
+    carparks: list[Polygon]
+    canvas: tuple[float, float]
+    edges: list[dict]  # straight roads: endpoints, direction and their sim lanes
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _left(u: np.ndarray) -> np.ndarray:
+    return np.array([-u[1], u[0]])
+
+
+def quarter_arc(p0: np.ndarray, h0: np.ndarray, p1: np.ndarray, step: float = 0.5) -> tuple[np.ndarray, dict]:
+    """Circular arc from p0 (heading h0) to p1, tangent at both ends: a turn of 90 degrees.
+
+    The tangent lengths from the corner to p0 and p1 are equal by construction of the lanes, so
+    the radius is that tangent length.
+    """
+    d = p1 - p0
+    cross = h0[0] * d[1] - h0[1] * d[0]
+    side = 1.0 if cross > 0 else -1.0  # +1 turns left
+    n = _left(h0) * side
+    radius = float(abs(np.dot(d, n)))
+    center = p0 + n * radius
+    a0 = math.atan2(p0[1] - center[1], p0[0] - center[0])
+    sweep = side * math.pi / 2
+    k = max(8, int(math.ceil(radius * abs(sweep) / step)))
+    ang = a0 + np.linspace(0.0, sweep, k + 1)
+    pts = np.stack([center[0] + radius * np.cos(ang), center[1] + radius * np.sin(ang)], axis=1)
+    pts[0], pts[-1] = p0, p1
+    return pts, {"center": center, "radius": radius, "start_angle": a0, "sweep": sweep}
+
+
+def lane_polygon(points: np.ndarray, width: float) -> Polygon:
+    """A strip of `width` around a centre line, cut square at both ends."""
+    poly = LineString(points).buffer(width / 2.0, cap_style="flat", join_style="round", quad_segs=8)
+    return shapely.make_valid(poly) if not poly.is_valid else poly
+
+
+def build_network(spec: MapSpec) -> RoadNetwork:
+    nx, ny = len(spec.xs), len(spec.ys)
+    w, n_l = spec.lane_width, spec.lanes_per_direction
+    half_road = w * n_l
+    side = 1.0 if spec.drive_on_left else -1.0  # lanes lie on this side of the left normal
+    corners = {(0, 0): spec.corner_radii[0], (nx - 1, 0): spec.corner_radii[1],
+               (nx - 1, ny - 1): spec.corner_radii[2], (0, ny - 1): spec.corner_radii[3]}
+
+    def pos(i: int, j: int) -> np.ndarray:
+        return np.array([spec.xs[i], spec.ys[j]], dtype=float)
+
+    def arms(i: int, j: int) -> list[tuple[int, int]]:
+        out = [(i + di, j + dj) for di, dj in ((1, 0), (0, 1), (-1, 0), (0, -1))]
+        return [(a, b) for a, b in out if 0 <= a < nx and 0 <= b < ny]
+
+    def setback(node: tuple[int, int]) -> float:
+        return corners.get(node, spec.junction_half)
+
+    lanes: list[SimLane] = []
+    layers: dict[str, list[tuple[Polygon, dict]]] = {k: [] for k in (
+        "road_segment", "road_block", "lane", "lane_connector", "ped_crossing", "walkway",
+        "stop_line", "carpark_area")}
+
+    # Straight roads. in_lanes[node][from_node][k] = sim lane arriving at node from from_node.
+    in_lanes: dict[tuple, dict[tuple, list[int]]] = {}
+    out_lanes: dict[tuple, dict[tuple, list[int]]] = {}
+    edges = []
+    for i in range(nx):
+        for j in range(ny):
+            for nb in ((i + 1, j), (i, j + 1)):
+                if nb[0] >= nx or nb[1] >= ny:
+                    continue
+                a, b = (i, j), nb
+                pa, pb = pos(*a), pos(*b)
+                u = _unit(pb - pa)
+                start, end = pa + u * setback(a), pb - u * setback(b)
+                seg_poly = lane_polygon(np.stack([start, end]), 2 * half_road)
+                layers["road_segment"].append((seg_poly, {"is_intersection": False, "edge": (a, b)}))
+                edge = {"a": a, "b": b, "start": start, "end": end, "u": u, "lanes": {}}
+                for direction, (src, dst, p0, p1) in enumerate(((a, b, start, end), (b, a, end, start))):
+                    ud = _unit(p1 - p0)
+                    nrm = _left(ud) * side
+                    block_poly = lane_polygon(np.stack([p0 + nrm * half_road / 2, p1 + nrm * half_road / 2]),
+                                              half_road)
+                    layers["road_block"].append((block_poly, {"edge": (a, b), "direction": direction}))
+                    ids = []
+                    for k in range(n_l):
+                        off = nrm * (k + 0.5) * w
+                        lane = SimLane(id=len(lanes), kind="straight", points=np.stack([p0 + off, p1 + off]))
+                        lanes.append(lane)
+                        ids.append(lane.id)
+                    for k, lid in enumerate(ids):
+                        lanes[lid].neighbours = (ids[k - 1] if k > 0 else None, ids[k + 1] if k + 1 < n_l else None)
+                    in_lanes.setdefault(dst, {})[src] = ids
+                    out_lanes.setdefault(src, {})[dst] = ids
+                    edge["lanes"][direction] = ids
+                    # Junction approach: pedestrian crossing, then a stop line before it.
+                    if dst not in corners:
+                        cross = lane_polygon(np.stack([p1 - ud * 4.0, p1]), 2 * half_road)
+                        layers["ped_crossing"].append((cross, {"edge": (a, b), "node": dst}))
+                        stop = lane_polygon(np.stack([p1 - ud * 5.0, p1 - ud * 4.4]), half_road)
+                        stop = shapely.affinity.translate(stop, *(nrm * half_road / 2))
+                        layers["stop_line"].append((stop, {"edge": (a, b), "direction": direction}))
+                        for lid in ids:
+                            lanes[lid].stop_s = lanes[lid].length - 5.0
+                edges.append(edge)
+
+    # Nodes: curves at grid corners, junction boxes elsewhere.
+    for i in range(nx):
+        for j in range(ny):
+            node = (i, j)
+            pn = pos(i, j)
+            if node in corners:
+                r = corners[node]
+                (n1, n2) = arms(i, j)
+                for src, dst in ((n1, n2), (n2, n1)):
+                    for k, lid_in in enumerate(in_lanes[node][src]):
+                        lid_out = out_lanes[node][dst][k]
+                        p0, p1 = lanes[lid_in].points[-1], lanes[lid_out].points[0]
+                        h0 = _unit(lanes[lid_in].points[-1] - lanes[lid_in].points[0])
+                        pts, arc = quarter_arc(p0, h0, p1)
+                        lane = SimLane(id=len(lanes), kind="curve", points=pts, arc=arc)
+                        lanes.append(lane)
+                        _link(lanes, lid_in, lane.id)
+                        _link(lanes, lane.id, lid_out)
+                u1, u2 = _unit(pos(*n1) - pn), _unit(pos(*n2) - pn)
+                centre_pts, _ = quarter_arc(pn + u1 * r, -u1, pn + u2 * r)
+                layers["road_segment"].append((lane_polygon(centre_pts, 2 * half_road),
+                                               {"is_intersection": False, "node": node}))
+                for lid in range(len(lanes) - 2 * n_l, len(lanes)):
+                    lanes[lid].neighbours = _curve_neighbours(lanes, lid, n_l)
+            else:
+                jb = spec.junction_half
+                layers["road_segment"].append((box(pn[0] - jb, pn[1] - jb, pn[0] + jb, pn[1] + jb),
+                                               {"is_intersection": True, "node": node}))
+                for src, ids_in in in_lanes[node].items():
+                    h_in = _unit(pn - pos(*src))
+                    for dst, ids_out in out_lanes[node].items():
+                        if dst == src:
+                            continue  # no U-turns
+                        h_out = _unit(pos(*dst) - pn)
+                        cross = h_in[0] * h_out[1] - h_in[1] * h_out[0]
+                        if abs(cross) < 1e-9:
+                            turn, ks = "straight", range(n_l)
+                        else:
+                            # near-side turns (right when driving on the right) use the outer lane
+                            near = (cross < 0) != spec.drive_on_left
+                            turn, ks = ("near", [n_l - 1]) if near else ("far", [0])
+                        for k in ks:
+                            p0, p1 = lanes[ids_in[k]].points[-1], lanes[ids_out[k]].points[0]
+                            if turn == "straight":
+                                pts, arc = np.stack([p0, p1]), None
+                            else:
+                                pts, arc = quarter_arc(p0, h_in, p1)
+                            lane = SimLane(id=len(lanes), kind="connector", points=pts, turn=turn, arc=arc)
+                            lanes.append(lane)
+                            _link(lanes, ids_in[k], lane.id)
+                            _link(lanes, lane.id, ids_out[k])
+
+    for lane in lanes:
+        layer = "lane_connector" if lane.kind == "connector" else "lane"
+        layers[layer].append((lane_polygon(lane.points, w), {"sim_lane": lane.id}))
+
+    # Car parks: a lot beside the road in some blocks, part of the drivable area.
+    road_union = unary_union([p for p, _ in layers["road_segment"]])
+    blocks_raw = _holes(road_union)
+    carparks = []
+    for bi in spec.carpark_blocks:
+        if bi < len(blocks_raw):
+            bx0, by0, bx1, by1 = blocks_raw[bi].bounds
+            cp = box(bx0 + 20.0, by0, min(bx0 + 60.0, bx1 - 10.0), by0 + 25.0)
+            carparks.append(cp)
+            layers["carpark_area"].append((cp, {"block": bi}))
+    drivable = unary_union([road_union, *carparks])
+    walk = drivable.buffer(spec.walkway_width, join_style="mitre").difference(drivable)
+    for wp in getattr(walk, "geoms", [walk]):
+        if wp.area > 1.0:
+            layers["walkway"].append((wp, {}))
+    blocks = [b.buffer(-spec.walkway_width, join_style="mitre") for b in _holes(drivable)]
+    canvas = (max(spec.xs) + spec.margin, max(spec.ys) + spec.margin)
+    return RoadNetwork(spec=spec, lanes=lanes, layers=layers, drivable=drivable, blocks=blocks,
+                       carparks=carparks, canvas=canvas, edges=edges)
+
+
+def _link(lanes: list[SimLane], a: int, b: int) -> None:
+    lanes[a].successors.append(b)
+    lanes[b].predecessors.append(a)
+
+
+def _curve_neighbours(lanes: list[SimLane], lid: int, n_l: int) -> tuple[int | None, int | None]:
+    """Curve lanes of one direction were appended consecutively, inner (k=0) first."""
+    base = lid - ((lid - (len(lanes) - 2 * n_l)) % n_l)
+    k = lid - base
+    return (base + k - 1 if k > 0 else None, base + k + 1 if k + 1 < n_l else None)
+
+
+def _holes(geom: Polygon | MultiPolygon) -> list[Polygon]:
+    polys = getattr(geom, "geoms", [geom])
+    holes = [Polygon(ring) for p in polys for ring in p.interiors]
+    return sorted(holes, key=lambda h: (round(h.centroid.y, 3), round(h.centroid.x, 3)))
+
+
+def default_specs(city: bool = False) -> list[MapSpec]:
+    """The two mapped locations of the embedded dataset (the other two are written empty)."""
+    if city:
+        # ~16 x 16 junctions at 110 m: thousands of lane records, like the real nuScenes maps.
+        xs = tuple(100.0 + 110.0 * i for i in range(16))
+        boston = MapSpec("boston-seaport", xs, xs, (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 7, 40))
+    else:
+        boston = MapSpec("boston-seaport", (100.0, 280.0, 500.0), (100.0, 300.0, 480.0),
+                         (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 3))
+    onenorth = MapSpec("singapore-onenorth", (100.0, 250.0, 450.0), (100.0, 270.0, 430.0, 640.0),
+                       (20.0, 50.0, 30.0, 35.0), drive_on_left=True, carpark_blocks=(1,))
+    return [boston, onenorth]

@@ -1,0 +1,376 @@
+"""Writes the embedded dataset in nuScenes format: 13 tables, map expansion v1.3, prediction split.
+
+Everything is derived from seeded generators and written with a fixed key order, so one seed
+gives the same bytes on every run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from nuscenes.utils.splits import create_splits_scenes, mini_train, mini_val
+
+from ..config import SynthConfig
+from .roads import RoadNetwork, build_network, default_specs, lane_polygon
+from .traffic import (
+    Track,
+    ghost_cars,
+    parked_cars,
+    sample_track,
+    simulate_pedestrians,
+    simulate_vehicles,
+)
+
+VERSION = "v1.0-mini"
+MAP_NAMES = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+# Mini scenes ordered so that any first few cover train, train_val, val, mini_train and mini_val.
+MINI_ORDER = ("scene-0655", "scene-0061", "scene-0103", "scene-0916", "scene-0757", "scene-1077",
+              "scene-0553", "scene-1094", "scene-1100", "scene-0796")
+NUM_IN_TRAIN_VAL = 200  # nuscenes.eval.prediction.splits: the first 200 train scenes are train_val
+CATEGORIES = ("vehicle.car", "vehicle.truck", "vehicle.bus.rigid", "human.pedestrian.adult")
+ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "pedestrian.moving")
+VISIBILITY = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
+SAMPLE_DT_US = 500_000
+LOG_EPOCH_US = (1531883530_449377, 1533151603_547590)  # 2018-07-18 (Boston), 2018-08-01 (Singapore)
+
+
+class Tokens:
+    """32-hex-digit tokens from a seeded generator (never containing '_', as the split needs)."""
+
+    def __init__(self, seed: list[int]):
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self) -> str:
+        return self.rng.bytes(16).hex()
+
+
+def scene_names(n: int) -> list[str]:
+    """Real scene names (the devkit decides a scene's split by its name): mini first, then 3:1:1."""
+    splits = create_splits_scenes()
+    mini = set(mini_train) | set(mini_val)
+    pools = {
+        "train": [s for s in splits["train"][NUM_IN_TRAIN_VAL:] if s not in mini],
+        "train_val": [s for s in splits["train"][:NUM_IN_TRAIN_VAL] if s not in mini],
+        "val": [s for s in splits["val"] if s not in mini],
+    }
+    names = list(MINI_ORDER[: min(n, len(MINI_ORDER))])
+    pattern = ("train", "train", "train_val", "train", "val")
+    i = 0
+    while len(names) < n:
+        pool = pools[pattern[i % len(pattern)]]
+        names.append(pool.pop(0))
+        i += 1
+    return names
+
+
+def split_of(name: str) -> list[str]:
+    splits = create_splits_scenes()
+    out = []
+    if name in splits["train"][NUM_IN_TRAIN_VAL:]:
+        out.append("train")
+    if name in splits["train"][:NUM_IN_TRAIN_VAL]:
+        out.append("train_val")
+    if name in splits["val"]:
+        out.append("val")
+    out += [s for s, lst in (("mini_train", mini_train), ("mini_val", mini_val)) if name in lst]
+    return out
+
+
+def quaternion_from_yaw(yaw: float) -> list[float]:
+    return [round(math.cos(yaw / 2), 8), 0.0, 0.0, round(math.sin(yaw / 2), 8)]
+
+
+@dataclass
+class Tables:
+    t: dict[str, list] = field(default_factory=lambda: {name: [] for name in (
+        "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+        "sample_annotation", "sample_data", "scene", "sensor", "visibility")})
+    entries: dict[str, list[str]] = field(default_factory=dict)  # scene name -> challenge entries
+
+
+def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, log: dict,
+           net: RoadNetwork, refs: dict) -> None:
+    rng = np.random.default_rng([cfg.seed, 1000 + idx])
+    n_samples = cfg.samples_per_scene
+    duration = (n_samples - 1) * SAMPLE_DT_US / 1e6 + 0.2
+    vehicles, t_fine = simulate_vehicles(net, rng, cfg.vehicles_per_scene, duration)
+    ego = vehicles[0]
+    tracks: list[Track] = vehicles[1:]
+    tracks += simulate_pedestrians(net, rng, cfg.pedestrians_per_scene, t_fine, ego.xy[0])
+    tracks += parked_cars(net, rng, cfg.parked_per_scene, t_fine)
+    if cfg.ghost_every > 0 and rng.random() < 1.0 / cfg.ghost_every:
+        ghosts = ghost_cars(net, rng, t_fine, ego.xy[0])
+        tracks.append(ghosts[int(rng.integers(len(ghosts)))])
+
+    # 2 Hz key frames; real nuScenes intervals wobble by some milliseconds around 0.5 s.
+    start_us = log["_epoch"] + idx * 40_000_000
+    jitter = rng.integers(-8000, 8001, size=n_samples)
+    jitter[0] = 0
+    stamps = start_us + np.arange(n_samples) * SAMPLE_DT_US + jitter
+    times = (stamps - start_us) / 1e6
+
+    scene_token = tok()
+    sample_tokens = [tok() for _ in range(n_samples)]
+    for k, st in enumerate(sample_tokens):
+        tables.t["sample"].append({
+            "token": st, "timestamp": int(stamps[k]),
+            "prev": sample_tokens[k - 1] if k > 0 else "",
+            "next": sample_tokens[k + 1] if k + 1 < n_samples else "",
+            "scene_token": scene_token})
+    tables.t["scene"].append({
+        "token": scene_token, "log_token": log["token"], "nbr_samples": n_samples,
+        "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
+        "name": name, "description": f"embedded synthetic scene {idx} on {log['location']}"})
+
+    ego_xy, _ = sample_track(ego, times)
+    entries = []
+    for tr in tracks:
+        xy, yaw = sample_track(tr, times)
+        dist = np.linalg.norm(xy - ego_xy, axis=1)
+        present = np.ones(n_samples, bool) if tr.kind == "ghost" else dist < cfg.annotate_radius
+        ks = np.flatnonzero(present)
+        if len(ks) == 0:
+            continue
+        inst_token = tok()
+        ann_tokens = [tok() for _ in ks]
+        speed = np.linalg.norm(np.gradient(xy, times, axis=0), axis=1)
+        for j, k in enumerate(ks):
+            attr = tr.attribute
+            if tr.kind in ("vehicle", "ghost") and speed[k] < 0.2:
+                attr = "vehicle.stopped"
+            vis = int(np.clip(4 - dist[k] // 20, 1, 4))
+            tables.t["sample_annotation"].append({
+                "token": ann_tokens[j], "sample_token": sample_tokens[k], "instance_token": inst_token,
+                "visibility_token": str(vis), "attribute_tokens": [refs["attribute"][attr]],
+                "translation": [round(float(xy[k, 0]), 3), round(float(xy[k, 1]), 3),
+                                round(0.4 + tr.size[2] / 2, 3)],
+                "size": list(tr.size), "rotation": quaternion_from_yaw(float(yaw[k])),
+                "prev": ann_tokens[j - 1] if j > 0 else "", "next": ann_tokens[j + 1] if j + 1 < len(ks) else "",
+                "num_lidar_pts": int(max(1, 4000 / (dist[k] + 5))), "num_radar_pts": int(max(0, 30 - dist[k] / 3))})
+        tables.t["instance"].append({
+            "token": inst_token, "category_token": refs["category"][tr.category], "nbr_annotations": len(ks),
+            "first_annotation_token": ann_tokens[0], "last_annotation_token": ann_tokens[-1]})
+        if tr.kind not in ("vehicle", "ghost"):
+            continue
+        # Challenge entries: 4 past and 12 future annotations without a gap, every k-th sample.
+        pres = present.astype(int)
+        for k in range(4, n_samples - 12):
+            if k % cfg.entry_stride == 0 and pres[k - 4:k + 13].all():
+                entries.append(f"{inst_token}_{sample_tokens[k]}")
+    tables.entries[name] = entries
+
+
+def map_json(net: RoadNetwork, tok: Tokens, record_length: float) -> dict:
+    """The map expansion v1.3 record set of one network."""
+    out: dict = {"version": "1.3", "canvas_edge": [float(net.canvas[0]), float(net.canvas[1])]}
+    for key in ("polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
+                "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
+                "traffic_light", "lane_connector"):
+        out[key] = []
+    out["arcline_path_3"], out["connectivity"] = {}, {}
+
+    def node(x: float, y: float) -> str:
+        t = tok()
+        out["node"].append({"token": t, "x": round(float(x), 4), "y": round(float(y), 4)})
+        return t
+
+    def polygon(poly) -> str:
+        t = tok()
+        ext = list(poly.exterior.coords)[:-1]
+        holes = [{"node_tokens": [node(x, y) for x, y in list(r.coords)[:-1]]} for r in poly.interiors]
+        out["polygon"].append({"token": t, "exterior_node_tokens": [node(x, y) for x, y in ext], "holes": holes})
+        return t
+
+    def line(points) -> str:
+        t = tok()
+        out["line"].append({"token": t, "node_tokens": [node(x, y) for x, y in points]})
+        return t
+
+    drivable_token = tok()
+    parts = list(getattr(net.drivable, "geoms", [net.drivable]))
+    out["drivable_area"].append({"token": drivable_token, "polygon_tokens": [polygon(p) for p in parts]})
+    segment_tokens = []
+    for poly, attrs in net.layers["road_segment"]:
+        t = tok()
+        segment_tokens.append(t)
+        out["road_segment"].append({"token": t, "polygon_token": polygon(poly),
+                                    "is_intersection": bool(attrs["is_intersection"]),
+                                    "drivable_area_token": drivable_token})
+    for poly, _ in net.layers["road_block"]:
+        x0, y0, x1, y1 = poly.bounds
+        out["road_block"].append({"token": tok(), "polygon_token": polygon(poly),
+                                  "from_edge_line_token": line([(x0, y0), (x0, y1)]),
+                                  "to_edge_line_token": line([(x1, y0), (x1, y1)]),
+                                  "road_segment_token": segment_tokens[0]})
+    for layer in ("ped_crossing", "walkway", "stop_line", "carpark_area"):
+        for poly, _ in net.layers[layer]:
+            rec = {"token": tok(), "polygon_token": polygon(poly)}
+            if layer == "ped_crossing":
+                rec["road_segment_token"] = segment_tokens[0]
+            elif layer == "stop_line":
+                rec.update(stop_line_type="STOP_SIGN", ped_crossing_tokens=[], traffic_light_tokens=[],
+                           road_block_token="")
+            elif layer == "carpark_area":
+                rec.update(orientation=0.0, road_block_token="")
+            out[layer].append(rec)
+
+    # Lanes: straights are cut into records of about `record_length`, like real nuScenes lanes.
+    first_last: dict[int, tuple[str, str]] = {}
+    w = net.spec.lane_width
+    for lane in net.lanes:
+        if lane.kind == "straight":
+            n = max(1, int(round(lane.length / record_length)))
+            cuts = np.linspace(0.0, lane.length, n + 1)
+            pieces = []
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                xa, ya, h = lane.pose_at(a)
+                xb, yb, _ = lane.pose_at(b)
+                pts = np.array([[xa, ya], [xb, yb]], dtype=float)
+                arc = {"start_pose": [float(xa), float(ya), float(h)], "end_pose": [float(xb), float(yb), float(h)],
+                       "shape": "LSL", "radius": 999.0, "segment_length": [0.0, float(b - a), 0.0]}
+                pieces.append((pts, arc))
+        else:
+            if lane.arc is None:
+                h = float(math.atan2(*(lane.points[-1] - lane.points[0])[::-1]))
+                arc = {"start_pose": [*map(float, lane.points[0]), h], "end_pose": [*map(float, lane.points[-1]), h],
+                       "shape": "LSL", "radius": 999.0, "segment_length": [0.0, float(lane.length), 0.0]}
+            else:
+                _, _, h0 = lane.pose_at(0.0)
+                _, _, h1 = lane.pose_at(lane.length)
+                left = lane.arc["sweep"] > 0
+                arc = {"start_pose": [*map(float, lane.points[0]), float(h0)],
+                       "end_pose": [*map(float, lane.points[-1]), float(h1)],
+                       "shape": "LSL" if left else "RSR", "radius": float(lane.arc["radius"]),
+                       "segment_length": [float(lane.arc["radius"] * abs(lane.arc["sweep"])), 0.0, 0.0]}
+            pieces = [(lane.points, arc)]
+        tokens = []
+        for pts, arc in pieces:
+            t = tok()
+            tokens.append(t)
+            rec = {"token": t, "polygon_token": polygon(lane_polygon(pts, w))}
+            if lane.kind == "connector":
+                out["lane_connector"].append(rec)
+            else:
+                rec.update(lane_type="CAR", from_edge_line_token=line(_edge(pts[0], pts[1], w)),
+                           to_edge_line_token=line(_edge(pts[-1], pts[-2], w)),
+                           left_lane_divider_segments=[], right_lane_divider_segments=[])
+                out["lane"].append(rec)
+            out["arcline_path_3"][t] = [{k: (round(v, 5) if isinstance(v, float) else
+                                             [round(x, 5) for x in v] if isinstance(v, list) else v)
+                                         for k, v in arc.items()}]
+        for a, b in zip(tokens[:-1], tokens[1:]):
+            out["connectivity"].setdefault(a, {"incoming": [], "outgoing": []})["outgoing"].append(b)
+            out["connectivity"].setdefault(b, {"incoming": [], "outgoing": []})["incoming"].append(a)
+        first_last[lane.id] = (tokens[0], tokens[-1])
+    for lane in net.lanes:
+        for s in lane.successors:
+            a, b = first_last[lane.id][1], first_last[s][0]
+            out["connectivity"].setdefault(a, {"incoming": [], "outgoing": []})["outgoing"].append(b)
+            out["connectivity"].setdefault(b, {"incoming": [], "outgoing": []})["incoming"].append(a)
+    return out
+
+
+def _edge(p: np.ndarray, q: np.ndarray, width: float) -> list[tuple[float, float]]:
+    """A line across a lane end at p (q is the next point inward)."""
+    u = (q - p) / np.linalg.norm(q - p)
+    n = np.array([-u[1], u[0]]) * width / 2
+    return [tuple(p + n), tuple(p - n)]
+
+
+def empty_map() -> dict:
+    out = {"version": "1.3", "canvas_edge": [100.0, 100.0]}
+    for key in ("polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
+                "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
+                "traffic_light", "lane_connector"):
+        out[key] = []
+    out["arcline_path_3"], out["connectivity"] = {}, {}
+    return out
+
+
+def semantic_prior_png(net: RoadNetwork, px_per_m: float = 0.5) -> bytes:
+    """The small raster the `map` table points at (the devkit requires the file to exist)."""
+    h, w = int(net.canvas[1] * px_per_m), int(net.canvas[0] * px_per_m)
+    img = np.zeros((h, w), np.uint8)
+    for poly in getattr(net.drivable, "geoms", [net.drivable]):
+        ext = (np.asarray(poly.exterior.coords) * px_per_m).round().astype(np.int32)
+        cv2.fillPoly(img, [ext], 255)
+        for r in poly.interiors:
+            cv2.fillPoly(img, [(np.asarray(r.coords) * px_per_m).round().astype(np.int32)], 0)
+    ok, buf = cv2.imencode(".png", img[::-1])
+    assert ok
+    return buf.tobytes()
+
+
+def _dump(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, separators=(",", ":")))
+
+
+def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
+    """Write the whole dataroot into `out` (an empty or new directory). Returns a size summary."""
+    tok = Tokens([cfg.seed, 1])
+    specs = default_specs(cfg.city)
+    nets = {s.name: build_network(s) for s in specs}
+    tables = Tables()
+    refs: dict[str, dict[str, str]] = {"category": {}, "attribute": {}}
+    for name in CATEGORIES:
+        t = tok()
+        refs["category"][name] = t
+        tables.t["category"].append({"token": t, "name": name, "description": name.replace(".", " ")})
+    for name in ATTRIBUTES:
+        t = tok()
+        refs["attribute"][name] = t
+        tables.t["attribute"].append({"token": t, "name": name, "description": name.replace(".", " ")})
+    for level, desc in VISIBILITY:
+        tables.t["visibility"].append({"token": level, "level": desc, "description": f"visibility {desc}"})
+
+    logs = []
+    for i, spec in enumerate(specs):
+        for j in range(2):
+            t = tok()
+            log = {"token": t, "logfile": f"n{'008' if i == 0 else '015'}-2018-0{7 + i}-{18 - 17 * i:02d}-synth-{j}",
+                   "vehicle": "n008" if i == 0 else "n015", "date_captured": f"2018-0{7 + i}-{18 - 17 * i:02d}",
+                   "location": spec.name}
+            tables.t["log"].append(log)
+            logs.append({**log, "_epoch": LOG_EPOCH_US[i] + j * 3_600_000_000})
+    for spec in specs:
+        map_tok = tok()
+        tables.t["map"].append({"token": map_tok, "log_tokens": [lg["token"] for lg in logs
+                                                                  if lg["location"] == spec.name],
+                                "category": "semantic_prior", "filename": f"maps/{map_tok}.png"})
+
+    names = scene_names(cfg.scenes)
+    for idx, name in enumerate(names):
+        log = logs[(idx % len(specs)) * 2 + (idx // len(specs)) % 2]
+        _scene(tables, tok, cfg, idx, name, log, nets[log["location"]], refs)
+        if progress is not None:
+            progress(1)
+
+    (out / VERSION).mkdir(parents=True, exist_ok=True)
+    (out / "maps" / "expansion").mkdir(parents=True, exist_ok=True)
+    (out / "maps" / "prediction").mkdir(parents=True, exist_ok=True)
+    for name, rows in tables.t.items():
+        _dump(out / VERSION / f"{name}.json", rows)
+    for rec, spec in zip(tables.t["map"], specs):
+        (out / rec["filename"]).write_bytes(semantic_prior_png(nets[spec.name]))
+    for i, name in enumerate(MAP_NAMES):
+        obj = map_json(nets[name], Tokens([cfg.seed, 2, i]), cfg.lane_record_length) if name in nets else empty_map()
+        _dump(out / "maps" / "expansion" / f"{name}.json", obj)
+    _dump(out / "maps" / "prediction" / "prediction_scenes.json", tables.entries)
+    (out / "SYNTH.json").write_text(json.dumps({"generator": "capsprep synth", "config": cfg.to_dict()},
+                                               indent=2, sort_keys=True))
+
+    per_split: dict[str, int] = {}
+    scenes_per_split: dict[str, int] = {}
+    for name in names:
+        for sp in split_of(name):
+            per_split[sp] = per_split.get(sp, 0) + len(tables.entries[name])
+            scenes_per_split[sp] = scenes_per_split.get(sp, 0) + 1
+    return {"scenes": len(names), "samples": len(tables.t["sample"]), "instances": len(tables.t["instance"]),
+            "annotations": len(tables.t["sample_annotation"]), "entries_per_split": per_split,
+            "scenes_per_split": scenes_per_split,
+            "lanes": {n: len(net.lanes) for n, net in nets.items()}}

@@ -1,0 +1,42 @@
+"""Fixtures: one embedded dataroot per test session, loaded through the real devkit (never mocked)."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.config import SynthConfig
+from pipeline.synth import write_dataroot
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("nuscenes-synth")
+    summary = write_dataroot(root, SynthConfig())
+    root.joinpath(".summary").write_text(repr(summary))
+    return root
+
+
+@pytest.fixture(scope="session")
+def nusc(synth_root):
+    from nuscenes import NuScenes
+
+    return NuScenes(version="v1.0-mini", dataroot=str(synth_root), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def helper(nusc):
+    from nuscenes.prediction import PredictHelper
+
+    return PredictHelper(nusc)
+
+
+@pytest.fixture(scope="session")
+def maps(synth_root):
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    return {name: NuScenesMap(str(synth_root), name) for name in ("boston-seaport", "singapore-onenorth")}
+
+
+def location_of(nusc, sample_token: str) -> str:
+    scene = nusc.get("scene", nusc.get("sample", sample_token)["scene_token"])
+    return nusc.get("log", scene["log_token"])["location"]

@@ -1,0 +1,161 @@
+"""The embedded dataset is real nuScenes format: the devkit loads it and its tools run on it."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
+
+from pipeline.config import SPLITS, SynthConfig
+from pipeline.synth import write_dataroot
+from pipeline.synth.roads import build_network, default_specs
+
+from .conftest import location_of
+
+TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+
+
+def test_all_thirteen_tables_are_written_and_loaded(synth_root, nusc):
+    for t in TABLES:
+        assert (synth_root / "v1.0-mini" / f"{t}.json").exists()
+    assert len(nusc.scene) == SynthConfig().scenes
+    assert all(s["nbr_samples"] == 40 for s in nusc.scene)
+
+
+def test_samples_are_2hz_with_microsecond_timestamps(nusc):
+    scene = nusc.scene[0]
+    tok, stamps = scene["first_sample_token"], []
+    while tok:
+        s = nusc.get("sample", tok)
+        stamps.append(s["timestamp"])
+        tok = s["next"]
+    dt = np.diff(stamps) / 1e6
+    assert len(stamps) == 40 and np.all(np.abs(dt - 0.5) < 0.02)
+    assert stamps[0] > 1.5e15  # microseconds since the epoch, 2018
+
+
+def test_every_split_has_entries_and_the_default_has_at_least_3000(synth_root):
+    counts = {s: len(get_prediction_challenge_split(s, str(synth_root))) for s in SPLITS}
+    assert all(n > 0 for n in counts.values()), counts
+    assert counts["train"] + counts["train_val"] + counts["val"] >= 3000
+
+
+def test_train_train_val_and_val_use_disjoint_scenes(synth_root, nusc):
+    scenes = {}
+    for s in ("train", "train_val", "val"):
+        scenes[s] = {nusc.get("sample", e.split("_")[1])["scene_token"]
+                     for e in get_prediction_challenge_split(s, str(synth_root))}
+    assert not scenes["train"] & scenes["train_val"]
+    assert not scenes["train"] & scenes["val"]
+    assert not scenes["train_val"] & scenes["val"]
+
+
+def test_every_entry_is_a_vehicle_with_2s_past_and_6s_future(synth_root, nusc, helper):
+    for split in ("val", "mini_val", "train_val"):
+        for entry in get_prediction_challenge_split(split, str(synth_root)):
+            inst, sample = entry.split("_")
+            assert len(helper.get_past_for_agent(inst, sample, 2, in_agent_frame=False)) == 4
+            assert len(helper.get_future_for_agent(inst, sample, 6, in_agent_frame=False)) == 12
+            ann = helper.get_sample_annotation(inst, sample)
+            assert ann["category_name"].startswith("vehicle.")
+
+
+def test_vehicles_drive_at_realistic_speeds(synth_root, helper):
+    speeds = []
+    for entry in get_prediction_challenge_split("train", str(synth_root))[::5]:
+        inst, sample = entry.split("_")
+        speeds.append(helper.get_velocity_for_agent(inst, sample))
+    speeds = np.array(speeds)
+    assert np.nanmax(speeds) <= 16.0 and np.nanmin(speeds) >= 0.0
+    assert np.nanmean(speeds < 0.5) > 0.01  # some wait at stop lines
+    assert np.nanmean(speeds > 8.0) > 0.1 and np.nanmax(speeds) > 12.0
+
+
+def test_map_mask_around_vehicles_is_mostly_drivable_with_a_broken_share(synth_root, nusc, helper, maps):
+    empty = 0
+    entries = get_prediction_challenge_split("val", str(synth_root))
+    for entry in entries:
+        inst, sample = entry.split("_")
+        x, y = helper.get_sample_annotation(inst, sample)["translation"][:2]
+        mask = maps[location_of(nusc, sample)].get_map_mask((x, y, 20, 20), 0, ["drivable_area"], (60, 60))
+        empty += mask.sum() == 0
+    assert 0 < empty < 0.1 * len(entries)
+
+
+def test_physics_baselines_of_the_devkit_run_on_entries(synth_root, helper):
+    entries = get_prediction_challenge_split("mini_val", str(synth_root))[:20]
+    for model in (ConstantVelocityHeading(6, helper), PhysicsOracle(6, helper)):
+        for entry in entries:
+            pred = model(entry)
+            assert pred.prediction.shape == (1, 12, 2) and np.isfinite(pred.prediction).all()
+
+
+def test_map_has_junction_turns_and_curves_of_several_radii():
+    net = build_network(default_specs()[0])
+    turns = {ln.turn for ln in net.lanes if ln.kind == "connector"}
+    assert turns == {"straight", "near", "far"}
+    radii = {round(ln.arc["radius"]) for ln in net.lanes if ln.kind == "curve"}
+    assert len(radii) >= 4
+    for layer in ("road_segment", "lane", "lane_connector", "walkway", "ped_crossing", "stop_line", "carpark_area"):
+        assert net.layers[layer], layer
+        assert all(p.is_valid for p, _ in net.layers[layer])
+    assert any(len(p.interiors) for p, _ in net.layers["walkway"])  # walkways with holes
+
+
+def _digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_same_seed_gives_the_same_bytes_and_another_seed_differs(tmp_path):
+    digests = []
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        (tmp_path / name).mkdir()
+        write_dataroot(tmp_path / name, SynthConfig(seed=seed, scenes=3))
+        digests.append(_digest(tmp_path / name))
+    assert digests[0] == digests[1] != digests[2]
+
+
+def _capsprep(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "from pipeline.cli import main; main()", *args],
+                          capture_output=True, text=True)
+
+
+def test_synth_refuses_a_non_empty_directory_without_overwrite(tmp_path):
+    (tmp_path / "keep.txt").write_text("mine")
+    r = _capsprep("synth", str(tmp_path), "--scenes", "3")
+    assert r.returncode != 0
+    assert "--overwrite" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (tmp_path / "keep.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("args", [["synth", "--scenes", "banana"], ["synth", "--seed", "-1"], ["frobnicate"]])
+def test_nonsense_arguments_give_one_clear_line(args):
+    r = _capsprep(*args)
+    assert r.returncode != 0
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_help_lists_the_stages():
+    r = _capsprep("--help")
+    assert r.returncode == 0 and "synth" in r.stdout
+
+
+@pytest.mark.slow
+def test_city_sized_map_has_thousands_of_lane_records(tmp_path):
+    import json
+
+    write_dataroot(tmp_path, SynthConfig(scenes=3, city=True))
+    m = json.loads((tmp_path / "maps" / "expansion" / "boston-seaport.json").read_text())
+    assert len(m["lane"]) + len(m["lane_connector"]) > 5000
