@@ -25,7 +25,7 @@ $(DATAROOT)/v1.0-mini/scene.json: | $(STAMP)
 preprocess: synth
 	@for s in $(SPLITS); do $(BIN)/capsprep tracks --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep states --split $$s || exit 1; done
-	@echo "preprocess: tracks and states done; render (stage 3) is not built yet"
+	@echo "preprocess: tracks and states done; stage 3 (render) is not built yet"
 
 train: preprocess
 	@echo "train: the Capsule Network trainer is not built yet (see the open issues)"; exit 1

@@ -73,6 +73,47 @@ def synth(out: Path, seed: int, scenes: int, city: bool, overwrite: bool) -> Non
     click.echo("  lanes (graph): " + ", ".join(f"{k} {v}" for k, v in summary["lanes"].items()))
 
 
+def _print_stage(name: str, summary: dict) -> None:
+    if summary["written"] is None:
+        click.echo(f"{name} {summary['split']}: up to date ({summary['path']}); --overwrite to redo")
+        return
+    skipped = {k: v for k, v in summary.get("skipped", {}).items() if v}
+    skip_txt = ", ".join(f"{k} {v}" for k, v in skipped.items()) or "none"
+    click.echo(f"{name} {summary['split']}: {summary['written']} entries written, skipped: {skip_txt}, "
+               f"{summary['elapsed']:.2f} s -> {summary['path']}")
+
+
+@cli.command()
+@common_options
+@split_option
+@click.option("--history-s", type=click.FloatRange(min=0.5), default=2.0, show_default=True,
+              help="Observed history in seconds (current + history_s * 2 Hz past annotations).")
+@click.option("--future-s", type=click.FloatRange(min=0.5), default=6.0, show_default=True)
+@click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
+def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float, future_s: float,
+           overwrite: bool) -> None:
+    """Stage 1: past/future windows of every challenge entry -> OUT/tracks/SPLIT.parquet."""
+    from .config import TracksConfig
+    from .tracks import run_tracks
+
+    cfg = TracksConfig(history_s=history_s, future_s=future_s)
+    _print_stage("tracks", run_tracks(dataroot, version, out, split, cfg, overwrite))
+
+
+@cli.command()
+@common_options
+@split_option
+@click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
+def states(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
+    """Stage 2: state rows [v_x, v_y, a_x, a_y, yaw] and targets -> OUT/states/SPLIT.parquet.
+
+    Standardisation statistics come from train only: run it first.
+    """
+    from .states import run_states
+
+    _print_stage("states", run_states(out, split, overwrite=overwrite))
+
+
 def main() -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
     try:

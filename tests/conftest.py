@@ -40,3 +40,26 @@ def maps(synth_root):
 def location_of(nusc, sample_token: str) -> str:
     scene = nusc.get("scene", nusc.get("sample", sample_token)["scene_token"])
     return nusc.get("log", scene["log_token"])["location"]
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory):
+    """A 3-scene dataroot to copy and break in bad-input tests."""
+    root = tmp_path_factory.mktemp("tiny-synth")
+    write_dataroot(root, SynthConfig(scenes=3))
+    return root
+
+
+@pytest.fixture(scope="session")
+def processed(synth_root, tmp_path_factory):
+    """tracks + states of every split of the default embedded dataset."""
+    from pipeline.config import SPLITS, TracksConfig
+    from pipeline.states import run_states
+    from pipeline.tracks import run_tracks
+
+    out = tmp_path_factory.mktemp("processed")
+    for split in SPLITS:
+        run_tracks(synth_root, "v1.0-mini", out, split, TracksConfig())
+    for split in ("train",) + tuple(s for s in SPLITS if s != "train"):
+        run_states(out, split)
+    return out

@@ -1,0 +1,130 @@
+"""The single door to nuscenes-devkit: tables, maps and splits, with bad input turned into one line.
+
+Everything the devkit would answer with an AssertionError or a KeyError deep inside is checked
+here first, so that a user sees what to fix ("dataroot X has no folder v1.0-trainval").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CapsprepError
+
+TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+MAP_NAMES = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
+
+
+def check_dataroot(dataroot: Path, version: str) -> None:
+    dataroot = Path(dataroot)
+    if not dataroot.is_dir():
+        raise CapsprepError(f"dataroot {dataroot} does not exist (run `capsprep synth` or pass --dataroot)")
+    vdir = dataroot / version
+    if not vdir.is_dir():
+        found = sorted(p.name for p in dataroot.glob("v1.0-*") if p.is_dir())
+        raise CapsprepError(f"dataroot {dataroot} has no version folder {version!r} "
+                            f"(found: {', '.join(found) or 'none'}); pass --version")
+    missing = [t for t in TABLES if not (vdir / f"{t}.json").is_file()]
+    if missing:
+        raise CapsprepError(f"{vdir} lacks tables: {', '.join(missing)}")
+
+
+def open_nuscenes(dataroot: Path, version: str):
+    """The devkit's NuScenes, loaded quietly; malformed tables become a CapsprepError."""
+    check_dataroot(dataroot, version)
+    from nuscenes import NuScenes
+
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    except json.JSONDecodeError as e:
+        raise CapsprepError(f"a table in {Path(dataroot) / version} is not valid JSON: {e}") from None
+    except (AssertionError, KeyError, TypeError, ValueError) as e:
+        raise CapsprepError(f"the devkit could not load {Path(dataroot) / version}: {type(e).__name__}: {e}") from None
+
+
+def challenge_entries(split: str, dataroot: Path) -> list[str]:
+    """`get_prediction_challenge_split`, after checking that the split file exists and parses."""
+    path = Path(dataroot) / "maps" / "prediction" / "prediction_scenes.json"
+    if not path.is_file():
+        raise CapsprepError(f"prediction split file {path} is missing")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CapsprepError(f"prediction split file {path} is not valid JSON: {e}") from None
+    if not isinstance(obj, dict) or not all(isinstance(v, list) for v in obj.values()):
+        raise CapsprepError(f"prediction split file {path} must map scene names to lists of entries")
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    try:
+        return get_prediction_challenge_split(split, str(dataroot))
+    except ValueError as e:
+        raise CapsprepError(str(e)) from None
+
+
+def open_map(dataroot: Path, map_name: str):
+    """The devkit's NuScenesMap, after checking the map-expansion JSON."""
+    if map_name not in MAP_NAMES:
+        raise CapsprepError(f"unknown map {map_name!r}; nuScenes maps are {', '.join(MAP_NAMES)}")
+    path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
+    if not path.is_file():
+        raise CapsprepError(f"map expansion file {path} is missing (map expansion pack v1.3)")
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    try:
+        return NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+    except json.JSONDecodeError as e:
+        raise CapsprepError(f"map expansion file {path} is not valid JSON: {e}") from None
+    except KeyError as e:
+        raise CapsprepError(f"map expansion file {path} lacks {e} (needs the v1.3 schema)") from None
+    except Exception as e:  # the devkit raises bare Exception for old versions
+        raise CapsprepError(f"map expansion file {path}: {e}") from None
+
+
+def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@dataclass
+class AnnotationIndex:
+    """All annotations, grouped by instance and sorted by time, in flat arrays.
+
+    Built once per dataset in one pass over the table; an entry then becomes a few array slices.
+    """
+
+    t_us: np.ndarray  # (A,) int64
+    xy: np.ndarray  # (A, 2)
+    yaw: np.ndarray  # (A,)
+    size: np.ndarray  # (A, 3) width, length, height
+    inst: np.ndarray  # (A,) int instance id
+    key: dict[tuple[str, str], int]  # (instance_token, sample_token) -> flat row
+    instance_tokens: list[str]
+
+
+def annotation_index(nusc, instances: set[str] | None = None) -> AnnotationIndex:
+    """Index the annotations of `instances` (default: all) in one pass over the table."""
+    anns = nusc.sample_annotation
+    if instances is not None:
+        anns = [a for a in anns if a["instance_token"] in instances]
+    sample_t = {s["token"]: s["timestamp"] for s in nusc.sample}
+    n = len(anns)
+    ids: dict[str, int] = {}
+    # One pass building flat tuples: the per-annotation Python work dominates this stage.
+    flat = np.array([(sample_t[a["sample_token"]], ids.setdefault(a["instance_token"], len(ids)),
+                      *a["translation"][:2], *a["rotation"], *a["size"]) for a in anns],
+                    dtype=float).reshape(n, 11)
+    t = flat[:, 0].astype(np.int64)  # microseconds < 2**53: exact in float64
+    inst = flat[:, 1].astype(np.int64)
+    xy, q, size = flat[:, 2:4], flat[:, 4:8], flat[:, 8:11]
+    order = np.lexsort((t, inst))
+    key = dict(zip(((anns[i]["instance_token"], anns[i]["sample_token"]) for i in order), range(n)))
+    return AnnotationIndex(t[order], xy[order], yaw_from_quaternion(q[order]), size[order], inst[order], key,
+                           list(ids))

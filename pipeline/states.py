@@ -1,0 +1,133 @@
+"""Stage 2 maths: state rows s_t = [v_x, v_y, a_x, a_y, yaw] and targets, pure numpy.
+
+Velocities and accelerations are finite differences of the annotated positions over their real
+timestamps (nuScenes key frames are not exactly 0.5 s apart). Rows before the real history
+(edge-padded by stage 1) get the first defined value; with no difference at all, 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def unwrap_yaw(yaw: np.ndarray) -> np.ndarray:
+    """Unwrap along time (axis 1) so that the last (current) yaw lies in [-pi, pi)."""
+    u = np.unwrap(yaw, axis=1)
+    last = u[:, -1:]
+    wrapped_last = (last + np.pi) % (2 * np.pi) - np.pi
+    return u + (wrapped_last - last)
+
+
+def _backfill(x: np.ndarray) -> np.ndarray:
+    """Fill NaN rows along axis 1 from the next defined row (the history starts defined late)."""
+    x = x.copy()
+    for j in range(x.shape[1] - 2, -1, -1):
+        x[:, j] = np.where(np.isnan(x[:, j]), x[:, j + 1], x[:, j])
+    return np.nan_to_num(x, nan=0.0)
+
+
+def state_rows(t_us: np.ndarray, xy: np.ndarray, yaw: np.ndarray, history_len: np.ndarray) -> np.ndarray:
+    """(N, T, 5) raw states from (N, T) timestamps, (N, T, 2) positions, (N, T) yaw, oldest first.
+
+    Row j is real when j >= T - history_len. v_j needs rows j-1, j real; a_j needs j-2..j.
+    """
+    n, t = t_us.shape
+    real = np.arange(t)[None, :] >= (t - history_len)[:, None]
+    dt = np.diff(t_us, axis=1) / 1e6  # (N, T-1)
+    both = real[:, 1:] & real[:, :-1]
+    safe_dt = np.where(both, dt, 1.0)
+    v = np.full((n, t, 2), np.nan)
+    v[:, 1:] = np.where(both[..., None], np.diff(xy, axis=1) / safe_dt[..., None], np.nan)
+    a = np.full((n, t, 2), np.nan)
+    a[:, 2:] = (v[:, 2:] - v[:, 1:-1]) / safe_dt[:, 1:, None]
+    out = np.empty((n, t, 5))
+    out[..., 0:2] = _backfill(v)
+    out[..., 2:4] = _backfill(a)
+    out[..., 4] = unwrap_yaw(yaw)
+    return out
+
+
+def targets(past_xy: np.ndarray, future_xy: np.ndarray) -> np.ndarray:
+    """Future positions relative to the last observed position, global axes (the paper's Y)."""
+    return future_xy - past_xy[:, -1:, :]
+
+
+def standardisation(states: np.ndarray, history_len: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per-feature mean and std over the real rows of (N, T, 5) states."""
+    t = states.shape[1]
+    real = np.arange(t)[None, :] >= (t - history_len)[:, None]
+    rows = states[real]
+    return rows.mean(axis=0), rows.std(axis=0), int(rows.shape[0])
+
+
+def standardise(states: np.ndarray, mean: np.ndarray, std: np.ndarray, floor: float = 1e-6) -> np.ndarray:
+    return (states - mean) / np.maximum(std, floor)
+
+
+# --- the thin shell: tracks Parquet in, states Parquet (+ train statistics) out -------------------
+
+def stats_path(out):
+    from pathlib import Path
+
+    return Path(out) / "states" / "stats.json"
+
+
+def output_path(out, split: str):
+    from pathlib import Path
+
+    return Path(out) / "states" / f"{split}.parquet"
+
+
+def read_stats(out) -> dict:
+    import json
+
+    from .errors import CapsprepError
+
+    p = stats_path(out)
+    if not p.is_file():
+        raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split train` "
+                            "first (they are computed on train only)")
+    return json.loads(p.read_text())
+
+
+def run_states(out, split: str, cfg=None, overwrite: bool = False) -> dict:
+    import json
+    import time
+
+    from . import store
+    from .atomic import atomic_file
+    from .config import StatesConfig
+    from .tracks import output_path as tracks_path
+
+    cfg = cfg or StatesConfig()
+    t0 = time.perf_counter()
+    src = tracks_path(out, split)
+    table, tmeta = store.read_table(src, "tracks", f"capsprep tracks --split {split}")
+    stats = None if split == "train" else read_stats(out)
+    inputs_hash = store.file_digest(src, extra={"config": cfg.to_dict(), "stats": stats})
+    path = output_path(out, split)
+    if not overwrite and store.up_to_date(path, inputs_hash) and (split != "train" or stats_path(out).is_file()):
+        return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
+
+    cols = {name: store.column_array(table, name) for name in table.column_names}
+    raw = state_rows(cols["past_t_us"], cols["past_xy"], cols["past_yaw"], cols["history_len"])
+    cols["states"] = raw
+    cols["target_xy"] = targets(cols["past_xy"], cols["future_xy"])
+    if not np.isfinite(raw).all():
+        from .errors import CapsprepError
+
+        raise CapsprepError(f"non-finite states in {split}: check the tracks in {src}")
+    if split == "train":
+        if len(raw) == 0:
+            from .errors import CapsprepError
+
+            raise CapsprepError("train has no entries: cannot compute standardisation statistics")
+        mean, std, n = standardisation(raw, cols["history_len"])
+        stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "rows": n,
+                 "computed_on": "train", "tracks_hash": store.file_digest(src), "config": cfg.to_dict()}
+        with atomic_file(stats_path(out)) as tmp:
+            tmp.write_text(json.dumps(stats, indent=2))
+    store.write_table(path, "states", tmeta["dims"], cols, {
+        "stage": "states", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
+        "stats": stats, "tracks_meta": {k: tmeta[k] for k in ("inputs_hash", "dataroot", "version", "config")}})
+    return {"split": split, "written": len(raw), "path": path, "elapsed": time.perf_counter() - t0}

@@ -1,0 +1,166 @@
+"""Stage 1: agent tracks of the challenge entries, as fixed-length past / future windows.
+
+`windows` is the pure core: flat, time-sorted annotation arrays + the rows of the current
+annotations in, gathered past/future windows and a per-entry skip reason out. No prev/next
+pointer is walked; every entry is a few vectorised index operations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import TracksConfig
+
+SKIP_REASONS = ("unknown_token", "nonfinite_pose", "gap", "short_future", "not_vehicle")
+
+
+@dataclass
+class Windows:
+    past_idx: np.ndarray  # (N, T) flat rows, oldest first, edge-padded
+    future_idx: np.ndarray  # (N, F)
+    history_len: np.ndarray  # (N,)
+    skip: np.ndarray  # (N,) object: "" or a reason in SKIP_REASONS
+
+
+def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray, cfg: TracksConfig) -> Windows:
+    """Past (current + n_past) and future (n_future) annotation rows around each current row.
+
+    :param t_us: (A,) timestamps, sorted by (instance, time).
+    :param xy: (A, 2) positions, same order.
+    :param inst: (A,) instance id of each row.
+    :param rows: (N,) flat row of each entry's current annotation; -1 for an unknown token.
+    """
+    a = len(t_us)
+    n_p, n_f = cfg.n_past, cfg.n_future
+    max_gap = int(cfg.max_gap_s * 1e6)
+    known = rows >= 0
+    r = np.where(known, rows, 0)
+    offsets_p = np.arange(-n_p, 1)  # oldest first, current last
+    offsets_f = np.arange(1, n_f + 1)
+    raw_p = r[:, None] + offsets_p[None, :]
+    raw_f = r[:, None] + offsets_f[None, :]
+    cp, cf = np.clip(raw_p, 0, a - 1), np.clip(raw_f, 0, a - 1)
+    same_p = (raw_p >= 0) & (inst[cp] == inst[r][:, None])
+    same_f = (raw_f < a) & (inst[cf] == inst[r][:, None])
+    # A step back is real while it stays in the instance and its gap to the next is short.
+    dt_p = np.diff(t_us[cp], axis=1)  # (N, T-1): gap between consecutive past rows
+    ok_step = same_p[:, :-1] & (dt_p <= max_gap)
+    # history is contiguous from the current row backwards
+    real = np.ones_like(same_p)
+    for j in range(n_p - 1, -1, -1):
+        real[:, j] = real[:, j + 1] & ok_step[:, j]
+    history_len = real.sum(axis=1)
+    oldest = r - history_len + 1
+    past_idx = np.where(real, cp, oldest[:, None])  # edge-pad with the oldest real annotation
+    dt_f = np.diff(np.concatenate([t_us[r][:, None], t_us[cf]], axis=1), axis=1)
+    gap_future = same_f & (dt_f > max_gap)
+    gap_past = same_p[:, :-1] & (dt_p > max_gap)
+    window = np.concatenate([past_idx, cf], axis=1)
+    finite = np.isfinite(xy[window]).all(axis=(1, 2))
+
+    skip = np.full(len(rows), "", dtype=object)
+    skip[~same_f.all(axis=1)] = "short_future"
+    skip[gap_future.any(axis=1) | gap_past.any(axis=1)] = "gap"
+    skip[~finite] = "nonfinite_pose"
+    skip[~known] = "unknown_token"
+    return Windows(past_idx, cf, history_len, skip)
+
+
+# --- the thin shell: devkit in, Parquet out -------------------------------------------------------
+
+def output_path(out, split: str):
+    from pathlib import Path
+
+    return Path(out) / "tracks" / f"{split}.parquet"
+
+
+def check_map_json(dataroot, map_name: str) -> None:
+    """Parse a map-expansion file and check the layers we use exist (cheaper than loading the map)."""
+    import json
+    from pathlib import Path
+
+    from .errors import CapsprepError
+
+    path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
+    if not path.is_file():
+        raise CapsprepError(f"map expansion file {path} is missing (map expansion pack v1.3)")
+    try:
+        obj = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CapsprepError(f"map expansion file {path} is not valid JSON: {e}") from None
+    need = ("version", "polygon", "node", "drivable_area", "road_segment", "lane", "walkway")
+    missing = [k for k in need if k not in obj]
+    if missing:
+        raise CapsprepError(f"map expansion file {path} lacks {', '.join(missing)} (needs the v1.3 schema)")
+
+
+def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
+    """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
+    import time
+    from pathlib import Path
+
+    from . import nusc as door
+    from . import store
+    from .errors import CapsprepError
+
+    t0 = time.perf_counter()
+    dataroot = Path(dataroot)
+    door.check_dataroot(dataroot, version)
+    entries = door.challenge_entries(split, dataroot)
+    path = output_path(out, split)
+    vdir = dataroot / version
+    inputs = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log",
+                                          "category")] + [dataroot / "maps" / "prediction" / "prediction_scenes.json"]
+    inputs_hash = store.file_digest(*inputs, extra={"split": split, "version": version, "config": cfg.to_dict()})
+    if not overwrite and store.up_to_date(path, inputs_hash):
+        return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
+    if not entries:
+        raise CapsprepError(f"split {split!r} has no challenge entries in {dataroot}")
+
+    nusc = door.open_nuscenes(dataroot, version)
+    idx = door.annotation_index(nusc, {e.split("_", 1)[0] for e in entries})
+    scene_of, map_of = {}, {}
+    for sc in nusc.scene:
+        scene_of[sc["token"]] = sc
+        map_of[sc["token"]] = nusc.get("log", sc["log_token"])["location"]
+    for name in sorted(set(map_of.values())):
+        check_map_json(dataroot, name)
+    sample_scene = {s["token"]: s["scene_token"] for s in nusc.sample}
+    cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
+
+    inst_tok, sample_tok, rows = [], [], np.empty(len(entries), np.int64)
+    for k, e in enumerate(entries):
+        i, s = e.split("_", 1)
+        inst_tok.append(i)
+        sample_tok.append(s)
+        rows[k] = idx.key.get((i, s), -1)
+    w = windows(idx.t_us, idx.xy, idx.inst, rows, cfg)
+    category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
+    w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
+    keep = np.flatnonzero(w.skip == "")
+    skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
+
+    from .states import unwrap_yaw
+
+    pi, fi = w.past_idx[keep], w.future_idx[keep]
+    scenes = [sample_scene[sample_tok[k]] for k in keep]
+    columns = {
+        "entry": [entries[k] for k in keep], "instance_token": [inst_tok[k] for k in keep],
+        "sample_token": [sample_tok[k] for k in keep],
+        "scene_name": [scene_of[s]["name"] for s in scenes], "scene_token": scenes,
+        "map_name": [map_of[s] for s in scenes], "split": [split] * len(keep),
+        "category": [str(category[k]) for k in keep],
+        "timestamp_us": idx.t_us[pi[:, -1]], "history_len": w.history_len[keep].astype(np.int32),
+        "past_t_us": idx.t_us[pi], "past_xy": idx.xy[pi], "past_yaw": unwrap_yaw(idx.yaw[pi]),
+        "future_t_us": idx.t_us[fi], "future_xy": idx.xy[fi], "size_wlh": idx.size[pi[:, -1]],
+    }
+    dims = {"T": cfg.n_past + 1, "F": cfg.n_future}
+    reasons = {r: int(sum(1 for v in skipped.values() if v == r)) for r in SKIP_REASONS}
+    store.write_table(path, "tracks", dims, columns, {
+        "stage": "tracks", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
+        "dataroot": str(dataroot), "version": version, "skip_counts": reasons,
+        "skipped": sorted(skipped.items())})
+    return {"split": split, "written": len(keep), "skipped": reasons, "path": path,
+            "elapsed": time.perf_counter() - t0}

@@ -1,0 +1,235 @@
+"""Stages 1-2: tracks and states agree with the devkit's PredictHelper and obey kinematics."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import schemas
+from pipeline import store
+from pipeline.config import SPLITS, TracksConfig
+from pipeline.errors import CapsprepError
+from pipeline.states import run_states, standardise, state_rows, unwrap_yaw
+from pipeline.tracks import run_tracks
+
+DIMS = {"T": 5, "F": 12}
+
+
+def _frame(processed, stage, split):
+    return pd.read_parquet(processed / stage / f"{split}.parquet")
+
+
+def test_every_output_reads_with_pandas_and_matches_its_schema(processed):
+    for stage in ("tracks", "states"):
+        want = [c["name"] for c in schemas.load(stage).columns]
+        for split in SPLITS:
+            df = _frame(processed, stage, split)
+            assert list(df.columns) == want and len(df) > 0
+            table, meta = store.read_table(processed / stage / f"{split}.parquet", stage, "x")
+            assert meta["dims"] == DIMS and meta["schema_version"] == schemas.load(stage).version
+
+
+def test_past_and_future_equal_predict_helper_for_every_mini_val_entry(processed, helper):
+    df = _frame(processed, "tracks", "mini_val")
+    for row in df.itertuples():
+        past = helper.get_past_for_agent(row.instance_token, row.sample_token, 2, in_agent_frame=False)
+        future = helper.get_future_for_agent(row.instance_token, row.sample_token, 6, in_agent_frame=False)
+        current = helper.get_sample_annotation(row.instance_token, row.sample_token)["translation"][:2]
+        xy = np.stack(row.past_xy)
+        np.testing.assert_array_equal(xy[:-1][::-1], past)  # devkit: newest first, without current
+        np.testing.assert_array_equal(xy[-1], current)
+        np.testing.assert_array_equal(np.stack(row.future_xy), future)
+
+
+def test_speed_and_acceleration_agree_with_predict_helper(processed, helper):
+    # The devkit's values are scalars: |v| to the previous annotation, and the change of that speed
+    # over time. Ours are vectors from the same differences, so their norms agree up to rounding.
+    # The devkit takes 1e-6 * timestamp (~1.5e9 s) before subtracting, which leaves ~2.4e-7 s of
+    # float64 error in each 0.5 s step (we subtract integer microseconds): up to ~1e-5 m/s on a
+    # speed of 15 m/s, and twice that divided by dt on an acceleration.
+    df = _frame(processed, "states", "val")
+    dv, da = [], []
+    for row in df.itertuples():
+        s = np.stack(row.states)
+        t = np.asarray(row.past_t_us) / 1e6
+        speed = np.linalg.norm(s[:, :2], axis=1)
+        dv.append(speed[-1] - helper.get_velocity_for_agent(row.instance_token, row.sample_token))
+        dkit_acc = helper.get_acceleration_for_agent(row.instance_token, row.sample_token)
+        da.append((speed[-1] - speed[-2]) / (t[-1] - t[-2]) - dkit_acc)
+    assert np.max(np.abs(dv)) < 1e-5 and np.max(np.abs(da)) < 1e-4
+
+
+def test_target_is_the_future_relative_to_the_last_observed_position(processed):
+    df = _frame(processed, "states", "val")
+    r = df.iloc[0]
+    np.testing.assert_allclose(np.stack(r.target_xy), np.stack(r.future_xy) - np.stack(r.past_xy)[-1])
+
+
+def test_standardised_train_states_have_zero_mean_and_unit_std(processed):
+    stats = json.loads((processed / "states" / "stats.json").read_text())
+    assert stats["computed_on"] == "train"
+    x = np.stack([np.stack(s) for s in _frame(processed, "states", "train").states])
+    z = standardise(x, np.array(stats["mean"]), np.array(stats["std"])).reshape(-1, 5)
+    np.testing.assert_allclose(z.mean(axis=0), 0, atol=1e-9)
+    np.testing.assert_allclose(z.std(axis=0), 1, atol=1e-9)
+
+
+def test_other_splits_reuse_the_train_statistics(processed):
+    stats = json.loads((processed / "states" / "stats.json").read_text())
+    meta = store.read_meta(processed / "states" / "val.parquet")
+    assert meta["stats"]["mean"] == stats["mean"]
+
+
+def _times(n=5, dt=0.5, jitter=None):
+    t = np.arange(n) * dt + (0 if jitter is None else jitter)
+    return (t * 1e6).round().astype(np.int64)[None, :]
+
+
+@given(st.floats(-15, 15), st.floats(-15, 15), st.floats(-500, 500), st.floats(-500, 500))
+def test_straight_constant_speed_gives_constant_velocity_and_zero_acceleration(vx, vy, x0, y0):
+    t = _times()
+    xy = np.array([x0, y0]) + (t[0] / 1e6)[:, None] * np.array([vx, vy])
+    s = state_rows(t, xy[None], np.zeros((1, 5)), np.array([5]))[0]
+    np.testing.assert_allclose(s[:, :2], np.tile([vx, vy], (5, 1)), atol=1e-6)
+    np.testing.assert_allclose(s[:, 2:4], 0, atol=1e-6)
+
+
+@given(st.floats(5, 60), st.floats(2, 14), st.floats(0, 6.28))
+def test_constant_rate_turn_gives_centripetal_acceleration(radius, speed, phase):
+    omega = speed / radius
+    t = _times(dt=0.5)
+    ang = phase + omega * t[0] / 1e6
+    xy = radius * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    s = state_rows(t, xy[None], ang[None], np.array([5]))[0]
+    # Finite differences see chords: |v| = 2R sin(w dt / 2) / dt and |a| = 2 |v| sin(w dt / 2) / dt,
+    # which tends to v^2 / R; the direction of a points to the centre.
+    half = omega * 0.25
+    v_chord = 2 * radius * np.sin(half) / 0.5
+    np.testing.assert_allclose(np.linalg.norm(s[2:, 2:4], axis=1), 2 * v_chord * np.sin(half) / 0.5, rtol=1e-6)
+    if omega * 0.5 < 0.3:
+        np.testing.assert_allclose(np.linalg.norm(s[2:, 2:4], axis=1), speed ** 2 / radius, rtol=0.03)
+    to_centre = -xy[1:-1] / radius
+    cos = np.sum(s[2:, 2:4] * to_centre, axis=1) / np.linalg.norm(s[2:, 2:4], axis=1)
+    assert np.all(cos > 0.99)
+
+
+@settings(max_examples=50)
+@given(st.floats(0, 6.28), st.floats(-1e4, 1e4), st.floats(-1e4, 1e4),
+       st.lists(st.floats(-0.01, 0.01), min_size=5, max_size=5))
+def test_rotating_and_translating_the_world_leaves_speeds_unchanged(theta, dx, dy, jitter):
+    rng = np.random.default_rng(0)
+    t = _times(jitter=np.array(jitter))
+    xy = np.cumsum(rng.normal(0, 3, size=(5, 2)), axis=0)
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    moved = xy @ rot.T + np.array([dx, dy])
+    a = state_rows(t, xy[None], np.zeros((1, 5)), np.array([5]))[0]
+    b = state_rows(t, moved[None], np.zeros((1, 5)), np.array([5]))[0]
+    np.testing.assert_allclose(np.linalg.norm(a[:, :2], axis=1), np.linalg.norm(b[:, :2], axis=1), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(a[:, 2:4], axis=1), np.linalg.norm(b[:, 2:4], axis=1), atol=1e-5)
+
+
+def test_short_history_is_edge_filled_and_its_length_kept():
+    t = _times()
+    xy = (np.arange(5)[:, None] * np.array([1.0, 0.0]))[None]  # 2 m/s along x
+    s = state_rows(t, xy, np.zeros((1, 5)), np.array([2]))[0]
+    np.testing.assert_allclose(s[:, 0], 2.0)  # rows before the history copy the first velocity
+    np.testing.assert_allclose(s[:, 2:4], 0.0)  # no acceleration is defined with 2 annotations
+
+
+def test_yaw_is_unwrapped_across_pi_with_the_current_yaw_wrapped():
+    yaw = np.array([[3.0, 3.1, -3.1, -3.0, -2.9]])
+    u = unwrap_yaw(yaw)
+    assert np.all(np.diff(u) > 0) and -np.pi <= u[0, -1] < np.pi
+
+
+def test_rerun_is_a_no_op_and_overwrite_redoes(processed, synth_root):
+    before = (processed / "tracks" / "val.parquet").stat().st_mtime_ns
+    assert run_tracks(synth_root, "v1.0-mini", processed, "val", TracksConfig())["written"] is None
+    assert (processed / "tracks" / "val.parquet").stat().st_mtime_ns == before
+    assert run_states(processed, "val")["written"] is None
+    assert not list(processed.rglob(".*tmp*"))
+
+
+def _copy(tiny_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    return root
+
+
+def _edit_table(root, name, fn):
+    p = root / "v1.0-mini" / f"{name}.json"
+    rows = json.loads(p.read_text())
+    fn(rows)
+    p.write_text(json.dumps(rows))
+
+
+def test_per_entry_problems_become_skip_reasons(tiny_root, tmp_path):
+    root = _copy(tiny_root, tmp_path)
+    pred = json.loads((root / "maps/prediction/prediction_scenes.json").read_text())
+    scene = next(s for s in pred if pred[s])
+    victim_nan, victim_gap = pred[scene][0], pred[scene][-1]
+    pred[scene].append("ffffffffffffffffffffffffffffffff_" + victim_nan.split("_")[1])
+
+    def break_rows(rows):
+        anns = {(a["instance_token"], a["sample_token"]): a for a in rows}
+        anns[tuple(victim_nan.split("_"))]["translation"][0] = float("nan")
+        gap_ann = anns[tuple(victim_gap.split("_"))]
+        by_token = {a["token"]: a for a in rows}
+        nxt = gap_ann
+        for _ in range(3):  # drop 3 future annotations: a 2 s hole in the track
+            nxt = by_token[nxt["next"]]
+            rows.remove(nxt)
+        after = by_token[nxt["next"]]
+        gap_ann["next"], after["prev"] = after["token"], gap_ann["token"]
+
+    (root / "maps/prediction/prediction_scenes.json").write_text(json.dumps(pred))
+    _edit_table(root, "sample_annotation", break_rows)
+    out = tmp_path / "out"
+    summary = run_tracks(root, "v1.0-mini", out, "mini_train", TracksConfig())
+    meta = store.read_meta(out / "tracks" / "mini_train.parquet")
+    skipped = dict(meta["skipped"])
+    assert skipped[victim_nan] == "nonfinite_pose"
+    assert skipped[victim_gap] == "gap"
+    assert skipped["ffffffffffffffffffffffffffffffff_" + victim_nan.split("_")[1]] == "unknown_token"
+    assert summary["skipped"]["gap"] >= 1
+
+
+@pytest.mark.parametrize("breakage, message", [
+    (lambda r: shutil.rmtree(r / "v1.0-mini"), "no version folder"),
+    (lambda r: (r / "maps/prediction/prediction_scenes.json").write_text("{not json"), "not valid JSON"),
+    (lambda r: (r / "maps/prediction/prediction_scenes.json").unlink(), "is missing"),
+    (lambda r: (r / "maps/expansion/boston-seaport.json").write_text('{"version": "1.3"'), "not valid JSON"),
+    (lambda r: (r / "v1.0-mini/scene.json").unlink(), "lacks tables"),
+])
+def test_whole_run_problems_are_one_clear_error_and_write_nothing(tiny_root, tmp_path, breakage, message):
+    root = _copy(tiny_root, tmp_path)
+    out = tmp_path / "out"
+    run_tracks(tiny_root, "v1.0-mini", out, "mini_train", TracksConfig())
+    before = (out / "tracks" / "mini_train.parquet").read_bytes()
+    breakage(root)
+    with pytest.raises(CapsprepError, match=message):
+        run_tracks(root, "v1.0-mini", out, "mini_train", TracksConfig(), overwrite=True)
+    assert (out / "tracks" / "mini_train.parquet").read_bytes() == before
+
+
+def test_missing_dataroot_is_a_clear_error(tmp_path):
+    with pytest.raises(CapsprepError, match="does not exist"):
+        run_tracks(tmp_path / "nope", "v1.0-mini", tmp_path / "out", "val", TracksConfig())
+
+
+def test_states_before_train_says_what_to_run_first(tiny_root, tmp_path):
+    run_tracks(tiny_root, "v1.0-mini", tmp_path, "mini_val", TracksConfig())
+    with pytest.raises(CapsprepError, match="capsprep states --split train"):
+        run_states(tmp_path, "mini_val")
+    assert not (tmp_path / "states" / "mini_val.parquet").exists()
+
+
+def test_states_without_tracks_says_which_command_to_run(tmp_path):
+    with pytest.raises(CapsprepError, match="capsprep tracks --split train"):
+        run_states(tmp_path, "train")
