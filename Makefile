@@ -25,7 +25,8 @@ $(DATAROOT)/v1.0-mini/scene.json: | $(STAMP)
 preprocess: synth
 	@for s in $(SPLITS); do $(BIN)/capsprep tracks --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep states --split $$s || exit 1; done
-	@echo "preprocess: tracks and states done; stage 3 (render) is not built yet"
+	@for s in $(SPLITS); do $(BIN)/capsprep render --split $$s --workers 2 || exit 1; done
+	$(BIN)/capsprep show --split val --index 0
 
 train: preprocess
 	@echo "train: the Capsule Network trainer is not built yet (see the open issues)"; exit 1

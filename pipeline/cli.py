@@ -114,6 +114,46 @@ def states(dataroot: Path, version: str, out: Path, split: str, overwrite: bool)
     _print_stage("states", run_states(out, split, overwrite=overwrite))
 
 
+@cli.command()
+@common_options
+@split_option
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes; each writes whole shards.")
+@click.option("--shard-samples", type=click.IntRange(min=1), default=256, show_default=True)
+@click.option("--rotate", is_flag=True, help="Rotate chunks to the agent's heading (ablation; paper: global).")
+@click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
+def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
+           overwrite: bool) -> None:
+    """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
+    from .config import RenderConfig
+    from .render import run_render
+
+    cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate)
+    res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite)
+    if res["written"] is None:
+        click.echo(f"render {split}: up to date ({res['path']}); --overwrite to redo")
+        return
+    flagged = ", ".join(f"{k} {v}" for k, v in res["flagged"].items() if v) or "none"
+    click.echo(f"render {split}: {res['samples']} samples ({res['written']} rendered now), flagged: {flagged}, "
+               f"{res['bytes'] / 1e6:.1f} MB ({res['bytes'] / res['samples'] / 1e3:.1f} kB/sample), "
+               f"{res['elapsed']:.1f} s -> {res['path']}")
+
+
+@cli.command()
+@common_options
+@split_option
+@click.option("--index", "row", type=click.IntRange(min=0), default=None, help="Row of the sample in the store.")
+@click.option("--token", default=None, help="Entry '<instance>_<sample>' (or a sample token).")
+@click.option("--png", type=click.Path(path_type=Path), default=None, help="Output PNG (default OUT/show/...).")
+def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,
+         png: Path | None) -> None:
+    """Picture of one sample: 5 layers x T steps, with past and future path over the last chunk."""
+    from .show import show_sample
+
+    path = show_sample(out, split, row=row, token=token, png=png)
+    click.echo(f"wrote {path}")
+
+
 def main() -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
     try:

@@ -76,3 +76,9 @@ def load(name: str) -> Schema:
     if "extends" in doc:
         columns = load(doc["extends"]).columns + columns
     return Schema(doc["name"], int(doc["version"]), columns, doc["description"])
+
+
+@lru_cache
+def load_doc(name: str) -> dict:
+    """The raw JSON description (for stores whose entries are arrays, not columns)."""
+    return json.loads((HERE / f"{name}.json").read_text())

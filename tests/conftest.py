@@ -63,3 +63,13 @@ def processed(synth_root, tmp_path_factory):
     for split in ("train",) + tuple(s for s in SPLITS if s != "train"):
         run_states(out, split)
     return out
+
+
+@pytest.fixture(scope="session")
+def rendered(processed, synth_root):
+    """render of mini_val (small) on top of `processed`."""
+    from pipeline.config import RenderConfig
+    from pipeline.render import run_render
+
+    run_render(synth_root, processed, "mini_val", RenderConfig(shard_samples=32), progress=False)
+    return processed

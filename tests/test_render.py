@@ -1,0 +1,194 @@
+"""Stage 3: layers agree with the devkit's get_map_mask; the store is sharded, atomic, resumable."""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+import zarr
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.geometry import box
+
+from pipeline import nusc as door
+from pipeline.config import RenderConfig
+from pipeline.errors import CapsprepError
+from pipeline.mapcheck import map_issue
+from pipeline.mapindex import build_map_index
+from pipeline.raster import render_chunk
+from pipeline.render import open_store, partial_path, run_render
+
+LAYERS = RenderConfig().map_layers
+
+
+def _rings(polys):
+    return [[np.asarray(p.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in p.interiors] for p in polys]
+
+
+def _iou(a, b):
+    u = (a | b).sum()
+    return 1.0 if u == 0 else (a & b).sum() / u
+
+
+def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, synth_root, maps):
+    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet")
+    idx = {m: build_map_index(maps[m], LAYERS) for m in df.map_name.unique()}
+    ious = []
+    for r in df.itertuples():
+        for c, yaw in zip(np.stack(r.past_xy), r.past_yaw):
+            c = (float(c[0]), float(c[1]))
+            ours = render_chunk([idx[r.map_name].query(layer, c, 11.0) for layer in LAYERS], c, yaw,
+                                (r.size_wlh[1], r.size_wlh[0]), 10.0, 3.0, 60)
+            devkit = maps[r.map_name].get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1]
+            ious.append([_iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
+    mean = np.mean(ious, axis=0)
+    assert np.all(mean >= 0.97), dict(zip(LAYERS, mean))
+
+
+@given(st.integers(-25, 25), st.integers(-25, 25), st.integers(1, 40), st.integers(1, 40))
+@settings(max_examples=40, deadline=None)
+def test_axis_aligned_rectangles_match_the_devkit_pixel_for_pixel(x0, y0, w, h):
+    # Vertices on the pixel lattice: rounding (devkit) and sub-pixel (ours) must agree exactly.
+    from nuscenes.map_expansion.map_api import NuScenesMapExplorer
+    from shapely.geometry import MultiPolygon
+
+    ppm, cx, cy = 3.0, 500.0, 500.0
+    rect = box(cx + x0 / ppm, cy + y0 / ppm, cx + (x0 + w) / ppm, cy + (y0 + h) / ppm)
+    ours = render_chunk([_rings([rect])], (cx, cy), 0.0, (0.0, 0.0), 10.0, ppm, 60)[0] > 0
+    local = rect.intersection(box(cx - 10, cy - 10, cx + 10, cy + 10))
+    dk = np.zeros((60, 60), np.uint8)
+    if not local.is_empty:
+        from shapely import affinity
+
+        local = affinity.translate(local, -(cx - 10), -(cy - 10))
+        local = affinity.scale(local, ppm, ppm, origin=(0, 0))
+        dk = NuScenesMapExplorer.mask_for_polygons(MultiPolygon([local]), dk)
+    np.testing.assert_array_equal(ours, dk[::-1] > 0)
+
+
+@given(st.floats(0, 2 * math.pi), st.floats(3.5, 12.0), st.floats(1.6, 3.0), st.floats(-1, 1), st.floats(-1, 1))
+@settings(max_examples=60, deadline=None)
+def test_agent_box_area_is_length_times_width_up_to_edge_pixels(yaw, length, width, dx, dy):
+    # Each edge lands within half a pixel of the true edge, so the error is bounded by half the
+    # perimeter (in px); corners add a few pixels.
+    layers = render_chunk([[] for _ in LAYERS], (100.0 + dx, 100.0 + dy), yaw, (length, width), 10.0, 3.0, 60)
+    area = (layers[-1] > 0).sum()
+    assert abs(area - length * width * 9.0) <= 0.5 * 2 * (length + width) * 3.0 + 6
+
+
+def test_agent_box_area_is_unbiased_within_a_few_pixels_at_any_heading():
+    rng = np.random.default_rng(0)
+    for yaw in np.linspace(0, math.pi, 7):
+        err = []
+        for _ in range(150):
+            length, width = rng.uniform(3.5, 12.0), rng.uniform(1.6, 3.0)
+            c = (100 + rng.uniform(-1, 1), 100 + rng.uniform(-1, 1))
+            area = (render_chunk([[] for _ in LAYERS], c, yaw, (length, width), 10.0, 3.0, 60)[-1] > 0).sum()
+            err.append(area - length * width * 9.0)
+        assert abs(np.mean(err)) < 8.0, (yaw, np.mean(err))
+
+
+def test_a_polygon_covering_the_whole_chunk_fills_it():
+    big = box(-1000, -1000, 1000, 1000)
+    layers = render_chunk([_rings([big])] * 4, (3.3, -7.1), 0.3, (4.0, 2.0), 10.0, 3.0, 64)
+    assert layers.shape == (5, 64, 64) and np.all(layers[:4] == 255)
+
+
+def test_holes_stay_empty_and_overlaps_add_up():
+    ring = box(-9, -9, 9, 9).difference(box(-3, -3, 3, 3))
+    other = box(-1, -1, 1, 1)  # inside the hole of `ring`, from another polygon
+    img = render_chunk([_rings([ring, other])], (0.0, 0.0), 0.0, (0.0, 0.0), 10.0, 3.0, 60)[0] > 0
+    assert img[30, 30] and not img[30, 22] and img[30, 5]
+
+
+@given(st.floats(-2000, 2000), st.floats(-2000, 2000), st.floats(0, 6.28))
+@settings(max_examples=30, deadline=None)
+def test_translating_map_and_agent_together_leaves_layers_unchanged(dx, dy, yaw):
+    # Shifts by whole pixels (1/3 m steps) keep every vertex at the same sub-pixel phase.
+    dx, dy = round(dx * 3) / 3, round(dy * 3) / 3
+    polys = [box(-4.1, -30, 3.3, 30), box(-30, 1.2, 30, 8.7).difference(box(0, 3, 2, 5))]
+    moved = [box(-4.1 + dx, -30 + dy, 3.3 + dx, 30 + dy),
+             box(-30 + dx, 1.2 + dy, 30 + dx, 8.7 + dy).difference(box(dx, 3 + dy, 2 + dx, 5 + dy))]
+    a = render_chunk([_rings(polys)], (0.5, 0.25), yaw, (4.5, 1.9), 10.0, 3.0, 64)
+    b = render_chunk([_rings(moved)], (0.5 + dx, 0.25 + dy), yaw, (4.5, 1.9), 10.0, 3.0, 64)
+    assert (a != b).sum() <= 2  # float rounding of translated vertices may move a pixel or two
+
+
+def test_empty_map_regions_give_empty_layers_and_no_drivable_issue():
+    layers = render_chunk([[] for _ in LAYERS], (0.0, 0.0), 0.0, (4.5, 1.9), 10.0, 3.0, 64)
+    assert not layers[:4].any() and layers[4].any()
+    t = np.repeat(layers[None], 5, axis=0)
+    xy = np.zeros((5, 2))
+    assert map_issue(t, xy, np.zeros(5), np.ones(5, bool), 5) == "no_drivable_area"
+    assert map_issue(t, xy, np.zeros(5), np.array([1, 1, 1, 1, 0], bool), 5) == "off_map_extent"
+    assert map_issue(t, xy * np.nan, np.zeros(5), np.ones(5, bool), 5) == "nonfinite_pose"
+
+
+def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):
+    grp, index = open_store(rendered, "mini_val")
+    n = len(index)
+    assert grp["layers"].shape == (n, 5, 5, 64, 64) and grp["layers"].dtype == np.uint8
+    assert grp["layers"].chunks == (1, 5, 5, 64, 64) and grp["layers"].shards == (32, 5, 5, 64, 64)
+    assert grp["states"].shape == (n, 5, 5) and grp["target"].shape == (n, 12, 2)
+    assert grp.attrs["layer_names"] == ["road_segment", "drivable_area", "lane", "walkway", "agent"]
+    assert grp.attrs["stats"]["computed_on"] == "train"
+    df = pd.read_parquet(rendered / "render" / "mini_val.index.parquet")
+    assert list(df.columns) == ["entry", "instance_token", "sample_token", "scene_name", "map_name", "split",
+                                "x", "y", "yaw", "row", "shard", "map_ok", "map_issue"]
+    assert (df.row.to_numpy() == np.arange(n)).all()
+    assert set(np.unique(grp["layers"][:8])) <= {0, 255}
+
+
+def test_flagged_samples_stay_in_the_store_with_a_reason(processed, synth_root, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(processed / "states", out / "states")
+    res = run_render(synth_root, out, "val", RenderConfig(), progress=False)
+    _, index = open_store(out, "val")
+    assert len(index) == res["samples"] and (~index.map_ok).sum() > 0
+    assert set(index.map_issue[~index.map_ok]) <= {"off_map_extent", "no_drivable_area", "agent_off_drivable"}
+
+
+def test_killed_render_resumes_to_the_same_bytes_as_a_clean_run(processed, synth_root, tmp_path):
+    cfg = RenderConfig(shard_samples=16)
+    clean, resumed = tmp_path / "clean", tmp_path / "resumed"
+    for d in (clean, resumed):
+        shutil.copytree(processed / "states", d / "states")
+    run_render(synth_root, clean, "mini_val", cfg, progress=False)
+    # Interrupt after 2 shards (as a kill between shards would), plus a half-written shard left behind.
+    part = run_render(synth_root, resumed, "mini_val", cfg, limit_shards=2, progress=False)
+    assert part["complete"] is False and not (resumed / "render" / "mini_val.zarr").exists()
+    (partial_path(resumed, "mini_val") / ".tmp-shard-5-999").mkdir()
+    res = run_render(synth_root, resumed, "mini_val", cfg, workers=2, progress=False)
+    assert res["complete"] and res["written"] == res["samples"] - 32
+    a, b = zarr.open_group(clean / "render" / "mini_val.zarr"), zarr.open_group(resumed / "render" / "mini_val.zarr")
+    for name in ("layers", "states", "target", "history_len", "origin", "issue"):
+        np.testing.assert_array_equal(a[name][:], b[name][:])
+    assert not partial_path(resumed, "mini_val").exists()
+
+
+def test_a_store_with_another_config_is_refused_without_overwrite(rendered, synth_root):
+    with pytest.raises(CapsprepError, match="--overwrite"):
+        run_render(synth_root, rendered, "mini_val", RenderConfig(shard_samples=8), progress=False)
+    assert open_store(rendered, "mini_val")[0]["layers"].shards[0] == 32  # old store intact
+
+
+def test_render_without_states_says_what_to_run(tmp_path, synth_root):
+    with pytest.raises(CapsprepError, match="capsprep states --split val"):
+        run_render(synth_root, tmp_path, "val", RenderConfig(), progress=False)
+
+
+def test_a_map_without_a_layer_is_a_clear_error(maps):
+    class NoWalkway:
+        map_name = "x"
+        canvas_edge = (1, 1)
+
+    with pytest.raises(CapsprepError, match="walkway"):
+        build_map_index(NoWalkway(), ("walkway",))
+
+
+def test_map_json_missing_is_a_clear_error(tmp_path):
+    with pytest.raises(CapsprepError, match="missing"):
+        door.open_map(tmp_path, "boston-seaport")
