@@ -43,7 +43,7 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow; rc=$$?; [ $$rc -eq 5 ] && exit 0 || exit $$rc
 
-bench: synth
+bench: preprocess
 	$(BIN)/python -m bench.run
 
 lint: $(STAMP)

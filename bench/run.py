@@ -5,14 +5,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pipeline.config import DEFAULT_DATAROOT
+from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT
 
 
 def main() -> None:
     dataroot = Path(os.environ.get("CAPSPREP_DATAROOT", DEFAULT_DATAROOT))
-    from . import tracks_states
+    out = Path(os.environ.get("CAPSPREP_OUT", DEFAULT_OUT))
+    from . import render, tracks_states
 
     tracks_states.run(dataroot)
+    render.run(dataroot, out)
 
 
 if __name__ == "__main__":

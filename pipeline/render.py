@@ -189,7 +189,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
               disable=not progress or None) as bar:
         if workers > 1 and len(tasks) > 1:
             with mp.get_context("fork").Pool(workers) as pool:
-                for shard, issue in pool.imap_unordered(_write_shard, tasks):
+                for _, issue in pool.imap_unordered(_write_shard, tasks):
                     bar.update(len(issue))
                     rendered += len(issue)
         else:
