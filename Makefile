@@ -28,11 +28,17 @@ preprocess: synth
 	@for s in $(SPLITS); do $(BIN)/capsprep render --split $$s --workers 2 || exit 1; done
 	$(BIN)/capsprep show --split val --index 0
 
+RUN     ?= runs/quick
+PROFILE ?= quick
+
+# Trains the quick profile (resumes an unfinished run in $(RUN)), then evaluates on val.
 train: preprocess
-	@echo "train: the Capsule Network trainer is not built yet (see the open issues)"; exit 1
+	$(BIN)/capstrain fit --profile $(PROFILE) --run-dir $(RUN) $$( [ -f $(RUN)/last.pt ] && echo --resume )
+	$(MAKE) --no-print-directory eval
 
 eval: preprocess
-	@echo "eval: not built yet"; exit 1
+	$(BIN)/capsprep baselines --split val
+	$(BIN)/capstrain eval --run-dir $(RUN)
 
 # The main job, end to end on the embedded default.
 demo: install synth preprocess train

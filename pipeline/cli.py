@@ -142,6 +142,21 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @cli.command()
 @common_options
 @split_option
+@click.option("--overwrite", is_flag=True, help="Recompute even when the predictions are up to date.")
+def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
+    """The devkit's ConstantVelocityHeading and PhysicsOracle on every rendered sample -> OUT/baselines/."""
+    from .baselines import run_baselines
+
+    res = run_baselines(dataroot, version, out, split, overwrite)
+    if res["written"] is None:
+        click.echo(f"baselines {split}: up to date ({res['path']})")
+    else:
+        click.echo(f"baselines {split}: {res['written']} samples, {res['elapsed']:.1f} s -> {res['path']}")
+
+
+@cli.command()
+@common_options
+@split_option
 @click.option("--index", "row", type=click.IntRange(min=0), default=None, help="Row of the sample in the store.")
 @click.option("--token", default=None, help="Entry '<instance>_<sample>' (or a sample token).")
 @click.option("--png", type=click.Path(path_type=Path), default=None, help="Output PNG (default OUT/show/...).")

@@ -73,3 +73,16 @@ def rendered(processed, synth_root):
 
     run_render(synth_root, processed, "mini_val", RenderConfig(shard_samples=32), progress=False)
     return processed
+
+
+@pytest.fixture(scope="session")
+def stores(processed, synth_root):
+    """train / train_val / val rendered (shards of 64) + the devkit baselines on val."""
+    from pipeline.baselines import run_baselines
+    from pipeline.config import RenderConfig
+    from pipeline.render import run_render
+
+    for split in ("train", "train_val", "val"):
+        run_render(synth_root, processed, split, RenderConfig(shard_samples=64), workers=2, progress=False)
+    run_baselines(synth_root, "v1.0-mini", processed, "val")
+    return processed

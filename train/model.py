@@ -18,6 +18,10 @@ class ModelConfig:
     routing: str = "inputs"  # [ours]; "outputs" = Sabour's softmax over outputs
     iterations: int = 3
     hidden: int = 128
+    # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
+    # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
+    # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
+    output_scale: float = 10.0
 
 
 class PrimaryCapsules(nn.Module):
@@ -74,7 +78,7 @@ class CapsulePredictor(nn.Module):
         else:  # Capsule-Encoder_1: the map of the current step only, repeated over the steps
             z = self.encoder(layers[:, -1]).unsqueeze(1).expand(b, t, -1)
         h, _ = self.lstm(torch.cat([z, self.state_encoder(states)], dim=-1))
-        return self.decoder(h[:, -1]).reshape(b, self.cfg.future_steps, 2)
+        return self.cfg.output_scale * self.decoder(h[:, -1]).reshape(b, self.cfg.future_steps, 2)
 
 
 def parameter_counts(model: CapsulePredictor) -> dict[str, int]:

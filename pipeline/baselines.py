@@ -1,0 +1,59 @@
+"""`capsprep baselines`: the devkit's physics baselines on every sample of a rendered split.
+
+They run here, in the pipeline, so that the trainer can compare against them without the devkit.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import nusc as door
+from . import store
+from .render import open_store
+
+MODELS = ("const_vel_heading", "physics_oracle")
+
+
+def output_path(out, split: str) -> Path:
+    return Path(out) / "baselines" / f"{split}.parquet"
+
+
+def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = False) -> dict:
+    from nuscenes.prediction import PredictHelper
+    from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    grp, index = open_store(out, split)
+    path = output_path(out, split)
+    store_id = grp.attrs["store_id"]
+    meta = store.read_meta(path) if path.is_file() else None
+    if meta and meta.get("store_id") == store_id and not overwrite:
+        return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
+    helper = PredictHelper(door.open_nuscenes(dataroot, version))
+    sec = grp.attrs["dims"]["F"] / 2.0
+    models = {"const_vel_heading": ConstantVelocityHeading(sec, helper), "physics_oracle": PhysicsOracle(sec, helper)}
+    origin = grp["origin"][:, :2]
+    preds = {m: np.zeros((len(index), grp.attrs["dims"]["F"], 2)) for m in MODELS}
+    for k, entry in enumerate(tqdm(index.entry, desc=f"baselines {split}", unit="sample", disable=None)):
+        for name, model in models.items():
+            preds[name][k] = model(entry).prediction[0] - origin[k]
+    store.write_table(path, "baselines", {"F": grp.attrs["dims"]["F"]},
+                      {"entry": index.entry.tolist(), "row": index.row.to_numpy(), **preds},
+                      {"stage": "baselines", "split": split, "store_id": store_id})
+    return {"split": split, "written": len(index), "path": path, "elapsed": time.perf_counter() - t0}
+
+
+def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
+    """Baseline predictions [N, F, 2] by model, checked to belong to the given store."""
+    from .errors import CapsprepError
+
+    path = output_path(out, split)
+    table, meta = store.read_table(path, "baselines", f"capsprep baselines --split {split}")
+    if meta.get("store_id") != store_id:
+        raise CapsprepError(f"{path} was made for another render of {split}: rerun "
+                            f"`capsprep baselines --split {split} --overwrite`")
+    return {m: store.column_array(table, m) for m in MODELS}

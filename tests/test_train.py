@@ -1,0 +1,161 @@
+"""The trainer: streaming shards, metrics, exact resume, evaluation beside the devkit baselines."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from pipeline.errors import CapsprepError
+from train.data import ShardStream, load_split, loader
+from train.loop import PROFILES, fit
+from train.metrics import ade_fde
+from train.model import ModelConfig
+
+TINY = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=24, milestones=(1,),
+                           model=ModelConfig(maps_of="last"))
+
+
+def _rows(stream, workers):
+    return [int(r) for rows, *_ in loader(stream, 16, workers) for r in rows]
+
+
+@pytest.mark.parametrize("workers", [0, 1, 2])
+def test_stream_yields_each_unflagged_sample_exactly_once_per_epoch(stores, workers):
+    data = load_split(stores, "train")
+    stream = ShardStream(data, seed=3, buffer=100)
+    rows = _rows(stream, workers)
+    assert sorted(rows) == data.rows.tolist()
+    flagged = set(np.flatnonzero(~data.index.map_ok.to_numpy()))
+    assert flagged and not flagged & set(rows)
+
+
+def test_stream_order_changes_per_epoch_and_repeats_for_the_same_seed(stores):
+    data = load_split(stores, "train_val")
+    a, b = ShardStream(data, seed=1), ShardStream(data, seed=1)
+    first = _rows(a, 0)
+    a.set_epoch(1)
+    assert _rows(b, 0) == first and _rows(a, 0) != first
+    assert sorted(_rows(a, 0)) == sorted(first)
+
+
+def test_stream_standardises_states_with_the_stored_train_statistics(stores):
+    data = load_split(stores, "val")
+    raw = zarr.open_group(data.path, mode="r")["states"][:]
+    row, _, states, _ = next(iter(ShardStream(data, shuffle=False)))
+    expected = (raw[row] - np.asarray(data.attrs["stats"]["mean"])) / np.asarray(data.attrs["stats"]["std"])
+    np.testing.assert_allclose(states.numpy(), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_ade_fde_match_a_direct_computation_and_the_devkit_definitions():
+    from nuscenes.eval.prediction.metrics import final_distances, mean_distances
+
+    rng = np.random.default_rng(0)
+    true = np.cumsum(rng.normal(0, 1, size=(7, 12, 2)), axis=1)
+    pred = true + rng.normal(0, 0.5, size=true.shape)
+    ade, fde = ade_fde(pred, true)
+    d = np.sqrt(((pred - true) ** 2).sum(-1))
+    for t in range(1, 7):
+        assert ade[t - 1] == pytest.approx(np.mean([d[i, :2 * t].mean() for i in range(7)]))
+        assert fde[t - 1] == pytest.approx(d[:, 2 * t - 1].mean())
+    assert ade[-1] == pytest.approx(mean_distances(pred[:, None], true[:, None]).mean())
+    assert fde[-1] == pytest.approx(final_distances(pred[:, None], true[:, None]).mean())
+    line = np.zeros((1, 12, 2))
+    off = line + np.array([3.0, 4.0])
+    ade, fde = ade_fde(off, line)
+    assert np.allclose(ade, 5.0) and np.allclose(fde, 5.0)
+
+
+def test_resume_continues_exactly(stores, tmp_path):
+    full = fit(stores, tmp_path / "full", TINY, progress=False)["model"]
+    fit(stores, tmp_path / "split", TINY, progress=False, stop_after=1)
+    resumed = fit(stores, tmp_path / "split", TINY, resume=True, progress=False)["model"]
+    for (k, a), (_, b) in zip(full.state_dict().items(), resumed.state_dict().items()):
+        assert torch.equal(a, b), k
+    lines = (tmp_path / "split" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+
+
+def test_resume_with_another_config_is_refused(stores, tmp_path):
+    fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
+    with pytest.raises(CapsprepError, match="another config"):
+        fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1, lr=1e-3), resume=True, progress=False)
+    with pytest.raises(CapsprepError, match="--resume"):
+        fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
+
+
+def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, tmp_path):
+    from train.report import evaluate
+
+    fit(stores, tmp_path / "e", dataclasses.replace(TINY, epochs=1), progress=False)
+    res = evaluate(stores, tmp_path / "e")
+    results = json.loads((tmp_path / "e" / "results.json").read_text())
+    assert set(results) == {"capsule", "const_vel_heading", "physics_oracle"}
+    n = {r["n"] for r in results.values()}
+    assert len(n) == 1 and n.pop() == int(load_split(stores, "val").index.map_ok.sum())
+    assert all(len(r["ade"]) == 6 and len(r["fde"]) == 6 for r in results.values())
+    # Oracle <= constant velocity at every horizon: it picks the best of four models, CVH included.
+    assert all(o <= c + 1e-9 for o, c in zip(results["physics_oracle"]["fde"], results["const_vel_heading"]["fde"]))
+    assert "Const. vel. & heading" in res["table"]
+    for png in ("ade_fde.png", "trajectories.png"):
+        assert (tmp_path / "e" / png).stat().st_size > 1000
+
+
+def test_non_finite_loss_stops_the_run_and_saves_the_batch(stores, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(stores / "render", out / "render")
+    grp = zarr.open_group(out / "render" / "train.zarr", mode="r+")
+    s = grp["states"][:]
+    s[:] = np.nan
+    grp["states"][:] = s
+    with pytest.raises(CapsprepError, match="non-finite loss"):
+        fit(out, tmp_path / "nan", dataclasses.replace(TINY, epochs=1), progress=False)
+    assert json.loads((tmp_path / "nan" / "nonfinite_batch.json").read_text())["rows"]
+
+
+def test_a_store_of_another_schema_version_is_refused(stores, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(stores / "render", out / "render")
+    zarr.open_group(out / "render" / "val.zarr", mode="r+").attrs["schema_version"] = 99
+    with pytest.raises(CapsprepError, match="schema v99"):
+        load_split(out, "val")
+
+
+def test_an_empty_split_after_filtering_is_refused(stores, tmp_path):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "out"
+    shutil.copytree(stores / "render", out / "render")
+    p = out / "render" / "val.index.parquet"
+    t = pq.read_table(p)
+    import pyarrow as pa
+
+    t = t.set_column(t.schema.get_field_index("map_ok"), "map_ok", pa.array([False] * len(t)))
+    pq.write_table(t.replace_schema_metadata(pq.read_schema(p).metadata), p)
+    with pytest.raises(CapsprepError, match="no samples left"):
+        load_split(out, "val")
+
+
+@pytest.mark.slow
+def test_the_model_overfits_a_batch_of_16_real_samples(stores):
+    from train.loop import loss_fn
+    from train.model import CapsulePredictor
+
+    torch.manual_seed(0)
+    data = load_split(stores, "train")
+    _, layers, states, target = next(iter(loader(ShardStream(data, shuffle=False), 16)))
+    model = CapsulePredictor(ModelConfig(maps_of="last"))
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    first = None
+    for _ in range(300):
+        loss = loss_fn(model(layers.float() / 255, states), target, 1.0, 1.0)
+        first = first if first is not None else float(loss.detach())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) <= 0.1 * first

@@ -1,0 +1,121 @@
+"""Streaming the rendered shards into training: whole shards per worker, a bounded shuffle buffer.
+
+Reads only capsprep's store (`render/<split>.zarr` + its Parquet index) and the statistics in
+its attributes. Every unflagged sample is yielded exactly once per epoch whatever the worker
+count: shards are dealt round-robin to workers after a seeded per-epoch permutation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from pipeline.errors import CapsprepError
+from pipeline.render import open_store
+
+
+@dataclass
+class SplitData:
+    """What the loop needs from one split's store, without the layer pixels."""
+
+    path: Path
+    index: object  # pandas DataFrame (the render index)
+    rows: np.ndarray  # rows used (unflagged by default), ascending
+    shard_samples: int
+    stats_mean: np.ndarray
+    stats_std: np.ndarray
+    attrs: dict
+
+
+def load_split(out, split: str, include_flagged: bool = False) -> SplitData:
+    grp, index = open_store(out, split)
+    stats = grp.attrs.get("stats")
+    if not stats or "mean" not in stats:
+        raise CapsprepError(f"{split} store has no standardisation statistics: rerun `capsprep states --split train`"
+                            f" and `capsprep render --split {split} --overwrite`")
+    ok = np.ones(len(index), bool) if include_flagged else index.map_ok.to_numpy()
+    rows = np.flatnonzero(ok)
+    if len(rows) == 0:
+        raise CapsprepError(f"split {split} has no samples left after the broken-map filter")
+    return SplitData(Path(out) / "render" / f"{split}.zarr", index, rows, int(grp.attrs["shard_samples"]),
+                     np.asarray(stats["mean"], np.float32), np.asarray(stats["std"], np.float32), dict(grp.attrs))
+
+
+class ShardStream(IterableDataset):
+    """Yields (row, layers uint8 [T,5,64,64], standardised states [T,5], target [F,2]) tuples.
+
+    :param buffer: shuffle-buffer size in samples (memory is bounded by it plus one shard);
+        0 keeps the shard order within a worker.
+    """
+
+    def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
+                 rows: np.ndarray | None = None, std_floor: float = 1e-6):
+        self.path, self.s = data.path, data.shard_samples
+        self.rows = np.asarray(data.rows if rows is None else rows)
+        self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)
+        self.seed, self.buffer, self.shuffle = seed, buffer, shuffle
+        self.epoch = 0
+        self.shards = np.unique(self.rows // self.s)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def _my_shards(self) -> np.ndarray:
+        info = get_worker_info()
+        wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
+        order = self.shards.copy()
+        if self.shuffle:
+            np.random.default_rng([self.seed, self.epoch]).shuffle(order)
+        return order[wid::nw]
+
+    def __iter__(self):
+        import zarr
+
+        info = get_worker_info()
+        wid = 0 if info is None else info.id
+        grp = zarr.open_group(self.path, mode="r")  # opened per worker: handles do not cross forks
+        layers, states, target = grp["layers"], grp["states"], grp["target"]
+        rng = np.random.default_rng([self.seed, self.epoch, wid, 1])
+        keep = np.zeros(int(layers.shape[0]), bool)
+        keep[self.rows] = True
+        buf: list = []
+        for shard in self._my_shards():
+            lo, hi = int(shard) * self.s, min(int(shard + 1) * self.s, layers.shape[0])
+            sel = np.flatnonzero(keep[lo:hi])
+            if len(sel) == 0:
+                continue
+            L = layers[lo:hi]  # one read per shard: inner chunks decode in one call
+            S = (states[lo:hi] - self.mean) / self.std
+            Y = target[lo:hi]
+            for k in sel:
+                item = (lo + int(k), torch.from_numpy(L[k]), torch.from_numpy(S[k].astype(np.float32)),
+                        torch.from_numpy(Y[k]))
+                if not self.shuffle or self.buffer <= 0:
+                    yield item
+                    continue
+                if len(buf) < self.buffer:
+                    buf.append(item)
+                else:
+                    j = int(rng.integers(len(buf)))
+                    buf[j], item = item, buf[j]
+                    yield item
+        if buf:
+            for j in rng.permutation(len(buf)):
+                yield buf[j]
+
+
+def collate(batch):
+    rows, layers, states, target = zip(*batch)
+    return torch.tensor(rows), torch.stack(layers), torch.stack(states), torch.stack(target)
+
+
+def loader(stream: ShardStream, batch_size: int, workers: int = 0):
+    return torch.utils.data.DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate,
+                                       persistent_workers=False)

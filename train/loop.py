@@ -1,0 +1,210 @@
+"""Training loop: J = alpha * MAE + beta * MSE, Adam, step-wise learning rate, exact resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.errors import CapsprepError
+
+from .data import ShardStream, SplitData, load_split, loader
+from .metrics import ade_fde
+from .model import CapsulePredictor, ModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Defaults: the paper's profile (Adam 5e-4, x0.1 at epochs 5 and 20, 70 epochs, MAE + MSE)."""
+
+    profile: str = "paper"
+    epochs: int = 70
+    lr: float = 5e-4
+    milestones: tuple[int, ...] = (5, 20)
+    gamma: float = 0.1
+    batch_size: int = 64  # [ours]: the paper does not give it
+    alpha: float = 1.0
+    beta: float = 1.0
+    seed: int = 0
+    workers: int = 0
+    buffer: int = 512
+    max_train_samples: int | None = None
+    include_flagged: bool = False
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PROFILES = {
+    "paper": TrainConfig(),
+    # CPU demo for the embedded dataset: Capsule_1 (the map of the current step) trains ~8x faster
+    # than Capsule_rho on 2 cores, so it learns something in a few minutes.
+    "quick": TrainConfig(profile="quick", epochs=10, milestones=(6, 9), batch_size=32,
+                         model=ModelConfig(maps_of="last")),
+}
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    d["model"] = ModelConfig(**d["model"])
+    d["milestones"] = tuple(d["milestones"])
+    return TrainConfig(**d)
+
+
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: float, beta: float) -> torch.Tensor:
+    err = pred - target
+    return alpha * err.abs().mean() + beta * (err * err).mean()
+
+
+def _subset(data: SplitData, n: int | None, seed: int) -> np.ndarray:
+    if n is None or n >= len(data.rows):
+        return data.rows
+    return np.sort(np.random.default_rng(seed).choice(data.rows, size=n, replace=False))
+
+
+def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: int, run_dir: Path,
+                    progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    model.train()
+    stream.set_epoch(epoch)
+    total, n, t0 = 0.0, 0, time.perf_counter()
+    with tqdm(total=len(stream), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
+              disable=not progress or None, leave=False) as bar:
+        for rows, layers, states, target in loader(stream, cfg.batch_size, cfg.workers):
+            pred = model(layers.float() / 255.0, states)
+            loss = loss_fn(pred, target, cfg.alpha, cfg.beta)
+            if not torch.isfinite(loss):
+                bad = run_dir / "nonfinite_batch.json"
+                bad.write_text(json.dumps({"epoch": epoch, "rows": rows.tolist()}))
+                raise CapsprepError(f"non-finite loss at epoch {epoch + 1}: batch rows saved to {bad}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(rows)
+            n += len(rows)
+            bar.update(len(rows))
+            bar.set_postfix(loss=f"{total / n:.3f}", sps=f"{n / (time.perf_counter() - t0):.0f}")
+    dt = time.perf_counter() - t0
+    return {"train_loss": total / max(n, 1), "train_samples": n, "train_samples_per_s": n / dt}
+
+
+@torch.no_grad()
+def predict(model, stream: ShardStream, batch_size: int, workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions [N, tau, 2] for the stream's rows, returned in ascending row order."""
+    model.eval()
+    rows, preds = [], []
+    for r, layers, states, _ in loader(stream, batch_size, workers):
+        preds.append(model(layers.float() / 255.0, states).numpy())
+        rows.append(r.numpy())
+    rows_a, preds_a = np.concatenate(rows), np.concatenate(preds)
+    order = np.argsort(rows_a)
+    return rows_a[order], preds_a[order]
+
+
+def targets_of(data: SplitData, rows: np.ndarray) -> np.ndarray:
+    import zarr
+
+    return zarr.open_group(data.path, mode="r")["target"][:][rows]
+
+
+def _save(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def _set_rng(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = True,
+        stop_after: int | None = None) -> dict:
+    """Train on `train`, validate on `train_val` each epoch, keep the best checkpoint by ADE@6s.
+
+    `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    train_data = load_split(out, "train", cfg.include_flagged)
+    val_data = load_split(out, "train_val", cfg.include_flagged)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    model = CapsulePredictor(cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
+    start, best = 0, float("inf")
+    last = run_dir / "last.pt"
+    if resume:
+        if not last.is_file():
+            raise CapsprepError(f"--resume: no checkpoint {last}")
+        ck = torch.load(last, weights_only=False)
+        if ck["config"] != cfg.to_dict():
+            raise CapsprepError(f"--resume: {last} was trained with another config (profile "
+                                f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        sched.load_state_dict(ck["scheduler"])
+        start, best = ck["epoch"], ck["best_ade6"]
+        _set_rng(ck["rng"])
+    elif last.is_file():
+        raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+
+    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, rows=_subset(train_data, cfg.max_train_samples,
+                                                                             cfg.seed))
+    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False)
+    val_true = targets_of(val_data, val_stream.rows)
+    log = run_dir / "metrics.jsonl"
+    history = []
+    end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
+    for epoch in range(start, end):
+        t0 = time.perf_counter()
+        rec = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
+        rec.update(train_one_epoch(model, opt, train_stream, cfg, epoch, run_dir, progress))
+        sched.step()
+        rows, pred = predict(model, val_stream, 2 * cfg.batch_size, cfg.workers)
+        ade, fde = ade_fde(pred, val_true)
+        rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
+        improved = ade[-1] < best
+        best = min(best, float(ade[-1]))
+        ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+              "epoch": epoch + 1, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
+              "store_ids": {"train": train_data.attrs["store_id"], "train_val": val_data.attrs["store_id"]}}
+        _save(last, ck)
+        if improved:
+            _save(run_dir / "best.pt", ck)
+        with open(log, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        history.append(rec)
+        if progress:
+            print(f"epoch {epoch + 1:>3}/{cfg.epochs} loss {rec['train_loss']:.3f} "
+                  f"({rec['train_samples_per_s']:.0f} samples/s) val ADE@6s {ade[-1]:.2f} FDE@6s {fde[-1]:.2f}"
+                  f"{'  *best' if improved else ''}", flush=True)
+    return {"history": history, "best_ade6": best, "model": model}
+
+
+def load_model(path: Path) -> tuple[CapsulePredictor, TrainConfig]:
+    path = Path(path)
+    if not path.is_file():
+        raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
+    ck = torch.load(path, weights_only=False)
+    cfg = config_from_dict(ck["config"])
+    model = CapsulePredictor(cfg.model)
+    model.load_state_dict(ck["model"])
+    return model, cfg

@@ -1,0 +1,101 @@
+"""Evaluation on `val`: the capsule model beside the devkit's physics baselines, on the same samples."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.baselines import read_baselines
+
+from .data import ShardStream, load_split
+from .loop import load_model, predict, targets_of
+from .metrics import HORIZONS_S, ade_fde
+
+NAMES = {"capsule": "Capsule (ours)", "const_vel_heading": "Const. vel. & heading", "physics_oracle": "Physics oracle"}
+
+
+def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batch_size: int = 64) -> dict:
+    run_dir = Path(run_dir)
+    model, cfg = load_model(run_dir / checkpoint)
+    data = load_split(out, split, cfg.include_flagged)
+    stream = ShardStream(data, buffer=0, shuffle=False)
+    rows, pred = predict(model, stream, batch_size)
+    true = targets_of(data, rows)
+    base = read_baselines(out, split, data.attrs["store_id"])
+    preds = {"capsule": pred, **{m: p[rows] for m, p in base.items()}}
+    results = {}
+    for name, p in preds.items():
+        ade, fde = ade_fde(p, true)
+        results[name] = {"ade": [round(float(x), 4) for x in ade], "fde": [round(float(x), 4) for x in fde],
+                         "n": int(len(rows))}
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    table = results_table(results, split, cfg)
+    (run_dir / "results.md").write_text(table + "\n")
+    plot_horizons(results, run_dir / "ade_fde.png")
+    plot_trajectories(data, rows, preds, true, run_dir / "trajectories.png")
+    return {"results": results, "table": table, "rows": rows}
+
+
+def results_table(results: dict, split: str, cfg) -> str:
+    head = "| model | " + " | ".join(f"{t} s" for t in HORIZONS_S) + " |"
+    lines = [f"ADE/FDE (m) on {split}, {next(iter(results.values()))['n']} samples "
+             f"(profile {cfg.profile}, maps of {cfg.model.maps_of} steps)", "", head,
+             "|---|" + "---|" * len(HORIZONS_S)]
+    for name, r in results.items():
+        cells = " | ".join(f"{a:.2f}/{f:.2f}" for a, f in zip(r["ade"], r["fde"]))
+        lines.append(f"| {NAMES.get(name, name)} | {cells} |")
+    return "\n".join(lines)
+
+
+def plot_horizons(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for name, r in results.items():
+        for ax, key in zip(axes, ("ade", "fde")):
+            ax.plot(HORIZONS_S, r[key], "o-", label=NAMES.get(name, name))
+    for ax, key in zip(axes, ("ADE", "FDE")):
+        ax.set_xlabel("horizon (s)"), ax.set_ylabel(f"{key} (m)"), ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, path: Path, k: int = 6) -> None:
+    """A few predicted-vs-true futures over the current step's map chunk (picked deterministically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import zarr
+
+    layers = zarr.open_group(data.path, mode="r")["layers"]
+    ppm = data.attrs["out_px"] / (2 * data.attrs["extent_m"])
+    dist = np.linalg.norm(true[:, -1], axis=1)
+    pick = np.argsort(dist)[np.linspace(len(dist) // 3, len(dist) - 1, k).astype(int)]  # mostly moving cars
+    fig, axes = plt.subplots(1, k, figsize=(2.6 * k, 2.9))
+    colours = {"capsule": "r", "const_vel_heading": "c", "physics_oracle": "m"}
+    for ax, i in zip(axes, pick):
+        img = layers[int(rows[i])][-1]
+        comp = np.clip((img[1] > 0) * 0.35 + (img[3] > 0) * 0.2 + (img[4] > 0) * 0.6, 0, 1)
+        ax.imshow(comp, cmap="gray", vmin=0, vmax=1)
+        c = img.shape[-1] / 2 - 0.5
+        # 6 s can leave the 20 m chunk: draw in metres-scaled pixels and let it run off.
+        for name, p in (("true", true[i]), *((n, preds[n][i]) for n in preds)):
+            xy = np.vstack([[0, 0], p])
+            ax.plot(c + xy[:, 0] * ppm, c - xy[:, 1] * ppm, "-" if name != "true" else "-",
+                    color="lime" if name == "true" else colours.get(name, "y"), lw=1.5 if name == "true" else 1,
+                    label=NAMES.get(name, name) if name != "true" else "true")
+        lim = max(np.abs(true[i]).max() * ppm + 4, c + 1)
+        ax.set_xlim(c - lim, c + lim), ax.set_ylim(c + lim, c - lim)
+        ax.set_xticks([]), ax.set_yticks([])
+    axes[0].legend(fontsize=6, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
