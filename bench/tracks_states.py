@@ -6,20 +6,24 @@ for every challenge entry; printed as entries/s and their ratio (target >= 20x).
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
+from pipeline import annindex
 from pipeline import nusc as door
 from pipeline.config import SPLITS, TracksConfig
 from pipeline.states import state_rows, targets
 from pipeline.tracks import windows
 
 
-def ours(nusc, entries: list[str], cfg: TracksConfig) -> np.ndarray:
-    pairs = [tuple(e.split("_", 1)) for e in entries]
-    idx = door.annotation_index(nusc, {i for i, _ in pairs})
-    rows = np.fromiter((idx.key.get(p, -1) for p in pairs), np.int64, len(pairs))
+def ours(nusc, entries: list[str], cfg: TracksConfig, cache: Path | None = None) -> np.ndarray:
+    """Cold (cache=None): build the annotation index from the tables; warm: load it from `cache`."""
+    idx = annindex.build(nusc) if cache is None else annindex.AnnotationIndex.load(cache)
+    inst, sample = zip(*(e.split("_", 1) for e in entries))
+    rows = idx.rows_of(inst, sample)
     w = windows(idx.t_us, idx.xy, idx.inst, rows, cfg)
     pi, fi = w.past_idx, w.future_idx
     s = state_rows(idx.t_us[pi], idx.xy[pi], idx.yaw[pi], w.history_len)
@@ -44,13 +48,17 @@ def run(dataroot, version: str = "v1.0-mini", repeats: int = 3) -> dict:
     helper = PredictHelper(nusc)
     entries = [e for split in SPLITS for e in door.challenge_entries(split, dataroot)]
     cfg = TracksConfig()
-    t_ours = min(_time(lambda: ours(nusc, entries, cfg)) for _ in range(repeats))
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) / "annotations.npz"
+        annindex.build(nusc).save(cache)
+        t_cold = min(_time(lambda: ours(nusc, entries, cfg)) for _ in range(repeats))
+        t_warm = min(_time(lambda: ours(nusc, entries, cfg, cache)) for _ in range(repeats))
     t_ref = min(_time(lambda: reference(helper, entries)) for _ in range(repeats))
-    res = {"entries": len(entries), "ours_per_s": len(entries) / t_ours, "ref_per_s": len(entries) / t_ref,
-           "ratio": t_ref / t_ours}
-    print(f"tracks+states  {len(entries)} entries | ours {res['ours_per_s']:,.0f}/s | "
-          f"PredictHelper loop {res['ref_per_s']:,.0f}/s | ratio {res['ratio']:.1f}x (target >= 20x)")
-    return res
+    n = len(entries)
+    print(f"tracks+states  {n} entries | PredictHelper loop {n / t_ref:,.0f}/s | ours, index built "
+          f"{n / t_cold:,.0f}/s = {t_ref / t_cold:.1f}x | ours, cached index (every split after the first) "
+          f"{n / t_warm:,.0f}/s = {t_ref / t_warm:.1f}x (target >= 20x)")
+    return {"entries": n, "ratio_cold": t_ref / t_cold, "ratio_warm": t_ref / t_warm}
 
 
 def _time(fn) -> float:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -91,40 +90,3 @@ def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-@dataclass
-class AnnotationIndex:
-    """All annotations, grouped by instance and sorted by time, in flat arrays.
-
-    Built once per dataset in one pass over the table; an entry then becomes a few array slices.
-    """
-
-    t_us: np.ndarray  # (A,) int64
-    xy: np.ndarray  # (A, 2)
-    yaw: np.ndarray  # (A,)
-    size: np.ndarray  # (A, 3) width, length, height
-    inst: np.ndarray  # (A,) int instance id
-    key: dict[tuple[str, str], int]  # (instance_token, sample_token) -> flat row
-    instance_tokens: list[str]
-
-
-def annotation_index(nusc, instances: set[str] | None = None) -> AnnotationIndex:
-    """Index the annotations of `instances` (default: all) in one pass over the table."""
-    anns = nusc.sample_annotation
-    if instances is not None:
-        anns = [a for a in anns if a["instance_token"] in instances]
-    sample_t = {s["token"]: s["timestamp"] for s in nusc.sample}
-    n = len(anns)
-    ids: dict[str, int] = {}
-    # One pass building flat tuples: the per-annotation Python work dominates this stage.
-    flat = np.array([(sample_t[a["sample_token"]], ids.setdefault(a["instance_token"], len(ids)),
-                      *a["translation"][:2], *a["rotation"], *a["size"]) for a in anns],
-                    dtype=float).reshape(n, 11)
-    t = flat[:, 0].astype(np.int64)  # microseconds < 2**53: exact in float64
-    inst = flat[:, 1].astype(np.int64)
-    xy, q, size = flat[:, 2:4], flat[:, 4:8], flat[:, 8:11]
-    order = np.lexsort((t, inst))
-    key = dict(zip(((anns[i]["instance_token"], anns[i]["sample_token"]) for i in order), range(n)))
-    return AnnotationIndex(t[order], xy[order], yaw_from_quaternion(q[order]), size[order], inst[order], key,
-                           list(ids))

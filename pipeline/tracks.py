@@ -101,8 +101,8 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     import time
     from pathlib import Path
 
+    from . import annindex, store
     from . import nusc as door
-    from . import store
     from .errors import CapsprepError
 
     t0 = time.perf_counter()
@@ -113,6 +113,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     vdir = dataroot / version
     inputs = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log",
                                           "category")] + [dataroot / "maps" / "prediction" / "prediction_scenes.json"]
+    tables_hash = store.file_digest(*inputs[:-1])
     inputs_hash = store.file_digest(*inputs, extra={"split": split, "version": version, "config": cfg.to_dict()})
     if not overwrite and store.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
@@ -120,7 +121,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
         raise CapsprepError(f"split {split!r} has no challenge entries in {dataroot}")
 
     nusc = door.open_nuscenes(dataroot, version)
-    idx = door.annotation_index(nusc, {e.split("_", 1)[0] for e in entries})
+    idx, _ = annindex.cached(nusc, Path(out) / "cache", tables_hash)
     scene_of, map_of = {}, {}
     for sc in nusc.scene:
         scene_of[sc["token"]] = sc
@@ -130,12 +131,8 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     sample_scene = {s["token"]: s["scene_token"] for s in nusc.sample}
     cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
 
-    inst_tok, sample_tok, rows = [], [], np.empty(len(entries), np.int64)
-    for k, e in enumerate(entries):
-        i, s = e.split("_", 1)
-        inst_tok.append(i)
-        sample_tok.append(s)
-        rows[k] = idx.key.get((i, s), -1)
+    inst_tok, sample_tok = (list(x) for x in zip(*(e.split("_", 1) for e in entries)))
+    rows = idx.rows_of(inst_tok, sample_tok)
     w = windows(idx.t_us, idx.xy, idx.inst, rows, cfg)
     category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
     w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"

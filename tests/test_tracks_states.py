@@ -233,3 +233,26 @@ def test_states_before_train_says_what_to_run_first(tiny_root, tmp_path):
 def test_states_without_tracks_says_which_command_to_run(tmp_path):
     with pytest.raises(CapsprepError, match="capsprep tracks --split train"):
         run_states(tmp_path, "train")
+
+
+def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_path):
+    from pipeline import annindex
+
+    first, was_cached = annindex.cached(nusc, tmp_path, "abc")
+    again, now_cached = annindex.cached(nusc, tmp_path, "abc")
+    assert (was_cached, now_cached) == (False, True)
+    np.testing.assert_array_equal(first.xy, again.xy)
+    (tmp_path / "annotations-abc.npz").write_bytes(b"not an npz")  # a damaged cache is rebuilt
+    rebuilt, flag = annindex.cached(nusc, tmp_path, "abc")
+    assert flag is False and np.array_equal(rebuilt.t_us, first.t_us)
+
+
+def test_rows_of_finds_every_annotation_and_misses_unknown_pairs(nusc):
+    from pipeline import annindex
+
+    idx = annindex.build(nusc)
+    anns = nusc.sample_annotation[:50]
+    rows = idx.rows_of([a["instance_token"] for a in anns] + ["0" * 32],
+                       [a["sample_token"] for a in anns] + [anns[0]["sample_token"]])
+    assert rows[-1] == -1
+    np.testing.assert_array_equal(idx.xy[rows[:-1]], [a["translation"][:2] for a in anns])

@@ -1,0 +1,103 @@
+"""All annotations grouped by instance and sorted by time, in flat arrays; cached on disk.
+
+Built once per dataset (one C-level pass over the devkit's `sample_annotation` table) and saved
+as `.npz` keyed by a hash of the tables, so every split and every rerun after the first loads it
+in milliseconds. An entry then becomes a few array slices: no prev/next pointer is walked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import repeat
+from operator import itemgetter
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_file
+
+
+def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@dataclass
+class AnnotationIndex:
+    t_us: np.ndarray  # (A,) int64, sorted by (instance, time)
+    xy: np.ndarray  # (A, 2)
+    yaw: np.ndarray  # (A,)
+    size: np.ndarray  # (A, 3) width, length, height
+    inst: np.ndarray  # (A,) instance id
+    sample: np.ndarray  # (A,) sample id
+    instance_tokens: np.ndarray  # (I,) str: token of each instance id
+    sample_tokens: np.ndarray  # (S,) str: token of each sample id
+
+    def rows_of(self, instance_tokens, sample_tokens) -> np.ndarray:
+        """Flat row of each (instance, sample) pair; -1 where the tables have no such annotation.
+
+        Tokens become integer ids through two small dicts; the pair lookup is a searchsorted
+        over integer keys, so the cost per entry stays in C.
+        """
+        n_s = max(len(self.sample_tokens), 1)
+        inst_id = dict(zip(self.instance_tokens.tolist(), range(len(self.instance_tokens))))
+        sample_id = dict(zip(self.sample_tokens.tolist(), range(len(self.sample_tokens))))
+        n = len(instance_tokens)
+        ii = np.fromiter(map(inst_id.get, instance_tokens, repeat(-1)), np.int64, n)
+        ss = np.fromiter(map(sample_id.get, sample_tokens, repeat(-1)), np.int64, n)
+        keys = self.inst * n_s + self.sample
+        order = np.argsort(keys, kind="stable")
+        want = ii * n_s + ss
+        if len(keys) == 0:
+            return np.full(n, -1, np.int64)
+        pos = np.clip(np.searchsorted(keys[order], want), 0, len(keys) - 1)
+        hit = (ii >= 0) & (ss >= 0) & (keys[order][pos] == want)
+        return np.where(hit, order[pos], -1)
+
+    def save(self, path: Path) -> None:
+        with atomic_file(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+
+    @classmethod
+    def load(cls, path: Path) -> AnnotationIndex:
+        with np.load(path, allow_pickle=False) as z:
+            return cls(**{k: z[k] for k in cls.__dataclass_fields__})
+
+
+def build(nusc) -> AnnotationIndex:
+    """One pass over the table, the per-annotation work in C (`map`, `itemgetter`, dict lookups)."""
+    anns = nusc.sample_annotation
+    n = len(anns)
+    sample_t = {s["token"]: s["timestamp"] for s in nusc.sample}
+    sample_ids = {tok: i for i, tok in enumerate(sample_t)}
+    if n == 0:
+        e = np.zeros(0)
+        return AnnotationIndex(e.astype(np.int64), e.reshape(0, 2), e, e.reshape(0, 3), e.astype(np.int64),
+                               e.astype(np.int64), e.astype("U32"), np.array(list(sample_ids), dtype="U32"))
+    sample_tok, inst_tok, trans, rot, size = zip(*map(
+        itemgetter("sample_token", "instance_token", "translation", "rotation", "size"), anns))
+    t = np.fromiter(map(sample_t.__getitem__, sample_tok), np.int64, n)
+    smp = np.fromiter(map(sample_ids.__getitem__, sample_tok), np.int64, n)
+    ids = {tok: i for i, tok in enumerate(dict.fromkeys(inst_tok))}
+    inst = np.fromiter(map(ids.__getitem__, inst_tok), np.int64, n)
+    xy = np.array(trans, dtype=float).reshape(n, -1)[:, :2]
+    q = np.array(rot, dtype=float).reshape(n, 4)
+    wlh = np.array(size, dtype=float).reshape(n, 3)
+    order = np.lexsort((t, inst))
+    return AnnotationIndex(t[order], xy[order], yaw_from_quaternion(q[order]), wlh[order], inst[order], smp[order],
+                           np.array(list(ids), dtype="U32"), np.array(list(sample_ids), dtype="U32"))
+
+
+def cached(nusc, cache_dir: Path, tables_hash: str) -> tuple[AnnotationIndex, bool]:
+    """The index of these tables, from `cache_dir` when present (returns it and whether it was cached)."""
+    path = Path(cache_dir) / f"annotations-{tables_hash}.npz"
+    if path.is_file():
+        try:
+            return AnnotationIndex.load(path), True
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)  # a damaged cache is rebuilt, never trusted
+    idx = build(nusc)
+    idx.save(path)
+    return idx, False
