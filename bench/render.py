@@ -39,6 +39,36 @@ def _chunks_ratio(nmap, centres: np.ndarray, label: str) -> dict:
     return {"ours_ms": ours * 1e3, "ref_ms": ref * 1e3, "ratio": ref / ours}
 
 
+def _time_chunks(mi, centres) -> float:
+    t0 = time.perf_counter()
+    for c in centres:
+        c = (float(c[0]), float(c[1]))
+        render_chunk([mi.query(layer, c, 11.0) for layer in LAYERS], c, 0.0, (4.5, 1.9), 10.0, 3.0, 64)
+    return (time.perf_counter() - t0) / len(centres)
+
+
+def _size_independence(nmap, centres: np.ndarray) -> None:
+    """Same chunks, same local geometry: the whole city map against a crop holding only the polygons
+    within 20 m of the chunk centres (all a chunk's query can touch). Equal costs mean the cost
+    does not grow with map size."""
+    import shapely
+    from shapely.geometry import MultiPoint
+
+    from pipeline.mapindex import index_polygons, layer_polygons
+
+    full = {layer: layer_polygons(nmap, layer) for layer in LAYERS}
+    sub = centres[:60]
+    near = MultiPoint([tuple(c) for c in sub]).buffer(20.0)
+    crop = {layer: [p for p in polys if shapely.intersects(p, near)] for layer, polys in full.items()}
+    n_full, n_crop = sum(map(len, full.values())), sum(map(len, crop.values()))
+    big = index_polygons("full", full, tuple(nmap.canvas_edge))
+    small = index_polygons("crop", crop, tuple(nmap.canvas_edge))
+    t_big = min(_time_chunks(big, sub) for _ in range(3))
+    t_small = min(_time_chunks(small, sub) for _ in range(3))
+    print(f"map size      same {len(sub)} chunks | whole city map {n_full} polygons {t_big * 1e3:.2f} ms | crop "
+          f"{n_crop} polygons {t_small * 1e3:.2f} ms | ratio {t_big / t_small:.2f} (1.0 = independent of size)")
+
+
 def run(dataroot: Path, out: Path) -> None:
     import pandas as pd
 
@@ -58,6 +88,7 @@ def run(dataroot: Path, out: Path) -> None:
         rng = np.random.default_rng(0)
         centres = rng.uniform(100, 1750, size=(300, 2))
         _chunks_ratio(nmap, centres, "city-sized boston-seaport")
+        _size_independence(nmap, centres)
     finally:
         shutil.rmtree(city, ignore_errors=True)
 

@@ -53,12 +53,16 @@ def layer_polygons(nmap, layer: str) -> list[Polygon]:
     return out
 
 
+def index_polygons(name: str, polygons: dict[str, list[Polygon]], canvas: tuple[float, float]) -> MapIndex:
+    layers = {layer: LayerIndex(shapely.STRtree(polys), [_rings(p) for p in polys])
+              for layer, polys in polygons.items()}
+    return MapIndex(name, layers, canvas)
+
+
 def build_map_index(nmap, layers: tuple[str, ...]) -> MapIndex:
-    out = {}
+    polygons = {}
     for layer in layers:
         if not hasattr(nmap, layer):
             raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
-        polys = layer_polygons(nmap, layer)
-        out[layer] = LayerIndex(shapely.STRtree(polys), [_rings(p) for p in polys])
-    canvas = tuple(float(v) for v in nmap.canvas_edge)
-    return MapIndex(nmap.map_name, out, canvas)
+        polygons[layer] = layer_polygons(nmap, layer)
+    return index_polygons(nmap.map_name, polygons, tuple(float(v) for v in nmap.canvas_edge))

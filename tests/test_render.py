@@ -192,3 +192,33 @@ def test_a_map_without_a_layer_is_a_clear_error(maps):
 def test_map_json_missing_is_a_clear_error(tmp_path):
     with pytest.raises(CapsprepError, match="missing"):
         door.open_map(tmp_path, "boston-seaport")
+
+
+@pytest.mark.slow
+def test_render_killed_with_sigkill_resumes_to_a_clean_runs_arrays(processed, synth_root, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    clean, killed = tmp_path / "clean", tmp_path / "killed"
+    for d in (clean, killed):
+        shutil.copytree(processed / "states", d / "states")
+    run_render(synth_root, clean, "val", RenderConfig(shard_samples=16), progress=False)
+    cmd = [sys.executable, "-c", "from pipeline.cli import main; main()", "render", "--split", "val",
+           "--shard-samples", "16", "--dataroot", str(synth_root), "--out", str(killed)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    marks = partial_path(killed, "val") / ".committed"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (marks.is_dir() and len(list(marks.iterdir())) >= 3):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "render" / "val.zarr").exists()  # nothing half-written is visible
+    done_before = len(list(marks.iterdir()))
+    res = run_render(synth_root, killed, "val", RenderConfig(shard_samples=16), progress=False)
+    assert res["complete"] and res["written"] <= res["samples"] - 16 * done_before
+    a, b = zarr.open_group(clean / "render" / "val.zarr"), zarr.open_group(killed / "render" / "val.zarr")
+    for name in ("layers", "states", "target", "history_len", "origin", "issue"):
+        np.testing.assert_array_equal(a[name][:], b[name][:])

@@ -158,4 +158,4 @@ def test_the_model_overfits_a_batch_of_16_real_samples(stores):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) <= 0.1 * first
+    assert float(loss.detach()) <= 0.1 * first
