@@ -45,9 +45,10 @@ class TrainConfig:
 
 PROFILES = {
     "paper": TrainConfig(),
-    # CPU demo for the embedded dataset: Capsule_1 (the map of the current step) trains ~8x faster
-    # than Capsule_rho on 2 cores, so it learns something in a few minutes.
-    "quick": TrainConfig(profile="quick", epochs=10, milestones=(6, 9), batch_size=32,
+    # CPU demo for the embedded dataset (~9 min on 2 cores): Capsule_1 (the map of the current step)
+    # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs
+    # (ADE@6s 2.73 vs 2.88 m on val), and 14 epochs beat 10.
+    "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32,
                          model=ModelConfig(maps_of="last")),
 }
 
