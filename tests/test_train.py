@@ -84,7 +84,7 @@ def test_resume_continues_exactly(stores, tmp_path):
 def test_resume_with_another_config_is_refused(stores, tmp_path):
     fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
     with pytest.raises(CapsprepError, match="another config"):
-        fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1, lr=1e-3), resume=True, progress=False)
+        fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1, lr=2 * TINY.lr), resume=True, progress=False)
     with pytest.raises(CapsprepError, match="--resume"):
         fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
 
