@@ -12,7 +12,6 @@ Atomicity and resumption:
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import shutil
@@ -144,6 +143,9 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
         attrs = _attrs_of(final)
         if attrs.get("inputs_hash") == inputs_hash and index.is_file():
             return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
+        if attrs.get("inputs_hash") == inputs_hash:
+            raise CapsprepError(f"{index} is missing beside {final} (a run stopped while swapping them in): "
+                                "pass --overwrite to render it again")
         raise CapsprepError(f"{final} was written with a different config, schema or input "
                             f"(schema v{attrs.get('schema_version')}); pass --overwrite to replace it")
 
@@ -254,7 +256,3 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{index} does not belong to {final}: rerun `capsprep render --split {split}`")
     return grp, table.to_pandas()
-
-
-def summary_json(res: dict) -> str:
-    return json.dumps({k: (str(v) if isinstance(v, Path) else v) for k, v in res.items()}, indent=2)

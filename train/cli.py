@@ -26,7 +26,8 @@ def cli() -> None:
 @out_option
 @run_option
 @click.option("--profile", type=click.Choice(["paper", "quick"]), default="quick", show_default=True,
-              help="paper: Capsule_rho, 70 epochs, lr x0.1 at 5 and 20; quick: a CPU demo (Capsule_1, 14 epochs, lr 1e-3).")
+              help="paper: Capsule_rho, 70 epochs, lr x0.1 at 5 and 20; "
+                   "quick: a CPU demo (Capsule_1, 14 epochs, lr 1e-3).")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the profile's epochs.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None)
 @click.option("--maps-of", type=click.Choice(["all", "last"]), default=None,
