@@ -81,8 +81,7 @@ class RenderConfig:
     out_px: int = 64
     rotate_to_heading: bool = False  # paper: global orientation; [ours] rotation kept for ablation
     shard_samples: int = 256  # samples per Zarr shard (one-sample chunks inside)
-    codec: str = "zstd"
-    codec_level: int = 3
+    codec_level: int = 3  # zstd: binary layers are long runs; ~100x smaller, fast to decode
     min_drivable_frac: float = 0.0  # a vehicle chunk with drivable share <= this is flagged
     layer_names_out: tuple[str, ...] = field(default=("road_segment", "drivable_area", "lane", "walkway", "agent"))
 
