@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import sys
 import time
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import click
 
 from . import __version__
 from .config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS, SynthConfig
-from .errors import CapsprepError
+from .errors import CapsprepError, run_cli
 
 
 def common_options(f):
@@ -171,17 +170,4 @@ def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, t
 
 def main() -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
-    try:
-        rc = cli.main(standalone_mode=False, prog_name="capsprep")
-        sys.exit(rc if isinstance(rc, int) else 0)
-    except click.exceptions.Exit as e:
-        sys.exit(e.exit_code)
-    except click.ClickException as e:
-        click.echo(f"capsprep: error: {e.format_message()}", err=True)
-        sys.exit(e.exit_code)
-    except (click.exceptions.Abort, KeyboardInterrupt):
-        click.echo("capsprep: interrupted", err=True)
-        sys.exit(130)
-    except CapsprepError as e:
-        click.echo(f"capsprep: error: {e}", err=True)
-        sys.exit(2)
+    run_cli(cli, "capsprep")

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import sys
 from pathlib import Path
 
 import click
 
 from pipeline.config import DEFAULT_OUT
-from pipeline.errors import CapsprepError
+from pipeline.errors import run_cli
 
 out_option = click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs (env CAPSPREP_OUT).")
@@ -85,17 +84,5 @@ def summary(maps_of):
 
 
 def main() -> None:
-    try:
-        rc = cli.main(standalone_mode=False, prog_name="capstrain")
-        sys.exit(rc if isinstance(rc, int) else 0)
-    except click.exceptions.Exit as e:
-        sys.exit(e.exit_code)
-    except click.ClickException as e:
-        click.echo(f"capstrain: error: {e.format_message()}", err=True)
-        sys.exit(e.exit_code)
-    except (click.exceptions.Abort, KeyboardInterrupt):
-        click.echo("capstrain: interrupted", err=True)
-        sys.exit(130)
-    except CapsprepError as e:
-        click.echo(f"capstrain: error: {e}", err=True)
-        sys.exit(2)
+    """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
+    run_cli(cli, "capstrain")
