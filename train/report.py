@@ -84,6 +84,7 @@ def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, pat
     for ax, i in zip(axes, pick):
         img = layers[int(rows[i])][-1]
         comp = np.clip((img[1] > 0) * 0.35 + (img[3] > 0) * 0.2 + (img[4] > 0) * 0.6, 0, 1)
+        ax.set_facecolor("black")  # outside the 20 m chunk: unknown map, not empty road
         ax.imshow(comp, cmap="gray", vmin=0, vmax=1)
         c = img.shape[-1] / 2 - 0.5
         # 6 s can leave the 20 m chunk: draw in metres-scaled pixels and let it run off.
