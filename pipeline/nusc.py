@@ -48,15 +48,30 @@ def open_nuscenes(dataroot: Path, version: str):
         raise CapsprepError(f"the devkit could not load {Path(dataroot) / version}: {type(e).__name__}: {e}") from None
 
 
+def read_json(path: Path, what: str, missing_hint: str = ""):
+    """Parse a JSON input file; a missing or malformed file becomes one CapsprepError naming it."""
+    if not path.is_file():
+        raise CapsprepError(f"{what} {path} is missing{missing_hint}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CapsprepError(f"{what} {path} is not valid JSON: {e}") from None
+
+
+def check_map_json(dataroot: Path, map_name: str) -> None:
+    """Parse a map-expansion file and check the layers we use exist (cheaper than loading the map)."""
+    path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
+    obj = read_json(path, "map expansion file", " (map expansion pack v1.3)")
+    need = ("version", "polygon", "node", "drivable_area", "road_segment", "lane", "walkway")
+    missing = [k for k in need if k not in obj]
+    if missing:
+        raise CapsprepError(f"map expansion file {path} lacks {', '.join(missing)} (needs the v1.3 schema)")
+
+
 def challenge_entries(split: str, dataroot: Path) -> list[str]:
     """`get_prediction_challenge_split`, after checking that the split file exists and parses."""
     path = Path(dataroot) / "maps" / "prediction" / "prediction_scenes.json"
-    if not path.is_file():
-        raise CapsprepError(f"prediction split file {path} is missing")
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CapsprepError(f"prediction split file {path} is not valid JSON: {e}") from None
+    obj = read_json(path, "prediction split file")
     if not isinstance(obj, dict) or not all(isinstance(v, list) for v in obj.values()):
         raise CapsprepError(f"prediction split file {path} must map scene names to lists of entries")
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
@@ -72,7 +87,7 @@ def open_map(dataroot: Path, map_name: str):
     if map_name not in MAP_NAMES:
         raise CapsprepError(f"unknown map {map_name!r}; nuScenes maps are {', '.join(MAP_NAMES)}")
     path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
-    if not path.is_file():
+    if not path.is_file():  # existence only: the devkit parses it next, and its errors are caught below
         raise CapsprepError(f"map expansion file {path} is missing (map expansion pack v1.3)")
     from nuscenes.map_expansion.map_api import NuScenesMap
 

@@ -76,26 +76,6 @@ def output_path(out, split: str):
     return Path(out) / "tracks" / f"{split}.parquet"
 
 
-def check_map_json(dataroot, map_name: str) -> None:
-    """Parse a map-expansion file and check the layers we use exist (cheaper than loading the map)."""
-    import json
-    from pathlib import Path
-
-    from .errors import CapsprepError
-
-    path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
-    if not path.is_file():
-        raise CapsprepError(f"map expansion file {path} is missing (map expansion pack v1.3)")
-    try:
-        obj = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise CapsprepError(f"map expansion file {path} is not valid JSON: {e}") from None
-    need = ("version", "polygon", "node", "drivable_area", "road_segment", "lane", "walkway")
-    missing = [k for k in need if k not in obj]
-    if missing:
-        raise CapsprepError(f"map expansion file {path} lacks {', '.join(missing)} (needs the v1.3 schema)")
-
-
 def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
     """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
     import time
@@ -127,7 +107,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
         scene_of[sc["token"]] = sc
         map_of[sc["token"]] = nusc.get("log", sc["log_token"])["location"]
     for name in sorted(set(map_of.values())):
-        check_map_json(dataroot, name)
+        door.check_map_json(dataroot, name)
     sample_scene = {s["token"]: s["scene_token"] for s in nusc.sample}
     cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
 
