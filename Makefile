@@ -30,15 +30,19 @@ preprocess: synth
 
 RUN     ?= runs/quick
 PROFILE ?= quick
+# The same profile without the map encoder: what the map adds is the gap between the two.
+STATES_RUN ?= $(RUN)-states
 
-# Trains the quick profile (resumes an unfinished run in $(RUN)), then evaluates on val.
+# Trains the quick profile with and without the map (each resumes an unfinished run), then evaluates on val.
 train: preprocess
 	$(BIN)/capstrain fit --profile $(PROFILE) --run-dir $(RUN) $$( [ -f $(RUN)/last.pt ] && echo --resume )
+	$(BIN)/capstrain fit --profile $(PROFILE) --model states --run-dir $(STATES_RUN) \
+	  $$( [ -f $(STATES_RUN)/last.pt ] && echo --resume )
 	$(MAKE) --no-print-directory eval
 
 eval: preprocess
 	$(BIN)/capsprep baselines --split val
-	$(BIN)/capstrain eval --run-dir $(RUN)
+	$(BIN)/capstrain eval --run-dir $(RUN) --compare $(STATES_RUN)
 
 # The main job, end to end on the embedded default.
 demo: install synth preprocess train

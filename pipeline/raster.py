@@ -75,3 +75,15 @@ def render_chunk(layer_rings: list[list[list[np.ndarray]]], centre: tuple[float,
         return out
     # Nearest neighbour keeps the layers binary (the paper's sparse images).
     return np.stack([cv2.resize(m, (out_px, out_px), interpolation=cv2.INTER_NEAREST) for m in out])
+
+
+def centre_index(extent: float, ppm: float, out_px: int) -> tuple[float, float]:
+    """(row, col) index-space point that chunks are symmetric about: where the agent's centre lands.
+
+    Not the array's centre: the devkit's lattice puts the centre on pixel (raw/2 - 1, raw/2) and the
+    nearest-neighbour resize shifts it again, so it is measured from the rasteriser itself (the
+    centroid of a centred square), to the nearest half pixel.
+    """
+    sq = render_chunk([], (0.0, 0.0), 0.0, (3.0, 3.0), extent, ppm, out_px)[-1]
+    r, c = np.nonzero(sq)
+    return round(2 * r.mean()) / 2, round(2 * c.mean()) / 2

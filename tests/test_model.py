@@ -1,18 +1,33 @@
-"""The Capsule Network of the paper: exact parameter counts, shapes, squash and routing invariants."""
+"""The Capsule Network of the paper: exact parameter counts, shapes, squash and routing invariants,
+and a map path that carries signal (the map must be able to change the prediction)."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from train.capsules import route, squash
-from train.model import CapsulePredictor, ModelConfig, parameter_counts
+from train.capsules import ROUTINGS, route, squash
+from train.model import CapsulePredictor, ModelConfig, get_model, parameter_counts
 
 
 def test_parameter_counts_are_exactly_the_papers():
     counts = parameter_counts(CapsulePredictor())
     assert counts == {"encoder": 953_664, "total": 1_155_160}
+
+
+@pytest.mark.parametrize("routing", ROUTINGS)
+def test_parameter_counts_do_not_depend_on_the_routing(routing):
+    assert parameter_counts(CapsulePredictor(ModelConfig(routing=routing)))["total"] == 1_155_160
+
+
+def test_states_only_model_is_the_same_network_without_the_map_encoder():
+    # Linear(5->128) 768 + LSTM(128->128) 132,096 + Linear(128->24) 3,096
+    model = get_model(ModelConfig(name="states"))
+    assert parameter_counts(model) == {"encoder": 0, "total": 135_960}
+    layers, states = torch.rand(2, 5, 5, 64, 64), torch.randn(2, 5, 5)
+    assert torch.equal(model(layers, states), model(torch.zeros_like(layers), states))
 
 
 def test_output_is_twelve_future_offsets_for_both_variants():
@@ -21,6 +36,13 @@ def test_output_is_twelve_future_offsets_for_both_variants():
     for maps_of in ("all", "last"):
         out = CapsulePredictor(ModelConfig(maps_of=maps_of))(layers, states)
         assert out.shape == (2, 12, 2) and torch.isfinite(out).all()
+
+
+def test_unknown_model_or_routing_is_refused_by_name():
+    with pytest.raises(ValueError, match="model must be one of"):
+        get_model(ModelConfig(name="resnet9000"))
+    with pytest.raises(ValueError, match="routing must be one of"):
+        CapsulePredictor(ModelConfig(routing="softmax"))
 
 
 @settings(max_examples=30, deadline=None)
@@ -34,10 +56,50 @@ def test_squash_keeps_direction_and_maps_lengths_into_unit_interval(seed, scale)
     assert torch.allclose(cos, torch.ones_like(cos))
 
 
-def test_routing_couplings_sum_to_one_over_the_normalised_axis():
+def test_plain_softmax_couplings_sum_to_one_over_their_axis():
     u_hat = torch.randn(3, 400, 1, 32)
     _, c_in = route(u_hat, 3, "inputs")
     assert torch.allclose(c_in.sum(dim=1), torch.ones(3, 1))
     u_hat = torch.randn(3, 10, 4, 8)
     _, c_out = route(u_hat, 3, "outputs")
     assert torch.allclose(c_out.sum(dim=2), torch.ones(3, 10))
+
+
+@pytest.mark.parametrize("routing", ["scaled", "maxmin", "outputs"])
+def test_uniform_couplings_give_sabours_sum_to_a_single_output(routing):
+    u_hat = torch.randn(4, 400, 1, 32, dtype=torch.float64)
+    v, c, history = route(u_hat, 1, routing, return_history=True)
+    assert torch.allclose(c, torch.ones_like(c))
+    assert torch.allclose(v, squash(u_hat.sum(dim=1)))
+
+
+def _agreeing_inputs(n_agree: int = 300, n_other: int = 100, d: int = 8) -> torch.Tensor:
+    g = torch.Generator().manual_seed(0)
+    common = torch.randn(d, generator=g, dtype=torch.float64) * 0.05
+    agree = common + 0.002 * torch.randn(n_agree, d, generator=g, dtype=torch.float64)
+    other = 0.05 * torch.randn(n_other, d, generator=g, dtype=torch.float64)
+    return torch.cat([agree, other])[None, :, None, :]  # [1, I, 1, D]
+
+
+@pytest.mark.parametrize("routing", ["scaled", "maxmin"])
+def test_routing_moves_couplings_to_the_inputs_that_agree(routing):
+    u_hat = _agreeing_inputs()
+    _, _, history = route(u_hat, 3, routing, return_history=True)
+    first, last = history[0][0, :, 0], history[-1][0, :, 0]
+    assert torch.allclose(first, torch.ones_like(first))  # the first pass is the plain sum
+    assert not torch.allclose(last, first)  # and the later ones route
+    assert last[:300].mean() > last[300:].mean()
+    if routing == "scaled":
+        assert last.sum() == pytest.approx(400)  # the scale of the sum is kept
+
+
+@pytest.mark.parametrize("routing", ["scaled", "maxmin", "inputs"])
+def test_one_routing_iteration_keeps_the_couplings_uniform(routing):
+    _, c = route(_agreeing_inputs(), 1, routing)
+    assert torch.allclose(c, torch.full_like(c, float(c[0, 0, 0])))
+
+
+def test_sabours_softmax_over_one_output_never_routes():
+    _, _, history = route(_agreeing_inputs(), 3, "outputs", return_history=True)
+    assert all(torch.equal(c, torch.ones_like(c)) for c in history)
+

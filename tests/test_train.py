@@ -35,6 +35,20 @@ def test_stream_yields_each_unflagged_sample_exactly_once_per_epoch(stores, work
     assert flagged and not flagged & set(rows)
 
 
+def test_augmented_stream_keeps_every_sample_once_and_repeats_for_the_same_seed(stores):
+    data = load_split(stores, "train_val")
+    plain = {int(r): (l, s, y) for r, l, s, y in ShardStream(data, seed=1, augment=False)}
+    a = list(ShardStream(data, seed=1, augment=True))
+    b = list(ShardStream(data, seed=1, augment=True))
+    assert sorted(int(x[0]) for x in a) == sorted(plain)
+    assert all(torch.equal(x[2], y[2]) and torch.equal(x[1], y[1]) for x, y in zip(a, b))
+    moved = sum(not torch.equal(plain[int(r)][2], y) for r, _, _, y in a)
+    assert 0.75 * len(a) < moved < len(a)  # 7 of 8 group elements move the target
+    # speeds and future distances are what they were: only directions change
+    for r, _, _, y in a[:50]:
+        np.testing.assert_allclose(y.norm(dim=-1), plain[int(r)][2].norm(dim=-1), rtol=1e-5, atol=1e-5)
+
+
 def test_stream_order_changes_per_epoch_and_repeats_for_the_same_seed(stores):
     data = load_split(stores, "train_val")
     a, b = ShardStream(data, seed=1), ShardStream(data, seed=1)
@@ -93,15 +107,18 @@ def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, tm
     from train.report import evaluate
 
     fit(stores, tmp_path / "e", dataclasses.replace(TINY, epochs=1), progress=False)
-    res = evaluate(stores, tmp_path / "e")
+    states_only = dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states"))
+    fit(stores, tmp_path / "s", states_only, progress=False)
+    res = evaluate(stores, tmp_path / "e", compare=(tmp_path / "s",))
     results = json.loads((tmp_path / "e" / "results.json").read_text())
-    assert set(results) == {"capsule", "const_vel_heading", "physics_oracle"}
+    assert list(results) == ["capsule", "states", "const_vel_heading", "physics_oracle"]
+    assert results["states"]["ade"] != results["capsule"]["ade"]
     n = {r["n"] for r in results.values()}
     assert len(n) == 1 and n.pop() == int(load_split(stores, "val").index.map_ok.sum())
     assert all(len(r["ade"]) == 6 and len(r["fde"]) == 6 for r in results.values())
     # Oracle <= constant velocity at every horizon: it picks the best of four models, CVH included.
     assert all(o <= c + 1e-9 for o, c in zip(results["physics_oracle"]["fde"], results["const_vel_heading"]["fde"]))
-    assert "Const. vel. & heading" in res["table"]
+    assert "Const. vel. & heading" in res["table"] and "States only" in res["table"]
     for png in ("ade_fde.png", "trajectories.png"):
         assert (tmp_path / "e" / png).stat().st_size > 1000
 

@@ -10,6 +10,9 @@ import click
 from pipeline.config import DEFAULT_OUT
 from pipeline.errors import run_cli
 
+from .capsules import ROUTINGS
+from .model import MODELS
+
 out_option = click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs (env CAPSPREP_OUT).")
 run_option = click.option("--run-dir", type=click.Path(path_type=Path), default=Path("runs/quick"),
@@ -31,13 +34,20 @@ def cli() -> None:
 @click.option("--batch-size", type=click.IntRange(min=1), default=None)
 @click.option("--maps-of", type=click.Choice(["all", "last"]), default=None,
               help="all: Capsule-Encoder_rho (every observed step); last: Capsule-Encoder_1.")
-@click.option("--routing", type=click.Choice(["inputs", "outputs"]), default=None,
-              help="Normalise routing couplings over inputs (ours) or outputs (Sabour).")
+@click.option("--model", "model_name", type=click.Choice(list(MODELS)), default=None,
+              help="capsule: the paper's network; states: the same without a map encoder.")
+@click.option("--routing", type=click.Choice(list(ROUTINGS)), default=None,
+              help="Routing couplings: scaled (ours: I x softmax over inputs), outputs (Sabour), maxmin (Zhao "
+                   "et al.), inputs (plain softmax over inputs: kills the map path, for the ablation only).")
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader workers.")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
+@click.option("--augment/--no-augment", default=None,
+              help="[ours] Random rotations by k x 90 deg and mirrors of each training sample "
+                   "(default: the profile's).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
-def fit(out, run_dir, profile, epochs, batch_size, maps_of, routing, workers, max_train_samples, seed, resume):
+def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, workers, max_train_samples, augment,
+        seed, resume):
     """Train on train, validate on train_val each epoch, keep the best checkpoint by ADE@6s."""
     from .loop import PROFILES
     from .loop import fit as run_fit
@@ -48,7 +58,10 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, routing, workers, ma
         model = dataclasses.replace(model, maps_of=maps_of)
     if routing:
         model = dataclasses.replace(model, routing=routing)
-    changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples}
+    if model_name:
+        model = dataclasses.replace(model, name=model_name)
+    changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
+                                      "augment": augment}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
     res = run_fit(out, run_dir, cfg, resume=resume)
@@ -59,28 +72,61 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, routing, workers, ma
 @out_option
 @run_option
 @click.option("--split", type=click.Choice(["val", "train_val", "mini_val"]), default="val", show_default=True)
-def eval_cmd(out, run_dir, split):
-    """ADE/FDE at 1-6 s on SPLIT beside the devkit's physics baselines; results.json + plots."""
+@click.option("--compare", "compare", multiple=True, type=click.Path(path_type=Path),
+              help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
+def eval_cmd(out, run_dir, split, compare):
+    """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
     from .report import evaluate
 
-    res = evaluate(out, run_dir, split)
+    res = evaluate(out, run_dir, split, compare=compare)
     click.echo(res["table"])
     click.echo(f"wrote {run_dir}/results.json, results.md, ade_fde.png, trajectories.png")
 
 
 @cli.command()
+@click.option("--model", "model_name", type=click.Choice(list(MODELS)), default="capsule", show_default=True)
 @click.option("--maps-of", type=click.Choice(["all", "last"]), default="all", show_default=True)
-def summary(maps_of):
-    """The model's layers and parameter counts (encoder and whole model)."""
-    from .model import CapsulePredictor, ModelConfig, parameter_counts
+@click.option("--routing", type=click.Choice(list(ROUTINGS)), default="scaled", show_default=True)
+@click.option("--health", is_flag=True,
+              help="Also measure the map path on a real batch: capsule lengths, |z| and its spread, gradient "
+                   "norm per block, and how far the prediction moves when the map is zeroed.")
+@click.option("--run-dir", type=click.Path(path_type=Path), default=None,
+              help="With --health: measure this run's best.pt instead of a freshly initialised model.")
+@out_option
+@click.option("--split", default="train_val", show_default=True,
+              help="With --health: the split to take the batch from.")
+def summary(model_name, maps_of, routing, health, run_dir, out, split):
+    """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
+    import torch
 
-    model = CapsulePredictor(ModelConfig(maps_of=maps_of))
+    from .model import ModelConfig, get_model, parameter_counts
+
+    if run_dir is not None:
+        from .loop import load_model
+
+        model, cfg = load_model(Path(run_dir) / "best.pt")
+        model_cfg = cfg.model
+    else:
+        torch.manual_seed(0)
+        model_cfg = ModelConfig(name=model_name, maps_of=maps_of, routing=routing)
+        model = get_model(model_cfg)
     for name, mod in model.named_children():
         click.echo(f"{name:<14} {sum(p.numel() for p in mod.parameters()):>10,}  {mod.__class__.__name__}")
-    for name, mod in model.encoder.named_children():
+    for name, mod in getattr(model, "encoder", torch.nn.Module()).named_children():
         click.echo(f"  encoder.{name:<10} {sum(p.numel() for p in mod.parameters()):>8,}")
     c = parameter_counts(model)
-    click.echo(f"encoder (backbone) {c['encoder']:,} parameters; whole model {c['total']:,}")
+    click.echo(f"{model_cfg.name}: encoder (backbone) {c['encoder']:,} parameters; whole model {c['total']:,}")
+    if health:
+        from .data import load_split
+        from .health import dead_reason, format_health, measure
+        from .loop import health_batch, loss_fn
+
+        rec = measure(model, *health_batch(load_split(out, split)), lambda p, t: loss_fn(p, t, 1.0, 1.0))
+        state = "trained (" + str(run_dir) + ")" if run_dir else f"at init (routing {model_cfg.routing})"
+        click.echo(f"health {state}, {rec['batch']} samples of {split}:\n" + format_health(rec))
+        reason = dead_reason(rec)
+        click.echo(f"map path: DEAD: {reason}" if reason else
+                   ("map path: alive" if "z_norm" in rec else "map path: none (states only)"))
 
 
 def main() -> None:

@@ -15,7 +15,10 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline.errors import CapsprepError
+from pipeline.raster import centre_index
 from pipeline.render import open_store
+
+from . import augment
 
 
 @dataclass
@@ -50,15 +53,18 @@ class ShardStream(IterableDataset):
 
     :param buffer: shuffle-buffer size in samples (memory is bounded by it plus one shard);
         0 keeps the shard order within a worker.
+    :param augment: [ours] transform each sample by a random rotation / mirror (`augment.py`),
+        drawn from the seeded per-epoch generator, before standardising its states.
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
-                 rows: np.ndarray | None = None, std_floor: float = 1e-6):
+                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool = False):
         self.path, self.s = data.path, data.shard_samples
         self.rows = np.asarray(data.rows if rows is None else rows)
         self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)
-        self.seed, self.buffer, self.shuffle = seed, buffer, shuffle
+        self.seed, self.buffer, self.shuffle, self.augment = seed, buffer, shuffle, augment
         self.epoch = 0
+        self.centre = centre_index(data.attrs["extent_m"], data.attrs["px_per_m"], data.attrs["out_px"])
         self.shards = np.unique(self.rows // self.s)
 
     def set_epoch(self, epoch: int) -> None:
@@ -83,6 +89,7 @@ class ShardStream(IterableDataset):
         grp = zarr.open_group(self.path, mode="r")  # opened per worker: handles do not cross forks
         layers, states, target = grp["layers"], grp["states"], grp["target"]
         rng = np.random.default_rng([self.seed, self.epoch, wid, 1])
+        aug_rng = np.random.default_rng([self.seed, self.epoch, wid, 2])
         keep = np.zeros(int(layers.shape[0]), bool)
         keep[self.rows] = True
         buf: list = []
@@ -95,11 +102,13 @@ class ShardStream(IterableDataset):
             # make a shard read ~3x faster (measured: 0.24 s -> 0.07 s for 256 samples).
             with zarr.config.set({"codec_pipeline.batch_size": 16, "async.concurrency": 64}):
                 L = layers[lo:hi]
-            S = (states[lo:hi] - self.mean) / self.std
-            Y = target[lo:hi]
+            S, Y = states[lo:hi], target[lo:hi]
             for k in sel:
-                item = (lo + int(k), torch.from_numpy(L[k]), torch.from_numpy(S[k].astype(np.float32)),
-                        torch.from_numpy(Y[k]))
+                lk, sk, yk = L[k], S[k], Y[k]
+                if self.augment:
+                    lk, sk, yk = augment.apply(int(aug_rng.integers(augment.N_ELEMENTS)), lk, sk, yk, self.centre)
+                sk = ((sk - self.mean) / self.std).astype(np.float32)
+                item = (lo + int(k), torch.from_numpy(lk), torch.from_numpy(sk), torch.from_numpy(yk))
                 if not self.shuffle or self.buffer <= 0:
                     yield item
                     continue

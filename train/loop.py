@@ -16,8 +16,9 @@ import torch
 from pipeline.errors import CapsprepError
 
 from .data import ShardStream, SplitData, load_split, loader
+from .health import dead_reason, format_health, measure
 from .metrics import ade_fde
-from .model import CapsulePredictor, ModelConfig
+from .model import ModelConfig, get_model
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,10 @@ class TrainConfig:
     buffer: int = 512
     max_train_samples: int | None = None
     include_flagged: bool = False
+    augment: bool = False  # [ours] random rotations by k*90 deg and mirrors of each training sample
+    # Stop after the first epoch when the map code is dead (no spread over a batch, or zeroing the
+    # map leaves the prediction where it was): training on would only fit a states-only LSTM.
+    check_map_path: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict:
@@ -55,7 +60,7 @@ PROFILES = {
 
 def config_from_dict(d: dict) -> TrainConfig:
     d = dict(d)
-    d["model"] = ModelConfig(**d["model"])
+    d["model"] = ModelConfig(**d["model"])  # older checkpoints lack newer fields: their defaults apply
     d["milestones"] = tuple(d["milestones"])
     return TrainConfig(**d)
 
@@ -111,6 +116,20 @@ def predict(model, stream: ShardStream, batch_size: int, workers: int = 0) -> tu
     return rows_a[order], preds_a[order]
 
 
+def health_batch(data: SplitData, n: int = 64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A fixed batch (the split's first n used rows) to measure the map path's health on."""
+    probe = ShardStream(data, shuffle=False, buffer=0, rows=data.rows[:n])
+    _, layers, states, target = next(iter(loader(probe, n)))
+    return layers.float() / 255.0, states, target
+
+
+def _health(model, probe, cfg: TrainConfig, when: str, progress: bool) -> dict:
+    rec = measure(model, *probe, lambda p, t: loss_fn(p, t, cfg.alpha, cfg.beta))
+    if progress:
+        print(f"health {when}:\n  " + format_health(rec).replace("\n", "\n  "), flush=True)
+    return rec
+
+
 def targets_of(data: SplitData, rows: np.ndarray) -> np.ndarray:
     import zarr
 
@@ -146,7 +165,7 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    model = CapsulePredictor(cfg.model)
+    model = get_model(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     start, best = 0, float("inf")
@@ -167,10 +186,16 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
-    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, rows=_subset(train_data, cfg.max_train_samples,
-                                                                             cfg.seed))
+    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment,
+                               rows=_subset(train_data, cfg.max_train_samples, cfg.seed))
     val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False)
     val_true = targets_of(val_data, val_stream.rows)
+    probe = health_batch(val_data)
+    health_path = run_dir / "health.json"
+    health = json.loads(health_path.read_text()) if resume and health_path.is_file() else {}
+    if start == 0:
+        health["init"] = _health(model, probe, cfg, "at init", progress)
+        health_path.write_text(json.dumps(health, indent=2))
     log = run_dir / "metrics.jsonl"
     history = []
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
@@ -182,6 +207,13 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         rows, pred = predict(model, val_stream, 2 * cfg.batch_size, cfg.workers)
         ade, fde = ade_fde(pred, val_true)
         rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
+        if epoch == 0:
+            health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
+            health_path.write_text(json.dumps(health, indent=2))
+            reason = dead_reason(rec["health"])
+            if reason and cfg.check_map_path:
+                raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
+                                    f"figures in {health_path}")
         improved = ade[-1] < best
         best = min(best, float(ade[-1]))
         ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -200,12 +232,12 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     return {"history": history, "best_ade6": best, "model": model}
 
 
-def load_model(path: Path) -> tuple[CapsulePredictor, TrainConfig]:
+def load_model(path: Path):
     path = Path(path)
     if not path.is_file():
         raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
     ck = torch.load(path, weights_only=False)
     cfg = config_from_dict(ck["config"])
-    model = CapsulePredictor(cfg.model)
+    model = get_model(cfg.model)
     model.load_state_dict(ck["model"])
     return model, cfg

@@ -1,4 +1,9 @@
-"""The paper's Capsule Network: capsule map encoder per observed step + state encoder + LSTM decoder."""
+"""The paper's Capsule Network (capsule map encoder per observed step + state encoder + LSTM decoder),
+and the same network without a map encoder (states only), which measures what the map adds.
+
+Every model takes (layers [B, T, 5, 64, 64] in [0, 1], standardised states [B, T, 5]) and returns
+future offsets [B, tau, 2]; `get_model(cfg)` builds the one `cfg.name` names.
+"""
 
 from __future__ import annotations
 
@@ -7,15 +12,16 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .capsules import RoutingCapsules, squash
+from .capsules import ROUTINGS, RoutingCapsules, squash
 
 
 @dataclass(frozen=True)
 class ModelConfig:
+    name: str = "capsule"  # "capsule" (the paper's) or "states" (no map encoder)
     layers: int = 5  # road_segment, drivable_area, lane, walkway, agent
     future_steps: int = 12  # tau: 6 s at 2 Hz
     maps_of: str = "all"  # "all" = Capsule-Encoder_rho (paper's final), "last" = Capsule-Encoder_1
-    routing: str = "inputs"  # [ours]; "outputs" = Sabour's softmax over outputs
+    routing: str = "scaled"  # [ours] c = I * softmax over inputs; see capsules.py for the others
     iterations: int = 3
     hidden: int = 128
     # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
@@ -52,37 +58,83 @@ class CapsuleEncoder(nn.Module):
                                     for _ in range(cfg.layers))
         self.final = RoutingCapsules(cfg.layers, 32, 1, cfg.hidden, cfg.iterations, cfg.routing)
 
-    def forward(self, maps: torch.Tensor) -> torch.Tensor:  # maps: [B, 5, 64, 64] in [0, 1]
+    def parts(self, maps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(primary capsules [B, 5, 400, 4], layer capsules [B, 5, 32], z [B, 128]) of maps [B, 5, 64, 64]."""
         b, nl = maps.shape[:2]
         prim = self.primary(maps.reshape(b * nl, 1, *maps.shape[2:])).reshape(b, nl, 400, 4)
-        layer_caps = torch.cat([h(prim[:, i]) for i, h in enumerate(self.higher)], dim=1)  # [B, 5, 32]
-        return self.final(layer_caps)[:, 0]  # [B, 128]
+        layer_caps = torch.cat([h(prim[:, i]) for i, h in enumerate(self.higher)], dim=1)
+        return prim, layer_caps, self.final(layer_caps)[:, 0]
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:  # maps: [B, 5, 64, 64] in [0, 1]
+        return self.parts(maps)[2]
 
 
-class CapsulePredictor(nn.Module):
-    def __init__(self, cfg: ModelConfig = ModelConfig()):
+class StatesPredictor(nn.Module):
+    """State encoder Linear(5->128) + ELU, LSTM(hidden 128) over the T steps, Linear decoder to [tau, 2].
+
+    The paper's network without its map encoder (the LSTM sees only the state features).
+    """
+
+    reads_layers = False
+
+    def __init__(self, cfg: ModelConfig = ModelConfig(name="states"), map_features: int = 0):
         super().__init__()
-        if cfg.maps_of not in ("all", "last"):
-            raise ValueError(f"maps_of must be 'all' or 'last', got {cfg.maps_of!r}")
         self.cfg = cfg
-        self.encoder = CapsuleEncoder(cfg)
         self.state_encoder = nn.Sequential(nn.Linear(5, cfg.hidden), nn.ELU())
-        self.lstm = nn.LSTM(2 * cfg.hidden, cfg.hidden, batch_first=True)
+        self.lstm = nn.LSTM(map_features + cfg.hidden, cfg.hidden, batch_first=True)
         self.decoder = nn.Linear(cfg.hidden, 2 * cfg.future_steps)
 
-    def forward(self, layers: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        """layers [B, T, 5, 64, 64] in [0, 1], standardised states [B, T, 5] -> future offsets [B, tau, 2]."""
-        b, t = states.shape[:2]
-        if self.cfg.maps_of == "all":
-            z = self.encoder(layers.reshape(b * t, *layers.shape[2:])).reshape(b, t, -1)
-        else:  # Capsule-Encoder_1: the map of the current step only, repeated over the steps
-            z = self.encoder(layers[:, -1]).unsqueeze(1).expand(b, t, -1)
-        h, _ = self.lstm(torch.cat([z, self.state_encoder(states)], dim=-1))
+    def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor | None:
+        return None
+
+    def forward(self, layers: torch.Tensor | None, states: torch.Tensor) -> torch.Tensor:
+        """layers [B, T, 5, 64, 64] in [0, 1] (ignored here), standardised states [B, T, 5] -> [B, tau, 2]."""
+        b = states.shape[0]
+        x = self.state_encoder(states)
+        z = self.map_code(layers, states.shape[1])
+        if z is not None:
+            x = torch.cat([z, x], dim=-1)
+        h, _ = self.lstm(x)
         return self.cfg.output_scale * self.decoder(h[:, -1]).reshape(b, self.cfg.future_steps, 2)
 
 
-def parameter_counts(model: CapsulePredictor) -> dict[str, int]:
+class CapsulePredictor(StatesPredictor):
+    """The paper's model: z_t from the capsule encoder, concatenated with the state features, into the LSTM."""
+
+    reads_layers = True
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        if cfg.maps_of not in ("all", "last"):
+            raise ValueError(f"maps_of must be 'all' or 'last', got {cfg.maps_of!r}")
+        if cfg.routing not in ROUTINGS:
+            raise ValueError(f"routing must be one of {', '.join(ROUTINGS)}; got {cfg.routing!r}")
+        super().__init__(cfg, map_features=cfg.hidden)
+        self.encoder = CapsuleEncoder(cfg)
+
+    def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor:
+        """z [B, T, 128]: every step's chunk (Capsule_rho) or the current one repeated (Capsule_1)."""
+        b = layers.shape[0]
+        if self.cfg.maps_of == "all":
+            return self.encoder(layers.reshape(b * t, *layers.shape[2:])).reshape(b, t, -1)
+        return self.encoder(layers[:, -1]).unsqueeze(1).expand(b, t, -1)
+
+    def current_maps(self, layers: torch.Tensor) -> torch.Tensor:
+        """The chunk every variant encodes: the current step's [B, 5, 64, 64]."""
+        return layers[:, -1]
+
+
+MODELS = {"capsule": CapsulePredictor, "states": StatesPredictor}
+
+
+def get_model(cfg: ModelConfig) -> StatesPredictor:
+    if cfg.name not in MODELS:
+        raise ValueError(f"model must be one of {', '.join(MODELS)}; got {cfg.name!r}")
+    return MODELS[cfg.name](cfg)
+
+
+def parameter_counts(model: nn.Module) -> dict[str, int]:
     def n(m: nn.Module) -> int:
         return sum(p.numel() for p in m.parameters())
 
-    return {"encoder": n(model.encoder), "total": n(model)}
+    enc = getattr(model, "encoder", None)
+    return {"encoder": n(enc) if enc is not None else 0, "total": n(model)}

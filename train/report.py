@@ -8,15 +8,24 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.baselines import read_baselines
+from pipeline.errors import CapsprepError
 
 from .data import ShardStream, load_split
 from .loop import load_model, predict, targets_of
 from .metrics import HORIZONS_S, ade_fde
 
-NAMES = {"capsule": "Capsule (ours)", "const_vel_heading": "Const. vel. & heading", "physics_oracle": "Physics oracle"}
+NAMES = {"capsule": "Capsule (ours)", "states": "States only (no map)", "const_vel_heading": "Const. vel. & heading",
+         "physics_oracle": "Physics oracle"}
 
 
-def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batch_size: int = 64) -> dict:
+def model_key(cfg) -> str:
+    return cfg.model.name
+
+
+def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batch_size: int = 64,
+             compare: tuple = ()) -> dict:
+    """The run's model on `split`, beside other runs (`compare`, e.g. the states-only one) and the
+    devkit's physics baselines, all on exactly the same samples."""
     run_dir = Path(run_dir)
     model, cfg = load_model(run_dir / checkpoint)
     data = load_split(out, split, cfg.include_flagged)
@@ -24,7 +33,15 @@ def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batc
     rows, pred = predict(model, stream, batch_size)
     true = targets_of(data, rows)
     base = read_baselines(out, split, data.attrs["store_id"])
-    preds = {"capsule": pred, **{m: p[rows] for m, p in base.items()}}
+    preds = {model_key(cfg): pred}
+    for other in compare:
+        m, c = load_model(Path(other) / checkpoint)
+        if c.include_flagged != cfg.include_flagged:
+            raise CapsprepError(f"{other} was trained with include_flagged={c.include_flagged}, {run_dir} with "
+                                f"{cfg.include_flagged}: they would be scored on different samples")
+        key = model_key(c) if model_key(c) not in preds else Path(other).name
+        preds[key] = predict(m, stream, batch_size)[1]
+    preds.update({m: p[rows] for m, p in base.items()})
     results = {}
     for name, p in preds.items():
         ade, fde = ade_fde(p, true)
@@ -80,7 +97,7 @@ def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, pat
     dist = np.linalg.norm(true[:, -1], axis=1)
     pick = np.argsort(dist)[np.linspace(len(dist) // 3, len(dist) - 1, k).astype(int)]  # mostly moving cars
     fig, axes = plt.subplots(1, k, figsize=(2.6 * k, 2.9))
-    colours = {"capsule": "r", "const_vel_heading": "c", "physics_oracle": "m"}
+    colours = {"capsule": "r", "states": "orange", "const_vel_heading": "c", "physics_oracle": "m"}
     for ax, i in zip(axes, pick):
         img = layers[int(rows[i])][-1]
         comp = np.clip((img[1] > 0) * 0.35 + (img[3] > 0) * 0.2 + (img[4] > 0) * 0.6, 0, 1)

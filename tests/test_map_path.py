@@ -1,0 +1,96 @@
+"""The map path carries signal: at init and after training, the map layers must move the prediction.
+
+Exact parameter counts and shapes once passed while the map code z was ~1e-16 for every input;
+every check here fails on that network (routing "inputs": a plain softmax over 400 inputs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from pipeline.errors import CapsprepError
+from train.data import load_split
+from train.health import blocks, dead_reason, map_effect, measure
+from train.loop import PROFILES, fit, health_batch, loss_fn
+from train.model import CapsulePredictor, ModelConfig
+
+
+@pytest.fixture(scope="module")
+def batch(stores):
+    return health_batch(load_split(stores, "train"), 64)
+
+
+def _health(routing: str, batch, maps_of: str = "last") -> dict:
+    torch.manual_seed(0)
+    model = CapsulePredictor(ModelConfig(maps_of=maps_of, routing=routing))
+    return measure(model, *batch, lambda p, t: loss_fn(p, t, 1.0, 1.0))
+
+
+@pytest.mark.parametrize("routing", ["scaled", "outputs", "maxmin"])
+def test_at_init_the_map_code_is_alive_on_real_batches(routing, batch):
+    h = _health(routing, batch)
+    assert h["z_norm"] > 1e-3
+    assert h["z_spread"] > 1e-4  # z differs between samples, i.e. it depends on the map
+    assert h["grad_norm"]["primary.base"] > 1e-6  # the first convolution learns
+    assert dead_reason(h) is None
+
+
+def test_the_plain_softmax_over_inputs_is_caught_as_dead(batch):
+    h = _health("inputs", batch)
+    assert h["z_norm"] < 1e-3 and h["grad_norm"]["primary.base"] < 1e-6
+    assert "does not vary" in dead_reason(h)
+
+
+@pytest.mark.parametrize("maps_of", ["all", "last"])
+def test_gradients_reach_every_block(maps_of, batch):
+    h = _health("scaled", batch, maps_of)
+    assert set(h["grad_norm"]) == set(blocks(CapsulePredictor()))
+    dead = {k: v for k, v in h["grad_norm"].items() if not v > 1e-6}
+    assert not dead
+
+
+def test_each_input_moves_the_prediction(batch):
+    layers, states, _ = batch
+    torch.manual_seed(0)
+    model = CapsulePredictor(ModelConfig(maps_of="all")).eval()
+    with torch.no_grad():
+        p = model(layers, states)
+        for name, (l2, s2) in {"map layers": (layers * torch.tensor([0, 0, 0, 0, 1.0])[:, None, None], states),
+                               "agent layer": (layers * torch.tensor([1, 1, 1, 1, 0.0])[:, None, None], states),
+                               "past chunks": (torch.cat([torch.zeros_like(layers[:, :-1]), layers[:, -1:]], 1),
+                                               states),
+                               "states": (layers, torch.zeros_like(states))}.items():
+            moved = float((model(l2, s2) - p).norm(dim=-1).mean())
+            assert moved > 1e-4, f"zeroing the {name} moved the prediction by only {moved:.1e} m"
+    assert map_effect(model, layers, states) > 1e-4
+
+
+def test_fit_refuses_a_dead_map_path_after_the_first_epoch(stores, tmp_path):
+    cfg = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=16,
+                              model=ModelConfig(maps_of="last", routing="inputs"))
+    with pytest.raises(CapsprepError, match="map path is dead after epoch 1: the map code z does not vary"):
+        fit(stores, tmp_path / "dead", cfg, progress=False)
+    assert not (tmp_path / "dead" / "last.pt").exists()  # nothing to resume into a dead run
+    assert "epoch_1" in (tmp_path / "dead" / "health.json").read_text()
+
+
+@pytest.mark.slow
+def test_after_overfitting_zeroing_the_map_moves_the_prediction(stores):
+    layers, states, target = health_batch(load_split(stores, "train"), 16)
+    torch.manual_seed(0)
+    model = CapsulePredictor(ModelConfig(maps_of="last"))
+    before = map_effect(model, layers, states)
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    for _ in range(300):
+        loss = loss_fn(model(layers, states), target, 1.0, 1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = map_effect(model, layers, states)
+    # 0.1 m is a third of a pixel at 3 px/m and ~20x the untrained network's effect (a few mm):
+    # a network that fits these 16 futures partly through its map code moves them by more than that
+    # when the map goes; one whose map path carries nothing moves them by exactly 0.
+    assert after > 0.1, (before, after)

@@ -1,0 +1,97 @@
+"""Is the map path alive? Capsule lengths, the spread of z over a batch, gradients per block, and how far
+the prediction moves when the map is zeroed, all on one real batch.
+
+Exact parameter counts and shapes once passed while z was ~1e-16 for every input (a plain softmax
+over 400 inputs averages, and squash maps a small length L to ~L^2). These figures catch that.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# Dead means no signal at all, not a weak one: the broken routing gives |z| spread ~1e-17 and a
+# map effect of exactly 0 m, a live network at init ~1e-2 and a few mm. Thresholds sit far from both.
+DEAD_Z_SPREAD = 1e-6
+DEAD_MAP_EFFECT_M = 1e-4
+
+
+def _norm(params) -> float:
+    grads = [p.grad.detach().flatten() for p in params if p.grad is not None]
+    return float(torch.cat(grads).norm()) if grads else 0.0
+
+
+def blocks(model: nn.Module) -> dict[str, nn.Module]:
+    """The named blocks whose gradients are reported, in the order data flows through them."""
+    out: dict[str, nn.Module] = {}
+    enc = getattr(model, "encoder", None)
+    if enc is not None:
+        out["primary.base"] = enc.primary.base
+        for i, s in enumerate(enc.primary.stacks):
+            out[f"primary.stack{i}"] = s
+        for i, h in enumerate(enc.higher):
+            out[f"higher.{i}"] = h
+        out["final"] = enc.final
+    out.update(state_encoder=model.state_encoder, lstm=model.lstm, decoder=model.decoder)
+    return out
+
+
+def map_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor) -> float:
+    """Mean displacement (m, over samples and the 12 points) of the prediction when the map is zeroed.
+
+    Only the map layers (road_segment, drivable_area, lane, walkway) are zeroed; the agent layer stays.
+    """
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        p = model(layers, states)
+        blank = layers.clone()
+        blank[:, :, :-1] = 0
+        p0 = model(blank, states)
+    model.train(was)
+    return float((p - p0).norm(dim=-1).mean())
+
+
+def measure(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,
+            loss_fn) -> dict:
+    """Health figures of `model` on one batch (layers in [0, 1]). Leaves the model's gradients zeroed."""
+    rec: dict = {"batch": int(states.shape[0])}
+    enc = getattr(model, "encoder", None)
+    if enc is not None:
+        with torch.no_grad():
+            prim, layer_caps, z = enc.parts(model.current_maps(layers))
+        rec.update(primary_len=float(prim.norm(dim=-1).mean()),
+                   layer_caps_len=[round(float(x), 6) for x in layer_caps.norm(dim=-1).mean(0)],
+                   z_norm=float(z.norm(dim=-1).mean()),
+                   z_spread=float((z - z.mean(0)).norm(dim=-1).mean()))
+        rec["map_effect_m"] = map_effect(model, layers, states)
+    model.zero_grad(set_to_none=True)
+    loss_fn(model(layers, states), target).backward()
+    rec["grad_norm"] = {name: _norm(m.parameters()) for name, m in blocks(model).items()}
+    model.zero_grad(set_to_none=True)
+    return rec
+
+
+def dead_reason(rec: dict) -> str | None:
+    """Why the map path is dead (a sentence naming what was measured), or None if it is alive."""
+    if "z_spread" not in rec:
+        return None
+    if rec["z_spread"] < DEAD_Z_SPREAD:
+        return (f"the map code z does not vary over a batch (spread {rec['z_spread']:.1e}, |z| {rec['z_norm']:.1e}; "
+                f"needs >= {DEAD_Z_SPREAD:.0e})")
+    if rec["map_effect_m"] < DEAD_MAP_EFFECT_M:
+        return (f"zeroing the map moves the predictions by {rec['map_effect_m']:.1e} m "
+                f"(needs >= {DEAD_MAP_EFFECT_M:.0e} m)")
+    return None
+
+
+def format_health(rec: dict) -> str:
+    lines = []
+    if "z_norm" in rec:
+        caps = " ".join(f"{x:.3g}" for x in rec["layer_caps_len"])
+        lines += [f"primary capsules |u| {rec['primary_len']:.3g} | layer capsules |v| {caps}",
+                  f"map code |z| {rec['z_norm']:.3g}, spread over the batch {rec['z_spread']:.3g} | "
+                  f"zeroing the map moves the prediction {rec['map_effect_m']:.3g} m"]
+    g = rec["grad_norm"]
+    lines.append("gradient norms: " + ", ".join(f"{k} {v:.2g}" for k, v in g.items()))
+    return "\n".join(lines)
