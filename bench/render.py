@@ -118,7 +118,7 @@ def _input_representation(dataroot: Path, df, ours_per_s: float) -> None:
     from nuscenes.prediction.input_representation.interface import InputRepresentation
     from nuscenes.prediction.input_representation.static_layers import StaticLayerRasterizer
 
-    helper = PredictHelper(door.open_nuscenes(dataroot, "v1.0-mini"))
+    helper = PredictHelper(door.open_nuscenes(dataroot, "v1.0-trainval"))
     rep = InputRepresentation(StaticLayerRasterizer(helper), AgentBoxesWithFadedHistory(helper, 2), Rasterizer())
     rows = df.iloc[:10]
     t0 = time.perf_counter()

@@ -41,7 +41,7 @@ def reference(helper, entries: list[str]) -> None:
         helper.get_heading_change_rate_for_agent(i, s)
 
 
-def run(dataroot, version: str = "v1.0-mini", repeats: int = 3) -> dict:
+def run(dataroot, version: str = "v1.0-trainval", repeats: int = 3) -> dict:
     from nuscenes.prediction import PredictHelper
 
     nusc = door.open_nuscenes(dataroot, version)

@@ -26,8 +26,13 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
     from tqdm import tqdm
 
+    from . import dataset
+    from .splits import check_split
+
     t0 = time.perf_counter()
+    check_split(version, split)
     grp, index = open_store(out, split)
+    dataset.claim(out, dataroot, version)
     path = output_path(out, split)
     store_id = grp.attrs["store_id"]
     meta = store.read_meta(path) if path.is_file() else None

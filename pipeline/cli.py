@@ -48,8 +48,10 @@ def cli() -> None:
 @click.option("--scenes", type=click.IntRange(min=3, max=850), default=SynthConfig.scenes, show_default=True,
               help="Number of 20 s scenes (>= 3 so that every split gets one).")
 @click.option("--city", is_flag=True, help="Make boston-seaport a city-sized grid (thousands of lanes).")
+@click.option("--mini", is_flag=True, help="Write v1.0-mini as nuScenes ships it: the 10 mini scenes, whose "
+                                           "prediction split has only mini_train and mini_val (ignores --scenes).")
 @click.option("--overwrite", is_flag=True, help="Replace a non-empty OUT.")
-def synth(out: Path, seed: int, scenes: int, city: bool, overwrite: bool) -> None:
+def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: bool) -> None:
     """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
     from tqdm import tqdm
 
@@ -58,18 +60,30 @@ def synth(out: Path, seed: int, scenes: int, city: bool, overwrite: bool) -> Non
 
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise CapsprepError(f"{out} exists and is not empty; pass --overwrite to replace it")
-    cfg = SynthConfig(seed=seed, scenes=scenes, city=city)
+    cfg = SynthConfig(seed=seed, scenes=10 if mini else scenes, city=city, mini=mini)
     t0 = time.perf_counter()
-    with tqdm(total=scenes, desc="synth scenes", unit="scene", disable=None) as bar, \
+    with tqdm(total=cfg.scenes, desc="synth scenes", unit="scene", disable=None) as bar, \
             atomic_dir(out, overwrite=True) as tmp:
         summary = write_dataroot(tmp, cfg, progress=bar.update)
     dt = time.perf_counter() - t0
-    click.echo(f"wrote {out}: {summary['scenes']} scenes, {summary['instances']} instances, "
+    click.echo(f"wrote {out} ({summary['version']}): {summary['scenes']} scenes, {summary['instances']} instances, "
                f"{summary['annotations']} annotations in {dt:.1f} s")
-    for split in SPLITS:
+    for split in (s for s in SPLITS if s in summary["scenes_per_split"]):
         click.echo(f"  {split:<10} {summary['scenes_per_split'].get(split, 0):>4} scenes "
                    f"{summary['entries_per_split'].get(split, 0):>6} challenge entries")
     click.echo("  lanes (graph): " + ", ".join(f"{k} {v}" for k, v in summary["lanes"].items()))
+
+
+@cli.command("splits")
+@click.option("--version", "version", default=DEFAULT_VERSION, show_default=True)
+@click.option("--role", type=click.Choice(["own", "train", "val", "test"]), default="own", show_default=True,
+              help="own: the splits `make preprocess` processes; train / val / test: the one that plays that role.")
+def splits_cmd(version: str, role: str) -> None:
+    """Print the prediction-challenge splits of a nuScenes version (e.g. for the Makefile)."""
+    from .splits import splits_of
+
+    vs = splits_of(version)
+    click.echo(" ".join(vs.own) if role == "own" else getattr(vs, role))
 
 
 def _print_stage(name: str, summary: dict) -> None:
@@ -102,15 +116,21 @@ def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float
 @cli.command()
 @common_options
 @split_option
+@click.option("--stats-split", type=click.Choice(SPLITS), default=None,
+              help="Split whose states give the standardisation mean/std (default: the version's training "
+                   "split: train for trainval, mini_train for mini). Needs that split's tracks.")
 @click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
-def states(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
+def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str | None, overwrite: bool) -> None:
     """Stage 2: state rows [v_x, v_y, a_x, a_y, yaw] and targets -> OUT/states/SPLIT.parquet.
 
-    Standardisation statistics come from train only: run it first.
+    Every split is standardised with one named split's statistics (states/stats-<split>.json).
     """
     from .states import run_states
 
-    _print_stage("states", run_states(out, split, overwrite=overwrite))
+    res = run_states(out, split, overwrite=overwrite, stats_split=stats_split)
+    _print_stage("states", res)
+    click.echo(f"  standardised with the statistics of {res['stats_split']} "
+               f"({out}/states/stats-{res['stats_split']}.json)")
 
 
 @cli.command()

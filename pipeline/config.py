@@ -10,7 +10,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The embedded default dataroot (written by `capsprep synth`); CAPSPREP_DATAROOT points elsewhere.
 DEFAULT_DATAROOT = Path(os.environ.get("CAPSPREP_DATAROOT", REPO_ROOT / "data" / "nuscenes-synth"))
-DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-mini")
+DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-trainval")
 DEFAULT_OUT = Path(os.environ.get("CAPSPREP_OUT", REPO_ROOT / "data" / "processed"))
 
 SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
@@ -29,6 +29,7 @@ class SynthConfig:
     ghost_every: int = 4  # about one scene in k gets a car on unmapped ground (broken-map filter work)
     entry_stride: int = 2  # challenge entries every k-th eligible sample of a track
     city: bool = False  # boston-seaport becomes a city-sized grid (thousands of lanes)
+    mini: bool = False  # write v1.0-mini as the download has it: the 10 mini scenes, mini splits only
     lane_width: float = 3.5
     lanes_per_direction: int = 2
     junction_half: float = 12.0  # half side of an intersection box (m)

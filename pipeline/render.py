@@ -26,14 +26,14 @@ from zarr.codecs import ZstdCodec
 
 import schemas
 
-from . import __version__, store
+from . import __version__, dataset, store
 from .config import RenderConfig
 from .errors import CapsprepError
 from .mapcheck import MAP_ISSUES, map_issue
 from .raster import render_chunk
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
-_MAPS: dict = {}  # map name -> MapIndex, built once in the parent and inherited by forked workers
+_MAPS: dict = {}  # map name -> ((dataroot, layers), MapIndex), built once per process, inherited by forks
 
 
 def store_path(out, split: str) -> Path:
@@ -46,6 +46,31 @@ def index_path(out, split: str) -> Path:
 
 def partial_path(out, split: str) -> Path:
     return Path(out) / "render" / f".{split}.zarr.partial"
+
+
+def load_maps(dataroot, names: list[str], layers: tuple[str, ...], progress: bool = True) -> None:
+    """Load and index each map at most once per process (forked workers inherit them).
+
+    Real map-expansion files are 50-150 MB and take the devkit seconds each, so say which and how long.
+    """
+    from . import nusc as door
+    from .mapindex import build_map_index
+
+    todo = [n for n in names if _MAPS.get(n, (None,))[0] != (str(Path(dataroot).resolve()), layers)]
+    if not todo:
+        return
+    t0 = time.perf_counter()
+    if progress:
+        print(f"loading maps: {', '.join(todo)} ...", end="", flush=True)
+    for name in todo:
+        _MAPS[name] = ((str(Path(dataroot).resolve()), layers),
+                       build_map_index(door.open_map(Path(dataroot), name), layers))
+    if progress:
+        print(f" {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def _map(name: str):
+    return _MAPS[name][1]
 
 
 def render_sample(mi, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig):
@@ -67,7 +92,7 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
     layers = np.zeros((n, data["past_xy"].shape[1], len(cfg.layer_names_out), cfg.out_px, cfg.out_px), np.uint8)
     issue = np.zeros(n, np.int8)
     for k in range(n):
-        mi = _MAPS[data["map_name"][k]]
+        mi = _map(data["map_name"][k])
         xy, yaw = data["past_xy"][k], data["past_yaw"][k]
         layers[k] = render_sample(mi, xy, yaw, data["size_wlh"][k], cfg)
         code = map_issue(layers[k], xy, yaw, mi.inside_extent(xy), int(data["history_len"][k]), cfg.min_drivable_frac)
@@ -129,13 +154,13 @@ def _committed(partial: Path, n_shards: int) -> set[int]:
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
                limit_shards: int | None = None, progress: bool = True) -> dict:
     """Stage 3 for one split. `limit_shards` stops after that many new shards (to test resumption)."""
-    from . import nusc as door
-    from .mapindex import build_map_index
     from .states import output_path as states_path
 
     t0 = time.perf_counter()
     src = states_path(out, split)
     table, smeta = store.read_table(src, "states", f"capsprep states --split {split}")
+    tracks_meta = smeta.get("tracks_meta", {})
+    dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
     inputs_hash = store.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
     final, partial, index = store_path(out, split), partial_path(out, split), index_path(out, split)
@@ -155,8 +180,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     n = len(meta_cols)
     if n == 0:
         raise CapsprepError(f"split {split} has no samples to render")
-    for name in sorted(meta_cols.map_name.unique()):
-        _MAPS[name] = build_map_index(door.open_map(Path(dataroot), name), cfg.map_layers)
+    load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg.map_layers, progress)
 
     s = cfg.shard_samples
     n_shards = (n + s - 1) // s

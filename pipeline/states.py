@@ -64,12 +64,12 @@ def standardise(states: np.ndarray, mean: np.ndarray, std: np.ndarray, floor: fl
     return (states - mean) / np.maximum(std, floor)
 
 
-# --- the thin shell: tracks Parquet in, states Parquet (+ train statistics) out -------------------
+# --- the thin shell: tracks Parquet in, states Parquet (+ statistics of the named split) out --------
 
-def stats_path(out):
+def stats_path(out, stats_split: str = "train"):
     from pathlib import Path
 
-    return Path(out) / "states" / "stats.json"
+    return Path(out) / "states" / f"stats-{stats_split}.json"
 
 
 def output_path(out, split: str):
@@ -78,56 +78,96 @@ def output_path(out, split: str):
     return Path(out) / "states" / f"{split}.parquet"
 
 
-def read_stats(out) -> dict:
+def read_stats(out, stats_split: str = "train") -> dict:
     import json
 
     from .errors import CapsprepError
 
-    p = stats_path(out)
+    p = stats_path(out, stats_split)
     if not p.is_file():
-        raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split train` "
-                            "first (they are computed on train only)")
+        raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split {stats_split}`")
     return json.loads(p.read_text())
 
 
-def run_states(out, split: str, cfg=None, overwrite: bool = False) -> dict:
+def _raw_states(table, store) -> tuple[dict, np.ndarray]:
+    cols = {name: store.column_array(table, name) for name in table.column_names}
+    return cols, state_rows(cols["past_t_us"], cols["past_xy"], cols["past_yaw"], cols["history_len"])
+
+
+def compute_stats(out, stats_split: str, cfg) -> dict:
+    """Mean / std of the real state rows of `stats_split`, from its tracks (cached in states/stats-<split>.json).
+
+    Computed from the tracks, not from that split's states output, so no stage order is imposed:
+    any split may be standardised first, always with the named split's statistics.
+    """
     import json
-    import time
 
     from . import store
     from .atomic import atomic_file
+    from .errors import CapsprepError
+    from .tracks import output_path as tracks_path
+
+    src = tracks_path(out, stats_split)
+    if not src.is_file():
+        raise CapsprepError(f"statistics split {stats_split!r} has no tracks ({src}): run "
+                            f"`capsprep tracks --split {stats_split}` first")
+    tracks_hash = store.file_digest(src)
+    path = stats_path(out, stats_split)
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+            if old.get("tracks_hash") == tracks_hash and old.get("config") == cfg.to_dict():
+                return old
+        except ValueError:
+            pass  # a damaged statistics file is recomputed
+    table, _ = store.read_table(src, "tracks", f"capsprep tracks --split {stats_split}")
+    cols, raw = _raw_states(table, store)
+    if len(raw) == 0:
+        raise CapsprepError(f"statistics split {stats_split!r} has no entries: cannot standardise with it")
+    if not np.isfinite(raw).all():
+        raise CapsprepError(f"non-finite states in {stats_split}: check the tracks in {src}")
+    mean, std, n = standardisation(raw, cols["history_len"])
+    stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "rows": n,
+             "computed_on": stats_split, "tracks_file": f"tracks/{src.name}", "tracks_hash": tracks_hash,
+             "config": cfg.to_dict()}
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(stats, indent=2))
+    return stats
+
+
+def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: str | None = None) -> dict:
+    """Stage 2 for `split`, standardised with the statistics of `stats_split` (default: the training
+    split of the version the tracks came from: train for trainval, mini_train for mini)."""
+    import time
+
+    from . import store
     from .config import StatesConfig
+    from .errors import CapsprepError
+    from .splits import splits_of
     from .tracks import output_path as tracks_path
 
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
     src = tracks_path(out, split)
     table, tmeta = store.read_table(src, "tracks", f"capsprep tracks --split {split}")
-    stats = None if split == "train" else read_stats(out)
+    stats_split = stats_split or splits_of(tmeta["version"]).train
+    stats_src = store.read_meta(tracks_path(out, stats_split))
+    if stats_src and (stats_src.get("dataroot"), stats_src.get("version")) != (tmeta["dataroot"], tmeta["version"]):
+        raise CapsprepError(f"statistics split {stats_split!r} was made from {stats_src.get('dataroot')} "
+                            f"({stats_src.get('version')}), {split} from {tmeta['dataroot']} ({tmeta['version']})")
+    stats = compute_stats(out, stats_split, cfg)
     inputs_hash = store.file_digest(src, extra={"config": cfg.to_dict(), "stats": stats})
     path = output_path(out, split)
-    if not overwrite and store.up_to_date(path, inputs_hash) and (split != "train" or stats_path(out).is_file()):
-        return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
-
-    cols = {name: store.column_array(table, name) for name in table.column_names}
-    raw = state_rows(cols["past_t_us"], cols["past_xy"], cols["past_yaw"], cols["history_len"])
+    if not overwrite and store.up_to_date(path, inputs_hash):
+        return {"split": split, "written": None, "path": path, "stats_split": stats_split,
+                "elapsed": time.perf_counter() - t0}
+    cols, raw = _raw_states(table, store)
     cols["states"] = raw
     cols["target_xy"] = targets(cols["past_xy"], cols["future_xy"])
     if not np.isfinite(raw).all():
-        from .errors import CapsprepError
-
         raise CapsprepError(f"non-finite states in {split}: check the tracks in {src}")
-    if split == "train":
-        if len(raw) == 0:
-            from .errors import CapsprepError
-
-            raise CapsprepError("train has no entries: cannot compute standardisation statistics")
-        mean, std, n = standardisation(raw, cols["history_len"])
-        stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "rows": n,
-                 "computed_on": "train", "tracks_hash": store.file_digest(src), "config": cfg.to_dict()}
-        with atomic_file(stats_path(out)) as tmp:
-            tmp.write_text(json.dumps(stats, indent=2))
     store.write_table(path, "states", tmeta["dims"], cols, {
         "stage": "states", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
         "stats": stats, "tracks_meta": {k: tmeta[k] for k in ("inputs_hash", "dataroot", "version", "config")}})
-    return {"split": split, "written": len(raw), "path": path, "elapsed": time.perf_counter() - t0}
+    return {"split": split, "written": len(raw), "path": path, "stats_split": stats_split,
+            "elapsed": time.perf_counter() - t0}

@@ -81,14 +81,17 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     import time
     from pathlib import Path
 
-    from . import annindex, store
+    from . import annindex, dataset, store
     from . import nusc as door
     from .errors import CapsprepError
+    from .splits import check_split
 
     t0 = time.perf_counter()
     dataroot = Path(dataroot)
+    check_split(version, split)
     door.check_dataroot(dataroot, version)
     entries = door.challenge_entries(split, dataroot)
+    dataset.claim(out, dataroot, version)
     path = output_path(out, split)
     vdir = dataroot / version
     inputs = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log",

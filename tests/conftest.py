@@ -20,7 +20,7 @@ def synth_root(tmp_path_factory):
 def nusc(synth_root):
     from nuscenes import NuScenes
 
-    return NuScenes(version="v1.0-mini", dataroot=str(synth_root), verbose=False)
+    return NuScenes(version="v1.0-trainval", dataroot=str(synth_root), verbose=False)
 
 
 @pytest.fixture(scope="session")
@@ -59,7 +59,7 @@ def processed(synth_root, tmp_path_factory):
 
     out = tmp_path_factory.mktemp("processed")
     for split in SPLITS:
-        run_tracks(synth_root, "v1.0-mini", out, split, TracksConfig())
+        run_tracks(synth_root, "v1.0-trainval", out, split, TracksConfig())
     for split in ("train",) + tuple(s for s in SPLITS if s != "train"):
         run_states(out, split)
     return out
@@ -84,5 +84,5 @@ def stores(processed, synth_root):
 
     for split in ("train", "train_val", "val"):
         run_render(synth_root, processed, split, RenderConfig(shard_samples=64), workers=2, progress=False)
-    run_baselines(synth_root, "v1.0-mini", processed, "val")
+    run_baselines(synth_root, "v1.0-trainval", processed, "val")
     return processed

@@ -24,7 +24,7 @@ TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", 
 
 def test_all_thirteen_tables_are_written_and_loaded(synth_root, nusc):
     for t in TABLES:
-        assert (synth_root / "v1.0-mini" / f"{t}.json").exists()
+        assert (synth_root / "v1.0-trainval" / f"{t}.json").exists()
     assert len(nusc.scene) == SynthConfig().scenes
     assert all(s["nbr_samples"] == 40 for s in nusc.scene)
 

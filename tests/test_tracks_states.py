@@ -72,8 +72,8 @@ def test_target_is_the_future_relative_to_the_last_observed_position(processed):
 
 
 def test_standardised_train_states_have_zero_mean_and_unit_std(processed):
-    stats = json.loads((processed / "states" / "stats.json").read_text())
-    assert stats["computed_on"] == "train"
+    stats = json.loads((processed / "states" / "stats-train.json").read_text())
+    assert stats["computed_on"] == "train" and stats["tracks_file"] == "tracks/train.parquet"
     x = np.stack([np.stack(s) for s in _frame(processed, "states", "train").states])
     z = standardise(x, np.array(stats["mean"]), np.array(stats["std"])).reshape(-1, 5)
     np.testing.assert_allclose(z.mean(axis=0), 0, atol=1e-9)
@@ -81,9 +81,24 @@ def test_standardised_train_states_have_zero_mean_and_unit_std(processed):
 
 
 def test_other_splits_reuse_the_train_statistics(processed):
-    stats = json.loads((processed / "states" / "stats.json").read_text())
+    stats = json.loads((processed / "states" / "stats-train.json").read_text())
     meta = store.read_meta(processed / "states" / "val.parquet")
-    assert meta["stats"]["mean"] == stats["mean"]
+    assert meta["stats"] == stats
+
+
+def test_statistics_come_from_the_named_split_exactly_as_numpy_computes_them(processed, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(processed / "tracks", out / "tracks")
+    run_states(out, "val", stats_split="train_val")
+    stats = json.loads((out / "states" / "stats-train_val.json").read_text())
+    assert stats["computed_on"] == "train_val" and not (out / "states" / "stats-train.json").exists()
+    assert store.read_meta(out / "states" / "val.parquet")["stats"] == stats
+    # numpy, directly: the real rows (the last history_len of each entry) of train_val's raw states
+    ref = _frame(processed, "states", "train_val")
+    rows = np.concatenate([np.stack(s)[5 - h:] for s, h in zip(ref.states, ref.history_len)])
+    np.testing.assert_allclose(stats["mean"], rows.mean(axis=0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(stats["std"], rows.std(axis=0), rtol=1e-12, atol=1e-12)
+    assert stats["rows"] == len(rows)
 
 
 def _times(n=5, dt=0.5, jitter=None):
@@ -150,7 +165,7 @@ def test_yaw_is_unwrapped_across_pi_with_the_current_yaw_wrapped():
 
 def test_rerun_is_a_no_op_and_overwrite_redoes(processed, synth_root):
     before = (processed / "tracks" / "val.parquet").stat().st_mtime_ns
-    assert run_tracks(synth_root, "v1.0-mini", processed, "val", TracksConfig())["written"] is None
+    assert run_tracks(synth_root, "v1.0-trainval", processed, "val", TracksConfig())["written"] is None
     assert (processed / "tracks" / "val.parquet").stat().st_mtime_ns == before
     assert run_states(processed, "val")["written"] is None
     assert not list(processed.rglob(".*tmp*"))
@@ -163,7 +178,7 @@ def _copy(tiny_root, tmp_path):
 
 
 def _edit_table(root, name, fn):
-    p = root / "v1.0-mini" / f"{name}.json"
+    p = root / "v1.0-trainval" / f"{name}.json"
     rows = json.loads(p.read_text())
     fn(rows)
     p.write_text(json.dumps(rows))
@@ -191,7 +206,7 @@ def test_per_entry_problems_become_skip_reasons(tiny_root, tmp_path):
     (root / "maps/prediction/prediction_scenes.json").write_text(json.dumps(pred))
     _edit_table(root, "sample_annotation", break_rows)
     out = tmp_path / "out"
-    summary = run_tracks(root, "v1.0-mini", out, "mini_train", TracksConfig())
+    summary = run_tracks(root, "v1.0-trainval", out, "mini_train", TracksConfig())
     meta = store.read_meta(out / "tracks" / "mini_train.parquet")
     skipped = dict(meta["skipped"])
     assert skipped[victim_nan] == "nonfinite_pose"
@@ -201,32 +216,34 @@ def test_per_entry_problems_become_skip_reasons(tiny_root, tmp_path):
 
 
 @pytest.mark.parametrize("breakage, message", [
-    (lambda r: shutil.rmtree(r / "v1.0-mini"), "no version folder"),
+    (lambda r: shutil.rmtree(r / "v1.0-trainval"), "no version folder"),
     (lambda r: (r / "maps/prediction/prediction_scenes.json").write_text("{not json"), "not valid JSON"),
     (lambda r: (r / "maps/prediction/prediction_scenes.json").unlink(), "is missing"),
     (lambda r: (r / "maps/expansion/boston-seaport.json").write_text('{"version": "1.3"'), "not valid JSON"),
-    (lambda r: (r / "v1.0-mini/scene.json").unlink(), "lacks tables"),
+    (lambda r: (r / "v1.0-trainval/scene.json").unlink(), "lacks tables"),
 ])
 def test_whole_run_problems_are_one_clear_error_and_write_nothing(tiny_root, tmp_path, breakage, message):
     root = _copy(tiny_root, tmp_path)
     out = tmp_path / "out"
-    run_tracks(tiny_root, "v1.0-mini", out, "mini_train", TracksConfig())
+    run_tracks(root, "v1.0-trainval", out, "mini_train", TracksConfig())
     before = (out / "tracks" / "mini_train.parquet").read_bytes()
     breakage(root)
     with pytest.raises(CapsprepError, match=message):
-        run_tracks(root, "v1.0-mini", out, "mini_train", TracksConfig(), overwrite=True)
+        run_tracks(root, "v1.0-trainval", out, "mini_train", TracksConfig(), overwrite=True)
     assert (out / "tracks" / "mini_train.parquet").read_bytes() == before
 
 
 def test_missing_dataroot_is_a_clear_error(tmp_path):
     with pytest.raises(CapsprepError, match="does not exist"):
-        run_tracks(tmp_path / "nope", "v1.0-mini", tmp_path / "out", "val", TracksConfig())
+        run_tracks(tmp_path / "nope", "v1.0-trainval", tmp_path / "out", "val", TracksConfig())
 
 
-def test_states_before_train_says_what_to_run_first(tiny_root, tmp_path):
-    run_tracks(tiny_root, "v1.0-mini", tmp_path, "mini_val", TracksConfig())
-    with pytest.raises(CapsprepError, match="capsprep states --split train"):
+def test_statistics_split_without_tracks_says_what_to_run_first(tiny_root, tmp_path):
+    run_tracks(tiny_root, "v1.0-trainval", tmp_path, "mini_val", TracksConfig())
+    with pytest.raises(CapsprepError, match="capsprep tracks --split train` first"):
         run_states(tmp_path, "mini_val")
+    with pytest.raises(CapsprepError, match="capsprep tracks --split mini_train` first"):
+        run_states(tmp_path, "mini_val", stats_split="mini_train")
     assert not (tmp_path / "states" / "mini_val.parquet").exists()
 
 

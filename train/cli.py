@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.config import DEFAULT_OUT
+from pipeline.config import DEFAULT_OUT, SPLITS
 from pipeline.errors import run_cli
 
 from .capsules import ROUTINGS
@@ -41,14 +41,19 @@ def cli() -> None:
                    "et al.), inputs (plain softmax over inputs: kills the map path, for the ablation only).")
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader workers.")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
+@click.option("--train-split", type=click.Choice(SPLITS), default=None,
+              help="Split to train on (default: the version's: train for trainval, mini_train for mini).")
+@click.option("--val-split", type=click.Choice([*SPLITS, "holdout"]), default=None,
+              help="Split that selects the checkpoint (default: train_val for trainval; 'holdout' = whole scenes "
+                   "held out of the training split, the default for mini).")
 @click.option("--augment/--no-augment", default=None,
               help="[ours] Random rotations by k x 90 deg and mirrors of each training sample "
                    "(default: the profile's).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
-def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, workers, max_train_samples, augment,
-        seed, resume):
-    """Train on train, validate on train_val each epoch, keep the best checkpoint by ADE@6s."""
+def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, workers, max_train_samples,
+        train_split, val_split, augment, seed, resume):
+    """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s."""
     from .loop import PROFILES
     from .loop import fit as run_fit
 
@@ -61,7 +66,7 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     if model_name:
         model = dataclasses.replace(model, name=model_name)
     changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
-                                      "augment": augment}
+                                      "augment": augment, "train_split": train_split, "val_split": val_split}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
     res = run_fit(out, run_dir, cfg, resume=resume)
@@ -71,7 +76,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
 @cli.command("eval")
 @out_option
 @run_option
-@click.option("--split", type=click.Choice(["val", "train_val", "mini_val"]), default="val", show_default=True)
+@click.option("--split", type=click.Choice(SPLITS), default=None,
+              help="Split to report on (any rendered one; default: the version's test split, val or mini_val).")
 @click.option("--compare", "compare", multiple=True, type=click.Path(path_type=Path),
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
 def eval_cmd(out, run_dir, split, compare):

@@ -15,10 +15,11 @@ import torch
 
 from pipeline.errors import CapsprepError
 
-from .data import ShardStream, SplitData, load_split, loader
+from .data import ShardStream, SplitData, loader
 from .health import dead_reason, format_health, measure
 from .metrics import ade_fde
 from .model import ModelConfig, get_model
+from .splits import resolve as resolve_splits
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,10 @@ class TrainConfig:
     alpha: float = 1.0
     beta: float = 1.0
     seed: int = 0
+    # None: the version's roles (train / train_val for trainval; mini_train / "holdout" for mini)
+    train_split: str | None = None
+    val_split: str | None = None  # a split name, or "holdout": whole scenes held out of train_split
+    holdout_frac: float = 0.2
     workers: int = 0
     buffer: int = 512
     max_train_samples: int | None = None
@@ -154,14 +159,13 @@ def _set_rng(state: dict) -> None:
 
 def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = True,
         stop_after: int | None = None) -> dict:
-    """Train on `train`, validate on `train_val` each epoch, keep the best checkpoint by ADE@6s.
+    """Train on cfg.train_split, validate each epoch on cfg.val_split, keep the best checkpoint by ADE@6s.
 
     `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
     """
     run_dir = Path(run_dir)
+    cfg, train_data, val_data, split_record = resolve_splits(out, cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    train_data = load_split(out, "train", cfg.include_flagged)
-    val_data = load_split(out, "train_val", cfg.include_flagged)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -185,6 +189,8 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     elif last.is_file():
         raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
     (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
+    (run_dir / "splits.json").write_text(json.dumps(split_record, indent=2))
 
     train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment,
                                rows=_subset(train_data, cfg.max_train_samples, cfg.seed))
@@ -218,7 +224,8 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         best = min(best, float(ade[-1]))
         ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
               "epoch": epoch + 1, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
-              "store_ids": {"train": train_data.attrs["store_id"], "train_val": val_data.attrs["store_id"]}}
+              "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
+              "splits": split_record}
         _save(last, ck)
         if improved:
             _save(run_dir / "best.pt", ck)

@@ -13,6 +13,7 @@ from pipeline.errors import CapsprepError
 from .data import ShardStream, load_split
 from .loop import load_model, predict, targets_of
 from .metrics import HORIZONS_S, ade_fde
+from .splits import check_report_split, dataset_splits, run_record
 
 NAMES = {"capsule": "Capsule (ours)", "states": "States only (no map)", "const_vel_heading": "Const. vel. & heading",
          "physics_oracle": "Physics oracle"}
@@ -22,13 +23,21 @@ def model_key(cfg) -> str:
     return cfg.model.name
 
 
-def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batch_size: int = 64,
+def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
              compare: tuple = ()) -> dict:
-    """The run's model on `split`, beside other runs (`compare`, e.g. the states-only one) and the
-    devkit's physics baselines, all on exactly the same samples."""
+    """The run's model on `split` (default: the version's test split), beside other runs (`compare`,
+    e.g. the states-only one) and the devkit's physics baselines, all on exactly the same samples."""
     run_dir = Path(run_dir)
+    split = split or dataset_splits(out).test
     model, cfg = load_model(run_dir / checkpoint)
+    record = run_record(run_dir)
+    check_report_split(split, record)
     data = load_split(out, split, cfg.include_flagged)
+    trained_on = record.get("stats")
+    if trained_on and {k: data.attrs["stats"].get(k) for k in trained_on} != trained_on:
+        raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
+                            f"the model with those of {trained_on['computed_on']}: rerun `capsprep states --split "
+                            f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
     stream = ShardStream(data, buffer=0, shuffle=False)
     rows, pred = predict(model, stream, batch_size)
     true = targets_of(data, rows)
@@ -36,6 +45,7 @@ def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batc
     preds = {model_key(cfg): pred}
     for other in compare:
         m, c = load_model(Path(other) / checkpoint)
+        check_report_split(split, run_record(other))
         if c.include_flagged != cfg.include_flagged:
             raise CapsprepError(f"{other} was trained with include_flagged={c.include_flagged}, {run_dir} with "
                                 f"{cfg.include_flagged}: they would be scored on different samples")
@@ -46,7 +56,7 @@ def evaluate(out, run_dir, split: str = "val", checkpoint: str = "best.pt", batc
     for name, p in preds.items():
         ade, fde = ade_fde(p, true)
         results[name] = {"ade": [round(float(x), 4) for x in ade], "fde": [round(float(x), 4) for x in fde],
-                         "n": int(len(rows))}
+                         "n": int(len(rows)), "split": split}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2))
     table = results_table(results, split, cfg)
     (run_dir / "results.md").write_text(table + "\n")

@@ -26,7 +26,10 @@ from .traffic import (
     simulate_vehicles,
 )
 
-VERSION = "v1.0-mini"
+# Like real nuScenes, the embedded dataset is a (small) trainval, whose scenes include the mini ones;
+# `mini=True` writes what the v1.0-mini download holds: the 10 mini scenes and nothing else.
+VERSION = "v1.0-trainval"
+MINI_VERSION = "v1.0-mini"
 MAP_NAMES = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 # Mini scenes ordered so that any first few cover train, train_val, val, mini_train and mini_val.
 MINI_ORDER = ("scene-0655", "scene-0061", "scene-0103", "scene-0916", "scene-0757", "scene-1077",
@@ -68,9 +71,16 @@ def scene_names(n: int) -> list[str]:
     return names
 
 
-def split_of(name: str) -> list[str]:
+def version_of(cfg: SynthConfig) -> str:
+    return MINI_VERSION if cfg.mini else VERSION
+
+
+def split_of(name: str, mini: bool = False) -> list[str]:
+    """The challenge splits scene `name` is in (only the mini ones in a mini dataroot)."""
     splits = create_splits_scenes()
     out = []
+    if mini:
+        return [s for s, lst in (("mini_train", mini_train), ("mini_val", mini_val)) if name in lst]
     if name in splits["train"][NUM_IN_TRAIN_VAL:]:
         out.append("train")
     if name in splits["train"][:NUM_IN_TRAIN_VAL]:
@@ -343,18 +353,19 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
                                                                   if lg["location"] == spec.name],
                                 "category": "semantic_prior", "filename": f"maps/{map_tok}.png"})
 
-    names = scene_names(cfg.scenes)
+    names = list(MINI_ORDER) if cfg.mini else scene_names(cfg.scenes)
+    version = version_of(cfg)
     for idx, name in enumerate(names):
         log = logs[(idx % len(specs)) * 2 + (idx // len(specs)) % 2]
         _scene(tables, tok, cfg, idx, name, log, nets[log["location"]], refs)
         if progress is not None:
             progress(1)
 
-    (out / VERSION).mkdir(parents=True, exist_ok=True)
+    (out / version).mkdir(parents=True, exist_ok=True)
     (out / "maps" / "expansion").mkdir(parents=True, exist_ok=True)
     (out / "maps" / "prediction").mkdir(parents=True, exist_ok=True)
     for name, rows in tables.t.items():
-        _dump(out / VERSION / f"{name}.json", rows)
+        _dump(out / version / f"{name}.json", rows)
     for rec, spec in zip(tables.t["map"], specs):
         (out / rec["filename"]).write_bytes(semantic_prior_png(nets[spec.name]))
     for i, name in enumerate(MAP_NAMES):
@@ -367,10 +378,11 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
     per_split: dict[str, int] = {}
     scenes_per_split: dict[str, int] = {}
     for name in names:
-        for sp in split_of(name):
+        for sp in split_of(name, cfg.mini):
             per_split[sp] = per_split.get(sp, 0) + len(tables.entries[name])
             scenes_per_split[sp] = scenes_per_split.get(sp, 0) + 1
-    return {"scenes": len(names), "samples": len(tables.t["sample"]), "instances": len(tables.t["instance"]),
+    return {"version": version, "scenes": len(names), "samples": len(tables.t["sample"]),
+            "instances": len(tables.t["instance"]),
             "annotations": len(tables.t["sample_annotation"]), "entries_per_split": per_split,
             "scenes_per_split": scenes_per_split,
             "lanes": {n: len(net.lanes) for n, net in nets.items()}}

@@ -1,0 +1,43 @@
+"""Which dataset an output folder belongs to: outputs of two dataroots or versions never mix.
+
+The first stage that writes into OUT records the dataroot and version in OUT/dataset.json; every
+stage that reads a dataroot refuses an OUT that records another one, with one line saying what to
+do. (The Makefile gives each non-embedded dataset its own OUT and RUN, so `make` never meets this.)
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from .atomic import atomic_file
+from .errors import CapsprepError
+
+
+def marker_path(out) -> Path:
+    return Path(out) / "dataset.json"
+
+
+def slug(dataroot, version: str) -> str:
+    """A folder name for a dataset, e.g. 'nuscenes-v1.0-mini' (suggested as its own --out)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", f"{Path(dataroot).resolve().name}-{version}")
+
+
+def claim(out, dataroot, version: str) -> None:
+    """Record (dataroot, version) as OUT's dataset, or refuse if OUT already belongs to another one."""
+    want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
+    path = marker_path(out)
+    if path.is_file():
+        try:
+            have = json.loads(path.read_text())
+        except ValueError:
+            have = None
+        if have == want:
+            return
+        if have is not None:
+            raise CapsprepError(
+                f"{out} holds outputs of {have.get('dataroot')} ({have.get('version')}), not of {want['dataroot']} "
+                f"({version}): pass --out data/processed-{slug(dataroot, version)} (or remove {out})")
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(want, indent=2) + "\n")

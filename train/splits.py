@@ -1,0 +1,92 @@
+"""Which rows train, validate and test a run: named splits, or scenes held out of the training split.
+
+Defaults follow the version the outputs were made from (OUT/dataset.json): train / train_val / val
+for trainval, mini_train / holdout / mini_val for mini, which has no validation split. The hold-out
+takes whole scenes (samples of one scene are strongly correlated), chosen by the run's seed, and the
+checkpoint is never selected on the split that is reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.dataset import marker_path
+from pipeline.errors import CapsprepError
+from pipeline.splits import HOLDOUT, TRAINVAL, splits_of
+
+from .data import SplitData, load_split
+
+
+def dataset_splits(out):
+    """The version's split roles for the outputs in OUT (trainval's when OUT predates the marker)."""
+    path = marker_path(out)
+    if not path.is_file():
+        return TRAINVAL
+    return splits_of(json.loads(path.read_text())["version"])
+
+
+def holdout_scenes(scenes: np.ndarray, frac: float, seed: int) -> list[str]:
+    """Whole scenes held out of the training split: round(frac * scenes), at least 1, never all."""
+    names = sorted(set(scenes.tolist()))
+    n_hold = max(1, int(round(frac * len(names))))
+    if len(names) - n_hold < 1:
+        raise CapsprepError(f"a hold-out of {n_hold} of {len(names)} scene(s) would leave no training scene: "
+                            "use a training split with more scenes or pass --val-split")
+    pick = np.random.default_rng([seed, 7]).permutation(len(names))[:n_hold]
+    return sorted(names[i] for i in pick)
+
+
+def stats_id(data: SplitData) -> tuple:
+    s = data.attrs.get("stats") or {}
+    return s.get("computed_on"), s.get("tracks_hash"), tuple(s.get("mean", ())), tuple(s.get("std", ()))
+
+
+def check_same_stats(a: SplitData, b: SplitData, what: str) -> None:
+    if stats_id(a) != stats_id(b):
+        sa, sb = stats_id(a)[0], stats_id(b)[0]
+        raise CapsprepError(
+            f"{a.attrs['split']} is standardised with the statistics of {sa}, {what} {b.attrs['split']} with "
+            f"those of {sb or 'another run'}: rerun `capsprep states --split {b.attrs['split']} --stats-split {sa} "
+            f"--overwrite` and `capsprep render --split {b.attrs['split']} --overwrite`")
+
+
+def resolve(out, cfg):
+    """(cfg with concrete split names, train data, val data, record for config.json)."""
+    roles = dataset_splits(out)
+    train_split = cfg.train_split or roles.train
+    val_split = cfg.val_split or (roles.val if train_split == roles.train else HOLDOUT)
+    if val_split == train_split:
+        raise CapsprepError(f"--val-split {val_split} is the training split: pass another split or 'holdout'")
+    cfg = dataclasses.replace(cfg, train_split=train_split, val_split=val_split)
+    train = load_split(out, train_split, cfg.include_flagged)
+    record = {"train": train_split, "val": val_split}
+    if val_split == HOLDOUT:
+        scenes = train.index.scene_name.to_numpy()
+        held = holdout_scenes(scenes[train.rows], cfg.holdout_frac, cfg.seed)
+        in_held = np.isin(scenes[train.rows], held)
+        val = dataclasses.replace(train, rows=train.rows[in_held])
+        train = dataclasses.replace(train, rows=train.rows[~in_held])
+        record["holdout_scenes"] = held
+        record["train_scenes"] = sorted(set(scenes[train.rows].tolist()))
+    else:
+        val = load_split(out, val_split, cfg.include_flagged)
+        check_same_stats(train, val, "the validation split")
+    return cfg, train, val, record
+
+
+def check_report_split(split: str, record: dict) -> None:
+    """Refuse to report on the split the checkpoint was selected on, or trained on."""
+    if split == record.get("val"):
+        raise CapsprepError(f"the checkpoint was selected on {split}: report on another split "
+                            "(the version's test split by default)")
+    if split == record.get("train"):
+        raise CapsprepError(f"the model was trained on {split}: report on another split")
+
+
+def run_record(run_dir) -> dict:
+    path = Path(run_dir) / "splits.json"
+    return json.loads(path.read_text()) if path.is_file() else {"train": "train", "val": "train_val"}
