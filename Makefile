@@ -3,10 +3,25 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-DATAROOT ?= data/nuscenes-synth
-OUT     ?= data/processed
-SPLITS  := train train_val val mini_train mini_val
+# The embedded default; `make demo DATAROOT=/data/sets/nuscenes VERSION=v1.0-mini` runs on yours.
+EMBEDDED := data/nuscenes-synth
+DATAROOT ?= $(EMBEDDED)
+VERSION  ?= v1.0-trainval
+# Each dataset gets its own outputs and runs, so that two dataroots never meet in one folder.
+ifeq ($(abspath $(DATAROOT)),$(abspath $(EMBEDDED)))
+  IS_EMBEDDED := 1
+  OUT ?= data/processed
+  RUN ?= runs/quick
+else
+  DATASET := $(notdir $(abspath $(DATAROOT)))-$(VERSION)
+  OUT ?= data/processed-$(DATASET)
+  RUN ?= runs/$(DATASET)/quick
+endif
+# The version's own splits and its test split, as the pipeline defines them (`capsprep splits`).
+SPLITS = $$($(BIN)/capsprep splits --version $(VERSION))
+TEST_SPLIT = $$($(BIN)/capsprep splits --version $(VERSION) --role test)
 export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
+export CAPSPREP_VERSION := $(VERSION)
 export CAPSPREP_OUT := $(abspath $(OUT))
 
 .PHONY: install synth preprocess train eval demo test test-slow bench lint clean
@@ -17,31 +32,38 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
 	touch $(STAMP)
 
+ifeq ($(IS_EMBEDDED),1)
 # The embedded nuScenes-format dataset (skipped when it is already there).
-synth: $(DATAROOT)/v1.0-mini/scene.json
-$(DATAROOT)/v1.0-mini/scene.json: | $(STAMP)
+synth: $(DATAROOT)/$(VERSION)/scene.json
+$(DATAROOT)/$(VERSION)/scene.json: | $(STAMP)
 	$(BIN)/capsprep synth $(DATAROOT) --overwrite
+else
+synth: | $(STAMP)
+	@echo "dataroot $(DATAROOT) ($(VERSION)): no synth; outputs in $(OUT), runs in $(RUN)"
+endif
 
 preprocess: synth
+	@$(BIN)/capsprep splits --version $(VERSION) > /dev/null
 	@for s in $(SPLITS); do $(BIN)/capsprep tracks --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep states --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep render --split $$s --workers 2 || exit 1; done
-	$(BIN)/capsprep show --split val --index 0
+	$(BIN)/capsprep show --split $(TEST_SPLIT) --index 0
 
-RUN     ?= runs/quick
 PROFILE ?= quick
+FIT_ARGS ?=
 # The same profile without the map encoder: what the map adds is the gap between the two.
 STATES_RUN ?= $(RUN)-states
 
-# Trains the quick profile with and without the map (each resumes an unfinished run), then evaluates on val.
+# Trains the quick profile with and without the map (each resumes an unfinished run), then evaluates
+# on the version's test split (val; mini_val for v1.0-mini).
 train: preprocess
-	$(BIN)/capstrain fit --profile $(PROFILE) --run-dir $(RUN) $$( [ -f $(RUN)/last.pt ] && echo --resume )
-	$(BIN)/capstrain fit --profile $(PROFILE) --model states --run-dir $(STATES_RUN) \
+	$(BIN)/capstrain fit --profile $(PROFILE) --run-dir $(RUN) $(FIT_ARGS) $$( [ -f $(RUN)/last.pt ] && echo --resume )
+	$(BIN)/capstrain fit --profile $(PROFILE) --model states --run-dir $(STATES_RUN) $(FIT_ARGS) \
 	  $$( [ -f $(STATES_RUN)/last.pt ] && echo --resume )
 	$(MAKE) --no-print-directory eval
 
 eval: preprocess
-	$(BIN)/capsprep baselines --split val
+	$(BIN)/capsprep baselines --split $(TEST_SPLIT)
 	$(BIN)/capstrain eval --run-dir $(RUN) --compare $(STATES_RUN)
 
 # The main job, end to end on the embedded default.

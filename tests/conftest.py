@@ -86,3 +86,31 @@ def stores(processed, synth_root):
         run_render(synth_root, processed, split, RenderConfig(shard_samples=64), workers=2, progress=False)
     run_baselines(synth_root, "v1.0-trainval", processed, "val")
     return processed
+
+
+@pytest.fixture(scope="session")
+def mini_root(tmp_path_factory):
+    """A v1.0-mini dataroot as nuScenes ships it: the 10 mini scenes, only mini_train / mini_val entries."""
+    root = tmp_path_factory.mktemp("nuscenes-mini")
+    write_dataroot(root, SynthConfig(mini=True, scenes=10))
+    return root
+
+
+@pytest.fixture(scope="session")
+def mini_stores(mini_root, tmp_path_factory):
+    """tracks, states and render of mini_train and mini_val (in that order of nothing: val first)."""
+    from pipeline.config import RenderConfig, TracksConfig
+    from pipeline.render import run_render
+    from pipeline.states import run_states
+    from pipeline.tracks import run_tracks
+
+    out = tmp_path_factory.mktemp("processed-mini")
+    for split in ("mini_val", "mini_train"):
+        run_tracks(mini_root, "v1.0-mini", out, split, TracksConfig())
+    for split in ("mini_val", "mini_train"):  # val first: the statistics come from mini_train's tracks
+        run_states(out, split)
+        run_render(mini_root, out, split, RenderConfig(shard_samples=64), progress=False)
+    from pipeline.baselines import run_baselines
+
+    run_baselines(mini_root, "v1.0-mini", out, "mini_val")
+    return out

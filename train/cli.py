@@ -41,6 +41,9 @@ def cli() -> None:
                    "et al.), inputs (plain softmax over inputs: kills the map path, for the ablation only).")
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader workers.")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Override the profile's lr.")
+@click.option("--encoder-lr-scale", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="[ours] The map encoder's learning rate relative to the rest (default 1).")
 @click.option("--train-split", type=click.Choice(SPLITS), default=None,
               help="Split to train on (default: the version's: train for trainval, mini_train for mini).")
 @click.option("--val-split", type=click.Choice([*SPLITS, "holdout"]), default=None,
@@ -52,7 +55,7 @@ def cli() -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, workers, max_train_samples,
-        train_split, val_split, augment, seed, resume):
+        lr, encoder_lr_scale, train_split, val_split, augment, seed, resume):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s."""
     from .loop import PROFILES
     from .loop import fit as run_fit
@@ -66,7 +69,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     if model_name:
         model = dataclasses.replace(model, name=model_name)
     changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
-                                      "augment": augment, "train_split": train_split, "val_split": val_split}
+                                      "augment": augment, "train_split": train_split, "val_split": val_split,
+                                      "lr": lr, "encoder_lr_scale": encoder_lr_scale}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
     res = run_fit(out, run_dir, cfg, resume=resume)

@@ -29,6 +29,7 @@ class TrainConfig:
     profile: str = "paper"
     epochs: int = 70
     lr: float = 5e-4
+    encoder_lr_scale: float = 1.0  # [ours] the map encoder's lr relative to the rest of the network
     milestones: tuple[int, ...] = (5, 20)
     gamma: float = 0.1
     batch_size: int = 64  # [ours]: the paper does not give it
@@ -121,6 +122,15 @@ def predict(model, stream: ShardStream, batch_size: int, workers: int = 0) -> tu
     return rows_a[order], preds_a[order]
 
 
+def param_groups(model, cfg: TrainConfig) -> list[dict]:
+    enc = getattr(model, "encoder", None)
+    if enc is None or cfg.encoder_lr_scale == 1.0:
+        return [{"params": list(model.parameters())}]
+    ids = {id(p) for p in enc.parameters()}
+    return [{"params": [p for p in model.parameters() if id(p) not in ids]},
+            {"params": list(enc.parameters()), "lr": cfg.lr * cfg.encoder_lr_scale}]
+
+
 def health_batch(data: SplitData, n: int = 64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A fixed batch (the split's first n used rows) to measure the map path's health on."""
     probe = ShardStream(data, shuffle=False, buffer=0, rows=data.rows[:n])
@@ -170,7 +180,7 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     model = get_model(cfg.model)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     start, best = 0, float("inf")
     last = run_dir / "last.pt"
@@ -216,6 +226,10 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         if epoch == 0:
             health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
             health_path.write_text(json.dumps(health, indent=2))
+        elif getattr(model, "encoder", None) is not None:  # the map path, watched every epoch (one batch)
+            h = measure(model, *probe, lambda p, t: loss_fn(p, t, cfg.alpha, cfg.beta))
+            rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
+        if epoch == 0:
             reason = dead_reason(rec["health"])
             if reason and cfg.check_map_path:
                 raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
@@ -235,7 +249,9 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         if progress:
             print(f"epoch {epoch + 1:>3}/{cfg.epochs} loss {rec['train_loss']:.3f} "
                   f"({rec['train_samples_per_s']:.0f} samples/s) val ADE@6s {ade[-1]:.2f} FDE@6s {fde[-1]:.2f}"
-                  f"{'  *best' if improved else ''}", flush=True)
+                  + (f" | z spread {rec['health']['z_spread']:.3g}, map moves it {rec['health']['map_effect_m']:.3g} m"
+                     if "z_spread" in rec.get("health", {}) else "")
+                  + f"{'  *best' if improved else ''}", flush=True)
     return {"history": history, "best_ade6": best, "model": model}
 
 

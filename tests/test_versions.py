@@ -1,0 +1,135 @@
+"""Real nuScenes as people have it: v1.0-mini end to end, statistics of a named split, any split to
+train on, a scene hold-out where the version has no validation split, outputs that never collide."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from pipeline import store
+from pipeline.config import TracksConfig
+from pipeline.errors import CapsprepError
+from pipeline.splits import splits_of
+from pipeline.tracks import run_tracks
+from train.loop import PROFILES, fit
+from train.model import ModelConfig
+from train.splits import holdout_scenes
+
+TINY = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=16, max_train_samples=48,
+                           model=ModelConfig(maps_of="last"))
+
+
+def test_a_mini_dataroot_holds_only_the_mini_scenes_and_splits(mini_root):
+    from nuscenes import NuScenes
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+    from nuscenes.utils.splits import mini_train, mini_val
+
+    nusc = NuScenes("v1.0-mini", str(mini_root), verbose=False)
+    assert {s["name"] for s in nusc.scene} == set(mini_train) | set(mini_val)
+    pred = json.loads((mini_root / "maps/prediction/prediction_scenes.json").read_text())
+    assert set(pred) <= set(mini_train) | set(mini_val)
+    assert get_prediction_challenge_split("mini_train", str(mini_root))
+    assert get_prediction_challenge_split("mini_val", str(mini_root))
+
+
+def test_the_version_decides_the_split_roles():
+    assert (splits_of("v1.0-trainval").train, splits_of("v1.0-trainval").val) == ("train", "train_val")
+    assert (splits_of("v1.0-mini").train, splits_of("v1.0-mini").val, splits_of("v1.0-mini").test) == \
+        ("mini_train", "holdout", "mini_val")
+    with pytest.raises(CapsprepError, match="no prediction-challenge splits"):
+        splits_of("v1.0-test")
+
+
+def test_a_split_the_version_lacks_is_one_line_listing_the_ones_it_has(mini_root, tmp_path):
+    with pytest.raises(CapsprepError, match="v1.0-mini has no split 'val': its splits are mini_train, mini_val"):
+        run_tracks(mini_root, "v1.0-mini", tmp_path, "val", TracksConfig())
+    assert not (tmp_path / "tracks").exists()
+
+
+def test_mini_statistics_default_to_mini_train_and_every_store_says_so(mini_stores):
+    stats = json.loads((mini_stores / "states" / "stats-mini_train.json").read_text())
+    assert stats["computed_on"] == "mini_train" and stats["tracks_file"] == "tracks/mini_train.parquet"
+    for split in ("mini_train", "mini_val"):
+        assert zarr.open_group(mini_stores / "render" / f"{split}.zarr", mode="r").attrs["stats"] == stats
+
+
+def test_outputs_of_another_dataroot_are_refused_and_left_as_they_were(mini_root, synth_root, tmp_path):
+    out = tmp_path / "out"
+    run_tracks(mini_root, "v1.0-mini", out, "mini_val", TracksConfig())
+    before = (out / "tracks" / "mini_val.parquet").read_bytes()
+    with pytest.raises(CapsprepError, match="holds outputs of .* pass --out data/processed-"):
+        run_tracks(synth_root, "v1.0-trainval", out, "mini_val", TracksConfig(), overwrite=True)
+    assert (out / "tracks" / "mini_val.parquet").read_bytes() == before
+
+
+def test_holdout_takes_whole_scenes_deterministically_and_never_all():
+    scenes = np.array(["a", "a", "b", "c", "c", "d", "e"])
+    held = holdout_scenes(scenes, 0.2, seed=0)
+    assert held == holdout_scenes(scenes, 0.2, seed=0) and len(held) == 1
+    assert holdout_scenes(scenes, 0.2, seed=1) != held or len(set(scenes)) == 1
+    with pytest.raises(CapsprepError, match="would leave no training scene"):
+        holdout_scenes(np.array(["only", "only"]), 0.2, seed=0)
+
+
+def test_mini_trains_on_mini_train_selects_on_held_out_scenes_and_reports_on_mini_val(mini_stores, tmp_path):
+    from train.report import evaluate
+
+    res = fit(mini_stores, tmp_path / "r", TINY, progress=False)
+    assert res["history"]
+    rec = json.loads((tmp_path / "r" / "splits.json").read_text())
+    cfg = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert (rec["train"], rec["val"]) == ("mini_train", "holdout")
+    assert (cfg["train_split"], cfg["val_split"]) == ("mini_train", "holdout")
+    index = store.read_table(mini_stores / "render" / "mini_val.index.parquet", "render_index", "")[0].to_pandas()
+    assert rec["holdout_scenes"] and not set(rec["holdout_scenes"]) & set(rec["train_scenes"])
+    assert not set(rec["holdout_scenes"]) & set(index.scene_name)
+    results = evaluate(mini_stores, tmp_path / "r")["results"]
+    assert results["capsule"]["split"] == "mini_val" and results["capsule"]["n"] == int(index.map_ok.sum())
+    with pytest.raises(CapsprepError, match="trained on mini_train"):
+        evaluate(mini_stores, tmp_path / "r", split="mini_train")
+
+
+def test_validating_on_the_training_split_or_reporting_on_the_selection_split_is_refused(stores, tmp_path):
+    from train.report import evaluate
+
+    with pytest.raises(CapsprepError, match="is the training split"):
+        fit(stores, tmp_path / "a", dataclasses.replace(TINY, val_split="train"), progress=False)
+    fit(stores, tmp_path / "b", dataclasses.replace(TINY, val_split="val"), progress=False)
+    with pytest.raises(CapsprepError, match="selected on val"):
+        evaluate(stores, tmp_path / "b", split="val")
+
+
+def test_train_and_validation_standardised_differently_are_refused(stores, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(stores / "render", out / "render")
+    grp = zarr.open_group(out / "render" / "train_val.zarr", mode="r+")
+    grp.attrs["stats"] = {**grp.attrs["stats"], "computed_on": "val", "mean": [0.0] * 5}
+    with pytest.raises(CapsprepError, match="statistics of train, the validation split train_val with those of val"):
+        fit(out, tmp_path / "r", TINY, progress=False)
+
+
+@pytest.mark.slow
+def test_make_demo_runs_end_to_end_on_a_mini_dataroot(mini_root, tmp_path):
+    repo = Path(__file__).resolve().parents[1]
+    out, run = tmp_path / "out", tmp_path / "run"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAPSPREP_")}
+    cmd = ["make", "--no-print-directory", "demo", f"DATAROOT={mini_root}", "VERSION=v1.0-mini", f"OUT={out}",
+           f"RUN={run}", "FIT_ARGS=--epochs 1", f"PY={sys.executable}"]
+    proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    results = json.loads((run / "results.json").read_text())
+    assert set(results) == {"capsule", "states", "const_vel_heading", "physics_oracle"}
+    assert {r["split"] for r in results.values()} == {"mini_val"}
+    rec = json.loads((run / "splits.json").read_text())
+    assert rec["val"] == "holdout" and not set(rec["holdout_scenes"]) & set(rec["train_scenes"])
+    assert not (out / "render" / "train.zarr").exists()  # only the version's own splits
+    assert json.loads((out / "dataset.json").read_text())["version"] == "v1.0-mini"
