@@ -81,5 +81,9 @@ bench: preprocess
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline train schemas tests bench
 
+# Removes this dataset's outputs; the dataroot only when it is the embedded one (never yours).
 clean:
-	rm -rf $(OUT) $(DATAROOT) .pytest_cache .ruff_cache
+	rm -rf $(OUT) .pytest_cache .ruff_cache
+ifeq ($(IS_EMBEDDED),1)
+	rm -rf $(DATAROOT)
+endif
