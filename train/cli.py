@@ -42,6 +42,8 @@ def cli() -> None:
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader workers.")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Override the profile's lr.")
+@click.option("--milestones", default=None, metavar="E1,E2,...",
+              help="Override the profile's epochs at which the lr is multiplied by 0.1, e.g. 16,24.")
 @click.option("--encoder-lr-scale", type=click.FloatRange(min=0, min_open=True), default=None,
               help="[ours] The map encoder's learning rate relative to the rest (default 1).")
 @click.option("--train-split", type=click.Choice(SPLITS), default=None,
@@ -55,12 +57,18 @@ def cli() -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, workers, max_train_samples,
-        lr, encoder_lr_scale, train_split, val_split, augment, seed, resume):
+        lr, milestones, encoder_lr_scale, train_split, val_split, augment, seed, resume):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s."""
     from .loop import PROFILES
     from .loop import fit as run_fit
 
     cfg = PROFILES[profile]
+    if milestones is not None:
+        try:
+            milestones = tuple(int(x) for x in milestones.split(",") if x.strip())
+        except ValueError:
+            raise click.BadParameter(f"expected comma-separated epochs, got {milestones!r}",
+                                     param_hint="--milestones") from None
     model = cfg.model
     if maps_of:
         model = dataclasses.replace(model, maps_of=maps_of)
@@ -70,7 +78,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
         model = dataclasses.replace(model, name=model_name)
     changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
                                       "augment": augment, "train_split": train_split, "val_split": val_split,
-                                      "lr": lr, "encoder_lr_scale": encoder_lr_scale}
+                                      "lr": lr, "encoder_lr_scale": encoder_lr_scale,
+                                      "milestones": milestones}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
     res = run_fit(out, run_dir, cfg, resume=resume)
