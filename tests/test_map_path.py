@@ -35,6 +35,7 @@ def test_at_init_the_map_code_is_alive_on_real_batches(routing, batch):
     assert h["z_norm"] > 1e-3
     assert h["z_spread"] > 1e-4  # z differs between samples, i.e. it depends on the map
     assert h["grad_norm"]["primary.base"] > 1e-6  # the first convolution learns
+    assert h["map_swap_m"] > 1e-4  # which map it sees matters, not only whether there is one
     assert dead_reason(h) is None
 
 
@@ -94,3 +95,19 @@ def test_after_overfitting_zeroing_the_map_moves_the_prediction(stores):
     # a network that fits these 16 futures partly through its map code moves them by more than that
     # when the map goes; one whose map path carries nothing moves them by exactly 0.
     assert after > 0.1, (before, after)
+
+
+def test_batch_normalised_map_code_has_unit_spread_and_no_parameters(batch):
+    layers, states, _ = batch
+    torch.manual_seed(0)
+    plain = CapsulePredictor(ModelConfig(maps_of="last"))
+    torch.manual_seed(0)
+    normed = CapsulePredictor(ModelConfig(maps_of="last", z_norm="batch"))
+    assert sum(p.numel() for p in normed.parameters()) == sum(p.numel() for p in plain.parameters())
+    with torch.no_grad():
+        z_plain = plain.map_code(layers, 5)[:, -1]
+        z = normed.map_code(layers, 5)[:, -1]
+    # the paper's z barely differs between samples (~1e-3 per dimension at init); the normalised one
+    # differs on the scale of the state features (BatchNorm's eps, 1e-5, damps it below 1 at init)
+    assert float(z_plain.std(0).mean()) < 0.01
+    assert float(z.std(0).min()) > 10 * float(z_plain.std(0).max())

@@ -52,6 +52,23 @@ def map_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor) -> 
     return float((p - p0).norm(dim=-1).mean())
 
 
+def map_swap_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor) -> float:
+    """Mean displacement (m) of the prediction when each sample gets another sample's map layers.
+
+    Unlike zeroing, the swapped maps are real maps (in distribution): this is how much the
+    prediction depends on *which* map it sees. The agent layer stays.
+    """
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        p = model(layers, states)
+        swapped = layers.clone()
+        swapped[:, :, :-1] = layers.roll(1, dims=0)[:, :, :-1]
+        p1 = model(swapped, states)
+    model.train(was)
+    return float((p - p1).norm(dim=-1).mean())
+
+
 def measure(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,
             loss_fn) -> dict:
     """Health figures of `model` on one batch (layers in [0, 1]). Leaves the model's gradients zeroed."""
@@ -65,6 +82,7 @@ def measure(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, target
                    z_norm=float(z.norm(dim=-1).mean()),
                    z_spread=float((z - z.mean(0)).norm(dim=-1).mean()))
         rec["map_effect_m"] = map_effect(model, layers, states)
+        rec["map_swap_m"] = map_swap_effect(model, layers, states)
     model.zero_grad(set_to_none=True)
     loss_fn(model(layers, states), target).backward()
     rec["grad_norm"] = {name: _norm(m.parameters()) for name, m in blocks(model).items()}
@@ -91,7 +109,8 @@ def format_health(rec: dict) -> str:
         caps = " ".join(f"{x:.3g}" for x in rec["layer_caps_len"])
         lines += [f"primary capsules |u| {rec['primary_len']:.3g} | layer capsules |v| {caps}",
                   f"map code |z| {rec['z_norm']:.3g}, spread over the batch {rec['z_spread']:.3g} | "
-                  f"zeroing the map moves the prediction {rec['map_effect_m']:.3g} m"]
+                  f"zeroing the map moves the prediction {rec['map_effect_m']:.3g} m, another sample's map "
+                  f"{rec['map_swap_m']:.3g} m"]
     g = rec["grad_norm"]
     lines.append("gradient norms: " + ", ".join(f"{k} {v:.2g}" for k, v in g.items()))
     return "\n".join(lines)

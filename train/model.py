@@ -24,6 +24,11 @@ class ModelConfig:
     routing: str = "scaled"  # [ours] c = I * softmax over inputs; see capsules.py for the others
     iterations: int = 3
     hidden: int = 128
+    # [ours] "batch": standardise z over the batch (BatchNorm without affine parameters: no
+    # parameters, so the counts stay exact). The squash keeps |z| < 1 and a sum over 400 agreeing
+    # capsules makes z mostly a common mode: the part that differs between maps is ~1 % of z, far
+    # below the O(1) state features entering the same LSTM. "none" is the paper's network.
+    z_norm: str = "none"
     # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
     # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
     # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
@@ -108,15 +113,24 @@ class CapsulePredictor(StatesPredictor):
             raise ValueError(f"maps_of must be 'all' or 'last', got {cfg.maps_of!r}")
         if cfg.routing not in ROUTINGS:
             raise ValueError(f"routing must be one of {', '.join(ROUTINGS)}; got {cfg.routing!r}")
+        if cfg.z_norm not in ("none", "batch"):
+            raise ValueError(f"z_norm must be 'none' or 'batch', got {cfg.z_norm!r}")
         super().__init__(cfg, map_features=cfg.hidden)
         self.encoder = CapsuleEncoder(cfg)
+        self.z_norm = nn.BatchNorm1d(cfg.hidden, affine=False) if cfg.z_norm == "batch" else nn.Identity()
 
     def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor:
         """z [B, T, 128]: every step's chunk (Capsule_rho) or the current one repeated (Capsule_1)."""
         b = layers.shape[0]
         if self.cfg.maps_of == "all":
-            return self.encoder(layers.reshape(b * t, *layers.shape[2:])).reshape(b, t, -1)
-        return self.encoder(layers[:, -1]).unsqueeze(1).expand(b, t, -1)
+            return self._normalise(self.encoder(layers.reshape(b * t, *layers.shape[2:]))).reshape(b, t, -1)
+        return self._normalise(self.encoder(layers[:, -1])).unsqueeze(1).expand(b, t, -1)
+
+    def _normalise(self, z: torch.Tensor) -> torch.Tensor:
+        norm = self.z_norm
+        if isinstance(norm, nn.BatchNorm1d) and self.training and z.shape[0] == 1:  # no batch statistics
+            return nn.functional.batch_norm(z, norm.running_mean, norm.running_var, training=False, eps=norm.eps)
+        return norm(z)
 
     def current_maps(self, layers: torch.Tensor) -> torch.Tensor:
         """The chunk every variant encodes: the current step's [B, 5, 64, 64]."""
