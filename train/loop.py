@@ -59,9 +59,11 @@ PROFILES = {
     # CPU demo for the embedded dataset (~10 min on 2 cores): Capsule_1 (the map of the current step)
     # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs, and 14
     # epochs beat 10. [ours] rotation / mirror augmentation: on val, ADE@6s 2.78 -> 2.50 m for the
-    # capsule model and 2.65 -> 2.48 m for states only (14 epochs each, seed 0).
+    # capsule model and 2.65 -> 2.48 m for states only (14 epochs each, seed 0). [ours] z standardised
+    # over the batch: 2.50 -> 2.47 on val, 2.23 -> 2.14 on train_val, and the prediction depends on
+    # which map it sees 25x more (README, "Our decisions").
     "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=True,
-                         model=ModelConfig(maps_of="last")),
+                         model=ModelConfig(maps_of="last", z_norm="batch")),
 }
 
 
