@@ -36,37 +36,32 @@ def blocks(model: nn.Module) -> dict[str, nn.Module]:
     return out
 
 
-def map_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor) -> float:
-    """Mean displacement (m, over samples and the 12 points) of the prediction when the map is zeroed.
-
-    Only the map layers (road_segment, drivable_area, lane, walkway) are zeroed; the agent layer stays.
-    """
+def _moved(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, other_maps: torch.Tensor) -> float:
+    """Mean displacement (m, over samples and the 12 points) of the prediction when the 4 map layers
+    are replaced by `other_maps` [B, T, 4, P, P]; the agent layer stays. The model's mode is kept."""
     was = model.training
     model.eval()
     with torch.no_grad():
         p = model(layers, states)
-        blank = layers.clone()
-        blank[:, :, :-1] = 0
-        p0 = model(blank, states)
+        altered = layers.clone()
+        altered[:, :, :-1] = other_maps
+        p1 = model(altered, states)
     model.train(was)
-    return float((p - p0).norm(dim=-1).mean())
+    return float((p - p1).norm(dim=-1).mean())
+
+
+def map_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor) -> float:
+    """How far the prediction moves (m) when the map layers are zeroed."""
+    return _moved(model, layers, states, torch.zeros_like(layers[:, :, :-1]))
 
 
 def map_swap_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor) -> float:
-    """Mean displacement (m) of the prediction when each sample gets another sample's map layers.
+    """How far the prediction moves (m) when each sample gets another sample's map layers.
 
     Unlike zeroing, the swapped maps are real maps (in distribution): this is how much the
-    prediction depends on *which* map it sees. The agent layer stays.
+    prediction depends on *which* map it sees.
     """
-    was = model.training
-    model.eval()
-    with torch.no_grad():
-        p = model(layers, states)
-        swapped = layers.clone()
-        swapped[:, :, :-1] = layers.roll(1, dims=0)[:, :, :-1]
-        p1 = model(swapped, states)
-    model.train(was)
-    return float((p - p1).norm(dim=-1).mean())
+    return _moved(model, layers, states, layers.roll(1, dims=0)[:, :, :-1])
 
 
 def measure(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,

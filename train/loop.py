@@ -229,14 +229,13 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         if epoch == 0:
             health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
             health_path.write_text(json.dumps(health, indent=2))
-        elif getattr(model, "encoder", None) is not None:  # the map path, watched every epoch (one batch)
-            h = measure(model, *probe, lambda p, t: loss_fn(p, t, cfg.alpha, cfg.beta))
-            rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
-        if epoch == 0:
             reason = dead_reason(rec["health"])
             if reason and cfg.check_map_path:
                 raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
                                     f"figures in {health_path}")
+        elif getattr(model, "encoder", None) is not None:  # the map path, watched every epoch (one batch)
+            h = _health(model, probe, cfg, "", progress=False)
+            rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
         improved = ade[-1] < best
         best = min(best, float(ade[-1]))
         ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
