@@ -4,8 +4,10 @@ Pure geometry (numpy + shapely): `build_network` turns a `MapSpec` into simulati
 graph cars drive on) and polygons per nuScenes map layer. `tables.py` writes them in the
 map-expansion v1.3 schema.
 
-Layout: nodes on a grid; an edge between grid neighbours is a straight two-way road with
-`lanes_per_direction` lanes each way. A node with 3 or 4 arms is a junction (a square box with
+Layout: nodes on a grid; an edge between grid neighbours is a two-way road with
+`lanes_per_direction` lanes each way. Most roads bend: the middle of the edge swings sideways by
+a smooth bump (`bends`), as city streets do, so the road ahead is something only the map shows;
+their ends stay straight for the stop lines and crossings. A node with 3 or 4 arms is a junction (a square box with
 lane connectors going straight / turning near-side / far-side); a grid corner is a curve of its
 own radius, so the map holds curves of several radii. Lane k (0 = next to the centre line) keeps
 its index through a junction, which makes every turn a quarter circle tangent to both lanes.
@@ -35,6 +37,10 @@ class MapSpec:
     walkway_width: float = 3.0
     margin: float = 80.0
     carpark_blocks: tuple[int, ...] = (0,)
+    # Lateral swing (m, signed) of each road's middle, cycled over the edges in build order; the
+    # bend keeps `bend_margin` m straight at both ends. 0 is a straight road.
+    bends: tuple[float, ...] = (0.0,)
+    bend_margin: float = 25.0
 
 
 @dataclass
@@ -65,8 +71,16 @@ class SimLane:
         d = self.points[i + 1] - self.points[i]
         return x, y, np.arctan2(d[..., 1], d[..., 0])
 
-    def curvature(self) -> float:
-        return 0.0 if self.arc is None else 1.0 / self.arc["radius"]
+    def curve_speeds(self, a_lat: float) -> tuple[np.ndarray, np.ndarray]:
+        """(stations, safe speeds) where the centre line curves: v = sqrt(a_lat / curvature).
+
+        Curvature from the polyline itself, so arcs, connectors and bent roads share one rule.
+        """
+        if not hasattr(self, "_curve"):
+            k = polyline_curvature(self.points)
+            sel = k > 1e-3
+            self._curve = (self.cum[sel], np.sqrt(a_lat / k[sel]))
+        return self._curve
 
 
 @dataclass
@@ -111,6 +125,45 @@ def quarter_arc(p0: np.ndarray, h0: np.ndarray, p1: np.ndarray, step: float = 0.
     return pts, {"center": center, "radius": radius, "start_angle": a0, "sweep": sweep}
 
 
+def polyline_curvature(points: np.ndarray) -> np.ndarray:
+    """|curvature| (1/m) at every vertex: heading change over the mean length of its two segments."""
+    d = np.diff(points, axis=0)
+    if len(d) < 2:
+        return np.zeros(len(points))
+    seg = np.linalg.norm(d, axis=1)
+    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    k = np.abs(np.diff(h)) / (0.5 * (seg[:-1] + seg[1:]))
+    return np.concatenate([[0.0], k, [0.0]])
+
+
+def left_normals(points: np.ndarray) -> np.ndarray:
+    """Unit left normals of a polyline at its vertices (central differences)."""
+    t = np.gradient(points, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    return np.stack([-t[:, 1], t[:, 0]], axis=1)
+
+
+def bent_road(p0: np.ndarray, p1: np.ndarray, swing: float, margin: float, step: float = 1.0,
+              min_radius: float = 40.0) -> np.ndarray:
+    """Centre line from p0 to p1 whose middle swings sideways by `swing` m (left positive).
+
+    The offset is swing * sin^2(pi u) over the middle part: zero with zero slope where it joins the
+    straight ends, so heading is continuous and the curvature peaks at 2 pi^2 |swing| / L_bend^2.
+    The swing is capped so that the centre line's radius stays above `min_radius` (a city street's).
+    """
+    length = float(np.linalg.norm(p1 - p0))
+    u = _unit(p1 - p0)
+    if swing == 0.0:
+        return np.stack([p0, p1])
+    m = min(margin, length / 4)
+    cap = (length - 2 * m) ** 2 / (2 * np.pi ** 2 * min_radius)
+    swing = float(np.clip(swing, -cap, cap))
+    s = np.unique(np.concatenate([[0.0, length], np.arange(m, length - m + 1e-9, step)]))
+    x = np.clip((s - m) / (length - 2 * m), 0.0, 1.0)
+    off = swing * np.sin(np.pi * x) ** 2
+    return p0 + s[:, None] * u + off[:, None] * _left(u)
+
+
 def lane_polygon(points: np.ndarray, width: float) -> Polygon:
     """A strip of `width` around a centre line, cut square at both ends."""
     poly = LineString(points).buffer(width / 2.0, cap_style="flat", join_style="round", quad_segs=8)
@@ -153,19 +206,20 @@ def build_network(spec: MapSpec) -> RoadNetwork:
                 pa, pb = pos(*a), pos(*b)
                 u = _unit(pb - pa)
                 start, end = pa + u * setback(a), pb - u * setback(b)
-                seg_poly = lane_polygon(np.stack([start, end]), 2 * half_road)
+                centre = bent_road(start, end, spec.bends[len(edges) % len(spec.bends)], spec.bend_margin)
+                seg_poly = lane_polygon(centre, 2 * half_road)
                 layers["road_segment"].append((seg_poly, {"is_intersection": False, "edge": (a, b)}))
-                edge = {"a": a, "b": b, "start": start, "end": end, "u": u, "lanes": {}}
-                for direction, (src, dst, p0, p1) in enumerate(((a, b, start, end), (b, a, end, start))):
-                    ud = _unit(p1 - p0)
+                edge = {"a": a, "b": b, "start": start, "end": end, "u": u, "centre": centre, "lanes": {}}
+                for direction, (src, dst, line) in enumerate(((a, b, centre), (b, a, centre[::-1]))):
+                    p1 = line[-1]
+                    ud = _unit(line[-1] - line[-2])
                     nrm = _left(ud) * side
-                    block_poly = lane_polygon(np.stack([p0 + nrm * half_road / 2, p1 + nrm * half_road / 2]),
-                                              half_road)
-                    layers["road_block"].append((block_poly, {"edge": (a, b), "direction": direction}))
+                    normals = left_normals(line) * side
+                    layers["road_block"].append((lane_polygon(line + normals * half_road / 2, half_road),
+                                                 {"edge": (a, b), "direction": direction}))
                     ids = []
                     for k in range(n_l):
-                        off = nrm * (k + 0.5) * w
-                        lane = SimLane(id=len(lanes), kind="straight", points=np.stack([p0 + off, p1 + off]))
+                        lane = SimLane(id=len(lanes), kind="straight", points=line + normals * (k + 0.5) * w)
                         lanes.append(lane)
                         ids.append(lane.id)
                     for k, lid in enumerate(ids):
@@ -196,7 +250,7 @@ def build_network(spec: MapSpec) -> RoadNetwork:
                     for k, lid_in in enumerate(in_lanes[node][src]):
                         lid_out = out_lanes[node][dst][k]
                         p0, p1 = lanes[lid_in].points[-1], lanes[lid_out].points[0]
-                        h0 = _unit(lanes[lid_in].points[-1] - lanes[lid_in].points[0])
+                        h0 = _unit(lanes[lid_in].points[-1] - lanes[lid_in].points[-2])
                         pts, arc = quarter_arc(p0, h0, p1)
                         lane = SimLane(id=len(lanes), kind="curve", points=pts, arc=arc)
                         lanes.append(lane)
@@ -284,10 +338,13 @@ def default_specs(city: bool = False) -> list[MapSpec]:
     if city:
         # ~16 x 16 junctions at 110 m: thousands of lane records, like the real nuScenes maps.
         xs = tuple(100.0 + 110.0 * i for i in range(16))
-        boston = MapSpec("boston-seaport", xs, xs, (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 7, 40))
+        boston = MapSpec("boston-seaport", xs, xs, (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 7, 40),
+                         bends=(0.0, 6.0, -4.0, 0.0, 5.0, -7.0, 3.0))
     else:
         boston = MapSpec("boston-seaport", (100.0, 280.0, 500.0), (100.0, 300.0, 480.0),
-                         (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 3))
+                         (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 3),
+                         bends=(10.0, -14.0, 0.0, 7.0, -9.0, 12.0, -6.0))
     onenorth = MapSpec("singapore-onenorth", (100.0, 250.0, 450.0), (100.0, 270.0, 430.0, 640.0),
-                       (20.0, 50.0, 30.0, 35.0), drive_on_left=True, carpark_blocks=(1,))
+                       (20.0, 50.0, 30.0, 35.0), drive_on_left=True, carpark_blocks=(1,),
+                       bends=(-8.0, 0.0, 12.0, -11.0, 6.0, 0.0, 9.0, -13.0))
     return [boston, onenorth]

@@ -238,25 +238,14 @@ def map_json(net: RoadNetwork, tok: Tokens, record_length: float) -> dict:
             cuts = np.linspace(0.0, lane.length, n + 1)
             pieces = []
             for a, b in zip(cuts[:-1], cuts[1:]):
-                xa, ya, h = lane.pose_at(a)
-                xb, yb, _ = lane.pose_at(b)
-                pts = np.array([[xa, ya], [xb, yb]], dtype=float)
-                arc = {"start_pose": [float(xa), float(ya), float(h)], "end_pose": [float(xb), float(yb), float(h)],
-                       "shape": "LSL", "radius": 999.0, "segment_length": [0.0, float(b - a), 0.0]}
-                pieces.append((pts, arc))
+                pts = lane_piece(lane, a, b)
+                _, _, ha = lane.pose_at(a)
+                _, _, hb = lane.pose_at(b - 1e-6)
+                pieces.append((pts, arcline_of(pts, float(ha), float(hb), float(b - a))))
         else:
-            if lane.arc is None:
-                h = float(math.atan2(*(lane.points[-1] - lane.points[0])[::-1]))
-                arc = {"start_pose": [*map(float, lane.points[0]), h], "end_pose": [*map(float, lane.points[-1]), h],
-                       "shape": "LSL", "radius": 999.0, "segment_length": [0.0, float(lane.length), 0.0]}
-            else:
-                _, _, h0 = lane.pose_at(0.0)
-                _, _, h1 = lane.pose_at(lane.length)
-                left = lane.arc["sweep"] > 0
-                arc = {"start_pose": [*map(float, lane.points[0]), float(h0)],
-                       "end_pose": [*map(float, lane.points[-1]), float(h1)],
-                       "shape": "LSL" if left else "RSR", "radius": float(lane.arc["radius"]),
-                       "segment_length": [float(lane.arc["radius"] * abs(lane.arc["sweep"])), 0.0, 0.0]}
+            _, _, h0 = lane.pose_at(0.0)
+            _, _, h1 = lane.pose_at(lane.length)
+            arc = arcline_of(lane.points, float(h0), float(h1), float(lane.length))
             pieces = [(lane.points, arc)]
         tokens = []
         for pts, arc in pieces:
@@ -283,6 +272,24 @@ def map_json(net: RoadNetwork, tok: Tokens, record_length: float) -> dict:
             out["connectivity"].setdefault(a, {"incoming": [], "outgoing": []})["outgoing"].append(b)
             out["connectivity"].setdefault(b, {"incoming": [], "outgoing": []})["incoming"].append(a)
     return out
+
+
+def lane_piece(lane, a: float, b: float) -> np.ndarray:
+    """The centre-line polyline of `lane` between stations a and b."""
+    inner = lane.points[(lane.cum > a + 1e-3) & (lane.cum < b - 1e-3)]  # no repeated vertices
+    xa, ya, _ = lane.pose_at(a)
+    xb, yb, _ = lane.pose_at(b)
+    return np.concatenate([[[float(xa), float(ya)]], inner, [[float(xb), float(yb)]]])
+
+
+def arcline_of(pts: np.ndarray, h0: float, h1: float, length: float) -> dict:
+    """An arcline_path_3 record for a lane record: straight, or one arc of its mean curvature."""
+    dh = math.remainder(h1 - h0, 2 * math.pi)
+    base = {"start_pose": [float(pts[0, 0]), float(pts[0, 1]), h0], "end_pose": [float(pts[-1, 0]), float(pts[-1, 1]), h1]}
+    if abs(dh) < 1e-4:
+        return {**base, "shape": "LSL", "radius": 999.0, "segment_length": [0.0, length, 0.0]}
+    return {**base, "shape": "LSL" if dh > 0 else "RSR", "radius": length / abs(dh),
+            "segment_length": [length, 0.0, 0.0]}
 
 
 def _edge(p: np.ndarray, q: np.ndarray, width: float) -> list[tuple[float, float]]:

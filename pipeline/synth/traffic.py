@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
-from shapely.geometry import Point
+from shapely.geometry import LineString, Point
 
 from .roads import RoadNetwork, SimLane
 
@@ -55,7 +55,7 @@ class _Car:
     stops: bool  # whether it stops at the next stop line
     wait_until: float | None = None
     stopped_at: set = field(default_factory=set)
-    lc: tuple | None = None  # (target lane, t0, offset vector)
+    lc: tuple | None = None  # (target lane, t0): a lane change in progress
     log_xy: list = field(default_factory=list)
     log_yaw: list = field(default_factory=list)
 
@@ -89,10 +89,10 @@ def _speed_limit_ahead(net: RoadNetwork, car: _Car) -> float:
     dist = -car.s
     for lid in car.route:
         lane = net.lanes[lid]
-        k = lane.curvature()
-        if k > 0:
-            v_c = math.sqrt(A_LAT / k)
-            limit = min(limit, math.sqrt(v_c * v_c + 2 * B_COMF * max(dist, 0.0)))
+        st, v_c = lane.curve_speeds(A_LAT)
+        if len(st):
+            d = np.maximum(dist + st, 0.0)
+            limit = min(limit, float(np.min(np.sqrt(v_c * v_c + 2 * B_COMF * d))))
         dist += lane.length
         if dist > 80:
             break
@@ -201,8 +201,9 @@ def _advance(net: RoadNetwork, car: _Car, a: float, t: float, rng: np.random.Gen
         target = [nb for nb in lane.neighbours if nb is not None]
         if target and lane.length - car.s > car.v * LANE_CHANGE_S + 15.0:
             tgt = target[int(rng.integers(len(target)))]
-            car.lc = (tgt, t, net.lanes[tgt].points[0] - lane.points[0])
+            car.lc = (tgt, t)
     if car.lc is not None and t - car.lc[1] >= LANE_CHANGE_S:
+        car.s *= net.lanes[car.lc[0]].length / lane.length  # same place on the (bent) neighbour
         car.lane, car.route, car.lc = car.lc[0], [car.lc[0]], None
         car.stops = bool(rng.random() < 0.7)
         _extend_route(net, car, rng)
@@ -221,7 +222,9 @@ def _log_pose(net: RoadNetwork, car: _Car, t: float) -> None:
     yaw = float(h)
     if car.lc is not None:
         frac, dfrac = _smoothstep((t - car.lc[1]) / LANE_CHANGE_S)
-        off = car.lc[2]
+        target = net.lanes[car.lc[0]]
+        tx, ty, _ = target.pose_at(car.s * target.length / lane.length)
+        off = np.array([float(tx), float(ty)]) - xy  # across to the neighbour, which may bend
         xy = xy + off * frac
         lateral_rate = np.linalg.norm(off) * dfrac / LANE_CHANGE_S
         side = math.copysign(1.0, math.cos(h) * off[1] - math.sin(h) * off[0])
@@ -271,10 +274,13 @@ def ghost_cars(net: RoadNetwork, rng: np.random.Generator, t: np.ndarray, centre
     inner = block.buffer(-6.0)
     x0, y0, x1, y1 = inner.bounds
     horizontal = (x1 - x0) >= (y1 - y0)
-    length = (x1 - x0) if horizontal else (y1 - y0)
-    speed = min(7.0, length / (t[-1] + 1.0))
-    start = np.array([x0, (y0 + y1) / 2]) if horizontal else np.array([(x0 + x1) / 2, y0])
     u = np.array([1.0, 0.0]) if horizontal else np.array([0.0, 1.0])
+    # Across the block's middle, clipped to the block: bent roads bulge into some blocks.
+    mid = LineString([(x0, (y0 + y1) / 2), (x1, (y0 + y1) / 2)] if horizontal
+                     else [((x0 + x1) / 2, y0), ((x0 + x1) / 2, y1)]).intersection(inner)
+    piece = max(getattr(mid, "geoms", [mid]), key=lambda g: g.length)
+    start = np.array(min(piece.coords, key=lambda c: c[0] if horizontal else c[1]))
+    speed = min(7.0, piece.length / (t[-1] + 1.0))
     off_map = np.array([net.canvas[0] + 40.0, float(rng.uniform(50, net.canvas[1] - 200))])
     for origin, dirn, v in ((start, u, speed), (off_map, np.array([0.0, 1.0]), float(rng.uniform(5, 9)))):
         cat, size = _vehicle_type(rng)
