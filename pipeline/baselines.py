@@ -12,7 +12,7 @@ import numpy as np
 
 from . import nusc as door
 from . import store
-from .render import open_store
+from .render import open_store, read_rows
 
 MODELS = ("const_vel_heading", "physics_oracle")
 
@@ -41,7 +41,7 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     helper = PredictHelper(door.open_nuscenes(dataroot, version))
     sec = grp.attrs["dims"]["F"] / 2.0
     models = {"const_vel_heading": ConstantVelocityHeading(sec, helper), "physics_oracle": PhysicsOracle(sec, helper)}
-    origin = grp["origin"][:, :2]
+    origin = read_rows(grp, "origin", 0, len(index))[:, :2]
     preds = {m: np.zeros((len(index), grp.attrs["dims"]["F"], 2)) for m in MODELS}
     for k, entry in enumerate(tqdm(index.entry, desc=f"baselines {split}", unit="sample", disable=None)):
         for name, model in models.items():

@@ -29,6 +29,22 @@ def common_options(f):
     return wrapper
 
 
+def locked(f):
+    """One run at a time per stage, split and output (`lock.py`); --out must be a folder."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        from .lock import output_lock
+
+        out = Path(kwargs["out"])
+        if out.exists() and not out.is_dir():
+            raise CapsprepError(f"--out {out} is a file, not a folder")
+        with output_lock(out, f"{f.__name__}-{kwargs['split']}"):
+            return f(*args, **kwargs)
+
+    return wrapper
+
+
 split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
                             help="Prediction-challenge split.")
 
@@ -103,6 +119,7 @@ def _print_stage(name: str, summary: dict) -> None:
               help="Observed history in seconds (current + history_s * 2 Hz past annotations).")
 @click.option("--future-s", type=click.FloatRange(min=0.5), default=6.0, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
+@locked
 def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float, future_s: float,
            overwrite: bool) -> None:
     """Stage 1: past/future windows of every challenge entry -> OUT/tracks/SPLIT.parquet."""
@@ -120,6 +137,7 @@ def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float
               help="Split whose states give the standardisation mean/std (default: the version's training "
                    "split: train for trainval, mini_train for mini). Needs that split's tracks.")
 @click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
+@locked
 def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str | None, overwrite: bool) -> None:
     """Stage 2: state rows [v_x, v_y, a_x, a_y, yaw] and targets -> OUT/states/SPLIT.parquet.
 
@@ -141,6 +159,7 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--shard-samples", type=click.IntRange(min=1), default=256, show_default=True)
 @click.option("--rotate", is_flag=True, help="Rotate chunks to the agent's heading (ablation; paper: global).")
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
+@locked
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
            overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
@@ -162,6 +181,7 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @common_options
 @split_option
 @click.option("--overwrite", is_flag=True, help="Recompute even when the predictions are up to date.")
+@locked
 def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
     """The devkit's ConstantVelocityHeading and PhysicsOracle on every rendered sample -> OUT/baselines/."""
     from .baselines import run_baselines
@@ -186,6 +206,24 @@ def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, t
 
     path = show_sample(out, split, row=row, token=token, png=png)
     click.echo(f"wrote {path}")
+
+
+@cli.command()
+@common_options
+@split_option
+def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
+    """Check a split's outputs end to end: every shard decodes, checksums hold, the index matches the store."""
+    from .verify import verify as run_verify
+
+    summary, problems = run_verify(out, split)
+    click.echo(f"verify {split} ({out}):")
+    for line in summary:
+        click.echo(f"  ok  {line}")
+    for line in problems:
+        click.echo(f"  BAD {line}")
+    if problems:
+        raise CapsprepError(f"{len(problems)} problem(s) in the outputs of {split}; first: {problems[0]}")
+    click.echo(f"verify {split}: all outputs are intact")
 
 
 def main() -> None:

@@ -1,8 +1,82 @@
-"""The one exception type a user sees as a single line (the CLI turns it into exit code 2)."""
+"""What a user sees when something goes wrong: one line on stderr and a non-zero exit, never a traceback.
+
+Three kinds, one rule each:
+- `CapsprepError`: bad input, a missing upstream stage, a wrong version (exit 2);
+- an `OSError` anywhere in the exception chain (disk full, read-only, a file where a folder should
+  be): the path and the cause in words (exit 1). Libraries often wrap the OS error in their own
+  (pyarrow's "seek of closed file" while closing after ENOSPC), so the chain is searched;
+- Ctrl-C or SIGTERM: "interrupted: rerun to continue" (exit 130 / 143). Every stage writes through
+  the atomic helpers, so what was complete stays and the rerun picks up the rest.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import signal
+
+CAUSES = {
+    errno.ENOSPC: "disk full",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EFBIG: "file too large for this file system or the size limit",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.EROFS: "read-only file system",
+    errno.ENOTDIR: "a file is in the way where a folder is needed",
+    errno.EISDIR: "a folder is in the way where a file is needed",
+    errno.EEXIST: "a file is in the way where a folder is needed",
+    errno.EXDEV: "cannot rename across file systems",
+    errno.ENOENT: "no such file or folder",
+    errno.EIO: "input/output error (damaged disk or lost network mount)",
+    errno.EMFILE: "too many open files",
+}
 
 
 class CapsprepError(Exception):
     """A user-facing problem: bad input, missing upstream stage, wrong version. Never a bug."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM, raised where the process was so that `finally` blocks and atomic helpers clean up."""
+
+    status = 128 + signal.SIGTERM
+
+
+def located(e: OSError, path) -> OSError:
+    """`e` with an errno and a path: libraries (pyarrow) raise OSErrors that carry neither as fields,
+    only '[errno 28] No space left on device' in their message."""
+    if e.errno is not None and e.filename is not None:
+        return e
+    code = e.errno
+    if code is None:
+        m = re.search(r"\[errno (\d+)\]", str(e), re.IGNORECASE)
+        code = int(m.group(1)) if m else errno.EIO
+    return OSError(code, os.strerror(code), str(e.filename if e.filename is not None else path))
+
+
+def os_error_in(exc: BaseException | None) -> OSError | None:
+    """The first OSError in exc's chain of causes / contexts (exc itself included)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno is not None:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def describe_os_error(e: OSError) -> str:
+    """'disk full (ENOSPC) at /out/tracks/.train.parquet.tmp-12': the cause in words and the path."""
+    cause = CAUSES.get(e.errno, e.strerror or "system error")
+    code = errno.errorcode.get(e.errno, str(e.errno))
+    path = e.filename if e.filename is not None else "?"
+    where = f" at {path}" + (f" -> {e.filename2}" if e.filename2 else "")
+    return f"{cause} ({code}){where}"
+
+
+def _terminate(signum, frame) -> None:
+    raise Interrupted()
 
 
 def run_cli(group, prog: str) -> None:
@@ -11,6 +85,8 @@ def run_cli(group, prog: str) -> None:
 
     import click
 
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         rc = group.main(standalone_mode=False, prog_name=prog)
         sys.exit(rc if isinstance(rc, int) else 0)
@@ -19,9 +95,16 @@ def run_cli(group, prog: str) -> None:
     except click.ClickException as e:
         click.echo(f"{prog}: error: {e.format_message()}", err=True)
         sys.exit(e.exit_code)
-    except (click.exceptions.Abort, KeyboardInterrupt):
-        click.echo(f"{prog}: interrupted", err=True)
-        sys.exit(130)
+    except (click.exceptions.Abort, KeyboardInterrupt) as e:
+        click.echo(f"{prog}: interrupted: rerun to continue", err=True)
+        sys.exit(getattr(e, "status", 128 + signal.SIGINT))
     except CapsprepError as e:
         click.echo(f"{prog}: error: {e}", err=True)
         sys.exit(2)
+    except Exception as e:
+        ose = os_error_in(e)
+        if ose is None:
+            raise
+        click.echo(f"{prog}: error: {describe_os_error(ose)}; earlier outputs are unchanged", err=True)
+        sys.exit(1)
+

@@ -22,13 +22,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import zarr
-from zarr.codecs import ZstdCodec
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 import schemas
 
 from . import __version__, dataset, store
 from .config import RenderConfig
-from .errors import CapsprepError
+from .errors import CapsprepError, located
 from .mapcheck import MAP_ISSUES, map_issue
 from .raster import render_chunk
 
@@ -125,6 +125,8 @@ def _write_shard(task) -> tuple[int, np.ndarray]:
         # The marker, created by rename, is what makes the shard count as committed.
         (tmp / "marker").write_text(str(len(arrays["issue"])))
         os.replace(tmp / "marker", partial / ".committed" / f"{shard}")
+    except OSError as e:  # zarr's store errors carry no path: name the shard being written
+        raise located(e, tmp) from e
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return shard, arrays["issue"]
@@ -139,7 +141,7 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
     s = cfg.shard_samples
     t, f, p, nl = dims["T"], dims["F"], cfg.out_px, len(cfg.layer_names_out)
     group = zarr.open_group(path, mode="w", attributes=attrs)
-    comp = ZstdCodec(level=cfg.codec_level)
+    comp = [ZstdCodec(level=cfg.codec_level), Crc32cCodec()]  # a checksum on every chunk (and shard index)
     group.create_array("layers", shape=(n, t, nl, p, p), dtype="uint8", chunks=(1, t, nl, p, p),
                        shards=(s, t, nl, p, p), compressors=comp, fill_value=0)
     for name, shape, dtype in (("states", (t, 5), "float32"), ("target", (f, 2), "float32"),
@@ -189,7 +191,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
              "px_per_m": cfg.px_per_m, "extent_m": cfg.extent_m, "out_px": cfg.out_px, "split": split,
              "n": n, "shard_samples": s, "stats": df_meta["stats"], "dims": df_meta["dims"],
              "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
-             "codec": f"zstd level {cfg.codec_level}", "complete": False}
+             "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
     if partial.exists() and (overwrite or _attrs_of(partial).get("inputs_hash") != inputs_hash):
         shutil.rmtree(partial)
     if not partial.exists():
@@ -264,6 +266,26 @@ def _attrs_of(path: Path) -> dict:
 
 def _du(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
+
+
+def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
+    """Rows lo:hi of one array of a render store. Every chunk carries a CRC32C (and so does every
+    shard index): damaged bytes raise here, named by array, shard and rows, never read as data."""
+    try:
+        return grp[name][lo:hi]
+    except Exception as e:
+        s = int(grp.attrs["shard_samples"])
+        bad = lo // s
+        for shard in range(lo // s, (hi - 1) // s + 1):  # which shard it was
+            try:
+                grp[name][max(lo, shard * s):min(hi, (shard + 1) * s)]
+            except Exception:
+                bad = shard
+                break
+        split = grp.attrs.get("split", "SPLIT")
+        raise CapsprepError(f"{grp.store_path} is damaged: array {name}, shard {bad} (rows {bad * s}-"
+                            f"{min((bad + 1) * s, grp[name].shape[0]) - 1}): {str(e).splitlines()[0][:80]}; "
+                            f"rerun `capsprep render --split {split} --overwrite`") from None
 
 
 def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:

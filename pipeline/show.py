@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_file
 from .errors import CapsprepError
-from .render import open_store
+from .render import open_store, read_rows
 
 
 def show_sample(out, split: str, row: int | None = None, token: str | None = None, png: Path | None = None) -> Path:
@@ -26,9 +27,7 @@ def show_sample(out, split: str, row: int | None = None, token: str | None = Non
     if row >= len(index):
         raise CapsprepError(f"--index {row} is out of range: {split} has {len(index)} samples")
     info = index.iloc[row]
-    layers = grp["layers"][row]
-    target = grp["target"][row]
-    states = grp["states"][row]
+    layers, target, states = (read_rows(grp, k, row, row + 1)[0] for k in ("layers", "target", "states"))
     names = grp.attrs["layer_names"]
     ppm = grp.attrs["out_px"] / (2 * grp.attrs["extent_m"])
     t, nl = layers.shape[:2]
@@ -62,6 +61,7 @@ def show_sample(out, split: str, row: int | None = None, token: str | None = Non
     fig.tight_layout()
     png = Path(png) if png else Path(out) / "show" / f"{split}-{row}.png"
     png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=90)
+    with atomic_file(png) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
     return png

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -76,11 +77,8 @@ def write_table(path: Path, schema_name: str, dims: dict[str, int], columns: dic
                  **meta}
     table = pa.Table.from_arrays(arrays, schema=arrow_schema.with_metadata(
         {META_KEY: json.dumps(full_meta, sort_keys=True, default=str).encode()}))
-    try:
-        with atomic_file(path) as tmp:
-            pq.write_table(table, tmp, compression="zstd")
-    except OSError as e:
-        raise CapsprepError(f"could not write {path}: {e.strerror or e}") from None
+    with atomic_file(path) as tmp:  # an OSError here becomes one line in run_cli
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
 
 
 def read_meta(path: Path) -> dict | None:
@@ -93,6 +91,15 @@ def read_meta(path: Path) -> dict | None:
     return json.loads(raw) if raw else None
 
 
+def _has_footer(path: Path) -> bool:
+    with open(path, "rb") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() < 8:
+            return False
+        f.seek(-4, os.SEEK_END)
+        return f.read(4) == b"PAR1"
+
+
 def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Table, dict]:
     """Read a stage output, checking schema name, version and columns. `missing_hint`: what to run."""
     path = Path(path)
@@ -100,12 +107,17 @@ def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Tabl
         raise CapsprepError(f"{path} is missing: run `{missing_hint}` first")
     meta = read_meta(path)
     sch = schemas.load(schema_name)
+    if meta is None and not _has_footer(path):
+        raise CapsprepError(f"{path} is damaged (truncated: no Parquet footer): rerun `{missing_hint} --overwrite`")
     if meta is None or meta.get("schema") != sch.name:
         raise CapsprepError(f"{path} is not a capsprep {schema_name} file: rerun `{missing_hint}`")
     if meta.get("schema_version") != sch.version:
         raise CapsprepError(f"{path} has {schema_name} schema v{meta.get('schema_version')}, this code reads "
                             f"v{sch.version}: rerun `{missing_hint} --overwrite`")
-    table = pq.read_table(path)
+    try:
+        table = pq.read_table(path, page_checksum_verification=True)
+    except (OSError, pa.ArrowException) as e:
+        raise CapsprepError(f"{path} is damaged ({str(e).splitlines()[0]}): rerun `{missing_hint} --overwrite`") from None
     try:
         sch.check(table.schema, meta["dims"], str(path))
     except schemas.SchemaError as e:

@@ -86,7 +86,10 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
                                       "milestones": milestones}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
-    res = run_fit(out, run_dir, cfg, resume=resume)
+    from pipeline.lock import output_lock
+
+    with output_lock(run_dir, "fit"):  # two fits into one run dir would interleave checkpoints
+        res = run_fit(out, run_dir, cfg, resume=resume)
     click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
 
 

@@ -16,7 +16,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from pipeline.errors import CapsprepError
 from pipeline.raster import centre_index
-from pipeline.render import open_store
+from pipeline.render import open_store, read_rows
 
 from . import augment
 
@@ -87,7 +87,7 @@ class ShardStream(IterableDataset):
         info = get_worker_info()
         wid = 0 if info is None else info.id
         grp = zarr.open_group(self.path, mode="r")  # opened per worker: handles do not cross forks
-        layers, states, target = grp["layers"], grp["states"], grp["target"]
+        layers = grp["layers"]
         rng = np.random.default_rng([self.seed, self.epoch, wid, 1])
         aug_rng = np.random.default_rng([self.seed, self.epoch, wid, 2])
         keep = np.zeros(int(layers.shape[0]), bool)
@@ -101,8 +101,8 @@ class ShardStream(IterableDataset):
             # One read per shard. zarr decodes inner chunks one at a time by default; batches of 16
             # make a shard read ~3x faster (measured: 0.24 s -> 0.07 s for 256 samples).
             with zarr.config.set({"codec_pipeline.batch_size": 16, "async.concurrency": 64}):
-                L = layers[lo:hi]
-            S, Y = states[lo:hi], target[lo:hi]
+                L = read_rows(grp, "layers", lo, hi)
+            S, Y = read_rows(grp, "states", lo, hi), read_rows(grp, "target", lo, hi)
             for k in sel:
                 lk, sk, yk = L[k], S[k], Y[k]
                 if self.augment:

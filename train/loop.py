@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
-import os
 import random
 import time
 from dataclasses import dataclass, field
@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.atomic import write_bytes, write_text
 from pipeline.errors import CapsprepError
+from pipeline.render import read_rows
 
 from .data import ShardStream, SplitData, loader
 from .health import dead_reason, format_health, measure
@@ -99,7 +101,7 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
             loss = loss_fn(pred, target, cfg.alpha, cfg.beta)
             if not torch.isfinite(loss):
                 bad = run_dir / "nonfinite_batch.json"
-                bad.write_text(json.dumps({"epoch": epoch, "rows": rows.tolist()}))
+                write_text(bad, json.dumps({"epoch": epoch, "rows": rows.tolist()}))
                 raise CapsprepError(f"non-finite loss at epoch {epoch + 1}: batch rows saved to {bad}")
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -151,13 +153,30 @@ def _health(model, probe, cfg: TrainConfig, when: str, progress: bool) -> dict:
 def targets_of(data: SplitData, rows: np.ndarray) -> np.ndarray:
     import zarr
 
-    return zarr.open_group(data.path, mode="r")["target"][:][rows]
+    grp = zarr.open_group(data.path, mode="r")
+    return read_rows(grp, "target", 0, grp["target"].shape[0])[rows]
 
 
 def _save(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """Serialise in memory, then one atomic, fsynced write: a kill mid-write leaves the old file."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    write_bytes(path, buf.getvalue())
+
+
+def _metrics_upto(log: Path, epoch: int) -> None:
+    """Keep only the metrics lines of epochs <= `epoch` (a resumed run redoes the later ones)."""
+    if not log.is_file():
+        return
+    keep = []
+    for line in log.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a kill
+            continue
+        if rec.get("epoch", 0) <= epoch:
+            keep.append(line)
+    write_text(log, "".join(k + "\n" for k in keep))
 
 
 def _rng_state() -> dict:
@@ -201,9 +220,9 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         _set_rng(ck["rng"])
     elif last.is_file():
         raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
     split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
-    (run_dir / "splits.json").write_text(json.dumps(split_record, indent=2))
+    write_text(run_dir / "splits.json", json.dumps(split_record, indent=2))
 
     train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment,
                                rows=_subset(train_data, cfg.max_train_samples, cfg.seed))
@@ -214,8 +233,9 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     health = json.loads(health_path.read_text()) if resume and health_path.is_file() else {}
     if start == 0:
         health["init"] = _health(model, probe, cfg, "at init", progress)
-        health_path.write_text(json.dumps(health, indent=2))
+        write_text(health_path, json.dumps(health, indent=2))
     log = run_dir / "metrics.jsonl"
+    _metrics_upto(log, start)
     history = []
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
     for epoch in range(start, end):
@@ -228,7 +248,7 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
         if epoch == 0:
             health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
-            health_path.write_text(json.dumps(health, indent=2))
+            write_text(health_path, json.dumps(health, indent=2))
             reason = dead_reason(rec["health"])
             if reason and cfg.check_map_path:
                 raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
@@ -242,11 +262,13 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
               "epoch": epoch + 1, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
               "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
               "splits": split_record}
-        _save(last, ck)
-        if improved:
-            _save(run_dir / "best.pt", ck)
+        # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
+        # and the resumed run redoes that epoch (deterministically) and rewrites the others.
         with open(log, "a") as f:
             f.write(json.dumps(rec) + "\n")
+        if improved:
+            _save(run_dir / "best.pt", ck)
+        _save(last, ck)
         history.append(rec)
         if progress:
             print(f"epoch {epoch + 1:>3}/{cfg.epochs} loss {rec['train_loss']:.3f} "

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.baselines import read_baselines
+from pipeline.atomic import atomic_file, write_text
 from pipeline.errors import CapsprepError
 
 from .data import ShardStream, load_split
@@ -57,9 +58,9 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
         ade, fde = ade_fde(p, true)
         results[name] = {"ade": [round(float(x), 4) for x in ade], "fde": [round(float(x), 4) for x in fde],
                          "n": int(len(rows)), "split": split}
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2))
+    write_text(run_dir / "results.json", json.dumps(results, indent=2))
     table = results_table(results, split, cfg)
-    (run_dir / "results.md").write_text(table + "\n")
+    write_text(run_dir / "results.md", table + "\n")
     plot_horizons(results, run_dir / "ade_fde.png")
     plot_trajectories(data, rows, preds, true, run_dir / "trajectories.png")
     return {"results": results, "table": table, "rows": rows}
@@ -90,7 +91,8 @@ def plot_horizons(results: dict, path: Path) -> None:
         ax.set_xlabel("horizon (s)"), ax.set_ylabel(f"{key} (m)"), ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
 
 
@@ -125,5 +127,6 @@ def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, pat
         ax.set_xticks([]), ax.set_yticks([])
     axes[0].legend(fontsize=6, loc="lower left")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)

@@ -1,0 +1,121 @@
+"""`capsprep verify`: check one split's outputs end to end, reading every byte once.
+
+Each check returns its problems as lines; nothing is repaired. A problem names the file (and the
+shard and rows for the store) and the command that rewrites it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import store
+from .errors import CapsprepError
+
+def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
+    try:
+        table, meta = store.read_table(path, schema, hint)
+    except CapsprepError as e:
+        return None, [str(e)]
+    return (table, meta), []
+
+
+def check_parquet(out, split: str) -> tuple[dict, list[str]]:
+    """tracks / states: schema, page checksums, finite values."""
+    from .states import output_path as states_out
+    from .tracks import output_path as tracks_out
+
+    found, problems = {}, []
+    for stage, path in (("tracks", tracks_out(out, split)), ("states", states_out(out, split))):
+        got, errs = _table(path, stage, f"capsprep {stage} --split {split}")
+        problems += errs
+        if got is None:
+            continue
+        table, meta = got
+        found[stage] = table
+        if stage == "states":
+            for col in ("states", "target_xy"):
+                vals = store.column_array(table, col)
+                if not np.isfinite(vals).all():
+                    problems.append(f"{path}: column {col} has non-finite values: rerun "
+                                    f"`capsprep states --split {split} --overwrite`")
+    return found, problems
+
+
+def check_store(grp, index, split: str) -> list[str]:
+    """Every shard of every array decodes with its checksums; the index describes the store."""
+    from .render import read_rows
+
+    problems = []
+    n, s = int(grp.attrs["n"]), int(grp.attrs["shard_samples"])
+    arrays = {}
+    for name in ("layers", "states", "target", "history_len", "origin", "issue"):
+        if grp[name].shape[0] != n:
+            problems.append(f"{grp.store_path}: array {name} has {grp[name].shape[0]} rows, the store says {n}")
+        parts = []
+        for lo in range(0, n, s):
+            try:
+                parts.append(read_rows(grp, name, lo, min(n, lo + s)))
+            except CapsprepError as e:
+                problems.append(str(e))
+                parts = None
+                break
+        if parts is not None and name != "layers":
+            arrays[name] = np.concatenate(parts)
+    redo = f"rerun `capsprep render --split {split} --overwrite`"
+    if len(index) != n:
+        problems.append(f"the index has {len(index)} rows, the store {n}: {redo}")
+        return problems
+    if not np.array_equal(index.row.to_numpy(), np.arange(n)) or \
+            not np.array_equal(index.shard.to_numpy(), np.arange(n) // s):
+        problems.append(f"the index rows / shards do not count 0..{n - 1}: {redo}")
+    if "issue" in arrays and not np.array_equal(index.map_ok.to_numpy(), arrays["issue"] == 0):
+        problems.append(f"the index's map_ok disagrees with the store's issue codes: {redo}")
+    if "origin" in arrays and not np.allclose(index[["x", "y", "yaw"]].to_numpy(), arrays["origin"]):
+        problems.append(f"the index's x, y, yaw disagree with the store's origin: {redo}")
+    ok = index.map_ok.to_numpy()
+    for name in ("states", "target"):
+        if name in arrays and not np.isfinite(arrays[name][ok]).all():
+            problems.append(f"array {name} has non-finite values in unflagged rows: {redo}")
+    stats = grp.attrs.get("stats") or {}
+    mean, std = np.asarray(stats.get("mean", [np.nan]), float), np.asarray(stats.get("std", [np.nan]), float)
+    if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std >= 0).all()):
+        problems.append(f"the standardisation statistics are not finite: rerun `capsprep states --split train` "
+                        f"and {redo.removeprefix('rerun ')}")
+    return problems
+
+
+def verify(out, split: str) -> tuple[list[str], list[str]]:
+    """(summary lines, problems) for one split."""
+    from .baselines import output_path as baselines_out
+    from .baselines import read_baselines
+    from .render import open_store
+
+    summary = []
+    tables, problems = check_parquet(out, split)
+    for stage, table in tables.items():
+        summary.append(f"{stage:<10} {table.num_rows:>7} rows, schema and page checksums ok")
+    try:
+        grp, index = open_store(out, split)
+    except CapsprepError as e:
+        return summary, problems + [str(e)]
+    store_problems = check_store(grp, index, split)
+    problems += store_problems
+    n_shards = -(-int(grp.attrs["n"]) // int(grp.attrs["shard_samples"]))
+    if not store_problems:
+        summary.append(f"{'render':<10} {len(index):>7} samples in {n_shards} shards, every chunk's checksum ok, "
+                       f"index matches, statistics finite")
+    if "states" in tables and tables["states"].num_rows != len(index):
+        problems.append(f"states has {tables['states'].num_rows} rows, the render store {len(index)}: rerun "
+                        f"`capsprep render --split {split} --overwrite`")
+    elif "states" in tables and tables["states"].column("entry").to_pylist() != index.entry.tolist():
+        problems.append(f"the render store's entries are not the states' entries: rerun "
+                        f"`capsprep render --split {split} --overwrite`")
+    if baselines_out(out, split).is_file():
+        try:
+            preds = read_baselines(out, split, grp.attrs["store_id"])
+            summary.append(f"{'baselines':<10} {len(next(iter(preds.values()))):>7} rows, belong to this store")
+        except CapsprepError as e:
+            problems.append(str(e))
+    return summary, problems

@@ -1,0 +1,257 @@
+"""Faults: a write that fails, a second run at once, an interruption. Each gives one line and loses nothing.
+
+Write failures are real ones from the OS, not mocks: a per-process file-size limit (RLIMIT_FSIZE,
+which needs no privileges: every write past it fails with EFBIG), and where this machine may mount
+one, a tiny tmpfs that really fills up (ENOSPC) and a read-only one (EROFS).
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import resource
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from pipeline.atomic import atomic_file, write_text
+from pipeline.errors import describe_os_error, os_error_in
+from pipeline.lock import output_lock
+
+CLI = [sys.executable, "-c", "from pipeline.cli import main; main()"]
+
+
+def capsprep(*args, root: Path, out: Path, fsize: int | None = None, **kw) -> subprocess.CompletedProcess:
+    def limit():
+        if fsize is not None:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of being killed
+            resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+
+    return subprocess.run([*CLI, *args, "--dataroot", str(root), "--out", str(out)], capture_output=True,
+                          text=True, preexec_fn=limit, **kw)
+
+
+def digest(tree: Path) -> dict[str, str]:
+    """Content hash of every visible file (hidden paths hold resumable progress and locks)."""
+    return {str(p.relative_to(tree)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(tree.rglob("*")) if p.is_file()
+            and not any(part.startswith(".") for part in p.relative_to(tree).parts)}
+
+
+def leftovers(tree: Path) -> list[Path]:
+    return [p for p in tree.rglob("*") if ".tmp-" in p.name]
+
+
+def one_line(r: subprocess.CompletedProcess) -> str:
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_out(tiny_root, tmp_path_factory):
+    """Every stage done on the tiny dataroot's val split (train gives the statistics)."""
+    out = tmp_path_factory.mktemp("tiny-out")
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val"), ("render", "--split", "val"), ("baselines", "--split", "val")):
+        r = capsprep(*args, root=tiny_root, out=out)
+        assert r.returncode == 0, r.stderr
+    return out
+
+
+STAGES = {"tracks": ("tracks", "--split", "val", "--overwrite"),
+          "states": ("states", "--split", "val", "--overwrite"),
+          "render": ("render", "--split", "val", "--overwrite"),
+          "baselines": ("baselines", "--split", "val", "--overwrite")}
+
+
+@pytest.mark.parametrize("stage", list(STAGES))
+def test_a_write_that_fails_mid_stage_gives_one_line_and_keeps_every_earlier_output(stage, tiny_root, tiny_out):
+    before = digest(tiny_out)
+    r = capsprep(*STAGES[stage], root=tiny_root, out=tiny_out, fsize=4096)
+    assert r.returncode == 1
+    line = one_line(r)
+    assert "file too large" in line and "EFBIG" in line and str(tiny_out) in line
+    assert digest(tiny_out) == before
+    assert not leftovers(tiny_out)
+
+
+def test_out_as_a_regular_file_is_one_line_and_the_file_is_kept(tiny_root, tmp_path):
+    f = tmp_path / "not-a-folder"
+    f.write_text("mine")
+    r = capsprep("tracks", "--split", "val", root=tiny_root, out=f)
+    assert r.returncode != 0 and "is a file, not a folder" in one_line(r)
+    assert f.read_text() == "mine"
+
+
+def test_out_below_a_regular_file_is_one_line(tiny_root, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("mine")
+    r = capsprep("tracks", "--split", "val", root=tiny_root, out=f / "sub")
+    assert r.returncode == 1 and "ENOTDIR" in one_line(r)
+
+
+def test_the_os_error_is_found_behind_a_library_error_and_named_in_words():
+    # pyarrow closing a file after ENOSPC raises "seek of closed file": the cause is the OSError.
+    try:
+        try:
+            raise OSError(errno.ENOSPC, "No space left on device", "/out/tracks/.val.parquet.tmp-1")
+        except OSError:
+            raise ValueError("seek of closed file")
+    except ValueError as e:
+        err = os_error_in(e)
+    assert describe_os_error(err) == "disk full (ENOSPC) at /out/tracks/.val.parquet.tmp-1"
+
+
+def test_an_atomic_write_that_fails_removes_its_temporary_and_keeps_the_old_file(tmp_path):
+    path = tmp_path / "a.json"
+    path.write_text("old")
+    with pytest.raises(OSError):
+        with atomic_file(path) as tmp:
+            tmp.write_text("half")
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp))
+    assert path.read_text() == "old" and not leftovers(tmp_path)
+    write_text(path, "new")
+    assert path.read_text() == "new"
+
+
+def _mount_tmpfs(where: Path, size: str, ro: bool = False) -> None:
+    where.mkdir(parents=True, exist_ok=True)
+    opts = f"size={size}" + (",ro" if ro else "")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(where)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs CAP_SYS_ADMIN); RLIMIT_FSIZE covers write failures")
+
+
+def test_a_disk_that_fills_up_during_tracks_says_disk_full(tiny_root, tiny_out, tmp_path):
+    mnt = tmp_path / "small"
+    _mount_tmpfs(mnt, "256k")
+    try:
+        out = mnt / "out"
+        shutil.copytree(tiny_out / "tracks", out / "tracks")
+        (mnt / "filler").write_bytes(b"\0" * (os.statvfs(mnt).f_bavail * os.statvfs(mnt).f_frsize - 2048))
+        before = digest(out)
+        r = capsprep("tracks", "--split", "val", "--overwrite", root=tiny_root, out=out)
+        assert r.returncode == 1 and "disk full (ENOSPC)" in one_line(r)
+        assert digest(out) == before and not leftovers(out)
+    finally:
+        subprocess.run(["umount", str(mnt)])
+
+
+def test_a_read_only_out_says_so(tiny_root, tiny_out, tmp_path):
+    mnt = tmp_path / "ro"
+    _mount_tmpfs(mnt, "4m")
+    try:
+        shutil.copytree(tiny_out / "tracks", mnt / "tracks")
+        subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
+        r = capsprep("tracks", "--split", "val", "--overwrite", root=tiny_root, out=mnt)
+        assert r.returncode == 1 and "read-only file system (EROFS)" in one_line(r)
+    finally:
+        subprocess.run(["umount", str(mnt)])
+
+
+def test_a_second_run_on_the_same_split_refuses_and_names_the_first(tiny_root, tiny_out):
+    before = digest(tiny_out)
+    with output_lock(tiny_out, "states-val"):
+        r = capsprep("states", "--split", "val", "--overwrite", root=tiny_root, out=tiny_out)
+    line = one_line(r)
+    assert r.returncode == 2 and "already running" in line and f"pid {os.getpid()}" in line
+    assert digest(tiny_out) == before
+    # another split is not blocked by it
+    with output_lock(tiny_out, "states-val"):
+        assert capsprep("states", "--split", "train", root=tiny_root, out=tiny_out).returncode == 0
+
+
+def test_a_lock_left_by_a_killed_run_does_not_block(tiny_root, tiny_out):
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from pipeline.lock import output_lock\n"
+        f"with output_lock({str(tiny_out)!r}, 'states-val'):\n"
+        "    print('held', flush=True); time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    assert capsprep("states", "--split", "val", root=tiny_root, out=tiny_out).returncode == 2
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    assert (tiny_out / ".locks" / "states-val.lock").exists()  # the file stays; the lock went with the process
+    r = capsprep("states", "--split", "val", root=tiny_root, out=tiny_out)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, status, stores, synth_root,
+                                                                            tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(stores / "states", out / "states")
+    proc = subprocess.Popen([*CLI, "render", "--split", "val", "--shard-samples", "64", "--dataroot",
+                             str(synth_root), "--out", str(out)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    marks = out / "render" / ".val.zarr.partial" / ".committed"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (marks.is_dir() and any(marks.iterdir())) and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("the render finished before the signal arrived")
+    assert proc.returncode == status and err.strip().splitlines() == ["capsprep: interrupted: rerun to continue"]
+    assert not (out / "render" / "val.zarr").exists()
+    r = subprocess.run([*CLI, "render", "--split", "val", "--shard-samples", "64", "--dataroot", str(synth_root),
+                        "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    a, b = zarr.open_group(stores / "render" / "val.zarr"), zarr.open_group(out / "render" / "val.zarr")
+    for name in ("layers", "states", "target", "history_len", "origin", "issue"):
+        np.testing.assert_array_equal(a[name][:], b[name][:])
+
+
+def _damaged_copy(tiny_out: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "out"
+    shutil.copytree(tiny_out, out, ignore=shutil.ignore_patterns(".locks"))
+    return out
+
+
+def test_verify_passes_on_intact_outputs(tiny_root, tiny_out):
+    r = capsprep("verify", "--split", "val", root=tiny_root, out=tiny_out)
+    assert r.returncode == 0, r.stderr
+    assert "all outputs are intact" in r.stdout and "checksum ok" in r.stdout
+
+
+def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_root, tiny_out, tmp_path):
+    out = _damaged_copy(tiny_out, tmp_path)
+    shard = next((out / "render" / "val.zarr" / "layers" / "c").rglob("*"))
+    while shard.is_dir():
+        shard = next(shard.iterdir())
+    data = bytearray(shard.read_bytes())
+    data[10] ^= 0xFF  # inside the first sample's chunk (chunks come first, the shard index last)
+    shard.write_bytes(bytes(data))
+    r = capsprep("verify", "--split", "val", root=tiny_root, out=out)
+    assert r.returncode == 2 and "BAD" in r.stdout
+    assert "array layers, shard 0 (rows 0-" in one_line(r)
+    r = capsprep("show", "--split", "val", "--index", "0", root=tiny_root, out=out)
+    line = one_line(r)
+    assert r.returncode == 2 and "is damaged: array layers, shard 0" in line
+    assert "capsprep render --split val --overwrite" in line
+    from pipeline.errors import CapsprepError
+    from train.data import ShardStream, load_split
+
+    with pytest.raises(CapsprepError, match="is damaged: array layers, shard 0"):
+        next(iter(ShardStream(load_split(out, "val"), shuffle=False)))
+
+
+def test_a_parquet_file_cut_in_half_is_caught_by_verify_and_the_next_stage(tiny_root, tiny_out, tmp_path):
+    out = _damaged_copy(tiny_out, tmp_path)
+    states = out / "states" / "val.parquet"
+    states.write_bytes(states.read_bytes()[: states.stat().st_size // 2])
+    before = digest(out)
+    r = capsprep("render", "--split", "val", "--overwrite", root=tiny_root, out=out)
+    line = one_line(r)
+    assert r.returncode == 2 and "is damaged (truncated" in line and "capsprep states --split val" in line
+    assert digest(out) == before
+    r = capsprep("verify", "--split", "val", root=tiny_root, out=out)
+    assert r.returncode == 2 and "states/val.parquet is damaged" in r.stdout
