@@ -97,7 +97,8 @@ def run_cli(group, prog: str) -> None:
         sys.exit(e.exit_code)
     except (click.exceptions.Abort, KeyboardInterrupt) as e:
         click.echo(f"{prog}: interrupted: rerun to continue", err=True)
-        sys.exit(getattr(e, "status", 128 + signal.SIGINT))
+        cause = e.__cause__ or e.__context__  # click turns a KeyboardInterrupt into Abort
+        sys.exit(getattr(e, "status", getattr(cause, "status", 128 + signal.SIGINT)))
     except CapsprepError as e:
         click.echo(f"{prog}: error: {e}", err=True)
         sys.exit(2)

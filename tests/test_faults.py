@@ -255,3 +255,81 @@ def test_a_parquet_file_cut_in_half_is_caught_by_verify_and_the_next_stage(tiny_
     assert digest(out) == before
     r = capsprep("verify", "--split", "val", root=tiny_root, out=out)
     assert r.returncode == 2 and "states/val.parquet is damaged" in r.stdout
+
+
+FIT = [sys.executable, "-c", "from train.cli import main; main()", "fit", "--profile", "quick", "--epochs", "3",
+       "--batch-size", "8", "--max-train-samples", "24", "--milestones", "2"]
+
+
+def _fit(stores: Path, run: Path, *extra) -> subprocess.Popen:
+    return subprocess.Popen([*FIT, "--out", str(stores), "--run-dir", str(run), *extra], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _weights(path: Path) -> dict:
+    import torch
+
+    return torch.load(path, weights_only=False)["model"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.0, 0.15, 0.4])
+def test_fit_killed_at_any_moment_resumes_to_the_uninterrupted_weights(stores, tmp_path, delay):
+    import torch
+
+    clean, killed = tmp_path / "clean", tmp_path / "killed"
+    assert _fit(stores, clean).wait() == 0
+    proc = _fit(stores, killed)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (killed / "last.pt").exists() and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(delay)  # after the first checkpoint: during epoch 2, or while it writes one
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    r = _fit(stores, killed, "--resume")
+    assert r.wait() == 0, r.stderr.read()
+    for name in ("last.pt", "best.pt"):
+        a, b = _weights(clean / name), _weights(killed / name)
+        assert all(torch.equal(a[k], b[k]) for k in a), name
+    epochs = [__import__("json").loads(x)["epoch"] for x in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert epochs == [1, 2, 3]
+
+
+@pytest.mark.slow
+def test_fit_stopped_by_sigterm_says_rerun_and_resumes(stores, tmp_path):
+    run = tmp_path / "run"
+    proc = _fit(stores, run)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (run / "last.pt").exists() and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the signal arrived")
+    assert proc.returncode == 143 and err.strip().splitlines() == ["capstrain: interrupted: rerun to continue"]
+    assert _fit(stores, run, "--resume").wait() == 0
+
+
+def test_two_renders_at_once_one_refuses_and_the_store_equals_a_clean_run(stores, synth_root, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(stores / "states", out / "states")
+    cmd = [*CLI, "render", "--split", "val", "--shard-samples", "64", "--dataroot", str(synth_root), "--out", str(out)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = sorted((p.wait(timeout=300), p.stderr.read()) for p in procs)
+    assert [rc for rc, _ in results] == [0, 2], results
+    assert "render --split val is already running" in results[1][1]
+    a, b = zarr.open_group(stores / "render" / "val.zarr"), zarr.open_group(out / "render" / "val.zarr")
+    for name in ("layers", "states", "target", "history_len", "origin", "issue"):
+        np.testing.assert_array_equal(a[name][:], b[name][:])
+
+
+def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(stores, tmp_path):
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (256 * 1024, 256 * 1024))  # run files fit, a checkpoint does not
+
+    run = tmp_path / "run"
+    r = subprocess.run([*FIT, "--epochs", "1", "--out", str(stores), "--run-dir", str(run)], capture_output=True,
+                       text=True, preexec_fn=limit)
+    assert r.returncode == 1 and "file too large" in one_line(r) and ".pt" in r.stderr
+    assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)

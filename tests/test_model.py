@@ -38,6 +38,22 @@ def test_output_is_twelve_future_offsets_for_both_variants():
         assert out.shape == (2, 12, 2) and torch.isfinite(out).all()
 
 
+@pytest.mark.parametrize("name", ["capsule", "states"])
+def test_the_cv_prior_adds_constant_velocity_of_the_raw_last_state_and_no_parameters(name):
+    cfg = ModelConfig(name=name, prior="cv", maps_of="last")
+    model = get_model(cfg)
+    assert parameter_counts(model)["total"] == parameter_counts(get_model(ModelConfig(name=name)))["total"]
+    mean, std = torch.tensor([1.0, -2.0, 0.0, 0.0, 0.5]), torch.tensor([3.0, 2.0, 1.0, 1.0, 1.0])
+    model.set_standardisation(mean, std)
+    torch.nn.init.zeros_(model.decoder.weight)
+    torch.nn.init.zeros_(model.decoder.bias)
+    raw = torch.tensor([[4.0, 2.0, 0.0, 0.0, 0.0]]).repeat(5, 1)[None]  # 4 m/s east, 2 m/s north
+    out = model(torch.rand(1, 5, 5, 64, 64), (raw - mean) / std)
+    t = torch.arange(1, 13) / 2.0
+    torch.testing.assert_close(out[0], torch.stack([4.0 * t, 2.0 * t], dim=1))
+    assert "state_mean" in model.state_dict()  # travels with the checkpoint
+
+
 def test_unknown_model_or_routing_is_refused_by_name():
     with pytest.raises(ValueError, match="model must be one of"):
         get_model(ModelConfig(name="resnet9000"))

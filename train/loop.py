@@ -17,7 +17,7 @@ from pipeline.atomic import write_bytes, write_text
 from pipeline.errors import CapsprepError
 from pipeline.render import read_rows
 
-from .data import ShardStream, SplitData, loader
+from .data import STD_FLOOR, ShardStream, SplitData, loader
 from .health import dead_reason, format_health, measure
 from .metrics import ade_fde
 from .model import ModelConfig, get_model
@@ -63,9 +63,11 @@ PROFILES = {
     # epochs beat 10. [ours] rotation / mirror augmentation: on val, ADE@6s 2.78 -> 2.50 m for the
     # capsule model and 2.65 -> 2.48 m for states only (14 epochs each, seed 0). [ours] z standardised
     # over the batch: 2.50 -> 2.47 on val, 2.23 -> 2.14 on train_val, and the prediction depends on
-    # which map it sees 25x more (README, "Our decisions").
+    # which map it sees 25x more (README, "Our decisions"). [ours] the constant-velocity prior: on
+    # val, ADE@1s 0.38 -> 0.16 m and ADE@6s 2.75 -> 2.64 m, and the map model beats states only at
+    # every horizon (it lost at 1-2 s without it).
     "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=True,
-                         model=ModelConfig(maps_of="last", z_norm="batch")),
+                         model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
 }
 
 
@@ -202,6 +204,7 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     model = get_model(cfg.model)
+    model.set_standardisation(train_data.stats_mean, np.maximum(train_data.stats_std, STD_FLOOR))
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     start, best = 0, float("inf")

@@ -33,6 +33,12 @@ class ModelConfig:
     # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
     # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
     output_scale: float = 10.0
+    # [ours] "cv": the decoder predicts a correction to constant-velocity extrapolation of the last
+    # observed velocity (de-standardised with the training statistics, held as buffers, not
+    # parameters). The first seconds are then nearly free, and whatever the map code adds to the
+    # LSTM cannot blur them. "none" is the paper's decoder.
+    prior: str = "none"
+    hz: float = 2.0  # future sampling rate (for the prior's time steps)
 
 
 class PrimaryCapsules(nn.Module):
@@ -88,6 +94,18 @@ class StatesPredictor(nn.Module):
         self.state_encoder = nn.Sequential(nn.Linear(5, cfg.hidden), nn.ELU())
         self.lstm = nn.LSTM(map_features + cfg.hidden, cfg.hidden, batch_first=True)
         self.decoder = nn.Linear(cfg.hidden, 2 * cfg.future_steps)
+        if cfg.prior not in ("none", "cv"):
+            raise ValueError(f"prior must be 'none' or 'cv', got {cfg.prior!r}")
+        if cfg.prior == "cv":
+            self.register_buffer("state_mean", torch.zeros(5))
+            self.register_buffer("state_std", torch.ones(5))
+            self.register_buffer("steps_s", torch.arange(1, cfg.future_steps + 1) / cfg.hz)
+
+    def set_standardisation(self, mean, std) -> None:
+        """The statistics the states arrive standardised with (the prior needs raw velocities)."""
+        if self.cfg.prior != "none":
+            self.state_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+            self.state_std.copy_(torch.as_tensor(std, dtype=torch.float32))
 
     def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor | None:
         return None
@@ -100,7 +118,11 @@ class StatesPredictor(nn.Module):
         if z is not None:
             x = torch.cat([z, x], dim=-1)
         h, _ = self.lstm(x)
-        return self.cfg.output_scale * self.decoder(h[:, -1]).reshape(b, self.cfg.future_steps, 2)
+        out = self.cfg.output_scale * self.decoder(h[:, -1]).reshape(b, self.cfg.future_steps, 2)
+        if self.cfg.prior == "cv":
+            v = states[:, -1, :2] * self.state_std[:2] + self.state_mean[:2]  # [B, 2] m/s, global axes
+            out = out + v[:, None, :] * self.steps_s[None, :, None]
+        return out
 
 
 class CapsulePredictor(StatesPredictor):
