@@ -14,7 +14,7 @@ import zarr
 
 from train.data import ShardStream, collate, load_split, loader
 from train.loop import loss_fn
-from train.model import CapsulePredictor, ModelConfig
+from train.model import ModelConfig, PrimaryCapsules, UnfusedPrimaryCapsules, get_model
 
 
 def _loader_rate(stream, workers: int, batch: int = 64) -> float:
@@ -36,9 +36,11 @@ def _memory_rate(data, stream, batch: int = 64) -> float:
     return len(rows) / (time.perf_counter() - t0)
 
 
-def _model_rates(maps_of: str, batch: int = 32) -> tuple[float, float]:
+def _model_rates(maps_of: str, batch: int = 32, unfused: bool = False, name: str = "capsule") -> tuple[float, float]:
     torch.manual_seed(0)
-    model = CapsulePredictor(ModelConfig(maps_of=maps_of))
+    model = get_model(ModelConfig(name=name, maps_of=maps_of))
+    if unfused:
+        model.encoder.primary = UnfusedPrimaryCapsules()
     opt = torch.optim.Adam(model.parameters(), 5e-4)
     x, s, y = torch.rand(batch, 5, 5, 64, 64), torch.randn(batch, 5, 5), torch.randn(batch, 12, 2)
     times = []
@@ -64,7 +66,53 @@ def run(out) -> None:
     rates = {w: _loader_rate(stream, w) for w in (0, 2)}
     print(f"loader        train {len(stream)} samples | 0 workers {rates[0]:6.0f}/s | 2 workers {rates[2]:6.0f}/s | "
           f"in-memory copy {mem:6.0f}/s | ratio {rates[0] / mem:.0%} / {rates[2] / mem:.0%} (target >= 50%)")
-    for maps_of, name in (("all", "Capsule_rho"), ("last", "Capsule_1")):
-        tr, inf = _model_rates(maps_of)
-        print(f"model         {name:<12} train {tr:6.1f} samples/s | inference {inf:6.1f} samples/s | "
-              f"loader/train {max(rates.values()) / tr:5.0f}x (target >= 10x)")
+    for maps_of, name, model in (("all", "Capsule_rho", "capsule"), ("last", "Capsule_1", "capsule"),
+                                 ("last", "States only", "states")):
+        tr, inf = _model_rates(maps_of, name=model)
+        line = (f"model         {name:<12} train {tr:6.1f} samples/s | inference {inf:6.1f} samples/s | "
+                f"loader/train {max(rates.values()) / tr:5.0f}x (target >= 10x)")
+        if model == "capsule":
+            ref = _model_rates(maps_of, unfused=True)[0]
+            line += f" | 4 separate stacks {ref:6.1f}/s: fused x{tr / ref:.2f}"
+        print(line)
+    conv, peak = _conv_rate(), _matmul_rate()
+    print(f"convolutions  primary capsules fwd+bwd {conv:6.1f} GFLOP/s | fp32 matmul 2048^2 {peak:6.1f} GFLOP/s "
+          f"(the machine's practical peak) | ratio {conv / peak:.0%}")
+
+
+def _conv_flops(module: torch.nn.Module, x: torch.Tensor) -> float:
+    """Forward multiply-adds x 2 of every Conv2d in `module` on input x (from the output shapes)."""
+    total = []
+
+    def hook(m, _, out):
+        total.append(2.0 * out.numel() * (m.in_channels // m.groups) * m.kernel_size[0] * m.kernel_size[1])
+
+    handles = [m.register_forward_hook(hook) for m in module.modules() if isinstance(m, torch.nn.Conv2d)]
+    with torch.no_grad():
+        module(x)
+    for h in handles:
+        h.remove()
+    return sum(total)
+
+
+def _conv_rate(batch: int = 160) -> float:
+    """GFLOP/s of the primary capsules' convolutions, fwd + bwd (bwd ~ 2x fwd: input and weight grads)."""
+    torch.manual_seed(0)
+    prim = PrimaryCapsules()
+    x = torch.rand(batch, 1, 64, 64)
+    flops = 3.0 * _conv_flops(prim, x)
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        prim(x).sum().backward()
+        times.append(time.perf_counter() - t0)
+    return flops / min(times) / 1e9
+
+
+def _matmul_rate(n: int = 2048) -> float:
+    a, b = torch.rand(n, n), torch.rand(n, n)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(5):
+        a @ b
+    return 5 * 2.0 * n ** 3 / (time.perf_counter() - t0) / 1e9

@@ -226,6 +226,23 @@ def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
     click.echo(f"verify {split}: all outputs are intact")
 
 
+@cli.command()
+@common_options
+@click.option("--submission", type=click.Path(path_type=Path), required=True,
+              help="JSON list of serialised devkit Predictions (`capstrain predict` writes them).")
+@split_option
+def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: str) -> None:
+    """The prediction challenge's metrics (devkit compute_metrics, predict_2020_icra.json) -> SUBMISSION_metrics.json."""
+    from .challenge import metrics_table, run_metrics
+
+    res = run_metrics(dataroot, version, submission, split)
+    click.echo(f"metrics {split}: {res['n']} of {res['entries']} challenge entries predicted "
+               f"(maps and drivable-area masks {res['setup_s']:.1f} s, scoring {res['score_s']:.1f} s)")
+    for name, value in metrics_table(res["results"]):
+        click.echo(f"  {name:<14} {value:8.4f}")
+    click.echo(f"wrote {res['path']}")
+
+
 def main() -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
     run_cli(cli, "capsprep")

@@ -9,7 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from train.capsules import ROUTINGS, route, squash
-from train.model import CapsulePredictor, ModelConfig, get_model, parameter_counts
+from train.model import (CapsulePredictor, ModelConfig, PrimaryCapsules, UnfusedPrimaryCapsules, get_model,
+                         parameter_counts)
 
 
 def test_parameter_counts_are_exactly_the_papers():
@@ -52,6 +53,26 @@ def test_the_cv_prior_adds_constant_velocity_of_the_raw_last_state_and_no_parame
     t = torch.arange(1, 13) / 2.0
     torch.testing.assert_close(out[0], torch.stack([4.0 * t, 2.0 * t], dim=1))
     assert "state_mean" in model.state_dict()  # travels with the checkpoint
+
+
+def test_fused_primary_capsules_equal_the_four_stacks_and_load_their_checkpoints():
+    torch.manual_seed(0)
+    ref = UnfusedPrimaryCapsules()
+    fused = PrimaryCapsules()
+    assert sum(p.numel() for p in ref.parameters()) == sum(p.numel() for p in fused.parameters())
+    fused.load_state_dict(ref.state_dict())  # an older checkpoint's keys
+    x = torch.rand(6, 1, 64, 64)
+    torch.testing.assert_close(fused(x), ref(x), atol=1e-6, rtol=0)
+    # and through a whole model: an old CapsulePredictor state dict loads into the fused one
+    model = CapsulePredictor()
+    old = {k: v for k, v in model.state_dict().items() if ".lower" not in k}
+    for k, stack in enumerate(ref.stacks):
+        for i in (0, 1):
+            old[f"encoder.primary.stacks.{k}.{i}.weight"] = stack[i].weight.detach()
+            old[f"encoder.primary.stacks.{k}.{i}.bias"] = stack[i].bias.detach()
+    old.update({f"encoder.primary.base.0.{w}": getattr(ref.base[0], w).detach() for w in ("weight", "bias")})
+    model.load_state_dict(old)
+    torch.testing.assert_close(model.encoder.primary(x), ref(x), atol=1e-6, rtol=0)
 
 
 def test_unknown_model_or_routing_is_refused_by_name():

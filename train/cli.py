@@ -113,6 +113,22 @@ def eval_cmd(out, run_dir, split, compare):
     click.echo(f"wrote {run_dir}/results.json, results.md, ade_fde.png, trajectories.png")
 
 
+@cli.command("predict")
+@out_option
+@run_option
+@click.option("--split", type=click.Choice(SPLITS), default=None,
+              help="Split to predict (default: the version's test split).")
+def predict_cmd(out, run_dir, split):
+    """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
+    from .submission import run_predict
+
+    res = run_predict(out, run_dir, split)
+    for name, path in res["paths"].items():
+        click.echo(f"predict {res['split']}: {res['n']} samples, {name} -> {path}")
+    click.echo(f"score one with `capsprep metrics --submission {res['paths'][next(iter(res['paths']))]} "
+               f"--split {res['split']}`")
+
+
 @cli.command()
 @click.option("--model", "model_name", type=click.Choice(list(MODELS)), default="capsule", show_default=True)
 @click.option("--maps-of", type=click.Choice(["all", "last"]), default="all", show_default=True)

@@ -16,23 +16,36 @@ DEAD_Z_SPREAD = 1e-6
 DEAD_MAP_EFFECT_M = 1e-4
 
 
-def _norm(params) -> float:
-    grads = [p.grad.detach().flatten() for p in params if p.grad is not None]
+def _norm(grads: list[torch.Tensor | None]) -> float:
+    grads = [g.detach().flatten() for g in grads if g is not None]
     return float(torch.cat(grads).norm()) if grads else 0.0
 
 
-def blocks(model: nn.Module) -> dict[str, nn.Module]:
-    """The named blocks whose gradients are reported, in the order data flows through them."""
-    out: dict[str, nn.Module] = {}
+def _grads(m: nn.Module) -> list[torch.Tensor | None]:
+    return [p.grad for p in m.parameters()]
+
+
+def _stack_grads(primary, k: int) -> list[torch.Tensor | None]:
+    """Stack k's share of the fused convolutions' gradients."""
+    a, b = primary.stack_slices(k)
+    c1, c2 = primary.lower1, primary.lower2
+    if c1.weight.grad is None:
+        return []
+    return [c1.weight.grad[a], c1.bias.grad[a], c2.weight.grad[b], c2.bias.grad[b]]
+
+
+def blocks(model: nn.Module) -> dict[str, list[torch.Tensor | None]]:
+    """The gradients of each named block, in the order data flows through the blocks."""
+    out: dict[str, list] = {}
     enc = getattr(model, "encoder", None)
     if enc is not None:
-        out["primary.base"] = enc.primary.base
-        for i, s in enumerate(enc.primary.stacks):
-            out[f"primary.stack{i}"] = s
+        out["primary.base"] = _grads(enc.primary.base)
+        for k in range(enc.primary.STACKS):
+            out[f"primary.stack{k}"] = _stack_grads(enc.primary, k)
         for i, h in enumerate(enc.higher):
-            out[f"higher.{i}"] = h
-        out["final"] = enc.final
-    out.update(state_encoder=model.state_encoder, lstm=model.lstm, decoder=model.decoder)
+            out[f"higher.{i}"] = _grads(h)
+        out["final"] = _grads(enc.final)
+    out.update(state_encoder=_grads(model.state_encoder), lstm=_grads(model.lstm), decoder=_grads(model.decoder))
     return out
 
 
@@ -80,7 +93,7 @@ def measure(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, target
         rec["map_swap_m"] = map_swap_effect(model, layers, states)
     model.zero_grad(set_to_none=True)
     loss_fn(model(layers, states), target).backward()
-    rec["grad_norm"] = {name: _norm(m.parameters()) for name, m in blocks(model).items()}
+    rec["grad_norm"] = {name: _norm(grads) for name, grads in blocks(model).items()}
     model.zero_grad(set_to_none=True)
     return rec
 

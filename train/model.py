@@ -45,7 +45,42 @@ class PrimaryCapsules(nn.Module):
     """Phi_base (Conv 1->64, k9 s2, ELU) and Phi_lower (4 stacks of Conv 64->32 k9 s2, Conv 32->16 k2 s2).
 
     64x64 -> 28x28 -> 10x10 -> 5x5; the 4 stacks are the 4 dimensions of 16*5*5 = 400 capsules.
+    The 4 stacks run fused, as one Conv(64->128, k9, s2) whose output channels 32k..32k+31 are stack
+    k's, and one grouped Conv(128->64, k2, s2, groups=4): the same maths and parameters in two
+    calls instead of eight (checkpoints with separate stacks still load).
     """
+
+    STACKS, MID, OUT = 4, 32, 16
+
+    def __init__(self):
+        super().__init__()
+        self.base = nn.Sequential(nn.Conv2d(1, 64, 9, stride=2), nn.ELU())
+        self.lower1 = nn.Conv2d(64, self.STACKS * self.MID, 9, stride=2)
+        self.lower2 = nn.Conv2d(self.STACKS * self.MID, self.STACKS * self.OUT, 2, stride=2, groups=self.STACKS)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: [B, 1, 64, 64]
+        h = self.lower2(self.lower1(self.base(x)))  # [B, 4*16, 5, 5]: stack-major channels
+        caps = h.reshape(h.shape[0], self.STACKS, -1).transpose(1, 2)  # [B, 400, 4]
+        return squash(caps)
+
+    def stack_slices(self, k: int) -> tuple[slice, slice]:
+        """Stack k's output channels in lower1 and in lower2."""
+        return slice(k * self.MID, (k + 1) * self.MID), slice(k * self.OUT, (k + 1) * self.OUT)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Older checkpoints hold stacks.k.0 (Conv 64->32) and stacks.k.1 (Conv 32->16) per stack.
+        old = [f"{prefix}stacks.{k}.{i}.{w}" for k in range(self.STACKS) for i in (0, 1) for w in ("weight", "bias")]
+        if all(key in state_dict for key in old):
+            for i, name in ((0, "lower1"), (1, "lower2")):
+                for w in ("weight", "bias"):
+                    state_dict[f"{prefix}{name}.{w}"] = torch.cat(
+                        [state_dict.pop(f"{prefix}stacks.{k}.{i}.{w}") for k in range(self.STACKS)])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+class UnfusedPrimaryCapsules(nn.Module):
+    """Phi_base and Phi_lower as the paper writes them, 4 separate stacks: the reference that the
+    fused `PrimaryCapsules` is tested and benchmarked against (same state-dict layout as old runs)."""
 
     def __init__(self):
         super().__init__()
@@ -53,10 +88,9 @@ class PrimaryCapsules(nn.Module):
         self.stacks = nn.ModuleList(
             nn.Sequential(nn.Conv2d(64, 32, 9, stride=2), nn.Conv2d(32, 16, 2, stride=2)) for _ in range(4))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: [B, 1, 64, 64]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.base(x)
-        caps = torch.stack([s(h).flatten(1) for s in self.stacks], dim=-1)  # [B, 400, 4]
-        return squash(caps)
+        return squash(torch.stack([s(h).flatten(1) for s in self.stacks], dim=-1))
 
 
 class CapsuleEncoder(nn.Module):

@@ -1,0 +1,93 @@
+"""Challenge submissions and the devkit's own metrics: our files are the devkit's format, and its
+scores agree with our ADE/FDE where they must."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from nuscenes.eval.prediction.data_classes import Prediction
+
+from pipeline.baselines import read_baselines
+from pipeline.challenge import check_submission, metrics_path, metrics_table, run_metrics
+from pipeline.errors import CapsprepError
+from train.data import load_split
+from train.loop import targets_of
+from train.metrics import ade_fde
+from train.submission import records
+
+
+@pytest.fixture(scope="module")
+def baseline_submission(stores, tmp_path_factory):
+    """The constant-velocity baseline's predictions on val's unflagged samples, as a submission."""
+    data = load_split(stores, "val")
+    pred = read_baselines(stores, "val", data.attrs["store_id"])["const_vel_heading"][data.rows]
+    path = tmp_path_factory.mktemp("sub") / "predictions_val_cvh.json"
+    path.write_text(json.dumps(records(data.index, data.rows, pred)))
+    return path, pred, targets_of(data, data.rows)
+
+
+def test_records_round_trip_through_the_devkits_prediction(stores):
+    data = load_split(stores, "val")
+    rows = data.rows[:5]
+    offsets = np.random.default_rng(0).normal(size=(5, 3, 12, 2))
+    probs = np.full((5, 3), 1 / 3)
+    for rec, row, off in zip(records(data.index, rows, offsets, probs), rows, offsets):
+        p = Prediction.deserialize(json.loads(json.dumps(rec)))
+        assert p.number_of_modes == 3 and p.prediction.shape == (3, 12, 2)
+        origin = data.index.loc[row, ["x", "y"]].to_numpy(float)
+        np.testing.assert_allclose(p.prediction - origin, off)  # global frame = origin + offsets
+        assert (p.instance, p.sample) == tuple(data.index.loc[row, ["instance_token", "sample_token"]])
+    single = records(data.index, rows, offsets[:, 0])[0]
+    assert np.asarray(single["prediction"]).shape == (1, 12, 2) and single["probabilities"] == [1.0]
+
+
+def test_devkit_min_ade_1_and_min_fde_1_equal_our_ade_and_fde_at_6s(baseline_submission, synth_root):
+    path, pred, true = baseline_submission
+    res = run_metrics(synth_root, "v1.0-trainval", path, "val")
+    table = dict(metrics_table(res["results"]))
+    ade, fde = ade_fde(pred, true)
+    assert table["MinADE_1"] == pytest.approx(ade[-1], abs=1e-6)
+    assert table["MinFDE_1"] == pytest.approx(fde[-1], abs=1e-6)
+    assert table["MinADE_5"] == table["MinADE_1"]  # one mode: K does not matter
+    assert 0.0 <= table["OffRoadRate"] <= 1.0 and 0.0 <= table["MissRate_2_1"] <= 1.0
+    assert json.loads(metrics_path(path).read_text()) == json.loads(json.dumps(res["results"]))
+
+
+def _good(n_modes=1):
+    return {"instance": "i", "sample": "s", "prediction": np.zeros((n_modes, 12, 2)).tolist(),
+            "probabilities": [1.0 / n_modes] * n_modes}
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda r: r.update(instance="nope"), "not an entry of this split"),
+    (lambda r: r.update(_good(26)), "want [K <= 25, 12, 2]"),
+    (lambda r: r.update(prediction=np.zeros((1, 11, 2)).tolist()), "shape (1, 11, 2)"),
+    (lambda r: r.update(probabilities=[0.5]), "sum to 1"),
+    (lambda r: r.update(probabilities=[0.5, 0.5]), "2 probabilities for 1 modes"),
+    (lambda r: r["prediction"][0][3].__setitem__(0, float("nan")), "non-finite"),
+    (lambda r: r.pop("sample"), "needs the keys"),
+])
+def test_a_bad_submission_is_refused_naming_the_record(change, message):
+    rec = _good()
+    change(rec)
+    with pytest.raises(CapsprepError, match=message.replace("[", r"\[").replace("(", r"\(").replace(")", r"\)")):
+        check_submission([rec], {("i", "s")}, 12)
+
+
+def test_a_duplicate_prediction_is_refused():
+    with pytest.raises(CapsprepError, match="appears twice"):
+        check_submission([_good(), _good()], {("i", "s")}, 12)
+
+
+def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(synth_root, tmp_path):
+    bad = tmp_path / "predictions.json"
+    bad.write_text(json.dumps([_good()]))
+    r = subprocess.run([sys.executable, "-c", "from pipeline.cli import main; main()", "metrics", "--submission",
+                        str(bad), "--split", "val", "--dataroot", str(synth_root)], capture_output=True, text=True)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "not an entry of this split" in lines[0]
+    assert not metrics_path(bad).exists()
