@@ -69,9 +69,9 @@ def run(out) -> None:
     for maps_of, name, model in (("all", "Capsule_rho", "capsule"), ("last", "Capsule_1", "capsule"),
                                  ("last", "States only", "states")):
         tr, inf = _model_rates(maps_of, name=model)
-        line = (f"model         {name:<12} train {tr:6.1f} samples/s | inference {inf:6.1f} samples/s | "
-                f"loader/train {max(rates.values()) / tr:5.0f}x (target >= 10x)")
-        if model == "capsule":
+        line = f"model         {name:<12} train {tr:6.1f} samples/s | inference {inf:6.1f} samples/s"
+        if model == "capsule":  # the states-only network trains faster than any loader that reads layers
+            line += f" | loader/train {max(rates.values()) / tr:5.0f}x (target >= 10x)"
             ref = _model_rates(maps_of, unfused=True)[0]
             line += f" | 4 separate stacks {ref:6.1f}/s: fused x{tr / ref:.2f}"
         print(line)
