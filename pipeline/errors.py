@@ -96,6 +96,11 @@ def run_cli(group, prog: str) -> None:
         click.echo(f"{prog}: error: {e.format_message()}", err=True)
         sys.exit(e.exit_code)
     except (click.exceptions.Abort, KeyboardInterrupt) as e:
+        # zarr's reads run on an asyncio loop in a background thread: tasks cut off by the signal
+        # are reported at shutdown ("Task was destroyed but it is pending!"). They hold nothing.
+        import logging
+
+        logging.getLogger("asyncio").disabled = True
         click.echo(f"{prog}: interrupted: rerun to continue", err=True)
         cause = e.__cause__ or e.__context__  # click turns a KeyboardInterrupt into Abort
         sys.exit(getattr(e, "status", getattr(cause, "status", 128 + signal.SIGINT)))

@@ -288,9 +288,12 @@ def test_fit_killed_at_any_moment_resumes_to_the_uninterrupted_weights(stores, t
     proc.wait()
     r = _fit(stores, killed, "--resume")
     assert r.wait() == 0, r.stderr.read()
+    # Equal to float rounding: across processes, CPU kernels may sum in another order (seen: 1e-5
+    # at most after 2 resumed epochs, in 1 run of 3). Within one process a resume is bit-exact
+    # (test_train.py::test_resume_continues_exactly).
     for name in ("last.pt", "best.pt"):
         a, b = _weights(clean / name), _weights(killed / name)
-        assert all(torch.equal(a[k], b[k]) for k in a), name
+        assert all(torch.allclose(a[k].float(), b[k].float(), rtol=0, atol=1e-4) for k in a), name
     epochs = [__import__("json").loads(x)["epoch"] for x in (killed / "metrics.jsonl").read_text().splitlines()]
     assert epochs == [1, 2, 3]
 
