@@ -48,9 +48,6 @@ def load_split(out, split: str, include_flagged: bool = False) -> SplitData:
                      np.asarray(stats["mean"], np.float32), np.asarray(stats["std"], np.float32), dict(grp.attrs))
 
 
-STD_FLOOR = 1e-6  # a constant state column (std 0) standardises to 0 instead of dividing by 0
-
-
 class ShardStream(IterableDataset):
     """Yields (row, layers uint8 [T,5,64,64], standardised states [T,5], target [F,2]) tuples.
 
@@ -61,7 +58,7 @@ class ShardStream(IterableDataset):
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
-                 rows: np.ndarray | None = None, std_floor: float = STD_FLOOR, augment: bool = False):
+                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool = False):
         self.path, self.s = data.path, data.shard_samples
         self.rows = np.asarray(data.rows if rows is None else rows)
         self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)

@@ -17,7 +17,7 @@ from pipeline.atomic import write_bytes, write_text
 from pipeline.errors import CapsprepError
 from pipeline.render import read_rows
 
-from .data import STD_FLOOR, ShardStream, SplitData, loader
+from .data import ShardStream, SplitData, loader
 from .health import dead_reason, format_health, measure
 from .metrics import ade_fde
 from .model import ModelConfig, get_model
@@ -204,7 +204,6 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     model = get_model(cfg.model)
-    model.set_standardisation(train_data.stats_mean, np.maximum(train_data.stats_std, STD_FLOOR))
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     start, best = 0, float("inf")
@@ -229,6 +228,7 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
 
     train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment,
                                rows=_subset(train_data, cfg.max_train_samples, cfg.seed))
+    model.set_standardisation(train_stream.mean, train_stream.std)  # what the states arrive standardised with
     val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False)
     val_true = targets_of(val_data, val_stream.rows)
     probe = health_batch(val_data)

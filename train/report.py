@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.baselines import read_baselines
 from pipeline.atomic import atomic_file, write_text
+from pipeline.baselines import read_baselines
 from pipeline.errors import CapsprepError
 
 from .data import ShardStream, load_split
@@ -24,10 +24,9 @@ def model_key(cfg) -> str:
     return cfg.model.name
 
 
-def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-             compare: tuple = ()) -> dict:
-    """The run's model on `split` (default: the version's test split), beside other runs (`compare`,
-    e.g. the states-only one) and the devkit's physics baselines, all on exactly the same samples."""
+def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64):
+    """(split, data, cfg, rows, predictions) of a run's model on `split` (default: the version's test
+    split), after checking that the run may report on it and was standardised like it."""
     run_dir = Path(run_dir)
     split = split or dataset_splits(out).test
     model, cfg = load_model(run_dir / checkpoint)
@@ -39,8 +38,17 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
         raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
                             f"the model with those of {trained_on['computed_on']}: rerun `capsprep states --split "
                             f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
-    stream = ShardStream(data, buffer=0, shuffle=False)
-    rows, pred = predict(model, stream, batch_size)
+    rows, pred = predict(model, ShardStream(data, buffer=0, shuffle=False), batch_size)
+    return split, data, cfg, rows, pred
+
+
+def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
+             compare: tuple = ()) -> dict:
+    """The run's model on `split` (default: the version's test split), beside other runs (`compare`,
+    e.g. the states-only one) and the devkit's physics baselines, all on exactly the same samples."""
+    run_dir = Path(run_dir)
+    split, data, cfg, rows, pred = run_predictions(out, run_dir, split, checkpoint, batch_size)
+    stream = ShardStream(data, buffer=0, shuffle=False)  # the same samples for the compared runs
     true = targets_of(data, rows)
     base = read_baselines(out, split, data.attrs["store_id"])
     preds = {model_key(cfg): pred}

@@ -16,9 +16,7 @@ import numpy as np
 from pipeline.atomic import write_text
 from pipeline.baselines import read_baselines
 
-from .data import ShardStream, load_split
-from .loop import load_model, predict
-from .splits import check_report_split, dataset_splits, run_record
+from .report import run_predictions
 
 
 def records(index, rows: np.ndarray, offsets: np.ndarray, probs: np.ndarray | None = None) -> list[dict]:
@@ -37,12 +35,7 @@ def submission_path(run_dir: Path, split: str, model: str | None = None) -> Path
 
 
 def run_predict(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64) -> dict:
-    run_dir = Path(run_dir)
-    split = split or dataset_splits(out).test
-    model, cfg = load_model(run_dir / checkpoint)
-    check_report_split(split, run_record(run_dir))
-    data = load_split(out, split, cfg.include_flagged)
-    rows, pred = predict(model, ShardStream(data, buffer=0, shuffle=False), batch_size)
+    split, data, cfg, rows, pred = run_predictions(out, run_dir, split, checkpoint, batch_size)
     written = {cfg.model.name: submission_path(run_dir, split)}
     write_text(written[cfg.model.name], json.dumps(records(data.index, rows, pred)))
     for name, p in read_baselines(out, split, data.attrs["store_id"]).items():
