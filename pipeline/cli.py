@@ -232,7 +232,9 @@ def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
               help="JSON list of serialised devkit Predictions (`capstrain predict` writes them).")
 @split_option
 def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: str) -> None:
-    """The prediction challenge's metrics (devkit compute_metrics, predict_2020_icra.json) -> SUBMISSION_metrics.json."""
+    """The prediction challenge's metrics (devkit compute_metrics, predict_2020_icra.json).
+
+    Writes SUBMISSION_metrics.json beside the submission."""
     from .challenge import metrics_table, run_metrics
 
     res = run_metrics(dataroot, version, submission, split)

@@ -117,7 +117,8 @@ def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Tabl
     try:
         table = pq.read_table(path, page_checksum_verification=True)
     except (OSError, pa.ArrowException) as e:
-        raise CapsprepError(f"{path} is damaged ({str(e).splitlines()[0]}): rerun `{missing_hint} --overwrite`") from None
+        first = str(e).splitlines()[0]
+        raise CapsprepError(f"{path} is damaged ({first}): rerun `{missing_hint} --overwrite`") from None
     try:
         sch.check(table.schema, meta["dims"], str(path))
     except schemas.SchemaError as e:

@@ -13,6 +13,7 @@ import numpy as np
 from . import store
 from .errors import CapsprepError
 
+
 def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
     try:
         table, meta = store.read_table(path, schema, hint)

@@ -29,14 +29,19 @@ from pipeline.lock import output_lock
 CLI = [sys.executable, "-c", "from pipeline.cli import main; main()"]
 
 
-def capsprep(*args, root: Path, out: Path, fsize: int | None = None, **kw) -> subprocess.CompletedProcess:
+def fsize_limit(nbytes: int | None):
+    """A preexec_fn: every write past `nbytes` in a file fails with EFBIG (None: no limit)."""
     def limit():
-        if fsize is not None:
+        if nbytes is not None:
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of being killed
-            resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+            resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
 
+    return limit
+
+
+def capsprep(*args, root: Path, out: Path, fsize: int | None = None, **kw) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, *args, "--dataroot", str(root), "--out", str(out)], capture_output=True,
-                          text=True, preexec_fn=limit, **kw)
+                          text=True, preexec_fn=fsize_limit(fsize), **kw)
 
 
 def digest(tree: Path) -> dict[str, str]:
@@ -105,7 +110,7 @@ def test_the_os_error_is_found_behind_a_library_error_and_named_in_words():
         try:
             raise OSError(errno.ENOSPC, "No space left on device", "/out/tracks/.val.parquet.tmp-1")
         except OSError:
-            raise ValueError("seek of closed file")
+            raise ValueError("seek of closed file")  # noqa: B904 -- implicit chaining, as pyarrow does
     except ValueError as e:
         err = os_error_in(e)
     assert describe_os_error(err) == "disk full (ENOSPC) at /out/tracks/.val.parquet.tmp-1"
@@ -327,12 +332,8 @@ def test_two_renders_at_once_one_refuses_and_the_store_equals_a_clean_run(stores
 
 
 def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(stores, tmp_path):
-    def limit():
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (256 * 1024, 256 * 1024))  # run files fit, a checkpoint does not
-
     run = tmp_path / "run"
     r = subprocess.run([*FIT, "--epochs", "1", "--out", str(stores), "--run-dir", str(run)], capture_output=True,
-                       text=True, preexec_fn=limit)
+                       text=True, preexec_fn=fsize_limit(256 * 1024))  # run files fit, a checkpoint does not
     assert r.returncode == 1 and "file too large" in one_line(r) and ".pt" in r.stderr
     assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)

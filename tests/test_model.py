@@ -9,8 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from train.capsules import ROUTINGS, route, squash
-from train.model import (CapsulePredictor, ModelConfig, PrimaryCapsules, UnfusedPrimaryCapsules, get_model,
-                         parameter_counts)
+from train.model import (
+    CapsulePredictor,
+    ModelConfig,
+    PrimaryCapsules,
+    UnfusedPrimaryCapsules,
+    get_model,
+    parameter_counts,
+)
 
 
 def test_parameter_counts_are_exactly_the_papers():

@@ -285,7 +285,8 @@ def lane_piece(lane, a: float, b: float) -> np.ndarray:
 def arcline_of(pts: np.ndarray, h0: float, h1: float, length: float) -> dict:
     """An arcline_path_3 record for a lane record: straight, or one arc of its mean curvature."""
     dh = math.remainder(h1 - h0, 2 * math.pi)
-    base = {"start_pose": [float(pts[0, 0]), float(pts[0, 1]), h0], "end_pose": [float(pts[-1, 0]), float(pts[-1, 1]), h1]}
+    base = {"start_pose": [float(pts[0, 0]), float(pts[0, 1]), h0],
+            "end_pose": [float(pts[-1, 0]), float(pts[-1, 1]), h1]}
     if abs(dh) < 1e-4:
         return {**base, "shape": "LSL", "radius": 999.0, "segment_length": [0.0, length, 0.0]}
     return {**base, "shape": "LSL" if dh > 0 else "RSR", "radius": length / abs(dh),
