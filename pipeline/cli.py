@@ -159,15 +159,18 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
               help="Worker processes; each writes whole shards.")
 @click.option("--shard-samples", type=click.IntRange(min=1), default=256, show_default=True)
 @click.option("--rotate", is_flag=True, help="Rotate chunks to the agent's heading (ablation; paper: global).")
+@click.option("--map-source", type=click.Choice(["raster", "polygons"]), default="raster", show_default=True,
+              help="raster: crop each chunk from the map drawn once (cached in OUT/map_cache); polygons: fill "
+                   "the polygons near each chunk (the reference).")
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
-           overwrite: bool) -> None:
+           map_source: str, overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
     from .config import RenderConfig
     from .render import run_render
 
-    cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate)
+    cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source)
     res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite)
     if res["written"] is None:
         click.echo(f"render {split}: up to date ({res['path']}); --overwrite to redo")

@@ -81,10 +81,22 @@ class RenderConfig:
     px_per_m: float = 3.0
     out_px: int = 64
     rotate_to_heading: bool = False  # paper: global orientation; [ours] rotation kept for ablation
-    shard_samples: int = 256  # samples per Zarr shard (one-sample chunks inside)
+    shard_samples: int = 256  # samples per Zarr shard
+    # [ours] samples per compressed chunk inside a shard: zarr decodes a one-sample chunk in ~0.26 ms,
+    # mostly overhead; 32 cut a shuffled epoch's reads ~5x and a single sample still reads in ~3 ms.
+    chunk_samples: int = 32
+    # [ours] "raster": chunks are crops of each map drawn once (map_cache.py); "polygons": each chunk
+    # fills the polygons near it (the reference the raster is checked against).
+    map_source: str = "raster"
     codec_level: int = 3  # zstd: binary layers are long runs; ~100x smaller, fast to decode
     min_drivable_frac: float = 0.0  # a vehicle chunk with drivable share <= this is flagged
     layer_names_out: tuple[str, ...] = field(default=("road_segment", "drivable_area", "lane", "walkway", "agent"))
+
+    def __post_init__(self):
+        if self.map_source not in ("raster", "polygons"):
+            raise ValueError(f"map_source must be 'raster' or 'polygons', got {self.map_source!r}")
+        if self.chunk_samples < 1:
+            raise ValueError(f"chunk_samples must be >= 1, got {self.chunk_samples}")
 
     @property
     def raw_px(self) -> int:

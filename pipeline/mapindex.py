@@ -36,7 +36,7 @@ class MapIndex:
         return (xy[..., 0] >= 0) & (xy[..., 1] >= 0) & (xy[..., 0] <= self.canvas[0]) & (xy[..., 1] <= self.canvas[1])
 
 
-def _rings(poly: Polygon) -> list[np.ndarray]:
+def polygon_rings(poly: Polygon) -> list[np.ndarray]:
     return [np.asarray(poly.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in poly.interiors]
 
 
@@ -54,7 +54,7 @@ def layer_polygons(nmap, layer: str) -> list[Polygon]:
 
 
 def index_polygons(name: str, polygons: dict[str, list[Polygon]], canvas: tuple[float, float]) -> MapIndex:
-    layers = {layer: LayerIndex(shapely.STRtree(polys), [_rings(p) for p in polys])
+    layers = {layer: LayerIndex(shapely.STRtree(polys), [polygon_rings(p) for p in polys])
               for layer, polys in polygons.items()}
     return MapIndex(name, layers, canvas)
 

@@ -4,11 +4,16 @@ Pixel convention, chosen to agree with the devkit's `get_map_mask`: pixel (r, c)
 samples the world point (x_min + c / ppm, y_max - r / ppm) ... mirrored from the devkit, whose row
 index grows with +y: our row 0 is the north edge (max y), column 0 the west edge (min x).
 Vertices keep sub-pixel precision (cv2.fillPoly with `shift`), where the devkit rounds them.
+
+Two ways to a chunk, same convention: fill the polygons near it (`render_chunk`, the reference), or
+cut it out of a whole-map raster drawn once on a global lattice (`Lattice`, `crop_chunk`): a slice
+when the chunk's pixels fall on that lattice, else a bilinear warp thresholded back to binary.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -45,14 +50,6 @@ def fill_polygons(canvas: np.ndarray, rings: list[list[np.ndarray]], centre, ext
         cv2.fillPoly(canvas, pts, 255, lineType=cv2.LINE_8, shift=SHIFT)
 
 
-def box_corners(centre: tuple[float, float], length: float, width: float, yaw: float) -> np.ndarray:
-    """Corners of an oriented box (world coords), length along the heading."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    fwd, left = np.array([c, s]) * length / 2, np.array([-s, c]) * width / 2
-    p = np.asarray(centre, dtype=float)
-    return np.stack([p + fwd + left, p - fwd + left, p - fwd - left, p + fwd - left])
-
-
 def render_chunk(layer_rings: list[list[list[np.ndarray]]], centre: tuple[float, float], agent_yaw: float,
                  agent_lw: tuple[float, float], extent: float, ppm: float, out_px: int,
                  rotate: bool = False) -> np.ndarray:
@@ -66,15 +63,148 @@ def render_chunk(layer_rings: list[list[list[np.ndarray]]], centre: tuple[float,
     out = np.zeros((len(layer_rings) + 1, raw, raw), np.uint8)
     for i, rings in enumerate(layer_rings):
         fill_polygons(out[i], rings, centre, extent, ppm, angle)
-    # fillPoly paints boundary pixels (as the devkit's masks do), which grows a shape by half a
-    # pixel all round; the agent's box is inset by that much so that its area is length x width.
-    inset = 1.0 / ppm
-    corners = box_corners(centre, max(agent_lw[0] - inset, 0.0), max(agent_lw[1] - inset, 0.0), agent_yaw)
-    fill_polygons(out[-1], [[corners]], centre, extent, ppm, angle)
+    out[-1] = agent_boxes(np.array([centre], float), np.array([agent_yaw]), agent_lw, extent, ppm, rotate)[0]
+    return to_out_px(out, out_px)
+
+
+def agent_boxes(centres: np.ndarray, yaws: np.ndarray, agent_lw: tuple[float, float], extent: float, ppm: float,
+                rotate: bool = False) -> np.ndarray:
+    """[T, raw, raw] uint8: the agent's box in each of T chunks centred on it (all-zero where the pose
+    is not finite), its corners computed for all T at once.
+
+    fillPoly paints boundary pixels (as the devkit's masks do), which grows a shape by half a
+    pixel all round; the box is inset by that much so that its area is length x width.
+    """
+    raw = int(round(2 * extent * ppm))
+    hl, hw = max(agent_lw[0] - 1.0 / ppm, 0.0) / 2, max(agent_lw[1] - 1.0 / ppm, 0.0) / 2
+    yaws = np.asarray(yaws, float)
+    c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+    f, lf = np.array([1.0, -1.0, -1.0, 1.0]) * hl, np.array([1.0, 1.0, -1.0, -1.0]) * hw
+    dx, dy = f * c - lf * s, f * s + lf * c  # corners about the centre: +-forward +-left
+    if rotate:  # world turned by -(yaw - pi/2) about the centre, as world_to_pixel does
+        ca, sa = np.cos(-(yaws - math.pi / 2))[:, None], np.sin(-(yaws - math.pi / 2))[:, None]
+        dx, dy = dx * ca - dy * sa, dx * sa + dy * ca
+    pts = np.round(np.stack([(dx + extent) * ppm, (extent - dy) * ppm - 1.0], axis=-1) * SCALE)
+    ok = np.isfinite(pts).all(axis=(1, 2)) & np.isfinite(np.asarray(centres, float)).all(axis=1)
+    pts = np.where(ok[:, None, None], pts, 0).astype(np.int32)
+    out = np.zeros((len(yaws), raw, raw), np.uint8)
+    for t in np.flatnonzero(ok):
+        cv2.fillPoly(out[t], [pts[t]], 255, lineType=cv2.LINE_8, shift=SHIFT)
+    return out
+
+
+def to_out_px(layers: np.ndarray, out_px: int) -> np.ndarray:
+    """[L, raw, raw] -> [L, out_px, out_px] by nearest neighbour, which keeps the layers binary (the
+    paper's sparse images); cv2's INTER_NEAREST source index floor(i * raw / out_px)."""
+    raw = layers.shape[-1]
     if raw == out_px:
-        return out
-    # Nearest neighbour keeps the layers binary (the paper's sparse images).
-    return np.stack([cv2.resize(m, (out_px, out_px), interpolation=cv2.INTER_NEAREST) for m in out])
+        return layers
+    return layers[:, _nearest(raw, out_px)][:, :, _nearest(raw, out_px)]
+
+
+def _nearest(raw: int, out_px: int) -> np.ndarray:
+    return np.floor(np.arange(out_px) * (raw / out_px)).astype(np.intp)
+
+
+def agent_layer(centre: tuple[float, float], agent_yaw: float, agent_lw: tuple[float, float], extent: float,
+                ppm: float, out_px: int, rotate: bool = False) -> np.ndarray:
+    """[out_px, out_px] uint8: the agent's box alone, as `render_chunk` draws it."""
+    return render_chunk([], centre, agent_yaw, agent_lw, extent, ppm, out_px, rotate)[0]
+
+
+@dataclass(frozen=True)
+class Lattice:
+    """The pixel lattice of a whole-map raster, on the chunks' convention: pixel (R, C) samples the
+    world point ((col0 + C) / ppm, (row0 - R - 1) / ppm). col0 and row0 are integers, so a chunk
+    whose centre is a multiple of 1/ppm is a plain slice of it."""
+
+    ppm: float
+    col0: int
+    row0: int
+    height: int
+    width: int
+
+    @classmethod
+    def covering(cls, bounds: tuple[float, float, float, float], ppm: float, pad_px: int = 2) -> Lattice:
+        """The smallest lattice holding (x_min, y_min, x_max, y_max), plus `pad_px` empty pixels all round."""
+        x0, y0, x1, y1 = bounds
+        col0, row0 = math.floor(x0 * ppm) - pad_px, math.ceil(y1 * ppm) + pad_px
+        return cls(ppm, col0, row0, row0 - (math.floor(y0 * ppm) - pad_px), math.ceil(x1 * ppm) + pad_px - col0)
+
+
+SUPERSAMPLE = 3  # fine pixels per raster pixel, per axis, when drawing a whole-map raster
+
+
+def rasterise_tile(rings: list[list[np.ndarray]], lat: Lattice, r0: int, c0: int, size: int) -> np.ndarray:
+    """[size, size] uint8 coverage of pixels r0.., c0.. of the whole-map raster of these polygons.
+
+    Why coverage, not a binary mask: a chunk whose centre is off the lattice is a bilinear warp of
+    this raster thresholded at half, and a warp of coverage keeps where each edge lies within the
+    pixel (a warp of a binary mask moves edges by up to half a pixel). The polygons are drawn 3x
+    finer, grown by one fine pixel and averaged: fillPoly paints the pixels a sloped edge crosses,
+    so `render_chunk`'s shapes are a little fatter than the polygons, and one fine pixel of growth
+    is what matches them best (measured, walkway IoU against `get_map_mask`: 0.983 grown, 0.959
+    not). Axis-aligned edges on the lattice stay exact: coverage > half <=> `render_chunk`'s pixel.
+    """
+    s = SUPERSAMPLE
+    # Fine pixel (s r + s // 2, s c + s // 2) is raster pixel (r, c): the fine lattice's origin moves by s // 2.
+    fine = Lattice(lat.ppm * s, s * (lat.col0 + c0) - s // 2, s * (lat.row0 - r0) - s // 2, size * s, size * s)
+    half = size * s / (2 * fine.ppm)
+    canvas = np.zeros((size * s, size * s), np.uint8)
+    fill_polygons(canvas, rings, (fine.col0 / fine.ppm + half, fine.row0 / fine.ppm - half), half, fine.ppm)
+    canvas = cv2.dilate(canvas, np.ones((3, 3), np.uint8))  # one fine pixel: see above
+    return cv2.resize(canvas, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def chunk_transform(lat: Lattice, centre: tuple[float, float], extent: float, angle: float = 0.0) -> np.ndarray:
+    """2x3 affine map from a chunk's pixel (col, row) to the whole-map raster's (C, R).
+
+    The inverse of `world_to_pixel`: chunk pixel (c, r) is the local point (c / ppm - extent,
+    extent - (r + 1) / ppm) turned by `angle`, then moved to `centre`.
+    """
+    e = extent * lat.ppm
+    co, si = math.cos(angle), math.sin(angle)
+    tx = centre[0] * lat.ppm - lat.col0 - co * e - si * (e - 1)
+    ty = lat.row0 - centre[1] * lat.ppm - 1 + si * e - co * (e - 1)
+    return np.array([[co, si, tx], [-si, co, ty]])
+
+
+def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], extent: float,
+               angle: float = 0.0) -> np.ndarray:
+    """[raw, raw, L] uint8 (0 / 255) chunk of a whole-map coverage raster [H, W, L].
+
+    North-up with the chunk's pixels on the lattice: a slice, thresholded at half. Otherwise a
+    bilinear warp of the few pixels under the chunk, thresholded at half. Outside the raster is
+    empty (the lattice covers every polygon).
+    """
+    raw = int(round(2 * extent * lat.ppm))
+    m = chunk_transform(lat, centre, extent, angle)
+    (a, b, tx), (c, d, ty) = m.tolist()
+    ix, iy = round(tx), round(ty)
+    if (angle == 0.0 and abs(tx - ix) < 1e-6 and abs(ty - iy) < 1e-6
+            and 0 <= ix <= lat.width - raw and 0 <= iy <= lat.height - raw):
+        return _binary(raster[iy:iy + raw, ix:ix + raw], raster.shape[2])
+    # Only the pixels under the chunk are handed to cv2 (its remap indexes with 16-bit ints).
+    x0 = max(math.floor(tx + min(0.0, a * raw) + min(0.0, b * raw)) - 1, 0)
+    y0 = max(math.floor(ty + min(0.0, c * raw) + min(0.0, d * raw)) - 1, 0)
+    x1 = min(math.ceil(tx + max(0.0, a * raw) + max(0.0, b * raw)) + 2, lat.width)
+    y1 = min(math.ceil(ty + max(0.0, c * raw) + max(0.0, d * raw)) + 2, lat.height)
+    n = raster.shape[2]
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros((raw, raw, n), np.uint8)
+    m[0, 2] -= x0
+    m[1, 2] -= y0
+    win = raster[y0:y1, x0:x1]
+    parts = [cv2.warpAffine(win[:, :, k:k + 4], m, (raw, raw), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(raw, raw, -1)
+             for k in range(0, n, 4)]  # cv2 warps up to 4 channels at once
+    return _binary(parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2), n)
+
+
+def _binary(coverage: np.ndarray, n: int) -> np.ndarray:
+    """Coverage above half -> 255 (cv2 drops a single channel; put it back)."""
+    out = cv2.threshold(coverage, 127, 255, cv2.THRESH_BINARY)[1]
+    return out.reshape(*out.shape[:2], n)
 
 
 def centre_index(extent: float, ppm: float, out_px: int) -> tuple[float, float]:

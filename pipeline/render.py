@@ -22,10 +22,12 @@ from . import __version__, dataset, shards, store
 from .config import RenderConfig
 from .errors import CapsprepError
 from .mapcheck import MAP_ISSUES, map_issue
-from .raster import render_chunk
+from .raster import agent_boxes, crop_chunk, render_chunk, to_out_px
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
-_MAPS: dict = {}  # map name -> ((dataroot, layers), MapIndex), built once per process, inherited by forks
+MAP_SOURCES = ("raster", "polygons")
+# map name -> (how it was loaded, MapRaster or MapIndex): loaded once per process, inherited by forks
+_MAPS: dict = {}
 
 
 def store_path(out, split: str) -> Path:
@@ -40,23 +42,30 @@ def partial_path(out, split: str) -> Path:
     return Path(out) / "render" / f".{split}.zarr.partial"
 
 
-def load_maps(dataroot, names: list[str], layers: tuple[str, ...], progress: bool = True) -> None:
-    """Load and index each map at most once per process (forked workers inherit them).
+def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress: bool = True) -> None:
+    """Load each map at most once per process (forked workers inherit them): its cached raster
+    (`map_cache.py`, built on first use) or, with map_source "polygons", its STRtree-indexed polygons.
 
     Real map-expansion files are 50-150 MB and take the devkit seconds each, so say which and how long.
     """
+    from . import map_cache
     from . import nusc as door
     from .mapindex import build_map_index
 
-    todo = [n for n in names if _MAPS.get(n, (None,))[0] != (str(Path(dataroot).resolve()), layers)]
+    how = (str(Path(dataroot).resolve()), cfg.map_layers, cfg.map_source, cfg.px_per_m,
+           str(out) if cfg.map_source == "raster" else None)
+    todo = [n for n in names if _MAPS.get(n, (None,))[0] != how]
     if not todo:
         return
     t0 = time.perf_counter()
     if progress:
-        print(f"loading maps: {', '.join(todo)} ...", end="", flush=True)
+        print(f"loading maps ({cfg.map_source}): {', '.join(todo)} ...", end="", flush=True)
     for name in todo:
-        _MAPS[name] = ((str(Path(dataroot).resolve()), layers),
-                       build_map_index(door.open_map(Path(dataroot), name), layers))
+        if cfg.map_source == "raster":
+            m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress)
+        else:
+            m = build_map_index(door.open_map(Path(dataroot), name), cfg.map_layers)
+        _MAPS[name] = (how, m)
     if progress:
         print(f" {time.perf_counter() - t0:.1f} s", flush=True)
 
@@ -65,8 +74,26 @@ def _map(name: str):
     return _MAPS[name][1]
 
 
-def render_sample(mi, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig):
-    """[T, 5, P, P] layers of one sample: a chunk per observed step, centred on that step's position."""
+def render_sample(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig):
+    """[T, 5, P, P] layers of one sample: a chunk per observed step, centred on that step's position.
+
+    :param m: the map as a `MapRaster` (chunks are crops of it) or a `MapIndex` (polygons are filled).
+    """
+    if not hasattr(m, "lattice"):
+        return _render_polygons(m, past_xy, past_yaw, size_wlh, cfg)
+    nl, raw, t_n = len(cfg.map_layers), cfg.raw_px, len(past_xy)
+    out = np.zeros((t_n, nl + 1, raw, raw), np.uint8)
+    ok = np.isfinite(past_xy).all(axis=1) & np.isfinite(past_yaw)
+    for t in np.flatnonzero(ok):
+        centre = (float(past_xy[t, 0]), float(past_xy[t, 1]))
+        angle = (float(past_yaw[t]) - np.pi / 2) if cfg.rotate_to_heading else 0.0  # as render_chunk turns it
+        out[t, :nl] = crop_chunk(m.pixels, m.lattice, centre, cfg.extent_m, angle).transpose(2, 0, 1)
+    out[:, nl] = agent_boxes(past_xy, past_yaw, (float(size_wlh[1]), float(size_wlh[0])), cfg.extent_m,
+                             cfg.px_per_m, cfg.rotate_to_heading)
+    return to_out_px(out.reshape(-1, raw, raw), cfg.out_px).reshape(t_n, nl + 1, cfg.out_px, cfg.out_px)
+
+
+def _render_polygons(mi, past_xy, past_yaw, size_wlh, cfg: RenderConfig):
     half = cfg.extent_m * (1.5 if cfg.rotate_to_heading else 1.0) + 1.0
     out = np.zeros((len(past_xy), len(cfg.map_layers) + 1, cfg.out_px, cfg.out_px), np.uint8)
     for t, (c, yaw) in enumerate(zip(past_xy, past_yaw)):
@@ -107,7 +134,7 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
     t, f, p, nl = dims["T"], dims["F"], cfg.out_px, len(cfg.layer_names_out)
     group = zarr.open_group(path, mode="w", attributes=attrs)
     comp = [ZstdCodec(level=cfg.codec_level), Crc32cCodec()]  # a checksum on every chunk (and shard index)
-    group.create_array("layers", shape=(n, t, nl, p, p), dtype="uint8", chunks=(1, t, nl, p, p),
+    group.create_array("layers", shape=(n, t, nl, p, p), dtype="uint8", chunks=(min(cfg.chunk_samples, s), t, nl, p, p),
                        shards=(s, t, nl, p, p), compressors=comp, fill_value=0)
     for name, shape, dtype in (("states", (t, 5), "float32"), ("target", (f, 2), "float32"),
                                ("history_len", (), "int8"), ("origin", (3,), "float64"), ("issue", (), "int8")):
@@ -136,14 +163,15 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     n = len(meta_cols)
     if n == 0:
         raise CapsprepError(f"split {split} has no samples to render")
-    load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg.map_layers, progress)
+    load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg, out, progress)
 
     s = cfg.shard_samples
     n_shards = (n + s - 1) // s
     attrs = {"schema": "render_store", "schema_version": schemas.load_doc("render_store")["version"],
              "code_version": __version__, "config": cfg.to_dict(), "layer_names": list(cfg.layer_names_out),
              "px_per_m": cfg.px_per_m, "extent_m": cfg.extent_m, "out_px": cfg.out_px, "split": split,
-             "n": n, "shard_samples": s, "stats": df_meta["stats"], "dims": df_meta["dims"],
+             "n": n, "shard_samples": s, "chunk_samples": min(cfg.chunk_samples, s), "map_source": cfg.map_source,
+             "stats": df_meta["stats"], "dims": df_meta["dims"],
              "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
              "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
     shards.open_partial(partial, inputs_hash, overwrite, lambda p: _create_store(p, n, df_meta["dims"], cfg, attrs))

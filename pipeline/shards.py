@@ -33,7 +33,11 @@ def commit_shard(partial: Path, shard: int, lo: int, arrays: dict[str, np.ndarra
         for name in order:
             (tmp / name).mkdir(parents=True)
             shutil.copy(partial / name / "zarr.json", tmp / name / "zarr.json")
-            arr = zarr.open_array(tmp / name, mode="r+", config={"write_empty_chunks": True})
+            # Every chunk is written, none compared with the fill value first: that comparison (zarr
+            # makes it per inner chunk unless told not to, and open_array's config= does not tell it)
+            # cost more than compressing (measured: 270 vs 43 us per render sample).
+            with zarr.config.set({"array.write_empty_chunks": True}):
+                arr = zarr.open_array(tmp / name, mode="r+")
             arr[lo:lo + len(arrays[name])] = arrays[name]
         for name in order:
             key = _shard_key(partial, name, shard)

@@ -67,11 +67,11 @@ def processed(synth_root, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def rendered(processed, synth_root):
-    """render of mini_val (small) on top of `processed`."""
+    """render of mini_val (small) on top of `processed`: shards of 32 samples, chunks of 8 inside."""
     from pipeline.config import RenderConfig
     from pipeline.render import run_render
 
-    run_render(synth_root, processed, "mini_val", RenderConfig(shard_samples=32), progress=False)
+    run_render(synth_root, processed, "mini_val", RenderConfig(shard_samples=32, chunk_samples=8), progress=False)
     return processed
 
 

@@ -131,7 +131,8 @@ def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):
     grp, index = open_store(rendered, "mini_val")
     n = len(index)
     assert grp["layers"].shape == (n, 5, 5, 64, 64) and grp["layers"].dtype == np.uint8
-    assert grp["layers"].chunks == (1, 5, 5, 64, 64) and grp["layers"].shards == (32, 5, 5, 64, 64)
+    assert grp["layers"].chunks == (8, 5, 5, 64, 64) and grp["layers"].shards == (32, 5, 5, 64, 64)
+    assert grp.attrs["chunk_samples"] == 8 and grp.attrs["map_source"] == "raster"
     assert grp["states"].shape == (n, 5, 5) and grp["target"].shape == (n, 12, 2)
     assert grp.attrs["layer_names"] == ["road_segment", "drivable_area", "lane", "walkway", "agent"]
     assert grp.attrs["stats"]["computed_on"] == "train"

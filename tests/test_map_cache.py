@@ -1,0 +1,186 @@
+"""The per-map raster cache: chunks cut from each map drawn once agree with the polygons and the devkit;
+the cache is keyed, checked and rebuilt, never read stale or damaged."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+import zarr
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.geometry import box
+
+from pipeline import map_cache
+from pipeline.config import RenderConfig
+from pipeline.mapindex import build_map_index
+from pipeline.raster import Lattice, agent_boxes, crop_chunk, rasterise_tile, render_chunk, to_out_px
+from pipeline.render import open_store, run_render
+
+LAYERS = RenderConfig().map_layers
+
+
+def _rings(polys):
+    return [[np.asarray(p.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in p.interiors] for p in polys]
+
+
+def _iou(a, b):
+    u = (a | b).sum()
+    return 1.0 if u == 0 else (a & b).sum() / u
+
+
+@pytest.fixture(scope="module")
+def cached(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cache")
+    return out, {m: map_cache.open_map_raster(synth_root, out, m, LAYERS, 3.0, progress=False)
+                 for m in ("boston-seaport", "singapore-onenorth")}
+
+
+@given(st.integers(-25, 25), st.integers(-25, 25), st.integers(1, 40), st.integers(1, 40),
+       st.integers(-6, 6), st.integers(-6, 6))
+@settings(max_examples=40, deadline=None)
+def test_a_chunk_on_the_lattice_is_the_polygons_chunk_pixel_for_pixel(x0, y0, w, h, dx, dy):
+    # Rectangles with vertices on the lattice, a chunk centre on it: the slice equals render_chunk.
+    ppm = 3.0
+    rect = box(x0 / ppm, y0 / ppm, (x0 + w) / ppm, (y0 + h) / ppm)
+    lat = Lattice.covering((-30.0, -30.0, 30.0, 30.0), ppm)
+    cov = rasterise_tile(_rings([rect]), lat, 0, 0, max(lat.height, lat.width))[:lat.height, :lat.width, None]
+    centre = (dx / ppm, dy / ppm)
+    ours = crop_chunk(cov, lat, centre, 10.0)[:, :, 0]
+    ref = render_chunk([_rings([rect])], centre, 0.0, (0.0, 0.0), 10.0, ppm, 60)[0]
+    np.testing.assert_array_equal(ours, ref)
+
+
+def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, maps, cached):
+    _, rasters = cached
+    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet")
+    ious = []
+    for r in df.itertuples():
+        mr = rasters[r.map_name]
+        for c in np.stack(r.past_xy):
+            c = (float(c[0]), float(c[1]))
+            ours = crop_chunk(mr.pixels, mr.lattice, c, 10.0).transpose(2, 0, 1)
+            devkit = maps[r.map_name].get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1]
+            ious.append([_iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
+    mean = np.mean(ious, axis=0)
+    assert np.all(mean >= 0.97), dict(zip(LAYERS, mean))
+
+
+def test_heading_up_chunks_agree_with_the_turned_polygons(processed, maps, cached):
+    _, rasters = cached
+    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet").iloc[:20]
+    idx = {m: build_map_index(maps[m], LAYERS) for m in df.map_name.unique()}
+    ious = []
+    for r in df.itertuples():
+        mr = rasters[r.map_name]
+        for c, yaw in zip(np.stack(r.past_xy), r.past_yaw):
+            c = (float(c[0]), float(c[1]))
+            ref = render_chunk([idx[r.map_name].query(layer, c, 16.0) for layer in LAYERS], c, yaw, (0.0, 0.0),
+                               10.0, 3.0, 60, rotate=True)
+            ours = crop_chunk(mr.pixels, mr.lattice, c, 10.0, yaw - math.pi / 2).transpose(2, 0, 1)
+            ious.append([_iou(ours[i] > 0, ref[i] > 0) for i in range(4)])
+    mean = np.mean(ious, axis=0)
+    # Two resamplings (map lattice, then the turned chunk): thin walkways lose most (measured 0.94-0.95).
+    assert np.all(mean[:3] >= 0.97) and mean[3] >= 0.9, dict(zip(LAYERS, mean))
+
+
+def test_outside_the_map_raster_is_empty_and_the_edge_is_cut_cleanly():
+    lat = Lattice.covering((0.0, 0.0, 30.0, 30.0), 3.0)
+    cov = np.full((lat.height, lat.width, 4), 255, np.uint8)
+    assert not crop_chunk(cov, lat, (500.0, 500.0), 10.0).any()
+    half = crop_chunk(cov, lat, (-0.1, 15.0), 10.0)  # the raster's west edge through the middle
+    assert half[:, :25].max() == 0 and half[:, 35:].min() == 255
+
+
+def test_nearest_resize_and_agent_boxes_match_what_they_replace():
+    rng = np.random.default_rng(0)
+    img = (rng.random((5, 60, 60)) > 0.5).astype(np.uint8) * 255
+    ref = np.stack([cv2.resize(m, (64, 64), interpolation=cv2.INTER_NEAREST) for m in img])
+    np.testing.assert_array_equal(to_out_px(img, 64), ref)
+    xy, yaw = rng.uniform(-50, 50, (6, 2)), rng.uniform(-3, 3, 6)
+    xy[2] = np.nan  # a non-finite pose draws nothing
+    boxes = agent_boxes(xy, yaw, (4.5, 1.9), 10.0, 3.0)
+    assert not boxes[2].any()
+    for t in (0, 1, 3):
+        one = render_chunk([], (float(xy[t, 0]), float(xy[t, 1])), float(yaw[t]), (4.5, 1.9), 10.0, 3.0, 60)[0]
+        np.testing.assert_array_equal(boxes[t], one)
+
+
+def test_a_map_built_in_small_tiles_equals_one_built_in_one_tile(synth_root, cached, tmp_path, monkeypatch):
+    _, rasters = cached
+    monkeypatch.setattr(map_cache, "TILE_PX", 300)  # ~50 tiles: a city map's tiling, on the embedded map
+    tiled = map_cache.open_map_raster(synth_root, tmp_path, "boston-seaport", LAYERS, 3.0, progress=False)
+    whole = rasters["boston-seaport"]
+    assert tiled.lattice == whole.lattice
+    diff = (tiled.pixels > 127) != (whole.pixels > 127)
+    assert diff.mean() < 1e-5, diff.sum()  # fillPoly walks clipped sloped edges from other starts: a few pixels
+
+
+def test_the_cache_is_reused_and_rebuilt_for_another_map_file_or_resolution(synth_root, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(synth_root / "maps", root / "maps")
+    out = tmp_path / "out"
+    first = map_cache.open_map_raster(root, out, "singapore-onenorth", LAYERS, 3.0, progress=False)
+    files = sorted(p.name for p in (out / "map_cache").iterdir())
+    stamp = (out / "map_cache" / files[0]).stat().st_mtime_ns
+    again = map_cache.open_map_raster(root, out, "singapore-onenorth", LAYERS, 3.0, progress=False)
+    assert sorted(p.name for p in (out / "map_cache").iterdir()) == files
+    assert (out / "map_cache" / files[0]).stat().st_mtime_ns == stamp  # not rebuilt
+    np.testing.assert_array_equal(first.pixels, again.pixels)
+    other = map_cache.open_map_raster(root, out, "singapore-onenorth", LAYERS, 2.0, progress=False)
+    assert other.lattice.ppm == 2.0 and len(list((out / "map_cache").glob("*.npy"))) == 2  # both kept
+    # Another map file (an edit: one polygon moved): another key; the old 3 px/m cache is stale, removed.
+    path = root / "maps" / "expansion" / "singapore-onenorth.json"
+    obj = json.loads(path.read_text())
+    obj["node"][0]["x"] += 5.0
+    path.write_text(json.dumps(obj))
+    moved = map_cache.open_map_raster(root, out, "singapore-onenorth", LAYERS, 3.0, progress=False)
+    names = sorted(p.name for p in (out / "map_cache").glob("*.npy"))
+    assert len(names) == 2 and files[1] not in names  # the 2 px/m one and the new 3 px/m one
+    assert moved.lattice.ppm == 3.0
+    assert capsys.readouterr().err == ""  # a new key is not damage: no note
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_a_damaged_cache_is_rebuilt_with_a_note_never_read(synth_root, tmp_path, capsys, damage):
+    good = map_cache.open_map_raster(synth_root, tmp_path, "singapore-onenorth", LAYERS, 3.0, progress=False)
+    want = np.array(good.pixels)
+    del good
+    npy = next((tmp_path / "map_cache").glob("*.npy"))
+    data = bytearray(npy.read_bytes())
+    if damage == "truncate":
+        npy.write_bytes(bytes(data[: len(data) // 2]))
+    else:
+        data[len(data) // 2 + 7] ^= 0xFF
+        npy.write_bytes(bytes(data))
+    again = map_cache.open_map_raster(synth_root, tmp_path, "singapore-onenorth", LAYERS, 3.0, progress=False)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rebuilding" in err[0] and npy.name in err[0]
+    np.testing.assert_array_equal(again.pixels, want)
+
+
+def test_a_raster_render_agrees_with_the_polygons_render(processed, synth_root, tmp_path):
+    import shutil
+
+    shutil.copytree(processed / "states", tmp_path / "states")
+    stores = {}
+    for source in ("polygons", "raster"):
+        out = tmp_path / source
+        shutil.copytree(tmp_path / "states", out / "states")
+        run_render(synth_root, out, "mini_val", RenderConfig(shard_samples=32, map_source=source), progress=False)
+        stores[source] = open_store(out, "mini_val")
+    (a, ia), (b, ib) = stores["polygons"], stores["raster"]
+    assert a.attrs["map_source"] == "polygons" and b.attrs["map_source"] == "raster"
+    la, lb = a["layers"][:] > 0, b["layers"][:] > 0
+    ious = [_iou(la[:, :, i], lb[:, :, i]) for i in range(4)]
+    assert min(ious) >= 0.97, ious
+    np.testing.assert_array_equal(la[:, :, 4], lb[:, :, 4])  # the agent is drawn the same way
+    assert (ia.map_issue == ib.map_issue).mean() >= 0.98
+    for name in ("states", "target", "origin", "history_len"):
+        np.testing.assert_array_equal(zarr.open_group(a.store_path, mode="r")[name][:], b[name][:])
