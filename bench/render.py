@@ -1,7 +1,12 @@
-"""Benchmark: render (STRtree + fillPoly) against the devkit's get_map_mask for the same chunks.
+"""Benchmark: map layers per chunk and the render stage, each against a reference in the same run.
 
-On the embedded maps and on a city-sized map (thousands of lanes), single process; plus
-run_render with 1 and 2 workers, and the devkit's InputRepresentation per sample.
+- map layers (4 per chunk): crops of the cached map raster (`map_cache.py`, the default) and the
+  polygon path (STRtree + fillPoly, `--map-source polygons`), against the devkit's `get_map_mask`
+  for the same chunks, with each layer's IoU against `get_map_mask`; on the embedded maps and on a
+  city-sized map (thousands of lanes);
+- the cache's build time per map;
+- the render stage on 1 and 2 workers, raster against polygons;
+- the devkit's InputRepresentation per sample, against the whole stage.
 """
 
 from __future__ import annotations
@@ -13,60 +18,69 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import map_cache
 from pipeline import nusc as door
 from pipeline.config import RenderConfig
 from pipeline.mapindex import build_map_index
-from pipeline.raster import render_chunk
+from pipeline.raster import crop_chunk, render_chunk
 
 LAYERS = RenderConfig().map_layers
 
 
-def _chunks_ratio(nmap, centres: np.ndarray, label: str) -> dict:
+def _time(fn, centres, repeat: int = 3) -> float:
+    """Best of `repeat` passes, seconds per chunk."""
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for c in centres:
+            fn((float(c[0]), float(c[1])))
+        best = min(best, (time.perf_counter() - t0) / len(centres))
+    return best
+
+
+def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label: str) -> dict:
+    nmap = door.open_map(dataroot, name)
+    t0 = time.perf_counter()
+    mr = map_cache.open_map_raster(dataroot, out, name, LAYERS, 3.0, progress=False)
+    build = time.perf_counter() - t0
     mi = build_map_index(nmap, LAYERS)
-    t0 = time.perf_counter()
-    for c in centres:
-        c = (float(c[0]), float(c[1]))
-        render_chunk([mi.query(layer, c, 11.0) for layer in LAYERS], c, 0.0, (4.5, 1.9), 10.0, 3.0, 64)
-    ours = (time.perf_counter() - t0) / len(centres)
-    n_ref = max(5, min(len(centres), int(3.0 / max(ours * 40, 1e-3))))
-    t0 = time.perf_counter()
+    ours = _time(lambda c: crop_chunk(mr.pixels, mr.lattice, c, 10.0), centres)
+    poly = _time(lambda c: render_chunk([mi.query(layer, c, 11.0) for layer in LAYERS], c, 0.0, (0.0, 0.0),
+                                        10.0, 3.0, 60), centres[:200], repeat=1)
+    n_ref = max(5, min(len(centres), int(3.0 / max(poly * 40, 1e-3))))
+    ref = _time(lambda c: nmap.get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60)), centres[:n_ref], 1)
+    inter, union = np.zeros(4), np.zeros(4)
     for c in centres[:n_ref]:
-        nmap.get_map_mask((float(c[0]), float(c[1]), 20, 20), 0, list(LAYERS), (60, 60))
-    ref = (time.perf_counter() - t0) / n_ref
-    n_lanes = len(nmap.lane) + len(nmap.lane_connector)
-    print(f"render chunk  {label:<28} {n_lanes:>6} lanes | ours {ours * 1e3:6.2f} ms | get_map_mask "
-          f"{ref * 1e3:7.2f} ms | ratio {ref / ours:6.1f}x (target >= 50x on the city map)")
-    return {"ours_ms": ours * 1e3, "ref_ms": ref * 1e3, "ratio": ref / ours}
-
-
-def _time_chunks(mi, centres) -> float:
-    t0 = time.perf_counter()
-    for c in centres:
         c = (float(c[0]), float(c[1]))
-        render_chunk([mi.query(layer, c, 11.0) for layer in LAYERS], c, 0.0, (4.5, 1.9), 10.0, 3.0, 64)
-    return (time.perf_counter() - t0) / len(centres)
+        dk = nmap.get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1] > 0
+        got = crop_chunk(mr.pixels, mr.lattice, c, 10.0).transpose(2, 0, 1) > 0
+        inter += (dk & got).sum(axis=(1, 2))
+        union += (dk | got).sum(axis=(1, 2))
+    iou = inter / np.maximum(union, 1)
+    n_lanes = len(nmap.lane) + len(nmap.lane_connector)
+    print(f"map layers    {label:<26} {n_lanes:>5} lanes | cached raster {ours * 1e3:5.3f} ms/chunk | polygons "
+          f"{poly * 1e3:5.2f} ms ({poly / ours:4.1f}x) | get_map_mask {ref * 1e3:7.2f} ms ({ref / ours:6.0f}x; "
+          f"target >= 1000x on the city map) | IoU vs get_map_mask "
+          + " ".join(f"{layer.split('_')[0]} {v:.3f}" for layer, v in zip(LAYERS, iou)))
+    print(f"map cache     {label:<26} {mr.lattice.height}x{mr.lattice.width} px x {len(LAYERS)} layers, "
+          f"{mr.pixels.nbytes / 1e6:.0f} MB | built in {build:.1f} s")
+    return {"ms": ours * 1e3, "iou": iou}
 
 
-def _size_independence(nmap, centres: np.ndarray) -> None:
-    """Same chunks, same local geometry: the whole city map against a crop holding only the polygons
-    within 20 m of the chunk centres (all a chunk's query can touch). Equal costs mean the cost
-    does not grow with map size."""
-    import shapely
-    from shapely.geometry import MultiPoint
+def _stage(dataroot: Path, out: Path, source: str, workers: int, cache: Path | None) -> tuple[float, int]:
+    """Seconds for `capsprep render --split train` (map loading included; the raster cache warm)."""
+    from pipeline.render import run_render
 
-    from pipeline.mapindex import index_polygons, layer_polygons
-
-    full = {layer: layer_polygons(nmap, layer) for layer in LAYERS}
-    sub = centres[:60]
-    near = MultiPoint([tuple(c) for c in sub]).buffer(20.0)
-    crop = {layer: [p for p in polys if shapely.intersects(p, near)] for layer, polys in full.items()}
-    n_full, n_crop = sum(map(len, full.values())), sum(map(len, crop.values()))
-    big = index_polygons("full", full, tuple(nmap.canvas_edge))
-    small = index_polygons("crop", crop, tuple(nmap.canvas_edge))
-    t_big = min(_time_chunks(big, sub) for _ in range(3))
-    t_small = min(_time_chunks(small, sub) for _ in range(3))
-    print(f"map size      same {len(sub)} chunks | whole city map {n_full} polygons {t_big * 1e3:.2f} ms | crop "
-          f"{n_crop} polygons {t_small * 1e3:.2f} ms | ratio {t_big / t_small:.2f} (1.0 = independent of size)")
+    tmp = Path(tempfile.mkdtemp(prefix="capsprep-render-"))
+    try:
+        shutil.copytree(out / "states", tmp / "states")
+        if cache is not None and cache.exists():
+            shutil.copytree(cache, tmp / "map_cache")
+        t0 = time.perf_counter()
+        res = run_render(dataroot, tmp, "train", RenderConfig(map_source=source), workers=workers, progress=False)
+        return time.perf_counter() - t0, res["samples"]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def run(dataroot: Path, out: Path) -> None:
@@ -75,40 +89,40 @@ def run(dataroot: Path, out: Path) -> None:
     from pipeline.config import SynthConfig
     from pipeline.synth import write_dataroot
 
-    df = pd.read_parquet(out / "states" / "val.parquet")
-    for name in sorted(df.map_name.unique()):
-        sub = df[df.map_name == name]
-        centres = np.concatenate([np.stack(x) for x in sub.past_xy.iloc[:200]])
-        _chunks_ratio(door.open_map(dataroot, name), centres, f"embedded {name}")
-
+    cache_out = Path(tempfile.mkdtemp(prefix="capsprep-cache-"))
     city = Path(tempfile.mkdtemp(prefix="capsprep-city-"))
     try:
+        df = pd.read_parquet(out / "states" / "val.parquet")
+        per = []
+        for name in sorted(df.map_name.unique()):
+            sub = df[df.map_name == name]
+            centres = np.concatenate([np.stack(x) for x in sub.past_xy.iloc[:200]])
+            per.append(_map_layers(dataroot, cache_out, name, centres, f"embedded {name}"))
         write_dataroot(city, SynthConfig(scenes=3, city=True))
-        nmap = door.open_map(city, "boston-seaport")
         rng = np.random.default_rng(0)
-        centres = rng.uniform(100, 1750, size=(300, 2))
-        _chunks_ratio(nmap, centres, "city-sized boston-seaport")
-        _size_independence(nmap, centres)
+        big = _map_layers(city, cache_out, "boston-seaport", rng.uniform(100, 1750, size=(1000, 2)),
+                          "city-sized boston-seaport")
+        small = np.mean([p["ms"] for p in per])
+        print(f"map size      city / embedded per chunk {big['ms'] / small:.2f}x (target <= 1.2x)")
+
+        # The stage, both paths with their maps ready: the polygons indexed in this process (forks
+        # inherit them), the raster cache built above (its build time is printed there).
+        from pipeline.render import load_maps
+
+        load_maps(dataroot, sorted(df.map_name.unique()), RenderConfig(map_source="polygons"), progress=False)
+        times = {}
+        for source in ("polygons", "raster"):
+            for workers in (1, 2):
+                times[source, workers], n = _stage(dataroot, out, source, workers,
+                                                   cache_out / "map_cache" if source == "raster" else None)
+        print(f"render stage  train {n} samples | polygons 1 worker {n / times['polygons', 1]:6.0f} samples/s, "
+              f"2 workers {n / times['polygons', 2]:6.0f} | raster 1 worker {n / times['raster', 1]:6.0f}, "
+              f"2 workers {n / times['raster', 2]:6.0f} | raster / polygons on 2 workers "
+              f"{times['polygons', 2] / times['raster', 2]:.1f}x (target >= 5x)")
     finally:
         shutil.rmtree(city, ignore_errors=True)
-
-    from pipeline.render import run_render
-
-    times = {}
-    for workers in (1, 2):
-        tmp = Path(tempfile.mkdtemp(prefix="capsprep-render-"))
-        try:
-            shutil.copytree(out / "states", tmp / "states")
-            t0 = time.perf_counter()
-            res = run_render(dataroot, tmp, "val", RenderConfig(shard_samples=64), workers=workers, progress=False)
-            times[workers] = time.perf_counter() - t0
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    n = res["samples"]
-    print(f"render stage  val {n} samples | 1 worker {n / times[1]:6.0f} samples/s | 2 workers "
-          f"{n / times[2]:6.0f} samples/s | speed-up {times[1] / times[2]:.2f}x (target >= 1.8x)")
-
-    _input_representation(dataroot, df, n / times[1])
+        shutil.rmtree(cache_out, ignore_errors=True)
+    _input_representation(dataroot, df, n / times["raster", 1])
 
 
 def _input_representation(dataroot: Path, df, ours_per_s: float) -> None:

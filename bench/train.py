@@ -36,6 +36,27 @@ def _memory_rate(data, stream, batch: int = 64) -> float:
     return len(rows) / (time.perf_counter() - t0)
 
 
+def _read_floor(data, stream) -> tuple[float, float]:
+    """What the loader cannot go below: zarr reading whole shards (layers, states, target), and the
+    zstd decode alone of the same layer chunks (numcodecs, no zarr), in samples/s."""
+    from numcodecs import Zstd
+
+    grp = zarr.open_group(data.path, mode="r")
+    n, s = int(grp.attrs["n"]), stream.s
+    t0 = time.perf_counter()
+    for lo in range(0, n, s):
+        grp["layers"][lo:lo + s], grp["states"][lo:lo + s], grp["target"][lo:lo + s]
+    zarr_rate = n / (time.perf_counter() - t0)
+    c = int(grp.attrs["chunk_samples"])
+    z = Zstd(level=int(grp.attrs["config"]["codec_level"]))
+    layers = grp["layers"][:]
+    encoded = [z.encode(np.ascontiguousarray(layers[lo:lo + c])) for lo in range(0, n, c)]
+    t0 = time.perf_counter()
+    for e in encoded:
+        z.decode(e)
+    return zarr_rate, n / (time.perf_counter() - t0)
+
+
 def _model_rates(maps_of: str, batch: int = 32, unfused: bool = False, name: str = "capsule") -> tuple[float, float]:
     torch.manual_seed(0)
     model = get_model(ModelConfig(name=name, maps_of=maps_of))
@@ -64,8 +85,13 @@ def run(out) -> None:
     stream = ShardStream(data, seed=0, buffer=512)
     mem = _memory_rate(data, stream)
     rates = {w: _loader_rate(stream, w) for w in (0, 2)}
-    print(f"loader        train {len(stream)} samples | 0 workers {rates[0]:6.0f}/s | 2 workers {rates[2]:6.0f}/s | "
-          f"in-memory copy {mem:6.0f}/s | ratio {rates[0] / mem:.0%} / {rates[2] / mem:.0%} (target >= 50%)")
+    print(f"loader        train {len(stream)} samples, shuffled epoch | 0 workers {rates[0]:6.0f}/s | 2 workers "
+          f"{rates[2]:6.0f}/s | in-memory copy {mem:6.0f}/s | ratio {rates[0] / mem:.0%} / {rates[2] / mem:.0%} "
+          f"(target >= 50%)")
+    zarr_rate, decode = _read_floor(data, stream)
+    print(f"loader bound  zarr shard reads alone {zarr_rate:6.0f}/s | zstd decode alone {decode:6.0f}/s | loader "
+          f"<= 1 / (1/memory + 1/zarr) = {1 / (1 / mem + 1 / zarr_rate):6.0f}/s "
+          f"({1 / (1 / mem + 1 / zarr_rate) / mem:.0%} of memory) on one core")
     for maps_of, name, model in (("all", "Capsule_rho", "capsule"), ("last", "Capsule_1", "capsule"),
                                  ("all", "ResNet-50_rho", "resnet50"), ("last", "ResNet-50_1", "resnet50"),
                                  ("last", "States only", "states")):

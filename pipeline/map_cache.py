@@ -189,7 +189,7 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
         if tmp.exists():
             tmp.unlink()
     _prune(cache, name, key, list(layers), ppm)
-    if progress:
-        print(f"map raster {name}: {meta['lattice'][3]}x{meta['lattice'][4]} px x {len(layers)} layers, "
-              f"{meta['bytes'] / 1e6:.0f} MB, {meta['seconds']:.1f} s -> {npy}", file=sys.stderr, flush=True)
+    if progress:  # on its own line, after the stage's "loading maps ..."
+        print(f"\nmap raster {name}: {meta['lattice'][3]}x{meta['lattice'][4]} px x {len(layers)} layers, "
+              f"{meta['bytes'] / 1e6:.0f} MB, {meta['seconds']:.1f} s -> {npy}", flush=True)
     return meta

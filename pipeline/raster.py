@@ -18,6 +18,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+# cv2 runs single-threaded in every capsprep process: its thread pool, once started, does not survive
+# a fork (a forked render worker then waits on it for ever: seen with the map cache built in the
+# parent), and on chunk-sized images its threads only fight the worker processes for the cores
+# (measured: render on 2 workers 1011 -> 1540 samples/s).
+cv2.setNumThreads(1)
+
 SHIFT = 8  # fillPoly fixed-point bits: 1/256 px vertex precision
 SCALE = 1 << SHIFT
 
@@ -162,11 +168,15 @@ def chunk_transform(lat: Lattice, centre: tuple[float, float], extent: float, an
     The inverse of `world_to_pixel`: chunk pixel (c, r) is the local point (c / ppm - extent,
     extent - (r + 1) / ppm) turned by `angle`, then moved to `centre`.
     """
+    return np.array(_transform(lat, centre, extent, angle))
+
+
+def _transform(lat: Lattice, centre, extent: float, angle: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
     e = extent * lat.ppm
     co, si = math.cos(angle), math.sin(angle)
     tx = centre[0] * lat.ppm - lat.col0 - co * e - si * (e - 1)
     ty = lat.row0 - centre[1] * lat.ppm - 1 + si * e - co * (e - 1)
-    return np.array([[co, si, tx], [-si, co, ty]])
+    return (co, si, tx), (-si, co, ty)
 
 
 def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], extent: float,
@@ -178,8 +188,7 @@ def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], ex
     empty (the lattice covers every polygon).
     """
     raw = int(round(2 * extent * lat.ppm))
-    m = chunk_transform(lat, centre, extent, angle)
-    (a, b, tx), (c, d, ty) = m.tolist()
+    (a, b, tx), (c, d, ty) = _transform(lat, centre, extent, angle)
     ix, iy = round(tx), round(ty)
     if (angle == 0.0 and abs(tx - ix) < 1e-6 and abs(ty - iy) < 1e-6
             and 0 <= ix <= lat.width - raw and 0 <= iy <= lat.height - raw):
@@ -192,8 +201,7 @@ def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], ex
     n = raster.shape[2]
     if x1 <= x0 or y1 <= y0:
         return np.zeros((raw, raw, n), np.uint8)
-    m[0, 2] -= x0
-    m[1, 2] -= y0
+    m = np.array([[a, b, tx - x0], [c, d, ty - y0]])
     win = raster[y0:y1, x0:x1]
     parts = [cv2.warpAffine(win[:, :, k:k + 4], m, (raw, raw), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(raw, raw, -1)

@@ -173,7 +173,9 @@ def test_a_raster_render_agrees_with_the_polygons_render(processed, synth_root, 
     for source in ("polygons", "raster"):
         out = tmp_path / source
         shutil.copytree(tmp_path / "states", out / "states")
-        run_render(synth_root, out, "mini_val", RenderConfig(shard_samples=32, map_source=source), progress=False)
+        # Two workers forked after the map cache was built in this process (cv2 once hung them there).
+        run_render(synth_root, out, "mini_val", RenderConfig(shard_samples=32, map_source=source), workers=2,
+                   progress=False)
         stores[source] = open_store(out, "mini_val")
     (a, ia), (b, ib) = stores["polygons"], stores["raster"]
     assert a.attrs["map_source"] == "polygons" and b.attrs["map_source"] == "raster"

@@ -79,7 +79,10 @@ def cli() -> None:
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, z_norm, prior, frame, modes,
         decoder_init, epsilon, trajectory_set, workers,
         max_train_samples, lr, milestones, encoder_lr_scale, train_split, val_split, augment, seed, resume):
-    """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s."""
+    """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s.
+
+    Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
+    (NCCL on GPUs, gloo on CPUs), the global batch and lr unchanged."""
     from .loop import PROFILES
     from .loop import fit as run_fit
 
@@ -102,11 +105,18 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
                                       "milestones": milestones}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
+    import contextlib
+
     from pipeline.lock import output_lock
 
-    with output_lock(run_dir, "fit"):  # two fits into one run dir would interleave checkpoints
+    from .distributed import from_env
+
+    world = from_env()
+    # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock.
+    with output_lock(run_dir, "fit") if world.main else contextlib.nullcontext():
         res = run_fit(out, run_dir, cfg, resume=resume)
-    click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
+    if world.main:
+        click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
 
 
 def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path | None):

@@ -88,10 +88,13 @@ class ShardStream(IterableDataset):
         0 keeps the shard order within a worker.
     :param augment: [ours] transform each sample by a random rotation / mirror (`augment.py`),
         drawn from the seeded per-epoch generator, before standardising its states.
+    :param ranks: (rank, world size) of a distributed run: shards are dealt over rank x DataLoader
+        worker, so every sample is yielded exactly once per epoch over all of them.
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
-                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool = False):
+                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool = False,
+                 ranks: tuple[int, int] = (0, 1)):
         self.path, self.s = data.path, data.shard_samples
         self.rows = np.asarray(data.rows if rows is None else rows)
         self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)
@@ -104,6 +107,7 @@ class ShardStream(IterableDataset):
         self.centre = (centre_index(data.attrs["extent_m"], data.attrs["px_per_m"], data.attrs["out_px"])
                        if self.source == "render" else None)
         self.shards = np.unique(self.rows // self.s)
+        self.rank, self.world = ranks
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
@@ -111,17 +115,21 @@ class ShardStream(IterableDataset):
     def __len__(self) -> int:
         return len(self.rows)
 
-    def _my_shards(self) -> np.ndarray:
+    def _reader(self) -> tuple[int, int]:
+        """(this reader's index, readers in all): rank-major over (rank, DataLoader worker)."""
         info = get_worker_info()
         wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
+        return self.rank * nw + wid, self.world * nw
+
+    def _my_shards(self) -> np.ndarray:
+        me, readers = self._reader()
         order = self.shards.copy()
-        if self.shuffle:
+        if self.shuffle:  # the same permutation on every rank and worker: they deal it, never overlap
             np.random.default_rng([self.seed, self.epoch]).shuffle(order)
-        return order[wid::nw]
+        return order[me::readers]
 
     def __iter__(self):
-        info = get_worker_info()
-        wid = 0 if info is None else info.id
+        wid = self._reader()[0]
         grp = zarr.open_group(self.path, mode="r")  # opened per worker: handles do not cross forks
         n = int(grp.attrs["n"])
         rng = np.random.default_rng([self.seed, self.epoch, wid, 1])

@@ -18,6 +18,7 @@ from pipeline.errors import CapsprepError
 from pipeline.render import read_rows
 
 from .data import ShardStream, SplitData, loader
+from .distributed import World, gather, local_batch, setup, wrap
 from .health import dead_reason, format_health, measure, no_gradient
 from .metrics import ade_fde
 from .model import ModelConfig, get_model
@@ -114,18 +115,23 @@ def _subset(data: SplitData, n: int | None, seed: int, fraction: float = 1.0) ->
 
 
 def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: int, run_dir: Path,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, world: World | None = None, step=None) -> dict:
+    """One pass over this process's shards. `step`: (the loss as a module, its uneven-inputs context)
+    from `distributed.wrap` (made here for one process)."""
     from tqdm import tqdm
 
+    world = world or World()
+    loss_of, join = step or wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
     model.train()
     stream.set_epoch(epoch)
     total, n, t0 = 0.0, 0, time.perf_counter()
+    dev = world.device
     with tqdm(total=len(stream), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
-              disable=not progress or None, leave=False) as bar:
-        for rows, layers, states, target in loader(stream, cfg.batch_size, cfg.workers):
-            loss = batch_loss(model, layers.float() / 255.0, states, target, cfg)
-            if not torch.isfinite(loss):
-                bad = run_dir / "nonfinite_batch.json"
+              disable=not progress or None, leave=False) as bar, join():
+        for rows, layers, states, target in loader(stream, local_batch(cfg.batch_size, world), cfg.workers):
+            loss = loss_of(layers.to(dev).float() / 255.0, states.to(dev), target.to(dev))
+            if not torch.isfinite(loss):  # this rank stops; torchrun then stops the others
+                bad = run_dir / (f"nonfinite_batch.rank{world.rank}.json" if world.on else "nonfinite_batch.json")
                 write_text(bad, json.dumps({"epoch": epoch, "rows": rows.tolist()}))
                 raise CapsprepError(f"non-finite loss at epoch {epoch + 1}: batch rows saved to {bad}")
             opt.zero_grad(set_to_none=True)
@@ -133,10 +139,12 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
             opt.step()
             total += float(loss.detach()) * len(rows)
             n += len(rows)
-            bar.update(len(rows))
-            bar.set_postfix(loss=f"{total / n:.3f}", sps=f"{n / (time.perf_counter() - t0):.0f}")
+            bar.update(len(rows) * world.size)  # the others' share is about the same
+            bar.set_postfix(loss=f"{total / n:.3f}", sps=f"{world.size * n / (time.perf_counter() - t0):.0f}")
     dt = time.perf_counter() - t0
-    return {"train_loss": total / max(n, 1), "train_samples": n, "train_samples_per_s": n / dt}
+    n_all, loss_sum = gather(world, np.array([n]), np.array([total]))
+    return {"train_loss": float(loss_sum.sum() / max(n_all.sum(), 1)), "train_samples": int(n_all.sum()),
+            "train_samples_per_s": float(n_all.sum() / dt)}
 
 
 @torch.no_grad()
@@ -154,10 +162,12 @@ def predict_modes(model, stream: ShardStream, batch_size: int, workers: int = 0,
     At most the `top` most likely modes are kept, most likely first (the challenge takes 25; CoverNet has
     hundreds). `min_ade` adds a 4th item: each row's ADE of its closest mode over *all* modes."""
     model.eval()
+    dev = next(model.parameters()).device
     rows, trajs, probs, best = [], [], [], []
     for r, layers, states, target in loader(stream, batch_size, workers):
-        t, logits = model.forward_modes(layers.float() / 255.0, states)
-        p = torch.ones(len(r), 1) if logits is None else torch.softmax(logits, 1)
+        t, logits = model.forward_modes(layers.to(dev).float() / 255.0, states.to(dev))
+        t = t.cpu()
+        p = torch.ones(len(r), 1) if logits is None else torch.softmax(logits.cpu(), 1)
         if min_ade:
             best.append((t - target[:, None]).norm(dim=-1).mean(-1).min(1).values.numpy())
         if p.shape[1] > top:
@@ -248,9 +258,23 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     """Train on cfg.train_split, validate each epoch on cfg.val_split, keep the best checkpoint by ADE@6s.
 
     `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
+    Under torchrun every process runs this (`distributed.py`): each trains on its deal of the shards,
+    validation is gathered from all, and only rank 0 writes.
     """
-    run_dir = Path(run_dir)
+    world = setup()
+    try:
+        return _fit(out, Path(run_dir), cfg, resume, progress and world.main, stop_after, world)
+    finally:
+        from .distributed import teardown
+
+        teardown()
+
+
+def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, stop_after: int | None,
+         world: World) -> dict:
     cfg, train_data, val_data, split_record = resolve_splits(out, cfg)
+    local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
+    writes = world.main
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
@@ -260,6 +284,12 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         check_layers(model, data, cfg.model)
     if cfg.model.name == "covernet":
         model.set_trajectory_set(trajectory_set(cfg.model))
+    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment, ranks=(world.rank, world.size),
+                               rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
+    if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
+        model.set_standardisation(train_stream.mean, train_stream.std, centre=train_stream.centre,
+                                  raw_states=raw_states_of(train_data, train_stream.rows))
+    model.to(world.device)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     start, best = 0, float("inf")
@@ -267,7 +297,7 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     if resume:
         if not last.is_file():
             raise CapsprepError(f"--resume: no checkpoint {last}")
-        ck = torch.load(last, weights_only=False)
+        ck = torch.load(last, weights_only=False, map_location=world.device)
         if config_from_dict(ck["config"]).to_dict() != cfg.to_dict():  # fields added since: their defaults
             raise CapsprepError(f"--resume: {last} was trained with another config (profile "
                                 f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
@@ -276,40 +306,47 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         sched.load_state_dict(ck["scheduler"])
         start, best = ck["epoch"], ck["best_ade6"]
         _set_rng(ck["rng"])
+        if progress and ck.get("world_size", 1) != world.size:
+            print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {world.size}: the same global batch, "
+                  f"the shards dealt anew", flush=True)
     elif last.is_file():
         raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
-    write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
     split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
-    write_text(run_dir / "splits.json", json.dumps(split_record, indent=2))
+    if writes:
+        write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
+        write_text(run_dir / "splits.json", json.dumps(split_record, indent=2))
 
-    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment,
-                               rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
-    if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
-        model.set_standardisation(train_stream.mean, train_stream.std, centre=train_stream.centre,
-                                  raw_states=raw_states_of(train_data, train_stream.rows))
-    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False)
-    val_true = targets_of(val_data, val_stream.rows)
-    probe = health_batch(val_data)
+    step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
+    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size))
+    val_true = targets_of(val_data, val_data.rows)
+    probe = tuple(t.to(world.device) for t in health_batch(val_data))
     health_path = run_dir / "health.json"
     health = json.loads(health_path.read_text()) if resume and health_path.is_file() else {}
     if start == 0:
         health["init"] = _health(model, probe, cfg, "at init", progress)
-        write_text(health_path, json.dumps(health, indent=2))
+        if writes:
+            write_text(health_path, json.dumps(health, indent=2))
     log = run_dir / "metrics.jsonl"
-    _metrics_upto(log, start)
+    if writes:
+        _metrics_upto(log, start)
     history = []
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
     for epoch in range(start, end):
         t0 = time.perf_counter()
         rec = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
-        rec.update(train_one_epoch(model, opt, train_stream, cfg, epoch, run_dir, progress))
+        rec.update(train_one_epoch(model, opt, train_stream, cfg, epoch, run_dir, progress, world, step))
         sched.step()
-        rows, pred = predict(model, val_stream, 2 * cfg.batch_size, cfg.workers)
+        rows, pred = predict(model, val_stream, 2 * local_batch(cfg.batch_size, world), cfg.workers)
+        rows, pred = gather(world, rows, pred)  # every rank scores all of val: the same numbers everywhere
+        pred = pred[np.argsort(rows)]
         ade, fde = ade_fde(pred, val_true)
         rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
+        if world.on:
+            rec["world_size"] = world.size
         if epoch == 0:
             health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
-            write_text(health_path, json.dumps(health, indent=2))
+            if writes:
+                write_text(health_path, json.dumps(health, indent=2))
             stuck = no_gradient(rec["health"])
             if stuck:
                 raise CapsprepError(f"the network is dead after epoch 1: {stuck}; figures in {health_path}")
@@ -325,14 +362,15 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
               "epoch": epoch + 1, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
               "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
-              "splits": split_record}
+              "splits": split_record, "world_size": world.size}
         # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
         # and the resumed run redoes that epoch (deterministically) and rewrites the others.
-        with open(log, "a") as f:
-            f.write(json.dumps(rec) + "\n")
-        if improved:
-            _save(run_dir / "best.pt", ck)
-        _save(last, ck)
+        if writes:
+            with open(log, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            if improved:
+                _save(run_dir / "best.pt", ck)
+            _save(last, ck)
         history.append(rec)
         if progress:
             print(f"epoch {epoch + 1:>3}/{cfg.epochs} loss {rec['train_loss']:.3f} "

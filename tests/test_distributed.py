@@ -1,0 +1,179 @@
+"""`capstrain fit` under torch.distributed: 2 CPU processes with gloo, as torchrun would start them."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.errors import CapsprepError
+from train.data import ShardStream, collate, load_split, loader
+from train.distributed import World, local_batch, wrap
+from train.loop import PROFILES, batch_loss, fit
+from train.model import ModelConfig, get_model
+
+# The paper's network without batch statistics (z_norm none): one DDP step equals one process's step.
+CFG = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=48, milestones=(1,),
+                          augment=False, model=ModelConfig(maps_of="last"))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _spawn(fn, *args, world: int = 2) -> None:
+    """Run fn(rank, world, *args) in `world` fresh processes joined by gloo (torchrun's environment)."""
+    port = _free_port()
+    torch.multiprocessing.spawn(_entry, args=(world, port, fn, args), nprocs=world, join=True)
+
+
+def _entry(rank: int, world: int, port: int, fn, args) -> None:
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
+                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    torch.set_num_threads(1)
+    fn(rank, world, *args)
+
+
+def _deal(rank: int, world: int, out: str, path: str) -> None:
+    import torch.distributed as dist
+
+    from train.distributed import gather, setup, teardown
+
+    w = setup()
+    data = load_split(Path(out), "train")
+    rows = []
+    for epoch in (0, 1):
+        stream = ShardStream(data, seed=5, buffer=64, ranks=(w.rank, w.size))
+        stream.set_epoch(epoch)
+        mine = np.array([int(r) for b, *_ in loader(stream, 16, workers=2) for r in b])
+        rows.append(gather(w, mine)[0])
+    dist.barrier()
+    if w.main:
+        np.save(path, np.stack(rows))
+    teardown()
+
+
+def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stores, tmp_path):
+    path = tmp_path / "rows.npy"
+    _spawn(_deal, str(stores), str(path))
+    rows = np.load(path)
+    want = load_split(stores, "train").rows
+    for epoch_rows in rows:
+        assert len(epoch_rows) == len(want) and np.array_equal(np.sort(epoch_rows), want)
+    assert not np.array_equal(rows[0], rows[1])  # a new deal (and shuffle) each epoch
+
+
+def _batch(out: Path, n: int = 8):
+    data = load_split(out, "train")
+    stream = ShardStream(data, shuffle=False, buffer=0, rows=data.rows[:n])
+    items = list(stream)
+    return data, stream, items
+
+
+def _model(data, stream):
+    torch.manual_seed(0)
+    model = get_model(CFG.model)
+    model.set_standardisation(stream.mean, stream.std, centre=stream.centre)
+    return model
+
+
+def _one_step(rank: int, world: int, out: str, path: str) -> None:
+    from train.distributed import setup, teardown
+
+    w = setup()
+    data, stream, items = _batch(Path(out))
+    model = _model(data, stream)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)  # see below
+    step, join = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, CFG), w)
+    n = local_batch(len(items), w)
+    _, x, s, y = collate(items[w.rank * n:(w.rank + 1) * n])  # this rank's half of the global batch
+    model.train()
+    with join():
+        loss = step(x.float() / 255.0, s, y)
+        opt.zero_grad()
+        loss.backward()
+        grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+        opt.step()
+    if w.main:
+        torch.save({"weights": model.state_dict(), "grads": grads}, path)
+    teardown()
+
+
+def test_one_step_on_two_processes_equals_one_step_on_one(stores, tmp_path):
+    path = tmp_path / "ddp.pt"
+    _spawn(_one_step, str(stores), str(path))
+    data, stream, items = _batch(stores)
+    model = _model(data, stream)
+    # SGD: a step is lr x the gradient, so equal gradients mean equal weights. (Adam's first step is
+    # lr x g / |g|: a component with g ~ 1e-8 turns a rounding difference into a different step.)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    step, _ = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, CFG), World())
+    _, x, s, y = collate(items)
+    model.train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    loss = step(x.float() / 255.0, s, y)
+    opt.zero_grad()
+    loss.backward()
+    grads = {k: p.grad for k, p in model.named_parameters() if p.grad is not None}
+    opt.step()
+    ddp = torch.load(path)
+    assert ddp["grads"].keys() == grads.keys() and len(grads) > 10
+    for k, g in grads.items():  # the averaged gradient is the whole batch's, up to summation order
+        torch.testing.assert_close(ddp["grads"][k], g, rtol=1e-4, atol=1e-7)
+    moved = 0
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(ddp["weights"][k], v, rtol=1e-5, atol=1e-6)
+        moved += int(not torch.equal(v, before[k]))
+    assert moved > 10  # the step did move the weights (the comparison is not of two untouched models)
+
+
+def test_a_global_batch_that_does_not_split_is_one_clear_line():
+    with pytest.raises(CapsprepError, match="batch size 9 does not split over 2 processes"):
+        local_batch(9, World(0, 2))
+
+
+def _fit_one_epoch(rank: int, world: int, out: str, run_dir: str) -> None:
+    fit(Path(out), Path(run_dir), CFG, progress=False, stop_after=1)
+
+
+@pytest.mark.slow
+def test_a_two_process_run_resumes_on_one_process(stores, tmp_path):
+    run = tmp_path / "run"
+    _spawn(_fit_one_epoch, str(stores), str(run))
+    first = torch.load(run / "last.pt", weights_only=False)
+    assert first["epoch"] == 1 and first["world_size"] == 2
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [1] and lines[0]["world_size"] == 2
+    assert lines[0]["train_samples"] == CFG.max_train_samples  # both ranks' samples, counted once
+    res = fit(stores, run, CFG, resume=True, progress=False)  # world size 1 now
+    assert [r["epoch"] for r in res["history"]] == [2]
+    last = torch.load(run / "last.pt", weights_only=False)
+    assert last["epoch"] == 2 and last["world_size"] == 1
+    assert any(not torch.equal(last["model"][k], first["model"][k]) for k in first["model"])
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in lines] == [1, 2]
+
+
+@pytest.mark.slow
+def test_torchrun_runs_capstrain_fit_with_no_other_flag(stores, tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    capstrain = Path(sys.executable).with_name("capstrain")
+    run = tmp_path / "run"
+    r = subprocess.run([str(torchrun), "--nproc-per-node", "2", "--master-port", str(_free_port()), str(capstrain),
+                        "fit", "--out", str(stores), "--run-dir", str(run), "--epochs", "1", "--batch-size", "8",
+                        "--max-train-samples", "48", "--no-augment"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.count("fit: best val ADE@6s") == 1  # rank 0 alone reports
+    rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+    assert rec["world_size"] == 2 and rec["train_samples"] == 48
+    assert (run / "best.pt").is_file() and not list(run.glob("*.rank*"))

@@ -1,0 +1,126 @@
+"""`capstrain fit` under torchrun: torch.distributed set up from the launcher's environment.
+
+`torchrun --nproc-per-node N $(which capstrain) fit ...` sets RANK, WORLD_SIZE, LOCAL_RANK and the
+rendezvous; nothing else is needed. Without them (a plain `capstrain fit`) this is one process and
+every helper here is the identity.
+
+Conventions:
+- the global batch is the config's `batch_size`, whatever the world size: each of W processes
+  takes batch_size / W samples a step (it must divide), and DDP averages the gradients, so one
+  step is the step one process takes on the whole batch;
+- the learning rate is the config's, unchanged (no linear scaling: the global batch did not grow);
+- backends: NCCL on GPUs (one per process, LOCAL_RANK's), gloo on CPUs;
+- only rank 0 writes (config, metrics, health, checkpoints) and prints.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from pipeline.errors import CapsprepError
+
+
+@dataclass(frozen=True)
+class World:
+    rank: int = 0
+    size: int = 1
+    local_rank: int = 0
+    device: str = "cpu"
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def on(self) -> bool:
+        return self.size > 1
+
+
+def from_env() -> World:
+    """The launcher's world (torchrun's variables), or one process."""
+    if "WORLD_SIZE" not in os.environ:
+        return World()
+    try:
+        rank, size = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+        local = int(os.environ.get("LOCAL_RANK", rank))
+    except (KeyError, ValueError) as e:
+        raise CapsprepError(f"a torchrun environment without a usable {e}: launch with torchrun") from None
+    device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    return World(rank, size, local, device)
+
+
+def setup() -> World:
+    """Join the process group the launcher describes (NCCL on GPUs, gloo on CPUs)."""
+    w = from_env()
+    if w.on and not dist.is_initialized():
+        if w.device.startswith("cuda"):
+            torch.cuda.set_device(w.local_rank)
+        try:
+            dist.init_process_group("nccl" if w.device.startswith("cuda") else "gloo",
+                                    timeout=datetime.timedelta(minutes=30))
+        except (RuntimeError, ValueError) as e:
+            raise CapsprepError(f"rank {w.rank} of {w.size} could not join the process group: "
+                                f"{str(e).splitlines()[0]}") from None
+    return w
+
+
+def teardown() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def local_batch(batch_size: int, w: World) -> int:
+    """Each process's share of the global batch."""
+    if batch_size % w.size:
+        raise CapsprepError(f"batch size {batch_size} does not split over {w.size} processes: pass --batch-size "
+                            f"a multiple of {w.size} (the global batch is the config's whatever the world size)")
+    return batch_size // w.size
+
+
+def gather(w: World, *arrays: np.ndarray) -> list[np.ndarray]:
+    """Every rank's arrays, concatenated in rank order, on every rank (validation is small: a few MB)."""
+    if not w.on:
+        return list(arrays)
+    parts: list = [None] * w.size
+    dist.all_gather_object(parts, [np.asarray(a) for a in arrays])
+    return [np.concatenate([p[i] for p in parts]) for i in range(len(arrays))]
+
+
+def agree(w: World, value: float) -> float:
+    """The maximum of a number over the ranks (e.g. a non-finite loss anywhere stops every rank)."""
+    if not w.on:
+        return value
+    t = torch.tensor([value], dtype=torch.float64, device=w.device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return float(t.item())
+
+
+class LossOf(torch.nn.Module):
+    """The training loss as a module's forward, so that DDP sees it (its hooks run in forward)."""
+
+    def __init__(self, model: torch.nn.Module, loss):
+        super().__init__()
+        self.model, self.loss = model, loss
+
+    def forward(self, layers, states, target):
+        return self.loss(self.model, layers, states, target)
+
+
+def wrap(model: torch.nn.Module, loss, w: World):
+    """(a module whose forward is the loss, a context for uneven inputs). DDP when distributed."""
+    import contextlib
+
+    mod = LossOf(model, loss)
+    if not w.on:
+        return mod, contextlib.nullcontext
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    ddp = DDP(mod, device_ids=[w.local_rank] if w.device.startswith("cuda") else None)
+    # Ranks hold different numbers of shards: the ones that run out early shadow the others' all-reduces.
+    return ddp, ddp.join
