@@ -162,16 +162,21 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--map-source", type=click.Choice(["raster", "polygons"]), default="raster", show_default=True,
               help="raster: crop each chunk from the map drawn once (cached in OUT/map_cache); polygons: fill "
                    "the polygons near each chunk (the reference).")
+@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+              help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the workers "
+                   "must see OUT at the same path) or local:N for a LocalCluster of N workers here.")
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
-           map_source: str, overwrite: bool) -> None:
+           map_source: str, scheduler: str | None, overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
     from .config import RenderConfig
     from .render import run_render
 
+    if scheduler is not None and workers != 1:
+        raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
     cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source)
-    res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite)
+    res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler)
     if res["written"] is None:
         click.echo(f"render {split}: up to date ({res['path']}); --overwrite to redo")
         return

@@ -130,16 +130,23 @@ def build(nmap, layers: tuple[str, ...], ppm: float, npy: Path, progress: bool =
 
 
 def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: float, progress: bool = True,
-                    open_map=None) -> MapRaster:
+                    open_map=None, build: bool = True) -> MapRaster:
     """The cached raster of one map, built (or rebuilt) first when it is missing, stale or damaged.
 
     :param open_map: how to load the devkit map when a build is needed (default `nusc.open_map`).
+    :param build: False on a cluster's workers: the client built the cache, so a worker that does not
+        find it whole does not see the shared output folder (it never rebuilds it per task).
     """
     cache = Path(out) / "map_cache"
     src = map_file(dataroot, name)
     key = cache_key(file_sha256(src), tuple(layers), ppm)
     npy, side = _paths(cache, name, key)
     meta, why = _check(npy, side, key)
+    if meta is None and not build:
+        import socket
+
+        raise CapsprepError(f"worker {socket.gethostname()}: map cache {npy} is {why}: the workers must see the "
+                            f"output folder at the same path (a shared filesystem)")
     if meta is None:
         if why != "missing":
             print(f"map cache {npy}: {why}; rebuilding it", file=sys.stderr, flush=True)

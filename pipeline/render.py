@@ -42,7 +42,8 @@ def partial_path(out, split: str) -> Path:
     return Path(out) / "render" / f".{split}.zarr.partial"
 
 
-def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress: bool = True) -> None:
+def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress: bool = True,
+              build: bool = True) -> None:
     """Load each map at most once per process (forked workers inherit them): its cached raster
     (`map_cache.py`, built on first use) or, with map_source "polygons", its STRtree-indexed polygons.
 
@@ -62,7 +63,7 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
         print(f"loading maps ({cfg.map_source}): {', '.join(todo)} ...", end="", flush=True)
     for name in todo:
         if cfg.map_source == "raster":
-            m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress)
+            m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress, build=build)
         else:
             m = build_map_index(door.open_map(Path(dataroot), name), cfg.map_layers)
         _MAPS[name] = (how, m)
@@ -122,8 +123,17 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
 
 
 def _write_shard(task) -> tuple[int, np.ndarray]:
-    """Render one shard and commit it into the partial store. Returns (shard, issue codes)."""
-    shard, lo, data, partial, cfg = task
+    """Render one shard and commit it into the partial store. Returns (shard, issue codes).
+
+    Forked workers inherit the maps; a cluster's worker loads them once per process, from the cache
+    the client built (never rebuilding it)."""
+    shard, lo, data, partial, cfg, dataroot, out = task
+    if not partial.is_dir():
+        import socket
+
+        raise CapsprepError(f"worker {socket.gethostname()} cannot see {partial}: the workers must see the "
+                            f"output folder at the same path (a shared filesystem)")
+    load_maps(dataroot, sorted(set(data["map_name"])), cfg, out, progress=False, build=False)
     arrays = _render_rows(data, cfg)
     shards.commit_shard(partial, shard, lo, arrays, ARRAYS)
     return shard, arrays["issue"]
@@ -142,11 +152,16 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
 
 
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
-               limit_shards: int | None = None, progress: bool = True) -> dict:
-    """Stage 3 for one split. `limit_shards` stops after that many new shards (to test resumption)."""
+               limit_shards: int | None = None, progress: bool = True, scheduler: str | None = None) -> dict:
+    """Stage 3 for one split. `limit_shards` stops after that many new shards (to test resumption).
+    `scheduler`: run the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks."""
     from .states import output_path as states_path
 
     t0 = time.perf_counter()
+    if scheduler is not None:
+        from .cluster import parse
+
+        parse(scheduler)  # a malformed address fails before any work
     src = states_path(out, split)
     table, smeta = store.read_table(src, "states", f"capsprep states --split {split}")
     tracks_meta = smeta.get("tracks_meta", {})
@@ -185,9 +200,17 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
         lo, hi = i * s, min(n, (i + 1) * s)
         data = {k: v[lo:hi] for k, v in cols.items()}
         data["map_name"] = mnames[lo:hi]
-        tasks.append((i, lo, data, partial, cfg))
+        tasks.append((i, lo, data, partial.resolve(), cfg, Path(dataroot).resolve(), Path(out).resolve()))
     total = sum(len(t[2]["map_name"]) for t in tasks)
-    results = shards.run_tasks(_write_shard, tasks, workers, f"render {split}", progress, total, lambda r: len(r[1]))
+    if scheduler is None:
+        results = shards.run_tasks(_write_shard, tasks, workers, f"render {split}", progress, total,
+                                   lambda r: len(r[1]))
+    else:
+        from . import cluster
+
+        with cluster.client_for(scheduler) as client:
+            results = cluster.run_tasks(client, _write_shard, tasks, f"render {split}", progress, total,
+                                        lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
     rendered = sum(len(issue) for _, issue in results)
     if len(shards.committed(partial, n_shards)) < n_shards:
         return {"split": split, "written": rendered, "complete": False, "path": partial,

@@ -1,0 +1,106 @@
+"""The render stage on a Dask cluster: the same store as local workers, whatever happens to a worker."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import map_cache
+from pipeline.cluster import parse
+from pipeline.config import RenderConfig
+from pipeline.errors import CapsprepError
+from pipeline.render import _write_shard, run_render
+
+CFG = RenderConfig(shard_samples=16)  # 161 shards of train: a kill lands mid-run
+CLI = [str(Path(sys.executable).with_name("capsprep"))]
+
+
+def _files(store: Path) -> dict[str, bytes]:
+    """Every chunk and shard file of a store (not zarr.json: its attributes carry the store's uuid)."""
+    return {str(p.relative_to(store)): p.read_bytes() for p in sorted(store.rglob("*"))
+            if p.is_file() and p.name != "zarr.json"}
+
+
+def _out(stores: Path, path: Path) -> Path:
+    shutil.copytree(stores / "states", path / "states")
+    return path
+
+
+def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root, tmp_path):
+    from distributed import Client, LocalCluster
+
+    ref = _out(stores, tmp_path / "ref")
+    run_render(synth_root, ref, "train", CFG, workers=2, progress=False)
+    out = _out(stores, tmp_path / "dask")
+    res, errors = {}, []
+
+    def render():
+        try:
+            res.update(run_render(synth_root, out, "train", CFG, progress=False, scheduler=address))
+        except Exception as e:  # noqa: BLE001 - reported by the assertion below
+            errors.append(e)
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, dashboard_address=None,
+                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        address = cluster.scheduler_address
+        th = threading.Thread(target=render)
+        th.start()
+        marks = out / "render" / ".train.zarr.partial" / ".committed"
+        deadline = time.time() + 120
+        while time.time() < deadline and th.is_alive() and not (marks.is_dir() and len(list(marks.iterdir())) > 3):
+            time.sleep(0.01)
+        killed = len(list(marks.iterdir())) if marks.is_dir() else None
+        os.kill(next(iter(client.run(os.getpid).values())), signal.SIGKILL)  # one worker, mid-task
+        th.join(timeout=300)
+    assert not errors, errors
+    assert res["complete"] and killed is not None and killed < 161, killed  # it was killed mid-run
+    a, b = ref / "render" / "train.zarr", out / "render" / "train.zarr"
+    fa, fb = _files(a), _files(b)
+    assert fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)  # byte for byte
+    ia = pd.read_parquet(ref / "render" / "train.index.parquet")
+    ib = pd.read_parquet(out / "render" / "train.index.parquet")
+    pd.testing.assert_frame_equal(ia, ib)
+
+
+def test_a_scheduler_that_does_not_answer_is_one_line_and_the_store_stays(stores, synth_root, tmp_path):
+    out = _out(stores, tmp_path / "out")
+    run_render(synth_root, out, "val", CFG, progress=False)
+    before = _files(out / "render" / "val.zarr")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nobody listens there once closed
+    r = subprocess.run([*CLI, "render", "--split", "val", "--shard-samples", "32", "--overwrite", "--scheduler",
+                        f"tcp://127.0.0.1:{port}", "--dataroot", str(synth_root), "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no Dask scheduler answers at tcp://127.0.0.1" in lines[0], r.stderr
+    assert _files(out / "render" / "val.zarr") == before
+
+
+def test_a_worker_that_cannot_see_the_output_folder_says_so(stores, synth_root, tmp_path):
+    data = {"map_name": np.array(["boston-seaport"])}
+    missing = tmp_path / "elsewhere" / ".val.zarr.partial"
+    with pytest.raises(CapsprepError, match="cannot see .*shared filesystem"):
+        _write_shard((0, 0, data, missing, CFG, synth_root, tmp_path / "elsewhere"))
+    with pytest.raises(CapsprepError, match="map cache .* is missing: the workers must see the output folder"):
+        map_cache.open_map_raster(synth_root, tmp_path / "nowhere", "boston-seaport", CFG.map_layers, 3.0,
+                                  progress=False, build=False)
+
+
+@pytest.mark.parametrize("bad", ["local:0", "local:x", "host:8786"])
+def test_a_malformed_scheduler_is_refused(bad):
+    with pytest.raises(CapsprepError, match="--scheduler"):
+        parse(bad)
