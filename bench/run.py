@@ -11,12 +11,13 @@ from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT
 def main() -> None:
     dataroot = Path(os.environ.get("CAPSPREP_DATAROOT", DEFAULT_DATAROOT))
     out = Path(os.environ.get("CAPSPREP_OUT", DEFAULT_OUT))
-    from . import render, table2, tracks_states, train
+    from . import render, scale, table2, tracks_states, train
 
     tracks_states.run(dataroot)
     render.run(dataroot, out)
     table2.run(dataroot, out)
     train.run(out)
+    scale.run(dataroot, out)
 
 
 if __name__ == "__main__":

@@ -20,17 +20,9 @@ from pipeline.config import RenderConfig
 from pipeline.mapindex import build_map_index
 from pipeline.raster import Lattice, agent_boxes, crop_chunk, rasterise_tile, render_chunk, to_out_px
 from pipeline.render import open_store, run_render
+from tests.geometry import iou, rings
 
 LAYERS = RenderConfig().map_layers
-
-
-def _rings(polys):
-    return [[np.asarray(p.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in p.interiors] for p in polys]
-
-
-def _iou(a, b):
-    u = (a | b).sum()
-    return 1.0 if u == 0 else (a & b).sum() / u
 
 
 @pytest.fixture(scope="module")
@@ -48,10 +40,10 @@ def test_a_chunk_on_the_lattice_is_the_polygons_chunk_pixel_for_pixel(x0, y0, w,
     ppm = 3.0
     rect = box(x0 / ppm, y0 / ppm, (x0 + w) / ppm, (y0 + h) / ppm)
     lat = Lattice.covering((-30.0, -30.0, 30.0, 30.0), ppm)
-    cov = rasterise_tile(_rings([rect]), lat, 0, 0, max(lat.height, lat.width))[:lat.height, :lat.width, None]
+    cov = rasterise_tile(rings([rect]), lat, 0, 0, max(lat.height, lat.width))[:lat.height, :lat.width, None]
     centre = (dx / ppm, dy / ppm)
     ours = crop_chunk(cov, lat, centre, 10.0)[:, :, 0]
-    ref = render_chunk([_rings([rect])], centre, 0.0, (0.0, 0.0), 10.0, ppm, 60)[0]
+    ref = render_chunk([rings([rect])], centre, 0.0, (0.0, 0.0), 10.0, ppm, 60)[0]
     np.testing.assert_array_equal(ours, ref)
 
 
@@ -65,7 +57,7 @@ def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, maps, c
             c = (float(c[0]), float(c[1]))
             ours = crop_chunk(mr.pixels, mr.lattice, c, 10.0).transpose(2, 0, 1)
             devkit = maps[r.map_name].get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1]
-            ious.append([_iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
+            ious.append([iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
     mean = np.mean(ious, axis=0)
     assert np.all(mean >= 0.97), dict(zip(LAYERS, mean))
 
@@ -82,7 +74,7 @@ def test_heading_up_chunks_agree_with_the_turned_polygons(processed, maps, cache
             ref = render_chunk([idx[r.map_name].query(layer, c, 16.0) for layer in LAYERS], c, yaw, (0.0, 0.0),
                                10.0, 3.0, 60, rotate=True)
             ours = crop_chunk(mr.pixels, mr.lattice, c, 10.0, yaw - math.pi / 2).transpose(2, 0, 1)
-            ious.append([_iou(ours[i] > 0, ref[i] > 0) for i in range(4)])
+            ious.append([iou(ours[i] > 0, ref[i] > 0) for i in range(4)])
     mean = np.mean(ious, axis=0)
     # Two resamplings (map lattice, then the turned chunk): thin walkways lose most (measured 0.94-0.95).
     assert np.all(mean[:3] >= 0.97) and mean[3] >= 0.9, dict(zip(LAYERS, mean))
@@ -180,7 +172,7 @@ def test_a_raster_render_agrees_with_the_polygons_render(processed, synth_root, 
     (a, ia), (b, ib) = stores["polygons"], stores["raster"]
     assert a.attrs["map_source"] == "polygons" and b.attrs["map_source"] == "raster"
     la, lb = a["layers"][:] > 0, b["layers"][:] > 0
-    ious = [_iou(la[:, :, i], lb[:, :, i]) for i in range(4)]
+    ious = [iou(la[:, :, i], lb[:, :, i]) for i in range(4)]
     assert min(ious) >= 0.97, ious
     np.testing.assert_array_equal(la[:, :, 4], lb[:, :, 4])  # the agent is drawn the same way
     assert (ia.map_issue == ib.map_issue).mean() >= 0.98

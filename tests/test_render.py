@@ -20,17 +20,9 @@ from pipeline.mapcheck import map_issue
 from pipeline.mapindex import build_map_index
 from pipeline.raster import render_chunk
 from pipeline.render import open_store, partial_path, run_render
+from tests.geometry import iou, rings
 
 LAYERS = RenderConfig().map_layers
-
-
-def _rings(polys):
-    return [[np.asarray(p.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in p.interiors] for p in polys]
-
-
-def _iou(a, b):
-    u = (a | b).sum()
-    return 1.0 if u == 0 else (a & b).sum() / u
 
 
 def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, synth_root, maps):
@@ -43,7 +35,7 @@ def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, synth_r
             ours = render_chunk([idx[r.map_name].query(layer, c, 11.0) for layer in LAYERS], c, yaw,
                                 (r.size_wlh[1], r.size_wlh[0]), 10.0, 3.0, 60)
             devkit = maps[r.map_name].get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1]
-            ious.append([_iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
+            ious.append([iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
     mean = np.mean(ious, axis=0)
     assert np.all(mean >= 0.97), dict(zip(LAYERS, mean))
 
@@ -57,7 +49,7 @@ def test_axis_aligned_rectangles_match_the_devkit_pixel_for_pixel(x0, y0, w, h):
 
     ppm, cx, cy = 3.0, 500.0, 500.0
     rect = box(cx + x0 / ppm, cy + y0 / ppm, cx + (x0 + w) / ppm, cy + (y0 + h) / ppm)
-    ours = render_chunk([_rings([rect])], (cx, cy), 0.0, (0.0, 0.0), 10.0, ppm, 60)[0] > 0
+    ours = render_chunk([rings([rect])], (cx, cy), 0.0, (0.0, 0.0), 10.0, ppm, 60)[0] > 0
     local = rect.intersection(box(cx - 10, cy - 10, cx + 10, cy + 10))
     dk = np.zeros((60, 60), np.uint8)
     if not local.is_empty:
@@ -93,14 +85,14 @@ def test_agent_box_area_is_unbiased_within_a_few_pixels_at_any_heading():
 
 def test_a_polygon_covering_the_whole_chunk_fills_it():
     big = box(-1000, -1000, 1000, 1000)
-    layers = render_chunk([_rings([big])] * 4, (3.3, -7.1), 0.3, (4.0, 2.0), 10.0, 3.0, 64)
+    layers = render_chunk([rings([big])] * 4, (3.3, -7.1), 0.3, (4.0, 2.0), 10.0, 3.0, 64)
     assert layers.shape == (5, 64, 64) and np.all(layers[:4] == 255)
 
 
 def test_holes_stay_empty_and_overlaps_add_up():
     ring = box(-9, -9, 9, 9).difference(box(-3, -3, 3, 3))
     other = box(-1, -1, 1, 1)  # inside the hole of `ring`, from another polygon
-    img = render_chunk([_rings([ring, other])], (0.0, 0.0), 0.0, (0.0, 0.0), 10.0, 3.0, 60)[0] > 0
+    img = render_chunk([rings([ring, other])], (0.0, 0.0), 0.0, (0.0, 0.0), 10.0, 3.0, 60)[0] > 0
     assert img[30, 30] and not img[30, 22] and img[30, 5]
 
 
@@ -112,8 +104,8 @@ def test_translating_map_and_agent_together_leaves_layers_unchanged(dx, dy, yaw)
     polys = [box(-4.1, -30, 3.3, 30), box(-30, 1.2, 30, 8.7).difference(box(0, 3, 2, 5))]
     moved = [box(-4.1 + dx, -30 + dy, 3.3 + dx, 30 + dy),
              box(-30 + dx, 1.2 + dy, 30 + dx, 8.7 + dy).difference(box(dx, 3 + dy, 2 + dx, 5 + dy))]
-    a = render_chunk([_rings(polys)], (0.5, 0.25), yaw, (4.5, 1.9), 10.0, 3.0, 64)
-    b = render_chunk([_rings(moved)], (0.5 + dx, 0.25 + dy), yaw, (4.5, 1.9), 10.0, 3.0, 64)
+    a = render_chunk([rings(polys)], (0.5, 0.25), yaw, (4.5, 1.9), 10.0, 3.0, 64)
+    b = render_chunk([rings(moved)], (0.5 + dx, 0.25 + dy), yaw, (4.5, 1.9), 10.0, 3.0, 64)
     assert (a != b).sum() <= 2  # float rounding of translated vertices may move a pixel or two
 
 

@@ -10,7 +10,9 @@ Conventions:
   step is the step one process takes on the whole batch;
 - the learning rate is the config's, unchanged (no linear scaling: the global batch did not grow);
 - backends: NCCL on GPUs (one per process, LOCAL_RANK's), gloo on CPUs;
-- only rank 0 writes (config, metrics, health, checkpoints) and prints.
+- only rank 0 writes (config, metrics, health, checkpoints) and prints;
+- batch statistics (z_norm "batch", ResNet-50's BatchNorm) are the global batch's on GPUs
+  (SyncBatchNorm); on CPUs, where SyncBatchNorm does not run, each process's own share's.
 """
 
 from __future__ import annotations
@@ -120,6 +122,9 @@ def wrap(model: torch.nn.Module, loss, w: World):
     if not w.on:
         return mod, contextlib.nullcontext
     from torch.nn.parallel import DistributedDataParallel as DDP
+
+    if w.device.startswith("cuda"):  # batch statistics (z_norm "batch", ResNet-50) over the global batch
+        mod = torch.nn.SyncBatchNorm.convert_sync_batchnorm(mod)
 
     ddp = DDP(mod, device_ids=[w.local_rank] if w.device.startswith("cuda") else None)
     # Ranks hold different numbers of shards: the ones that run out early shadow the others' all-reduces.
