@@ -49,7 +49,9 @@ def test_a_chunk_on_the_lattice_is_the_polygons_chunk_pixel_for_pixel(x0, y0, w,
 
 def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, maps, cached):
     _, rasters = cached
-    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet")
+    # 24 samples (120 chunks) of both maps: get_map_mask is the slow side (~0.14 s a chunk).
+    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet").groupby("map_name").head(12)
+    assert df.map_name.nunique() == 2
     ious = []
     for r in df.itertuples():
         mr = rasters[r.map_name]
