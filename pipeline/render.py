@@ -25,7 +25,6 @@ from .mapcheck import MAP_ISSUES, map_issue
 from .raster import agent_boxes, crop_chunk, render_chunk, to_out_px
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
-MAP_SOURCES = ("raster", "polygons")
 # map name -> (how it was loaded, MapRaster or MapIndex): loaded once per process, inherited by forks
 _MAPS: dict = {}
 
