@@ -29,7 +29,7 @@ export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
 export CAPSPREP_VERSION := $(VERSION)
 export CAPSPREP_OUT := $(abspath $(OUT))
 
-.PHONY: install synth preprocess train eval tables demo test test-slow bench lint clean
+.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench lint clean
 
 install: $(STAMP)
 $(STAMP): pyproject.toml
@@ -89,11 +89,17 @@ tables: preprocess
 # The main job, end to end on the embedded default.
 demo: install synth preprocess train
 
+# Three loops (README, Development): test-fast while editing (the pure maths, no dataset: < 1 min),
+# test before a commit (everything but `slow`: < 5 min on 2 cores), test-slow for the heavy proofs
+# (whole-split devkit comparisons, kills, overfits, make demo; CI runs both).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "fast and not slow" --durations=10
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" --durations=25
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow; rc=$$?; [ $$rc -eq 5 ] && exit 0 || exit $$rc
+	$(BIN)/python -m pytest -q -m slow --durations=25; rc=$$?; [ $$rc -eq 5 ] && exit 0 || exit $$rc
 
 bench: preprocess
 	$(BIN)/python -m bench.run

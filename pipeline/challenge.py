@@ -71,41 +71,62 @@ def read_submission(submission: Path) -> list:
 
 
 class Scorer:
-    """The devkit's helper, split entries and metric config, set up once for any number of submissions
-    (the OffRoadRate metric rasterises every map when the config loads: seconds and ~3 GB)."""
+    """The devkit's helper, split entries and metric config, set up once for any number of submissions.
+
+    The OffRoadRate metric rasterises every map when the config loads (seconds, ~3 GB on real maps),
+    and the tables take seconds to load: both wait for the first submission that passes its checks,
+    so that a bad file is refused in milliseconds."""
 
     def __init__(self, dataroot, version: str, split: str):
-        from nuscenes.eval.prediction.config import load_prediction_config
-        from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-        from nuscenes.prediction import PredictHelper
-
         from . import nusc as door
         from .splits import check_split
 
         check_split(version, split)
-        t0 = time.perf_counter()
-        self.helper = PredictHelper(door.open_nuscenes(dataroot, version))
-        self.entries = get_prediction_challenge_split(split, dataroot=str(dataroot))
+        door.check_dataroot(dataroot, version)
+        self.dataroot, self.version = dataroot, version
+        self.entries = door.challenge_entries(split, dataroot)
         self.allowed = {tuple(e.split("_")) for e in self.entries}
-        self.config = load_prediction_config(self.helper, CONFIG)
-        self.setup_s = time.perf_counter() - t0
+        self.future_steps = int(_config_json()["seconds"] * 2)  # 2 Hz annotations
+        self._helper = self._config = None
+        self.setup_s = 0.0
+
+    def _devkit(self):
+        """(helper, config), loaded once: the tables, then the metrics (which rasterise the maps)."""
+        if self._config is None:
+            from nuscenes.eval.prediction.config import load_prediction_config
+            from nuscenes.prediction import PredictHelper
+
+            from . import nusc as door
+
+            t0 = time.perf_counter()
+            self._helper = PredictHelper(door.open_nuscenes(self.dataroot, self.version))
+            self._config = load_prediction_config(self._helper, CONFIG)
+            self.setup_s = time.perf_counter() - t0
+        return self._helper, self._config
 
     def score(self, submission: Path) -> dict:
         """Check and score one submission; its metrics JSON is written beside it."""
         from nuscenes.eval.prediction.compute_metrics import compute_metrics
 
         records = read_submission(submission)
-        check_submission(records, self.allowed, int(self.config.seconds * 2))
+        check_submission(records, self.allowed, self.future_steps)
+        helper, config = self._devkit()
         t1 = time.perf_counter()
-        results = compute_metrics(records, self.helper, self.config)
+        results = compute_metrics(records, helper, config)
         out = metrics_path(Path(submission))
         write_text(out, json.dumps(results, indent=2))
         return {"results": results, "path": out, "n": len(records), "entries": len(self.entries),
                 "setup_s": self.setup_s, "score_s": time.perf_counter() - t1}
 
 
+def _config_json() -> dict:
+    """The challenge config as the devkit ships it (read without building its metrics)."""
+    import nuscenes.eval.prediction as prediction
+
+    return json.loads((Path(prediction.__file__).parent / "configs" / CONFIG).read_text())
+
+
 def run_metrics(dataroot, version: str, submission: Path, split: str) -> dict:
-    read_submission(submission)  # a missing or malformed file is refused before the devkit loads
     return Scorer(dataroot, version, split).score(submission)
 
 

@@ -60,9 +60,10 @@ def _cached(sub: Path) -> dict | None:
     return None
 
 
-def run_challenge_table(dataroot, version: str, runs_dir, tables_dir, split: str, progress: bool = True) -> dict:
+def run_challenge_table(dataroot, version: str, runs_dir, tables_dir, split: str, progress: bool = True,
+                        scorer: Scorer | None = None) -> dict:
+    """`scorer`: a devkit setup for this dataroot and split to reuse (one is made when a row needs scoring)."""
     rows = submissions(runs_dir, split)
-    scorer = None
     for r in rows:
         results = _cached(r["path"])
         if results is None:

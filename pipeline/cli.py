@@ -165,10 +165,12 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
               help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the workers "
                    "must see OUT at the same path) or local:N for a LocalCluster of N workers here.")
+@click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
+              metavar="SECONDS", help="How long to wait for the --scheduler to answer before giving up.")
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
-           map_source: str, scheduler: str | None, overwrite: bool) -> None:
+           map_source: str, scheduler: str | None, scheduler_timeout: float, overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
     from .config import RenderConfig
     from .render import run_render
@@ -176,7 +178,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
     if scheduler is not None and workers != 1:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
     cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source)
-    res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler)
+    res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler,
+                     scheduler_timeout_s=scheduler_timeout)
     if res["written"] is None:
         click.echo(f"render {split}: up to date ({res['path']}); --overwrite to redo")
         return
@@ -315,6 +318,6 @@ def challenge_table(dataroot: Path, version: str, out: Path, runs_dir: Path, tab
     click.echo("wrote " + ", ".join(str(p) for p in res["paths"]))
 
 
-def main() -> None:
+def main(args: list[str] | None = None) -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
-    run_cli(cli, "capsprep")
+    run_cli(cli, "capsprep", args)

@@ -50,7 +50,7 @@ def client_for(scheduler: str, timeout_s: float = 10.0) -> Iterator:
     except (OSError, TimeoutError) as e:
         if cluster is not None:
             cluster.close()
-        raise CapsprepError(f"no Dask scheduler answers at {scheduler} within {timeout_s:.0f} s "
+        raise CapsprepError(f"no Dask scheduler answers at {scheduler} within {timeout_s:g} s "
                             f"({type(e).__name__}): start one (`dask scheduler`) or use --scheduler local:N") from None
     try:
         yield client

@@ -79,8 +79,9 @@ def _terminate(signum, frame) -> None:
     raise Interrupted()
 
 
-def run_cli(group, prog: str) -> None:
-    """Run a click group so that user mistakes become one line on stderr and a non-zero exit."""
+def run_cli(group, prog: str, args: list[str] | None = None) -> None:
+    """Run a click group so that user mistakes become one line on stderr and a non-zero exit.
+    `args`: the command line (default: sys.argv[1:]), so that tests can run it in-process."""
     import sys
 
     import click
@@ -88,7 +89,7 @@ def run_cli(group, prog: str) -> None:
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         signal.signal(signal.SIGTERM, _terminate)
     try:
-        rc = group.main(standalone_mode=False, prog_name=prog)
+        rc = group.main(args=args, standalone_mode=False, prog_name=prog)
         sys.exit(rc if isinstance(rc, int) else 0)
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)

@@ -151,9 +151,11 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
 
 
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
-               limit_shards: int | None = None, progress: bool = True, scheduler: str | None = None) -> dict:
+               limit_shards: int | None = None, progress: bool = True, scheduler: str | None = None,
+               scheduler_timeout_s: float = 10.0) -> dict:
     """Stage 3 for one split. `limit_shards` stops after that many new shards (to test resumption).
-    `scheduler`: run the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks."""
+    `scheduler`: run the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks, refused
+    when none answers within `scheduler_timeout_s`."""
     from .states import output_path as states_path
 
     t0 = time.perf_counter()
@@ -207,7 +209,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     else:
         from . import cluster
 
-        with cluster.client_for(scheduler) as client:
+        with cluster.client_for(scheduler, scheduler_timeout_s) as client:
             results = cluster.run_tasks(client, _write_shard, tasks, f"render {split}", progress, total,
                                         lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
     rendered = sum(len(issue) for _, issue in results)

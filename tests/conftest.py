@@ -1,19 +1,52 @@
-"""Fixtures: one embedded dataroot per test session, loaded through the real devkit (never mocked)."""
+"""Fixtures: one embedded dataroot per test session, loaded through the real devkit (never mocked).
+
+The default suite shares a 20-scene dataroot (the 10 mini scenes + 10: ~760 train / 230 train_val /
+490 val entries, both maps in every split): every property holds on it at a third of the 60-scene
+default's cost. What needs the full size (`make demo`'s dataset) uses `full_root`, behind `slow`.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from pipeline.config import SynthConfig
 from pipeline.synth import write_dataroot
 
+SMALL = SynthConfig(scenes=20)  # the default suite's dataset
+
 
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("nuscenes-synth")
-    summary = write_dataroot(root, SynthConfig())
+    summary = write_dataroot(root, SMALL)
     root.joinpath(".summary").write_text(repr(summary))
     return root
+
+
+@pytest.fixture(scope="session")
+def full_root(tmp_path_factory):
+    """The default embedded dataset, as `capsprep synth` writes it (60 scenes): slow tests only."""
+    root = tmp_path_factory.mktemp("nuscenes-synth-full")
+    write_dataroot(root, SynthConfig())
+    return root
+
+
+# A devkit comparison runs on a seeded sample by default and on the whole split under `slow`:
+# parametrize a test with `n` over WHOLE_OR_SAMPLE(k) and pass its rows through `sample_rows`.
+def WHOLE_OR_SAMPLE(k: int) -> list:  # noqa: N802 - reads as a constant in the parametrize line
+    return [pytest.param(k, id=f"sample{k}"), pytest.param(None, id="whole", marks=pytest.mark.slow)]
+
+
+def sample_rows(df, n: int | None, by: str | None = "map_name", seed: int = 0):
+    """`n` rows of each `by` group (every group is covered), seeded; all rows when n is None."""
+    if n is None:
+        return df
+    groups = [df] if by is None else [g for _, g in df.groupby(by, sort=True)]
+    rng = np.random.default_rng(seed)
+    keep = np.sort(np.concatenate([rng.choice(g.index.to_numpy(), size=min(n, len(g)), replace=False)
+                                   for g in groups]))
+    return df.loc[keep]
 
 
 @pytest.fixture(scope="session")
@@ -125,3 +158,37 @@ def mini_stores(mini_root, tmp_path_factory):
 
     run_baselines(mini_root, "v1.0-mini", out, "mini_val")
     return out
+
+
+@pytest.fixture(scope="session")
+def devkit_masks(processed, maps):
+    """`devkit_masks(n)`: (mini_val's tracks, n of each map or all, and the devkit's get_map_mask of each
+    of their past positions [rows][T] -> [4, 60, 60], north-up as our chunks), computed once for every
+    test that compares a rasteriser with the devkit (~0.1 s a chunk: the devkit is the slow side)."""
+    import pandas as pd
+
+    from pipeline.config import RenderConfig
+
+    layers, cache = list(RenderConfig().map_layers), {}
+
+    def get(n: int | None):
+        if n not in cache:
+            df = sample_rows(pd.read_parquet(processed / "tracks" / "mini_val.parquet"), n)
+            cache[n] = df, [[maps[r.map_name].get_map_mask((float(c[0]), float(c[1]), 20, 20), 0, layers,
+                                                          (60, 60))[:, ::-1] for c in np.stack(r.past_xy)]
+                            for r in df.itertuples()]
+        return cache[n]
+
+    return get
+
+
+# `make test-fast`: every test that needs no dataroot (the maths of rasters, states, capsules, frames,
+# metrics, schemas, augmentation; the CLI's argument checks) is marked `fast` here, so the quick loop
+# cannot go stale as tests are added. A test that writes a dataroot itself opts out with `dataset`.
+DATAROOTS = {"synth_root", "full_root", "tiny_root", "mini_root"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if not DATAROOTS & set(getattr(item, "fixturenames", ())) and not item.get_closest_marker("dataset"):
+            item.add_marker(pytest.mark.fast)

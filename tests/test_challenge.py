@@ -4,20 +4,20 @@ scores agree with our ADE/FDE where they must."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 from nuscenes.eval.prediction.data_classes import Prediction
 
 from pipeline.baselines import read_baselines
-from pipeline.challenge import check_submission, metrics_path, metrics_table, run_metrics
+from pipeline.challenge import Scorer, check_submission, metrics_path, metrics_table
 from pipeline.errors import CapsprepError
 from train.data import load_split
 from train.loop import targets_of
 from train.metrics import ade_fde
 from train.submission import records
+
+from . import cli
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +28,12 @@ def baseline_submission(stores, tmp_path_factory):
     path = tmp_path_factory.mktemp("sub") / "predictions_val_cvh.json"
     path.write_text(json.dumps(records(data.index, data.rows, pred)))
     return path, pred, targets_of(data, data.rows)
+
+
+@pytest.fixture(scope="module")
+def scorer(synth_root):
+    """One devkit setup for the module (its OffRoadRate metric rasterises every map: seconds)."""
+    return Scorer(synth_root, "v1.0-trainval", "val")
 
 
 def test_records_round_trip_through_the_devkits_prediction(stores):
@@ -45,9 +51,9 @@ def test_records_round_trip_through_the_devkits_prediction(stores):
     assert np.asarray(single["prediction"]).shape == (1, 12, 2) and single["probabilities"] == [1.0]
 
 
-def test_devkit_min_ade_1_and_min_fde_1_equal_our_ade_and_fde_at_6s(baseline_submission, synth_root):
+def test_devkit_min_ade_1_and_min_fde_1_equal_our_ade_and_fde_at_6s(baseline_submission, scorer):
     path, pred, true = baseline_submission
-    res = run_metrics(synth_root, "v1.0-trainval", path, "val")
+    res = scorer.score(path)
     table = dict(metrics_table(res["results"]))
     ade, fde = ade_fde(pred, true)
     assert table["MinADE_1"] == pytest.approx(ade[-1], abs=1e-6)
@@ -83,18 +89,23 @@ def test_a_duplicate_prediction_is_refused():
         check_submission([_good(), _good()], {("i", "s")}, 12)
 
 
-def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(synth_root, tmp_path):
+def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(synth_root, tmp_path, monkeypatch):
+    import nuscenes.eval.prediction.config as devkit_config
+
+    def no_loading(*a, **k):
+        raise AssertionError("the devkit's metrics (and their map rasters) were loaded for a refused file")
+
+    monkeypatch.setattr(devkit_config, "load_prediction_config", no_loading)
     bad = tmp_path / "predictions.json"
     bad.write_text(json.dumps([_good()]))
-    r = subprocess.run([sys.executable, "-c", "from pipeline.cli import main; main()", "metrics", "--submission",
-                        str(bad), "--split", "val", "--dataroot", str(synth_root)], capture_output=True, text=True)
+    r = cli.capsprep("metrics", "--submission", bad, "--split", "val", "--dataroot", synth_root)
     lines = r.stderr.strip().splitlines()
-    assert r.returncode == 2 and len(lines) == 1 and "not an entry of this split" in lines[0]
+    assert r.returncode == 2 and len(lines) == 1 and "not an entry of this split" in lines[0], r.stderr
     assert not metrics_path(bad).exists()
 
 
 def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(baseline_submission, synth_root,
-                                                                              tmp_path):
+                                                                              scorer, tmp_path):
     from pipeline.challenge_table import run_challenge_table
 
     path, pred, true = baseline_submission
@@ -111,7 +122,8 @@ def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(
         r["prediction"] = [cv.tolist(), (cv + 1.0).tolist(), (cv - 1.0).tolist()]
         r["probabilities"] = [0.6, 0.3, 0.1]
     (three / "predictions_val.json").write_text(json.dumps(recs))
-    res = run_challenge_table(synth_root, "v1.0-trainval", runs, tmp_path / "tables", "val", progress=False)
+    res = run_challenge_table(synth_root, "v1.0-trainval", runs, tmp_path / "tables", "val", progress=False,
+                              scorer=scorer)
     rows = {r["key"]: r["metrics"] for r in res["rows"]}
     ade, fde = ade_fde(pred, true)
     assert rows["cv_as_a_row"]["MinADE_1"] == pytest.approx(ade[-1], abs=1e-6)

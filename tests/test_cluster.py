@@ -7,8 +7,6 @@ import os
 import shutil
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,8 +21,9 @@ from pipeline.config import RenderConfig
 from pipeline.errors import CapsprepError
 from pipeline.render import _write_shard, run_render
 
-CFG = RenderConfig(shard_samples=16)  # 161 shards of train: a kill lands mid-run
-CLI = [str(Path(sys.executable).with_name("capsprep"))]
+from . import cli
+
+CFG = RenderConfig(shard_samples=16)  # ~48 shards of the small train split: a kill lands mid-run
 
 
 def _files(store: Path) -> dict[str, bytes]:
@@ -65,7 +64,8 @@ def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root
         os.kill(next(iter(client.run(os.getpid).values())), signal.SIGKILL)  # one worker, mid-task
         th.join(timeout=300)
     assert not errors, errors
-    assert res["complete"] and killed is not None and killed < 161, killed  # it was killed mid-run
+    n_shards = -(-res["samples"] // CFG.shard_samples)
+    assert res["complete"] and killed is not None and killed < n_shards, killed  # it was killed mid-run
     a, b = ref / "render" / "train.zarr", out / "render" / "train.zarr"
     fa, fb = _files(a), _files(b)
     assert fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)  # byte for byte
@@ -81,9 +81,8 @@ def test_a_scheduler_that_does_not_answer_is_one_line_and_the_store_stays(stores
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # nobody listens there once closed
-    r = subprocess.run([*CLI, "render", "--split", "val", "--shard-samples", "32", "--overwrite", "--scheduler",
-                        f"tcp://127.0.0.1:{port}", "--dataroot", str(synth_root), "--out", str(out)],
-                       capture_output=True, text=True, timeout=120)
+    r = cli.capsprep("render", "--split", "val", "--shard-samples", "32", "--overwrite", "--scheduler",
+                     f"tcp://127.0.0.1:{port}", "--scheduler-timeout", "1", "--dataroot", synth_root, "--out", out)
     assert r.returncode != 0
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "no Dask scheduler answers at tcp://127.0.0.1" in lines[0], r.stderr

@@ -188,7 +188,7 @@ def test_fit_trains_covernet_on_the_raster_and_its_checkpoint_predicts(rastered,
     members = np.asarray(pickle.loads(set_path(out, 4.0).read_bytes()))
     model = ModelConfig(name="covernet", trajectory_set=str(set_path(out, 4.0)), epsilon=4.0, modes=len(members))
     cfg = TrainConfig(epochs=1, batch_size=8, train_split="mini_val", val_split="holdout", max_train_samples=24,
-                      model=model)
+                      max_val_samples=16, model=model)
     with pytest.raises(Exception, match="--no-augment"):
         fit(out, tmp_path / "aug", dataclasses.replace(cfg, augment=True), progress=False)
     res = fit(out, tmp_path / "run", cfg, progress=False)

@@ -21,7 +21,8 @@ from train.loop import PROFILES, batch_loss, fit
 from train.model import ModelConfig, get_model
 
 # The paper's network without batch statistics (z_norm none): one DDP step equals one process's step.
-CFG = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=48, milestones=(1,),
+CFG = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=48, max_val_samples=16,
+                          milestones=(1,),
                           augment=False, model=ModelConfig(maps_of="last"))
 
 

@@ -26,6 +26,8 @@ from pipeline.atomic import atomic_file, write_text
 from pipeline.errors import describe_os_error, os_error_in
 from pipeline.lock import output_lock
 
+from . import cli
+
 CLI = [sys.executable, "-c", "from pipeline.cli import main; main()"]
 
 
@@ -40,8 +42,14 @@ def fsize_limit(nbytes: int | None):
 
 
 def capsprep(*args, root: Path, out: Path, fsize: int | None = None, **kw) -> subprocess.CompletedProcess:
+    """A capsprep process: for what needs one of its own (a file-size limit, another lock holder)."""
     return subprocess.run([*CLI, *args, "--dataroot", str(root), "--out", str(out)], capture_output=True,
                           text=True, preexec_fn=fsize_limit(fsize), **kw)
+
+
+def capsprep_here(*args, root: Path, out: Path) -> cli.Result:
+    """The same command in this process (tests/cli.py): the same status and stderr, no start-up."""
+    return cli.capsprep(*args, "--dataroot", root, "--out", out)
 
 
 def digest(tree: Path) -> dict[str, str]:
@@ -55,7 +63,7 @@ def leftovers(tree: Path) -> list[Path]:
     return [p for p in tree.rglob("*") if ".tmp-" in p.name]
 
 
-def one_line(r: subprocess.CompletedProcess) -> str:
+def one_line(r) -> str:
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
     return lines[0]
@@ -67,7 +75,7 @@ def tiny_out(tiny_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny-out")
     for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
                  ("states", "--split", "val"), ("render", "--split", "val"), ("baselines", "--split", "val")):
-        r = capsprep(*args, root=tiny_root, out=out)
+        r = capsprep_here(*args, root=tiny_root, out=out)
         assert r.returncode == 0, r.stderr
     return out
 
@@ -92,7 +100,7 @@ def test_a_write_that_fails_mid_stage_gives_one_line_and_keeps_every_earlier_out
 def test_out_as_a_regular_file_is_one_line_and_the_file_is_kept(tiny_root, tmp_path):
     f = tmp_path / "not-a-folder"
     f.write_text("mine")
-    r = capsprep("tracks", "--split", "val", root=tiny_root, out=f)
+    r = capsprep_here("tracks", "--split", "val", root=tiny_root, out=f)
     assert r.returncode != 0 and "is a file, not a folder" in one_line(r)
     assert f.read_text() == "mine"
 
@@ -100,7 +108,7 @@ def test_out_as_a_regular_file_is_one_line_and_the_file_is_kept(tiny_root, tmp_p
 def test_out_below_a_regular_file_is_one_line(tiny_root, tmp_path):
     f = tmp_path / "file"
     f.write_text("mine")
-    r = capsprep("tracks", "--split", "val", root=tiny_root, out=f / "sub")
+    r = capsprep_here("tracks", "--split", "val", root=tiny_root, out=f / "sub")
     assert r.returncode == 1 and "ENOTDIR" in one_line(r)
 
 
@@ -144,7 +152,7 @@ def test_a_disk_that_fills_up_during_tracks_says_disk_full(tiny_root, tiny_out, 
         shutil.copytree(tiny_out / "tracks", out / "tracks")
         (mnt / "filler").write_bytes(b"\0" * (os.statvfs(mnt).f_bavail * os.statvfs(mnt).f_frsize - 2048))
         before = digest(out)
-        r = capsprep("tracks", "--split", "val", "--overwrite", root=tiny_root, out=out)
+        r = capsprep_here("tracks", "--split", "val", "--overwrite", root=tiny_root, out=out)
         assert r.returncode == 1 and "disk full (ENOSPC)" in one_line(r)
         assert digest(out) == before and not leftovers(out)
     finally:
@@ -157,7 +165,7 @@ def test_a_read_only_out_says_so(tiny_root, tiny_out, tmp_path):
     try:
         shutil.copytree(tiny_out / "tracks", mnt / "tracks")
         subprocess.run(["mount", "-o", "remount,ro", str(mnt)], check=True)
-        r = capsprep("tracks", "--split", "val", "--overwrite", root=tiny_root, out=mnt)
+        r = capsprep_here("tracks", "--split", "val", "--overwrite", root=tiny_root, out=mnt)
         assert r.returncode == 1 and "read-only file system (EROFS)" in one_line(r)
     finally:
         subprocess.run(["umount", str(mnt)])
@@ -207,9 +215,8 @@ def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, 
         pytest.skip("the render finished before the signal arrived")
     assert proc.returncode == status and err.strip().splitlines() == ["capsprep: interrupted: rerun to continue"]
     assert not (out / "render" / "val.zarr").exists()
-    r = subprocess.run([*CLI, "render", "--split", "val", "--shard-samples", "64", "--dataroot", str(synth_root),
-                        "--out", str(out)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    r = cli.capsprep("render", "--split", "val", "--shard-samples", "64", "--dataroot", synth_root, "--out", out)
+    assert r.returncode == 0, r.stderr  # the rerun needs no process of its own
     a, b = zarr.open_group(stores / "render" / "val.zarr"), zarr.open_group(out / "render" / "val.zarr")
     for name in ("layers", "states", "target", "history_len", "origin", "issue"):
         np.testing.assert_array_equal(a[name][:], b[name][:])
@@ -222,7 +229,7 @@ def _damaged_copy(tiny_out: Path, tmp_path: Path) -> Path:
 
 
 def test_verify_passes_on_intact_outputs(tiny_root, tiny_out):
-    r = capsprep("verify", "--split", "val", root=tiny_root, out=tiny_out)
+    r = capsprep_here("verify", "--split", "val", root=tiny_root, out=tiny_out)
     assert r.returncode == 0, r.stderr
     assert "all outputs are intact" in r.stdout and "checksum ok" in r.stdout
 
@@ -235,10 +242,10 @@ def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_
     data = bytearray(shard.read_bytes())
     data[10] ^= 0xFF  # inside the first sample's chunk (chunks come first, the shard index last)
     shard.write_bytes(bytes(data))
-    r = capsprep("verify", "--split", "val", root=tiny_root, out=out)
+    r = capsprep_here("verify", "--split", "val", root=tiny_root, out=out)
     assert r.returncode == 2 and "BAD" in r.stdout
     assert "array layers, shard 0 (rows 0-" in one_line(r)
-    r = capsprep("show", "--split", "val", "--index", "0", root=tiny_root, out=out)
+    r = capsprep_here("show", "--split", "val", "--index", "0", root=tiny_root, out=out)
     line = one_line(r)
     assert r.returncode == 2 and "is damaged: array layers, shard 0" in line
     assert "capsprep render --split val --overwrite" in line
@@ -254,16 +261,16 @@ def test_a_parquet_file_cut_in_half_is_caught_by_verify_and_the_next_stage(tiny_
     states = out / "states" / "val.parquet"
     states.write_bytes(states.read_bytes()[: states.stat().st_size // 2])
     before = digest(out)
-    r = capsprep("render", "--split", "val", "--overwrite", root=tiny_root, out=out)
+    r = capsprep_here("render", "--split", "val", "--overwrite", root=tiny_root, out=out)
     line = one_line(r)
     assert r.returncode == 2 and "is damaged (truncated" in line and "capsprep states --split val" in line
     assert digest(out) == before
-    r = capsprep("verify", "--split", "val", root=tiny_root, out=out)
+    r = capsprep_here("verify", "--split", "val", root=tiny_root, out=out)
     assert r.returncode == 2 and "states/val.parquet is damaged" in r.stdout
 
 
 FIT = [sys.executable, "-c", "from train.cli import main; main()", "fit", "--profile", "quick", "--epochs", "3",
-       "--batch-size", "8", "--max-train-samples", "24", "--milestones", "2"]
+       "--batch-size", "8", "--max-train-samples", "24", "--max-val-samples", "16", "--milestones", "2"]
 
 
 def _fit(stores: Path, run: Path, *extra) -> subprocess.Popen:

@@ -96,7 +96,7 @@ def test_every_input_and_block_of_the_agent_frame_model_matters(stores):
     from train.health import blocks, map_effect, measure
     from train.loop import health_batch, loss_fn
 
-    layers, states, target = health_batch(load_split(stores, "train"), 32)
+    layers, states, target = health_batch(load_split(stores, "train"), 16)
     model = _agent_model("capsule").train()
     h = measure(model, layers, states, target, lambda p, t: loss_fn(p, t, 1.0, 1.0))
     assert set(h["grad_norm"]) == set(blocks(model)) and all(v > 1e-6 for v in h["grad_norm"].values())

@@ -20,6 +20,7 @@ from pipeline.config import RenderConfig
 from pipeline.mapindex import build_map_index
 from pipeline.raster import Lattice, agent_boxes, crop_chunk, rasterise_tile, render_chunk, to_out_px
 from pipeline.render import open_store, run_render
+from tests.conftest import WHOLE_OR_SAMPLE
 from tests.geometry import iou, rings
 
 LAYERS = RenderConfig().map_layers
@@ -47,18 +48,18 @@ def test_a_chunk_on_the_lattice_is_the_polygons_chunk_pixel_for_pixel(x0, y0, w,
     np.testing.assert_array_equal(ours, ref)
 
 
-def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, maps, cached):
+@pytest.mark.parametrize("n", WHOLE_OR_SAMPLE(6))
+def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(devkit_masks, cached, n):
     _, rasters = cached
-    # 24 samples (120 chunks) of both maps: get_map_mask is the slow side (~0.14 s a chunk).
-    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet").groupby("map_name").head(12)
+    # the same chunks as the polygons' check (test_render.py): 60 by default, all 740 of mini_val in slow
+    df, masks = devkit_masks(n)
     assert df.map_name.nunique() == 2
     ious = []
-    for r in df.itertuples():
+    for r, row_masks in zip(df.itertuples(), masks):
         mr = rasters[r.map_name]
-        for c in np.stack(r.past_xy):
+        for c, devkit in zip(np.stack(r.past_xy), row_masks):
             c = (float(c[0]), float(c[1]))
             ours = crop_chunk(mr.pixels, mr.lattice, c, 10.0).transpose(2, 0, 1)
-            devkit = maps[r.map_name].get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1]
             ious.append([iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
     mean = np.mean(ious, axis=0)
     assert np.all(mean >= 0.97), dict(zip(LAYERS, mean))

@@ -20,7 +20,15 @@ from train.model import CapsulePredictor, ModelConfig, get_model
 
 @pytest.fixture(scope="module")
 def batch(stores):
+    """The fit's own health probe size: the spread of z over a batch is measured on it."""
     return health_batch(load_split(stores, "train"), 64)
+
+
+@pytest.fixture(scope="module")
+def few(batch):
+    """16 of those samples: whether a gradient reaches a block, or an input moves the output, needs no more
+    (the 5-step models cost 5 encoder passes a sample)."""
+    return tuple(t[:16] for t in batch)
 
 
 def _health(routing: str, batch, maps_of: str = "last", name: str = "capsule") -> dict:
@@ -49,25 +57,25 @@ MAP_MODELS = [("capsule", "all"), ("capsule", "last"), ("resnet50", "all"), ("re
 
 
 @pytest.mark.parametrize("name, maps_of", MAP_MODELS)
-def test_gradients_reach_every_block(name, maps_of, batch):
-    h = _health("scaled", batch, maps_of, name)
+def test_gradients_reach_every_block(name, maps_of, few):
+    h = _health("scaled", few, maps_of, name)
     assert set(h["grad_norm"]) == set(blocks(get_model(ModelConfig(name=name))))
     assert len(h["grad_norm"]) >= 8  # the encoder's own blocks are listed, not only the LSTM's
     dead = {k: v for k, v in h["grad_norm"].items() if not v > 1e-6}
     assert not dead
 
 
-def test_measuring_health_leaves_batch_norm_statistics_untouched(batch):
+def test_measuring_health_leaves_batch_norm_statistics_untouched(few):
     torch.manual_seed(0)
     model = get_model(ModelConfig(name="resnet50", z_norm="batch")).train()
     before = {k: v.clone() for k, v in model.named_buffers()}
-    measure(model, *batch, lambda p, t: loss_fn(p, t, 1.0, 1.0))
+    measure(model, *few, lambda p, t: loss_fn(p, t, 1.0, 1.0))
     assert all(torch.equal(before[k], v) for k, v in model.named_buffers())  # the val batch teaches nothing
 
 
 @pytest.mark.parametrize("name", ["capsule", "resnet50"])
-def test_each_input_moves_the_prediction(name, batch):
-    layers, states, _ = batch
+def test_each_input_moves_the_prediction(name, few):
+    layers, states, _ = few
     torch.manual_seed(0)
     model = get_model(ModelConfig(name=name, maps_of="all")).eval()
     with torch.no_grad():
@@ -83,7 +91,7 @@ def test_each_input_moves_the_prediction(name, batch):
 
 
 def test_fit_refuses_a_dead_map_path_after_the_first_epoch(stores, tmp_path):
-    cfg = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=16,
+    cfg = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=16, max_val_samples=16,
                               model=ModelConfig(maps_of="last", routing="inputs"))
     with pytest.raises(CapsprepError, match="map path is dead after epoch 1: the map code z does not vary"):
         fit(stores, tmp_path / "dead", cfg, progress=False)

@@ -91,7 +91,8 @@ def test_the_devkits_min_ade_1_of_a_k_mode_run_is_its_ade_at_6s(stores, synth_ro
     from train.report import evaluate
     from train.submission import run_predict
 
-    cfg = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=8, max_train_samples=32, milestones=(1,),
+    cfg = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=8, max_train_samples=32, max_val_samples=16,
+                              milestones=(1,),
                               model=ModelConfig(name="states", maps_of="last", prior="cv", modes=k))
     fit(stores, tmp_path / "r", cfg, progress=False)
     ade6 = evaluate(stores, tmp_path / "r")["results"]["states"]["ade"][-1]

@@ -20,21 +20,23 @@ from pipeline.mapcheck import map_issue
 from pipeline.mapindex import build_map_index
 from pipeline.raster import render_chunk
 from pipeline.render import open_store, partial_path, run_render
+from tests.conftest import WHOLE_OR_SAMPLE
 from tests.geometry import iou, rings
 
 LAYERS = RenderConfig().map_layers
 
 
-def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(processed, synth_root, maps):
-    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet")
+@pytest.mark.parametrize("n", WHOLE_OR_SAMPLE(6))
+def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(maps, devkit_masks, n):
+    # 6 samples of each map (60 chunks) by default, all 148 of mini_val (740 chunks) in slow
+    df, masks = devkit_masks(n)
     idx = {m: build_map_index(maps[m], LAYERS) for m in df.map_name.unique()}
     ious = []
-    for r in df.itertuples():
-        for c, yaw in zip(np.stack(r.past_xy), r.past_yaw):
+    for r, row_masks in zip(df.itertuples(), masks):
+        for c, yaw, devkit in zip(np.stack(r.past_xy), r.past_yaw, row_masks):
             c = (float(c[0]), float(c[1]))
             ours = render_chunk([idx[r.map_name].query(layer, c, 11.0) for layer in LAYERS], c, yaw,
                                 (r.size_wlh[1], r.size_wlh[0]), 10.0, 3.0, 60)
-            devkit = maps[r.map_name].get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1]
             ious.append([iou(ours[i] > 0, devkit[i] > 0) for i in range(4)])
     mean = np.mean(ious, axis=0)
     assert np.all(mean >= 0.97), dict(zip(LAYERS, mean))

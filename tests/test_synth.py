@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +14,8 @@ from pipeline.config import SPLITS, SynthConfig
 from pipeline.synth import write_dataroot
 from pipeline.synth.roads import build_network, default_specs
 
-from .conftest import location_of
+from .cli import capsprep
+from .conftest import SMALL, location_of
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
           "sample_annotation", "sample_data", "scene", "sensor", "visibility")
@@ -25,7 +24,7 @@ TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", 
 def test_all_thirteen_tables_are_written_and_loaded(synth_root, nusc):
     for t in TABLES:
         assert (synth_root / "v1.0-trainval" / f"{t}.json").exists()
-    assert len(nusc.scene) == SynthConfig().scenes
+    assert len(nusc.scene) == SMALL.scenes
     assert all(s["nbr_samples"] == 40 for s in nusc.scene)
 
 
@@ -41,10 +40,17 @@ def test_samples_are_2hz_with_microsecond_timestamps(nusc):
     assert stamps[0] > 1.5e15  # microseconds since the epoch, 2018
 
 
-def test_every_split_has_entries_and_the_default_has_at_least_3000(synth_root):
+def test_every_split_has_entries_even_in_a_20_scene_dataroot(synth_root):
     counts = {s: len(get_prediction_challenge_split(s, str(synth_root))) for s in SPLITS}
     assert all(n > 0 for n in counts.values()), counts
+
+
+@pytest.mark.slow
+def test_the_default_dataroot_has_every_split_and_at_least_3000_entries(full_root):
+    counts = {s: len(get_prediction_challenge_split(s, str(full_root))) for s in SPLITS}
+    assert all(n > 0 for n in counts.values()), counts
     assert counts["train"] + counts["train_val"] + counts["val"] >= 3000
+    assert SynthConfig().scenes == 60  # what `capsprep synth` writes by default
 
 
 def test_train_train_val_and_val_use_disjoint_scenes(synth_root, nusc):
@@ -67,15 +73,27 @@ def test_every_entry_is_a_vehicle_with_2s_past_and_6s_future(synth_root, nusc, h
             assert ann["category_name"].startswith("vehicle.")
 
 
+def _speeds(helper, root, split: str, step: int = 1) -> np.ndarray:
+    entries = get_prediction_challenge_split(split, str(root))[::step]
+    return np.array([helper.get_velocity_for_agent(*e.split("_")) for e in entries])
+
+
 def test_vehicles_drive_at_realistic_speeds(synth_root, helper):
-    speeds = []
-    for entry in get_prediction_challenge_split("train", str(synth_root))[::5]:
-        inst, sample = entry.split("_")
-        speeds.append(helper.get_velocity_for_agent(inst, sample))
-    speeds = np.array(speeds)
+    speeds = _speeds(helper, synth_root, "train")
     assert np.nanmax(speeds) <= 16.0 and np.nanmin(speeds) >= 0.0
     assert np.nanmean(speeds < 0.5) > 0.01  # some wait at stop lines
-    assert np.nanmean(speeds > 8.0) > 0.1 and np.nanmax(speeds) > 12.0
+    assert np.nanmean(speeds > 8.0) > 0.1
+
+
+@pytest.mark.slow
+def test_the_fastest_cars_of_the_default_dataroot_exceed_12_m_s(full_root):
+    # 20 scenes top out near 11 m/s (desired speeds reach 14.5 m/s on the longer straights)
+    from nuscenes import NuScenes
+    from nuscenes.prediction import PredictHelper
+
+    helper = PredictHelper(NuScenes(version="v1.0-trainval", dataroot=str(full_root), verbose=False))
+    speeds = _speeds(helper, full_root, "train", step=5)
+    assert np.nanmax(speeds) > 12.0 and np.nanmax(speeds) <= 16.0
 
 
 def test_map_mask_around_vehicles_is_mostly_drivable_with_a_broken_share(synth_root, nusc, helper, maps):
@@ -118,23 +136,19 @@ def _digest(root: Path) -> str:
     return h.hexdigest()
 
 
+@pytest.mark.dataset
 def test_same_seed_gives_the_same_bytes_and_another_seed_differs(tmp_path):
     digests = []
     for name, seed in (("a", 3), ("b", 3), ("c", 4)):
         (tmp_path / name).mkdir()
-        write_dataroot(tmp_path / name, SynthConfig(seed=seed, scenes=3))
+        write_dataroot(tmp_path / name, SynthConfig(seed=seed, scenes=1))
         digests.append(_digest(tmp_path / name))
     assert digests[0] == digests[1] != digests[2]
 
 
-def _capsprep(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from pipeline.cli import main; main()", *args],
-                          capture_output=True, text=True)
-
-
 def test_synth_refuses_a_non_empty_directory_without_overwrite(tmp_path):
     (tmp_path / "keep.txt").write_text("mine")
-    r = _capsprep("synth", str(tmp_path), "--scenes", "3")
+    r = capsprep("synth", str(tmp_path), "--scenes", "3")
     assert r.returncode != 0
     assert "--overwrite" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert (tmp_path / "keep.txt").read_text() == "mine"
@@ -142,17 +156,18 @@ def test_synth_refuses_a_non_empty_directory_without_overwrite(tmp_path):
 
 @pytest.mark.parametrize("args", [["synth", "--scenes", "banana"], ["synth", "--seed", "-1"], ["frobnicate"]])
 def test_nonsense_arguments_give_one_clear_line(args):
-    r = _capsprep(*args)
+    r = capsprep(*args)
     assert r.returncode != 0
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
 
 def test_help_lists_the_stages():
-    r = _capsprep("--help")
+    r = capsprep("--help")
     assert r.returncode == 0 and "synth" in r.stdout
 
 
 @pytest.mark.slow
+@pytest.mark.dataset
 def test_city_sized_map_has_thousands_of_lane_records(tmp_path):
     import json
 

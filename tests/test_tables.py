@@ -13,7 +13,7 @@ from pipeline.errors import CapsprepError
 from train.data import load_split
 from train.tables import TablesConfig, all_rows, row_config, run_tables, worse_than_cv
 
-TINY = TablesConfig(profile="cpu", epochs=1, max_train_samples=64, rows=("capsule_1", "states"))
+TINY = TablesConfig(profile="cpu", epochs=1, max_train_samples=64, max_val_samples=16, rows=("capsule_1", "states"))
 
 
 def test_the_rows_are_table_one_then_cross_map_per_map_then_low_data():
@@ -78,7 +78,7 @@ def test_tables_write_both_files_with_the_right_rows_and_a_second_run_is_a_no_op
 def test_a_killed_row_resumes_at_its_epoch(stores, tmp_path):
     from train.loop import fit
 
-    cfg = TablesConfig(profile="cpu", epochs=2, max_train_samples=32, rows=("states",))
+    cfg = TablesConfig(profile="cpu", epochs=2, max_train_samples=32, max_val_samples=16, rows=("states",))
     row = next(r for r in all_rows([]) if r.key == "states")
     fit(stores, tmp_path / "runs" / "states", row_config(row, cfg), progress=False, stop_after=1)  # "killed"
     rec = run_tables(stores, tmp_path / "runs", tmp_path / "tables", cfg, progress=False)["rows"][0]
@@ -87,7 +87,8 @@ def test_a_killed_row_resumes_at_its_epoch(stores, tmp_path):
 
 
 def test_the_cross_map_rows_train_on_one_map_and_test_on_the_other(stores, tmp_path):
-    cfg = TablesConfig(profile="cpu", epochs=1, max_train_samples=32, rows=("cross_boston_seaport_states",))
+    cfg = TablesConfig(profile="cpu", epochs=1, max_train_samples=32, max_val_samples=16,
+                       rows=("cross_boston_seaport_states",))
     rec = run_tables(stores, tmp_path / "runs", tmp_path / "tables", cfg, progress=False)["rows"][0]
     run = tmp_path / "runs" / "cross_boston_seaport_states"
     assert json.loads((run / "splits.json").read_text())["train_maps"] == ["boston-seaport"]

@@ -17,8 +17,18 @@ from train.loop import PROFILES, fit
 from train.metrics import ade_fde
 from train.model import ModelConfig
 
-TINY = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=24, milestones=(1,),
-                           model=ModelConfig(maps_of="last"))
+TINY = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=24, max_val_samples=16,
+                           milestones=(1,), model=ModelConfig(maps_of="last"))
+
+
+@pytest.fixture(scope="module")
+def runs(stores, tmp_path_factory):
+    """One capsule and one states-only run (1 epoch), shared by the tests that read trained runs."""
+    root = tmp_path_factory.mktemp("runs")
+    fit(stores, root / "capsule", dataclasses.replace(TINY, epochs=1), progress=False)
+    fit(stores, root / "states", dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states")),
+        progress=False)
+    return root
 
 
 def _rows(stream, workers):
@@ -103,14 +113,13 @@ def test_resume_with_another_config_is_refused(stores, tmp_path):
         fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
 
 
-def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, tmp_path):
+def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, runs, tmp_path):
     from train.report import evaluate
 
-    fit(stores, tmp_path / "e", dataclasses.replace(TINY, epochs=1), progress=False)
-    states_only = dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states"))
-    fit(stores, tmp_path / "s", states_only, progress=False)
-    res = evaluate(stores, tmp_path / "e", compare=(tmp_path / "s",))
-    results = json.loads((tmp_path / "e" / "results.json").read_text())
+    run = tmp_path / "e"
+    shutil.copytree(runs / "capsule", run)
+    res = evaluate(stores, run, compare=(runs / "states",))
+    results = json.loads((run / "results.json").read_text())
     assert list(results) == ["capsule", "states", "const_vel_heading", "physics_oracle"]
     assert results["states"]["ade"] != results["capsule"]["ade"]
     n = {r["n"] for r in results.values()}
@@ -120,7 +129,7 @@ def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, tm
     assert all(o <= c + 1e-9 for o, c in zip(results["physics_oracle"]["fde"], results["const_vel_heading"]["fde"]))
     assert "Const. vel. & heading" in res["table"] and "States only" in res["table"]
     for png in ("ade_fde.png", "trajectories.png"):
-        assert (tmp_path / "e" / png).stat().st_size > 1000
+        assert (run / png).stat().st_size > 1000
 
 
 def test_non_finite_loss_stops_the_run_and_saves_the_batch(stores, tmp_path):
@@ -158,16 +167,14 @@ def test_an_empty_split_after_filtering_is_refused(stores, tmp_path):
         load_split(out, "val")
 
 
-def test_a_checkpoint_whose_weights_are_another_models_is_refused(stores, tmp_path):
+def test_a_checkpoint_whose_weights_are_another_models_is_refused(runs, tmp_path):
     from train.loop import load_model
 
-    fit(stores, tmp_path / "s", dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states")),
-        progress=False)
-    ck = torch.load(tmp_path / "s" / "best.pt", weights_only=False)
+    ck = torch.load(runs / "states" / "best.pt", weights_only=False)
     ck["config"]["model"]["name"] = "capsule"  # a states-only checkpoint presented as a capsule one
-    torch.save(ck, tmp_path / "s" / "best.pt")
+    torch.save(ck, tmp_path / "best.pt")
     with pytest.raises(CapsprepError, match="weights of another model than its config's 'capsule'"):
-        load_model(tmp_path / "s" / "best.pt")
+        load_model(tmp_path / "best.pt")
 
 
 def test_a_map_model_on_a_store_without_its_layers_is_refused(stores, tmp_path):

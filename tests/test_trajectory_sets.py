@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import pickle
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,6 +11,8 @@ from pyquaternion import Quaternion
 from pipeline.agent_frame import to_agent, to_global
 from pipeline.errors import CapsprepError
 from pipeline.trajectory_sets import build_sets, coverage, greedy_cover, load_set, set_path, training_futures
+
+from . import cli
 
 
 def max_pointwise(a: np.ndarray, b: np.ndarray) -> float:
@@ -87,7 +87,7 @@ def test_every_training_future_is_within_epsilon_and_smaller_epsilon_needs_more(
     (out / "render").symlink_to(stores / "render")
     recs = {r["epsilon"]: r for r in build_sets(out, (8.0, 4.0, 2.0), progress=False)}
     futures, source = training_futures(out)
-    assert source["futures"] == len(futures) > 1000
+    assert source["futures"] == len(futures) > 500  # the unflagged training futures (~730 of 20 scenes)
     sizes = []
     for eps in (8.0, 4.0, 2.0):
         members = load_set(set_path(out, eps))
@@ -118,8 +118,6 @@ def test_a_bad_trajectory_set_is_one_clear_error(tmp_path, content, why):
 def test_capstrain_refuses_a_bad_trajectory_set_in_one_line(tmp_path):
     path = tmp_path / "bad.pkl"
     path.write_bytes(pickle.dumps([[[0.0, 1.0, 2.0]] * 12]))
-    res = subprocess.run([sys.executable, "-c", "from train.cli import main; main()", "fit", "--model", "covernet",
-                          "--trajectory-set", str(path), "--run-dir", str(tmp_path / "run")],
-                         capture_output=True, text=True)
+    res = cli.capstrain("fit", "--model", "covernet", "--trajectory-set", path, "--run-dir", tmp_path / "run")
     assert res.returncode != 0 and len(res.stderr.strip().splitlines()) == 1
     assert "[K, 12, 2]" in res.stderr and not (tmp_path / "run").exists()

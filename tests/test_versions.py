@@ -24,7 +24,7 @@ from train.loop import PROFILES, fit
 from train.model import ModelConfig
 from train.splits import holdout_scenes
 
-TINY = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=16, max_train_samples=48,
+TINY = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=16, max_train_samples=48, max_val_samples=16,
                            model=ModelConfig(maps_of="last"))
 
 

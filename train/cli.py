@@ -61,6 +61,8 @@ def cli() -> None:
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
 @click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader workers.")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
+@click.option("--max-val-samples", type=click.IntRange(min=1), default=None,
+              help="A seeded subset of the validation split (default: all of it); the test split is scored whole.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Override the profile's lr.")
 @click.option("--milestones", default=None, metavar="E1,E2,...",
               help="Override the profile's epochs at which the lr is multiplied by 0.1, e.g. 16,24.")
@@ -78,7 +80,8 @@ def cli() -> None:
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, z_norm, prior, frame, modes,
         decoder_init, epsilon, trajectory_set, workers,
-        max_train_samples, lr, milestones, encoder_lr_scale, train_split, val_split, augment, seed, resume):
+        max_train_samples, max_val_samples, lr, milestones, encoder_lr_scale, train_split, val_split, augment, seed,
+        resume):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s.
 
     Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
@@ -100,6 +103,7 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     if augment is None and store_of(model) == "raster":
         augment = False  # the profiles' augmentation turns north-up chunks; the devkit's raster is heading-up
     changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
+                                      "max_val_samples": max_val_samples,
                                       "augment": augment, "train_split": train_split, "val_split": val_split,
                                       "lr": lr, "encoder_lr_scale": encoder_lr_scale,
                                       "milestones": milestones}
@@ -226,15 +230,18 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
                    "paper (70 epochs, for a GPU).")
 @click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the profile's epochs.")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
+@click.option("--max-val-samples", type=click.IntRange(min=1), default=None,
+              help="A seeded subset of each row's selection split (the test split is scored whole).")
 @click.option("--rows", default=None, metavar="KEY,KEY,...", help="Only these rows (default: all; see the README).")
 @click.option("--split", type=click.Choice(SPLITS), default=None, help="Test split (default: the version's).")
 @click.option("--seed", type=int, default=0, show_default=True)
-def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, rows, split, seed):
+def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_val_samples, rows, split, seed):
     """Table I and the cross-map and low-data tables: every row trained, then scored beside the baselines."""
     from .tables import TablesConfig, run_tables
 
     keys = tuple(k.strip() for k in rows.split(",") if k.strip()) if rows else ()
-    cfg = TablesConfig(profile=profile, epochs=epochs, max_train_samples=max_train_samples, rows=keys,
+    cfg = TablesConfig(profile=profile, epochs=epochs, max_train_samples=max_train_samples,
+                       max_val_samples=max_val_samples, rows=keys,
                        seed=seed, split=split)
     res = run_tables(out, runs_dir, tables_dir, cfg)
     for path in res["written"].values():
@@ -242,6 +249,6 @@ def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, rows, 
     click.echo("wrote " + ", ".join(str(p) for p in res["written"].values()))
 
 
-def main() -> None:
+def main(args: list[str] | None = None) -> None:
     """Entry point: user mistakes become one line on stderr and a non-zero exit, never a traceback."""
-    run_cli(cli, "capstrain")
+    run_cli(cli, "capstrain", args)

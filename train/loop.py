@@ -47,6 +47,9 @@ class TrainConfig:
     workers: int = 0
     buffer: int = 512
     max_train_samples: int | None = None
+    # A seeded subset of the validation split (None: all of it), so that a short run's validation is as
+    # small as its training. Selection only: the test split is always scored whole.
+    max_val_samples: int | None = None
     train_fraction: float = 1.0  # [ours] a seeded random share of the training rows (the low-data table)
     # [ours] train (and select the checkpoint) only on the scenes of these maps; () = every map.
     # The cross-map table trains on one map and tests on the other.
@@ -191,9 +194,10 @@ def param_groups(model, cfg: TrainConfig) -> list[dict]:
             {"params": list(enc.parameters()), "lr": cfg.lr * cfg.encoder_lr_scale}]
 
 
-def health_batch(data: SplitData, n: int = 64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """A fixed batch (the split's first n used rows) to measure the map path's health on."""
-    probe = ShardStream(data, shuffle=False, buffer=0, rows=data.rows[:n])
+def health_batch(data: SplitData, n: int = 64, rows: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                      torch.Tensor]:
+    """A fixed batch (the first n of `rows`, by default the split's used rows) to measure the map path's health on."""
+    probe = ShardStream(data, shuffle=False, buffer=0, rows=(data.rows if rows is None else rows)[:n])
     _, layers, states, target = next(iter(loader(probe, n)))
     return layers.float() / 255.0, states, target
 
@@ -317,9 +321,12 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         write_text(run_dir / "splits.json", json.dumps(split_record, indent=2))
 
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
-    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size))
-    val_true = targets_of(val_data, val_data.rows)
-    probe = tuple(t.to(world.device) for t in health_batch(val_data))
+    val_rows = _subset(val_data, cfg.max_val_samples, cfg.seed)
+    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size),
+                             rows=val_rows)
+    val_true = targets_of(val_data, val_rows)
+    # The health probe is part of validation: at most 64 of the rows validated on (the first 64 by default).
+    probe = tuple(t.to(world.device) for t in health_batch(val_data, 64, val_rows))
     health_path = run_dir / "health.json"
     health = json.loads(health_path.read_text()) if resume and health_path.is_file() else {}
     if start == 0:

@@ -27,10 +27,11 @@ def model_key(cfg) -> str:
 
 
 def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-                    modes: bool = False):
+                    modes: bool = False, min_ade: bool = False):
     """(split, data, cfg, rows, predictions) of a run's model on `split` (default: the version's test
     split), after checking that the run may report on it and was standardised like it. Predictions
-    are [N, tau, 2] (the most likely mode), or with `modes` (trajectories [N, K, tau, 2], probabilities [N, K])."""
+    are [N, tau, 2] (the most likely mode), or with `modes` (trajectories [N, K, tau, 2], probabilities [N, K]),
+    and with `min_ade` too each row's ADE@6s of its closest mode over all modes: (trajectories, probabilities, best)."""
     run_dir = Path(run_dir)
     split = split or dataset_splits(out).test
     model, cfg = load_model(run_dir / checkpoint)
@@ -45,8 +46,8 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
                             f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
     stream = ShardStream(data, buffer=0, shuffle=False)
     if modes:
-        rows, trajs, probs = predict_modes(model, stream, batch_size)
-        return split, data, cfg, rows, (trajs, probs)
+        rows, *preds = predict_modes(model, stream, batch_size, min_ade=min_ade)
+        return split, data, cfg, rows, tuple(preds)
     rows, pred = predict(model, stream, batch_size)
     return split, data, cfg, rows, pred
 

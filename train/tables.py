@@ -69,6 +69,7 @@ class TablesConfig:
     profile: str = "cpu"
     epochs: int | None = None  # None: the profile's
     max_train_samples: int | None = None
+    max_val_samples: int | None = None  # the selection split's share; the test split is scored whole
     rows: tuple[str, ...] = ()  # () = every row; else these keys
     seed: int = 0
     low_data_fraction: float = 0.25
@@ -139,7 +140,8 @@ def row_config(row: Row, cfg: TablesConfig, out=None):
         path = set_path(out, row.epsilon)
         model = dataclasses.replace(model, trajectory_set=str(path.resolve()), epsilon=row.epsilon,
                                     modes=len(load_set(path, model.future_steps)))
-    changes = {"epochs": cfg.epochs, "max_train_samples": cfg.max_train_samples, "lr": row.lr}
+    changes = {"epochs": cfg.epochs, "max_train_samples": cfg.max_train_samples,
+               "max_val_samples": cfg.max_val_samples, "lr": row.lr}
     if store_of(model) == "raster":
         changes["augment"] = False
     return dataclasses.replace(base, model=model, seed=cfg.seed, train_fraction=row.train_fraction,
@@ -171,10 +173,13 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
     if progress:
         print(f"row {row.key}: {row.label}" + (" (resuming)" if resume else ""), flush=True)
     fit(out, run_dir, train_cfg, resume=resume, progress=progress)
-    split, data, trained, rows, pred = run_predictions(out, run_dir, cfg.split)
+    # One pass over the test split gives the scores, the all-modes minADE and the submission.
+    split, data, trained, test_rows, (trajs, probs, best) = run_predictions(out, run_dir, cfg.split, modes=True,
+                                                                            min_ade=True)
+    rows, pred = test_rows, trajs[np.arange(len(test_rows)), probs.argmax(1)]
     if row.test_maps:
         keep = np.isin(data.index.map_name.to_numpy()[rows], list(row.test_maps))
-        rows, pred = rows[keep], pred[keep]
+        rows, pred, best = rows[keep], pred[keep], best[keep]
         if len(rows) == 0:
             raise CapsprepError(f"{split} has no samples on {', '.join(row.test_maps)}")
     true = targets_of(data, rows)
@@ -188,10 +193,10 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
            "params": counts, "train_samples": int(log[-1]["train_samples"]) if log else 0,
            "train_seconds": round(sum(r["seconds"] for r in log), 1),
            "train_samples_per_s": round(float(np.mean([r["train_samples_per_s"] for r in log])), 1) if log else 0.0,
-           "epochs": len(log), **score(pred, true), "min_ade_6s": min_ade(out, run_dir, data, rows, true),
+           "epochs": len(log), **score(pred, true), "min_ade_6s": round(float(best.mean()), 4),
            "modes": trained.model.modes, "baselines": {m: score(base[m][rows], true) for m in BASELINES}}
     if row.table in CHALLENGE_TABLES:
-        write_submissions(out, runs_dir, row, split)
+        write_submissions(out, runs_dir, row, split, (data, test_rows, trajs, probs))
     write_text(done, json.dumps(rec, indent=2))
     return rec
 
@@ -199,33 +204,26 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
 CHALLENGE_TABLES = ("table1", "table2", "challenge")  # the rows `capsprep challenge-table` scores
 
 
-def write_submissions(out, runs_dir: Path, row: Row, split: str) -> None:
+def write_submissions(out, runs_dir: Path, row: Row, split: str, predictions: tuple | None = None) -> None:
     """The row's challenge submission (RUN/predictions_<split>.json, up to 25 modes), and the physics
-    baselines' once (RUNS/baselines/), unless already written."""
+    baselines' once (RUNS/baselines/), unless already written. `predictions`: (data, rows, trajectories,
+    probabilities) of the row's model on the split, when the caller has them (else they are made)."""
     from .submission import records, submission_path
 
     path = submission_path(runs_dir / row.key, split)
     base_dir = runs_dir / "baselines"
     if path.is_file() and all(submission_path(base_dir, split, m).is_file() for m in BASELINES):
         return
-    from .report import run_predictions
+    if predictions is None:
+        from .report import run_predictions
 
-    _, data, _, rows, (trajs, probs) = run_predictions(out, runs_dir / row.key, split, modes=True)
+        _, data, _, rows, (trajs, probs) = run_predictions(out, runs_dir / row.key, split, modes=True)
+    else:
+        data, rows, trajs, probs = predictions
     write_text(path, json.dumps(records(data.index, rows, trajs, probs)))
     for m, p in read_baselines(out, split, data.attrs["store_id"]).items():
         if not submission_path(base_dir, split, m).is_file():
             write_text(submission_path(base_dir, split, m), json.dumps(records(data.index, rows, p[rows])))
-
-
-def min_ade(out, run_dir: Path, data, rows: np.ndarray, true: np.ndarray) -> float:
-    """ADE@6s of each sample's closest mode over all of the model's modes (= ADE@6s for one mode)."""
-    from .data import ShardStream
-    from .loop import load_model, predict_modes
-
-    model, _ = load_model(run_dir / "best.pt")
-    got, *_, best = predict_modes(model, ShardStream(data, buffer=0, shuffle=False, rows=rows), 64, min_ade=True)
-    assert np.array_equal(got, rows)
-    return round(float(best.mean()), 4)
 
 
 def _as_json(cfg) -> dict:
