@@ -26,7 +26,7 @@ from .errors import CapsprepError, located
 
 def commit_shard(partial: Path, shard: int, lo: int, arrays: dict[str, np.ndarray], order: Iterable[str]) -> None:
     """Write rows lo.. of each array (in `order`: the biggest last) and commit them as shard `shard`."""
-    tmp = partial / f".tmp-shard-{shard}-{os.getpid()}"
+    tmp = partial / f"{TMP_PREFIX}{shard}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     order = list(order)
     try:
@@ -80,6 +80,8 @@ def open_partial(partial: Path, inputs_hash: str, overwrite: bool, create: Calla
         partial.parent.mkdir(parents=True, exist_ok=True)
         create(partial)
         (partial / ".committed").mkdir()
+    else:  # resuming: this run holds the stage's lock, so no worker of another writes here now
+        remove_leftovers(partial)
 
 
 def check_final(final: Path, index: Path, inputs_hash: str, overwrite: bool, redo: str) -> bool:
@@ -115,9 +117,26 @@ def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool
     return results
 
 
+TMP_PREFIX = ".tmp-shard-"
+
+
+def leftovers(store: Path) -> list[Path]:
+    """Temporary shards in a store folder: a worker that died mid-shard (a fork, a Dask worker, the whole
+    run) leaves its private copy behind; its shard was never committed, or was committed by another."""
+    return sorted(p for p in Path(store).glob(f"{TMP_PREFIX}*"))
+
+
+def remove_leftovers(store: Path) -> None:
+    for p in leftovers(store):
+        shutil.rmtree(p, ignore_errors=True)
+
+
 def swap_in(partial: Path, final: Path, tmp_index: Path, index: Path) -> None:
-    """Replace the old store and index by the finished ones (the old store is kept until the rename)."""
+    """Replace the old store and index by the finished ones (the old store is kept until the rename).
+    Every shard is committed by now, so a temporary shard still there is a dead worker's: it never
+    reaches the final store."""
     shutil.rmtree(partial / ".committed", ignore_errors=True)
+    remove_leftovers(partial)
     old = final.with_name(f".{final.name}.old")
     shutil.rmtree(old, ignore_errors=True)
     if final.exists():

@@ -10,8 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
+import schemas
+
 from . import store
 from .errors import CapsprepError
+
+ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
 
 
 def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
@@ -44,14 +48,15 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     return found, problems
 
 
-def check_store(grp, index, split: str) -> list[str]:
-    """Every shard of every array decodes with its checksums; the index describes the store."""
+def check_store(grp, index, split: str, root: Path) -> list[str]:
+    """Every shard of every array decodes with its checksums; the index describes the store (folder
+    `root`), which holds nothing but its arrays."""
     from .render import read_rows
 
     problems = []
     n, s = int(grp.attrs["n"]), int(grp.attrs["shard_samples"])
     arrays = {}
-    for name in ("layers", "states", "target", "history_len", "origin", "issue"):
+    for name in ARRAYS:
         if grp[name].shape[0] != n:
             problems.append(f"{grp.store_path}: array {name} has {grp[name].shape[0]} rows, the store says {n}")
         parts = []
@@ -65,6 +70,10 @@ def check_store(grp, index, split: str) -> list[str]:
         if parts is not None and name != "layers":
             arrays[name] = np.concatenate(parts)
     redo = f"rerun `capsprep render --split {split} --overwrite`"
+    stray = sorted(p.name for p in root.iterdir() if p.name not in ("zarr.json", *ARRAYS))
+    if stray:
+        problems.append(f"{root} holds files that are not the store's: {', '.join(stray)} (a dead worker's "
+                        f"temporaries): delete them, or {redo}")
     if len(index) != n:
         problems.append(f"the index has {len(index)} rows, the store {n}: {redo}")
         return problems
@@ -91,7 +100,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
     """(summary lines, problems) for one split."""
     from .baselines import output_path as baselines_out
     from .baselines import read_baselines
-    from .render import open_store
+    from .render import open_store, store_path
 
     summary = []
     tables, problems = check_parquet(out, split)
@@ -101,7 +110,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
         grp, index = open_store(out, split)
     except CapsprepError as e:
         return summary, problems + [str(e)]
-    store_problems = check_store(grp, index, split)
+    store_problems = check_store(grp, index, split, store_path(out, split))
     problems += store_problems
     n_shards = -(-int(grp.attrs["n"]) // int(grp.attrs["shard_samples"]))
     if not store_problems:

@@ -7,13 +7,23 @@ default's cost. What needs the full size (`make demo`'s dataset) uses `full_root
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from pipeline.config import SynthConfig
 from pipeline.synth import write_dataroot
 
 SMALL = SynthConfig(scenes=20)  # the default suite's dataset
+
+# Property tests draw the same examples on every run (a CI run is not the place to discover a new
+# counterexample: a red run must mean a change broke something). HYPOTHESIS_PROFILE=explore draws new
+# ones each run, for hunting counterexamples on purpose.
+settings.register_profile("ci", derandomize=True)
+settings.register_profile("explore", derandomize=False, max_examples=200)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 @pytest.fixture(scope="session")
@@ -178,6 +188,42 @@ def devkit_masks(processed, maps):
                                                           (60, 60))[:, ::-1] for c in np.stack(r.past_xy)]
                             for r in df.itertuples()]
         return cache[n]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def overfit_16(stores):
+    """`overfit_16(name, steps)`: the model trained `steps` Adam steps (lr 2e-3, seed 0) on the first 16
+    training samples, with its untrained copy and every step's loss; trained once for all who ask."""
+    import copy
+    from types import SimpleNamespace
+
+    import torch
+
+    from train.data import load_split
+    from train.loop import health_batch, loss_fn
+    from train.model import ModelConfig, get_model
+
+    cache = {}
+
+    def get(name: str, steps: int):
+        if (name, steps) not in cache:
+            layers, states, target = health_batch(load_split(stores, "train"), 16)
+            torch.manual_seed(0)
+            model = get_model(ModelConfig(name=name, maps_of="last"))
+            untrained = copy.deepcopy(model)
+            opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+            losses = []
+            for _ in range(steps):
+                loss = loss_fn(model(layers, states), target, 1.0, 1.0)
+                losses.append(float(loss.detach()))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            cache[name, steps] = SimpleNamespace(model=model, untrained=untrained, losses=losses,
+                                                 batch=(layers, states, target))
+        return cache[name, steps]
 
     return get
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from shapely.affinity import rotate, scale
 from shapely.geometry import Polygon
@@ -34,23 +34,30 @@ def _world(seed):
     return [Polygon(rng.uniform(-12, 12, size=(3, 2))).convex_hull.buffer(1.0) for _ in range(4)]
 
 
+def _transformed(polys, yaw, element):
+    """The world under group element `element`: k x 90 deg (element % 4) after a mirror (element >= 4)."""
+    k, mirror = element % 4, element >= 4
+    if mirror:
+        polys, yaw = [scale(p, -1, 1, origin=(0, 0)) for p in polys], math.pi - yaw
+    return [rotate(p, 90 * k, origin=(0, 0)) for p in polys], yaw + k * math.pi / 2
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 1000), st.integers(0, 7), st.floats(-math.pi, math.pi))
+@example(seed=170, element=5, yaw=0.0)  # the closest call seen: IoU 0.924 with its own world's chunk
 def test_augmented_layers_are_the_layers_of_the_transformed_world(seed, element, yaw):
     polys = _world(seed)
-    k, mirror = element % 4, element >= 4
-    t_polys, t_yaw = polys, yaw
-    if mirror:
-        t_polys, t_yaw = [scale(p, -1, 1, origin=(0, 0)) for p in t_polys], math.pi - t_yaw
-    t_polys, t_yaw = [rotate(p, 90 * k, origin=(0, 0)) for p in t_polys], t_yaw + k * math.pi / 2
     layers = _chunk(polys, yaw)[None]
     aug, _, _ = augment.apply(element, layers, np.zeros((1, 5), np.float32), np.zeros((12, 2), np.float32),
                               centre=centre_index(EXTENT, PPM, PX))
-    expected = _chunk(t_polys, t_yaw)
+    expected = [_chunk(*_transformed(polys, yaw, e)) for e in range(8)]
+    ious = [_iou(aug[0, 0], x[0]) for x in expected]
     # The nearest-neighbour resize (60 -> 64 px) repeats every 15th row and column, which no
-    # rotation maps onto itself, so edges may move by a pixel; everything else must coincide.
-    assert _iou(aug[0, 0], expected[0]) > 0.93
-    assert _iou(aug[0, 1], expected[1]) > 0.8  # a 14 x 6 px box: one edge pixel row is ~15 % of it
+    # rotation maps onto itself, so edges may move by a pixel (IoU >= 0.92 measured); another group
+    # element can look alike in a near-symmetric world (up to 0.915), but never as alike: of the
+    # eight worlds, the transformed one matches best (by >= 0.15 in 650 measured cases).
+    assert ious[element] > 0.9 and ious[element] == max(ious), ious
+    assert _iou(aug[0, 1], expected[element][1]) > 0.8  # a 14 x 6 px box: one edge pixel row is ~15 % of it
 
 
 def _sample(rng):

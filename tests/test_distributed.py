@@ -51,7 +51,7 @@ def _deal(rank: int, world: int, out: str, path: str) -> None:
     from train.distributed import gather, setup, teardown
 
     w = setup()
-    data = load_split(Path(out), "train")
+    data = load_split(Path(out), "val")  # 8 shards of 64 for 2 ranks x 2 workers: 2 shards a reader
     rows = []
     for epoch in (0, 1):
         stream = ShardStream(data, seed=5, buffer=64, ranks=(w.rank, w.size))
@@ -68,7 +68,7 @@ def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stor
     path = tmp_path / "rows.npy"
     _spawn(_deal, str(stores), str(path))
     rows = np.load(path)
-    want = load_split(stores, "train").rows
+    want = load_split(stores, "val").rows
     for epoch_rows in rows:
         assert len(epoch_rows) == len(want) and np.array_equal(np.sort(epoch_rows), want)
     assert not np.array_equal(rows[0], rows[1])  # a new deal (and shuffle) each epoch

@@ -213,7 +213,8 @@ def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, 
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 0:
         pytest.skip("the render finished before the signal arrived")
-    assert proc.returncode == status and err.strip().splitlines() == ["capsprep: interrupted: rerun to continue"]
+    assert proc.returncode == status and err.strip().splitlines() == ["capsprep: interrupted: rerun to continue"], \
+        (proc.returncode, err[-3000:])
     assert not (out / "render" / "val.zarr").exists()
     r = cli.capsprep("render", "--split", "val", "--shard-samples", "64", "--dataroot", synth_root, "--out", out)
     assert r.returncode == 0, r.stderr  # the rerun needs no process of its own
@@ -284,13 +285,20 @@ def _weights(path: Path) -> dict:
     return torch.load(path, weights_only=False)["model"]
 
 
+@pytest.fixture(scope="module")
+def clean_fit(stores, tmp_path_factory) -> Path:
+    """The uninterrupted run every killed one is compared with (a process of its own, as they are)."""
+    clean = tmp_path_factory.mktemp("clean-fit") / "run"
+    assert _fit(stores, clean).wait() == 0
+    return clean
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("delay", [0.0, 0.15, 0.4])
-def test_fit_killed_at_any_moment_resumes_to_the_uninterrupted_weights(stores, tmp_path, delay):
+def test_fit_killed_at_any_moment_resumes_to_the_uninterrupted_weights(stores, clean_fit, tmp_path, delay):
     import torch
 
-    clean, killed = tmp_path / "clean", tmp_path / "killed"
-    assert _fit(stores, clean).wait() == 0
+    clean, killed = clean_fit, tmp_path / "killed"
     proc = _fit(stores, killed)
     deadline = time.time() + 300
     while time.time() < deadline and not (killed / "last.pt").exists() and proc.poll() is None:
@@ -344,3 +352,25 @@ def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(s
                        text=True, preexec_fn=fsize_limit(256 * 1024))  # run files fit, a checkpoint does not
     assert r.returncode == 1 and "file too large" in one_line(r) and ".pt" in r.stderr
     assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)
+
+
+def test_a_dead_workers_temporary_shard_never_reaches_the_final_store(tmp_path):
+    from pipeline.shards import leftovers, swap_in
+
+    partial, final = tmp_path / ".val.zarr.partial", tmp_path / "val.zarr"
+    (partial / ".committed").mkdir(parents=True)
+    (partial / "zarr.json").write_text("{}")
+    dead = partial / ".tmp-shard-5-22570" / "states" / "c" / "5" / "0" / "0"  # as a killed Dask worker left it
+    dead.parent.mkdir(parents=True)
+    dead.write_bytes(b"half a shard")
+    (tmp_path / ".idx.tmp").write_text("index")
+    swap_in(partial, final, tmp_path / ".idx.tmp", tmp_path / "val.index.parquet")
+    assert sorted(p.name for p in final.iterdir()) == ["zarr.json"] and not leftovers(final)
+
+
+def test_verify_names_files_in_a_store_that_are_not_its_own(tiny_root, tiny_out, tmp_path):
+    out = _damaged_copy(tiny_out, tmp_path)
+    stray = out / "render" / "val.zarr" / ".tmp-shard-0-4242" / "layers"
+    stray.mkdir(parents=True)
+    r = capsprep_here("verify", "--split", "val", root=tiny_root, out=out)
+    assert r.returncode == 2 and ".tmp-shard-0-4242 (a dead worker's temporaries)" in r.stdout, r.stdout

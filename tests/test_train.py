@@ -201,20 +201,7 @@ def test_a_fraction_of_the_training_split_is_a_seeded_subset(stores):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name, steps", [("capsule", 300), ("resnet50", 150), ("states", 300)])
-def test_every_model_overfits_a_batch_of_16_real_samples(stores, name, steps):
-    from train.loop import loss_fn
-    from train.model import get_model
-
-    torch.manual_seed(0)
-    data = load_split(stores, "train")
-    _, layers, states, target = next(iter(loader(ShardStream(data, shuffle=False), 16)))
-    model = get_model(ModelConfig(name=name, maps_of="last"))
-    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
-    first = None
-    for _ in range(steps):
-        loss = loss_fn(model(layers.float() / 255, states), target, 1.0, 1.0)
-        first = first if first is not None else float(loss.detach())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert float(loss.detach()) <= 0.1 * first
+def test_every_model_overfits_a_batch_of_16_real_samples(overfit_16, name, steps):
+    run = overfit_16(name, steps)  # the capsule run is shared with test_map_path's map-effect check
+    # the loss of the last step taken, as measured before it: <= a tenth of the first
+    assert run.losses[-1] <= 0.1 * run.losses[0], (run.losses[0], run.losses[-1])
