@@ -64,7 +64,26 @@ def _deal(rank: int, world: int, out: str, path: str) -> None:
     teardown()
 
 
-def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stores, tmp_path):
+def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stores):
+    # The deal is a pure function of (rank, world size, DataLoader worker, epoch): each rank's stream
+    # is built here as its process builds it (the gloo version below runs the two processes).
+    data = load_split(stores, "val")
+    epochs = []
+    for epoch in (0, 1):
+        seen = []
+        for rank in (0, 1):
+            stream = ShardStream(data, seed=5, buffer=64, ranks=(rank, 2))
+            stream.set_epoch(epoch)
+            seen.append([int(r) for b, *_ in loader(stream, 16, workers=2) for r in b])
+        assert not set(seen[0]) & set(seen[1]) and seen[0] and seen[1]  # the ranks share no sample
+        epochs.append(np.concatenate(seen))
+    for rows in epochs:
+        assert len(rows) == len(data.rows) and np.array_equal(np.sort(rows), data.rows)
+    assert not np.array_equal(epochs[0], epochs[1])  # a new deal (and shuffle) each epoch
+
+
+@pytest.mark.slow
+def test_the_same_deal_gathered_over_two_gloo_processes(stores, tmp_path):
     path = tmp_path / "rows.npy"
     _spawn(_deal, str(stores), str(path))
     rows = np.load(path)

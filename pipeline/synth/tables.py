@@ -43,13 +43,23 @@ LOG_EPOCH_US = (1531883530_449377, 1533151603_547590)  # 2018-07-18 (Boston), 20
 
 
 class Tokens:
-    """32-hex-digit tokens from a seeded generator (never containing '_', as the split needs)."""
+    """32-hex-digit tokens from a seeded generator (never containing '_', as the split needs).
+
+    Drawn in blocks: `rng.bytes(16)` is four uint32 draws, so a block of 4 x BLOCK uint32 draws is the
+    same stream (the same tokens, byte for byte) without ~20 us of call overhead per token (100k a map)."""
+
+    BLOCK = 4096
 
     def __init__(self, seed: list[int]):
         self.rng = np.random.default_rng(seed)
+        self._buf, self._i = b"", 0
 
     def __call__(self) -> str:
-        return self.rng.bytes(16).hex()
+        if self._i == len(self._buf):
+            self._buf = self.rng.integers(0, 2**32, size=4 * self.BLOCK, dtype=np.uint32).astype("<u4").tobytes()
+            self._i = 0
+        self._i += 16
+        return self._buf[self._i - 16:self._i].hex()
 
 
 def scene_names(n: int) -> list[str]:
