@@ -23,7 +23,7 @@ from pipeline.render import _write_shard, run_render
 
 from . import cli
 
-CFG = RenderConfig(shard_samples=16)  # ~48 shards of the small train split: a kill lands mid-run
+CFG = RenderConfig(shard_samples=16)  # 31 shards of the small val split: a kill lands mid-run
 
 
 def _files(store: Path) -> dict[str, bytes]:
@@ -41,13 +41,13 @@ def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root
     from distributed import Client, LocalCluster
 
     ref = _out(stores, tmp_path / "ref")
-    run_render(synth_root, ref, "train", CFG, workers=2, progress=False)
+    run_render(synth_root, ref, "val", CFG, workers=2, progress=False)
     out = _out(stores, tmp_path / "dask")
     res, errors = {}, []
 
     def render():
         try:
-            res.update(run_render(synth_root, out, "train", CFG, progress=False, scheduler=address))
+            res.update(run_render(synth_root, out, "val", CFG, progress=False, scheduler=address))
         except Exception as e:  # noqa: BLE001 - reported by the assertion below
             errors.append(e)
 
@@ -56,7 +56,7 @@ def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root
         address = cluster.scheduler_address
         th = threading.Thread(target=render)
         th.start()
-        marks = out / "render" / ".train.zarr.partial" / ".committed"
+        marks = out / "render" / ".val.zarr.partial" / ".committed"
         deadline = time.time() + 120
         while time.time() < deadline and th.is_alive() and not (marks.is_dir() and len(list(marks.iterdir())) > 3):
             time.sleep(0.01)
@@ -66,11 +66,11 @@ def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root
     assert not errors, errors
     n_shards = -(-res["samples"] // CFG.shard_samples)
     assert res["complete"] and killed is not None and killed < n_shards, killed  # it was killed mid-run
-    a, b = ref / "render" / "train.zarr", out / "render" / "train.zarr"
+    a, b = ref / "render" / "val.zarr", out / "render" / "val.zarr"
     fa, fb = _files(a), _files(b)
     assert fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)  # byte for byte
-    ia = pd.read_parquet(ref / "render" / "train.index.parquet")
-    ib = pd.read_parquet(out / "render" / "train.index.parquet")
+    ia = pd.read_parquet(ref / "render" / "val.index.parquet")
+    ib = pd.read_parquet(out / "render" / "val.index.parquet")
     pd.testing.assert_frame_equal(ia, ib)
 
 

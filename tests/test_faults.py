@@ -348,8 +348,10 @@ def test_two_renders_at_once_one_refuses_and_the_store_equals_a_clean_run(stores
 
 def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(stores, tmp_path):
     run = tmp_path / "run"
-    r = subprocess.run([*FIT, "--epochs", "1", "--out", str(stores), "--run-dir", str(run)], capture_output=True,
-                       text=True, preexec_fn=fsize_limit(256 * 1024))  # run files fit, a checkpoint does not
+    # the states-only network: its checkpoint (~4 MB with Adam's moments) does not fit either, and it
+    # trains without the map encoder's cost
+    r = subprocess.run([*FIT, "--epochs", "1", "--model", "states", "--out", str(stores), "--run-dir", str(run)],
+                       capture_output=True, text=True, preexec_fn=fsize_limit(256 * 1024))  # run files fit
     assert r.returncode == 1 and "file too large" in one_line(r) and ".pt" in r.stderr
     assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)
 
