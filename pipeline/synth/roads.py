@@ -15,6 +15,7 @@ its index through a junction, which makes every turn a quarter circle tangent to
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -64,12 +65,31 @@ class SimLane:
 
     def pose_at(self, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, heading) at station(s) s along the centre line."""
+        if np.ndim(s) == 0:
+            return self._pose_at_scalar(float(s))
         s = np.clip(s, 0.0, self.length)
         x = np.interp(s, self.cum, self.points[:, 0])
         y = np.interp(s, self.cum, self.points[:, 1])
         i = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.points) - 2)
         d = self.points[i + 1] - self.points[i]
         return x, y, np.arctan2(d[..., 1], d[..., 0])
+
+    def _pose_at_scalar(self, s: float) -> tuple[float, float, float]:
+        """pose_at for one station, in plain floats: the simulation asks ~6k times a scene, where numpy's
+        per-call overhead was most of the synth's time. The same arithmetic as np.interp (slope times
+        offset plus start), so the same bits."""
+        if not hasattr(self, "_lists"):
+            self._lists = (self.cum.tolist(), self.points[:, 0].tolist(), self.points[:, 1].tolist())
+        cum, xs, ys = self._lists
+        s = min(max(s, 0.0), self.length)
+        i = min(max(bisect.bisect_right(cum, s) - 1, 0), len(cum) - 2)
+        if s >= cum[-1]:
+            x, y = xs[-1], ys[-1]
+        else:
+            w = cum[i + 1] - cum[i]
+            x = (xs[i + 1] - xs[i]) / w * (s - cum[i]) + xs[i]
+            y = (ys[i + 1] - ys[i]) / w * (s - cum[i]) + ys[i]
+        return x, y, math.atan2(ys[i + 1] - ys[i], xs[i + 1] - xs[i])
 
     def curve_speeds(self, a_lat: float) -> tuple[np.ndarray, np.ndarray]:
         """(stations, safe speeds) where the centre line curves: v = sqrt(a_lat / curvature).
