@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import shutil
+import signal
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -98,6 +99,15 @@ def check_final(final: Path, index: Path, inputs_hash: str, overwrite: bool, red
                         f"(schema v{attrs.get('schema_version')}); pass --overwrite to replace it")
 
 
+def _quiet_worker() -> None:
+    """A forked worker leaves signals to the parent: it would inherit run_cli's SIGTERM handler, and the
+    pool's own shutdown (terminate() sends SIGTERM) then printed 'Process ForkPoolWorker-1: ... Interrupted'
+    from workers that were simply done. SIGTERM ends a worker at once; Ctrl-C, which the terminal sends to
+    the whole process group, is the parent's to handle (it stops the pool)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool, total: int, size: Callable) -> list:
     """fn over tasks (forked workers when > 1), with one progress bar of `total` samples (`size` of a result)."""
     from tqdm import tqdm
@@ -105,7 +115,7 @@ def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool
     results = []
     with tqdm(total=total, desc=desc, unit="sample", disable=not progress or None) as bar:
         if workers > 1 and len(tasks) > 1:
-            with mp.get_context("fork").Pool(workers) as pool:
+            with mp.get_context("fork").Pool(workers, initializer=_quiet_worker) as pool:
                 for res in pool.imap_unordered(fn, tasks):
                     bar.update(size(res))
                     results.append(res)

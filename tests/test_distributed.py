@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import pytest
 import torch
 
 from pipeline.errors import CapsprepError
+from train import checkpoint
 from train.data import ShardStream, collate, load_split, loader
 from train.distributed import World, local_batch, wrap
 from train.loop import PROFILES, batch_loss, fit
@@ -80,6 +82,42 @@ def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stor
     for rows in epochs:
         assert len(rows) == len(data.rows) and np.array_equal(np.sort(rows), data.rows)
     assert not np.array_equal(epochs[0], epochs[1])  # a new deal (and shuffle) each epoch
+
+
+def test_a_rank_dealt_no_shard_predicts_nothing_and_its_share_still_concatenates(stores):
+    from train.loop import predict, predict_modes
+
+    data = load_split(stores, "val")
+    one = data.rows[data.rows < data.shard_samples]  # the first shard only: 2 ranks, one of them idle
+    model = _model(data, ShardStream(data, shuffle=False, rows=one)).eval()
+    parts = [predict(model, ShardStream(data, shuffle=False, buffer=0, rows=one, ranks=(r, 2)), 16) for r in (0, 1)]
+    assert len(parts[0][0]) == len(one) and len(parts[1][0]) == 0
+    assert parts[1][1].shape == (0, 12, 2)
+    rows, pred = (np.concatenate(x) for x in zip(*parts))  # what gather does with the ranks' shares
+    assert np.array_equal(rows, one) and pred.shape == (len(one), 12, 2)
+    *_, best = predict_modes(model, ShardStream(data, shuffle=False, rows=one, ranks=(1, 2)), 16, min_ade=True)
+    assert best.shape == (0,)
+
+
+def _fit_one_shard(rank: int, world: int, out: str, run_dir: str) -> None:
+    cfg = dataclasses.replace(CFG, epochs=1, train_split="train_val", val_split="holdout", max_train_samples=None,
+                              max_val_samples=None)
+    fit(Path(out), Path(run_dir), cfg, progress=False)
+
+
+@pytest.mark.slow
+def test_two_ranks_train_and_validate_on_a_split_of_one_shard(stores, synth_root, tmp_path):
+    from pipeline.config import RenderConfig
+    from pipeline.render import run_render
+
+    out = tmp_path / "out"
+    shutil.copytree(stores / "states", out / "states")
+    run_render(synth_root, out, "train_val", RenderConfig(shard_samples=256), progress=False)  # 230: one shard
+    run = tmp_path / "run"
+    _spawn(_fit_one_shard, str(out), str(run))  # rank 1 is dealt no shard of train nor of the holdout
+    rec = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+    assert rec["world_size"] == 2 and rec["train_samples"] > 0 and np.isfinite(rec["val_ade"]).all()
+    assert (run / "best.pt").is_file()
 
 
 @pytest.mark.slow
@@ -170,14 +208,14 @@ def _fit_one_epoch(rank: int, world: int, out: str, run_dir: str) -> None:
 def test_a_two_process_run_resumes_on_one_process(stores, tmp_path):
     run = tmp_path / "run"
     _spawn(_fit_one_epoch, str(stores), str(run))
-    first = torch.load(run / "last.pt", weights_only=False)
+    first = checkpoint.load(run / "last.pt")
     assert first["epoch"] == 1 and first["world_size"] == 2
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in lines] == [1] and lines[0]["world_size"] == 2
     assert lines[0]["train_samples"] == CFG.max_train_samples  # both ranks' samples, counted once
     res = fit(stores, run, CFG, resume=True, progress=False)  # world size 1 now
     assert [r["epoch"] for r in res["history"]] == [2]
-    last = torch.load(run / "last.pt", weights_only=False)
+    last = checkpoint.load(run / "last.pt")
     assert last["epoch"] == 2 and last["world_size"] == 1
     assert any(not torch.equal(last["model"][k], first["model"][k]) for k in first["model"])
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]

@@ -280,9 +280,9 @@ def _fit(stores: Path, run: Path, *extra) -> subprocess.Popen:
 
 
 def _weights(path: Path) -> dict:
-    import torch
+    from train import checkpoint
 
-    return torch.load(path, weights_only=False)["model"]
+    return checkpoint.load(path)["model"]
 
 
 @pytest.fixture(scope="module")
@@ -376,3 +376,15 @@ def test_verify_names_files_in_a_store_that_are_not_its_own(tiny_root, tiny_out,
     stray.mkdir(parents=True)
     r = capsprep_here("verify", "--split", "val", root=tiny_root, out=out)
     assert r.returncode == 2 and ".tmp-shard-0-4242 (a dead worker's temporaries)" in r.stdout, r.stdout
+
+
+@pytest.mark.slow
+def test_a_render_with_forked_workers_ends_without_a_word_from_them(stores, synth_root, tmp_path):
+    # The pool's shutdown sends its workers SIGTERM: with the parent's handler inherited, each printed a
+    # traceback (seen in 3 of 6 runs, exit 0 and a complete store).
+    for i in range(6):
+        out = tmp_path / f"out{i}"
+        shutil.copytree(stores / "states", out / "states")
+        r = subprocess.run([*CLI, "render", "--split", "val", "--workers", "2", "--shard-samples", "32",
+                            "--dataroot", str(synth_root), "--out", str(out)], capture_output=True, text=True)
+        assert r.returncode == 0 and r.stderr.strip() == "", r.stderr[-2000:]

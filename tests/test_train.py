@@ -168,11 +168,12 @@ def test_an_empty_split_after_filtering_is_refused(stores, tmp_path):
 
 
 def test_a_checkpoint_whose_weights_are_another_models_is_refused(runs, tmp_path):
+    from train import checkpoint
     from train.loop import load_model
 
-    ck = torch.load(runs / "states" / "best.pt", weights_only=False)
+    ck = checkpoint.load(runs / "states" / "best.pt")
     ck["config"]["model"]["name"] = "capsule"  # a states-only checkpoint presented as a capsule one
-    torch.save(ck, tmp_path / "best.pt")
+    checkpoint.save(tmp_path / "best.pt", ck)
     with pytest.raises(CapsprepError, match="weights of another model than its config's 'capsule'"):
         load_model(tmp_path / "best.pt")
 
@@ -205,3 +206,53 @@ def test_every_model_overfits_a_batch_of_16_real_samples(overfit_16, name, steps
     run = overfit_16(name, steps)  # the capsule run is shared with test_map_path's map-effect check
     # the loss of the last step taken, as measured before it: <= a tenth of the first
     assert run.losses[-1] <= 0.1 * run.losses[0], (run.losses[0], run.losses[-1])
+
+
+def _damage(path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "truncate":
+        path.write_bytes(bytes(data[: len(data) // 2]))
+    else:  # one flipped byte in the middle, as a bad sector or a bit flip in a copy leaves it
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip"])
+def test_a_damaged_last_checkpoint_on_resume_is_one_line_pointing_at_a_sound_best(stores, runs, tmp_path, how):
+    from . import cli
+
+    run = tmp_path / "run"
+    shutil.copytree(runs / "capsule", run)
+    _damage(run / "last.pt", how)
+    before = (run / "last.pt").read_bytes()
+    r = cli.capstrain("fit", "--profile", "quick", "--out", stores, "--run-dir", run, "--resume")
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert f"checkpoint {run / 'last.pt'} is damaged" in lines[0]
+    assert "best.pt is sound (epoch 1): copy it over last.pt" in lines[0]
+    assert (run / "last.pt").read_bytes() == before  # nothing written over it
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip"])
+def test_a_damaged_best_checkpoint_is_refused_by_eval_predict_and_summary(stores, runs, tmp_path, how):
+    from . import cli
+
+    run = tmp_path / "run"
+    shutil.copytree(runs / "capsule", run)
+    _damage(run / "best.pt", how)
+    for args in (("eval",), ("predict",), ("summary", "--health")):
+        r = cli.capstrain(*args, "--out", stores, "--run-dir", run)
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, (args, r.stderr[-2000:])
+        assert f"checkpoint {run / 'best.pt'} is damaged" in lines[0] and "restore it from a copy" in lines[0]
+    assert not (run / "results.json").exists()
+
+
+def test_a_checkpoint_written_before_checksums_still_loads(runs, tmp_path):
+    from train import checkpoint
+    from train.loop import load_model
+
+    ck = checkpoint.load(runs / "states" / "best.pt")
+    torch.save(ck, tmp_path / "best.pt")  # the plain format of earlier releases
+    model, cfg = load_model(tmp_path / "best.pt")
+    assert cfg.model.name == "states" and all(torch.equal(model.state_dict()[k], v) for k, v in ck["model"].items())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import random
 import time
@@ -13,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.atomic import write_bytes, write_text
+from pipeline.atomic import write_text
 from pipeline.errors import CapsprepError
 from pipeline.render import read_rows
 
+from . import checkpoint
 from .data import ShardStream, SplitData, loader
 from .distributed import World, gather, local_batch, setup, wrap
 from .health import dead_reason, format_health, measure, no_gradient
@@ -179,6 +179,11 @@ def predict_modes(model, stream: ShardStream, batch_size: int, workers: int = 0,
         trajs.append(t.numpy())
         probs.append(p.numpy())
         rows.append(r.numpy())
+    if not rows:  # a rank dealt no shard of a small split adds nothing, and still takes part in the gather
+        k = min(model.cfg.modes, top)
+        empty = (np.zeros(0, np.int64), np.zeros((0, k, model.cfg.future_steps, 2), np.float32),
+                 np.zeros((0, k), np.float32))
+        return (*empty, np.zeros(0, np.float32)) if min_ade else empty
     rows_a = np.concatenate(rows)
     order = np.argsort(rows_a)
     out = rows_a[order], np.concatenate(trajs)[order], np.concatenate(probs)[order]
@@ -226,10 +231,20 @@ def _array_rows(data: SplitData, name: str, rows: np.ndarray) -> np.ndarray:
 
 
 def _save(path: Path, obj: dict) -> None:
-    """Serialise in memory, then one atomic, fsynced write: a kill mid-write leaves the old file."""
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    write_bytes(path, buf.getvalue())
+    """One atomic, fsynced, checksummed write (checkpoint.py): a kill mid-write leaves the old file."""
+    checkpoint.save(path, obj)
+
+
+def _resume_from(last: Path, device) -> dict:
+    """last.pt, or one line saying what to do when it is damaged (best.pt, when sound, is a way back)."""
+    try:
+        return checkpoint.load(last, map_location=device)
+    except checkpoint.DamagedCheckpoint as e:
+        best = checkpoint.sound(last.with_name("best.pt"))
+        way = (f"{last.with_name('best.pt')} is sound (epoch {best['epoch']}): copy it over last.pt to resume from "
+               f"there, or start afresh in a new --run-dir" if best is not None else
+               "no sound best.pt beside it: start afresh in a new --run-dir")
+        raise checkpoint.DamagedCheckpoint(f"{e}; {way}") from None
 
 
 def _metrics_upto(log: Path, epoch: int) -> None:
@@ -301,7 +316,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     if resume:
         if not last.is_file():
             raise CapsprepError(f"--resume: no checkpoint {last}")
-        ck = torch.load(last, weights_only=False, map_location=world.device)
+        ck = _resume_from(last, world.device)
         if config_from_dict(ck["config"]).to_dict() != cfg.to_dict():  # fields added since: their defaults
             raise CapsprepError(f"--resume: {last} was trained with another config (profile "
                                 f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
@@ -392,7 +407,11 @@ def load_model(path: Path):
     path = Path(path)
     if not path.is_file():
         raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
-    ck = torch.load(path, weights_only=False)
+    try:
+        ck = checkpoint.load(path)
+    except checkpoint.DamagedCheckpoint as e:
+        raise checkpoint.DamagedCheckpoint(f"{e}: restore it from a copy, or train the run again (`capstrain fit "
+                                           f"--resume` continues from a sound last.pt)") from None
     cfg = config_from_dict(ck["config"])
     model = get_model(cfg.model)
     try:
