@@ -24,6 +24,8 @@ import zarr
 
 from .errors import CapsprepError, located
 
+TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
+
 
 def commit_shard(partial: Path, shard: int, lo: int, arrays: dict[str, np.ndarray], order: Iterable[str]) -> None:
     """Write rows lo.. of each array (in `order`: the biggest last) and commit them as shard `shard`."""
@@ -125,9 +127,6 @@ def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool
                 bar.update(size(res))
                 results.append(res)
     return results
-
-
-TMP_PREFIX = ".tmp-shard-"
 
 
 def leftovers(store: Path) -> list[Path]:

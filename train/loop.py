@@ -154,7 +154,12 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
 def predict(model, stream: ShardStream, batch_size: int, workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Predictions [N, tau, 2] for the stream's rows (the most likely mode), in ascending row order."""
     rows, trajs, probs = predict_modes(model, stream, batch_size, workers)
-    return rows, trajs[np.arange(len(rows)), probs.argmax(1)]
+    return rows, most_likely(trajs, probs)
+
+
+def most_likely(trajs: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """Each row's most probable trajectory [N, tau, 2] of trajectories [N, K, tau, 2] with probabilities [N, K]."""
+    return trajs[np.arange(len(trajs)), probs.argmax(1)]
 
 
 @torch.no_grad()
@@ -228,11 +233,6 @@ def _array_rows(data: SplitData, name: str, rows: np.ndarray) -> np.ndarray:
 
     grp = zarr.open_group(data.path, mode="r")
     return read_rows(grp, name, 0, grp[name].shape[0])[rows]
-
-
-def _save(path: Path, obj: dict) -> None:
-    """One atomic, fsynced, checksummed write (checkpoint.py): a kill mid-write leaves the old file."""
-    checkpoint.save(path, obj)
 
 
 def _resume_from(last: Path, device) -> dict:
@@ -391,8 +391,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
             with open(log, "a") as f:
                 f.write(json.dumps(rec) + "\n")
             if improved:
-                _save(run_dir / "best.pt", ck)
-            _save(last, ck)
+                checkpoint.save(run_dir / "best.pt", ck)
+            checkpoint.save(last, ck)
         history.append(rec)
         if progress:
             print(f"epoch {epoch + 1:>3}/{cfg.epochs} loss {rec['train_loss']:.3f} "

@@ -155,7 +155,7 @@ def score(pred: np.ndarray, true: np.ndarray) -> dict:
 
 def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = True) -> dict:
     """Train (or resume) the row's run, score it on the test split; returns and writes its row.json."""
-    from .loop import config_from_dict, fit, targets_of
+    from .loop import config_from_dict, fit, most_likely, targets_of
     from .report import run_predictions
 
     run_dir = runs_dir / row.key
@@ -176,7 +176,7 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
     # One pass over the test split gives the scores, the all-modes minADE and the submission.
     split, data, trained, test_rows, (trajs, probs, best) = run_predictions(out, run_dir, cfg.split, modes=True,
                                                                             min_ade=True)
-    rows, pred = test_rows, trajs[np.arange(len(test_rows)), probs.argmax(1)]
+    rows, pred = test_rows, most_likely(trajs, probs)
     if row.test_maps:
         keep = np.isin(data.index.map_name.to_numpy()[rows], list(row.test_maps))
         rows, pred, best = rows[keep], pred[keep], best[keep]
