@@ -30,15 +30,24 @@ def common_options(f):
 
 
 def locked(f):
-    """One run at a time per stage, split and output (`lock.py`); --out must be a folder."""
+    """One run at a time per stage, split and output (`lock.py`); --out must be a folder.
+
+    The checks that refuse a run from its arguments alone (the split, the dataroot, OUT belonging to
+    another dataset) come first: the lock writes into OUT, and a refused run must leave OUT as it was."""
 
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
+        from . import dataset
         from .lock import output_lock
+        from .nusc import check_dataroot
+        from .splits import check_split
 
         out = Path(kwargs["out"])
         if out.exists() and not out.is_dir():
             raise CapsprepError(f"--out {out} is a file, not a folder")
+        check_split(kwargs["version"], kwargs["split"])
+        check_dataroot(kwargs["dataroot"], kwargs["version"])
+        dataset.check(out, kwargs["dataroot"], kwargs["version"])
         with output_lock(out, f"{f.__name__}-{kwargs['split']}"):
             return f(*args, **kwargs)
 
@@ -159,6 +168,10 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
               help="Worker processes; each writes whole shards.")
 @click.option("--shard-samples", type=click.IntRange(min=1), default=256, show_default=True)
 @click.option("--rotate", is_flag=True, help="Rotate chunks to the agent's heading (ablation; paper: global).")
+@click.option("--extent-m", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
+              help="Half side of the chunk in metres (paper: lambda = 10, a 20 m x 20 m window).")
+@click.option("--px-per-m", type=click.FloatRange(min=0, min_open=True), default=3.0, show_default=True,
+              help="Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).")
 @click.option("--map-source", type=click.Choice(["raster", "polygons"]), default="raster", show_default=True,
               help="raster: crop each chunk from the map drawn once (cached in OUT/map_cache); polygons: fill "
                    "the polygons near each chunk (the reference).")
@@ -170,14 +183,16 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
-           map_source: str, scheduler: str | None, scheduler_timeout: float, overwrite: bool) -> None:
+           extent_m: float, px_per_m: float, map_source: str, scheduler: str | None, scheduler_timeout: float,
+           overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
     from .config import RenderConfig
     from .render import run_render
 
     if scheduler is not None and workers != 1:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
-    cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source)
+    cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source,
+                       extent_m=extent_m, px_per_m=px_per_m)
     res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler,
                      scheduler_timeout_s=scheduler_timeout)
     if res["written"] is None:

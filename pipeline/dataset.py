@@ -24,20 +24,29 @@ def slug(dataroot, version: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", f"{Path(dataroot).resolve().name}-{version}")
 
 
+def check(out, dataroot, version: str) -> bool:
+    """Refuse an OUT that belongs to another (dataroot, version); True when it is already this one's.
+    Reads only: the CLI calls it before it takes the stage's lock, so a refused run writes nothing."""
+    want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
+    path = marker_path(out)
+    if not path.is_file():
+        return False
+    try:
+        have = json.loads(path.read_text())
+    except ValueError:
+        return False
+    if have != want:
+        raise CapsprepError(
+            f"{out} holds outputs of {have.get('dataroot')} ({have.get('version')}), not of {want['dataroot']} "
+            f"({version}): pass --out data/processed-{slug(dataroot, version)} (or remove {out})")
+    return True
+
+
 def claim(out, dataroot, version: str) -> None:
     """Record (dataroot, version) as OUT's dataset, or refuse if OUT already belongs to another one."""
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
     path = marker_path(out)
-    if path.is_file():
-        try:
-            have = json.loads(path.read_text())
-        except ValueError:
-            have = None
-        if have == want:
-            return
-        if have is not None:
-            raise CapsprepError(
-                f"{out} holds outputs of {have.get('dataroot')} ({have.get('version')}), not of {want['dataroot']} "
-                f"({version}): pass --out data/processed-{slug(dataroot, version)} (or remove {out})")
+    if check(out, dataroot, version):
+        return
     with atomic_file(path) as tmp:
         tmp.write_text(json.dumps(want, indent=2) + "\n")

@@ -102,3 +102,37 @@ def test_identity_element_changes_nothing():
 def test_unknown_element_is_refused():
     with pytest.raises(ValueError, match="0..7"):
         augment.apply(8, *_sample(np.random.default_rng(0)))
+
+
+@pytest.mark.parametrize("group, mirrors", [("rotations", False), ("d4", True)])
+def test_a_stream_draws_only_its_groups_elements(rendered, group, mirrors):
+    """"rotations" never mirrors (one side of the road stays that side); "d4" does. A rotation keeps
+    the target's handedness: its cross product with the velocity keeps its sign; a mirror flips it."""
+    from train.data import ShardStream, load_split
+
+    data = load_split(rendered, "mini_val")
+    plain = {int(r): (s, y) for r, _, s, y in ShardStream(data, shuffle=False, buffer=0)}
+    flips = kept = 0
+    for epoch in range(3):
+        stream = ShardStream(data, shuffle=False, buffer=0, augment=group)
+        stream.set_epoch(epoch)
+        for r, _, s, y in stream:
+            s0, y0 = plain[int(r)]
+            norms_equal = np.allclose(np.linalg.norm(y.numpy(), axis=-1), np.linalg.norm(y0.numpy(), axis=-1),
+                                      atol=1e-4)
+            assert norms_equal
+            # the signed area swept by the future (shoelace): a rotation keeps it, a mirror negates it
+            area = lambda t: float(np.sum(t[:-1, 0] * t[1:, 1] - t[1:, 0] * t[:-1, 1]))  # noqa: E731
+            a, a0 = area(y.numpy().astype(np.float64)), area(y0.numpy().astype(np.float64))
+            if abs(a0) > 1.0:
+                flips += np.sign(a) != np.sign(a0)
+                kept += np.sign(a) == np.sign(a0)
+    assert kept > 0 and (flips > 0) == mirrors
+
+
+def test_an_unknown_group_is_refused(rendered):
+    from pipeline.errors import CapsprepError
+    from train.data import ShardStream, load_split
+
+    with pytest.raises(CapsprepError, match="augmentation group must be one of"):
+        ShardStream(load_split(rendered, "mini_val"), augment="c4")

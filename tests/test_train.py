@@ -128,8 +128,25 @@ def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, ru
     # Oracle <= constant velocity at every horizon: it picks the best of four models, CVH included.
     assert all(o <= c + 1e-9 for o, c in zip(results["physics_oracle"]["fde"], results["const_vel_heading"]["fde"]))
     assert "Const. vel. & heading" in res["table"] and "States only" in res["table"]
+    assert "of constant velocity" in res["table"] and "the map's gain over States only" in res["table"]
     for png in ("ade_fde.png", "trajectories.png"):
         assert (run / png).stat().st_size > 1000
+
+
+def test_the_yardstick_gives_the_ratios_to_the_baselines_and_the_maps_gain():
+    from train.report import yardstick, yardstick_line
+
+    r = {"capsule": {"ade": [0.2, 1, 1, 1, 1, 2.0], "fde": [0.3, 1, 1, 1, 1, 6.0]},
+         "states": {"ade": [0.2, 1, 1, 1, 1, 2.2], "fde": [0.3, 1, 1, 1, 1, 8.0]},
+         "const_vel_heading": {"ade": [0.4, 1, 1, 1, 1, 4.0], "fde": [0.5, 1, 1, 1, 1, 10.0]},
+         "physics_oracle": {"ade": [0.1, 1, 1, 1, 1, 2.5], "fde": [0.2, 1, 1, 1, 1, 7.5]}}
+    y = yardstick(r, "capsule", "states")
+    assert y["ade6_cv"] == pytest.approx(0.5) and y["fde6_cv"] == pytest.approx(0.6)
+    assert y["ade6_oracle"] == pytest.approx(0.8) and y["fde6_oracle"] == pytest.approx(0.8)
+    assert y["map_gain_fde6"] == pytest.approx(0.25)
+    assert y["worst_ade_cv"] == pytest.approx(1.0)  # level with constant velocity at 2-5 s
+    assert "map_gain_fde6" not in yardstick(r, "capsule")
+    assert "+25.0 %" in yardstick_line(r, "capsule", "states")
 
 
 def test_non_finite_loss_stops_the_run_and_saves_the_batch(stores, tmp_path):

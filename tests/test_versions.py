@@ -71,6 +71,26 @@ def test_outputs_of_another_dataroot_are_refused_and_left_as_they_were(mini_root
     assert (out / "tracks" / "mini_val.parquet").read_bytes() == before
 
 
+def test_a_refused_stage_leaves_every_file_of_out_as_it_was(mini_root, synth_root, tmp_path):
+    """The lock file is written only after the checks that refuse (issue 25: it was rewritten first)."""
+    from tests import cli
+
+    out = tmp_path / "out"
+    assert cli.capsprep("tracks", "--split", "mini_val", "--dataroot", mini_root, "--version", "v1.0-mini",
+                        "--out", out).returncode == 0
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.rglob("*") if p.is_file()}
+    for args in (("--dataroot", synth_root, "--version", "v1.0-trainval", "--split", "train"),  # another dataset
+                 ("--dataroot", mini_root, "--version", "v1.0-mini", "--split", "val"),  # a split mini lacks
+                 ("--dataroot", tmp_path / "nowhere", "--version", "v1.0-mini", "--split", "mini_val")):
+        r = cli.capsprep("tracks", *args, "--out", out)
+        assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.rglob("*") if p.is_file()} == before
+    fresh = tmp_path / "fresh"
+    assert cli.capsprep("tracks", "--split", "val", "--dataroot", mini_root, "--version", "v1.0-mini",
+                        "--out", fresh).returncode != 0
+    assert not fresh.exists()
+
+
 def test_holdout_takes_whole_scenes_deterministically_and_never_all():
     scenes = np.array(["a", "a", "b", "c", "c", "d", "e"])
     held = holdout_scenes(scenes, 0.2, seed=0)

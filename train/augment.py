@@ -20,6 +20,10 @@ import math
 import numpy as np
 
 N_ELEMENTS = 8  # 4 rotations x (identity, mirror)
+# The subsets a run may draw from: elements 0..3 are the pure rotations. Mirrors turn right-hand
+# traffic into left-hand traffic: valid for nuScenes (Boston and Singapore), a new world for a
+# dataset recorded where everyone drives on one side.
+GROUPS = {"d4": N_ELEMENTS, "rotations": 4}
 
 
 def _rotate_xy(xy: np.ndarray, k: int) -> np.ndarray:

@@ -63,6 +63,8 @@ def cli() -> None:
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
 @click.option("--max-val-samples", type=click.IntRange(min=1), default=None,
               help="A seeded subset of the validation split (default: all of it); the test split is scored whole.")
+@click.option("--train-fraction", type=click.FloatRange(min=0, max=1, min_open=True), default=None,
+              help="[ours] Train on a seeded random share of the training rows (the low-data table).")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Override the profile's lr.")
 @click.option("--milestones", default=None, metavar="E1,E2,...",
               help="Override the profile's epochs at which the lr is multiplied by 0.1, e.g. 16,24.")
@@ -76,12 +78,15 @@ def cli() -> None:
 @click.option("--augment/--no-augment", default=None,
               help="[ours] Random rotations by k x 90 deg and mirrors of each training sample "
                    "(default: the profile's).")
+@click.option("--augment-group", type=click.Choice(["d4", "rotations"]), default=None,
+              help="[ours] With augmentation: d4 (rotations and mirrors) or rotations (no mirrors: one side of "
+                   "the road, as where the data was recorded).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, z_norm, prior, frame, modes,
         decoder_init, epsilon, trajectory_set, workers,
-        max_train_samples, max_val_samples, lr, milestones, encoder_lr_scale, train_split, val_split, augment, seed,
-        resume):
+        max_train_samples, max_val_samples, train_fraction, lr, milestones, encoder_lr_scale, train_split, val_split,
+        augment, augment_group, seed, resume):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s.
 
     Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
@@ -103,8 +108,9 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     if augment is None and store_of(model) == "raster":
         augment = False  # the profiles' augmentation turns north-up chunks; the devkit's raster is heading-up
     changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
-                                      "max_val_samples": max_val_samples,
-                                      "augment": augment, "train_split": train_split, "val_split": val_split,
+                                      "max_val_samples": max_val_samples, "train_fraction": train_fraction,
+                                      "augment": augment, "augment_group": augment_group,
+                                      "train_split": train_split, "val_split": val_split,
                                       "lr": lr, "encoder_lr_scale": encoder_lr_scale,
                                       "milestones": milestones}
                .items() if v is not None}

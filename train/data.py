@@ -21,7 +21,7 @@ from pipeline.errors import CapsprepError
 from pipeline.raster import centre_index
 from pipeline.render import open_store, read_rows
 
-from . import augment
+from . import augment as augment_module
 
 
 @dataclass
@@ -87,18 +87,24 @@ class ShardStream(IterableDataset):
     :param buffer: shuffle-buffer size in samples (memory is bounded by it plus one shard);
         0 keeps the shard order within a worker.
     :param augment: [ours] transform each sample by a random rotation / mirror (`augment.py`),
-        drawn from the seeded per-epoch generator, before standardising its states.
+        drawn from the seeded per-epoch generator, before standardising its states; a group name
+        of `augment.GROUPS` ("d4", "rotations"), True for "d4", False for none.
     :param ranks: (rank, world size) of a distributed run: shards are dealt over rank x DataLoader
         worker, so every sample is yielded exactly once per epoch over all of them.
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
-                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool = False,
+                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool | str = False,
                  ranks: tuple[int, int] = (0, 1)):
         self.path, self.s = data.path, data.shard_samples
         self.rows = np.asarray(data.rows if rows is None else rows)
         self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)
-        self.seed, self.buffer, self.shuffle, self.augment = seed, buffer, shuffle, augment
+        if augment is True:
+            augment = "d4"
+        if augment and augment not in augment_module.GROUPS:
+            raise CapsprepError(f"augmentation group must be one of {sorted(augment_module.GROUPS)}, got {augment!r}")
+        self.seed, self.buffer, self.shuffle = seed, buffer, shuffle
+        self.augment = augment_module.GROUPS[augment] if augment else 0  # elements drawn from 0..augment-1
         self.source = data.source
         if augment and self.source != "render":
             raise CapsprepError("augmentation turns north-up chunks and global-axes states; the devkit's raster "
@@ -146,7 +152,7 @@ class ShardStream(IterableDataset):
             for k in sel:
                 lk, sk, yk = L[k], S[k], Y[k]
                 if self.augment:
-                    lk, sk, yk = augment.apply(int(aug_rng.integers(augment.N_ELEMENTS)), lk, sk, yk, self.centre)
+                    lk, sk, yk = augment_module.apply(int(aug_rng.integers(self.augment)), lk, sk, yk, self.centre)
                 sk = ((sk - self.mean) / self.std).astype(np.float32)
                 item = (lo + int(k), torch.from_numpy(lk), torch.from_numpy(sk), torch.from_numpy(yk))
                 if not self.shuffle or self.buffer <= 0:

@@ -56,6 +56,7 @@ class TrainConfig:
     train_maps: tuple[str, ...] = ()
     include_flagged: bool = False
     augment: bool = False  # [ours] random rotations by k*90 deg and mirrors of each training sample
+    augment_group: str = "d4"  # [ours] with augment: "d4" (rotations and mirrors) or "rotations" (no mirrors)
     # Stop after the first epoch when the map code is dead (no spread over a batch, or zeroing the
     # map leaves the prediction where it was): training on would only fit a states-only LSTM.
     check_map_path: bool = True
@@ -303,7 +304,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         check_layers(model, data, cfg.model)
     if cfg.model.name == "covernet":
         model.set_trajectory_set(trajectory_set(cfg.model))
-    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment, ranks=(world.rank, world.size),
+    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
+                               ranks=(world.rank, world.size),
                                rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
     if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
         model.set_standardisation(train_stream.mean, train_stream.std, centre=train_stream.centre,

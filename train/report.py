@@ -78,6 +78,8 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
                          "n": int(len(rows)), "split": split}
     write_text(run_dir / "results.json", json.dumps(results, indent=2))
     table = results_table(results, split, cfg)
+    states_key = next((k for k in preds if k != model_key(cfg) and k.startswith("states")), None)
+    table += "\n\n" + yardstick_line(results, model_key(cfg), states_key)
     write_text(run_dir / "results.md", table + "\n")
     plot_horizons(results, run_dir / "ade_fde.png")
     plot_trajectories(data, rows, preds, true, run_dir / "trajectories.png")
@@ -93,6 +95,30 @@ def results_table(results: dict, split: str, cfg) -> str:
         cells = " | ".join(f"{a:.2f}/{f:.2f}" for a, f in zip(r["ade"], r["fde"]))
         lines.append(f"| {NAMES.get(name, name)} | {cells} |")
     return "\n".join(lines)
+
+
+def yardstick(results: dict, model: str, states: str | None = None) -> dict:
+    """How `model` stands against the devkit's baselines on the same samples: ADE / FDE at 6 s over
+    constant velocity and over the physics oracle, its worst ADE ratio to constant velocity over
+    the horizons (> 1: it loses to CV somewhere), and with a states-only run the map's gain in
+    FDE@6s (1 - model / states: > 0 when the map pays)."""
+    m, cv, oracle = results[model], results["const_vel_heading"], results["physics_oracle"]
+    out = {"ade6_cv": m["ade"][-1] / cv["ade"][-1], "fde6_cv": m["fde"][-1] / cv["fde"][-1],
+           "ade6_oracle": m["ade"][-1] / oracle["ade"][-1], "fde6_oracle": m["fde"][-1] / oracle["fde"][-1],
+           "worst_ade_cv": max(a / c for a, c in zip(m["ade"], cv["ade"]))}
+    if states is not None and states in results:
+        out["map_gain_fde6"] = 1.0 - m["fde"][-1] / results[states]["fde"][-1]
+    return out
+
+
+def yardstick_line(results: dict, model: str, states: str | None = None) -> str:
+    y = yardstick(results, model, states)
+    line = (f"{NAMES.get(model, model)} at 6 s: ADE {y['ade6_cv']:.2f} / FDE {y['fde6_cv']:.2f} of constant velocity, "
+            f"ADE {y['ade6_oracle']:.2f} / FDE {y['fde6_oracle']:.2f} of the physics oracle; "
+            f"worst ADE ratio to constant velocity over 1-6 s {y['worst_ade_cv']:.2f}")
+    if "map_gain_fde6" in y:
+        line += f"; the map's gain over {NAMES.get(states, states)}, FDE@6s: {100 * y['map_gain_fde6']:+.1f} %"
+    return line
 
 
 def plot_horizons(results: dict, path: Path) -> None:

@@ -1,0 +1,132 @@
+"""`make ablate`: every [ours] default of the quick profile switched on and off, on any dataroot.
+
+Each variant is `capstrain fit` (the quick profile at a short budget, plus the variant's flags) then
+`capstrain eval` on the test split beside the physics baselines; a finished run (its results.json)
+is skipped, so a rerun resumes. Variants run two at a time, one thread each (2 cores: 52 samples/s
+together against 46 for one process with two threads). The table gives each variant's ADE / FDE at
+1 s and 6 s, its ratios to constant velocity and to the physics oracle, and the map's gain over the
+states-only run of the same recipe.
+
+    python -m bench.ablate --runs-dir runs/DATASET/ablate --epochs 5 --milestones 4 --seeds 0
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import click
+
+# name -> fit flags on top of the quick profile. "states:" variants are the same recipe without a map.
+AGENT = ("--frame", "agent", "--decoder-init", "zero")
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "states: quick (today)": ("--model", "states"),
+    "states: plain (no aug, no z-norm, no prior)": ("--model", "states", "--no-augment", "--prior", "none"),
+    "states: agent + zero decoder, no aug": ("--model", "states", *AGENT, "--no-augment"),
+    "states: agent + zero decoder, d4 aug": ("--model", "states", *AGENT),
+    "quick (today)": (),
+    "plain (no aug, no z-norm, no prior)": ("--no-augment", "--z-norm", "none", "--prior", "none"),
+    "agent + zero decoder, no aug": (*AGENT, "--no-augment"),
+    "no aug": ("--no-augment",),
+    "agent + zero decoder, d4 aug": AGENT,
+    "rotations aug": ("--augment-group", "rotations"),
+    "agent + zero decoder, no aug, no z-norm": (*AGENT, "--no-augment", "--z-norm", "none"),
+    "agent + zero decoder, no aug, no prior": (*AGENT, "--no-augment", "--prior", "none"),
+    "agent + zero decoder, no aug, routing outputs": (*AGENT, "--no-augment", "--routing", "outputs"),
+    "agent + zero decoder, no aug, encoder lr x0.3": (*AGENT, "--no-augment", "--encoder-lr-scale", "0.3"),
+    "agent + zero decoder, no aug, lr 5e-4": (*AGENT, "--no-augment", "--lr", "5e-4"),
+    "zero decoder, no aug": ("--decoder-init", "zero", "--no-augment"),
+    "agent frame, no aug": ("--frame", "agent", "--no-augment"),
+}
+
+
+def slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-").replace("--", "-")
+
+
+def run_variant(bin_dir: Path, run_dir: Path, flags: tuple[str, ...], budget: tuple[str, ...], seed: int,
+                out: Path | None) -> dict | None:
+    results = run_dir / "results.json"
+    if not results.exists():
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        if out is not None:
+            env["CAPSPREP_OUT"] = str(out)
+        resume = ("--resume",) if (run_dir / "last.pt").exists() else ()
+        log = run_dir.parent / f"{run_dir.name}.log"
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a") as f:
+            rc = subprocess.call([str(bin_dir / "capstrain"), "fit", "--profile", "quick", "--run-dir", str(run_dir),
+                                  "--seed", str(seed), *budget, *flags, *resume], stdout=f, stderr=subprocess.STDOUT,
+                                 env=env)
+            if rc == 0:
+                rc = subprocess.call([str(bin_dir / "capstrain"), "eval", "--run-dir", str(run_dir)],
+                                     stdout=f, stderr=subprocess.STDOUT, env=env)
+        if rc != 0:
+            print(f"ablate: {run_dir.name} failed (exit {rc}), see {log}", file=sys.stderr)
+            return None
+    return json.loads(results.read_text())
+
+
+def table(rows: dict) -> str:
+    """One line per variant (mean over its seeds), the map's gain against the states run of the same recipe."""
+    from train.report import yardstick
+
+    lines = ["| variant | seeds | ADE/FDE 1 s | ADE/FDE 6 s | ADE@6s / CV | ADE@6s / oracle | worst ADE / CV, 1-6 s "
+             "| map gain FDE@6s |", "|---|---|---|---|---|---|---|---|"]
+    for name, per_seed in rows.items():
+        if not per_seed:
+            continue
+        key = "states" if name.startswith("states:") else next(k for k in per_seed[0] if k not in (
+            "const_vel_heading", "physics_oracle"))
+        mean = {m: {k: [sum(r[m][k][i] for r in per_seed) / len(per_seed) for i in range(6)] for k in ("ade", "fde")}
+                for m in (key, "const_vel_heading", "physics_oracle")}
+        states_name = None if name.startswith("states:") else "states: " + name
+        if states_name in rows and rows[states_name]:
+            mean["states"] = {k: [sum(r["states"][k][i] for r in rows[states_name]) / len(rows[states_name])
+                                  for i in range(6)] for k in ("ade", "fde")}
+        y = yardstick(mean, key, "states" if "states" in mean and key != "states" else None)
+        m = mean[key]
+        gain = f"{100 * y['map_gain_fde6']:+.1f} %" if "map_gain_fde6" in y else "–"
+        lines.append(f"| {name} | {len(per_seed)} | {m['ade'][0]:.2f}/{m['fde'][0]:.2f} | {m['ade'][5]:.2f}/"
+                     f"{m['fde'][5]:.2f} | {y['ade6_cv']:.3f} | {y['ade6_oracle']:.3f} | {y['worst_ade_cv']:.2f} "
+                     f"| {gain} |")
+    return "\n".join(lines)
+
+
+@click.command()
+@click.option("--runs-dir", type=click.Path(path_type=Path), required=True)
+@click.option("--epochs", type=int, default=5, show_default=True)
+@click.option("--milestones", default="4", show_default=True)
+@click.option("--seeds", default="0", show_default=True, help="Comma-separated seeds.")
+@click.option("--only", multiple=True, help="Variant names (default: all).")
+@click.option("--extra", multiple=True,
+              help="NAME=OUT=flag,flag,...: a variant on another store (e.g. a wider window).")
+@click.option("--parallel", type=int, default=2, show_default=True)
+def main(runs_dir: Path, epochs: int, milestones: str, seeds: str, only: tuple[str, ...], extra: tuple[str, ...],
+         parallel: int) -> None:
+    bin_dir = Path(sys.executable).parent
+    budget = ("--epochs", str(epochs), "--milestones", milestones)
+    variants = {n: (f, None) for n, f in VARIANTS.items() if not only or n in only}
+    for e in extra:
+        name, out, flags = e.split("=", 2)
+        variants[name] = (tuple(x for x in flags.split(",") if x), Path(out))
+    jobs = [(n, int(s)) for n in variants for s in seeds.split(",")]
+    with ThreadPoolExecutor(parallel) as pool:
+        futs = {job: pool.submit(run_variant, bin_dir, runs_dir / f"{slug(job[0])}-s{job[1]}", variants[job[0]][0],
+                                 budget, job[1], variants[job[0]][1]) for job in jobs}
+        rows: dict = {n: [] for n in variants}
+        for (n, _), fut in futs.items():
+            r = fut.result()
+            if r is not None:
+                rows[n].append(r)
+    text = f"Ablation, quick profile at {epochs} epochs (milestones {milestones}), seeds {seeds}\n\n{table(rows)}\n"
+    (runs_dir / "ablation.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
