@@ -7,6 +7,7 @@ in milliseconds. An entry then becomes a few array slices: no prev/next pointer 
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from itertools import repeat
 from operator import itemgetter
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_file
+from .atomic import write_bytes
 
 
 def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
@@ -56,9 +57,11 @@ class AnnotationIndex:
         return np.where(hit, order[pos], -1)
 
     def save(self, path: Path) -> None:
-        with atomic_file(path) as tmp:
-            with open(tmp, "wb") as f:
-                np.savez(f, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+        # Built in memory, written in one call: np.savez leaves its ZipFile open when a write fails
+        # (a full disk), and that ZipFile's finaliser then prints a traceback at exit.
+        buf = io.BytesIO()
+        np.savez(buf, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+        write_bytes(path, buf.getvalue())
 
     @classmethod
     def load(cls, path: Path) -> AnnotationIndex:

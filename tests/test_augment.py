@@ -111,13 +111,13 @@ def test_a_stream_draws_only_its_groups_elements(rendered, group, mirrors):
     from train.data import ShardStream, load_split
 
     data = load_split(rendered, "mini_val")
-    plain = {int(r): (s, y) for r, _, s, y in ShardStream(data, shuffle=False, buffer=0)}
+    plain = {int(r): y for r, _, _, y in ShardStream(data, shuffle=False, buffer=0)}
     flips = kept = 0
     for epoch in range(3):
         stream = ShardStream(data, shuffle=False, buffer=0, augment=group)
         stream.set_epoch(epoch)
-        for r, _, s, y in stream:
-            s0, y0 = plain[int(r)]
+        for r, _, _, y in stream:
+            y0 = plain[int(r)]
             norms_equal = np.allclose(np.linalg.norm(y.numpy(), axis=-1), np.linalg.norm(y0.numpy(), axis=-1),
                                       atol=1e-4)
             assert norms_equal

@@ -97,6 +97,14 @@ def test_a_write_that_fails_mid_stage_gives_one_line_and_keeps_every_earlier_out
     assert not leftovers(tiny_out)
 
 
+def test_a_first_run_whose_cache_write_fails_gives_one_line_and_no_finaliser_traceback(tiny_root, tmp_path):
+    """The annotation cache (an .npz) is tracks' first write: np.savez left its ZipFile open on a
+    failed write, and the ZipFile's finaliser printed 'ValueError: seek of closed file' at exit."""
+    r = capsprep("tracks", "--split", "val", root=tiny_root, out=tmp_path / "o", fsize=4096)
+    assert r.returncode == 1 and "EFBIG" in one_line(r) and "annotations-" in r.stderr
+    assert not leftovers(tmp_path)
+
+
 def test_out_as_a_regular_file_is_one_line_and_the_file_is_kept(tiny_root, tmp_path):
     f = tmp_path / "not-a-folder"
     f.write_text("mine")
