@@ -29,7 +29,7 @@ export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
 export CAPSPREP_VERSION := $(VERSION)
 export CAPSPREP_OUT := $(abspath $(OUT))
 
-.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench lint clean
+.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench ablate lint clean
 
 install: $(STAMP)
 $(STAMP): pyproject.toml
@@ -103,6 +103,13 @@ test-slow: $(STAMP)
 
 bench: preprocess
 	$(BIN)/python -m bench.run
+
+# Every [ours] default of the quick profile switched on and off (bench/ablate.py) on this dataset,
+# scored on the test split beside the physics baselines: runs/DATASET/ablate/ablation.md. Resumes.
+ABLATE_ARGS ?= --epochs 4 --milestones 3 --seeds 0
+ablate: preprocess
+	$(BIN)/capsprep baselines --split $(TEST_SPLIT)
+	$(BIN)/python -m bench.ablate --runs-dir $(dir $(RUN))ablate $(ABLATE_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline train schemas tests bench
