@@ -102,7 +102,7 @@ def table(rows: dict) -> str:
 @click.option("--epochs", type=int, default=5, show_default=True)
 @click.option("--milestones", default="4", show_default=True)
 @click.option("--seeds", default="0", show_default=True, help="Comma-separated seeds.")
-@click.option("--only", multiple=True, help="Variant names (default: all).")
+@click.option("--only", multiple=True, help="Variant names, in the order to run them (default: all).")
 @click.option("--extra", multiple=True,
               help="NAME=OUT=flag,flag,...: a variant on another store (e.g. a wider window).")
 @click.option("--parallel", type=int, default=2, show_default=True)
@@ -110,10 +110,14 @@ def main(runs_dir: Path, epochs: int, milestones: str, seeds: str, only: tuple[s
          parallel: int) -> None:
     bin_dir = Path(sys.executable).parent
     budget = ("--epochs", str(epochs), "--milestones", milestones)
-    variants = {n: (f, None) for n, f in VARIANTS.items() if not only or n in only}
+    known = {n: (f, None) for n, f in VARIANTS.items()}
     for e in extra:
         name, out, flags = e.split("=", 2)
-        variants[name] = (tuple(x for x in flags.split(",") if x), Path(out))
+        known[name] = (tuple(x for x in flags.split(",") if x), Path(out))
+    unknown = [n for n in only if n not in known]
+    if unknown:
+        raise click.BadParameter(f"unknown variants {unknown}; known: {list(known)}", param_hint="--only")
+    variants = {n: known[n] for n in (only or known)}  # --only's order is the run order
     jobs = [(n, int(s)) for n in variants for s in seeds.split(",")]
     with ThreadPoolExecutor(parallel) as pool:
         futs = {job: pool.submit(run_variant, bin_dir, runs_dir / f"{slug(job[0])}-s{job[1]}", variants[job[0]][0],

@@ -133,6 +133,26 @@ def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, ru
         assert (run / png).stat().st_size > 1000
 
 
+def test_a_model_that_starts_at_constant_velocity_keeps_it_when_training_only_hurts(stores, tmp_path):
+    """Zero decoder + cv prior: the untrained model is constant velocity and the first candidate for
+    best.pt. An epoch at an absurd learning rate validates worse, so best.pt stays epoch 0, and it
+    predicts the last observed velocity times t."""
+    from train import checkpoint
+    from train.loop import load_model, predict, raw_states_of
+
+    cfg = dataclasses.replace(TINY, epochs=1, lr=0.5, check_map_path=False,
+                              model=ModelConfig(name="states", prior="cv", decoder_init="zero"))
+    res = fit(stores, tmp_path / "r", cfg, progress=False)
+    ck = checkpoint.load(tmp_path / "r" / "best.pt")
+    assert ck["epoch"] == 0 and res["history"][0]["val_ade"][-1] > ck["best_ade6"] == res["best_ade6"]
+    model, _ = load_model(tmp_path / "r" / "best.pt")
+    data = load_split(stores, "val")
+    rows, pred = predict(model, ShardStream(data, buffer=0, shuffle=False, rows=data.rows[:32]), 32)
+    v = raw_states_of(data, rows)[:, -1, 0:2]
+    t = np.arange(1, 13) / 2.0
+    assert np.allclose(pred, v[:, None, :] * t[None, :, None], atol=1e-3)
+
+
 def test_the_yardstick_gives_the_ratios_to_the_baselines_and_the_maps_gain():
     from train.report import yardstick, yardstick_line
 

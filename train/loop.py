@@ -213,6 +213,18 @@ def health_batch(data: SplitData, n: int = 64, rows: np.ndarray | None = None) -
     return layers.float() / 255.0, states, target
 
 
+def starts_at_constant_velocity(m: ModelConfig) -> bool:
+    """A zero decoder on the cv prior: the untrained model predicts constant velocity exactly."""
+    return m.prior == "cv" and m.decoder_init == "zero" and m.name in ("capsule", "resnet50", "states")
+
+
+def _validate(model, stream: ShardStream, true: np.ndarray, cfg: TrainConfig, world: World):
+    """ADE / FDE at 1-6 s of the model on the selection split; every rank scores all of it."""
+    rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), cfg.workers)
+    rows, pred = gather(world, rows, pred)
+    return ade_fde(pred[np.argsort(rows)], true)
+
+
 def _health(model, probe, cfg: TrainConfig, when: str, progress: bool) -> dict:
     rec = measure(model, *probe, lambda p, t: loss_fn(p, t, cfg.alpha, cfg.beta))
     if progress:
@@ -350,6 +362,22 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         health["init"] = _health(model, probe, cfg, "at init", progress)
         if writes:
             write_text(health_path, json.dumps(health, indent=2))
+    def checkpoint_of(epoch: int, best: float) -> dict:
+        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "epoch": epoch, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
+                "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
+                "splits": split_record, "world_size": world.size}
+
+    if start == 0 and starts_at_constant_velocity(cfg.model):
+        # [ours] The untrained model is constant velocity: it is the first candidate for best.pt, so that
+        # a run whose epochs all validate worse (few samples) keeps constant velocity instead.
+        ade, fde = _validate(model, val_stream, val_true, cfg, world)
+        best = float(ade[-1])
+        if writes:
+            checkpoint.save(run_dir / "best.pt", checkpoint_of(0, best))
+        if progress:
+            print(f"epoch   0 (constant velocity: cv prior, zero decoder) val ADE@6s {ade[-1]:.2f} FDE@6s "
+                  f"{fde[-1]:.2f}  *best", flush=True)
     log = run_dir / "metrics.jsonl"
     if writes:
         _metrics_upto(log, start)
@@ -360,10 +388,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         rec = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
         rec.update(train_one_epoch(model, opt, train_stream, cfg, epoch, run_dir, progress, world, step))
         sched.step()
-        rows, pred = predict(model, val_stream, 2 * local_batch(cfg.batch_size, world), cfg.workers)
-        rows, pred = gather(world, rows, pred)  # every rank scores all of val: the same numbers everywhere
-        pred = pred[np.argsort(rows)]
-        ade, fde = ade_fde(pred, val_true)
+        ade, fde = _validate(model, val_stream, val_true, cfg, world)
         rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
         if world.on:
             rec["world_size"] = world.size
@@ -383,10 +408,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
             rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
         improved = ade[-1] < best
         best = min(best, float(ade[-1]))
-        ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-              "epoch": epoch + 1, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
-              "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
-              "splits": split_record, "world_size": world.size}
+        ck = checkpoint_of(epoch + 1, best)
         # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
         # and the resumed run redoes that epoch (deterministically) and rewrites the others.
         if writes:
