@@ -29,29 +29,37 @@ def common_options(f):
     return wrapper
 
 
-def locked(f):
+def locked(reads: str):
     """One run at a time per stage, split and output (`lock.py`); --out must be a folder.
 
-    The checks that refuse a run from its arguments alone (the split, the dataroot, OUT belonging to
-    another dataset) come first: the lock writes into OUT, and a refused run must leave OUT as it was."""
+    The checks that refuse a run from its arguments alone come first, because the lock writes into
+    OUT and a refused run must leave OUT as it was. `reads` says what the stage reads: "tables" (the
+    dataroot's version: the split, the dataroot and OUT's dataset must all match), "maps" (only the
+    dataroot: the version comes from the tracks, as the stage itself checks), or "out" (only OUT)."""
 
-    @functools.wraps(f)
-    def wrapper(*args, **kwargs):
-        from . import dataset
-        from .lock import output_lock
-        from .nusc import check_dataroot
-        from .splits import check_split
+    def wrap(f):
+        @functools.wraps(f)
+        def wrapper(*args, **kwargs):
+            from . import dataset
+            from .lock import output_lock
+            from .nusc import check_dataroot
+            from .splits import check_split
 
-        out = Path(kwargs["out"])
-        if out.exists() and not out.is_dir():
-            raise CapsprepError(f"--out {out} is a file, not a folder")
-        check_split(kwargs["version"], kwargs["split"])
-        check_dataroot(kwargs["dataroot"], kwargs["version"])
-        dataset.check(out, kwargs["dataroot"], kwargs["version"])
-        with output_lock(out, f"{f.__name__}-{kwargs['split']}"):
-            return f(*args, **kwargs)
+            out = Path(kwargs["out"])
+            if out.exists() and not out.is_dir():
+                raise CapsprepError(f"--out {out} is a file, not a folder")
+            if reads == "tables":
+                check_split(kwargs["version"], kwargs["split"])
+                check_dataroot(kwargs["dataroot"], kwargs["version"])
+                dataset.check(out, kwargs["dataroot"], kwargs["version"])
+            elif reads == "maps":
+                dataset.check(out, kwargs["dataroot"], None)
+            with output_lock(out, f"{f.__name__}-{kwargs['split']}"):
+                return f(*args, **kwargs)
 
-    return wrapper
+        return wrapper
+
+    return wrap
 
 
 split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
@@ -129,7 +137,7 @@ def _print_stage(name: str, summary: dict) -> None:
               help="Observed history in seconds (current + history_s * 2 Hz past annotations).")
 @click.option("--future-s", type=click.FloatRange(min=0.5), default=6.0, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
-@locked
+@locked(reads="tables")
 def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float, future_s: float,
            overwrite: bool) -> None:
     """Stage 1: past/future windows of every challenge entry -> OUT/tracks/SPLIT.parquet."""
@@ -147,7 +155,7 @@ def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float
               help="Split whose states give the standardisation mean/std (default: the version's training "
                    "split: train for trainval, mini_train for mini). Needs that split's tracks.")
 @click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
-@locked
+@locked(reads="out")
 def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str | None, overwrite: bool) -> None:
     """Stage 2: state rows [v_x, v_y, a_x, a_y, yaw] and targets -> OUT/states/SPLIT.parquet.
 
@@ -181,7 +189,7 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
               metavar="SECONDS", help="How long to wait for the --scheduler to answer before giving up.")
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
-@locked
+@locked(reads="maps")
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
            extent_m: float, px_per_m: float, map_source: str, scheduler: str | None, scheduler_timeout: float,
            overwrite: bool) -> None:
@@ -214,7 +222,7 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
               help="Worker processes; each writes whole shards.")
 @click.option("--shard-samples", type=click.IntRange(min=1), default=64, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
-@locked
+@locked(reads="tables")
 def raster(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
            shard_samples: int, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
@@ -239,7 +247,7 @@ def raster(dataroot: Path, version: str, out: Path, split: str, resolution: floa
 @click.option("--epsilon", "epsilons", type=click.FloatRange(min=0, min_open=True), multiple=True,
               help="Coverage radius in m (repeatable; default 8, 4 and 2, the CoverNet paper's).")
 @click.option("--overwrite", is_flag=True, help="Rebuild even when a set is up to date.")
-@locked
+@locked(reads="out")
 def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilons: tuple, overwrite: bool) -> None:
     """CoverNet's fixed trajectory sets by greedy set cover -> OUT/trajectory_sets/epsilon_E.pkl."""
     from .trajectory_sets import EPSILONS, build_sets
@@ -254,7 +262,7 @@ def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilon
 @common_options
 @split_option
 @click.option("--overwrite", is_flag=True, help="Recompute even when the predictions are up to date.")
-@locked
+@locked(reads="tables")
 def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
     """The devkit's ConstantVelocityHeading and PhysicsOracle on every rendered sample -> OUT/baselines/."""
     from .baselines import run_baselines

@@ -24,9 +24,10 @@ def slug(dataroot, version: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", f"{Path(dataroot).resolve().name}-{version}")
 
 
-def check(out, dataroot, version: str) -> bool:
+def check(out, dataroot, version: str | None) -> bool:
     """Refuse an OUT that belongs to another (dataroot, version); True when it is already this one's.
-    Reads only: the CLI calls it before it takes the stage's lock, so a refused run writes nothing."""
+    version None: compare the dataroot only. Reads only: the CLI calls it before it takes the stage's
+    lock, so a refused run writes nothing."""
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
     path = marker_path(out)
     if not path.is_file():
@@ -35,10 +36,12 @@ def check(out, dataroot, version: str) -> bool:
         have = json.loads(path.read_text())
     except ValueError:
         return False
+    if version is None:
+        want["version"] = have.get("version")
     if have != want:
         raise CapsprepError(
             f"{out} holds outputs of {have.get('dataroot')} ({have.get('version')}), not of {want['dataroot']} "
-            f"({version}): pass --out data/processed-{slug(dataroot, version)} (or remove {out})")
+            f"({want['version']}): pass --out data/processed-{slug(dataroot, want['version'])} (or remove {out})")
     return True
 
 
