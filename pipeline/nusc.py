@@ -11,8 +11,6 @@ import io
 import json
 from pathlib import Path
 
-import numpy as np
-
 from .errors import CapsprepError
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
@@ -99,9 +97,3 @@ def open_map(dataroot: Path, map_name: str):
         raise CapsprepError(f"map expansion file {path} lacks {e} (needs the v1.3 schema)") from None
     except Exception as e:  # the devkit raises bare Exception for old versions
         raise CapsprepError(f"map expansion file {path}: {e}") from None
-
-
-def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
-    """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

@@ -112,12 +112,6 @@ def _nearest(raw: int, out_px: int) -> np.ndarray:
     return np.floor(np.arange(out_px) * (raw / out_px)).astype(np.intp)
 
 
-def agent_layer(centre: tuple[float, float], agent_yaw: float, agent_lw: tuple[float, float], extent: float,
-                ppm: float, out_px: int, rotate: bool = False) -> np.ndarray:
-    """[out_px, out_px] uint8: the agent's box alone, as `render_chunk` draws it."""
-    return render_chunk([], centre, agent_yaw, agent_lw, extent, ppm, out_px, rotate)[0]
-
-
 @dataclass(frozen=True)
 class Lattice:
     """The pixel lattice of a whole-map raster, on the chunks' convention: pixel (R, C) samples the
@@ -160,15 +154,6 @@ def rasterise_tile(rings: list[list[np.ndarray]], lat: Lattice, r0: int, c0: int
     fill_polygons(canvas, rings, (fine.col0 / fine.ppm + half, fine.row0 / fine.ppm - half), half, fine.ppm)
     canvas = cv2.dilate(canvas, np.ones((3, 3), np.uint8))  # one fine pixel: see above
     return cv2.resize(canvas, (size, size), interpolation=cv2.INTER_AREA)
-
-
-def chunk_transform(lat: Lattice, centre: tuple[float, float], extent: float, angle: float = 0.0) -> np.ndarray:
-    """2x3 affine map from a chunk's pixel (col, row) to the whole-map raster's (C, R).
-
-    The inverse of `world_to_pixel`: chunk pixel (c, r) is the local point (c / ppm - extent,
-    extent - (r + 1) / ppm) turned by `angle`, then moved to `centre`.
-    """
-    return np.array(_transform(lat, centre, extent, angle))
 
 
 def _transform(lat: Lattice, centre, extent: float, angle: float) -> tuple[tuple[float, ...], tuple[float, ...]]:

@@ -94,15 +94,6 @@ def gather(w: World, *arrays: np.ndarray) -> list[np.ndarray]:
     return [np.concatenate([p[i] for p in parts]) for i in range(len(arrays))]
 
 
-def agree(w: World, value: float) -> float:
-    """The maximum of a number over the ranks (e.g. a non-finite loss anywhere stops every rank)."""
-    if not w.on:
-        return value
-    t = torch.tensor([value], dtype=torch.float64, device=w.device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return float(t.item())
-
-
 class LossOf(torch.nn.Module):
     """The training loss as a module's forward, so that DDP sees it (its hooks run in forward)."""
 

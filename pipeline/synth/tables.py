@@ -16,6 +16,7 @@ import numpy as np
 from nuscenes.utils.splits import create_splits_scenes, mini_train, mini_val
 
 from ..config import SynthConfig
+from ..nusc import MAP_NAMES
 from .roads import RoadNetwork, build_network, default_specs, lane_polygon
 from .traffic import (
     Track,
@@ -30,7 +31,6 @@ from .traffic import (
 # `mini=True` writes what the v1.0-mini download holds: the 10 mini scenes and nothing else.
 VERSION = "v1.0-trainval"
 MINI_VERSION = "v1.0-mini"
-MAP_NAMES = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown", "boston-seaport")
 # Mini scenes ordered so that any first few cover train, train_val, val, mini_train and mini_val.
 MINI_ORDER = ("scene-0655", "scene-0061", "scene-0103", "scene-0916", "scene-0757", "scene-1077",
               "scene-0553", "scene-1094", "scene-1100", "scene-0796")
