@@ -68,17 +68,20 @@ class TrainConfig:
 
 PROFILES = {
     "paper": TrainConfig(),
-    # CPU demo for the embedded dataset (~10 min on 2 cores): Capsule_1 (the map of the current step)
+    # CPU demo (~10 min on 2 cores for the embedded dataset): Capsule_1 (the map of the current step)
     # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs, and 14
-    # epochs beat 10. [ours] rotation / mirror augmentation: on val, ADE@6s 2.78 -> 2.50 m for the
-    # capsule model and 2.65 -> 2.48 m for states only (14 epochs each, seed 0). [ours] z standardised
-    # over the batch: 2.50 -> 2.47 on val, 2.23 -> 2.14 on train_val, and the prediction depends on
-    # which map it sees 25x more (README, "Our decisions"). [ours] the constant-velocity prior: on
-    # val, ADE@1s 0.38 -> 0.16 m and ADE@6s 2.75 -> 2.64 m, and the map model beats states only at
-    # every horizon (it lost at 1-2 s without it).
-    "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=True,
-                         model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
-    # `capstrain tables` on 2 cores: the quick profile's optimiser and [ours] options, with the same
+    # epochs beat 10. The [ours] options were chosen on real recordings (docs/real-data.md: drone
+    # recordings of 4 intersections and roundabouts, val ADE/FDE@6s, 4 epochs, seed 0):
+    # - the agent's frame and a zero decoder on the constant-velocity prior (the untrained model is
+    #   constant velocity, and best.pt's first candidate): 2.54 / 6.19 -> 2.45 / 6.13, ADE@1s 0.29 -> 0.12;
+    # - no augmentation: D4 cost 2.45 -> 2.52 in the agent frame and 2.54 -> 2.88 in the global one
+    #   (rotations alone 2.65): real streets are not symmetric, and a mirror is the other side of the road;
+    # - z standardised over the batch: the paper's z loses the map's spread (README, "Our decisions").
+    "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=False,
+                         model=ModelConfig(maps_of="last", z_norm="batch", prior="cv", frame="agent",
+                                           decoder_init="zero")),
+    # `capstrain tables` on 2 cores: the quick profile's optimiser and its earlier [ours] options (D4
+    # augmentation; each row sets its frame and decoder init), under which the tables were measured, the same
     # few epochs for every row, so that ResNet-50_rho (~10 samples/s, 18 min) fits with the other rows:
     # 36 rows in ~2.7 h (Table II's ResNet-50 rows ~9 min each). The rows set the model; a GPU takes `--profile paper`.
     "cpu": TrainConfig(profile="cpu", epochs=4, lr=1e-3, milestones=(3,), batch_size=32, augment=True,
