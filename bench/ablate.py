@@ -21,26 +21,43 @@ from pathlib import Path
 
 import click
 
-# name -> fit flags on top of the quick profile. "states:" variants are the same recipe without a map.
-AGENT = ("--frame", "agent", "--decoder-init", "zero")
+# name -> fit flags. Every variant sets every [ours] knob it is about explicitly, so that a variant means the
+# same run whatever the quick profile's defaults are today (they changed, issue 23: "before" is the profile that
+# was chosen on the embedded data). "states:" variants are the same recipe without a map.
+BEFORE = {"frame": "global", "decoder_init": "default", "augment": "d4", "z_norm": "batch", "prior": "cv"}
+CHOSEN = {"frame": "agent", "decoder_init": "zero", "augment": None, "z_norm": "batch", "prior": "cv"}
+
+
+def flags(knobs: dict, **changes) -> tuple[str, ...]:
+    """The fit flags of a knob setting (augment: a group name, or None for --no-augment)."""
+    out: list[str] = []
+    for knob, value in {**knobs, **changes}.items():
+        if knob == "augment":
+            out += ["--no-augment"] if value is None else ["--augment", "--augment-group", value]
+        else:
+            out += ["--" + knob.replace("_", "-"), str(value)]
+    return tuple(out)
+
+
 VARIANTS: dict[str, tuple[str, ...]] = {
-    "states: quick (today)": ("--model", "states"),
-    "states: plain (no aug, no z-norm, no prior)": ("--model", "states", "--no-augment", "--prior", "none"),
-    "states: agent + zero decoder, no aug": ("--model", "states", *AGENT, "--no-augment"),
-    "states: agent + zero decoder, d4 aug": ("--model", "states", *AGENT),
-    "quick (today)": (),
-    "plain (no aug, no z-norm, no prior)": ("--no-augment", "--z-norm", "none", "--prior", "none"),
-    "agent + zero decoder, no aug": (*AGENT, "--no-augment"),
-    "no aug": ("--no-augment",),
-    "agent + zero decoder, d4 aug": AGENT,
-    "rotations aug": ("--augment-group", "rotations"),
-    "agent + zero decoder, no aug, no z-norm": (*AGENT, "--no-augment", "--z-norm", "none"),
-    "agent + zero decoder, no aug, no prior": (*AGENT, "--no-augment", "--prior", "none"),
-    "agent + zero decoder, no aug, routing outputs": (*AGENT, "--no-augment", "--routing", "outputs"),
-    "agent + zero decoder, no aug, encoder lr x0.3": (*AGENT, "--no-augment", "--encoder-lr-scale", "0.3"),
-    "agent + zero decoder, no aug, lr 5e-4": (*AGENT, "--no-augment", "--lr", "5e-4"),
-    "zero decoder, no aug": ("--decoder-init", "zero", "--no-augment"),
-    "agent frame, no aug": ("--frame", "agent", "--no-augment"),
+    "states: quick before (global, d4 aug, z batch, cv prior)": ("--model", "states", *flags(BEFORE)),
+    "states: plain (no aug, no z-norm, no prior)": ("--model", "states", *flags(BEFORE, augment=None, z_norm="none",
+                                                                                  prior="none")),
+    "states: agent + zero decoder, no aug (chosen)": ("--model", "states", *flags(CHOSEN)),
+    "states: agent + zero decoder, d4 aug": ("--model", "states", *flags(CHOSEN, augment="d4")),
+    "quick before (global, d4 aug, z batch, cv prior)": flags(BEFORE),
+    "plain (no aug, no z-norm, no prior)": flags(BEFORE, augment=None, z_norm="none", prior="none"),
+    "agent + zero decoder, no aug (chosen)": flags(CHOSEN),
+    "no aug": flags(BEFORE, augment=None),
+    "agent + zero decoder, d4 aug": flags(CHOSEN, augment="d4"),
+    "rotations aug": flags(BEFORE, augment="rotations"),
+    "chosen, no z-norm": flags(CHOSEN, z_norm="none"),
+    "chosen, no prior": flags(CHOSEN, prior="none"),
+    "chosen, routing outputs": flags(CHOSEN, routing="outputs"),
+    "chosen, encoder lr x0.3": flags(CHOSEN, encoder_lr_scale=0.3),
+    "chosen, lr 5e-4": flags(CHOSEN, lr="5e-4"),
+    "zero decoder, global frame, no aug": flags(CHOSEN, frame="global"),
+    "agent frame, default decoder, no aug": flags(CHOSEN, decoder_init="default"),
 }
 
 

@@ -293,3 +293,16 @@ def test_a_checkpoint_written_before_checksums_still_loads(runs, tmp_path):
     torch.save(ck, tmp_path / "best.pt")  # the plain format of earlier releases
     model, cfg = load_model(tmp_path / "best.pt")
     assert cfg.model.name == "states" and all(torch.equal(model.state_dict()[k], v) for k, v in ck["model"].items())
+
+
+def test_every_ablation_variant_is_a_valid_fit_command_and_has_its_states_twin_where_named():
+    from bench.ablate import CHOSEN, VARIANTS, flags
+    from train.cli import fit as fit_command
+
+    for name, variant_flags in VARIANTS.items():
+        ctx = fit_command.make_context("fit", list(variant_flags))  # raises on a typo or a bad value
+        assert ctx.params["frame"] in ("global", "agent"), name
+    assert flags(CHOSEN, augment="d4")[-7:] == ("--augment", "--augment-group", "d4", "--z-norm", "batch", "--prior",
+                                                "cv")
+    twins = [n for n in VARIANTS if not n.startswith("states:") and "states: " + n in VARIANTS]
+    assert len(twins) >= 3  # the map's gain is measured for the chosen recipe, plain and the one before
