@@ -58,6 +58,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "chosen, lr 5e-4": flags(CHOSEN, lr="5e-4"),
     "zero decoder, global frame, no aug": flags(CHOSEN, frame="global"),
     "agent frame, default decoder, no aug": flags(CHOSEN, decoder_init="default"),
+    "chosen, Capsule_rho (the maps of all 5 steps)": flags(CHOSEN, maps_of="all"),
 }
 
 

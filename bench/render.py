@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from pipeline import map_cache
 from pipeline import nusc as door
@@ -84,7 +85,6 @@ def _stage(dataroot: Path, out: Path, source: str, workers: int, cache: Path | N
 
 
 def run(dataroot: Path, out: Path) -> None:
-    import pandas as pd
 
     from pipeline.config import SynthConfig
     from pipeline.synth import write_dataroot
@@ -92,7 +92,7 @@ def run(dataroot: Path, out: Path) -> None:
     cache_out = Path(tempfile.mkdtemp(prefix="capsprep-cache-"))
     city = Path(tempfile.mkdtemp(prefix="capsprep-city-"))
     try:
-        df = pd.read_parquet(out / "states" / "val.parquet")
+        df = pq.read_table(out / "states" / "val.parquet").to_pandas()
         per = []
         for name in sorted(df.map_name.unique()):
             sub = df[df.map_name == name]

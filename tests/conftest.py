@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from hypothesis import settings
 
@@ -175,7 +176,6 @@ def devkit_masks(processed, maps):
     """`devkit_masks(n)`: (mini_val's tracks, n of each map or all, and the devkit's get_map_mask of each
     of their past positions [rows][T] -> [4, 60, 60], north-up as our chunks), computed once for every
     test that compares a rasteriser with the devkit (~0.1 s a chunk: the devkit is the slow side)."""
-    import pandas as pd
 
     from pipeline.config import RenderConfig
 
@@ -183,7 +183,7 @@ def devkit_masks(processed, maps):
 
     def get(n: int | None):
         if n not in cache:
-            df = sample_rows(pd.read_parquet(processed / "tracks" / "mini_val.parquet"), n)
+            df = sample_rows(pq.read_table(processed / "tracks" / "mini_val.parquet").to_pandas(), n)
             cache[n] = df, [[maps[r.map_name].get_map_mask((float(c[0]), float(c[1]), 20, 20), 0, layers,
                                                           (60, 60))[:, ::-1] for c in np.stack(r.past_xy)]
                             for r in df.itertuples()]

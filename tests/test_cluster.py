@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 
 from pipeline import map_cache
@@ -69,8 +70,8 @@ def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root
     a, b = ref / "render" / "val.zarr", out / "render" / "val.zarr"
     fa, fb = _files(a), _files(b)
     assert fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)  # byte for byte
-    ia = pd.read_parquet(ref / "render" / "val.index.parquet")
-    ib = pd.read_parquet(out / "render" / "val.index.parquet")
+    ia = pq.read_table(ref / "render" / "val.index.parquet").to_pandas()
+    ib = pq.read_table(out / "render" / "val.index.parquet").to_pandas()
     pd.testing.assert_frame_equal(ia, ib)
 
 

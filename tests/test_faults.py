@@ -396,3 +396,22 @@ def test_a_render_with_forked_workers_ends_without_a_word_from_them(stores, synt
         r = subprocess.run([*CLI, "render", "--split", "val", "--workers", "2", "--shard-samples", "32",
                             "--dataroot", str(synth_root), "--out", str(out)], capture_output=True, text=True)
         assert r.returncode == 0 and r.stderr.strip() == "", r.stderr[-2000:]
+
+
+def readme_snippet(out: Path) -> str:
+    """The README's "Reading the outputs" Python block, as written, on `out` instead of data/processed."""
+    readme = (Path(__file__).parent.parent / "README.md").read_text()
+    block = readme.split("## Reading the outputs", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    return block.replace("data/processed", str(out)).replace("/val.", "/mini_val.")
+
+
+@pytest.mark.slow
+def test_the_readmes_pandas_snippet_exits_cleanly_in_20_fresh_processes(rendered):
+    # pandas passes pyarrow a Python file handle for a local path, and a read through one can end the
+    # process at exit with "terminate called without an active exception" (apache/arrow#34314, #50482:
+    # an Arrow pool thread outlives the interpreter). The README reads by path, which does not.
+    code = readme_snippet(rendered) + "\nassert len(idx) > 0 and g['layers'].shape[0] == len(idx)\n"
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+             for _ in range(20)]
+    results = [(p.wait(timeout=120), p.stderr.read().decode()) for p in procs]
+    assert [rc for rc, _ in results] == [0] * 20, [err for rc, err in results if rc][:1]

@@ -8,7 +8,7 @@ import math
 
 import cv2
 import numpy as np
-import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 import zarr
 from hypothesis import given, settings
@@ -67,7 +67,7 @@ def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(devkit_masks, cach
 
 def test_heading_up_chunks_agree_with_the_turned_polygons(processed, maps, cached):
     _, rasters = cached
-    df = pd.read_parquet(processed / "tracks" / "mini_val.parquet").iloc[:20]
+    df = pq.read_table(processed / "tracks" / "mini_val.parquet").to_pandas().iloc[:20]
     idx = {m: build_map_index(maps[m], LAYERS) for m in df.map_name.unique()}
     ious = []
     for r in df.itertuples():

@@ -6,7 +6,7 @@ import math
 import shutil
 
 import numpy as np
-import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 import zarr
 from hypothesis import given, settings
@@ -130,7 +130,7 @@ def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):
     assert grp["states"].shape == (n, 5, 5) and grp["target"].shape == (n, 12, 2)
     assert grp.attrs["layer_names"] == ["road_segment", "drivable_area", "lane", "walkway", "agent"]
     assert grp.attrs["stats"]["computed_on"] == "train"
-    df = pd.read_parquet(rendered / "render" / "mini_val.index.parquet")
+    df = pq.read_table(rendered / "render" / "mini_val.index.parquet").to_pandas()
     assert list(df.columns) == ["entry", "instance_token", "sample_token", "scene_name", "map_name", "split",
                                 "x", "y", "yaw", "row", "shard", "map_ok", "map_issue"]
     assert (df.row.to_numpy() == np.arange(n)).all()

@@ -6,7 +6,7 @@ import json
 import shutil
 
 import numpy as np
-import pandas as pd
+import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -22,7 +22,7 @@ DIMS = {"T": 5, "F": 12}
 
 
 def _frame(processed, stage, split):
-    return pd.read_parquet(processed / stage / f"{split}.parquet")
+    return pq.read_table(processed / stage / f"{split}.parquet").to_pandas()
 
 
 def test_every_output_reads_with_pandas_and_matches_its_schema(processed):
