@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import map_cache
-from pipeline import nusc as door
 from pipeline.config import RenderConfig
-from pipeline.mapindex import build_map_index
-from pipeline.raster import crop_chunk, render_chunk
+from pipeline.devkit import door
+from pipeline.maps import map_cache
+from pipeline.maps.mapindex import build_map_index
+from pipeline.maps.raster import crop_chunk, render_chunk
 
 LAYERS = RenderConfig().map_layers
 
@@ -70,7 +70,7 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
 
 def _stage(dataroot: Path, out: Path, source: str, workers: int, cache: Path | None) -> tuple[float, int]:
     """Seconds for `capsprep render --split train` (map loading included; the raster cache warm)."""
-    from pipeline.render import run_render
+    from pipeline.stages.render import run_render
 
     tmp = Path(tempfile.mkdtemp(prefix="capsprep-render-"))
     try:
@@ -107,7 +107,7 @@ def run(dataroot: Path, out: Path) -> None:
 
         # The stage, both paths with their maps ready: the polygons indexed in this process (forks
         # inherit them), the raster cache built above (its build time is printed there).
-        from pipeline.render import load_maps
+        from pipeline.stages.render import load_maps
 
         load_maps(dataroot, sorted(df.map_name.unique()), RenderConfig(map_source="polygons"), progress=False)
         times = {}

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from pipeline.config import RenderConfig
-from pipeline.render import run_render
+from pipeline.stages.render import run_render
 
 
 def _render(dataroot: Path, out: Path, **how) -> tuple[float, int]:

@@ -16,7 +16,7 @@ SHARDS = 2  # of 64 samples: the stage's rate is steady after one shard per work
 
 
 def _stage(dataroot: Path, out: Path, split: str, cfg: RasterConfig, workers: int) -> tuple[int, float]:
-    from pipeline.devkit_raster import run_raster
+    from pipeline.stages.input_representation import run_raster
 
     tmp = Path(tempfile.mkdtemp(prefix="capsprep-raster-"))
     try:
@@ -39,7 +39,7 @@ def _devkit_loop(dataroot: Path, cfg: RasterConfig, rows) -> float:
     from nuscenes.prediction.input_representation.interface import InputRepresentation
     from nuscenes.prediction.input_representation.static_layers import StaticLayerRasterizer
 
-    from pipeline import nusc as door
+    from pipeline.devkit import door
 
     helper = PredictHelper(door.open_nuscenes(dataroot, "v1.0-trainval"))
     rep = InputRepresentation(StaticLayerRasterizer(helper, resolution=cfg.resolution),
@@ -52,7 +52,7 @@ def _devkit_loop(dataroot: Path, cfg: RasterConfig, rows) -> float:
 
 
 def raster_stage(dataroot: Path, out: Path, split: str = "train_val") -> None:
-    from pipeline.render import open_store
+    from pipeline.store.readers import open_store
 
     _, index = open_store(out, split)
     for res in (0.5, 0.1):
@@ -87,7 +87,7 @@ def _eager(futures: np.ndarray, eps: float) -> int:
 
 
 def trajectory_sets() -> None:
-    from pipeline.trajectory_sets import coverage, greedy_cover
+    from pipeline.stages.trajectory_sets import coverage, greedy_cover
 
     small = kinematic_futures(3000, seed=1)
     t0 = time.perf_counter()

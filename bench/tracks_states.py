@@ -12,11 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import annindex
-from pipeline import nusc as door
 from pipeline.config import SPLITS, TracksConfig
-from pipeline.states import state_rows, targets
-from pipeline.tracks import windows
+from pipeline.devkit import annindex, door
+from pipeline.stages.states import state_rows, targets
+from pipeline.stages.tracks import windows
 
 
 def ours(nusc, entries: list[str], cfg: TracksConfig, cache: Path | None = None) -> np.ndarray:

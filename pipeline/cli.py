@@ -8,9 +8,9 @@ from pathlib import Path
 
 import click
 
-from . import __version__
-from .config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS, SynthConfig
-from .errors import CapsprepError, run_cli
+from pipeline import __version__
+from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS, SynthConfig
+from pipeline.errors import CapsprepError, run_cli
 
 
 def common_options(f):
@@ -40,10 +40,10 @@ def locked(reads: str):
     def wrap(f):
         @functools.wraps(f)
         def wrapper(*args, **kwargs):
-            from . import dataset
-            from .lock import output_lock
-            from .nusc import check_dataroot
-            from .splits import check_split
+            from pipeline.devkit.door import check_dataroot
+            from pipeline.splits import check_split
+            from pipeline.store import dataset
+            from pipeline.store.lock import output_lock
 
             out = Path(kwargs["out"])
             if out.exists() and not out.is_dir():
@@ -89,8 +89,8 @@ def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: 
     """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
     from tqdm import tqdm
 
-    from .atomic import atomic_dir
-    from .synth import write_dataroot
+    from pipeline.store.atomic import atomic_dir
+    from pipeline.synth import write_dataroot
 
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
         raise CapsprepError(f"{out} exists and is not empty; pass --overwrite to replace it")
@@ -114,7 +114,7 @@ def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: 
               help="own: the splits `make preprocess` processes; train / val / test: the one that plays that role.")
 def splits_cmd(version: str, role: str) -> None:
     """Print the prediction-challenge splits of a nuScenes version (e.g. for the Makefile)."""
-    from .splits import splits_of
+    from pipeline.splits import splits_of
 
     vs = splits_of(version)
     click.echo(" ".join(vs.own) if role == "own" else getattr(vs, role))
@@ -141,8 +141,8 @@ def _print_stage(name: str, summary: dict) -> None:
 def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float, future_s: float,
            overwrite: bool) -> None:
     """Stage 1: past/future windows of every challenge entry -> OUT/tracks/SPLIT.parquet."""
-    from .config import TracksConfig
-    from .tracks import run_tracks
+    from pipeline.config import TracksConfig
+    from pipeline.stages.tracks import run_tracks
 
     cfg = TracksConfig(history_s=history_s, future_s=future_s)
     _print_stage("tracks", run_tracks(dataroot, version, out, split, cfg, overwrite))
@@ -161,7 +161,7 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 
     Every split is standardised with one named split's statistics (states/stats-<split>.json).
     """
-    from .states import run_states
+    from pipeline.stages.states import run_states
 
     res = run_states(out, split, overwrite=overwrite, stats_split=stats_split)
     _print_stage("states", res)
@@ -194,8 +194,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
            extent_m: float, px_per_m: float, map_source: str, scheduler: str | None, scheduler_timeout: float,
            overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
-    from .config import RenderConfig
-    from .render import run_render
+    from pipeline.config import RenderConfig
+    from pipeline.stages.render import run_render
 
     if scheduler is not None and workers != 1:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
@@ -226,8 +226,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 def raster(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
            shard_samples: int, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
-    from .config import RasterConfig
-    from .devkit_raster import run_raster
+    from pipeline.config import RasterConfig
+    from pipeline.stages.input_representation import run_raster
 
     cfg = RasterConfig(resolution=resolution, shard_samples=shard_samples)
     res = run_raster(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite)
@@ -250,7 +250,7 @@ def raster(dataroot: Path, version: str, out: Path, split: str, resolution: floa
 @locked(reads="out")
 def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilons: tuple, overwrite: bool) -> None:
     """CoverNet's fixed trajectory sets by greedy set cover -> OUT/trajectory_sets/epsilon_E.pkl."""
-    from .trajectory_sets import EPSILONS, build_sets
+    from pipeline.stages.trajectory_sets import EPSILONS, build_sets
 
     for rec in build_sets(out, epsilons or EPSILONS, split, overwrite, progress=False):
         state = "built" if rec["written"] else "up to date"
@@ -265,7 +265,7 @@ def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilon
 @locked(reads="tables")
 def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
     """The devkit's ConstantVelocityHeading and PhysicsOracle on every rendered sample -> OUT/baselines/."""
-    from .baselines import run_baselines
+    from pipeline.stages.baselines import run_baselines
 
     res = run_baselines(dataroot, version, out, split, overwrite)
     if res["written"] is None:
@@ -283,7 +283,7 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,
          png: Path | None) -> None:
     """Picture of one sample: 5 layers x T steps, with past and future path over the last chunk."""
-    from .show import show_sample
+    from pipeline.tools.show import show_sample
 
     path = show_sample(out, split, row=row, token=token, png=png)
     click.echo(f"wrote {path}")
@@ -294,7 +294,7 @@ def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, t
 @split_option
 def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
     """Check a split's outputs end to end: every shard decodes, checksums hold, the index matches the store."""
-    from .verify import verify as run_verify
+    from pipeline.tools.verify import verify as run_verify
 
     summary, problems = run_verify(out, split)
     click.echo(f"verify {split} ({out}):")
@@ -316,7 +316,7 @@ def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: st
     """The prediction challenge's metrics (devkit compute_metrics, predict_2020_icra.json).
 
     Writes SUBMISSION_metrics.json beside the submission."""
-    from .challenge import metrics_table, run_metrics
+    from pipeline.devkit.challenge import metrics_table, run_metrics
 
     res = run_metrics(dataroot, version, submission, split)
     click.echo(f"metrics {split}: {res['n']} of {res['entries']} challenge entries predicted "
@@ -334,7 +334,7 @@ def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: st
 @split_option
 def challenge_table(dataroot: Path, version: str, out: Path, runs_dir: Path, tables_dir: Path, split: str) -> None:
     """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""
-    from .challenge_table import run_challenge_table
+    from pipeline.stages.challenge_table import run_challenge_table
 
     res = run_challenge_table(dataroot, version, runs_dir, tables_dir, split)
     click.echo(res["markdown"])

@@ -98,8 +98,8 @@ def tiny_root(tmp_path_factory):
 def processed(synth_root, tmp_path_factory):
     """tracks + states of every split of the default embedded dataset."""
     from pipeline.config import SPLITS, TracksConfig
-    from pipeline.states import run_states
-    from pipeline.tracks import run_tracks
+    from pipeline.stages.states import run_states
+    from pipeline.stages.tracks import run_tracks
 
     out = tmp_path_factory.mktemp("processed")
     for split in SPLITS:
@@ -113,7 +113,7 @@ def processed(synth_root, tmp_path_factory):
 def rendered(processed, synth_root):
     """render of mini_val (small) on top of `processed`: shards of 32 samples, chunks of 8 inside."""
     from pipeline.config import RenderConfig
-    from pipeline.render import run_render
+    from pipeline.stages.render import run_render
 
     run_render(synth_root, processed, "mini_val", RenderConfig(shard_samples=32, chunk_samples=8), progress=False)
     return processed
@@ -123,7 +123,7 @@ def rendered(processed, synth_root):
 def rastered(rendered, synth_root):
     """The devkit's raster of mini_val (`capsprep raster`) at 1 m/px (50x50: quick), shards of 16."""
     from pipeline.config import RasterConfig
-    from pipeline.devkit_raster import run_raster
+    from pipeline.stages.input_representation import run_raster
 
     run_raster(synth_root, "v1.0-trainval", rendered, "mini_val", RasterConfig(resolution=1.0, shard_samples=16),
                workers=2, progress=False)
@@ -133,9 +133,9 @@ def rastered(rendered, synth_root):
 @pytest.fixture(scope="session")
 def stores(processed, synth_root):
     """train / train_val / val rendered (shards of 64) + the devkit baselines on val."""
-    from pipeline.baselines import run_baselines
     from pipeline.config import RenderConfig
-    from pipeline.render import run_render
+    from pipeline.stages.baselines import run_baselines
+    from pipeline.stages.render import run_render
 
     for split in ("train", "train_val", "val"):
         run_render(synth_root, processed, split, RenderConfig(shard_samples=64), workers=2, progress=False)
@@ -155,9 +155,9 @@ def mini_root(tmp_path_factory):
 def mini_stores(mini_root, tmp_path_factory):
     """tracks, states and render of mini_train and mini_val (in that order of nothing: val first)."""
     from pipeline.config import RenderConfig, TracksConfig
-    from pipeline.render import run_render
-    from pipeline.states import run_states
-    from pipeline.tracks import run_tracks
+    from pipeline.stages.render import run_render
+    from pipeline.stages.states import run_states
+    from pipeline.stages.tracks import run_tracks
 
     out = tmp_path_factory.mktemp("processed-mini")
     for split in ("mini_val", "mini_train"):
@@ -165,7 +165,7 @@ def mini_stores(mini_root, tmp_path_factory):
     for split in ("mini_val", "mini_train"):  # val first: the statistics come from mini_train's tracks
         run_states(out, split)
         run_render(mini_root, out, split, RenderConfig(shard_samples=64), progress=False)
-    from pipeline.baselines import run_baselines
+    from pipeline.stages.baselines import run_baselines
 
     run_baselines(mini_root, "v1.0-mini", out, "mini_val")
     return out

@@ -11,14 +11,14 @@ from hypothesis import strategies as st
 from shapely.affinity import rotate, scale
 from shapely.geometry import Polygon
 
-from pipeline.raster import centre_index
+from pipeline.maps.raster import centre_index
 from train import augment
 
 EXTENT, PPM, PX = 10.0, 3.0, 64
 
 
 def _chunk(polys, yaw, lw=(4.6, 1.9)):
-    from pipeline.raster import render_chunk
+    from pipeline.maps.raster import render_chunk
 
     rings = [[[np.asarray(p.exterior.coords)[:-1]] for p in polys]]
     return render_chunk(rings, (0.0, 0.0), yaw, lw, EXTENT, PPM, PX)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from nuscenes.eval.prediction.data_classes import Prediction
 
-from pipeline.baselines import read_baselines
-from pipeline.challenge import Scorer, check_submission, metrics_path, metrics_table
+from pipeline.devkit.challenge import Scorer, check_submission, metrics_path, metrics_table
 from pipeline.errors import CapsprepError
+from pipeline.store.readers import read_baselines
 from train.data import load_split
 from train.loop import targets_of
 from train.metrics import ade_fde
@@ -106,7 +106,7 @@ def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(syn
 
 def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(baseline_submission, synth_root,
                                                                               scorer, tmp_path):
-    from pipeline.challenge_table import run_challenge_table
+    from pipeline.stages.challenge_table import run_challenge_table
 
     path, pred, true = baseline_submission
     runs = tmp_path / "runs"

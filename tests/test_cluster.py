@@ -16,11 +16,11 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline import map_cache
-from pipeline.cluster import parse
 from pipeline.config import RenderConfig
 from pipeline.errors import CapsprepError
-from pipeline.render import _write_shard, run_render
+from pipeline.maps import map_cache
+from pipeline.stages.render import _write_shard, run_render
+from pipeline.store.cluster import parse
 
 from . import cli
 

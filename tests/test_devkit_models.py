@@ -176,7 +176,8 @@ def test_each_model_overfits_16_samples(rastered, name, modes):
 def test_fit_trains_covernet_on_the_raster_and_its_checkpoint_predicts(rastered, tmp_path):
     import dataclasses
 
-    from pipeline.trajectory_sets import build_sets, set_path
+    from pipeline.stages.trajectory_sets import build_sets
+    from pipeline.store import layout
     from train.loop import TrainConfig, fit, load_model
 
     out = tmp_path / "out"
@@ -185,8 +186,9 @@ def test_fit_trains_covernet_on_the_raster_and_its_checkpoint_predicts(rastered,
         if (rastered / sub).exists():
             (out / sub).symlink_to(rastered / sub)
     build_sets(out, (4.0,), split="mini_val", progress=False)
-    members = np.asarray(pickle.loads(set_path(out, 4.0).read_bytes()))
-    model = ModelConfig(name="covernet", trajectory_set=str(set_path(out, 4.0)), epsilon=4.0, modes=len(members))
+    members = np.asarray(pickle.loads(layout.trajectory_set(out, 4.0).read_bytes()))
+    model = ModelConfig(name="covernet", trajectory_set=str(layout.trajectory_set(out, 4.0)), epsilon=4.0,
+                        modes=len(members))
     cfg = TrainConfig(epochs=1, batch_size=8, train_split="mini_val", val_split="holdout", max_train_samples=24,
                       max_val_samples=16, model=model)
     with pytest.raises(Exception, match="--no-augment"):

@@ -108,7 +108,7 @@ def _fit_one_shard(rank: int, world: int, out: str, run_dir: str) -> None:
 @pytest.mark.slow
 def test_two_ranks_train_and_validate_on_a_split_of_one_shard(stores, synth_root, tmp_path):
     from pipeline.config import RenderConfig
-    from pipeline.render import run_render
+    from pipeline.stages.render import run_render
 
     out = tmp_path / "out"
     shutil.copytree(stores / "states", out / "states")

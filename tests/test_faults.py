@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.atomic import atomic_file, write_text
 from pipeline.errors import describe_os_error, os_error_in
-from pipeline.lock import output_lock
+from pipeline.store.atomic import atomic_file, write_text
+from pipeline.store.lock import output_lock
 
 from . import cli
 
@@ -193,7 +193,7 @@ def test_a_second_run_on_the_same_split_refuses_and_names_the_first(tiny_root, t
 
 def test_a_lock_left_by_a_killed_run_does_not_block(tiny_root, tiny_out):
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from pipeline.lock import output_lock\n"
+        "import sys, time; from pipeline.store.lock import output_lock\n"
         f"with output_lock({str(tiny_out)!r}, 'states-val'):\n"
         "    print('held', flush=True); time.sleep(60)")], stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
@@ -365,7 +365,7 @@ def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(s
 
 
 def test_a_dead_workers_temporary_shard_never_reaches_the_final_store(tmp_path):
-    from pipeline.shards import leftovers, swap_in
+    from pipeline.store.shards import leftovers, swap_in
 
     partial, final = tmp_path / ".val.zarr.partial", tmp_path / "val.zarr"
     (partial / ".committed").mkdir(parents=True)

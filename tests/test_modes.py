@@ -86,7 +86,7 @@ def test_k_modes_add_only_the_decoders_outputs_and_k_1_is_the_papers_network():
 @pytest.mark.slow
 @pytest.mark.parametrize("k", [1, 3])
 def test_the_devkits_min_ade_1_of_a_k_mode_run_is_its_ade_at_6s(stores, synth_root, tmp_path, k):
-    from pipeline.challenge import metrics_table, run_metrics
+    from pipeline.devkit.challenge import metrics_table, run_metrics
     from train.loop import PROFILES, fit
     from train.report import evaluate
     from train.submission import run_predict

@@ -38,9 +38,9 @@ def test_the_rows_are_table_one_then_cross_map_per_map_then_low_data():
 
 
 def test_table_two_rows_read_the_raster_unaugmented_and_covernet_takes_its_set(tmp_path):
-    from pipeline.trajectory_sets import set_path
+    from pipeline.store import layout
 
-    path = set_path(tmp_path, 4.0)
+    path = layout.trajectory_set(tmp_path, 4.0)
     path.parent.mkdir(parents=True)
     path.write_bytes(pickle.dumps([[[0.0, float(k + t)] for t in range(12)] for k in range(7)]))
     rows = {r.key: r for r in all_rows(["boston-seaport"])}

@@ -12,11 +12,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import schemas
-from pipeline import store
 from pipeline.config import SPLITS, TracksConfig
 from pipeline.errors import CapsprepError
-from pipeline.states import run_states, standardise, state_rows, unwrap_yaw
-from pipeline.tracks import run_tracks
+from pipeline.geometry import unwrap_yaw
+from pipeline.stages.states import run_states, standardise, state_rows
+from pipeline.stages.tracks import run_tracks
+from pipeline.store import parquet
 
 DIMS = {"T": 5, "F": 12}
 
@@ -31,7 +32,7 @@ def test_every_output_reads_with_pandas_and_matches_its_schema(processed):
         for split in SPLITS:
             df = _frame(processed, stage, split)
             assert list(df.columns) == want and len(df) > 0
-            table, meta = store.read_table(processed / stage / f"{split}.parquet", stage, "x")
+            table, meta = parquet.read_table(processed / stage / f"{split}.parquet", stage, "x")
             assert meta["dims"] == DIMS and meta["schema_version"] == schemas.load(stage).version
 
 
@@ -82,7 +83,7 @@ def test_standardised_train_states_have_zero_mean_and_unit_std(processed):
 
 def test_other_splits_reuse_the_train_statistics(processed):
     stats = json.loads((processed / "states" / "stats-train.json").read_text())
-    meta = store.read_meta(processed / "states" / "val.parquet")
+    meta = parquet.read_meta(processed / "states" / "val.parquet")
     assert meta["stats"] == stats
 
 
@@ -92,7 +93,7 @@ def test_statistics_come_from_the_named_split_exactly_as_numpy_computes_them(pro
     run_states(out, "val", stats_split="train_val")
     stats = json.loads((out / "states" / "stats-train_val.json").read_text())
     assert stats["computed_on"] == "train_val" and not (out / "states" / "stats-train.json").exists()
-    assert store.read_meta(out / "states" / "val.parquet")["stats"] == stats
+    assert parquet.read_meta(out / "states" / "val.parquet")["stats"] == stats
     # numpy, directly: the real rows (the last history_len of each entry) of train_val's raw states
     ref = _frame(processed, "states", "train_val")
     rows = np.concatenate([np.stack(s)[5 - h:] for s, h in zip(ref.states, ref.history_len)])
@@ -207,7 +208,7 @@ def test_per_entry_problems_become_skip_reasons(tiny_root, tmp_path):
     _edit_table(root, "sample_annotation", break_rows)
     out = tmp_path / "out"
     summary = run_tracks(root, "v1.0-trainval", out, "mini_train", TracksConfig())
-    meta = store.read_meta(out / "tracks" / "mini_train.parquet")
+    meta = parquet.read_meta(out / "tracks" / "mini_train.parquet")
     skipped = dict(meta["skipped"])
     assert skipped[victim_nan] == "nonfinite_pose"
     assert skipped[victim_gap] == "gap"
@@ -253,7 +254,7 @@ def test_states_without_tracks_says_which_command_to_run(tmp_path):
 
 
 def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_path):
-    from pipeline import annindex
+    from pipeline.devkit import annindex
 
     first, was_cached = annindex.cached(nusc, tmp_path, "abc")
     again, now_cached = annindex.cached(nusc, tmp_path, "abc")
@@ -265,7 +266,7 @@ def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_pat
 
 
 def test_rows_of_finds_every_annotation_and_misses_unknown_pairs(nusc):
-    from pipeline import annindex
+    from pipeline.devkit import annindex
 
     idx = annindex.build(nusc)
     anns = nusc.sample_annotation[:50]

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from pipeline.agent_frame import to_agent, to_global
 from pipeline.errors import CapsprepError
-from pipeline.trajectory_sets import build_sets, coverage, greedy_cover, load_set, set_path, training_futures
+from pipeline.geometry import to_agent, to_global
+from pipeline.stages.trajectory_sets import build_sets, coverage, greedy_cover, training_futures
+from pipeline.store import layout
+from pipeline.store.readers import load_set
 
 from . import cli
 
@@ -90,13 +92,13 @@ def test_every_training_future_is_within_epsilon_and_smaller_epsilon_needs_more(
     assert source["futures"] == len(futures) > 500  # the unflagged training futures (~730 of 20 scenes)
     sizes = []
     for eps in (8.0, 4.0, 2.0):
-        members = load_set(set_path(out, eps))
+        members = load_set(layout.trajectory_set(out, eps))
         assert members.shape[1:] == (12, 2) and len(members) == recs[eps]["size"]
         assert coverage(futures, members).max() <= eps + 1e-6
         sizes.append(len(members))
     assert sizes[0] <= sizes[1] <= sizes[2]
     # the published format: a pickled list of [12, 2] lists
-    raw = pickle.loads(set_path(out, 2.0).read_bytes())
+    raw = pickle.loads(layout.trajectory_set(out, 2.0).read_bytes())
     assert isinstance(raw, list) and len(raw[0]) == 12 and len(raw[0][0]) == 2
     again = build_sets(out, (2.0,), progress=False)
     assert again[0]["written"] is False  # up to date: kept

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline import store
 from pipeline.config import TracksConfig
 from pipeline.errors import CapsprepError
 from pipeline.splits import splits_of
-from pipeline.tracks import run_tracks
+from pipeline.stages.tracks import run_tracks
+from pipeline.store import parquet
 from train.loop import PROFILES, fit
 from train.model import ModelConfig
 from train.splits import holdout_scenes
@@ -109,7 +109,7 @@ def test_mini_trains_on_mini_train_selects_on_held_out_scenes_and_reports_on_min
     cfg = json.loads((tmp_path / "r" / "config.json").read_text())
     assert (rec["train"], rec["val"]) == ("mini_train", "holdout")
     assert (cfg["train_split"], cfg["val_split"]) == ("mini_train", "holdout")
-    index = store.read_table(mini_stores / "render" / "mini_val.index.parquet", "render_index", "")[0].to_pandas()
+    index = parquet.read_table(mini_stores / "render" / "mini_val.index.parquet", "render_index", "")[0].to_pandas()
     assert rec["holdout_scenes"] and not set(rec["holdout_scenes"]) & set(rec["train_scenes"])
     assert not set(rec["holdout_scenes"]) & set(index.scene_name)
     results = evaluate(mini_stores, tmp_path / "r")["results"]

@@ -9,7 +9,7 @@ It keeps a global-frame model from memorising where each street is and which way
 Image convention (the store's): row 0 is the north edge, column 0 the west edge, so
 ``np.rot90(img, k)`` is the world rotated counter-clockwise by k * 90 degrees about the array's
 centre. Chunks are centred on the agent, which the pixel lattice puts a pixel or so off the array's
-centre (`pipeline.raster.centre_index`), so the rotated image is shifted back by whole pixels
+centre (`pipeline.maps.raster.centre_index`), so the rotated image is shifted back by whole pixels
 (edges replicated: a road running out of the chunk keeps running).
 """
 

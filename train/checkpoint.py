@@ -18,8 +18,8 @@ from pathlib import Path
 
 import torch
 
-from pipeline.atomic import write_bytes
 from pipeline.errors import CapsprepError
+from pipeline.store.atomic import write_bytes
 
 MAGIC = b"capsprep-checkpoint 1 "
 

@@ -117,7 +117,7 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
     import contextlib
 
-    from pipeline.lock import output_lock
+    from pipeline.store.lock import output_lock
 
     from .distributed import from_env
 
@@ -135,12 +135,13 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
         if epsilon is not None or trajectory_set is not None:
             raise click.UsageError("--epsilon / --trajectory-set are CoverNet's: pass --model covernet")
         return model
-    from pipeline.trajectory_sets import load_set, set_path
+    from pipeline.store import layout
+    from pipeline.store.readers import load_set
 
     if (epsilon is None) == (trajectory_set is None):
         raise click.UsageError("--model covernet needs --epsilon E (a set from `capsprep trajectory-sets`) "
                                "or --trajectory-set PATH")
-    path = Path(trajectory_set) if trajectory_set is not None else set_path(out, epsilon)
+    path = Path(trajectory_set) if trajectory_set is not None else layout.trajectory_set(out, epsilon)
     members = load_set(path, model.future_steps)
     return dataclasses.replace(model, trajectory_set=str(path.resolve()), epsilon=epsilon or 0.0,
                                modes=len(members))

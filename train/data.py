@@ -16,10 +16,10 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from pipeline import devkit_raster
 from pipeline.errors import CapsprepError
-from pipeline.raster import centre_index
-from pipeline.render import open_store, read_rows
+from pipeline.maps.raster import centre_index
+from pipeline.store import layout, readers
+from pipeline.store.readers import open_store, read_rows
 
 from . import augment as augment_module
 
@@ -58,11 +58,12 @@ def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
     """The raster store as a split. Its rows are the render store's, so its identity (store_id, which the
     baselines are checked against) and statistics are the render store's too. The devkit's state
     vector is fed raw: mean 0, std 1."""
-    grp, index, render = devkit_raster.open_raster(out, split)
+    grp, index, render = readers.open_raster(out, split)
     ok = np.ones(len(index), bool) if include_flagged else index.map_ok.to_numpy()
     attrs = {**dict(grp.attrs), "raster_store_id": grp.attrs["store_id"], "store_id": render.attrs["store_id"]}
-    return SplitData(devkit_raster.store_path(out, split), index, np.flatnonzero(ok), int(grp.attrs["shard_samples"]),
-                     np.zeros(4, np.float32), np.ones(4, np.float32), attrs, source="raster")
+    return SplitData(layout.raster_store(out, split), index, np.flatnonzero(ok),
+                     int(grp.attrs["shard_samples"]), np.zeros(4, np.float32), np.ones(4, np.float32),
+                     attrs, source="raster")
 
 
 def read_inputs(grp, source: str, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -72,10 +73,10 @@ def read_inputs(grp, source: str, lo: int, hi: int) -> tuple[np.ndarray, np.ndar
     # make a shard read ~3x faster (measured: 0.24 s -> 0.07 s for 256 samples).
     with zarr.config.set({"codec_pipeline.batch_size": 16, "async.concurrency": 64}):
         if source == "raster":
-            x = devkit_raster.read_rows(grp, "raster", lo, hi)
-            s = np.concatenate([devkit_raster.read_rows(grp, "agent_state", lo, hi),
-                                devkit_raster.read_rows(grp, "origin", lo, hi)[:, 2:3]], 1).astype(np.float32)
-            return x, s, devkit_raster.read_rows(grp, "target", lo, hi)
+            x = readers.read_rows(grp, "raster", lo, hi)
+            s = np.concatenate([readers.read_rows(grp, "agent_state", lo, hi),
+                                readers.read_rows(grp, "origin", lo, hi)[:, 2:3]], 1).astype(np.float32)
+            return x, s, readers.read_rows(grp, "target", lo, hi)
         x = read_rows(grp, "layers", lo, hi)
     return x, read_rows(grp, "states", lo, hi), read_rows(grp, "target", lo, hi)
 

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.atomic import write_text
 from pipeline.errors import CapsprepError
-from pipeline.render import read_rows
+from pipeline.store.atomic import write_text
+from pipeline.store.readers import read_rows
 
 from . import checkpoint
 from .data import ShardStream, SplitData, loader
@@ -452,7 +452,7 @@ def load_model(path: Path):
 
 def trajectory_set(cfg: ModelConfig) -> np.ndarray:
     """CoverNet's trajectory set, from the file the config names, checked to be the size the config says."""
-    from pipeline.trajectory_sets import load_set
+    from pipeline.store.readers import load_set
 
     members = load_set(cfg.trajectory_set, cfg.future_steps)
     if len(members) != cfg.modes:

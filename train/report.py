@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import atomic_file, write_text
-from pipeline.baselines import read_baselines
 from pipeline.errors import CapsprepError
+from pipeline.store.atomic import atomic_file, write_text
+from pipeline.store.readers import read_baselines
 
 from .data import ShardStream, load_split
 from .loop import check_layers, load_model, predict, predict_modes, targets_of
@@ -142,7 +142,7 @@ def plot_horizons(results: dict, path: Path) -> None:
 
 def _raster_panel(ax, grp, data, row: int, curves, colours) -> None:
     """One sample's devkit raster (agent at (meters_ahead, meters_left) px-scaled, heading up) with its futures."""
-    from pipeline.agent_frame import to_agent
+    from pipeline.geometry import to_agent
 
     cfg = data.attrs["config"]
     res = cfg["resolution"]

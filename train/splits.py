@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.dataset import marker_path
 from pipeline.errors import CapsprepError
 from pipeline.splits import HOLDOUT, TRAINVAL, splits_of
+from pipeline.store import layout
 
 from .data import SplitData, load_split
 from .model import store_of
@@ -24,7 +24,7 @@ from .model import store_of
 
 def dataset_splits(out):
     """The version's split roles for the outputs in OUT (trainval's when OUT predates the marker)."""
-    path = marker_path(out)
+    path = layout.dataset_marker(out)
     if not path.is_file():
         return TRAINVAL
     return splits_of(json.loads(path.read_text())["version"])

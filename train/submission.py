@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import write_text
-from pipeline.baselines import read_baselines
+from pipeline.store.atomic import write_text
+from pipeline.store.readers import read_baselines
 
 from .report import run_predictions
 

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import write_text
-from pipeline.baselines import read_baselines
 from pipeline.errors import CapsprepError
+from pipeline.store.atomic import write_text
+from pipeline.store.readers import read_baselines
 
 from .data import load_split
 from .metrics import HORIZONS_S, ade_fde
@@ -135,9 +135,10 @@ def row_config(row: Row, cfg: TablesConfig, out=None):
     if row.paper_network:
         model = dataclasses.replace(model, z_norm="none", prior="none")
     if row.model == "covernet":
-        from pipeline.trajectory_sets import load_set, set_path
+        from pipeline.store import layout
+        from pipeline.store.readers import load_set
 
-        path = set_path(out, row.epsilon)
+        path = layout.trajectory_set(out, row.epsilon)
         model = dataclasses.replace(model, trajectory_set=str(path.resolve()), epsilon=row.epsilon,
                                     modes=len(load_set(path, model.future_steps)))
     changes = {"epochs": cfg.epochs, "max_train_samples": cfg.max_train_samples,
@@ -335,7 +336,7 @@ def write_tables(recs: list[dict], tables_dir: Path, profile: str) -> dict[str, 
 
 
 def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig = TablesConfig(), progress: bool = True) -> dict:
-    from pipeline.lock import output_lock
+    from pipeline.store.lock import output_lock
 
     runs_dir = Path(runs_dir)
     split = cfg.split or dataset_splits(out).test

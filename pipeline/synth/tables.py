@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 from nuscenes.utils.splits import create_splits_scenes, mini_train, mini_val
 
-from ..config import SynthConfig
-from ..nusc import MAP_NAMES
-from .roads import RoadNetwork, build_network, default_specs, lane_polygon
-from .traffic import (
+from pipeline.config import SynthConfig
+from pipeline.devkit.door import MAP_NAMES
+from pipeline.synth.roads import RoadNetwork, build_network, default_specs, lane_polygon
+from pipeline.synth.traffic import (
     Track,
     ghost_cars,
     parked_cars,

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import TracksConfig
+from pipeline.config import TracksConfig
+from pipeline.store import layout
 
 SKIP_REASONS = ("unknown_token", "nonfinite_pose", "gap", "short_future", "not_vehicle")
 
@@ -70,21 +71,15 @@ def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray
 
 # --- the thin shell: devkit in, Parquet out -------------------------------------------------------
 
-def output_path(out, split: str):
-    from pathlib import Path
-
-    return Path(out) / "tracks" / f"{split}.parquet"
-
-
 def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
     """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
     import time
     from pathlib import Path
 
-    from . import annindex, dataset, store
-    from . import nusc as door
-    from .errors import CapsprepError
-    from .splits import check_split
+    from pipeline.devkit import annindex, door
+    from pipeline.errors import CapsprepError
+    from pipeline.splits import check_split
+    from pipeline.store import dataset, parquet
 
     t0 = time.perf_counter()
     dataroot = Path(dataroot)
@@ -92,13 +87,13 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     door.check_dataroot(dataroot, version)
     entries = door.challenge_entries(split, dataroot)
     dataset.claim(out, dataroot, version)
-    path = output_path(out, split)
+    path = layout.tracks(out, split)
     vdir = dataroot / version
     inputs = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log",
                                           "category")] + [dataroot / "maps" / "prediction" / "prediction_scenes.json"]
-    tables_hash = store.file_digest(*inputs[:-1])
-    inputs_hash = store.file_digest(*inputs, extra={"split": split, "version": version, "config": cfg.to_dict()})
-    if not overwrite and store.up_to_date(path, inputs_hash):
+    tables_hash = parquet.file_digest(*inputs[:-1])
+    inputs_hash = parquet.file_digest(*inputs, extra={"split": split, "version": version, "config": cfg.to_dict()})
+    if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     if not entries:
         raise CapsprepError(f"split {split!r} has no challenge entries in {dataroot}")
@@ -122,7 +117,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     keep = np.flatnonzero(w.skip == "")
     skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
 
-    from .states import unwrap_yaw
+    from pipeline.geometry import unwrap_yaw
 
     pi, fi = w.past_idx[keep], w.future_idx[keep]
     scenes = [sample_scene[sample_tok[k]] for k in keep]
@@ -138,7 +133,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     }
     dims = {"T": cfg.n_past + 1, "F": cfg.n_future}
     reasons = {r: int(sum(1 for v in skipped.values() if v == r)) for r in SKIP_REASONS}
-    store.write_table(path, "tracks", dims, columns, {
+    parquet.write_table(path, "tracks", dims, columns, {
         "stage": "tracks", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
         "dataroot": str(dataroot), "version": version, "skip_counts": reasons,
         "skipped": sorted(skipped.items())})

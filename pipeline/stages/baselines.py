@@ -6,19 +6,12 @@ They run here, in the pipeline, so that the trainer can compare against them wit
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
-from . import nusc as door
-from . import store
-from .render import open_store, read_rows
-
-MODELS = ("const_vel_heading", "physics_oracle")
-
-
-def output_path(out, split: str) -> Path:
-    return Path(out) / "baselines" / f"{split}.parquet"
+from pipeline.devkit import door
+from pipeline.store import layout, parquet
+from pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
 
 
 def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = False) -> dict:
@@ -26,39 +19,29 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
     from tqdm import tqdm
 
-    from . import dataset
-    from .splits import check_split
+    from pipeline.splits import check_split
+    from pipeline.store import dataset
 
     t0 = time.perf_counter()
     check_split(version, split)
     grp, index = open_store(out, split)
     dataset.claim(out, dataroot, version)
-    path = output_path(out, split)
+    path = layout.baselines(out, split)
     store_id = grp.attrs["store_id"]
-    meta = store.read_meta(path) if path.is_file() else None
+    meta = parquet.read_meta(path) if path.is_file() else None
     if meta and meta.get("store_id") == store_id and not overwrite:
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     helper = PredictHelper(door.open_nuscenes(dataroot, version))
     sec = grp.attrs["dims"]["F"] / 2.0
     models = {"const_vel_heading": ConstantVelocityHeading(sec, helper), "physics_oracle": PhysicsOracle(sec, helper)}
     origin = read_rows(grp, "origin", 0, len(index))[:, :2]
-    preds = {m: np.zeros((len(index), grp.attrs["dims"]["F"], 2)) for m in MODELS}
+    preds = {m: np.zeros((len(index), grp.attrs["dims"]["F"], 2)) for m in BASELINE_MODELS}
     for k, entry in enumerate(tqdm(index.entry, desc=f"baselines {split}", unit="sample", disable=None)):
         for name, model in models.items():
             preds[name][k] = model(entry).prediction[0] - origin[k]
-    store.write_table(path, "baselines", {"F": grp.attrs["dims"]["F"]},
+    parquet.write_table(path, "baselines", {"F": grp.attrs["dims"]["F"]},
                       {"entry": index.entry.tolist(), "row": index.row.to_numpy(), **preds},
                       {"stage": "baselines", "split": split, "store_id": store_id})
     return {"split": split, "written": len(index), "path": path, "elapsed": time.perf_counter() - t0}
 
 
-def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
-    """Baseline predictions [N, F, 2] by model, checked to belong to the given store."""
-    from .errors import CapsprepError
-
-    path = output_path(out, split)
-    table, meta = store.read_table(path, "baselines", f"capsprep baselines --split {split}")
-    if meta.get("store_id") != store_id:
-        raise CapsprepError(f"{path} was made for another render of {split}: rerun "
-                            f"`capsprep baselines --split {split} --overwrite`")
-    return {m: store.column_array(table, m) for m in MODELS}

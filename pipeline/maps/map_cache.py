@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .errors import CapsprepError, located
-from .raster import Lattice, rasterise_tile
+from pipeline import __version__
+from pipeline.errors import CapsprepError, located
+from pipeline.maps.raster import Lattice, rasterise_tile
+from pipeline.store import layout
 
 # Bumped whenever the raster convention or the build changes: old caches then miss and are rebuilt.
 CACHE_VERSION = 1
@@ -97,7 +98,7 @@ def build(nmap, layers: tuple[str, ...], ppm: float, npy: Path, progress: bool =
     import shapely
     from shapely.geometry import box
 
-    from .mapindex import layer_polygons, polygon_rings
+    from pipeline.maps.mapindex import layer_polygons, polygon_rings
 
     polys = {}
     for layer in layers:
@@ -137,7 +138,7 @@ def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: floa
     :param build: False on a cluster's workers: the client built the cache, so a worker that does not
         find it whole does not see the shared output folder (it never rebuilds it per task).
     """
-    cache = Path(out) / "map_cache"
+    cache = layout.map_cache(out)
     src = map_file(dataroot, name)
     key = cache_key(file_sha256(src), tuple(layers), ppm)
     npy, side = _paths(cache, name, key)
@@ -174,7 +175,7 @@ def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float) -> N
 def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src: Path, progress: bool,
              open_map) -> dict:
     if open_map is None:
-        from .nusc import open_map
+        from pipeline.devkit.door import open_map
     t0 = time.perf_counter()
     npy, side = _paths(cache, name, key)
     tmp = npy.with_name(f".{npy.name}.tmp-{os.getpid()}")

@@ -15,7 +15,7 @@ import contextlib
 import logging
 from collections.abc import Callable, Iterator
 
-from .errors import CapsprepError
+from pipeline.errors import CapsprepError
 
 
 def parse(scheduler: str) -> tuple[str, str | int]:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from .errors import CapsprepError, located
+from pipeline.errors import CapsprepError, located
 
 TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
 

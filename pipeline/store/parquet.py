@@ -17,10 +17,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import schemas
-
-from . import __version__
-from .atomic import atomic_file
-from .errors import CapsprepError
+from pipeline import __version__
+from pipeline.errors import CapsprepError
+from pipeline.store.atomic import atomic_file
 
 META_KEY = b"capsprep"
 

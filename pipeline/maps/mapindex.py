@@ -12,7 +12,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 
-from .errors import CapsprepError
+from pipeline.errors import CapsprepError
 
 
 @dataclass

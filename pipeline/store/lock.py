@@ -13,7 +13,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import CapsprepError
+from pipeline.errors import CapsprepError
 
 
 @contextlib.contextmanager

@@ -1,4 +1,6 @@
-"""The devkit's agent frame: the agent at the origin heading along +y, +x to its right.
+"""Angles and frames, one place for all of them (pure numpy).
+
+The devkit's agent frame: the agent at the origin heading along +y, +x to its right.
 
 `convert_global_coords_to_local` rotates global offsets by pi/2 - yaw; MTP and CoverNet predict,
 and CoverNet's trajectory sets live, in this frame. These are the same rotations on arrays of
@@ -26,3 +28,17 @@ def to_agent(offsets: np.ndarray, yaw: np.ndarray) -> np.ndarray:
 def to_global(local: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Agent-frame trajectories [N, F, 2] -> global-axes offsets from the agent (the inverse of to_agent)."""
     return _rotate(local, np.asarray(yaw) - np.pi / 2)
+
+
+def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def unwrap_yaw(yaw: np.ndarray) -> np.ndarray:
+    """Unwrap along time (axis 1) so that the last (current) yaw lies in [-pi, pi)."""
+    u = np.unwrap(yaw, axis=1)
+    last = u[:, -1:]
+    wrapped_last = (last + np.pi) % (2 * np.pi) - np.pi
+    return u + (wrapped_last - last)

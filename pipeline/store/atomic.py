@@ -8,7 +8,7 @@ import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import located
+from pipeline.errors import located
 
 
 def tmp_sibling(path: Path) -> Path:

@@ -11,12 +11,9 @@ import json
 import re
 from pathlib import Path
 
-from .atomic import atomic_file
-from .errors import CapsprepError
-
-
-def marker_path(out) -> Path:
-    return Path(out) / "dataset.json"
+from pipeline.errors import CapsprepError
+from pipeline.store import layout
+from pipeline.store.atomic import atomic_file
 
 
 def slug(dataroot, version: str) -> str:
@@ -29,7 +26,7 @@ def check(out, dataroot, version: str | None) -> bool:
     version None: compare the dataroot only. Reads only: the CLI calls it before it takes the stage's
     lock, so a refused run writes nothing."""
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
-    path = marker_path(out)
+    path = layout.dataset_marker(out)
     if not path.is_file():
         return False
     try:
@@ -48,7 +45,7 @@ def check(out, dataroot, version: str | None) -> bool:
 def claim(out, dataroot, version: str) -> None:
     """Record (dataroot, version) as OUT's dataset, or refuse if OUT already belongs to another one."""
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
-    path = marker_path(out)
+    path = layout.dataset_marker(out)
     if check(out, dataroot, version):
         return
     with atomic_file(path) as tmp:

@@ -11,16 +11,15 @@ from pathlib import Path
 import numpy as np
 
 import schemas
-
-from . import store
-from .errors import CapsprepError
+from pipeline.errors import CapsprepError
+from pipeline.store import parquet
 
 ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
 
 
 def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
     try:
-        table, meta = store.read_table(path, schema, hint)
+        table, meta = parquet.read_table(path, schema, hint)
     except CapsprepError as e:
         return None, [str(e)]
     return (table, meta), []
@@ -28,11 +27,10 @@ def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
 
 def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     """tracks / states: schema, page checksums, finite values."""
-    from .states import output_path as states_out
-    from .tracks import output_path as tracks_out
+    from pipeline.store import layout
 
     found, problems = {}, []
-    for stage, path in (("tracks", tracks_out(out, split)), ("states", states_out(out, split))):
+    for stage, path in (("tracks", layout.tracks(out, split)), ("states", layout.states(out, split))):
         got, errs = _table(path, stage, f"capsprep {stage} --split {split}")
         problems += errs
         if got is None:
@@ -41,7 +39,7 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
         found[stage] = table
         if stage == "states":
             for col in ("states", "target_xy"):
-                vals = store.column_array(table, col)
+                vals = parquet.column_array(table, col)
                 if not np.isfinite(vals).all():
                     problems.append(f"{path}: column {col} has non-finite values: rerun "
                                     f"`capsprep states --split {split} --overwrite`")
@@ -51,7 +49,7 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
 def check_store(grp, index, split: str, root: Path) -> list[str]:
     """Every shard of every array decodes with its checksums; the index describes the store (folder
     `root`), which holds nothing but its arrays."""
-    from .render import read_rows
+    from pipeline.store.readers import read_rows
 
     problems = []
     n, s = int(grp.attrs["n"]), int(grp.attrs["shard_samples"])
@@ -98,9 +96,8 @@ def check_store(grp, index, split: str, root: Path) -> list[str]:
 
 def verify(out, split: str) -> tuple[list[str], list[str]]:
     """(summary lines, problems) for one split."""
-    from .baselines import output_path as baselines_out
-    from .baselines import read_baselines
-    from .render import open_store, store_path
+    from pipeline.store import layout
+    from pipeline.store.readers import open_store, read_baselines
 
     summary = []
     tables, problems = check_parquet(out, split)
@@ -110,7 +107,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
         grp, index = open_store(out, split)
     except CapsprepError as e:
         return summary, problems + [str(e)]
-    store_problems = check_store(grp, index, split, store_path(out, split))
+    store_problems = check_store(grp, index, split, layout.render_store(out, split))
     problems += store_problems
     n_shards = -(-int(grp.attrs["n"]) // int(grp.attrs["shard_samples"]))
     if not store_problems:
@@ -122,7 +119,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
     elif "states" in tables and tables["states"].column("entry").to_pylist() != index.entry.tolist():
         problems.append(f"the render store's entries are not the states' entries: rerun "
                         f"`capsprep render --split {split} --overwrite`")
-    if baselines_out(out, split).is_file():
+    if layout.baselines(out, split).is_file():
         try:
             preds = read_baselines(out, split, grp.attrs["store_id"])
             summary.append(f"{'baselines':<10} {len(next(iter(preds.values()))):>7} rows, belong to this store")

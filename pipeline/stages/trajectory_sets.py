@@ -22,18 +22,13 @@ import heapq
 import json
 import pickle
 import time
-from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_bytes, write_text
-from .errors import CapsprepError
+from pipeline.store import layout
+from pipeline.store.atomic import write_bytes, write_text
 
 EPSILONS = (8.0, 4.0, 2.0)  # the CoverNet paper's (and the Dulian & Murray Table II's) sets
-
-
-def set_path(out, epsilon: float) -> Path:
-    return Path(out) / "trajectory_sets" / f"epsilon_{epsilon:g}.pkl"
 
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.int64)
@@ -106,8 +101,8 @@ def coverage(futures: np.ndarray, members: np.ndarray) -> np.ndarray:
 
 def training_futures(out, split: str = "train") -> tuple[np.ndarray, dict]:
     """The unflagged futures of `split`'s render store in the agent frame [N, F, 2], and their provenance."""
-    from .agent_frame import to_agent
-    from .render import open_store, read_rows
+    from pipeline.geometry import to_agent
+    from pipeline.store.readers import open_store, read_rows
 
     grp, index = open_store(out, split)
     ok = index.map_ok.to_numpy()
@@ -123,7 +118,7 @@ def build_sets(out, epsilons=EPSILONS, split: str = "train", overwrite: bool = F
     futures, source = training_futures(out, split)
     done = []
     for eps in epsilons:
-        path = set_path(out, eps)
+        path = layout.trajectory_set(out, eps)
         side = path.with_suffix(".json")
         if side.is_file() and path.is_file() and not overwrite:
             meta = json.loads(side.read_text())
@@ -143,19 +138,3 @@ def build_sets(out, epsilons=EPSILONS, split: str = "train", overwrite: bool = F
     return done
 
 
-def load_set(path, steps: int = 12) -> np.ndarray:
-    """A trajectory set [K, steps, 2] from a pickle of lists (ours or a published one), checked."""
-    path = Path(path)
-    if not path.is_file():
-        raise CapsprepError(f"trajectory set {path} is missing: run `capsprep trajectory-sets` "
-                            "(or pass a published epsilon_*.pkl)")
-    try:
-        arr = np.asarray(pickle.loads(path.read_bytes()), np.float64)
-    except Exception as e:
-        raise CapsprepError(f"trajectory set {path} is not a pickled list of [{steps}, 2] trajectories: "
-                            f"{type(e).__name__}: {str(e)[:80]}") from None
-    if arr.ndim != 3 or arr.shape[1:] != (steps, 2) or len(arr) == 0:
-        raise CapsprepError(f"trajectory set {path} has shape {list(arr.shape)}; expected [K, {steps}, 2]")
-    if not np.isfinite(arr).all():
-        raise CapsprepError(f"trajectory set {path} has non-finite values")
-    return arr

@@ -14,9 +14,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .atomic import write_text
-from .challenge import Scorer, metrics_path, metrics_table
-from .errors import CapsprepError
+from pipeline.devkit.challenge import Scorer, metrics_path, metrics_table
+from pipeline.errors import CapsprepError
+from pipeline.store.atomic import write_text
 
 COLUMNS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MissRate_2_5",
            "MissRate_2_10", "OffRoadRate")

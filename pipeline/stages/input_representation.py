@@ -19,30 +19,17 @@ from pathlib import Path
 from unittest import mock
 
 import numpy as np
-import pandas as pd
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
 import schemas
-
-from . import __version__, dataset, shards, store
-from .config import RasterConfig
-from .errors import CapsprepError
+from pipeline import __version__
+from pipeline.config import RasterConfig
+from pipeline.errors import CapsprepError
+from pipeline.store import dataset, layout, parquet, shards
 
 ARRAYS = ("agent_state", "target", "origin", "issue", "raster")  # commit order: the images last
 _REP: dict = {}  # (dataroot, version, config) -> (InputRepresentation, PredictHelper), inherited by forks
-
-
-def store_path(out, split: str) -> Path:
-    return Path(out) / "raster" / f"{split}.zarr"
-
-
-def index_path(out, split: str) -> Path:
-    return Path(out) / "raster" / f"{split}.index.parquet"
-
-
-def partial_path(out, split: str) -> Path:
-    return Path(out) / "raster" / f".{split}.zarr.partial"
 
 
 def input_representation(dataroot, version: str, cfg: RasterConfig, map_names):
@@ -62,7 +49,7 @@ def input_representation(dataroot, version: str, cfg: RasterConfig, map_names):
     from nuscenes.prediction.input_representation.combinators import Rasterizer
     from nuscenes.prediction.input_representation.interface import InputRepresentation
 
-    from . import nusc as door
+    from pipeline.devkit import door
 
     key = (str(Path(dataroot).resolve()), version, tuple(sorted(cfg.to_dict().items())), tuple(sorted(map_names)))
     if key not in _REP:
@@ -127,16 +114,17 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: Raster
 def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, workers: int = 1,
                overwrite: bool = False, limit_shards: int | None = None, progress: bool = True) -> dict:
     """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption)."""
-    from .render import open_store, read_rows
-    from .splits import check_split
+    from pipeline.splits import check_split
+    from pipeline.store.readers import open_store, read_rows
 
     t0 = time.perf_counter()
     check_split(version, split)
     rgrp, index = open_store(out, split)
     dataset.claim(out, dataroot, version)
-    inputs_hash = store.file_digest(extra={"config": cfg.to_dict(), "code": __version__,
+    inputs_hash = parquet.file_digest(extra={"config": cfg.to_dict(), "code": __version__,
                                            "render": rgrp.attrs["inputs_hash"], "render_id": rgrp.attrs["store_id"]})
-    final, partial, idx_path = store_path(out, split), partial_path(out, split), index_path(out, split)
+    final, partial = layout.raster_store(out, split), layout.raster_partial(out, split)
+    idx_path = layout.raster_index(out, split)
     if shards.check_final(final, idx_path, inputs_hash, overwrite, "raster"):
         return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
     n = len(index)
@@ -172,7 +160,7 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
     grp = zarr.open_group(partial, mode="r+")
     grp.attrs.update({"complete": True})
     tmp_index = idx_path.with_name(f".{idx_path.name}.partial")
-    store.write_table(tmp_index, "render_index", {}, {c: index[c].to_numpy() for c in index.columns},
+    parquet.write_table(tmp_index, "render_index", {}, {c: index[c].to_numpy() for c in index.columns},
                       {"stage": "raster", "split": split, "store_id": grp.attrs["store_id"],
                        "render_store_id": rgrp.attrs["store_id"], "inputs_hash": inputs_hash})
     shards.swap_in(partial, final, tmp_index, idx_path)
@@ -180,29 +168,3 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
             "bytes": shards.du(final), "elapsed": time.perf_counter() - t0}
 
 
-def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
-    """Rows lo:hi of one array of a raster store (checksummed: damage raises, naming the shard)."""
-    return shards.read_rows(grp, name, lo, hi, f"capsprep raster --split {grp.attrs.get('split', 'SPLIT')} --overwrite")
-
-
-def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
-    """Reader: (raster store, index, render store), checked complete and row for row the render store's."""
-    from .render import open_store
-
-    final, idx_path = store_path(out, split), index_path(out, split)
-    redo = f"rerun `capsprep raster --split {split} --overwrite`"
-    if not final.exists():
-        raise CapsprepError(f"{final} is missing: run `capsprep raster --split {split}` first")
-    grp = zarr.open_group(final, mode="r")
-    want = schemas.load_doc("raster_store")["version"]
-    if grp.attrs.get("schema_version") != want or not grp.attrs.get("complete"):
-        raise CapsprepError(f"{final} has schema v{grp.attrs.get('schema_version')} (want v{want}) or is "
-                            f"incomplete: {redo}")
-    rgrp, index = open_store(out, split)
-    if grp.attrs.get("render_store_id") != rgrp.attrs.get("store_id") or int(grp.attrs["n"]) != len(index):
-        raise CapsprepError(f"{final} was made from another render of {split} ({grp.attrs['n']} rows, the render "
-                            f"store {len(index)}): its rows do not match: {redo}")
-    table, meta = store.read_table(idx_path, "render_index", f"capsprep raster --split {split}")
-    if meta.get("store_id") != grp.attrs.get("store_id"):
-        raise CapsprepError(f"{idx_path} does not belong to {final}: {redo}")
-    return grp, table.to_pandas(), rgrp

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_file
-from .errors import CapsprepError
-from .render import open_store, read_rows
+from pipeline.errors import CapsprepError
+from pipeline.store.atomic import atomic_file
+from pipeline.store.readers import open_store, read_rows
 
 
 def show_sample(out, split: str, row: int | None = None, token: str | None = None, png: Path | None = None) -> Path:

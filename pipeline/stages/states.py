@@ -9,13 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def unwrap_yaw(yaw: np.ndarray) -> np.ndarray:
-    """Unwrap along time (axis 1) so that the last (current) yaw lies in [-pi, pi)."""
-    u = np.unwrap(yaw, axis=1)
-    last = u[:, -1:]
-    wrapped_last = (last + np.pi) % (2 * np.pi) - np.pi
-    return u + (wrapped_last - last)
+from pipeline.geometry import unwrap_yaw
+from pipeline.store import layout
 
 
 def _backfill(x: np.ndarray) -> np.ndarray:
@@ -66,31 +61,19 @@ def standardise(states: np.ndarray, mean: np.ndarray, std: np.ndarray, floor: fl
 
 # --- the thin shell: tracks Parquet in, states Parquet (+ statistics of the named split) out --------
 
-def stats_path(out, stats_split: str = "train"):
-    from pathlib import Path
-
-    return Path(out) / "states" / f"stats-{stats_split}.json"
-
-
-def output_path(out, split: str):
-    from pathlib import Path
-
-    return Path(out) / "states" / f"{split}.parquet"
-
-
 def read_stats(out, stats_split: str = "train") -> dict:
     import json
 
-    from .errors import CapsprepError
+    from pipeline.errors import CapsprepError
 
-    p = stats_path(out, stats_split)
+    p = layout.stats(out, stats_split)
     if not p.is_file():
         raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split {stats_split}`")
     return json.loads(p.read_text())
 
 
-def _raw_states(table, store) -> tuple[dict, np.ndarray]:
-    cols = {name: store.column_array(table, name) for name in table.column_names}
+def _raw_states(table, parquet) -> tuple[dict, np.ndarray]:
+    cols = {name: parquet.column_array(table, name) for name in table.column_names}
     return cols, state_rows(cols["past_t_us"], cols["past_xy"], cols["past_yaw"], cols["history_len"])
 
 
@@ -102,17 +85,16 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     """
     import json
 
-    from . import store
-    from .atomic import atomic_file
-    from .errors import CapsprepError
-    from .tracks import output_path as tracks_path
+    from pipeline.errors import CapsprepError
+    from pipeline.store import parquet
+    from pipeline.store.atomic import atomic_file
 
-    src = tracks_path(out, stats_split)
+    src = layout.tracks(out, stats_split)
     if not src.is_file():
         raise CapsprepError(f"statistics split {stats_split!r} has no tracks ({src}): run "
                             f"`capsprep tracks --split {stats_split}` first")
-    tracks_hash = store.file_digest(src)
-    path = stats_path(out, stats_split)
+    tracks_hash = parquet.file_digest(src)
+    path = layout.stats(out, stats_split)
     if path.is_file():
         try:
             old = json.loads(path.read_text())
@@ -120,8 +102,8 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
                 return old
         except ValueError:
             pass  # a damaged statistics file is recomputed
-    table, _ = store.read_table(src, "tracks", f"capsprep tracks --split {stats_split}")
-    cols, raw = _raw_states(table, store)
+    table, _ = parquet.read_table(src, "tracks", f"capsprep tracks --split {stats_split}")
+    cols, raw = _raw_states(table, parquet)
     if len(raw) == 0:
         raise CapsprepError(f"statistics split {stats_split!r} has no entries: cannot standardise with it")
     if not np.isfinite(raw).all():
@@ -140,33 +122,32 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
     split of the version the tracks came from: train for trainval, mini_train for mini)."""
     import time
 
-    from . import store
-    from .config import StatesConfig
-    from .errors import CapsprepError
-    from .splits import splits_of
-    from .tracks import output_path as tracks_path
+    from pipeline.config import StatesConfig
+    from pipeline.errors import CapsprepError
+    from pipeline.splits import splits_of
+    from pipeline.store import parquet
 
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
-    src = tracks_path(out, split)
-    table, tmeta = store.read_table(src, "tracks", f"capsprep tracks --split {split}")
+    src = layout.tracks(out, split)
+    table, tmeta = parquet.read_table(src, "tracks", f"capsprep tracks --split {split}")
     stats_split = stats_split or splits_of(tmeta["version"]).train
-    stats_src = store.read_meta(tracks_path(out, stats_split))
+    stats_src = parquet.read_meta(layout.tracks(out, stats_split))
     if stats_src and (stats_src.get("dataroot"), stats_src.get("version")) != (tmeta["dataroot"], tmeta["version"]):
         raise CapsprepError(f"statistics split {stats_split!r} was made from {stats_src.get('dataroot')} "
                             f"({stats_src.get('version')}), {split} from {tmeta['dataroot']} ({tmeta['version']})")
     stats = compute_stats(out, stats_split, cfg)
-    inputs_hash = store.file_digest(src, extra={"config": cfg.to_dict(), "stats": stats})
-    path = output_path(out, split)
-    if not overwrite and store.up_to_date(path, inputs_hash):
+    inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "stats": stats})
+    path = layout.states(out, split)
+    if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "stats_split": stats_split,
                 "elapsed": time.perf_counter() - t0}
-    cols, raw = _raw_states(table, store)
+    cols, raw = _raw_states(table, parquet)
     cols["states"] = raw
     cols["target_xy"] = targets(cols["past_xy"], cols["future_xy"])
     if not np.isfinite(raw).all():
         raise CapsprepError(f"non-finite states in {split}: check the tracks in {src}")
-    store.write_table(path, "states", tmeta["dims"], cols, {
+    parquet.write_table(path, "states", tmeta["dims"], cols, {
         "stage": "states", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
         "stats": stats, "tracks_meta": {k: tmeta[k] for k in ("inputs_hash", "dataroot", "version", "config")}})
     return {"split": split, "written": len(raw), "path": path, "stats_split": stats_split,

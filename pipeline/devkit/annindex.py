@@ -15,13 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_bytes
-
-
-def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
-    """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+from pipeline.geometry import yaw_from_quaternion
+from pipeline.store.atomic import write_bytes
 
 
 @dataclass

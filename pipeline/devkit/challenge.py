@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_text
-from .errors import CapsprepError
+from pipeline.errors import CapsprepError
+from pipeline.store.atomic import write_text
 
 CONFIG = "predict_2020_icra.json"
 MAX_MODES = 25  # nuscenes.eval.prediction.data_classes.MAX_NUMBER_OF_MODES
@@ -78,8 +78,8 @@ class Scorer:
     so that a bad file is refused in milliseconds."""
 
     def __init__(self, dataroot, version: str, split: str):
-        from . import nusc as door
-        from .splits import check_split
+        from pipeline.devkit import door
+        from pipeline.splits import check_split
 
         check_split(version, split)
         door.check_dataroot(dataroot, version)
@@ -96,7 +96,7 @@ class Scorer:
             from nuscenes.eval.prediction.config import load_prediction_config
             from nuscenes.prediction import PredictHelper
 
-            from . import nusc as door
+            from pipeline.devkit import door
 
             t0 = time.perf_counter()
             self._helper = PredictHelper(door.open_nuscenes(self.dataroot, self.version))

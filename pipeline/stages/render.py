@@ -12,33 +12,20 @@ import uuid
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
 import schemas
-
-from . import __version__, dataset, shards, store
-from .config import RenderConfig
-from .errors import CapsprepError
-from .mapcheck import MAP_ISSUES, map_issue
-from .raster import agent_boxes, crop_chunk, render_chunk, to_out_px
+from pipeline import __version__
+from pipeline.config import RenderConfig
+from pipeline.errors import CapsprepError
+from pipeline.maps.mapcheck import MAP_ISSUES, map_issue
+from pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
+from pipeline.store import dataset, layout, parquet, shards
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
 # map name -> (how it was loaded, MapRaster or MapIndex): loaded once per process, inherited by forks
 _MAPS: dict = {}
-
-
-def store_path(out, split: str) -> Path:
-    return Path(out) / "render" / f"{split}.zarr"
-
-
-def index_path(out, split: str) -> Path:
-    return Path(out) / "render" / f"{split}.index.parquet"
-
-
-def partial_path(out, split: str) -> Path:
-    return Path(out) / "render" / f".{split}.zarr.partial"
 
 
 def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress: bool = True,
@@ -48,9 +35,9 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
 
     Real map-expansion files are 50-150 MB and take the devkit seconds each, so say which and how long.
     """
-    from . import map_cache
-    from . import nusc as door
-    from .mapindex import build_map_index
+    from pipeline.devkit import door
+    from pipeline.maps import map_cache
+    from pipeline.maps.mapindex import build_map_index
 
     how = (str(Path(dataroot).resolve()), cfg.map_layers, cfg.map_source, cfg.px_per_m,
            str(out) if cfg.map_source == "raster" else None)
@@ -156,24 +143,24 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     """Stage 3 for one split. `limit_shards` stops after that many new shards (to test resumption).
     `scheduler`: run the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks, refused
     when none answers within `scheduler_timeout_s`."""
-    from .states import output_path as states_path
 
     t0 = time.perf_counter()
     if scheduler is not None:
-        from .cluster import parse
+        from pipeline.store.cluster import parse
 
         parse(scheduler)  # a malformed address fails before any work
-    src = states_path(out, split)
-    table, smeta = store.read_table(src, "states", f"capsprep states --split {split}")
+    src = layout.states(out, split)
+    table, smeta = parquet.read_table(src, "states", f"capsprep states --split {split}")
     tracks_meta = smeta.get("tracks_meta", {})
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
-    inputs_hash = store.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
-    final, partial, index = store_path(out, split), partial_path(out, split), index_path(out, split)
+    inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
+    final, partial = layout.render_store(out, split), layout.render_partial(out, split)
+    index = layout.render_index(out, split)
     if shards.check_final(final, index, inputs_hash, overwrite, "render"):
         return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
 
-    cols = {name: store.column_array(table, name) for name in
+    cols = {name: parquet.column_array(table, name) for name in
             ("past_xy", "past_yaw", "size_wlh", "history_len", "states", "target_xy")}
     meta_cols = table.select(["entry", "instance_token", "sample_token", "scene_name", "map_name"]).to_pandas()
     n = len(meta_cols)
@@ -207,7 +194,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
         results = shards.run_tasks(_write_shard, tasks, workers, f"render {split}", progress, total,
                                    lambda r: len(r[1]))
     else:
-        from . import cluster
+        from pipeline.store import cluster
 
         with cluster.client_for(scheduler, scheduler_timeout_s) as client:
             results = cluster.run_tasks(client, _write_shard, tasks, f"render {split}", progress, total,
@@ -229,7 +216,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
            "shard": (np.arange(n) // s).astype(np.int32), "map_ok": issue == 0,
            "map_issue": [MAP_ISSUES[c] for c in issue]}
     tmp_index = index.with_name(f".{index.name}.partial")
-    store.write_table(tmp_index, "render_index", {}, idx, {"stage": "render", "split": split,
+    parquet.write_table(tmp_index, "render_index", {}, idx, {"stage": "render", "split": split,
                                                            "store_id": grp.attrs["store_id"],
                                                            "inputs_hash": inputs_hash})
     shards.swap_in(partial, final, tmp_index, index)
@@ -238,22 +225,3 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
             "flagged": counts, "bytes": shards.du(final), "elapsed": time.perf_counter() - t0}
 
 
-def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
-    """Rows lo:hi of one array of a render store (checksummed: damage raises, naming the shard)."""
-    return shards.read_rows(grp, name, lo, hi, f"capsprep render --split {grp.attrs.get('split', 'SPLIT')} --overwrite")
-
-
-def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
-    """Reader: the store and its index, with schema / completeness / pairing checks."""
-    final, index = store_path(out, split), index_path(out, split)
-    if not final.exists():
-        raise CapsprepError(f"{final} is missing: run `capsprep render --split {split}` first")
-    grp = zarr.open_group(final, mode="r")
-    want = schemas.load_doc("render_store")["version"]
-    if grp.attrs.get("schema_version") != want or not grp.attrs.get("complete"):
-        raise CapsprepError(f"{final} has schema v{grp.attrs.get('schema_version')} (want v{want}) or is "
-                            f"incomplete: rerun `capsprep render --split {split} --overwrite`")
-    table, meta = store.read_table(index, "render_index", f"capsprep render --split {split}")
-    if meta.get("store_id") != grp.attrs.get("store_id"):
-        raise CapsprepError(f"{index} does not belong to {final}: rerun `capsprep render --split {split}`")
-    return grp, table.to_pandas()

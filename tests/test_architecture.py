@@ -1,0 +1,132 @@
+"""The house's plan (docs/architecture.md), read from the imports: layers, no cycle, who may load the devkit.
+
+Every import counts, at module level or inside a function: an import inside a function hides a
+dependency from a reader, not from this test.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# pipeline's layers, bottom up: a module may import its own package and the layers below it, never above.
+LAYERS = [
+    {"pipeline", "pipeline.config", "pipeline.errors", "pipeline.splits", "pipeline.geometry"},  # shared
+    {"pipeline.store"},
+    {"pipeline.devkit"},
+    {"pipeline.maps"},
+    {"pipeline.stages"},
+    {"pipeline.tools", "pipeline.synth"},
+    {"pipeline.cli"},
+]
+# what the trainer may use of the pipeline: the shared modules, the store (readers, layout, atomic writes,
+# locks) and the rasteriser's pure geometry (where the agent sits in a chunk) - never a stage or the devkit door
+TRAIN_MAY_USE = LAYERS[0] | {"pipeline.store", "pipeline.maps.raster"}
+# the modules that import nuscenes-devkit itself
+DEVKIT_USERS = {"pipeline.devkit", "pipeline.stages.baselines", "pipeline.stages.input_representation",
+                "pipeline.synth.tables", "train.devkit_models"}
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> every module it imports (project modules by their full name, others by their top package)."""
+    files = {module_name(p): p for pkg in ("pipeline", "train") for p in (ROOT / pkg).rglob("*.py")}
+    graph = {}
+    for mod, path in files.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: from the module's own package upwards
+                    package = mod.split(".") if path.name == "__init__.py" else mod.split(".")[:-1]
+                    base = ".".join(package[:len(package) - node.level + 1] + ([base] if base else []))
+                for alias in node.names:
+                    full = f"{base}.{alias.name}"
+                    deps.add(full if full in files else base)
+            elif isinstance(node, ast.Import):
+                deps.update(alias.name for alias in node.names)
+        graph[mod] = {d if d in files else d.split(".")[0] for d in deps} - {mod}
+    return graph
+
+
+def layer_of(mod: str) -> int | None:
+    for i, layer in enumerate(LAYERS):
+        if any(mod == p or mod.startswith(p + ".") for p in layer if p != "pipeline") or mod == "pipeline" and i == 0:
+            return i
+    return None
+
+
+def package_of(mod: str) -> str:
+    return ".".join(mod.split(".")[:2])
+
+
+def test_every_pipeline_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below():
+    graph = import_graph()
+    upward = []
+    for mod, deps in graph.items():
+        if not mod.startswith("pipeline"):
+            continue
+        me = layer_of(mod)
+        assert me is not None, f"{mod} is in no layer of docs/architecture.md"
+        for dep in deps:
+            if dep.startswith("pipeline") and package_of(dep) != package_of(mod) and layer_of(dep) >= me \
+                    and layer_of(dep) != 0:
+                upward.append(f"{mod} -> {dep}")
+    assert upward == []
+
+
+def test_the_trainer_uses_only_the_pipelines_shared_modules_store_and_rasteriser():
+    graph = import_graph()
+    bad = sorted(f"{mod} -> {dep}" for mod, deps in graph.items() if mod.startswith("train")
+                 for dep in deps if dep.startswith("pipeline")
+                 and not any(dep == p or dep.startswith(p + ".") for p in TRAIN_MAY_USE))
+    assert bad == []
+
+
+def test_there_is_no_import_cycle():
+    graph = import_graph()
+    state: dict[str, int] = {}  # 1: on the path, 2: done
+
+    def visit(mod: str, path: list[str]) -> None:
+        state[mod] = 1
+        for dep in sorted(graph.get(mod, ())):
+            if dep not in graph:
+                continue
+            assert state.get(dep) != 1, "cycle: " + " -> ".join(path[path.index(dep):] + [dep])
+            if dep not in state:
+                visit(dep, path + [dep])
+        state[mod] = 2
+
+    for mod in sorted(graph):
+        if mod not in state:
+            visit(mod, [mod])
+
+
+def test_only_the_devkit_door_the_stages_that_run_a_devkit_model_and_table_twos_networks_load_nuscenes():
+    def allowed(mod: str) -> bool:
+        return any(mod == u or mod.startswith(u + ".") for u in DEVKIT_USERS)
+
+    users = {mod for mod, deps in import_graph().items() if "nuscenes" in deps}
+    assert sorted(m for m in users if not allowed(m)) == []
+    assert sorted(u for u in DEVKIT_USERS if not any(allowed(m) and (m == u or m.startswith(u + ".")) for m in users)) \
+        == []  # the list names no module that no longer needs the devkit
+
+
+def test_the_rule_catches_an_upward_import_and_a_cycle(tmp_path, monkeypatch):
+    # the checks above can fail: a store module that imports a stage is upward, and a pair that import each
+    # other is a cycle
+    graph = import_graph()
+    graph["pipeline.store.atomic"] = graph["pipeline.store.atomic"] | {"pipeline.stages.render"}
+    monkeypatch.setattr(__import__(__name__, fromlist=["x"]), "import_graph", lambda: graph)
+    import pytest
+
+    with pytest.raises(AssertionError):
+        test_every_pipeline_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below()
+    with pytest.raises(AssertionError, match="cycle"):
+        test_there_is_no_import_cycle()
