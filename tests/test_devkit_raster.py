@@ -70,7 +70,7 @@ def test_a_stopped_run_resumes_to_the_same_store(raster, synth_root, tmp_path):
     shutil.copytree(raster, out, ignore=shutil.ignore_patterns("raster"))
     cfg = RasterConfig(resolution=RES, shard_samples=16)
     first = run_raster(synth_root, "v1.0-trainval", out, "mini_val", cfg, limit_shards=1, progress=False)
-    assert not first["complete"] and not layout.raster_store(out, "mini_val").exists()  # nothing half-written shows
+    assert not first["complete"] and not layout.store(out, "raster", "mini_val").exists()  # nothing half-written shows
     rest = run_raster(synth_root, "v1.0-trainval", out, "mini_val", cfg, progress=False)
     assert rest["complete"] and rest["written"] == rest["samples"] - 16
     a, b = open_raster(out, "mini_val")[0], open_raster(raster, "mini_val")[0]
@@ -83,17 +83,17 @@ def test_a_stopped_run_resumes_to_the_same_store(raster, synth_root, tmp_path):
 def test_a_raster_store_of_another_render_is_refused(raster, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(raster, out)
-    zarr.open_group(layout.raster_store(out, "mini_val"), mode="r+").attrs["render_store_id"] = "someone-else"
+    zarr.open_group(layout.store(out, "raster", "mini_val"), mode="r+").attrs["render_store_id"] = "someone-else"
     with pytest.raises(CapsprepError, match="rows do not match.*capsprep raster --split mini_val --overwrite"):
         open_raster(out, "mini_val")
 
 
 def test_resolution_outside_0_1_is_one_line_and_leaves_the_store(raster):
-    before = zarr.open_group(layout.raster_store(raster, "mini_val"), mode="r").attrs["store_id"]
+    before = zarr.open_group(layout.store(raster, "raster", "mini_val"), mode="r").attrs["store_id"]
     for bad in ("0", "1.5", "-0.1"):
         res = subprocess.run([*CLI, "raster", "--split", "mini_val", "--out", str(raster),
                               "--resolution", bad, "--overwrite"], capture_output=True, text=True)
         assert res.returncode != 0 and len(res.stderr.strip().splitlines()) == 1 and "resolution" in res.stderr
-    assert zarr.open_group(layout.raster_store(raster, "mini_val"), mode="r").attrs["store_id"] == before
+    assert zarr.open_group(layout.store(raster, "raster", "mini_val"), mode="r").attrs["store_id"] == before
     with pytest.raises(ValueError, match=r"\(0, 1\]"):
         RasterConfig(resolution=0)

@@ -157,13 +157,13 @@ def test_killed_render_resumes_to_the_same_bytes_as_a_clean_run(processed, synth
     # Interrupt after 2 shards (as a kill between shards would), plus a half-written shard left behind.
     part = run_render(synth_root, resumed, "mini_val", cfg, limit_shards=2, progress=False)
     assert part["complete"] is False and not (resumed / "render" / "mini_val.zarr").exists()
-    (layout.render_partial(resumed, "mini_val") / ".tmp-shard-5-999").mkdir()
+    (layout.store_partial(resumed, "render", "mini_val") / ".tmp-shard-5-999").mkdir()
     res = run_render(synth_root, resumed, "mini_val", cfg, workers=2, progress=False)
     assert res["complete"] and res["written"] == res["samples"] - 32
     a, b = zarr.open_group(clean / "render" / "mini_val.zarr"), zarr.open_group(resumed / "render" / "mini_val.zarr")
     for name in ("layers", "states", "target", "history_len", "origin", "issue"):
         np.testing.assert_array_equal(a[name][:], b[name][:])
-    assert not layout.render_partial(resumed, "mini_val").exists()
+    assert not layout.store_partial(resumed, "render", "mini_val").exists()
 
 
 def test_a_store_with_another_config_is_refused_without_overwrite(rendered, synth_root):
@@ -206,7 +206,7 @@ def test_render_killed_with_sigkill_resumes_to_a_clean_runs_arrays(processed, sy
     cmd = [sys.executable, "-c", "from pipeline.cli import main; main()", "render", "--split", "val",
            "--shard-samples", "16", "--dataroot", str(synth_root), "--out", str(killed)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    marks = layout.render_partial(killed, "val") / ".committed"
+    marks = layout.store_partial(killed, "render", "val") / ".committed"
     deadline = time.time() + 120
     while time.time() < deadline and not (marks.is_dir() and len(list(marks.iterdir())) >= 3):
         time.sleep(0.05)

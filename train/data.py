@@ -61,7 +61,7 @@ def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
     grp, index, render = readers.open_raster(out, split)
     ok = np.ones(len(index), bool) if include_flagged else index.map_ok.to_numpy()
     attrs = {**dict(grp.attrs), "raster_store_id": grp.attrs["store_id"], "store_id": render.attrs["store_id"]}
-    return SplitData(layout.raster_store(out, split), index, np.flatnonzero(ok),
+    return SplitData(layout.store(out, "raster", split), index, np.flatnonzero(ok),
                      int(grp.attrs["shard_samples"]), np.zeros(4, np.float32), np.ones(4, np.float32),
                      attrs, source="raster")
 

@@ -271,12 +271,13 @@ def table_markdown(recs: list[dict], title: str) -> str:
             extra = (f" | – | – | – | – | {f'{paper[0]:.2f}/{paper[1]:.2f}' if paper else '–'} |" if table1
                      else f" | {r['n']:,} | – | – |")
             lines.append(f"| {name}{where} | {_cells(r['baselines'][m])}{extra}")
-    lines.append("")
-    for r in recs:
-        worse = worse_than_cv(r)
-        lines.append(f"- {r['label']}: " + ("at or below constant velocity at every horizon" if not worse
-                                            else "above constant velocity at " + ", ".join(worse)))
-    return "\n".join(lines)
+    return "\n".join([*lines, "", *_cv_bullets(recs)])
+
+
+def _cv_bullets(recs: list[dict]) -> list[str]:
+    """One line per row: at or below constant velocity everywhere, or where it is above."""
+    return [f"- {r['label']}: " + ("above constant velocity at " + ", ".join(worse_than_cv(r)) if worse_than_cv(r)
+                                   else "at or below constant velocity at every horizon") for r in recs]
 
 
 def table2_markdown(recs: list[dict], title: str) -> str:
@@ -296,12 +297,7 @@ def table2_markdown(recs: list[dict], title: str) -> str:
         paper = PAPER_6S[m]
         lines.append(f"| {name} | {_cells(first['baselines'][m])} | – | 1 | – | – | – | "
                      f"{paper[0]:.2f}/{paper[1]:.2f} | – |")
-    lines.append("")
-    for r in recs:
-        worse = worse_than_cv(r)
-        lines.append(f"- {r['label']}: " + ("at or below constant velocity at every horizon" if not worse
-                                            else "above constant velocity at " + ", ".join(worse)))
-    return "\n".join(lines)
+    return "\n".join([*lines, "", *_cv_bullets(recs)])
 
 
 TITLES = {"table1": "Table I (backbones, map of the current step vs every step, states only)",

@@ -26,7 +26,7 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     check_split(version, split)
     grp, index = open_store(out, split)
     dataset.claim(out, dataroot, version)
-    path = layout.baselines(out, split)
+    path = layout.table(out, "baselines", split)
     store_id = grp.attrs["store_id"]
     meta = parquet.read_meta(path) if path.is_file() else None
     if meta and meta.get("store_id") == store_id and not overwrite:

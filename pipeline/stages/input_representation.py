@@ -123,8 +123,8 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
     dataset.claim(out, dataroot, version)
     inputs_hash = parquet.file_digest(extra={"config": cfg.to_dict(), "code": __version__,
                                            "render": rgrp.attrs["inputs_hash"], "render_id": rgrp.attrs["store_id"]})
-    final, partial = layout.raster_store(out, split), layout.raster_partial(out, split)
-    idx_path = layout.raster_index(out, split)
+    final, partial = layout.store(out, "raster", split), layout.store_partial(out, "raster", split)
+    idx_path = layout.store_index(out, "raster", split)
     if shards.check_final(final, idx_path, inputs_hash, overwrite, "raster"):
         return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
     n = len(index)

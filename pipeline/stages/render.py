@@ -149,14 +149,14 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
         from pipeline.store.cluster import parse
 
         parse(scheduler)  # a malformed address fails before any work
-    src = layout.states(out, split)
+    src = layout.table(out, "states", split)
     table, smeta = parquet.read_table(src, "states", f"capsprep states --split {split}")
     tracks_meta = smeta.get("tracks_meta", {})
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
     inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
-    final, partial = layout.render_store(out, split), layout.render_partial(out, split)
-    index = layout.render_index(out, split)
+    final, partial = layout.store(out, "render", split), layout.store_partial(out, "render", split)
+    index = layout.store_index(out, "render", split)
     if shards.check_final(final, index, inputs_hash, overwrite, "render"):
         return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
 

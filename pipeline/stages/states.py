@@ -89,7 +89,7 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     from pipeline.store import parquet
     from pipeline.store.atomic import atomic_file
 
-    src = layout.tracks(out, stats_split)
+    src = layout.table(out, "tracks", stats_split)
     if not src.is_file():
         raise CapsprepError(f"statistics split {stats_split!r} has no tracks ({src}): run "
                             f"`capsprep tracks --split {stats_split}` first")
@@ -129,16 +129,16 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
 
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
-    src = layout.tracks(out, split)
+    src = layout.table(out, "tracks", split)
     table, tmeta = parquet.read_table(src, "tracks", f"capsprep tracks --split {split}")
     stats_split = stats_split or splits_of(tmeta["version"]).train
-    stats_src = parquet.read_meta(layout.tracks(out, stats_split))
+    stats_src = parquet.read_meta(layout.table(out, "tracks", stats_split))
     if stats_src and (stats_src.get("dataroot"), stats_src.get("version")) != (tmeta["dataroot"], tmeta["version"]):
         raise CapsprepError(f"statistics split {stats_split!r} was made from {stats_src.get('dataroot')} "
                             f"({stats_src.get('version')}), {split} from {tmeta['dataroot']} ({tmeta['version']})")
     stats = compute_stats(out, stats_split, cfg)
     inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "stats": stats})
-    path = layout.states(out, split)
+    path = layout.table(out, "states", split)
     if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "stats_split": stats_split,
                 "elapsed": time.perf_counter() - t0}

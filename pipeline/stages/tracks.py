@@ -87,7 +87,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     door.check_dataroot(dataroot, version)
     entries = door.challenge_entries(split, dataroot)
     dataset.claim(out, dataroot, version)
-    path = layout.tracks(out, split)
+    path = layout.table(out, "tracks", split)
     vdir = dataroot / version
     inputs = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log",
                                           "category")] + [dataroot / "maps" / "prediction" / "prediction_scenes.json"]

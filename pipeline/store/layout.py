@@ -8,50 +8,34 @@ from __future__ import annotations
 
 from pathlib import Path
 
+TABLES = ("tracks", "states", "baselines")  # one Parquet file per split
+STORES = ("render", "raster")  # a Zarr store + its Parquet index per split (raster: the devkit input representation)
+
 
 def dataset_marker(out) -> Path:
     return Path(out) / "dataset.json"
 
 
-def tracks(out, split: str) -> Path:
-    return Path(out) / "tracks" / f"{split}.parquet"
-
-
-def states(out, split: str) -> Path:
-    return Path(out) / "states" / f"{split}.parquet"
+def table(out, stage: str, split: str) -> Path:
+    assert stage in TABLES, stage
+    return Path(out) / stage / f"{split}.parquet"
 
 
 def stats(out, stats_split: str = "train") -> Path:
     return Path(out) / "states" / f"stats-{stats_split}.json"
 
 
-def render_store(out, split: str) -> Path:
-    return Path(out) / "render" / f"{split}.zarr"
+def store(out, kind: str, split: str) -> Path:
+    assert kind in STORES, kind
+    return Path(out) / kind / f"{split}.zarr"
 
 
-def render_index(out, split: str) -> Path:
-    return Path(out) / "render" / f"{split}.index.parquet"
+def store_index(out, kind: str, split: str) -> Path:
+    return store(out, kind, split).with_name(f"{split}.index.parquet")
 
 
-def render_partial(out, split: str) -> Path:
-    return Path(out) / "render" / f".{split}.zarr.partial"
-
-
-def raster_store(out, split: str) -> Path:
-    """The devkit's input representation per render row (`capsprep raster`)."""
-    return Path(out) / "raster" / f"{split}.zarr"
-
-
-def raster_index(out, split: str) -> Path:
-    return Path(out) / "raster" / f"{split}.index.parquet"
-
-
-def raster_partial(out, split: str) -> Path:
-    return Path(out) / "raster" / f".{split}.zarr.partial"
-
-
-def baselines(out, split: str) -> Path:
-    return Path(out) / "baselines" / f"{split}.parquet"
+def store_partial(out, kind: str, split: str) -> Path:
+    return store(out, kind, split).with_name(f".{split}.zarr.partial")
 
 
 def trajectory_set(out, epsilon: float) -> Path:

@@ -28,16 +28,23 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
     return shards.read_rows(grp, name, lo, hi, f"capsprep {stage} --split {split} --overwrite")
 
 
-def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
-    """The render store of a split and its index, with schema / completeness / pairing checks."""
-    final, index = layout.render_store(out, split), layout.render_index(out, split)
+def _open_complete(final: Path, schema: str, split: str, redo: str) -> zarr.Group:
+    """A finished store of the schema's version, or one line saying what to run."""
+    stage = "render" if schema == "render_store" else "raster"
     if not final.exists():
-        raise CapsprepError(f"{final} is missing: run `capsprep render --split {split}` first")
+        raise CapsprepError(f"{final} is missing: run `capsprep {stage} --split {split}` first")
     grp = zarr.open_group(final, mode="r")
-    want = schemas.load_doc("render_store")["version"]
+    want = schemas.load_doc(schema)["version"]
     if grp.attrs.get("schema_version") != want or not grp.attrs.get("complete"):
         raise CapsprepError(f"{final} has schema v{grp.attrs.get('schema_version')} (want v{want}) or is "
-                            f"incomplete: rerun `capsprep render --split {split} --overwrite`")
+                            f"incomplete: {redo}")
+    return grp
+
+
+def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
+    """The render store of a split and its index, with schema / completeness / pairing checks."""
+    final, index = layout.store(out, "render", split), layout.store_index(out, "render", split)
+    grp = _open_complete(final, "render_store", split, f"rerun `capsprep render --split {split} --overwrite`")
     table, meta = parquet.read_table(index, "render_index", f"capsprep render --split {split}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{index} does not belong to {final}: rerun `capsprep render --split {split}`")
@@ -46,15 +53,9 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
 
 def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
     """(raster store, index, render store), checked complete and row for row the render store's."""
-    final, idx_path = layout.raster_store(out, split), layout.raster_index(out, split)
+    final, idx_path = layout.store(out, "raster", split), layout.store_index(out, "raster", split)
     redo = f"rerun `capsprep raster --split {split} --overwrite`"
-    if not final.exists():
-        raise CapsprepError(f"{final} is missing: run `capsprep raster --split {split}` first")
-    grp = zarr.open_group(final, mode="r")
-    want = schemas.load_doc("raster_store")["version"]
-    if grp.attrs.get("schema_version") != want or not grp.attrs.get("complete"):
-        raise CapsprepError(f"{final} has schema v{grp.attrs.get('schema_version')} (want v{want}) or is "
-                            f"incomplete: {redo}")
+    grp = _open_complete(final, "raster_store", split, redo)
     rgrp, index = open_store(out, split)
     if grp.attrs.get("render_store_id") != rgrp.attrs.get("store_id") or int(grp.attrs["n"]) != len(index):
         raise CapsprepError(f"{final} was made from another render of {split} ({grp.attrs['n']} rows, the render "
@@ -67,7 +68,7 @@ def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
 
 def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
     """Baseline predictions [N, F, 2] by model, checked to belong to the given store."""
-    path = layout.baselines(out, split)
+    path = layout.table(out, "baselines", split)
     table, meta = parquet.read_table(path, "baselines", f"capsprep baselines --split {split}")
     if meta.get("store_id") != store_id:
         raise CapsprepError(f"{path} was made for another render of {split}: rerun "

@@ -30,7 +30,7 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     from pipeline.store import layout
 
     found, problems = {}, []
-    for stage, path in (("tracks", layout.tracks(out, split)), ("states", layout.states(out, split))):
+    for stage, path in (("tracks", layout.table(out, "tracks", split)), ("states", layout.table(out, "states", split))):
         got, errs = _table(path, stage, f"capsprep {stage} --split {split}")
         problems += errs
         if got is None:
@@ -107,7 +107,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
         grp, index = open_store(out, split)
     except CapsprepError as e:
         return summary, problems + [str(e)]
-    store_problems = check_store(grp, index, split, layout.render_store(out, split))
+    store_problems = check_store(grp, index, split, layout.store(out, "render", split))
     problems += store_problems
     n_shards = -(-int(grp.attrs["n"]) // int(grp.attrs["shard_samples"]))
     if not store_problems:
@@ -119,7 +119,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
     elif "states" in tables and tables["states"].column("entry").to_pylist() != index.entry.tolist():
         problems.append(f"the render store's entries are not the states' entries: rerun "
                         f"`capsprep render --split {split} --overwrite`")
-    if layout.baselines(out, split).is_file():
+    if layout.table(out, "baselines", split).is_file():
         try:
             preds = read_baselines(out, split, grp.attrs["store_id"])
             summary.append(f"{'baselines':<10} {len(next(iter(preds.values()))):>7} rows, belong to this store")
