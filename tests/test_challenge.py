@@ -131,6 +131,8 @@ def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(
     assert rows["three_modes"]["MinADE_5"] < rows["three_modes"]["MinADE_1"]
     md = (tmp_path / "tables" / "challenge.md").read_text()
     assert "Dulian & Murray, Table II" in md and "| MTP (1 mode) | 3.44 | 8.28 |" in md
+    assert "| MHA-JAM | 1.85 | 1.24 | 0.60 | 0.46 |" in md and "not checked against the papers" in md
+    assert json.loads((tmp_path / "tables" / "challenge.json").read_text())["leaderboard"][0]["label"] == "CoverNet"
     stamp = metrics_path(one / "predictions_val.json").stat().st_mtime_ns
     run_challenge_table(synth_root, "v1.0-trainval", runs, tmp_path / "tables", "val", progress=False)
     assert metrics_path(one / "predictions_val.json").stat().st_mtime_ns == stamp  # not scored again

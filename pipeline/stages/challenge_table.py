@@ -28,6 +28,22 @@ PUBLISHED = (
     ("CoverNet, epsilon 8 m (64 modes)", (4.07, 8.89)), ("CoverNet, epsilon 4 m (415)", (4.09, 9.34)),
     ("CoverNet, epsilon 2 m (2,206)", (4.23, 9.74)), ("Capsule (final, Capsule_rho)", (2.74, 6.89)))
 SOURCE = "Dulian & Murray, Table II (real nuScenes; single mode: MinADE_1 = ADE@6s, MinFDE_1 = FDE@6s)"
+# The nuScenes prediction leaderboard (test server) as compiled in the README of the GitHub repository
+# sharmasushil/Online-Map-Uncertainty-: MinADE_5, MinADE_10, MissRate_2_5, MissRate_2_10. Not checked against
+# the papers; the other columns are not in the compilation.
+LEADERBOARD_COLUMNS = ("MinADE_5", "MinADE_10", "MissRate_2_5", "MissRate_2_10")
+LEADERBOARD = (
+    ("CoverNet", (2.62, 1.92, 0.76, 0.64)), ("MTP", (2.22, 1.74, 0.74, 0.67)),
+    ("Trajectron++", (1.88, 1.51, 0.70, 0.64)), ("MultiPath", (1.78, 1.55, 0.78, 0.76)),
+    ("MHA-JAM", (1.85, 1.24, 0.60, 0.46)), ("Const. vel. and yaw", (4.61, 4.61, 0.91, 0.91)))
+LEADERBOARD_SOURCE = ("nuScenes prediction leaderboard, test server, as compiled in the README of "
+                      "github.com/sharmasushil/Online-Map-Uncertainty-; reported, not checked against the papers; "
+                      "real nuScenes test split, not our data")
+# Trajectron++'s own repository (StanfordASL/Trajectron-plus-plus issue #13) quotes a second set: the same
+# MinADE_5 / MinADE_10, MissRate_2_5 0.70 but MissRate_2_10 0.57 (the compilation: 0.64), MinFDE_1 9.52 and,
+# by its wording only probably, OffRoadRate 0.25.
+TRAJECTRON_ISSUE = {"MinADE_5": 1.88, "MinADE_10": 1.51, "MissRate_2_5": 0.70, "MissRate_2_10": 0.57,
+                    "MinFDE_1": 9.52, "OffRoadRate (probably)": 0.25}
 
 
 def submissions(runs_dir: Path, split: str) -> list[dict]:
@@ -81,7 +97,11 @@ def run_challenge_table(dataroot, version: str, runs_dir, tables_dir, split: str
     doc = {"split": split, "config": "predict_2020_icra.json",
            "rows": [{**{k: v for k, v in r.items() if k != "path"}, "submission": str(r["path"])} for r in rows],
            "published": [{"label": label, "MinADE_1": a, "MinFDE_1": f, "source": SOURCE}
-                         for label, (a, f) in PUBLISHED]}
+                         for label, (a, f) in PUBLISHED],
+           "leaderboard": [{"label": label, **dict(zip(LEADERBOARD_COLUMNS, vals)), "source": LEADERBOARD_SOURCE}
+                           for label, vals in LEADERBOARD]
+           + [{"label": "Trajectron++ (its repository, issue #13)", **TRAJECTRON_ISSUE,
+               "source": "StanfordASL/Trajectron-plus-plus issue #13"}]}
     write_text(tables_dir / "challenge.json", json.dumps(doc, indent=2))
     return {"rows": rows, "markdown": md, "paths": [tables_dir / "challenge.md", tables_dir / "challenge.json"]}
 
@@ -96,4 +116,10 @@ def markdown(rows: list[dict], split: str) -> str:
     lines += ["", f"Published, real nuScenes ({SOURCE}); the other metrics are not in that source:", "",
               "| model | MinADE_1 | MinFDE_1 |", "|---|---|---|"]
     lines += [f"| {label} | {a:.2f} | {f:.2f} |" for label, (a, f) in PUBLISHED]
+    lines += ["", f"Reported on the leaderboard ({LEADERBOARD_SOURCE}):", "",
+              "| model | " + " | ".join(LEADERBOARD_COLUMNS) + " |", "|---|" + "---|" * len(LEADERBOARD_COLUMNS)]
+    lines += [f"| {label} | " + " | ".join(f"{v:.2f}" for v in vals) + " |" for label, vals in LEADERBOARD]
+    lines += ["", "Trajectron++'s own repository (StanfordASL/Trajectron-plus-plus issue #13) quotes "
+              + ", ".join(f"{k} {v:.2f}" for k, v in TRAJECTRON_ISSUE.items())
+              + ": MissRate_2_10 differs from the compilation's 0.64."]
     return "\n".join(lines)
