@@ -188,3 +188,29 @@ def test_a_zero_initialised_decoder_with_the_cv_prior_starts_at_constant_velocit
         (model(layers, states) - torch.randn(4, 12, 2)).square().mean().backward()
         opt.step()
     assert float(model.encoder.primary.base[0].weight.grad.abs().sum()) > 0
+
+
+def test_map_dropout_zeroes_the_map_code_of_some_training_samples_and_never_at_evaluation():
+    import dataclasses
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(maps_of="last", z_norm="batch", map_dropout=0.5)
+    model = get_model(cfg)
+    plain = get_model(dataclasses.replace(cfg, map_dropout=0.0))
+    plain.load_state_dict(model.state_dict())
+    layers, states = torch.rand(32, 5, 5, 64, 64), torch.randn(32, 5, 5)
+    model.train(), plain.train()
+    with torch.no_grad():
+        out, ref = model(layers, states), plain(layers, states)
+        z = plain.map_code(layers, 5)
+        plain.map_code = lambda layers, t: torch.zeros_like(z)  # the same network with every map code zeroed
+        blind = plain(layers, states)
+    same, dropped = (out - ref).abs().amax((1, 2)) < 1e-6, (out - blind).abs().amax((1, 2)) < 1e-6
+    assert (same ^ dropped).all() and 8 <= int(dropped.sum()) <= 24  # each sample one or the other, ~half
+    del plain.map_code
+    plain.load_state_dict(model.state_dict())  # the same batch-norm statistics (plain saw more batches)
+    model.eval(), plain.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model(layers, states), plain(layers, states))
+    with pytest.raises(ValueError, match="map_dropout"):
+        get_model(dataclasses.replace(cfg, map_dropout=1.0))

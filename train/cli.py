@@ -54,6 +54,10 @@ def cli() -> None:
 @click.option("--decoder-init", type=click.Choice(["default", "zero"]), default=None,
               help="[ours] zero: the decoder starts at zero (with --prior cv the untrained model is constant "
                    "velocity); default: PyTorch's.")
+@click.option("--map-dropout", type=click.FloatRange(min=0, max=1, max_open=True), default=None,
+              help="[ours] share of training samples whose map code is zeroed (the batch's mean code): the "
+                   "network must also predict without the map, so few samples cannot make it lean on "
+                   "memorised streets (default 0: the paper's).")
 @click.option("--epsilon", type=click.FloatRange(min=0, min_open=True), default=None,
               help="covernet: the trajectory set built at this epsilon (m) by `capsprep trajectory-sets` "
                    "(OUT/trajectory_sets/epsilon_E.pkl).")
@@ -84,7 +88,7 @@ def cli() -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, z_norm, prior, frame, modes,
-        decoder_init, epsilon, trajectory_set, workers,
+        decoder_init, map_dropout, epsilon, trajectory_set, workers,
         max_train_samples, max_val_samples, train_fraction, lr, milestones, encoder_lr_scale, train_split, val_split,
         augment, augment_group, seed, resume):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s.
@@ -102,7 +106,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
             raise click.BadParameter(f"expected comma-separated epochs, got {milestones!r}",
                                      param_hint="--milestones") from None
     model_changes = {"maps_of": maps_of, "routing": routing, "name": model_name, "z_norm": z_norm, "prior": prior,
-                     "frame": frame, "modes": modes, "decoder_init": decoder_init}
+                     "frame": frame, "modes": modes, "decoder_init": decoder_init,
+                     "map_dropout": map_dropout}
     model = dataclasses.replace(cfg.model, **{k: v for k, v in model_changes.items() if v is not None})
     model = devkit_options(out, model, epsilon, trajectory_set)
     if augment is None and store_of(model) == "raster":

@@ -51,6 +51,10 @@ class ModelConfig:
     # [ours] "zero": the decoder starts at zero, so with the cv prior an untrained model *is* constant
     # velocity and moves away from it only where the data says; "default": PyTorch's (the paper's).
     decoder_init: str = "default"
+    # [ours] in training, this share of the samples gets a zero map code (after z-norm: the batch's mean
+    # code), so the network learns to predict with and without the map and cannot lean on memorised
+    # streets when samples are few. Off at evaluation. 0: the paper's.
+    map_dropout: float = 0.0
     # Table II's CoverNet (name "covernet"): the fixed trajectory set it classifies over (its file, and the
     # epsilon it was built at; modes = its size). Unused by the other models.
     trajectory_set: str = ""
@@ -214,6 +218,9 @@ class StatesPredictor(nn.Module):
         x = self.state_encoder(x_states)
         z = self.map_code(layers, states.shape[1])
         if z is not None:
+            if self.training and self.cfg.map_dropout > 0:
+                keep = torch.rand(b, device=z.device) >= self.cfg.map_dropout
+                z = z * keep[:, None, None].to(z.dtype)
             x = torch.cat([z, x], dim=-1)
         h, _ = self.lstm(x)
         raw = self.decoder(h[:, -1])
@@ -245,6 +252,8 @@ class MapPredictor(StatesPredictor):
             raise ValueError(f"maps_of must be 'all' or 'last', got {cfg.maps_of!r}")
         if cfg.z_norm not in ("none", "batch"):
             raise ValueError(f"z_norm must be 'none' or 'batch', got {cfg.z_norm!r}")
+        if not 0 <= cfg.map_dropout < 1:
+            raise ValueError(f"map_dropout must be in [0, 1), got {cfg.map_dropout!r}")
         super().__init__(cfg, map_features=cfg.hidden)
         self.encoder = encoder
         self.z_norm = nn.BatchNorm1d(cfg.hidden, affine=False) if cfg.z_norm == "batch" else nn.Identity()
