@@ -59,6 +59,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "zero decoder, global frame, no aug": flags(CHOSEN, frame="global"),
     "agent frame, default decoder, no aug": flags(CHOSEN, decoder_init="default"),
     "chosen, Capsule_rho (the maps of all 5 steps)": flags(CHOSEN, maps_of="all"),
+    "chosen, map dropout 0.5": flags(CHOSEN, map_dropout=0.5),
 }
 
 
