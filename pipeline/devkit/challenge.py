@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.devkit.door import read_json
 from pipeline.errors import CapsprepError
 from pipeline.store.atomic import write_text
 
@@ -61,13 +62,7 @@ def metrics_path(submission: Path) -> Path:
 
 
 def read_submission(submission: Path) -> list:
-    submission = Path(submission)
-    if not submission.is_file():
-        raise CapsprepError(f"submission {submission} is missing: write one with `capstrain predict`")
-    try:
-        return json.loads(submission.read_text())
-    except json.JSONDecodeError as e:
-        raise CapsprepError(f"{submission} is not valid JSON ({e.msg}, line {e.lineno})") from None
+    return read_json(Path(submission), "submission", ": write one with `capstrain predict`")
 
 
 class Scorer:
