@@ -67,7 +67,7 @@ def slug(name: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-").replace("--", "-")
 
 
-def run_variant(bin_dir: Path, run_dir: Path, flags: tuple[str, ...], budget: tuple[str, ...], seed: int,
+def run_variant(bin_dir: Path, run_dir: Path, fit_flags: tuple[str, ...], budget: tuple[str, ...], seed: int,
                 out: Path | None) -> dict | None:
     results = run_dir / "results.json"
     if not results.exists():
@@ -79,8 +79,8 @@ def run_variant(bin_dir: Path, run_dir: Path, flags: tuple[str, ...], budget: tu
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         with open(log, "a") as f:
             rc = subprocess.call([str(bin_dir / "capstrain"), "fit", "--profile", "quick", "--run-dir", str(run_dir),
-                                  "--seed", str(seed), *budget, *flags, *resume], stdout=f, stderr=subprocess.STDOUT,
-                                 env=env)
+                                  "--seed", str(seed), *budget, *fit_flags, *resume],
+                                 stdout=f, stderr=subprocess.STDOUT, env=env)
             if rc == 0:
                 rc = subprocess.call([str(bin_dir / "capstrain"), "eval", "--run-dir", str(run_dir)],
                                      stdout=f, stderr=subprocess.STDOUT, env=env)
@@ -88,6 +88,11 @@ def run_variant(bin_dir: Path, run_dir: Path, flags: tuple[str, ...], budget: tu
             print(f"ablate: {run_dir.name} failed (exit {rc}), see {log}", file=sys.stderr)
             return None
     return json.loads(results.read_text())
+
+
+def _mean(runs: list[dict], model: str) -> dict[str, list[float]]:
+    """One model's ADE and FDE at 1-6 s, averaged over the runs (seeds) of a variant."""
+    return {k: [sum(r[model][k][i] for r in runs) / len(runs) for i in range(6)] for k in ("ade", "fde")}
 
 
 def table(rows: dict) -> str:
@@ -101,13 +106,11 @@ def table(rows: dict) -> str:
             continue
         key = "states" if name.startswith("states:") else next(k for k in per_seed[0] if k not in (
             "const_vel_heading", "physics_oracle"))
-        mean = {m: {k: [sum(r[m][k][i] for r in per_seed) / len(per_seed) for i in range(6)] for k in ("ade", "fde")}
-                for m in (key, "const_vel_heading", "physics_oracle")}
-        states_name = None if name.startswith("states:") else "states: " + name
-        if states_name in rows and rows[states_name]:
-            mean["states"] = {k: [sum(r["states"][k][i] for r in rows[states_name]) / len(rows[states_name])
-                                  for i in range(6)] for k in ("ade", "fde")}
-        y = yardstick(mean, key, "states" if "states" in mean and key != "states" else None)
+        mean = {m: _mean(per_seed, m) for m in (key, "const_vel_heading", "physics_oracle")}
+        twin = rows.get("states: " + name) if not name.startswith("states:") else None
+        if twin:
+            mean["states"] = _mean(twin, "states")
+        y = yardstick(mean, key, "states" if twin else None)
         m = mean[key]
         gain = f"{100 * y['map_gain_fde6']:+.1f} %" if "map_gain_fde6" in y else "–"
         lines.append(f"| {name} | {len(per_seed)} | {m['ade'][0]:.2f}/{m['fde'][0]:.2f} | {m['ade'][5]:.2f}/"
@@ -131,8 +134,8 @@ def main(runs_dir: Path, epochs: int, milestones: str, seeds: str, only: tuple[s
     budget = ("--epochs", str(epochs), "--milestones", milestones)
     known = {n: (f, None) for n, f in VARIANTS.items()}
     for e in extra:
-        name, out, flags = e.split("=", 2)
-        known[name] = (tuple(x for x in flags.split(",") if x), Path(out))
+        name, out, extra_flags = e.split("=", 2)
+        known[name] = (tuple(x for x in extra_flags.split(",") if x), Path(out))
     unknown = [n for n in only if n not in known]
     if unknown:
         raise click.BadParameter(f"unknown variants {unknown}; known: {list(known)}", param_hint="--only")

@@ -2,7 +2,7 @@
 
 Every layer of the paper routes to a *single* output capsule, where Sabour's softmax over the
 outputs is the constant 1: a plain sum that never routes. The couplings must therefore be
-normalised over the inputs, and how matters (measured, README "Our decisions"):
+normalised over the inputs, and how matters (measured, docs/decisions.md):
 
 - ``scaled`` [ours, default]: c_i = I * softmax_i(b). Uniform couplings give Sabour's sum, and
   agreement still moves weight between the inputs.

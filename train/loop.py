@@ -68,7 +68,7 @@ class TrainConfig:
 
 PROFILES = {
     "paper": TrainConfig(),
-    # CPU demo (~10 min on 2 cores for the embedded dataset): Capsule_1 (the map of the current step)
+    # CPU demo (the embedded dataset: 48 min on one shared core, less alone): Capsule_1 (the map of the current step)
     # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs, and 14
     # epochs beat 10. The [ours] options were chosen on real recordings (docs/real-data.md: drone
     # recordings of 4 intersections and roundabouts, val ADE/FDE@6s, 4 epochs, seed 0):
@@ -76,7 +76,7 @@ PROFILES = {
     #   constant velocity, and best.pt's first candidate): 2.54 / 6.19 -> 2.45 / 6.13, ADE@1s 0.29 -> 0.12;
     # - no augmentation: D4 cost 2.45 -> 2.52 in the agent frame and 2.54 -> 2.88 in the global one
     #   (rotations alone 2.65): real streets are not symmetric, and a mirror is the other side of the road;
-    # - z standardised over the batch: the paper's z loses the map's spread (README, "Our decisions").
+    # - z standardised over the batch: the paper's z loses the map's spread (docs/decisions.md).
     "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=False,
                          model=ModelConfig(maps_of="last", z_norm="batch", prior="cv", frame="agent",
                                            decoder_init="zero")),

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.devkit.door import read_json
+from pipeline.devkit import door
 from pipeline.errors import CapsprepError
 from pipeline.store.atomic import write_text
 
@@ -62,7 +62,7 @@ def metrics_path(submission: Path) -> Path:
 
 
 def read_submission(submission: Path) -> list:
-    return read_json(Path(submission), "submission", ": write one with `capstrain predict`")
+    return door.read_json(Path(submission), "submission", ": write one with `capstrain predict`")
 
 
 class Scorer:
@@ -73,7 +73,6 @@ class Scorer:
     so that a bad file is refused in milliseconds."""
 
     def __init__(self, dataroot, version: str, split: str):
-        from pipeline.devkit import door
         from pipeline.splits import check_split
 
         check_split(version, split)
@@ -90,8 +89,6 @@ class Scorer:
         if self._config is None:
             from nuscenes.eval.prediction.config import load_prediction_config
             from nuscenes.prediction import PredictHelper
-
-            from pipeline.devkit import door
 
             t0 = time.perf_counter()
             self._helper = PredictHelper(door.open_nuscenes(self.dataroot, self.version))

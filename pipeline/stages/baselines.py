@@ -40,8 +40,8 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
         for name, model in models.items():
             preds[name][k] = model(entry).prediction[0] - origin[k]
     parquet.write_table(path, "baselines", {"F": grp.attrs["dims"]["F"]},
-                      {"entry": index.entry.tolist(), "row": index.row.to_numpy(), **preds},
-                      {"stage": "baselines", "split": split, "store_id": store_id})
+                        {"entry": index.entry.tolist(), "row": index.row.to_numpy(), **preds},
+                        {"stage": "baselines", "split": split, "store_id": store_id})
     return {"split": split, "written": len(index), "path": path, "elapsed": time.perf_counter() - t0}
 
 

@@ -36,7 +36,7 @@ def input_representation(dataroot, version: str, cfg: RasterConfig, map_names):
     """The devkit's InputRepresentation and PredictHelper, built once per process.
 
     `StaticLayerRasterizer.__init__` loads all four nuScenes maps; a dataset with fewer map files
-    would fail there, so its loader is handed the maps the samples use (loaded through `nusc.py`,
+    would fail there, so its loader is handed the maps the samples use (loaded through `devkit/door.py`,
     which turns a broken map file into one line). Everything else is the devkit's, unchanged, except
     that each map builds a polygon once: `extract_polygon` turns a polygon token into a new shapely
     Polygon from its node records on every call, and the lane query alone calls it for every lane of
@@ -122,7 +122,7 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
     rgrp, index = open_store(out, split)
     dataset.claim(out, dataroot, version)
     inputs_hash = parquet.file_digest(extra={"config": cfg.to_dict(), "code": __version__,
-                                           "render": rgrp.attrs["inputs_hash"], "render_id": rgrp.attrs["store_id"]})
+                                             "render": rgrp.attrs["inputs_hash"], "render_id": rgrp.attrs["store_id"]})
     final, partial = layout.store(out, "raster", split), layout.store_partial(out, "raster", split)
     idx_path = layout.store_index(out, "raster", split)
     if shards.check_final(final, idx_path, inputs_hash, overwrite, "raster"):
@@ -161,8 +161,8 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
     grp.attrs.update({"complete": True})
     tmp_index = idx_path.with_name(f".{idx_path.name}.partial")
     parquet.write_table(tmp_index, "render_index", {}, {c: index[c].to_numpy() for c in index.columns},
-                      {"stage": "raster", "split": split, "store_id": grp.attrs["store_id"],
-                       "render_store_id": rgrp.attrs["store_id"], "inputs_hash": inputs_hash})
+                        {"stage": "raster", "split": split, "store_id": grp.attrs["store_id"],
+                         "render_store_id": rgrp.attrs["store_id"], "inputs_hash": inputs_hash})
     shards.swap_in(partial, final, tmp_index, idx_path)
     return {"split": split, "written": written, "complete": True, "path": final, "samples": n, "size": size,
             "bytes": shards.du(final), "elapsed": time.perf_counter() - t0}

@@ -217,8 +217,8 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
            "map_issue": [MAP_ISSUES[c] for c in issue]}
     tmp_index = index.with_name(f".{index.name}.partial")
     parquet.write_table(tmp_index, "render_index", {}, idx, {"stage": "render", "split": split,
-                                                           "store_id": grp.attrs["store_id"],
-                                                           "inputs_hash": inputs_hash})
+                                                             "store_id": grp.attrs["store_id"],
+                                                             "inputs_hash": inputs_hash})
     shards.swap_in(partial, final, tmp_index, index)
     counts = {c: int((issue == i).sum()) for i, c in enumerate(MAP_ISSUES) if c}
     return {"split": split, "written": rendered, "complete": True, "path": final, "samples": n,
