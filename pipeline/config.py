@@ -35,6 +35,10 @@ class SynthConfig:
     junction_half: float = 12.0  # half side of an intersection box (m)
     lane_record_length: float = 25.0  # straights are split into lane records of about this length
     annotate_radius: float = 75.0  # objects are annotated within this distance of the ego car
+    # The sensor rig (12 channels). Real nuScenes has about 5 camera, 6 radar and 9 lidar sweeps between key
+    # frames; one of each keeps the dataroot small while every channel has key frames, sweeps and ego poses.
+    sweeps_per_sample: int = 1
+    sensor_files: bool = True  # placeholder files (hard links to one per modality) under every filename
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

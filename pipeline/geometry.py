@@ -9,6 +9,8 @@ offsets (no quaternions), checked against the devkit's functions in the tests.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -34,6 +36,11 @@ def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     """Yaw of (w, x, y, z) quaternions: heading of the rotated x axis, as the devkit's quaternion_yaw."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def quaternion_from_yaw(yaw: float) -> list[float]:
+    """The (w, x, y, z) rotation about +z of a nuScenes record, rounded as the embedded tables store it."""
+    return [round(math.cos(yaw / 2), 8), 0.0, 0.0, round(math.sin(yaw / 2), 8)]
 
 
 def unwrap_yaw(yaw: np.ndarray) -> np.ndarray:

@@ -66,18 +66,22 @@ def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
                      attrs, source="raster")
 
 
-def read_inputs(grp, source: str, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(inputs, states, targets) of rows lo:hi: layers [n, T, 5, P, P] and states [n, T, 5], or the devkit's
-    images [n, 3, H, W] and [velocity, acceleration, heading change rate, yaw] [n, 4]."""
+    images [n, 3, H, W] and [velocity, acceleration, heading change rate, yaw] [n, 4]. images=False reads
+    no pixels (inputs: [n, 0]): the layers are ~99 % of what a shard holds."""
     # One read per shard. zarr decodes inner chunks one at a time by default; batches of 16
     # make a shard read ~3x faster (measured: 0.24 s -> 0.07 s for 256 samples).
     with zarr.config.set({"codec_pipeline.batch_size": 16, "async.concurrency": 64}):
-        if source == "raster":
+        if not images:
+            x = np.zeros((hi - lo, 0), np.uint8)
+        elif source == "raster":
             x = readers.read_rows(grp, "raster", lo, hi)
             s = np.concatenate([readers.read_rows(grp, "agent_state", lo, hi),
                                 readers.read_rows(grp, "origin", lo, hi)[:, 2:3]], 1).astype(np.float32)
             return x, s, readers.read_rows(grp, "target", lo, hi)
-        x = read_rows(grp, "layers", lo, hi)
+        if images:
+            x = read_rows(grp, "layers", lo, hi)
     return x, read_rows(grp, "states", lo, hi), read_rows(grp, "target", lo, hi)
 
 
@@ -92,11 +96,13 @@ class ShardStream(IterableDataset):
         of `augment.GROUPS` ("d4", "rotations"), True for "d4", False for none.
     :param ranks: (rank, world size) of a distributed run: shards are dealt over rank x DataLoader
         worker, so every sample is yielded exactly once per epoch over all of them.
+    :param images: False reads no layers / images (each sample's is an empty [0] tensor): for a model
+        that reads none, such as states only.
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
                  rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool | str = False,
-                 ranks: tuple[int, int] = (0, 1)):
+                 ranks: tuple[int, int] = (0, 1), images: bool = True):
         self.path, self.s = data.path, data.shard_samples
         self.rows = np.asarray(data.rows if rows is None else rows)
         self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)
@@ -110,7 +116,7 @@ class ShardStream(IterableDataset):
         if augment and self.source != "render":
             raise CapsprepError("augmentation turns north-up chunks and global-axes states; the devkit's raster "
                                 "is heading-up: train MTP / CoverNet with --no-augment")
-        self.epoch = 0
+        self.epoch, self.images = 0, images
         self.centre = (centre_index(data.attrs["extent_m"], data.attrs["px_per_m"], data.attrs["out_px"])
                        if self.source == "render" else None)
         self.shards = np.unique(self.rows // self.s)
@@ -149,11 +155,15 @@ class ShardStream(IterableDataset):
             sel = np.flatnonzero(keep[lo:hi])
             if len(sel) == 0:
                 continue
-            L, S, Y = read_inputs(grp, self.source, lo, hi)
+            L, S, Y = read_inputs(grp, self.source, lo, hi, self.images)
             for k in sel:
                 lk, sk, yk = L[k], S[k], Y[k]
-                if self.augment:
-                    lk, sk, yk = augment_module.apply(int(aug_rng.integers(self.augment)), lk, sk, yk, self.centre)
+                if self.augment:  # the same draws with or without images: a states-only run is the same run
+                    g = int(aug_rng.integers(self.augment))
+                    if self.images:
+                        lk, sk, yk = augment_module.apply(g, lk, sk, yk, self.centre)
+                    else:
+                        _, sk, yk = augment_module.apply(g, np.zeros((1, 1, 2, 2), np.uint8), sk, yk)
                 sk = ((sk - self.mean) / self.std).astype(np.float32)
                 item = (lo + int(k), torch.from_numpy(lk), torch.from_numpy(sk), torch.from_numpy(yk))
                 if not self.shuffle or self.buffer <= 0:

@@ -21,7 +21,7 @@ from .data import ShardStream, SplitData, loader
 from .distributed import World, gather, local_batch, setup, wrap
 from .health import dead_reason, format_health, measure, no_gradient
 from .metrics import ade_fde
-from .model import ModelConfig, get_model
+from .model import ModelConfig, get_model, reads_images
 from .modes import multimodal_loss
 from .splits import resolve as resolve_splits
 
@@ -320,7 +320,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     if cfg.model.name == "covernet":
         model.set_trajectory_set(trajectory_set(cfg.model))
     train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
-                               ranks=(world.rank, world.size),
+                               ranks=(world.rank, world.size), images=reads_images(cfg.model),
                                rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
     if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
         model.set_standardisation(train_stream.mean, train_stream.std, centre=train_stream.centre,
@@ -355,7 +355,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
     val_rows = _subset(val_data, cfg.max_val_samples, cfg.seed)
     val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size),
-                             rows=val_rows)
+                             rows=val_rows, images=reads_images(cfg.model))
     val_true = targets_of(val_data, val_rows)
     # The health probe is part of validation: at most 64 of the rows validated on (the first 64 by default).
     probe = tuple(t.to(world.device) for t in health_batch(val_data, 64, val_rows))

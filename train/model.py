@@ -321,6 +321,13 @@ def store_of(cfg: ModelConfig) -> str:
     return MODELS[cfg.name].store
 
 
+def reads_images(cfg: ModelConfig) -> bool:
+    """Whether the model reads its store's pixels (our layers, or the devkit's images): a stream for one that
+    reads none (states only) reads no pixels."""
+    cls = MODELS[cfg.name]
+    return cls.reads_layers or cls.store == "raster"
+
+
 def get_model(cfg: ModelConfig) -> nn.Module:
     if cfg.name not in MODELS:
         raise ValueError(f"model must be one of {', '.join(MODELS)}; got {cfg.name!r}")

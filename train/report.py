@@ -14,7 +14,7 @@ from pipeline.store.readers import read_baselines
 from .data import ShardStream, load_split
 from .loop import check_layers, load_model, predict, predict_modes, targets_of
 from .metrics import HORIZONS_S, ade_fde
-from .model import store_of
+from .model import reads_images, store_of
 from .splits import check_report_split, dataset_splits, run_record
 
 NAMES = {"capsule": "Capsule (ours)", "states": "States only (no map)", "resnet50": "ResNet-50 encoder",
@@ -44,7 +44,7 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
         raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
                             f"the model with those of {trained_on['computed_on']}: rerun `capsprep states --split "
                             f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
-    stream = ShardStream(data, buffer=0, shuffle=False)
+    stream = ShardStream(data, buffer=0, shuffle=False, images=reads_images(cfg.model))
     if modes:
         rows, *preds = predict_modes(model, stream, batch_size, min_ade=min_ade)
         return split, data, cfg, rows, tuple(preds)

@@ -32,18 +32,53 @@ def check_dataroot(dataroot: Path, version: str) -> None:
         raise CapsprepError(f"{vdir} lacks tables: {', '.join(missing)}")
 
 
-def open_nuscenes(dataroot: Path, version: str):
-    """The devkit's NuScenes, loaded quietly; malformed tables become a CapsprepError."""
-    check_dataroot(dataroot, version)
+# What no stage reads: the sensor rig's records. In v1.0-trainval they are 2.6 M sample_data and as many
+# ego poses, most of the devkit's load time and memory; every stage works from annotations, scenes and logs.
+SENSOR_TABLES = ("sample_data", "ego_pose", "calibrated_sensor", "sensor")
+_OPENED: dict[tuple, object] = {}  # one devkit object per (dataroot, version, tables on disk) per process
+
+
+def _table_stamp(vdir: Path) -> tuple:
+    return tuple((t, st.st_mtime_ns, st.st_size) for t in TABLES for st in [(vdir / f"{t}.json").stat()])
+
+
+def _without_sensors():
     from nuscenes import NuScenes
 
+    class NuScenesWithoutSensors(NuScenes):
+        """The devkit's NuScenes, its own loading and indexing, with the sensor tables left empty: the
+        devkit has no option for it, so its table loader is overridden for those four names only."""
+
+        def __load_table__(self, table_name):
+            if table_name in SENSOR_TABLES:
+                return []
+            return super().__load_table__(table_name)
+
+    return NuScenesWithoutSensors
+
+
+def open_nuscenes(dataroot: Path, version: str, sensors: bool = False):
+    """The devkit's NuScenes, loaded quietly; malformed tables become a CapsprepError.
+
+    sensors=False (every stage): sample_data, ego_pose, calibrated_sensor and sensor stay empty. Opened
+    once per process for the same tables on disk, so stages run in one process share the load."""
+    check_dataroot(dataroot, version)
+    key = (str(Path(dataroot).resolve()), version, sensors, _table_stamp(Path(dataroot) / version))
+    if key in _OPENED:
+        return _OPENED[key]
+    from nuscenes import NuScenes
+
+    cls = NuScenes if sensors else _without_sensors()
     try:
         with contextlib.redirect_stdout(io.StringIO()):
-            return NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+            nusc = cls(version=version, dataroot=str(dataroot), verbose=False)
     except json.JSONDecodeError as e:
         raise CapsprepError(f"a table in {Path(dataroot) / version} is not valid JSON: {e}") from None
     except (AssertionError, KeyError, TypeError, ValueError) as e:
         raise CapsprepError(f"the devkit could not load {Path(dataroot) / version}: {type(e).__name__}: {e}") from None
+    _OPENED.clear()  # keep one: a process moves from dataset to dataset (tests), never back and forth
+    _OPENED[key] = nusc
+    return nusc
 
 
 def read_json(path: Path, what: str, missing_hint: str = ""):

@@ -354,7 +354,7 @@ def _holes(geom: Polygon | MultiPolygon) -> list[Polygon]:
 
 
 def default_specs(city: bool = False) -> list[MapSpec]:
-    """The two mapped locations of the embedded dataset (the other two are written empty)."""
+    """The two locations the embedded scenes drive on (the other two maps: `map_only_specs`)."""
     if city:
         # ~16 x 16 junctions at 110 m: thousands of lane records, like the real nuScenes maps.
         xs = tuple(100.0 + 110.0 * i for i in range(16))
@@ -368,3 +368,12 @@ def default_specs(city: bool = False) -> list[MapSpec]:
                        (20.0, 50.0, 30.0, 35.0), drive_on_left=True, carpark_blocks=(1,),
                        bends=(-8.0, 0.0, 12.0, -11.0, 6.0, 0.0, 9.0, -13.0))
     return [boston, onenorth]
+
+
+def map_only_specs() -> list[MapSpec]:
+    """The two nuScenes maps no embedded scene drives on: small but whole networks (lanes, connectors,
+    walkways), so that every map file is a usable map to any tool that loads all four."""
+    return [MapSpec("singapore-hollandvillage", (100.0, 230.0, 360.0), (100.0, 240.0), (20.0, 30.0, 25.0, 35.0),
+                    drive_on_left=True, bends=(6.0, -5.0, 0.0)),
+            MapSpec("singapore-queenstown", (100.0, 240.0, 400.0), (100.0, 230.0), (25.0, 20.0, 30.0, 40.0),
+                    drive_on_left=True, carpark_blocks=(1,), bends=(0.0, 8.0, -6.0))]

@@ -17,7 +17,9 @@ from nuscenes.utils.splits import create_splits_scenes, mini_train, mini_val
 
 from pipeline.config import SynthConfig
 from pipeline.devkit.door import MAP_NAMES
-from pipeline.synth.roads import RoadNetwork, build_network, default_specs, lane_polygon
+from pipeline.geometry import quaternion_from_yaw
+from pipeline.synth import sensors
+from pipeline.synth.roads import RoadNetwork, build_network, default_specs, lane_polygon, map_only_specs
 from pipeline.synth.traffic import (
     Track,
     ghost_cars,
@@ -101,16 +103,13 @@ def split_of(name: str, mini: bool = False) -> list[str]:
     return out
 
 
-def quaternion_from_yaw(yaw: float) -> list[float]:
-    return [round(math.cos(yaw / 2), 8), 0.0, 0.0, round(math.sin(yaw / 2), 8)]
-
-
 @dataclass
 class Tables:
     t: dict[str, list] = field(default_factory=lambda: {name: [] for name in (
         "attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
         "sample_annotation", "sample_data", "scene", "sensor", "visibility")})
     entries: dict[str, list[str]] = field(default_factory=dict)  # scene name -> challenge entries
+    files: list[tuple[str, str]] = field(default_factory=list)  # sample_data filename, modality
 
 
 def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, log: dict,
@@ -148,6 +147,11 @@ def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, l
         "name": name, "description": f"embedded synthetic scene {idx} on {log['location']}"})
 
     ego_xy, _ = sample_track(ego, times)
+    # The rig draws from its own generators, so the tables above are the same with or without it.
+    tables.files += sensors.scene_records(
+        tables.t, Tokens([cfg.seed, 3, idx]), refs["sensor"], log["logfile"], sample_tokens, stamps,
+        lambda us: sample_track(ego, (us - start_us) / 1e6), cfg.sweeps_per_sample,
+        np.random.default_rng([cfg.seed, 3000 + idx]))
     entries = []
     for tr in tracks:
         xy, yaw = sample_track(tr, times)
@@ -310,16 +314,6 @@ def _edge(p: np.ndarray, q: np.ndarray, width: float) -> list[tuple[float, float
     return [tuple(p + n), tuple(p - n)]
 
 
-def empty_map() -> dict:
-    out = {"version": "1.3", "canvas_edge": [100.0, 100.0]}
-    for key in ("polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
-                "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
-                "traffic_light", "lane_connector"):
-        out[key] = []
-    out["arcline_path_3"], out["connectivity"] = {}, {}
-    return out
-
-
 def semantic_prior_png(net: RoadNetwork, px_per_m: float = 0.5) -> bytes:
     """The small raster the `map` table points at (the devkit requires the file to exist)."""
     h, w = int(net.canvas[1] * px_per_m), int(net.canvas[0] * px_per_m)
@@ -353,6 +347,8 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
         t = tok()
         refs["attribute"][name] = t
         tables.t["attribute"].append({"token": t, "name": name, "description": name.replace(".", " ")})
+    refs["sensor"] = sensors.sensor_records(Tokens([cfg.seed, 3]))
+    tables.t["sensor"] = refs["sensor"]
     for level, desc in VISIBILITY:
         tables.t["visibility"].append({"token": level, "level": desc, "description": f"visibility {desc}"})
 
@@ -384,11 +380,18 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
     (out / "maps" / "prediction").mkdir(parents=True, exist_ok=True)
     for name, rows in tables.t.items():
         _dump(out / version / f"{name}.json", rows)
+    if cfg.sensor_files:
+        shared = sensors.placeholders(out)
+        for folder in {str(Path(name).parent) for name, _ in tables.files}:
+            (out / folder).mkdir(parents=True, exist_ok=True)
+        for name, modality in tables.files:
+            sensors.link(shared[modality], out / name)
     for rec, spec in zip(tables.t["map"], specs):
         (out / rec["filename"]).write_bytes(semantic_prior_png(nets[spec.name]))
+    nets.update({s.name: build_network(s) for s in map_only_specs()})
     for i, name in enumerate(MAP_NAMES):
-        obj = map_json(nets[name], Tokens([cfg.seed, 2, i]), cfg.lane_record_length) if name in nets else empty_map()
-        _dump(out / "maps" / "expansion" / f"{name}.json", obj)
+        _dump(out / "maps" / "expansion" / f"{name}.json", map_json(nets[name], Tokens([cfg.seed, 2, i]),
+                                                                    cfg.lane_record_length))
     _dump(out / "maps" / "prediction" / "prediction_scenes.json", tables.entries)
     (out / "SYNTH.json").write_text(json.dumps({"generator": "capsprep synth", "config": cfg.to_dict()},
                                                indent=2, sort_keys=True))
