@@ -186,6 +186,20 @@ def test_a_map_without_a_layer_is_a_clear_error(maps):
         build_map_index(NoWalkway(), ("walkway",))
 
 
+def test_a_broken_map_json_stops_render_with_one_line_and_keeps_the_store(processed, synth_root, tmp_path):
+    out = tmp_path / "out"
+    shutil.copytree(processed / "states", out / "states")
+    root = tmp_path / "root"
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("samples", "sweeps"))
+    run_render(root, out, "mini_val", RenderConfig(), progress=False)
+    before = open_store(out, "mini_val")[0]["layers"][:]
+    for name in ("boston-seaport", "singapore-onenorth"):  # whichever map the split is on
+        (root / "maps" / "expansion" / f"{name}.json").write_text('{"version": "1.3"')
+    with pytest.raises(CapsprepError, match="not valid JSON"):
+        run_render(root, out, "mini_val", RenderConfig(), overwrite=True, progress=False)
+    np.testing.assert_array_equal(open_store(out, "mini_val")[0]["layers"][:], before)
+
+
 def test_map_json_missing_is_a_clear_error(tmp_path):
     with pytest.raises(CapsprepError, match="missing"):
         door.open_map(tmp_path, "boston-seaport")

@@ -220,7 +220,6 @@ def test_per_entry_problems_become_skip_reasons(tiny_root, tmp_path):
     (lambda r: shutil.rmtree(r / "v1.0-trainval"), "no version folder"),
     (lambda r: (r / "maps/prediction/prediction_scenes.json").write_text("{not json"), "not valid JSON"),
     (lambda r: (r / "maps/prediction/prediction_scenes.json").unlink(), "is missing"),
-    (lambda r: (r / "maps/expansion/boston-seaport.json").write_text('{"version": "1.3"'), "not valid JSON"),
     (lambda r: (r / "v1.0-trainval/scene.json").unlink(), "lacks tables"),
 ])
 def test_whole_run_problems_are_one_clear_error_and_write_nothing(tiny_root, tmp_path, breakage, message):

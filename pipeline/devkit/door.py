@@ -91,16 +91,6 @@ def read_json(path: Path, what: str, missing_hint: str = ""):
         raise CapsprepError(f"{what} {path} is not valid JSON: {e}") from None
 
 
-def check_map_json(dataroot: Path, map_name: str) -> None:
-    """Parse a map-expansion file and check the layers we use exist (cheaper than loading the map)."""
-    path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
-    obj = read_json(path, "map expansion file", " (map expansion pack v1.3)")
-    need = ("version", "polygon", "node", "drivable_area", "road_segment", "lane", "walkway")
-    missing = [k for k in need if k not in obj]
-    if missing:
-        raise CapsprepError(f"map expansion file {path} lacks {', '.join(missing)} (needs the v1.3 schema)")
-
-
 def challenge_entries(split: str, dataroot: Path) -> list[str]:
     """`get_prediction_challenge_split`, after checking that the split file exists and parses."""
     path = Path(dataroot) / "maps" / "prediction" / "prediction_scenes.json"

@@ -41,7 +41,12 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
 
     how = (str(Path(dataroot).resolve()), cfg.map_layers, cfg.map_source, cfg.px_per_m,
            str(out) if cfg.map_source == "raster" else None)
-    todo = [n for n in names if _MAPS.get(n, (None,))[0] != how]
+
+    def stamp(name: str) -> tuple:  # a map file edited since it was loaded is loaded again
+        path = map_cache.map_file(dataroot, name)
+        return (*how, *((path.stat().st_mtime_ns, path.stat().st_size) if path.is_file() else ()))
+
+    todo = [n for n in names if _MAPS.get(n, (None,))[0] != stamp(n)]
     if not todo:
         return
     t0 = time.perf_counter()
@@ -52,7 +57,7 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
             m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress, build=build)
         else:
             m = build_map_index(door.open_map(Path(dataroot), name), cfg.map_layers)
-        _MAPS[name] = (how, m)
+        _MAPS[name] = (stamp(name), m)
     if progress:
         print(f" {time.perf_counter() - t0:.1f} s", flush=True)
 

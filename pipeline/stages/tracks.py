@@ -104,8 +104,6 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     for sc in nusc.scene:
         scene_of[sc["token"]] = sc
         map_of[sc["token"]] = nusc.get("log", sc["log_token"])["location"]
-    for name in sorted(set(map_of.values())):
-        door.check_map_json(dataroot, name)
     sample_scene = {s["token"]: s["scene_token"] for s in nusc.sample}
     cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
 
