@@ -45,7 +45,10 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
     mr = map_cache.open_map_raster(dataroot, out, name, LAYERS, 3.0, progress=False)
     build = time.perf_counter() - t0
     mi = build_map_index(nmap, LAYERS)
+    cold = _time(lambda c: crop_chunk(mr.pixels, mr.lattice, c, 10.0), centres, repeat=1)  # tiles decoded now
     ours = _time(lambda c: crop_chunk(mr.pixels, mr.lattice, c, 10.0), centres)
+    raw = np.asarray(mr.pixels)  # the reference: the same map as one raw in-memory array (the cache before v2)
+    ref_raw = _time(lambda c: crop_chunk(raw, mr.lattice, c, 10.0), centres)
     poly = _time(lambda c: render_chunk([mi.query(layer, c, 11.0) for layer in LAYERS], c, 0.0, (0.0, 0.0),
                                         10.0, 3.0, 60), centres[:200], repeat=1)
     n_ref = max(5, min(len(centres), int(3.0 / max(poly * 40, 1e-3))))
@@ -63,8 +66,11 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
           f"{poly * 1e3:5.2f} ms ({poly / ours:4.1f}x) | get_map_mask {ref * 1e3:7.2f} ms ({ref / ours:6.0f}x; "
           f"target >= 1000x on the city map) | IoU vs get_map_mask "
           + " ".join(f"{layer.split('_')[0]} {v:.3f}" for layer, v in zip(LAYERS, iou)))
+    stored = sum(p.stat().st_size for p in mr.pixels.array.store.root.rglob("*") if p.is_file())
     print(f"map cache     {label:<26} {mr.lattice.height}x{mr.lattice.width} px x {len(LAYERS)} layers, "
-          f"{mr.pixels.nbytes / 1e6:.0f} MB | built in {build:.1f} s")
+          f"{stored / 1e6:.2f} MB in tiles against {raw.nbytes / 1e6:.0f} MB raw ({raw.nbytes / stored:.0f}x "
+          f"smaller) | crop from tiles {ours * 1e3:5.3f} ms (first pass {cold * 1e3:5.3f}) against the raw "
+          f"array {ref_raw * 1e3:5.3f} ms: {ours / ref_raw:4.2f}x (target <= 1.2) | built in {build:.1f} s")
     return {"ms": ours * 1e3, "iou": iou}
 
 

@@ -112,7 +112,7 @@ def test_a_map_built_in_small_tiles_equals_one_built_in_one_tile(synth_root, cac
     tiled = map_cache.open_map_raster(synth_root, tmp_path, "boston-seaport", LAYERS, 3.0, progress=False)
     whole = rasters["boston-seaport"]
     assert tiled.lattice == whole.lattice
-    diff = (tiled.pixels > 127) != (whole.pixels > 127)
+    diff = (np.asarray(tiled.pixels) > 127) != (np.asarray(whole.pixels) > 127)
     assert diff.mean() < 1e-5, diff.sum()  # fillPoly walks clipped sloped edges from other starts: a few pixels
 
 
@@ -130,14 +130,14 @@ def test_the_cache_is_reused_and_rebuilt_for_another_map_file_or_resolution(synt
     assert (out / "map_cache" / files[0]).stat().st_mtime_ns == stamp  # not rebuilt
     np.testing.assert_array_equal(first.pixels, again.pixels)
     other = map_cache.open_map_raster(root, out, "singapore-onenorth", LAYERS, 2.0, progress=False)
-    assert other.lattice.ppm == 2.0 and len(list((out / "map_cache").glob("*.npy"))) == 2  # both kept
+    assert other.lattice.ppm == 2.0 and len(list((out / "map_cache").glob("*.zarr"))) == 2  # both kept
     # Another map file (an edit: one polygon moved): another key; the old 3 px/m cache is stale, removed.
     path = root / "maps" / "expansion" / "singapore-onenorth.json"
     obj = json.loads(path.read_text())
     obj["node"][0]["x"] += 5.0
     path.write_text(json.dumps(obj))
     moved = map_cache.open_map_raster(root, out, "singapore-onenorth", LAYERS, 3.0, progress=False)
-    names = sorted(p.name for p in (out / "map_cache").glob("*.npy"))
+    names = sorted(p.name for p in (out / "map_cache").glob("*.zarr"))
     assert len(names) == 2 and files[1] not in names  # the 2 px/m one and the new 3 px/m one
     assert moved.lattice.ppm == 3.0
     assert capsys.readouterr().err == ""  # a new key is not damage: no note
@@ -148,16 +148,17 @@ def test_a_damaged_cache_is_rebuilt_with_a_note_never_read(synth_root, tmp_path,
     good = map_cache.open_map_raster(synth_root, tmp_path, "singapore-onenorth", LAYERS, 3.0, progress=False)
     want = np.array(good.pixels)
     del good
-    npy = next((tmp_path / "map_cache").glob("*.npy"))
-    data = bytearray(npy.read_bytes())
+    store = next((tmp_path / "map_cache").glob("*.zarr"))
+    shard = max((p for p in store.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    data = bytearray(shard.read_bytes())
     if damage == "truncate":
-        npy.write_bytes(bytes(data[: len(data) // 2]))
+        shard.write_bytes(bytes(data[: len(data) // 2]))
     else:
         data[len(data) // 2 + 7] ^= 0xFF
-        npy.write_bytes(bytes(data))
+        shard.write_bytes(bytes(data))
     again = map_cache.open_map_raster(synth_root, tmp_path, "singapore-onenorth", LAYERS, 3.0, progress=False)
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "rebuilding" in err[0] and npy.name in err[0]
+    assert len(err) == 1 and "rebuilding" in err[0] and store.name in err[0]
     np.testing.assert_array_equal(again.pixels, want)
 
 
@@ -182,3 +183,22 @@ def test_a_raster_render_agrees_with_the_polygons_render(processed, synth_root, 
     assert (ia.map_issue == ib.map_issue).mean() >= 0.98
     for name in ("states", "target", "origin", "history_len"):
         np.testing.assert_array_equal(zarr.open_group(a.store_path, mode="r")[name][:], b[name][:])
+
+
+def test_the_cache_is_compressed_tiles_and_crops_read_the_same_as_the_raw_raster(cached):
+    out, rasters = cached
+    mr = rasters["boston-seaport"]
+    store = next((out / "map_cache").glob("boston-seaport-*.zarr"))
+    meta = json.loads(store.with_suffix(".json").read_text())
+    assert meta["bytes"] * 50 < meta["raw_bytes"]  # measured ~300x on the embedded maps
+    raw = np.asarray(mr.pixels)
+    assert raw.shape == mr.pixels.shape and raw.max() == 255
+    rng = np.random.default_rng(0)
+    w, h = mr.canvas
+    for _ in range(40):
+        c, yaw = (float(rng.uniform(0, w)), float(rng.uniform(0, h))), float(rng.uniform(-3, 3))
+        for angle in (0.0, yaw):
+            np.testing.assert_array_equal(crop_chunk(mr.pixels, mr.lattice, c, 10.0, angle),
+                                          crop_chunk(raw, mr.lattice, c, 10.0, angle))
+    window = mr.pixels[250:530, 700:1030]  # across tile borders
+    np.testing.assert_array_equal(window, raw[250:530, 700:1030])

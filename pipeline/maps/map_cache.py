@@ -1,13 +1,14 @@
 """Per-map raster cache: each map's layers drawn once on a global lattice, then every chunk is a crop.
 
-`OUT/map_cache/<map>-<key>.npy` holds one map's layers as [H, W, L] uint8 (0 / 255, a `.npy` that
-is memory-mapped, so forked render workers and Dask workers on one machine share its pages), and
-`<map>-<key>.json` beside it says what it is: the lattice, the canvas, the layers, the map file's
-sha256, the resolution and the code version, which make the key, and a CRC32 of the `.npy`.
-The sidecar is written last, by rename, so a cache without one does not exist. Stale (another key)
-caches are never read; a damaged one (short, or its CRC differs) is rebuilt with a one-line note.
+`OUT/map_cache/<map>-<key>.zarr` holds one map's layers as [H, W, L] uint8 coverage in zstd-compressed
+512 x 512 tiles (`tiles.py`: ~300x smaller than the raw raster; a crop decodes only the tiles under it,
+kept decoded in a bounded per-process cache), and `<map>-<key>.json` beside it says what it is: the
+lattice, the canvas, the layers, the map file's sha256, the resolution and the code version, which make
+the key, and a CRC32 of the store's files. The sidecar is written last, by rename, so a cache without
+one does not exist. Stale (another key) caches are never read; a damaged one (short, or its CRC
+differs) is rebuilt with a one-line note.
 
-A map is drawn in square tiles into the memory-mapped file: no allocation is bigger than a tile.
+A map is drawn in square tiles of TILE_PX, each written as whole shards: no allocation is bigger than a tile.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 import zlib
@@ -25,23 +27,24 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import CapsprepError, located
+from pipeline.maps import tiles
 from pipeline.maps.raster import Lattice, rasterise_tile
 from pipeline.store import layout
 
 # Bumped whenever the raster convention or the build changes: old caches then miss and are rebuilt.
-CACHE_VERSION = 1
-TILE_PX = 2048  # 4 MB per layer tile
+CACHE_VERSION = 2  # 2: compressed tiles (1: a raw memory-mapped .store, ~300x the size)
+TILE_PX = tiles.SHARD  # drawn a shard at a time: 4 MB per layer
 
 
 @dataclass
 class MapRaster:
-    """One map's layers as a read-only [H, W, L] array (memory-mapped) on `lattice`."""
+    """One map's layers as a read-only [H, W, L] uint8 raster (compressed tiles) on `lattice`."""
 
     name: str
     layers: tuple[str, ...]
     lattice: Lattice
     canvas: tuple[float, float]  # map extent (width, height) in metres, from canvas_edge
-    pixels: np.ndarray
+    pixels: tiles.TiledLayers  # [rows, cols] slices give [h, w, L] uint8 windows
 
     def inside_extent(self, xy: np.ndarray) -> np.ndarray:
         return (xy[..., 0] >= 0) & (xy[..., 1] >= 0) & (xy[..., 0] <= self.canvas[0]) & (xy[..., 1] <= self.canvas[1])
@@ -64,19 +67,30 @@ def cache_key(map_sha: str, layers: tuple[str, ...], ppm: float) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _crc32(path: Path) -> int:
+def _files(store: Path) -> list[Path]:
+    return sorted(p for p in store.rglob("*") if p.is_file()) if store.is_dir() else []
+
+
+def _crc32(store: Path) -> int:
+    """One CRC32 over the store's files (names and contents), in a fixed order."""
     crc = 0
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 24), b""):
-            crc = zlib.crc32(block, crc)
+    for p in _files(store):
+        crc = zlib.crc32(str(p.relative_to(store)).encode(), crc)
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 24), b""):
+                crc = zlib.crc32(block, crc)
     return crc
 
 
+def _bytes(store: Path) -> int:
+    return sum(p.stat().st_size for p in _files(store))
+
+
 def _paths(cache: Path, name: str, key: str) -> tuple[Path, Path]:
-    return cache / f"{name}-{key}.npy", cache / f"{name}-{key}.json"
+    return cache / f"{name}-{key}.zarr", cache / f"{name}-{key}.json"
 
 
-def _check(npy: Path, side: Path, key: str) -> tuple[dict | None, str]:
+def _check(store: Path, side: Path, key: str) -> tuple[dict | None, str]:
     """(sidecar, "") when the cache is whole, else (None, why it is not)."""
     if not side.is_file():
         return None, "missing"
@@ -86,15 +100,15 @@ def _check(npy: Path, side: Path, key: str) -> tuple[dict | None, str]:
         return None, "its sidecar is unreadable"
     if meta.get("key") != key:
         return None, "it was made from another map file, layer set, resolution or code version"
-    if not npy.is_file() or npy.stat().st_size != meta.get("bytes"):
-        return None, f"{npy.name} is cut short or missing"
-    if _crc32(npy) != meta.get("crc32"):
-        return None, f"{npy.name} does not match its checksum"
+    if not store.is_dir() or _bytes(store) != meta.get("bytes"):
+        return None, f"{store.name} is cut short or missing"
+    if _crc32(store) != meta.get("crc32"):
+        return None, f"{store.name} does not match its checksum"
     return meta, ""
 
 
-def build(nmap, layers: tuple[str, ...], ppm: float, npy: Path, progress: bool = True) -> dict:
-    """Draw every layer of `nmap` on one lattice, tile by tile, into `npy` (a fresh file)."""
+def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool = True) -> dict:
+    """Draw every layer of `nmap` on one lattice, tile by tile, into the tiled store `store` (a fresh path)."""
     import shapely
     from shapely.geometry import box
 
@@ -111,22 +125,24 @@ def build(nmap, layers: tuple[str, ...], ppm: float, npy: Path, progress: bool =
     bounds = (min(0.0, b[0]), min(0.0, b[1]), max(canvas[0], b[2]), max(canvas[1], b[3]))
     lat = Lattice.covering(bounds, ppm)
     trees = {layer: (shapely.STRtree(ps), [polygon_rings(p) for p in ps]) for layer, ps in polys.items()}
-    out = np.lib.format.open_memmap(npy, mode="w+", dtype=np.uint8, shape=(lat.height, lat.width, len(layers)))
-    tiles = [(r, c) for r in range(0, lat.height, TILE_PX) for c in range(0, lat.width, TILE_PX)]
+    out = tiles.create(store, lat.height, lat.width, len(layers))
+    todo = [(r, c) for r in range(0, lat.height, TILE_PX) for c in range(0, lat.width, TILE_PX)]
     from tqdm import tqdm
 
-    for r0, c0 in tqdm(tiles, desc=f"map raster {nmap.map_name}", unit="tile", disable=not progress or None,
+    for r0, c0 in tqdm(todo, desc=f"map raster {nmap.map_name}", unit="tile", disable=not progress or None,
                        leave=False):
         h, w = min(TILE_PX, lat.height - r0), min(TILE_PX, lat.width - c0)
         x0, y1 = (lat.col0 + c0) / ppm, (lat.row0 - r0) / ppm
         near = box(x0 - 1 / ppm, y1 - (TILE_PX + 1) / ppm, x0 + (TILE_PX + 1) / ppm, y1 + 1 / ppm)
+        block = None
         for i, layer in enumerate(layers):
             tree, rings = trees[layer]
             hit = np.sort(tree.query(near))
             if len(hit):
-                out[r0:r0 + h, c0:c0 + w, i] = rasterise_tile([rings[k] for k in hit], lat, r0, c0, TILE_PX)[:h, :w]
-    out.flush()
-    del out
+                block = np.zeros((h, w, len(layers)), np.uint8) if block is None else block
+                block[:, :, i] = rasterise_tile([rings[k] for k in hit], lat, r0, c0, TILE_PX)[:h, :w]
+        if block is not None:  # an empty tile is never written: it reads as the fill value, 0
+            out[r0:r0 + h, c0:c0 + w] = block
     return {"lattice": [lat.ppm, lat.col0, lat.row0, lat.height, lat.width], "canvas": list(canvas)}
 
 
@@ -141,21 +157,21 @@ def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: floa
     cache = layout.map_cache(out)
     src = map_file(dataroot, name)
     key = cache_key(file_sha256(src), tuple(layers), ppm)
-    npy, side = _paths(cache, name, key)
-    meta, why = _check(npy, side, key)
+    store, side = _paths(cache, name, key)
+    meta, why = _check(store, side, key)
     if meta is None and not build:
         import socket
 
-        raise CapsprepError(f"worker {socket.gethostname()}: map cache {npy} is {why}: the workers must see the "
+        raise CapsprepError(f"worker {socket.gethostname()}: map cache {store} is {why}: the workers must see the "
                             f"output folder at the same path (a shared filesystem)")
     if meta is None:
         if why != "missing":
-            print(f"map cache {npy}: {why}; rebuilding it", file=sys.stderr, flush=True)
+            print(f"map cache {store}: {why}; rebuilding it", file=sys.stderr, flush=True)
         meta = _rebuild(dataroot, cache, name, key, layers, ppm, src, progress, open_map)
     lat = Lattice(*meta["lattice"][:1], *(int(v) for v in meta["lattice"][1:]))
-    pixels = np.load(npy, mmap_mode="r").view(np.ndarray)  # the mapping stays alive through .base
+    pixels = tiles.TiledLayers(store)
     if pixels.shape != (lat.height, lat.width, len(layers)):
-        raise CapsprepError(f"map cache {npy} has shape {pixels.shape}, its sidecar says otherwise: delete it")
+        raise CapsprepError(f"map cache {store} has shape {pixels.shape}, its sidecar says otherwise: delete it")
     return MapRaster(name, tuple(layers), lat, tuple(meta["canvas"]), pixels)
 
 
@@ -169,7 +185,8 @@ def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float) -> N
             meta = {"layers": layers, "px_per_m": ppm}
         if side.stem != f"{name}-{key}" and meta.get("layers") == layers and meta.get("px_per_m") == ppm:
             side.unlink(missing_ok=True)
-            side.with_suffix(".npy").unlink(missing_ok=True)
+            side.with_suffix(".store").unlink(missing_ok=True)  # a cache of version 1
+            shutil.rmtree(side.with_suffix(".zarr"), ignore_errors=True)
 
 
 def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src: Path, progress: bool,
@@ -177,27 +194,30 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
     if open_map is None:
         from pipeline.devkit.door import open_map
     t0 = time.perf_counter()
-    npy, side = _paths(cache, name, key)
-    tmp = npy.with_name(f".{npy.name}.tmp-{os.getpid()}")
+    store, side = _paths(cache, name, key)
+    tmp = store.with_name(f".{store.name}.tmp-{os.getpid()}")
     try:
         cache.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
         nmap = open_map(Path(dataroot), name)
         meta = build(nmap, tuple(layers), ppm, tmp, progress)
         meta.update({"key": key, "map": name, "map_file": str(src), "map_sha256": file_sha256(src),
                      "layers": list(layers), "px_per_m": ppm, "cache_version": CACHE_VERSION,
-                     "code_version": __version__, "bytes": tmp.stat().st_size, "crc32": _crc32(tmp),
+                     "code_version": __version__, "bytes": _bytes(tmp), "crc32": _crc32(tmp),
+                     "raw_bytes": int(np.prod(meta["lattice"][3:]) * len(layers)),
                      "seconds": round(time.perf_counter() - t0, 3)})
-        os.replace(tmp, npy)
+        shutil.rmtree(store, ignore_errors=True)  # a damaged store under this key
+        os.replace(tmp, store)
         tmp_side = side.with_name(f".{side.name}.tmp-{os.getpid()}")
         tmp_side.write_text(json.dumps(meta, indent=1))
         os.replace(tmp_side, side)  # the sidecar, last, is what makes the cache exist
     except OSError as e:
-        raise located(e, npy) from e
+        raise located(e, store) from e
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        shutil.rmtree(tmp, ignore_errors=True)
     _prune(cache, name, key, list(layers), ppm)
     if progress:  # on its own line, after the stage's "loading maps ..."
         print(f"\nmap raster {name}: {meta['lattice'][3]}x{meta['lattice'][4]} px x {len(layers)} layers, "
-              f"{meta['bytes'] / 1e6:.0f} MB, {meta['seconds']:.1f} s -> {npy}", flush=True)
+              f"{meta['bytes'] / 1e6:.2f} MB ({meta['raw_bytes'] / 1e6:.0f} MB raw), {meta['seconds']:.1f} s "
+              f"-> {store}", flush=True)
     return meta

@@ -1,0 +1,76 @@
+"""A map's layers as compressed tiles: small on disk, and a crop decodes only the tiles under it.
+
+The layers are mostly empty or full (91 % and 8 % of the embedded maps' pixels), so zstd packs a
+512 x 512 tile of 4 layers (1 MB) into a few kB: ~300x smaller than the raw raster.
+`TiledLayers` answers a 2-D slice as the [h, w, L] uint8 window a raw array would, from a bounded
+cache of decoded tiles (zarr's per-read overhead, ~4 ms, is paid once per tile, not per crop).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+
+import numpy as np
+import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+
+# Pixels per side of a compressed tile (zarr chunk). A 20 m chunk (63 px) lies in one 512 tile 77 % of the
+# time (57 % at 256): crops from tiles then cost what crops from a raw array do (`make bench`).
+TILE = 512
+SHARD = 2048  # tiles are grouped in shard files of this side: one file per 64 tiles, written whole
+CACHE_TILES = 128  # decoded tiles kept per process: 128 MB at 4 layers, ~2 km x 2 km of map at 3 px/m
+
+
+def create(path, height: int, width: int, layers: int, level: int = 3):
+    """An empty tiled array (fill 0) at `path`, a checksum on every tile."""
+    return zarr.create_array(str(path), shape=(height, width, layers), dtype="uint8", chunks=(TILE, TILE, layers),
+                             shards=(SHARD, SHARD, layers), compressors=[ZstdCodec(level=level), Crc32cCodec()],
+                             fill_value=0)
+
+
+class TiledLayers:
+    """A read-only [H, W, L] uint8 raster in compressed tiles; index it with two slices (a window inside one
+    tile comes back as a view of the decoded tile: read it, never write it)."""
+
+    def __init__(self, path, cache_tiles: int = CACHE_TILES):
+        self.array = zarr.open_array(str(path), mode="r")
+        self.shape = tuple(self.array.shape)
+        self.dtype = np.dtype(np.uint8)
+        self.cache_tiles = cache_tiles
+        self._tiles: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+
+    def _tile(self, i: int, j: int) -> np.ndarray:
+        t = self._tiles.get((i, j))
+        if t is None:
+            t = self.array[i * TILE:(i + 1) * TILE, j * TILE:(j + 1) * TILE]
+            t.flags.writeable = False
+            self._tiles[(i, j)] = t
+            if len(self._tiles) > self.cache_tiles:
+                self._tiles.popitem(last=False)
+        else:
+            self._tiles.move_to_end((i, j))
+        return t
+
+    def __getitem__(self, key) -> np.ndarray:
+        rows, cols = key if isinstance(key, tuple) else (key, slice(None))
+        if not (isinstance(rows, slice) and isinstance(cols, slice)) or rows.step not in (None, 1) \
+                or cols.step not in (None, 1):
+            raise TypeError("TiledLayers takes [rows, cols] slices")
+        r0, r1, _ = rows.indices(self.shape[0])
+        c0, c1, _ = cols.indices(self.shape[1])
+        r1, c1 = max(r0, r1), max(c0, c1)
+        i, j = r0 // TILE, c0 // TILE
+        if r1 > r0 and c1 > c0 and (r1 - 1) // TILE == i and (c1 - 1) // TILE == j:  # within one tile (most crops)
+            return self._tile(i, j)[r0 - i * TILE:r1 - i * TILE, c0 - j * TILE:c1 - j * TILE]
+        out = np.empty((r1 - r0, c1 - c0, self.shape[2]), np.uint8)
+        for i in range(r0 // TILE, (r1 - 1) // TILE + 1 if r1 > r0 else r0 // TILE):
+            for j in range(c0 // TILE, (c1 - 1) // TILE + 1 if c1 > c0 else c0 // TILE):
+                t = self._tile(i, j)
+                y0, y1 = max(r0, i * TILE), min(r1, (i + 1) * TILE)
+                x0, x1 = max(c0, j * TILE), min(c1, (j + 1) * TILE)
+                out[y0 - r0:y1 - r0, x0 - c0:x1 - c0] = t[y0 - i * TILE:y1 - i * TILE, x0 - j * TILE:x1 - j * TILE]
+        return out
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[:, :]
+        return out if dtype is None else out.astype(dtype)
