@@ -29,7 +29,7 @@ export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
 export CAPSPREP_VERSION := $(VERSION)
 export CAPSPREP_OUT := $(abspath $(OUT))
 
-.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench ablate lint clean
+.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench bench-peers ablate lint clean
 
 install: $(STAMP)
 $(STAMP): pyproject.toml
@@ -38,9 +38,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 ifeq ($(IS_EMBEDDED),1)
-# The embedded nuScenes-format dataset (skipped when it is already there).
-synth: $(DATAROOT)/$(VERSION)/scene.json
-$(DATAROOT)/$(VERSION)/scene.json: | $(STAMP)
+# The embedded nuScenes-format dataset (skipped when it is there and its generator has not changed since;
+# a new one keeps every table the stages read, so their outputs stay up to date).
+synth: $(DATAROOT)/SYNTH.json
+$(DATAROOT)/SYNTH.json: $(wildcard pipeline/synth/*.py) | $(STAMP)
 	$(BIN)/capsprep synth $(DATAROOT) --overwrite
 else
 synth: | $(STAMP)
@@ -103,6 +104,18 @@ test-slow: $(STAMP)
 
 bench: preprocess
 	$(BIN)/python -m bench.run
+
+# capsprep beside trajdata 1.4.0 (bench/peers.py), which lives in its own venv with its own pins
+# (numpy < 2, zarr 2): never in the project's. Not part of `make test`.
+PEERS := .venv-peers
+PEERS_PINS := torch==2.13.0 trajdata==1.4.0 nuscenes-devkit==1.2.0 'numpy<2' 'zarr<3' pandas==2.2.3 pyarrow==18.1.0
+$(PEERS)/.installed:
+	@$(PY) -m venv $(PEERS) && $(PEERS)/bin/pip install -q --disable-pip-version-check $(PEERS_PINS) \
+	  > $(PEERS)/install.log 2>&1 || { echo "bench-peers: trajdata 1.4.0 could not be installed into $(PEERS)" \
+	  "(see $(PEERS)/install.log)" >&2; exit 1; }
+	@touch $@
+bench-peers: synth $(PEERS)/.installed
+	$(BIN)/python -m bench.peers --dataroot $(DATAROOT) --version $(VERSION) --peers-python $(PEERS)/bin/python
 
 # Every [ours] default of the quick profile switched on and off (bench/ablate.py) on this dataset,
 # scored on the test split beside the physics baselines: runs/DATASET/ablate/ablation.md. Resumes.
