@@ -13,8 +13,8 @@ import torch
 import zarr
 
 from train.data import ShardStream, collate, load_split, loader
-from train.loop import loss_fn
 from train.model import ModelConfig, PrimaryCapsules, UnfusedPrimaryCapsules, get_model
+from train.modes import loss_fn
 
 
 def _loader_rate(stream, workers: int, batch: int = 64) -> float:

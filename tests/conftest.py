@@ -202,8 +202,9 @@ def overfit_16(stores):
     import torch
 
     from train.data import load_split
-    from train.loop import health_batch, loss_fn
+    from train.loop import health_batch
     from train.model import ModelConfig, get_model
+    from train.modes import loss_fn
 
     cache = {}
 

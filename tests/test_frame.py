@@ -94,11 +94,11 @@ def test_with_a_silent_decoder_the_agent_frame_model_is_exactly_constant_velocit
 def test_every_input_and_block_of_the_agent_frame_model_matters(stores):
     from train.data import load_split
     from train.health import blocks, map_effect, measure
-    from train.loop import health_batch, loss_fn
+    from train.loop import health_batch
 
     layers, states, target = health_batch(load_split(stores, "train"), 16)
     model = _agent_model("capsule").train()
-    h = measure(model, layers, states, target, lambda p, t: loss_fn(p, t, 1.0, 1.0))
+    h = measure(model, layers, states, target)
     assert set(h["grad_norm"]) == set(blocks(model)) and all(v > 1e-6 for v in h["grad_norm"].values())
     assert map_effect(model, layers, states) > 1e-4
     model.eval()

@@ -14,7 +14,7 @@ import torch
 from pipeline.errors import CapsprepError
 from train.data import load_split
 from train.health import blocks, dead_reason, map_effect, measure, no_gradient
-from train.loop import PROFILES, fit, health_batch, loss_fn
+from train.loop import PROFILES, fit, health_batch
 from train.model import CapsulePredictor, ModelConfig, get_model
 
 
@@ -34,7 +34,7 @@ def few(batch):
 def _health(routing: str, batch, maps_of: str = "last", name: str = "capsule") -> dict:
     torch.manual_seed(0)
     model = get_model(ModelConfig(name=name, maps_of=maps_of, routing=routing))
-    return measure(model, *batch, lambda p, t: loss_fn(p, t, 1.0, 1.0))
+    return measure(model, *batch)
 
 
 @pytest.mark.parametrize("routing", ["scaled", "outputs", "maxmin"])
@@ -69,7 +69,7 @@ def test_measuring_health_leaves_batch_norm_statistics_untouched(few):
     torch.manual_seed(0)
     model = get_model(ModelConfig(name="resnet50", z_norm="batch")).train()
     before = {k: v.clone() for k, v in model.named_buffers()}
-    measure(model, *few, lambda p, t: loss_fn(p, t, 1.0, 1.0))
+    measure(model, *few)
     assert all(torch.equal(before[k], v) for k, v in model.named_buffers())  # the val batch teaches nothing
 
 

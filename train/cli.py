@@ -11,7 +11,7 @@ from pipeline.config import DEFAULT_OUT, SPLITS
 from pipeline.errors import run_cli
 
 from .capsules import ROUTINGS
-from .model import MODELS, store_of
+from .model import MODELS, store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs (env CAPSPREP_OUT).")
@@ -136,7 +136,7 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
 
 def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path | None):
     """CoverNet's trajectory set (its file, epsilon and size) into the model config; refused for other models."""
-    if model.name != "covernet":
+    if not uses_trajectory_set(model):
         if epsilon is not None or trajectory_set is not None:
             raise click.UsageError("--epsilon / --trajectory-set are CoverNet's: pass --model covernet")
         return model
@@ -221,9 +221,9 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
     if health:
         from .data import load_split
         from .health import dead_reason, format_health, measure
-        from .loop import health_batch, loss_fn
+        from .loop import health_batch
 
-        rec = measure(model, *health_batch(load_split(out, split)), lambda p, t: loss_fn(p, t, 1.0, 1.0))
+        rec = measure(model, *health_batch(load_split(out, split)))
         state = "trained (" + str(run_dir) + ")" if run_dir else f"at init (routing {model_cfg.routing})"
         click.echo(f"health {state}, {rec['batch']} samples of {split}:\n" + format_health(rec))
         reason = dead_reason(rec)

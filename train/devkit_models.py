@@ -42,8 +42,11 @@ def to_global(local: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
 class DevkitPredictor(nn.Module):
     """Common shell: the devkit network in `self.net`, agent frame inside, global axes outside."""
 
+    # The protocol of model.py's StatesPredictor (the registry there mirrors these before the devkit loads).
     reads_layers = False  # not our 5 layers: the devkit's RGB raster
     store = "raster"
+    can_start_at_cv = False
+    uses_trajectory_set = False
 
     def __init__(self, cfg):
         super().__init__()
@@ -63,6 +66,9 @@ class DevkitPredictor(nn.Module):
 
     def set_standardisation(self, *args, **kwargs) -> None:
         """The devkit feeds its state vector raw: nothing to set."""
+
+    def prepare(self) -> None:
+        """Nothing to build before training (CoverNet: its trajectory set)."""
 
     def forward(self, images: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """The most likely trajectory, global-axes offsets [B, tau, 2]."""
@@ -91,7 +97,9 @@ class MTPPredictor(DevkitPredictor):
         logits = out[:, -k:] if self.training else out[:, -k:].clamp_min(1e-12).log()
         return to_global(trajs, yaw), logits
 
-    def training_loss(self, images: torch.Tensor, states: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def training_loss(self, images: torch.Tensor, states: torch.Tensor, target: torch.Tensor, alpha: float = 1.0,
+                      beta: float = 1.0) -> torch.Tensor:
+        """The devkit's MTPLoss (the paper's J weights do not apply)."""
         asv, yaw = self._split(states)
         return self.loss_fn(self.net(images, asv), to_agent(target, yaw)[:, None])
 
@@ -108,6 +116,19 @@ class CoverNetPredictor(DevkitPredictor):
         self.net = CoverNet(ResNetBackbone("resnet50"), cfg.modes, input_shape=_SIZING_SHAPE)
         self.register_buffer("lattice", torch.zeros(cfg.modes, cfg.future_steps, 2))
 
+    uses_trajectory_set = True
+
+    def prepare(self) -> None:
+        """The trajectory set from the file the config names, checked to be the size the config says."""
+        from pipeline.errors import CapsprepError
+        from pipeline.store.readers import load_set
+
+        members = load_set(self.cfg.trajectory_set, self.cfg.future_steps)
+        if len(members) != self.cfg.modes:
+            raise CapsprepError(f"{self.cfg.trajectory_set} now holds {len(members)} trajectories, the run's config "
+                                f"{self.cfg.modes}: it was rebuilt since; start a new --run-dir")
+        self.set_trajectory_set(members)
+
     def set_trajectory_set(self, members) -> None:
         members = torch.as_tensor(members, dtype=torch.float32)
         if members.shape != self.lattice.shape:
@@ -121,7 +142,9 @@ class CoverNetPredictor(DevkitPredictor):
         trajs = self.lattice.unsqueeze(0).expand(logits.shape[0], -1, -1, -1)
         return to_global(trajs, yaw), logits
 
-    def training_loss(self, images: torch.Tensor, states: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def training_loss(self, images: torch.Tensor, states: torch.Tensor, target: torch.Tensor, alpha: float = 1.0,
+                      beta: float = 1.0) -> torch.Tensor:
+        """The devkit's ConstantLatticeLoss."""
         from nuscenes.prediction.models.covernet import ConstantLatticeLoss
 
         asv, yaw = self._split(states)

@@ -21,20 +21,9 @@ def _norm(grads: list[torch.Tensor | None]) -> float:
     return float(torch.cat(grads).norm()) if grads else 0.0
 
 
-def _grads(m: nn.Module) -> list[torch.Tensor | None]:
-    return [p.grad for p in m.parameters()]
-
-
 def blocks(model: nn.Module) -> dict[str, list[torch.Tensor | None]]:
-    """The gradients of each named block, in the order data flows through the blocks."""
-    if hasattr(model, "grad_blocks"):  # the devkit's networks name their own
-        return model.grad_blocks()
-    out: dict[str, list] = {}
-    enc = getattr(model, "encoder", None)
-    if enc is not None:
-        out.update(enc.grad_blocks())
-    out.update(state_encoder=_grads(model.state_encoder), lstm=_grads(model.lstm), decoder=_grads(model.decoder))
-    return out
+    """The gradients of each named block, in the order data flows through the blocks (the model names them)."""
+    return model.grad_blocks()
 
 
 def _moved(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, other_maps: torch.Tensor) -> float:
@@ -66,29 +55,22 @@ def map_swap_effect(model: nn.Module, layers: torch.Tensor, states: torch.Tensor
 
 
 def measure(model: nn.Module, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,
-            loss_fn) -> dict:
+            weights: tuple[float, float] = (1.0, 1.0)) -> dict:
     """Health figures of `model` on one batch (layers in [0, 1]). Leaves the model's gradients zeroed and
     its buffers as they were: the batch is the validation split's, and a batch norm's running statistics
     must never learn from it."""
     rec: dict = {"batch": int(states.shape[0])}
     buffers = {k: v.clone() for k, v in model.state_dict().items() if k in dict(model.named_buffers())}
-    enc = getattr(model, "encoder", None)
-    if enc is not None:
+    if model.reads_layers:
         with torch.no_grad():
-            maps = model.current_maps(layers, states)
-            if hasattr(enc, "parts"):  # capsules: their lengths too
-                prim, layer_caps, z = enc.parts(maps)
-                rec.update(primary_len=float(prim.norm(dim=-1).mean()),
-                           layer_caps_len=[round(float(x), 6) for x in layer_caps.norm(dim=-1).mean(0)])
-            else:
-                z = enc(maps)
+            inside, z = model.encode_parts(model.current_maps(layers, states))
+        rec.update(inside)
         rec.update(z_norm=float(z.norm(dim=-1).mean()), z_spread=float((z - z.mean(0)).norm(dim=-1).mean()))
         rec["map_effect_m"] = map_effect(model, layers, states)
         rec["map_swap_m"] = map_swap_effect(model, layers, states)
     model.zero_grad(set_to_none=True)
-    # a model with its own training loss (MTP, CoverNet) is measured on it: CoverNet's argmax has no gradient
-    loss = model.training_loss(layers, states, target) if hasattr(model, "training_loss") else \
-        loss_fn(model(layers, states), target)
+    # measured on the training loss (MTP, CoverNet: the devkit's; CoverNet's argmax has no gradient)
+    loss = model.training_loss(layers, states, target, *weights)
     loss.backward()
     rec["grad_norm"] = {name: _norm(grads) for name, grads in blocks(model).items()}
     model.zero_grad(set_to_none=True)

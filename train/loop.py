@@ -21,8 +21,7 @@ from .data import ShardStream, SplitData, loader
 from .distributed import World, gather, local_batch, setup, wrap
 from .health import dead_reason, format_health, measure, no_gradient
 from .metrics import ade_fde
-from .model import ModelConfig, get_model, reads_images
-from .modes import multimodal_loss
+from .model import ModelConfig, get_model, reads_images, starts_at_constant_velocity
 from .splits import resolve as resolve_splits
 
 
@@ -97,20 +96,11 @@ def config_from_dict(d: dict) -> TrainConfig:
     return TrainConfig(**d)
 
 
-def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: float, beta: float) -> torch.Tensor:
-    err = pred - target
-    return alpha * err.abs().mean() + beta * (err * err).mean()
-
-
-def batch_loss(model, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor, cfg: TrainConfig):
-    """J of the prediction; with several modes, J of the best mode plus its classification (modes.py);
-    MTP and CoverNet: the devkit's own losses."""
-    if hasattr(model, "training_loss"):
-        return model.training_loss(layers, states, target)
-    if model.cfg.modes == 1:
-        return loss_fn(model(layers, states), target, cfg.alpha, cfg.beta)
-    trajs, logits = model.forward_modes(layers, states)
-    return multimodal_loss(trajs, logits, target, cfg.alpha, cfg.beta)
+def batch_loss(model, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,
+               cfg: TrainConfig | None = None):
+    """The model's training loss with the run's J weights, 1 and 1 without a run (MTP and CoverNet: the
+    devkit's own losses)."""
+    return model.training_loss(layers, states, target, *((1.0, 1.0) if cfg is None else (cfg.alpha, cfg.beta)))
 
 
 def _subset(data: SplitData, n: int | None, seed: int, fraction: float = 1.0) -> np.ndarray:
@@ -216,11 +206,6 @@ def health_batch(data: SplitData, n: int = 64, rows: np.ndarray | None = None) -
     return layers.float() / 255.0, states, target
 
 
-def starts_at_constant_velocity(m: ModelConfig) -> bool:
-    """A zero decoder on the cv prior: the untrained model predicts constant velocity exactly."""
-    return m.prior == "cv" and m.decoder_init == "zero" and m.name in ("capsule", "resnet50", "states")
-
-
 def _validate(model, stream: ShardStream, true: np.ndarray, cfg: TrainConfig, world: World):
     """ADE / FDE at 1-6 s of the model on the selection split; every rank scores all of it."""
     rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), cfg.workers)
@@ -229,7 +214,7 @@ def _validate(model, stream: ShardStream, true: np.ndarray, cfg: TrainConfig, wo
 
 
 def _health(model, probe, cfg: TrainConfig, when: str, progress: bool) -> dict:
-    rec = measure(model, *probe, lambda p, t: loss_fn(p, t, cfg.alpha, cfg.beta))
+    rec = measure(model, *probe, (cfg.alpha, cfg.beta))
     if progress:
         print(f"health {when}:\n  " + format_health(rec).replace("\n", "\n  "), flush=True)
     return rec
@@ -317,8 +302,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     model = get_model(cfg.model)
     for data in (train_data, val_data):
         check_layers(model, data, cfg.model)
-    if cfg.model.name == "covernet":
-        model.set_trajectory_set(trajectory_set(cfg.model))
+    model.prepare()
     train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
                                ranks=(world.rank, world.size), images=reads_images(cfg.model),
                                rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
@@ -448,17 +432,6 @@ def load_model(path: Path):
                f"(maps of {cfg.model.maps_of}): it was copied or edited; retrain with `capstrain fit`")
         raise CapsprepError(msg) from None
     return model, cfg
-
-
-def trajectory_set(cfg: ModelConfig) -> np.ndarray:
-    """CoverNet's trajectory set, from the file the config names, checked to be the size the config says."""
-    from pipeline.store.readers import load_set
-
-    members = load_set(cfg.trajectory_set, cfg.future_steps)
-    if len(members) != cfg.modes:
-        raise CapsprepError(f"{cfg.trajectory_set} now holds {len(members)} trajectories, the run's config "
-                            f"{cfg.modes}: it was rebuilt since; start a new --run-dir")
-    return members
 
 
 def check_layers(model, data: SplitData, cfg: ModelConfig) -> None:

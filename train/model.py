@@ -16,6 +16,10 @@ from torch import nn
 
 from .capsules import ROUTINGS, RoutingCapsules, squash
 from .frame import agent_states, heading_up, rotate_xy
+from .modes import loss_fn, multimodal_loss
+
+# The models of the registry (MODELS, at the end): configs are checked against it before the classes exist.
+MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,21 @@ class ModelConfig:
     # epsilon it was built at; modes = its size). Unused by the other models.
     trajectory_set: str = ""
     epsilon: float = 0.0
+
+    def __post_init__(self):
+        """Every model's options, checked once, here (a model only reads its own)."""
+        checks = (("name", self.name, MODEL_NAMES), ("maps_of", self.maps_of, ("all", "last")),
+                  ("routing", self.routing, ROUTINGS), ("z_norm", self.z_norm, ("none", "batch")),
+                  ("prior", self.prior, ("none", "cv")), ("frame", self.frame, ("global", "agent")),
+                  ("decoder_init", self.decoder_init, ("default", "zero")))
+        for what, value, allowed in checks:
+            if value not in allowed:
+                kind = "model" if what == "name" else what
+                raise ValueError(f"{kind} must be one of {', '.join(allowed)}; got {value!r}")
+        if self.modes < 1:
+            raise ValueError(f"modes must be >= 1, got {self.modes}")
+        if not 0 <= self.map_dropout < 1:
+            raise ValueError(f"map_dropout must be in [0, 1), got {self.map_dropout!r}")
 
 
 class PrimaryCapsules(nn.Module):
@@ -154,26 +173,22 @@ class StatesPredictor(nn.Module):
     The paper's network without its map encoder (the LSTM sees only the state features).
     """
 
-    reads_layers = False
+    # The protocol every model follows (the devkit's MTP and CoverNet too, devkit_models.py): the trainer asks
+    # these, never a model's name or attributes.
+    reads_layers = False  # reads our 5 layers (a map model)
     store = "render"  # the store the model reads: render (our layers) or raster (the devkit's images)
+    can_start_at_cv = True  # with the cv prior and a zero decoder, the untrained model is constant velocity
+    uses_trajectory_set = False  # CoverNet: a fixed set built from the training data (`prepare`)
 
     def __init__(self, cfg: ModelConfig = ModelConfig(name="states"), map_features: int = 0):
         super().__init__()
         self.cfg = cfg
         self.state_encoder = nn.Sequential(nn.Linear(5, cfg.hidden), nn.ELU())
         self.lstm = nn.LSTM(map_features + cfg.hidden, cfg.hidden, batch_first=True)
-        if cfg.modes < 1:
-            raise ValueError(f"modes must be >= 1, got {cfg.modes}")
         self.decoder = nn.Linear(cfg.hidden, cfg.modes * 2 * cfg.future_steps + (cfg.modes if cfg.modes > 1 else 0))
-        if cfg.decoder_init not in ("default", "zero"):
-            raise ValueError(f"decoder_init must be 'default' or 'zero', got {cfg.decoder_init!r}")
         if cfg.decoder_init == "zero":
             nn.init.zeros_(self.decoder.weight)
             nn.init.zeros_(self.decoder.bias)
-        if cfg.prior not in ("none", "cv"):
-            raise ValueError(f"prior must be 'none' or 'cv', got {cfg.prior!r}")
-        if cfg.frame not in ("global", "agent"):
-            raise ValueError(f"frame must be 'global' or 'agent', got {cfg.frame!r}")
         if cfg.prior == "cv" or cfg.frame == "agent":  # both need raw states
             self.register_buffer("state_mean", torch.zeros(5))
             self.register_buffer("state_std", torch.ones(5))
@@ -188,7 +203,7 @@ class StatesPredictor(nn.Module):
         """The statistics the states arrive standardised with (the prior and the agent frame need raw
         states). The agent frame also takes the training split's raw states [N, T, 5], to standardise
         its own features with, and the chunks' (row, col) centre."""
-        if hasattr(self, "state_mean"):
+        if self.cfg.prior == "cv" or self.cfg.frame == "agent":  # the buffers exist
             self.state_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
             self.state_std.copy_(torch.as_tensor(std, dtype=torch.float32))
         if self.cfg.frame == "agent":
@@ -198,6 +213,30 @@ class StatesPredictor(nn.Module):
             self.frame_mean.copy_(f.mean((0, 1)))
             self.frame_std.copy_(f.std((0, 1)).clamp_min(1e-3))
             self.chunk_centre.copy_(torch.as_tensor(centre, dtype=torch.float32))
+
+    def prepare(self) -> None:
+        """Whatever the model builds from files before training (CoverNet: its trajectory set)."""
+
+    def backbone(self) -> nn.Module | None:
+        """The part Table I counts as the backbone (none without a map encoder)."""
+        return None
+
+    def grad_blocks(self) -> dict[str, list]:
+        """The gradients of each named block, in the order data flows through them (the health probe's)."""
+        def grads(m: nn.Module) -> list:
+            return [p.grad for p in m.parameters()]
+
+        out = self.encoder.grad_blocks() if self.reads_layers else {}
+        return {**out, "state_encoder": grads(self.state_encoder), "lstm": grads(self.lstm),
+                "decoder": grads(self.decoder)}
+
+    def training_loss(self, layers: torch.Tensor | None, states: torch.Tensor, target: torch.Tensor,
+                      alpha: float = 1.0, beta: float = 1.0) -> torch.Tensor:
+        """J of the prediction; with several modes, J of the best mode plus its classification (modes.py)."""
+        if self.cfg.modes == 1:
+            return loss_fn(self(layers, states), target, alpha, beta)
+        trajs, logits = self.forward_modes(layers, states)
+        return multimodal_loss(trajs, logits, target, alpha, beta)
 
     def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor | None:
         return None
@@ -248,12 +287,6 @@ class MapPredictor(StatesPredictor):
     reads_layers = True
 
     def __init__(self, cfg: ModelConfig, encoder: nn.Module):
-        if cfg.maps_of not in ("all", "last"):
-            raise ValueError(f"maps_of must be 'all' or 'last', got {cfg.maps_of!r}")
-        if cfg.z_norm not in ("none", "batch"):
-            raise ValueError(f"z_norm must be 'none' or 'batch', got {cfg.z_norm!r}")
-        if not 0 <= cfg.map_dropout < 1:
-            raise ValueError(f"map_dropout must be in [0, 1), got {cfg.map_dropout!r}")
         super().__init__(cfg, map_features=cfg.hidden)
         self.encoder = encoder
         self.z_norm = nn.BatchNorm1d(cfg.hidden, affine=False) if cfg.z_norm == "batch" else nn.Identity()
@@ -279,14 +312,21 @@ class MapPredictor(StatesPredictor):
         """The part Table I counts as the backbone."""
         return self.encoder
 
+    def encode_parts(self, maps: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        """(figures of the encoder's inside for the health probe, z) of the maps [B, 5, 64, 64]."""
+        return {}, self.encoder(maps)
+
 
 class CapsulePredictor(MapPredictor):
     """The paper's model: z_t from the capsule encoder."""
 
     def __init__(self, cfg: ModelConfig = ModelConfig()):
-        if cfg.routing not in ROUTINGS:
-            raise ValueError(f"routing must be one of {', '.join(ROUTINGS)}; got {cfg.routing!r}")
         super().__init__(cfg, CapsuleEncoder(cfg))
+
+    def encode_parts(self, maps: torch.Tensor) -> tuple[dict, torch.Tensor]:
+        prim, layer_caps, z = self.encoder.parts(maps)  # capsules: their lengths too
+        return {"primary_len": float(prim.norm(dim=-1).mean()),
+                "layer_caps_len": [round(float(x), 6) for x in layer_caps.norm(dim=-1).mean(0)]}, z
 
 
 class ResNetPredictor(MapPredictor):
@@ -301,19 +341,21 @@ class ResNetPredictor(MapPredictor):
         return self.encoder.backbone
 
 
-def _devkit(name: str):
+def _devkit(name: str, uses_set: bool = False):
+    """The devkit's models load the devkit only when built; their protocol attributes are known before."""
     def build(cfg: ModelConfig):
         from . import devkit_models
 
         return getattr(devkit_models, name)(cfg)
 
-    build.store = "raster"
+    build.store, build.reads_layers, build.can_start_at_cv, build.uses_trajectory_set = "raster", False, False, uses_set
     return build
 
 
 # Table II's MTP and CoverNet are the devkit's own (devkit_models.py), on the devkit's raster.
 MODELS = {"capsule": CapsulePredictor, "resnet50": ResNetPredictor, "states": StatesPredictor,
-          "mtp": _devkit("MTPPredictor"), "covernet": _devkit("CoverNetPredictor")}
+          "mtp": _devkit("MTPPredictor"), "covernet": _devkit("CoverNetPredictor", uses_set=True)}
+assert tuple(MODELS) == MODEL_NAMES
 
 
 def store_of(cfg: ModelConfig) -> str:
@@ -328,9 +370,16 @@ def reads_images(cfg: ModelConfig) -> bool:
     return cls.reads_layers or cls.store == "raster"
 
 
+def starts_at_constant_velocity(cfg: ModelConfig) -> bool:
+    """A zero decoder on the cv prior: the untrained model predicts constant velocity exactly."""
+    return MODELS[cfg.name].can_start_at_cv and cfg.prior == "cv" and cfg.decoder_init == "zero"
+
+
+def uses_trajectory_set(cfg: ModelConfig) -> bool:
+    return MODELS[cfg.name].uses_trajectory_set
+
+
 def get_model(cfg: ModelConfig) -> nn.Module:
-    if cfg.name not in MODELS:
-        raise ValueError(f"model must be one of {', '.join(MODELS)}; got {cfg.name!r}")
     return MODELS[cfg.name](cfg)
 
 
@@ -339,5 +388,5 @@ def parameter_counts(model: nn.Module) -> dict[str, int]:
         return sum(p.numel() for p in m.parameters())
 
     enc = getattr(model, "encoder", None)
-    backbone = n(model.backbone()) if hasattr(model, "backbone") else 0
+    backbone = n(model.backbone()) if model.backbone() is not None else 0
     return {"backbone": backbone, "encoder": n(enc) if enc is not None else backbone, "total": n(model)}

@@ -31,6 +31,12 @@ def best_mode(trajs: torch.Tensor, target: torch.Tensor, angle_deg: float = 5.0)
     return torch.where(within.any(1), masked.argmin(1), dist.argmin(1))
 
 
+def loss_fn(pred: torch.Tensor, target: torch.Tensor, alpha: float = 1.0, beta: float = 1.0) -> torch.Tensor:
+    """The paper's regression loss J = alpha MAE + beta MSE of one trajectory per sample."""
+    err = pred - target
+    return alpha * err.abs().mean() + beta * (err * err).mean()
+
+
 def multimodal_loss(trajs: torch.Tensor, logits: torch.Tensor, target: torch.Tensor, alpha: float, beta: float,
                     angle_deg: float = 5.0) -> torch.Tensor:
     """J on the best mode + cross-entropy of the logits [B, K] against it (trajs [B, K, F, 2])."""

@@ -30,7 +30,7 @@ from pipeline.store.readers import read_baselines
 
 from .data import load_split
 from .metrics import HORIZONS_S, ade_fde
-from .model import get_model, parameter_counts, store_of
+from .model import get_model, parameter_counts, store_of, uses_trajectory_set
 from .splits import dataset_splits
 
 BASELINES = {"const_vel_heading": "Const. vel. & heading (devkit)", "physics_oracle": "Physics oracle (devkit)"}
@@ -134,7 +134,7 @@ def row_config(row: Row, cfg: TablesConfig, out=None):
                                 decoder_init=row.decoder_init, modes=row.modes)
     if row.paper_network:
         model = dataclasses.replace(model, z_norm="none", prior="none")
-    if row.model == "covernet":
+    if uses_trajectory_set(model):
         from pipeline.store import layout
         from pipeline.store.readers import load_set
 
