@@ -4,8 +4,8 @@ Each sample gets `InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFaded
 exactly as the devkit makes it (agent-centred, heading-up, RGB), stored as [N, 3, H, W] uint8 in
 `raster/<split>.zarr`, beside the devkit's agent state vector (velocity, acceleration, heading change
 rate from `PredictHelper`). Rows are the render store's rows, in its order, with its flags: the
-raster store is written by the same shard writer (`shards.py`), so it is parallel, resumable and atomic
-like render, and its index is a copy of render's.
+raster store is written by the same shard-stage engine as render (`store/shard_stage.py`), so it is
+parallel, resumable and atomic like render, and its index is a copy of render's.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ import schemas
 from pipeline import __version__
 from pipeline.config import RasterConfig
 from pipeline.errors import CapsprepError
-from pipeline.store import dataset, layout, parquet, shards
+from pipeline.store import dataset, parquet, shard_stage, shards
+from pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("agent_state", "target", "origin", "issue", "raster")  # commit order: the images last
 _REP: dict = {}  # (dataroot, version, config) -> (InputRepresentation, PredictHelper), inherited by forks
@@ -123,10 +124,9 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
     dataset.claim(out, dataroot, version)
     inputs_hash = parquet.file_digest(extra={"config": cfg.to_dict(), "code": __version__,
                                              "render": rgrp.attrs["inputs_hash"], "render_id": rgrp.attrs["store_id"]})
-    final, partial = layout.store(out, "raster", split), layout.store_partial(out, "raster", split)
-    idx_path = layout.store_index(out, "raster", split)
-    if shards.check_final(final, idx_path, inputs_hash, overwrite, "raster"):
-        return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
+    stage = ShardStage("raster", Path(out), split, inputs_hash)
+    if stage.up_to_date(overwrite):
+        return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
     n = len(index)
     cols = {"instance": index.instance_token.to_numpy(), "sample": index.sample_token.to_numpy(),
             **{k: read_rows(rgrp, k, 0, n) for k in ("target", "origin", "issue")}}
@@ -138,7 +138,6 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
     size = rep.make_input_representation(cols["instance"][first], cols["sample"][first]).shape[:2]
 
     s = cfg.shard_samples
-    n_shards = (n + s - 1) // s
     attrs = {"schema": "raster_store", "schema_version": schemas.load_doc("raster_store")["version"],
              "code_version": __version__, "config": cfg.to_dict(), "resolution_m_per_px": cfg.resolution,
              "image_size": list(size), "split": split, "n": n, "shard_samples": s,
@@ -147,24 +146,21 @@ def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, worke
              "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
              "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
     f = int(rgrp.attrs["dims"]["F"])
-    shards.open_partial(partial, inputs_hash, overwrite, lambda p: _create_store(p, n, size, f, cfg, attrs))
-    done = shards.committed(partial, n_shards)
-    todo = [i for i in range(n_shards) if i not in done][:limit_shards]
-    tasks = [(i, i * s, {k: v[i * s:(i + 1) * s] for k, v in cols.items()}, partial, key) for i in todo]
-    total = sum(len(t[2]["issue"]) for t in tasks)
-    results = shards.run_tasks(_write_shard, tasks, workers, f"raster {split}", progress, total, lambda r: r[1])
-    written = sum(r[1] for r in results)
-    if len(shards.committed(partial, n_shards)) < n_shards:
-        return {"split": split, "written": written, "complete": False, "path": partial,
+
+    def index_of(grp) -> tuple[dict, dict]:  # the render store's rows, the raster store's identity
+        return ({c: index[c].to_numpy() for c in index.columns},
+                {"stage": "raster", "split": split, "store_id": grp.attrs["store_id"],
+                 "render_store_id": rgrp.attrs["store_id"]})
+
+    plan = Plan(n, s, lambda p: _create_store(p, n, size, f, cfg, attrs),
+                lambda i, lo, hi, partial: (i, lo, {k: v[lo:hi] for k, v in cols.items()}, partial, key),
+                _write_shard, lambda r: r[1], index_of)
+    res = shard_stage.run(stage, plan, workers, progress, overwrite, limit_shards)
+    written = sum(r[1] for r in res["results"])
+    if not res["complete"]:
+        return {"split": split, "written": written, "complete": False, "path": res["path"],
                 "elapsed": time.perf_counter() - t0}
-    grp = zarr.open_group(partial, mode="r+")
-    grp.attrs.update({"complete": True})
-    tmp_index = idx_path.with_name(f".{idx_path.name}.partial")
-    parquet.write_table(tmp_index, "render_index", {}, {c: index[c].to_numpy() for c in index.columns},
-                        {"stage": "raster", "split": split, "store_id": grp.attrs["store_id"],
-                         "render_store_id": rgrp.attrs["store_id"], "inputs_hash": inputs_hash})
-    shards.swap_in(partial, final, tmp_index, idx_path)
-    return {"split": split, "written": written, "complete": True, "path": final, "samples": n, "size": size,
-            "bytes": shards.du(final), "elapsed": time.perf_counter() - t0}
+    return {"split": split, "written": written, "complete": True, "path": stage.final, "samples": n, "size": size,
+            "bytes": res["bytes"], "elapsed": time.perf_counter() - t0}
 
 

@@ -1,8 +1,9 @@
 """Stage 3 shell: render every sample's chunks into a sharded Zarr v3 store + a Parquet index.
 
-Atomicity and resumption are the shard writer's (`shards.py`): the store is built in
-`render/.<split>.zarr.partial/`, committed shard by shard, and swapped in with its index at the end;
-the previous complete store stays readable at `render/<split>.zarr` until then.
+The lifecycle is the shard-stage engine's (`store/shard_stage.py`, shared with the devkit's input
+representation): the store is built in `render/.<split>.zarr.partial/`, committed shard by shard
+(`shards.py`), and swapped in with its index at the end; the previous complete store stays readable at
+`render/<split>.zarr` until then. This file says what a render row is and how a shard is drawn.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from pipeline.config import RenderConfig
 from pipeline.errors import CapsprepError
 from pipeline.maps.mapcheck import MAP_ISSUES, map_issue
 from pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
-from pipeline.store import dataset, layout, parquet, shards
+from pipeline.store import dataset, layout, parquet, shard_stage, shards
+from pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
 # map name -> (how it was loaded, MapRaster or MapIndex): loaded once per process, inherited by forks
@@ -160,10 +162,9 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
     inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
-    final, partial = layout.store(out, "render", split), layout.store_partial(out, "render", split)
-    index = layout.store_index(out, "render", split)
-    if shards.check_final(final, index, inputs_hash, overwrite, "render"):
-        return {"split": split, "written": None, "path": final, "elapsed": time.perf_counter() - t0}
+    stage = ShardStage("render", Path(out), split, inputs_hash)
+    if stage.up_to_date(overwrite):
+        return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
 
     cols = {name: parquet.column_array(table, name) for name in
             ("past_xy", "past_yaw", "size_wlh", "history_len", "states", "target_xy")}
@@ -174,7 +175,6 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg, out, progress)
 
     s = cfg.shard_samples
-    n_shards = (n + s - 1) // s
     attrs = {"schema": "render_store", "schema_version": schemas.load_doc("render_store")["version"],
              "code_version": __version__, "config": cfg.to_dict(), "layer_names": list(cfg.layer_names_out),
              "px_per_m": cfg.px_per_m, "extent_m": cfg.extent_m, "out_px": cfg.out_px, "split": split,
@@ -182,51 +182,42 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
              "stats": df_meta["stats"], "dims": df_meta["dims"],
              "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
              "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
-    shards.open_partial(partial, inputs_hash, overwrite, lambda p: _create_store(p, n, df_meta["dims"], cfg, attrs))
-    done = shards.committed(partial, n_shards)
-    todo = [i for i in range(n_shards) if i not in done]
-    if limit_shards is not None:
-        todo = todo[:limit_shards]
-    tasks = []
     mnames = meta_cols.map_name.to_numpy()
-    for i in todo:
-        lo, hi = i * s, min(n, (i + 1) * s)
+
+    def task(i: int, lo: int, hi: int, partial: Path) -> tuple:
         data = {k: v[lo:hi] for k, v in cols.items()}
         data["map_name"] = mnames[lo:hi]
-        tasks.append((i, lo, data, partial.resolve(), cfg, Path(dataroot).resolve(), Path(out).resolve()))
-    total = sum(len(t[2]["map_name"]) for t in tasks)
-    if scheduler is None:
-        results = shards.run_tasks(_write_shard, tasks, workers, f"render {split}", progress, total,
-                                   lambda r: len(r[1]))
-    else:
+        return (i, lo, data, partial.resolve(), cfg, Path(dataroot).resolve(), Path(out).resolve())
+
+    def index(grp) -> tuple[dict, dict]:
+        issue, origin = grp["issue"][:], grp["origin"][:]
+        return ({"entry": meta_cols.entry.tolist(), "instance_token": meta_cols.instance_token.tolist(),
+                 "sample_token": meta_cols.sample_token.tolist(), "scene_name": meta_cols.scene_name.tolist(),
+                 "map_name": meta_cols.map_name.tolist(), "split": [split] * n,
+                 "x": origin[:, 0], "y": origin[:, 1], "yaw": origin[:, 2], "row": np.arange(n, dtype=np.int64),
+                 "shard": (np.arange(n) // s).astype(np.int32), "map_ok": issue == 0,
+                 "map_issue": [MAP_ISSUES[c] for c in issue]},
+                {"stage": "render", "split": split, "store_id": grp.attrs["store_id"]})
+
+    runner = None
+    if scheduler is not None:
         from pipeline.store import cluster
 
-        with cluster.client_for(scheduler, scheduler_timeout_s) as client:
-            results = cluster.run_tasks(client, _write_shard, tasks, f"render {split}", progress, total,
-                                        lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
-    rendered = sum(len(issue) for _, issue in results)
-    if len(shards.committed(partial, n_shards)) < n_shards:
-        return {"split": split, "written": rendered, "complete": False, "path": partial,
-                "elapsed": time.perf_counter() - t0}
+        def runner(worker, tasks, total):
+            with cluster.client_for(scheduler, scheduler_timeout_s) as client:
+                return cluster.run_tasks(client, worker, tasks, f"render {split}", progress, total,
+                                         lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
 
-    # All shards committed: finish the group, index it, and swap it in.
-    grp = zarr.open_group(partial, mode="r+")
-    issue = grp["issue"][:]
-    origin = grp["origin"][:]
-    grp.attrs.update({"complete": True})
-    idx = {"entry": meta_cols.entry.tolist(), "instance_token": meta_cols.instance_token.tolist(),
-           "sample_token": meta_cols.sample_token.tolist(), "scene_name": meta_cols.scene_name.tolist(),
-           "map_name": meta_cols.map_name.tolist(), "split": [split] * n,
-           "x": origin[:, 0], "y": origin[:, 1], "yaw": origin[:, 2], "row": np.arange(n, dtype=np.int64),
-           "shard": (np.arange(n) // s).astype(np.int32), "map_ok": issue == 0,
-           "map_issue": [MAP_ISSUES[c] for c in issue]}
-    tmp_index = index.with_name(f".{index.name}.partial")
-    parquet.write_table(tmp_index, "render_index", {}, idx, {"stage": "render", "split": split,
-                                                             "store_id": grp.attrs["store_id"],
-                                                             "inputs_hash": inputs_hash})
-    shards.swap_in(partial, final, tmp_index, index)
+    plan = Plan(n, s, lambda p: _create_store(p, n, df_meta["dims"], cfg, attrs), task, _write_shard,
+                lambda r: len(r[1]), index, runner)
+    res = shard_stage.run(stage, plan, workers, progress, overwrite, limit_shards)
+    rendered = sum(len(issue) for _, issue in res["results"])
+    if not res["complete"]:
+        return {"split": split, "written": rendered, "complete": False, "path": res["path"],
+                "elapsed": time.perf_counter() - t0}
+    issue = zarr.open_group(stage.final, mode="r")["issue"][:]
     counts = {c: int((issue == i).sum()) for i, c in enumerate(MAP_ISSUES) if c}
-    return {"split": split, "written": rendered, "complete": True, "path": final, "samples": n,
-            "flagged": counts, "bytes": shards.du(final), "elapsed": time.perf_counter() - t0}
+    return {"split": split, "written": rendered, "complete": True, "path": stage.final, "samples": n,
+            "flagged": counts, "bytes": res["bytes"], "elapsed": time.perf_counter() - t0}
 
 
