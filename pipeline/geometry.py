@@ -38,6 +38,11 @@ def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def inside_canvas(xy: np.ndarray, canvas: tuple[float, float]) -> np.ndarray:
+    """Which points [..., 2] lie on a map's canvas, [0, width] x [0, height] (its canvas_edge)."""
+    return (xy[..., 0] >= 0) & (xy[..., 1] >= 0) & (xy[..., 0] <= canvas[0]) & (xy[..., 1] <= canvas[1])
+
+
 def quaternion_from_yaw(yaw: float) -> list[float]:
     """The (w, x, y, z) rotation about +z of a nuScenes record, rounded as the embedded tables store it."""
     return [round(math.cos(yaw / 2), 8), 0.0, 0.0, round(math.sin(yaw / 2), 8)]

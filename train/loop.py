@@ -296,9 +296,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
     writes = world.main
     run_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    random.seed(cfg.seed)
+    _seed(cfg.seed)
     model = get_model(cfg.model)
     for data in (train_data, val_data):
         check_layers(model, data, cfg.model)
@@ -312,24 +310,9 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     model.to(world.device)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
-    start, best = 0, float("inf")
     last = run_dir / "last.pt"
-    if resume:
-        if not last.is_file():
-            raise CapsprepError(f"--resume: no checkpoint {last}")
-        ck = _resume_from(last, world.device)
-        if config_from_dict(ck["config"]).to_dict() != cfg.to_dict():  # fields added since: their defaults
-            raise CapsprepError(f"--resume: {last} was trained with another config (profile "
-                                f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        start, best = ck["epoch"], ck["best_ade6"]
-        _set_rng(ck["rng"])
-        if progress and ck.get("world_size", 1) != world.size:
-            print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {world.size}: the same global batch, "
-                  f"the shards dealt anew", flush=True)
-    elif last.is_file():
+    start, best = _restore(last, model, opt, sched, cfg, world, progress) if resume else (0, float("inf"))
+    if not resume and last.is_file():
         raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
     split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
     if writes:
@@ -383,14 +366,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
             health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
             if writes:
                 write_text(health_path, json.dumps(health, indent=2))
-            stuck = no_gradient(rec["health"])
-            if stuck:
-                raise CapsprepError(f"the network is dead after epoch 1: {stuck}; figures in {health_path}")
-            reason = dead_reason(rec["health"])
-            if reason and cfg.check_map_path:
-                raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
-                                    f"figures in {health_path}")
-        elif getattr(model, "encoder", None) is not None:  # the map path, watched every epoch (one batch)
+            _refuse_dead(rec["health"], cfg, health_path)
+        elif model.reads_layers:  # the map path, watched every epoch (one batch)
             h = _health(model, probe, cfg, "", progress=False)
             rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
         improved = ade[-1] < best
@@ -406,12 +383,51 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
             checkpoint.save(last, ck)
         history.append(rec)
         if progress:
-            print(f"epoch {epoch + 1:>3}/{cfg.epochs} loss {rec['train_loss']:.3f} "
-                  f"({rec['train_samples_per_s']:.0f} samples/s) val ADE@6s {ade[-1]:.2f} FDE@6s {fde[-1]:.2f}"
-                  + (f" | z spread {rec['health']['z_spread']:.3g}, map moves it {rec['health']['map_effect_m']:.3g} m"
-                     if "z_spread" in rec.get("health", {}) else "")
-                  + f"{'  *best' if improved else ''}", flush=True)
+            print(_epoch_line(rec, cfg.epochs, improved), flush=True)
     return {"history": history, "best_ade6": best, "model": model}
+
+
+def _seed(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _restore(last: Path, model, opt, sched, cfg: TrainConfig, world: World, progress: bool) -> tuple[int, float]:
+    """--resume: model, optimiser, schedule and generators from last.pt; (epochs done, best val ADE@6s)."""
+    if not last.is_file():
+        raise CapsprepError(f"--resume: no checkpoint {last}")
+    ck = _resume_from(last, world.device)
+    if config_from_dict(ck["config"]).to_dict() != cfg.to_dict():  # fields added since: their defaults
+        raise CapsprepError(f"--resume: {last} was trained with another config (profile "
+                            f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    _set_rng(ck["rng"])
+    if progress and ck.get("world_size", 1) != world.size:
+        print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {world.size}: the same global batch, "
+              f"the shards dealt anew", flush=True)
+    return ck["epoch"], ck["best_ade6"]
+
+
+def _refuse_dead(health: dict, cfg: TrainConfig, health_path: Path) -> None:
+    """Stop a run whose network (or map path, unless told not to check it) is dead after its first epoch."""
+    stuck = no_gradient(health)
+    if stuck:
+        raise CapsprepError(f"the network is dead after epoch 1: {stuck}; figures in {health_path}")
+    reason = dead_reason(health)
+    if reason and cfg.check_map_path:
+        raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
+                            f"figures in {health_path}")
+
+
+def _epoch_line(rec: dict, epochs: int, improved: bool) -> str:
+    h = rec.get("health", {})
+    return (f"epoch {rec['epoch']:>3}/{epochs} loss {rec['train_loss']:.3f} ({rec['train_samples_per_s']:.0f} "
+            f"samples/s) val ADE@6s {rec['val_ade'][-1]:.2f} FDE@6s {rec['val_fde'][-1]:.2f}"
+            + (f" | z spread {h['z_spread']:.3g}, map moves it {h['map_effect_m']:.3g} m" if "z_spread" in h else "")
+            + ("  *best" if improved else ""))
 
 
 def load_model(path: Path):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import CapsprepError
-from pipeline.store.atomic import atomic_file, write_text
+from pipeline.store.atomic import save_figure, write_text
 from pipeline.store.readers import read_baselines
 
 from .data import ShardStream, load_split
@@ -135,9 +135,7 @@ def plot_horizons(results: dict, path: Path) -> None:
         ax.set_xlabel("horizon (s)"), ax.set_ylabel(f"{key} (m)"), ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _raster_panel(ax, grp, data, row: int, curves, colours) -> None:
@@ -192,6 +190,4 @@ def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, pat
         ax.set_xticks([]), ax.set_yticks([])
     axes[0].legend(fontsize=6, loc="lower left")
     fig.tight_layout()
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, path)

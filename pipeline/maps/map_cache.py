@@ -27,6 +27,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.errors import CapsprepError, located
+from pipeline.geometry import inside_canvas
 from pipeline.maps import tiles
 from pipeline.maps.raster import Lattice, rasterise_tile
 from pipeline.store import layout
@@ -47,7 +48,7 @@ class MapRaster:
     pixels: tiles.TiledLayers  # [rows, cols] slices give [h, w, L] uint8 windows
 
     def inside_extent(self, xy: np.ndarray) -> np.ndarray:
-        return (xy[..., 0] >= 0) & (xy[..., 1] >= 0) & (xy[..., 0] <= self.canvas[0]) & (xy[..., 1] <= self.canvas[1])
+        return inside_canvas(xy, self.canvas)
 
 
 def map_file(dataroot, name: str) -> Path:

@@ -13,6 +13,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 
 from pipeline.errors import CapsprepError
+from pipeline.geometry import inside_canvas
 
 
 @dataclass
@@ -33,7 +34,7 @@ class MapIndex:
         return [li.rings[i] for i in np.sort(idx)]
 
     def inside_extent(self, xy: np.ndarray) -> np.ndarray:
-        return (xy[..., 0] >= 0) & (xy[..., 1] >= 0) & (xy[..., 0] <= self.canvas[0]) & (xy[..., 1] <= self.canvas[1])
+        return inside_canvas(xy, self.canvas)
 
 
 def polygon_rings(poly: Polygon) -> list[np.ndarray]:

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import CapsprepError
-from pipeline.store.atomic import atomic_file
+from pipeline.store.atomic import save_figure
 from pipeline.store.readers import open_store, read_rows
 
 
@@ -61,7 +61,5 @@ def show_sample(out, split: str, row: int | None = None, token: str | None = Non
     fig.tight_layout()
     png = Path(png) if png else Path(out) / "show" / f"{split}-{row}.png"
     png.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_file(png) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+    save_figure(fig, png)
     return png
