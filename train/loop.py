@@ -75,10 +75,13 @@ PROFILES = {
     #   constant velocity, and best.pt's first candidate): 2.54 / 6.19 -> 2.45 / 6.13, ADE@1s 0.29 -> 0.12;
     # - no augmentation: D4 cost 2.45 -> 2.52 in the agent frame and 2.54 -> 2.88 in the global one
     #   (rotations alone 2.65): real streets are not symmetric, and a mirror is the other side of the road;
-    # - z standardised over the batch: the paper's z loses the map's spread (docs/decisions.md).
+    # - z standardised over the batch: the paper's z loses the map's spread (docs/decisions.md);
+    # - map dropout 0.5 (half the training samples see no map code): with 10 % / 25 % of the training
+    #   samples 3.18 -> 3.00 / 2.88 -> 2.72 (the map model memorised its few streets), at the full
+    #   budget 2.32 / 5.87 -> 2.31 / 5.90 (14 epochs): the same within a seed's noise.
     "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=False,
                          model=ModelConfig(maps_of="last", z_norm="batch", prior="cv", frame="agent",
-                                           decoder_init="zero")),
+                                           decoder_init="zero", map_dropout=0.5)),
     # `capstrain tables` on 2 cores: the quick profile's optimiser and its earlier [ours] options (D4
     # augmentation; each row sets its frame and decoder init), under which the tables were measured, the same
     # few epochs for every row, so that ResNet-50_rho (~10 samples/s, 18 min) fits with the other rows:
