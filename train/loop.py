@@ -314,7 +314,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     last = run_dir / "last.pt"
-    start, best = _restore(last, model, opt, sched, cfg, world, progress) if resume else (0, float("inf"))
+    start, best, rng = _restore(last, model, opt, sched, cfg, world, progress) if resume else (0, float("inf"), None)
     if not resume and last.is_file():
         raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
     split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
@@ -356,6 +356,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         _metrics_upto(log, start)
     history = []
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
+    if rng is not None:  # last: the setup above draws from them too (a DataLoader draws a seed per iteration)
+        _set_rng(rng)
     for epoch in range(start, end):
         t0 = time.perf_counter()
         rec = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
@@ -396,8 +398,10 @@ def _seed(seed: int) -> None:
     random.seed(seed)
 
 
-def _restore(last: Path, model, opt, sched, cfg: TrainConfig, world: World, progress: bool) -> tuple[int, float]:
-    """--resume: model, optimiser, schedule and generators from last.pt; (epochs done, best val ADE@6s)."""
+def _restore(last: Path, model, opt, sched, cfg: TrainConfig, world: World,
+             progress: bool) -> tuple[int, float, dict]:
+    """--resume: model, optimiser and schedule from last.pt; (epochs done, best val ADE@6s, the generators'
+    states, to be set just before the next epoch: anything drawn in between would shift map dropout's draws)."""
     if not last.is_file():
         raise CapsprepError(f"--resume: no checkpoint {last}")
     ck = _resume_from(last, world.device)
@@ -407,11 +411,10 @@ def _restore(last: Path, model, opt, sched, cfg: TrainConfig, world: World, prog
     model.load_state_dict(ck["model"])
     opt.load_state_dict(ck["optimizer"])
     sched.load_state_dict(ck["scheduler"])
-    _set_rng(ck["rng"])
     if progress and ck.get("world_size", 1) != world.size:
         print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {world.size}: the same global batch, "
               f"the shards dealt anew", flush=True)
-    return ck["epoch"], ck["best_ade6"]
+    return ck["epoch"], ck["best_ade6"], ck["rng"]
 
 
 def _refuse_dead(health: dict, cfg: TrainConfig, health_path: Path) -> None:
