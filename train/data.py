@@ -73,15 +73,13 @@ def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tupl
     # One read per shard. zarr decodes inner chunks one at a time by default; batches of 16
     # make a shard read ~3x faster (measured: 0.24 s -> 0.07 s for 256 samples).
     with zarr.config.set({"codec_pipeline.batch_size": 16, "async.concurrency": 64}):
-        if not images:
-            x = np.zeros((hi - lo, 0), np.uint8)
-        elif source == "raster":
-            x = readers.read_rows(grp, "raster", lo, hi)
+        x = np.zeros((hi - lo, 0), np.uint8)
+        if source == "raster":
+            x = readers.read_rows(grp, "raster", lo, hi) if images else x
             s = np.concatenate([readers.read_rows(grp, "agent_state", lo, hi),
                                 readers.read_rows(grp, "origin", lo, hi)[:, 2:3]], 1).astype(np.float32)
             return x, s, readers.read_rows(grp, "target", lo, hi)
-        if images:
-            x = read_rows(grp, "layers", lo, hi)
+        x = read_rows(grp, "layers", lo, hi) if images else x
     return x, read_rows(grp, "states", lo, hi), read_rows(grp, "target", lo, hi)
 
 

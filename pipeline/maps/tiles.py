@@ -59,12 +59,14 @@ class TiledLayers:
         r0, r1, _ = rows.indices(self.shape[0])
         c0, c1, _ = cols.indices(self.shape[1])
         r1, c1 = max(r0, r1), max(c0, c1)
+        if r1 == r0 or c1 == c0:
+            return np.empty((r1 - r0, c1 - c0, self.shape[2]), np.uint8)
         i, j = r0 // TILE, c0 // TILE
-        if r1 > r0 and c1 > c0 and (r1 - 1) // TILE == i and (c1 - 1) // TILE == j:  # within one tile (most crops)
+        if (r1 - 1) // TILE == i and (c1 - 1) // TILE == j:  # within one tile (most crops): a view, no copy
             return self._tile(i, j)[r0 - i * TILE:r1 - i * TILE, c0 - j * TILE:c1 - j * TILE]
         out = np.empty((r1 - r0, c1 - c0, self.shape[2]), np.uint8)
-        for i in range(r0 // TILE, (r1 - 1) // TILE + 1 if r1 > r0 else r0 // TILE):
-            for j in range(c0 // TILE, (c1 - 1) // TILE + 1 if c1 > c0 else c0 // TILE):
+        for i in range(r0 // TILE, (r1 - 1) // TILE + 1):
+            for j in range(c0 // TILE, (c1 - 1) // TILE + 1):
                 t = self._tile(i, j)
                 y0, y1 = max(r0, i * TILE), min(r1, (i + 1) * TILE)
                 x0, x1 = max(c0, j * TILE), min(c1, (j + 1) * TILE)
