@@ -85,7 +85,7 @@ tables: preprocess
 	@for s in $(SPLITS); do $(BIN)/capsprep raster --split $$s --resolution $(RASTER_RES) --workers 2 || exit 1; done
 	$(BIN)/capsprep trajectory-sets --split $(TRAIN_SPLIT)
 	$(BIN)/capstrain tables --profile $(TABLES_PROFILE) --runs-dir $(TABLES_RUNS) --tables-dir $(TABLES) $(TABLES_ARGS)
-	$(BIN)/capsprep challenge-table --split $(TEST_SPLIT) --runs-dir $(TABLES_RUNS) --tables-dir $(TABLES)
+	$(BIN)/capstrain challenge-table --split $(TEST_SPLIT) --runs-dir $(TABLES_RUNS) --tables-dir $(TABLES)
 
 # The main job, end to end on the embedded default.
 demo: install synth preprocess train

@@ -81,7 +81,7 @@ def fresh(args: list[str]) -> tuple[dict, float]:
 def loader_rate(out: Path, fields: tuple, workers: int, batches: int) -> float:
     import torch
 
-    from train.batches import batches as make
+    from train.data.batches import batches as make
 
     torch.set_num_threads(1)
     it = iter(make(out, "train", fields=fields, batch_size=32, workers=workers))

@@ -12,9 +12,11 @@ import numpy as np
 import torch
 import zarr
 
-from train.data import ShardStream, collate, load_split, loader
-from train.model import ModelConfig, PrimaryCapsules, UnfusedPrimaryCapsules, get_model
-from train.modes import loss_fn
+from train.config import ModelConfig
+from train.data.stream import ShardStream, collate, load_split, loader
+from train.models.modes import loss_fn
+from train.models.predictors import PrimaryCapsules, UnfusedPrimaryCapsules
+from train.models.registry import get_model
 
 
 def _loader_rate(stream, workers: int, batch: int = 64) -> float:

@@ -326,19 +326,13 @@ def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: st
     click.echo(f"wrote {res['path']}")
 
 
-@cli.command("challenge-table")
-@common_options
-@click.option("--runs-dir", type=click.Path(path_type=Path), default=Path("runs/tables"), show_default=True,
-              help="`capstrain tables`' run folders (each row's predictions_SPLIT.json).")
-@click.option("--tables-dir", type=click.Path(path_type=Path), default=Path("tables"), show_default=True)
-@split_option
-def challenge_table(dataroot: Path, version: str, out: Path, runs_dir: Path, tables_dir: Path, split: str) -> None:
-    """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""
-    from pipeline.stages.challenge_table import run_challenge_table
-
-    res = run_challenge_table(dataroot, version, runs_dir, tables_dir, split)
-    click.echo(res["markdown"])
-    click.echo("wrote " + ", ".join(str(p) for p in res["paths"]))
+@cli.command("challenge-table", hidden=True, context_settings={"ignore_unknown_options": True},
+             add_help_option=False)
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+def challenge_table(args) -> None:
+    """Moved to the trainer, which writes the rows it scores."""
+    command = " ".join(("capstrain", "challenge-table", *args))
+    raise CapsprepError(f"the challenge table moved to the trainer: run `{command}`")
 
 
 def main(args: list[str] | None = None) -> None:

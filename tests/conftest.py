@@ -201,10 +201,11 @@ def overfit_16(stores):
 
     import torch
 
-    from train.data import load_split
-    from train.loop import health_batch
-    from train.model import ModelConfig, get_model
-    from train.modes import loss_fn
+    from train.config import ModelConfig
+    from train.data.stream import load_split
+    from train.engine.health import health_batch
+    from train.models.modes import loss_fn
+    from train.models.registry import get_model
 
     cache = {}
 

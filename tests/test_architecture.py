@@ -11,22 +11,35 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# pipeline's layers, bottom up: a module may import its own package and the layers below it, never above.
-LAYERS = [
-    {"pipeline", "pipeline.config", "pipeline.errors", "pipeline.splits", "pipeline.geometry"},  # shared
-    {"pipeline.store"},
-    {"pipeline.devkit"},
-    {"pipeline.maps"},
-    {"pipeline.stages"},
-    {"pipeline.tools", "pipeline.synth"},
-    {"pipeline.cli"},
-]
+# Each side's layers, bottom up: a module may import its own package and the layers below it, never above.
+LAYERS = {
+    "pipeline": [
+        {"pipeline", "pipeline.config", "pipeline.errors", "pipeline.splits", "pipeline.geometry"},  # shared
+        {"pipeline.store"},
+        {"pipeline.devkit"},
+        {"pipeline.maps"},
+        {"pipeline.stages"},
+        {"pipeline.tools", "pipeline.synth"},
+        {"pipeline.cli"},
+    ],
+    "train": [
+        {"train", "train.config", "train.metrics"},  # shared: the configs and profiles, ADE / FDE
+        {"train.data"},
+        {"train.models"},
+        {"train.engine"},
+        {"train.eval"},
+        {"train.experiments"},
+        {"train.cli"},
+    ],
+}
 # what the trainer may use of the pipeline: the shared modules, the store (readers, layout, atomic writes,
 # locks) and the rasteriser's pure geometry (where the agent sits in a chunk) - never a stage or the devkit door
-TRAIN_MAY_USE = LAYERS[0] | {"pipeline.store", "pipeline.maps.raster"}
+TRAIN_MAY_USE = LAYERS["pipeline"][0] | {"pipeline.store", "pipeline.maps.raster"}
+# ... with one exception: the challenge table scores the experiments' submissions with the devkit's metrics
+TRAIN_EXCEPTIONS = {("train.experiments.challenge_table", "pipeline.devkit.challenge")}
 # the modules that import nuscenes-devkit itself
 DEVKIT_USERS = {"pipeline.devkit", "pipeline.stages.baselines", "pipeline.stages.input_representation",
-                "pipeline.synth.tables", "train.devkit_models"}
+                "pipeline.synth.tables", "train.models.devkit_models"}
 
 
 def module_name(path: Path) -> str:
@@ -56,8 +69,9 @@ def import_graph() -> dict[str, set[str]]:
 
 
 def layer_of(mod: str) -> int | None:
-    for i, layer in enumerate(LAYERS):
-        if any(mod == p or mod.startswith(p + ".") for p in layer if p != "pipeline") or mod == "pipeline" and i == 0:
+    side = mod.split(".")[0]
+    for i, layer in enumerate(LAYERS[side]):
+        if any(mod == p or mod.startswith(p + ".") for p in layer if p != side) or mod == side and i == 0:
             return i
     return None
 
@@ -66,25 +80,39 @@ def package_of(mod: str) -> str:
     return ".".join(mod.split(".")[:2])
 
 
-def test_every_pipeline_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below():
-    graph = import_graph()
+def upward_imports(side: str) -> list[str]:
+    """Every import of a module of `side` that reaches a layer of its side at or above its own (but its own
+    package, and the shared layer 0)."""
     upward = []
-    for mod, deps in graph.items():
-        if not mod.startswith("pipeline"):
+    for mod, deps in import_graph().items():
+        if not mod.startswith(side):
             continue
         me = layer_of(mod)
         assert me is not None, f"{mod} is in no layer of docs/architecture.md"
         for dep in deps:
-            if dep.startswith("pipeline") and package_of(dep) != package_of(mod) and layer_of(dep) >= me \
+            if dep.startswith(side) and package_of(dep) != package_of(mod) and layer_of(dep) >= me \
                     and layer_of(dep) != 0:
                 upward.append(f"{mod} -> {dep}")
-    assert upward == []
+    return sorted(upward)
+
+
+def test_every_pipeline_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below():
+    assert upward_imports("pipeline") == []
+
+
+def test_every_trainer_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below():
+    assert upward_imports("train") == []
+
+
+def test_the_pipeline_never_imports_the_trainer():
+    assert sorted(f"{m} -> {d}" for m, ds in import_graph().items() if m.startswith("pipeline")
+                  for d in ds if d.startswith("train")) == []
 
 
 def test_the_trainer_uses_only_the_pipelines_shared_modules_store_and_rasteriser():
     graph = import_graph()
     bad = sorted(f"{mod} -> {dep}" for mod, deps in graph.items() if mod.startswith("train")
-                 for dep in deps if dep.startswith("pipeline")
+                 for dep in deps if dep.startswith("pipeline") and (mod, dep) not in TRAIN_EXCEPTIONS
                  and not any(dep == p or dep.startswith(p + ".") for p in TRAIN_MAY_USE))
     assert bad == []
 
@@ -123,10 +151,11 @@ def test_the_rule_catches_an_upward_import_and_a_cycle(tmp_path, monkeypatch):
     # other is a cycle
     graph = import_graph()
     graph["pipeline.store.atomic"] = graph["pipeline.store.atomic"] | {"pipeline.stages.render"}
+    graph["train.models.registry"] = graph["train.models.registry"] | {"train.engine.fit"}
     monkeypatch.setattr(__import__(__name__, fromlist=["x"]), "import_graph", lambda: graph)
     import pytest
 
-    with pytest.raises(AssertionError):
-        test_every_pipeline_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below()
+    assert upward_imports("pipeline") == ["pipeline.store.atomic -> pipeline.stages.render"]
+    assert upward_imports("train") == ["train.models.registry -> train.engine.fit"]
     with pytest.raises(AssertionError, match="cycle"):
         test_there_is_no_import_cycle()

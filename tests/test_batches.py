@@ -1,4 +1,4 @@
-"""The public loader (`train.batches`): named fields, only the chosen arrays read, and the README's
+"""The public loader (`train.data.batches`): named fields, only the chosen arrays read, and the README's
 example runs as written."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from pipeline.errors import CapsprepError
-from train.batches import batches
-from train.data import ShardStream, load_split
+from train.data.batches import batches
+from train.data.stream import ShardStream, load_split
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

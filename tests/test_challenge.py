@@ -12,10 +12,10 @@ from nuscenes.eval.prediction.data_classes import Prediction
 from pipeline.devkit.challenge import Scorer, check_submission, metrics_path, metrics_table
 from pipeline.errors import CapsprepError
 from pipeline.store.readers import read_baselines
-from train.data import load_split
-from train.loop import targets_of
+from train.data.stream import load_split
+from train.engine.inference import targets_of
+from train.eval.submission import records
 from train.metrics import ade_fde
-from train.submission import records
 
 from . import cli
 
@@ -106,7 +106,7 @@ def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(syn
 
 def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(baseline_submission, synth_root,
                                                                               scorer, tmp_path):
-    from pipeline.stages.challenge_table import run_challenge_table
+    from train.experiments.challenge_table import run_challenge_table
 
     path, pred, true = baseline_submission
     runs = tmp_path / "runs"
@@ -136,3 +136,12 @@ def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(
     stamp = metrics_path(one / "predictions_val.json").stat().st_mtime_ns
     run_challenge_table(synth_root, "v1.0-trainval", runs, tmp_path / "tables", "val", progress=False)
     assert metrics_path(one / "predictions_val.json").stat().st_mtime_ns == stamp  # not scored again
+
+
+def test_the_challenge_table_is_the_trainers_command_and_the_old_one_says_where_it_went(tmp_path):
+    res = cli.capstrain("challenge-table", "--split", "val", "--runs-dir", tmp_path / "runs",
+                    "--tables-dir", tmp_path / "tables")
+    assert res.returncode != 0 and "has no finished table rows on val: run `capstrain tables` first" in res.stderr
+    old = cli.capsprep("challenge-table", "--split", "val")
+    assert old.returncode != 0 and old.stderr.strip().endswith("run `capstrain challenge-table --split val`")
+    assert "Traceback" not in res.stderr + old.stderr and not (tmp_path / "tables").exists()

@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from train.data import ShardStream, load_split, loader
-from train.devkit_models import to_agent
-from train.loop import batch_loss, predict_modes
-from train.model import ModelConfig, get_model, parameter_counts
+from train.config import ModelConfig
+from train.data.stream import ShardStream, load_split, loader
+from train.engine.epoch import batch_loss
+from train.engine.inference import predict_modes
+from train.models.devkit_models import to_agent
+from train.models.registry import get_model, parameter_counts
 
 # Checked with torch 2.14.1 / torchvision 0.29.1 (issue 11): the devkit classes on ResNetBackbone('resnet50').
 COUNTS = {("mtp", 1): 32_015_449, ("covernet", 64): 32_175_232, ("covernet", 415): 33_613_279,
@@ -86,7 +88,7 @@ def test_nan_states_are_fed_as_zero():
 
 @pytest.mark.parametrize("name, modes", [("mtp", 1), ("covernet", 40)])
 def test_gradients_reach_every_block(name, modes):
-    from train.health import blocks
+    from train.engine.health import blocks
 
     model = model_of(name, modes).train()
     images, states, target = batch()
@@ -178,7 +180,9 @@ def test_fit_trains_covernet_on_the_raster_and_its_checkpoint_predicts(rastered,
 
     from pipeline.stages.trajectory_sets import build_sets
     from pipeline.store import layout
-    from train.loop import TrainConfig, fit, load_model
+    from train.config import TrainConfig
+    from train.engine.checkpoint import load_model
+    from train.engine.fit import fit
 
     out = tmp_path / "out"
     out.mkdir()

@@ -16,11 +16,13 @@ import pytest
 import torch
 
 from pipeline.errors import CapsprepError
-from train import checkpoint
-from train.data import ShardStream, collate, load_split, loader
-from train.distributed import World, local_batch, wrap
-from train.loop import PROFILES, batch_loss, fit
-from train.model import ModelConfig, get_model
+from train.config import PROFILES, ModelConfig
+from train.data.stream import ShardStream, collate, load_split, loader
+from train.engine import checkpoint
+from train.engine.distributed import World, local_batch, wrap
+from train.engine.epoch import batch_loss
+from train.engine.fit import fit
+from train.models.registry import get_model
 
 # The paper's network without batch statistics (z_norm none): one DDP step equals one process's step.
 CFG = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=48, max_val_samples=16,
@@ -50,7 +52,7 @@ def _entry(rank: int, world: int, port: int, fn, args) -> None:
 def _deal(rank: int, world: int, out: str, path: str) -> None:
     import torch.distributed as dist
 
-    from train.distributed import gather, setup, teardown
+    from train.engine.distributed import gather, setup, teardown
 
     w = setup()
     data = load_split(Path(out), "val")  # 8 shards of 64 for 2 ranks x 2 workers: 2 shards a reader
@@ -85,7 +87,7 @@ def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stor
 
 
 def test_a_rank_dealt_no_shard_predicts_nothing_and_its_share_still_concatenates(stores):
-    from train.loop import predict, predict_modes
+    from train.engine.inference import predict, predict_modes
 
     data = load_split(stores, "val")
     one = data.rows[data.rows < data.shard_samples]  # the first shard only: 2 ranks, one of them idle
@@ -146,7 +148,7 @@ def _model(data, stream):
 
 
 def _one_step(rank: int, world: int, out: str, path: str) -> None:
-    from train.distributed import setup, teardown
+    from train.engine.distributed import setup, teardown
 
     w = setup()
     data, stream, items = _batch(Path(out))

@@ -259,7 +259,7 @@ def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_
     assert r.returncode == 2 and "is damaged: array layers, shard 0" in line
     assert "capsprep render --split val --overwrite" in line
     from pipeline.errors import CapsprepError
-    from train.data import ShardStream, load_split
+    from train.data.stream import ShardStream, load_split
 
     with pytest.raises(CapsprepError, match="is damaged: array layers, shard 0"):
         next(iter(ShardStream(load_split(out, "val"), shuffle=False)))
@@ -288,7 +288,7 @@ def _fit(stores: Path, run: Path, *extra) -> subprocess.Popen:
 
 
 def _weights(path: Path) -> dict:
-    from train import checkpoint
+    from train.engine import checkpoint
 
     return checkpoint.load(path)["model"]
 

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from train import augment
-from train.frame import agent_states, heading_up
-from train.model import ModelConfig, get_model
+from train.config import ModelConfig
+from train.data import augment
+from train.models.frame import agent_states, heading_up
+from train.models.registry import get_model
 
 CENTRE = torch.tensor([31.5, 31.5])  # (row, col): the array's centre, so rot90 is exact about it
 
@@ -92,9 +93,8 @@ def test_with_a_silent_decoder_the_agent_frame_model_is_exactly_constant_velocit
 
 
 def test_every_input_and_block_of_the_agent_frame_model_matters(stores):
-    from train.data import load_split
-    from train.health import blocks, map_effect, measure
-    from train.loop import health_batch
+    from train.data.stream import load_split
+    from train.engine.health import blocks, health_batch, map_effect, measure
 
     layers, states, target = health_batch(load_split(stores, "train"), 16)
     model = _agent_model("capsule").train()

@@ -12,10 +12,12 @@ import pytest
 import torch
 
 from pipeline.errors import CapsprepError
-from train.data import load_split
-from train.health import blocks, dead_reason, map_effect, measure, no_gradient
-from train.loop import PROFILES, fit, health_batch
-from train.model import CapsulePredictor, ModelConfig, get_model
+from train.config import PROFILES, ModelConfig
+from train.data.stream import load_split
+from train.engine.fit import fit
+from train.engine.health import blocks, dead_reason, health_batch, map_effect, measure, no_gradient
+from train.models.predictors import CapsulePredictor
+from train.models.registry import get_model
 
 
 @pytest.fixture(scope="module")

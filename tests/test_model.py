@@ -8,15 +8,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from train.capsules import ROUTINGS, route, squash
-from train.model import (
-    CapsulePredictor,
-    ModelConfig,
-    PrimaryCapsules,
-    UnfusedPrimaryCapsules,
-    get_model,
-    parameter_counts,
-)
+from train.config import ROUTINGS, ModelConfig
+from train.models.capsules import route, squash
+from train.models.predictors import CapsulePredictor, PrimaryCapsules, UnfusedPrimaryCapsules
+from train.models.registry import get_model, parameter_counts
 
 
 def test_parameter_counts_are_exactly_the_papers():

@@ -42,8 +42,8 @@ def test_agent_frame_is_the_devkits_and_round_trips_exactly():
 def test_the_torch_frame_equals_numpys():
     import torch
 
-    from train.devkit_models import to_agent as t_agent
-    from train.devkit_models import to_global as t_global
+    from train.models.devkit_models import to_agent as t_agent
+    from train.models.devkit_models import to_global as t_global
 
     rng = np.random.default_rng(1)
     off, yaw = rng.normal(size=(5, 3, 12, 2)), rng.uniform(-np.pi, np.pi, 5)

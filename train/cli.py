@@ -7,11 +7,10 @@ from pathlib import Path
 
 import click
 
-from pipeline.config import DEFAULT_OUT, SPLITS
+from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS
 from pipeline.errors import run_cli
-
-from .capsules import ROUTINGS
-from .model import MODELS, store_of, uses_trajectory_set
+from train.config import ROUTINGS
+from train.models.registry import MODELS, store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs (env CAPSPREP_OUT).")
@@ -95,8 +94,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
 
     Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
     (NCCL on GPUs, gloo on CPUs), the global batch and lr unchanged."""
-    from .loop import PROFILES
-    from .loop import fit as run_fit
+    from train.config import PROFILES
+    from train.engine.fit import fit as run_fit
 
     cfg = PROFILES[profile]
     if milestones is not None:
@@ -123,8 +122,7 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     import contextlib
 
     from pipeline.store.lock import output_lock
-
-    from .distributed import from_env
+    from train.engine.distributed import from_env
 
     world = from_env()
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock.
@@ -161,7 +159,7 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
 def eval_cmd(out, run_dir, split, compare):
     """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
-    from .report import evaluate
+    from train.eval.report import evaluate
 
     res = evaluate(out, run_dir, split, compare=compare)
     click.echo(res["table"])
@@ -175,7 +173,7 @@ def eval_cmd(out, run_dir, split, compare):
               help="Split to predict (default: the version's test split).")
 def predict_cmd(out, run_dir, split):
     """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
-    from .submission import run_predict
+    from train.eval.submission import run_predict
 
     res = run_predict(out, run_dir, split)
     for name, path in res["paths"].items():
@@ -200,10 +198,11 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
     """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
     import torch
 
-    from .model import ModelConfig, get_model, parameter_counts
+    from train.config import ModelConfig
+    from train.models.registry import get_model, parameter_counts
 
     if run_dir is not None:
-        from .loop import load_model
+        from train.engine.checkpoint import load_model
 
         model, cfg = load_model(Path(run_dir) / "best.pt")
         model_cfg = cfg.model
@@ -219,9 +218,8 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
     click.echo(f"{model_cfg.name}: backbone {c['backbone']:,} parameters, map encoder {c['encoder']:,}; "
                f"whole model {c['total']:,}")
     if health:
-        from .data import load_split
-        from .health import dead_reason, format_health, measure
-        from .loop import health_batch
+        from train.data.stream import load_split
+        from train.engine.health import dead_reason, format_health, health_batch, measure
 
         rec = measure(model, *health_batch(load_split(out, split)))
         state = "trained (" + str(run_dir) + ")" if run_dir else f"at init (routing {model_cfg.routing})"
@@ -249,7 +247,7 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
 @click.option("--seed", type=int, default=0, show_default=True)
 def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_val_samples, rows, split, seed):
     """Table I and the cross-map and low-data tables: every row trained, then scored beside the baselines."""
-    from .tables import TablesConfig, run_tables
+    from train.experiments.tables import TablesConfig, run_tables
 
     keys = tuple(k.strip() for k in rows.split(",") if k.strip()) if rows else ()
     cfg = TablesConfig(profile=profile, epochs=epochs, max_train_samples=max_train_samples,
@@ -259,6 +257,24 @@ def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_va
     for path in res["written"].values():
         click.echo(path.read_text())
     click.echo("wrote " + ", ".join(str(p) for p in res["written"].values()))
+
+
+@cli.command("challenge-table")
+@click.option("--dataroot", type=click.Path(path_type=Path), default=DEFAULT_DATAROOT, show_default=True,
+              help="nuScenes dataroot (env CAPSPREP_DATAROOT): the devkit's metrics read its maps and annotations.")
+@click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
+              help="nuScenes version folder inside the dataroot (env CAPSPREP_VERSION).")
+@click.option("--runs-dir", type=click.Path(path_type=Path), default=Path("runs/tables"), show_default=True,
+              help="`capstrain tables`' run folders (each row's predictions_SPLIT.json).")
+@click.option("--tables-dir", type=click.Path(path_type=Path), default=Path("tables"), show_default=True)
+@click.option("--split", type=click.Choice(SPLITS), required=True, help="The test split the rows were scored on.")
+def challenge_table(dataroot: Path, version: str, runs_dir: Path, tables_dir: Path, split: str) -> None:
+    """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""
+    from train.experiments.challenge_table import run_challenge_table
+
+    res = run_challenge_table(dataroot, version, runs_dir, tables_dir, split)
+    click.echo(res["markdown"])
+    click.echo("wrote " + ", ".join(str(p) for p in res["paths"]))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -1,4 +1,4 @@
-"""`capsprep challenge-table`: every table row's submission scored by the devkit's challenge metrics.
+"""`capstrain challenge-table`: every table row's submission scored by the devkit's challenge metrics.
 
 `capstrain tables` leaves, for each row of Table I, Table II and the multi-modal rows, a
 submission `RUNS/<row>/predictions_<split>.json` (up to 25 modes) and the physics baselines'
@@ -17,16 +17,18 @@ from pathlib import Path
 from pipeline.devkit.challenge import Scorer, metrics_path, metrics_table
 from pipeline.errors import CapsprepError
 from pipeline.store.atomic import write_text
+from train.experiments.tables import BASELINES, CHALLENGE_TABLES, PAPER_6S
 
 COLUMNS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MissRate_2_5",
            "MissRate_2_10", "OffRoadRate")
-TABLES = ("table1", "table2", "challenge")
-BASELINES = {"const_vel_heading": "Const. vel. & heading (devkit)", "physics_oracle": "Physics oracle (devkit)"}
-# Dulian & Murray, Table II: single-mode ADE/FDE at 6 s on real nuScenes, i.e. MinADE_1 / MinFDE_1.
-PUBLISHED = (
-    ("Const. vel. & heading", (4.28, 10.22)), ("Physics oracle", (3.50, 8.44)), ("MTP (1 mode)", (3.44, 8.28)),
-    ("CoverNet, epsilon 8 m (64 modes)", (4.07, 8.89)), ("CoverNet, epsilon 4 m (415)", (4.09, 9.34)),
-    ("CoverNet, epsilon 2 m (2,206)", (4.23, 9.74)), ("Capsule (final, Capsule_rho)", (2.74, 6.89)))
+# Dulian & Murray, Table II: single-mode ADE/FDE at 6 s on real nuScenes, i.e. MinADE_1 / MinFDE_1 (the
+# numbers are the tables' PAPER_6S; here under Table II's labels).
+PUBLISHED = tuple((label, PAPER_6S[key]) for label, key in (
+    ("Const. vel. & heading", "const_vel_heading"), ("Physics oracle", "physics_oracle"),
+    ("MTP (1 mode)", "MTP (1 mode)"), ("CoverNet, epsilon 8 m (64 modes)", "CoverNet, epsilon 8 m"),
+    ("CoverNet, epsilon 4 m (415)", "CoverNet, epsilon 4 m"),
+    ("CoverNet, epsilon 2 m (2,206)", "CoverNet, epsilon 2 m"),
+    ("Capsule (final, Capsule_rho)", "Capsule_rho")))
 SOURCE = "Dulian & Murray, Table II (real nuScenes; single mode: MinADE_1 = ADE@6s, MinFDE_1 = FDE@6s)"
 # The nuScenes prediction leaderboard (test server) as compiled in the README of the GitHub repository
 # sharmasushil/Online-Map-Uncertainty-: MinADE_5, MinADE_10, MissRate_2_5, MissRate_2_10. Not checked against
@@ -52,7 +54,7 @@ def submissions(runs_dir: Path, split: str) -> list[dict]:
     rows = []
     for rec_path in sorted(runs_dir.glob("*/row.json")):
         rec = json.loads(rec_path.read_text())
-        if rec.get("table") not in TABLES or rec.get("split") != split:
+        if rec.get("table") not in CHALLENGE_TABLES or rec.get("split") != split:
             continue
         sub = rec_path.parent / f"predictions_{split}.json"
         if not sub.is_file():
@@ -61,7 +63,7 @@ def submissions(runs_dir: Path, split: str) -> list[dict]:
                      "modes": min(int(rec.get("modes", 1)), 25), "set_size": int(rec.get("modes", 1)), "path": sub})
     if not rows:
         raise CapsprepError(f"{runs_dir} has no finished table rows on {split}: run `capstrain tables` first")
-    rows.sort(key=lambda r: (TABLES.index(r["table"]), r["modes"] > 1, r["key"]))
+    rows.sort(key=lambda r: (CHALLENGE_TABLES.index(r["table"]), r["modes"] > 1, r["key"]))
     for m, name in BASELINES.items():
         sub = runs_dir / "baselines" / f"predictions_{split}_{m}.json"
         if sub.is_file():

@@ -7,8 +7,11 @@ over 400 inputs averages, and squash maps a small length L to ~L^2). These figur
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
+
+from train.data.stream import ShardStream, SplitData, loader
 
 # Dead means no signal at all, not a weak one: the broken routing gives |z| spread ~1e-17 and a
 # map effect of exactly 0 m, a live network at init ~1e-2 and a few mm. Thresholds sit far from both.
@@ -113,3 +116,11 @@ def format_health(rec: dict) -> str:
     g = rec["grad_norm"]
     lines.append("gradient norms: " + ", ".join(f"{k} {v:.2g}" for k, v in g.items()))
     return "\n".join(lines)
+
+
+def health_batch(data: SplitData, n: int = 64, rows: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor,
+                                                                                      torch.Tensor]:
+    """A fixed batch (the first n of `rows`, by default the split's used rows) to measure the map path's health on."""
+    probe = ShardStream(data, shuffle=False, buffer=0, rows=(data.rows if rows is None else rows)[:n])
+    _, layers, states, target = next(iter(loader(probe, n)))
+    return layers.float() / 255.0, states, target

@@ -20,6 +20,8 @@ import torch
 
 from pipeline.errors import CapsprepError
 from pipeline.store.atomic import write_bytes
+from train.config import config_from_dict
+from train.models.registry import get_model
 
 MAGIC = b"capsprep-checkpoint 1 "
 
@@ -62,3 +64,35 @@ def sound(path: Path) -> dict | None:
         return load(path) if Path(path).is_file() else None
     except DamagedCheckpoint:
         return None
+
+
+def resume_from(last: Path, device) -> dict:
+    """last.pt, or one line saying what to do when it is damaged (best.pt, when sound, is a way back)."""
+    try:
+        return load(last, map_location=device)
+    except DamagedCheckpoint as e:
+        best = sound(last.with_name("best.pt"))
+        way = (f"{last.with_name('best.pt')} is sound (epoch {best['epoch']}): copy it over last.pt to resume from "
+               f"there, or start afresh in a new --run-dir" if best is not None else
+               "no sound best.pt beside it: start afresh in a new --run-dir")
+        raise DamagedCheckpoint(f"{e}; {way}") from None
+
+
+def load_model(path: Path):
+    path = Path(path)
+    if not path.is_file():
+        raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
+    try:
+        ck = load(path)
+    except DamagedCheckpoint as e:
+        raise DamagedCheckpoint(f"{e}: restore it from a copy, or train the run again (`capstrain fit "
+                                           f"--resume` continues from a sound last.pt)") from None
+    cfg = config_from_dict(ck["config"])
+    model = get_model(cfg.model)
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError:
+        msg = (f"{path} holds weights of another model than its config's {cfg.model.name!r} "
+               f"(maps of {cfg.model.maps_of}): it was copied or edited; retrain with `capstrain fit`")
+        raise CapsprepError(msg) from None
+    return model, cfg

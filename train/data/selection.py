@@ -17,9 +17,7 @@ import numpy as np
 from pipeline.errors import CapsprepError
 from pipeline.splits import HOLDOUT, TRAINVAL, splits_of
 from pipeline.store import layout
-
-from .data import SplitData, load_split
-from .model import store_of
+from train.data.stream import SplitData, load_split
 
 
 def dataset_splits(out):
@@ -55,15 +53,15 @@ def check_same_stats(a: SplitData, b: SplitData, what: str) -> None:
             f"--overwrite` and `capsprep render --split {b.attrs['split']} --overwrite`")
 
 
-def resolve(out, cfg):
-    """(cfg with concrete split names, train data, val data, record for config.json)."""
+def resolve(out, cfg, source: str = "render"):
+    """(cfg with concrete split names, train data, val data, record for config.json); `source`: the store the
+    model reads (the registry's `store_of`)."""
     roles = dataset_splits(out)
     train_split = cfg.train_split or roles.train
     val_split = cfg.val_split or (roles.val if train_split == roles.train else HOLDOUT)
     if val_split == train_split:
         raise CapsprepError(f"--val-split {val_split} is the training split: pass another split or 'holdout'")
     cfg = dataclasses.replace(cfg, train_split=train_split, val_split=val_split)
-    source = store_of(cfg.model)
     train = load_split(out, train_split, cfg.include_flagged, source)
     record = {"train": train_split, "val": val_split}
     if val_split == HOLDOUT:

@@ -25,13 +25,19 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import CapsprepError
+from pipeline.store import layout
 from pipeline.store.atomic import write_text
-from pipeline.store.readers import read_baselines
-
-from .data import load_split
-from .metrics import HORIZONS_S, ade_fde
-from .model import get_model, parameter_counts, store_of, uses_trajectory_set
-from .splits import dataset_splits
+from pipeline.store.lock import output_lock
+from pipeline.store.readers import load_set, read_baselines
+from train.config import PROFILES, config_from_dict
+from train.data.selection import dataset_splits
+from train.data.stream import load_split
+from train.engine.fit import fit
+from train.engine.inference import most_likely, targets_of
+from train.eval.report import plot_horizons, run_predictions
+from train.eval.submission import records, submission_path
+from train.metrics import HORIZONS_S, ade_fde
+from train.models.registry import get_model, parameter_counts, store_of, uses_trajectory_set
 
 BASELINES = {"const_vel_heading": "Const. vel. & heading (devkit)", "physics_oracle": "Physics oracle (devkit)"}
 
@@ -127,17 +133,12 @@ def all_rows(maps: list[str], low_data_fraction: float = 0.25) -> list[Row]:
 def row_config(row: Row, cfg: TablesConfig, out=None):
     """The row's TrainConfig: the profile's, with the row's model, maps, data share and the tables' seed.
     MTP and CoverNet take the devkit's heading-up raster, which the profiles' augmentation would not turn."""
-    from .loop import PROFILES
-
     base = PROFILES[cfg.profile]
     model = dataclasses.replace(base.model, name=row.model, maps_of=row.maps_of, frame=row.frame,
                                 decoder_init=row.decoder_init, modes=row.modes)
     if row.paper_network:
         model = dataclasses.replace(model, z_norm="none", prior="none")
     if uses_trajectory_set(model):
-        from pipeline.store import layout
-        from pipeline.store.readers import load_set
-
         path = layout.trajectory_set(out, row.epsilon)
         model = dataclasses.replace(model, trajectory_set=str(path.resolve()), epsilon=row.epsilon,
                                     modes=len(load_set(path, model.future_steps)))
@@ -156,9 +157,6 @@ def score(pred: np.ndarray, true: np.ndarray) -> dict:
 
 def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = True) -> dict:
     """Train (or resume) the row's run, score it on the test split; returns and writes its row.json."""
-    from .loop import config_from_dict, fit, most_likely, targets_of
-    from .report import run_predictions
-
     run_dir = runs_dir / row.key
     train_cfg = row_config(row, cfg, out)
     done = run_dir / "row.json"
@@ -202,22 +200,18 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
     return rec
 
 
-CHALLENGE_TABLES = ("table1", "table2", "challenge")  # the rows `capsprep challenge-table` scores
+CHALLENGE_TABLES = ("table1", "table2", "challenge")  # the rows `capstrain challenge-table` scores
 
 
 def write_submissions(out, runs_dir: Path, row: Row, split: str, predictions: tuple | None = None) -> None:
     """The row's challenge submission (RUN/predictions_<split>.json, up to 25 modes), and the physics
     baselines' once (RUNS/baselines/), unless already written. `predictions`: (data, rows, trajectories,
     probabilities) of the row's model on the split, when the caller has them (else they are made)."""
-    from .submission import records, submission_path
-
     path = submission_path(runs_dir / row.key, split)
     base_dir = runs_dir / "baselines"
     if path.is_file() and all(submission_path(base_dir, split, m).is_file() for m in BASELINES):
         return
     if predictions is None:
-        from .report import run_predictions
-
         _, data, _, rows, (trajs, probs) = run_predictions(out, runs_dir / row.key, split, modes=True)
     else:
         data, rows, trajs, probs = predictions
@@ -304,17 +298,15 @@ TITLES = {"table1": "Table I (backbones, map of the current step vs every step, 
           "cross_map": "Cross-map (train on one map's scenes, test on the other maps')",
           "low_data": "Low data (a seeded share of the training samples)",
           "table2": "Table II (the devkit's MTP and CoverNet on its own raster, beside the capsule model)",
-          "challenge": "Multi-modal rows (scored by `capsprep challenge-table`)"}
+          "challenge": "Multi-modal rows (scored by `capstrain challenge-table`)"}
 
 
 def write_tables(recs: list[dict], tables_dir: Path, profile: str) -> dict[str, Path]:
-    from .report import plot_horizons
-
     tables_dir = Path(tables_dir)
     written = {}
     for table, title in TITLES.items():
         group = [r for r in recs if r["table"] == table]
-        if not group or table == "challenge":  # its table is the pipeline's (the devkit's metrics need the maps)
+        if not group or table == "challenge":  # its table is challenge_table.py's (the devkit's metrics need the maps)
             continue
         if table == "table2":  # beside the capsule rows of Table I
             group = [r for r in recs if r["key"] in ("capsule_1", "capsule_rho")] + group
@@ -332,8 +324,6 @@ def write_tables(recs: list[dict], tables_dir: Path, profile: str) -> dict[str, 
 
 
 def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig = TablesConfig(), progress: bool = True) -> dict:
-    from pipeline.store.lock import output_lock
-
     runs_dir = Path(runs_dir)
     split = cfg.split or dataset_splits(out).test
     cfg = dataclasses.replace(cfg, split=split)

@@ -20,8 +20,7 @@ from pipeline.errors import CapsprepError
 from pipeline.maps.raster import centre_index
 from pipeline.store import layout, readers
 from pipeline.store.readers import open_store, read_rows
-
-from . import augment as augment_module
+from train.data import augment as augment_module
 
 
 @dataclass

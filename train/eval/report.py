@@ -8,14 +8,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import CapsprepError
+from pipeline.geometry import to_agent
 from pipeline.store.atomic import save_figure, write_text
 from pipeline.store.readers import read_baselines
-
-from .data import ShardStream, load_split
-from .loop import check_layers, load_model, predict, predict_modes, targets_of
-from .metrics import HORIZONS_S, ade_fde
-from .model import reads_images, store_of
-from .splits import check_report_split, dataset_splits, run_record
+from train.data.selection import check_report_split, dataset_splits, run_record
+from train.data.stream import ShardStream, load_split
+from train.engine.checkpoint import load_model
+from train.engine.inference import predict, predict_modes, targets_of
+from train.metrics import HORIZONS_S, ade_fde
+from train.models.registry import check_layers, reads_images, store_of
 
 NAMES = {"capsule": "Capsule (ours)", "states": "States only (no map)", "resnet50": "ResNet-50 encoder",
          "mtp": "MTP (devkit)", "covernet": "CoverNet (devkit)", "const_vel_heading": "Const. vel. & heading",
@@ -140,8 +141,6 @@ def plot_horizons(results: dict, path: Path) -> None:
 
 def _raster_panel(ax, grp, data, row: int, curves, colours) -> None:
     """One sample's devkit raster (agent at (meters_ahead, meters_left) px-scaled, heading up) with its futures."""
-    from pipeline.geometry import to_agent
-
     cfg = data.attrs["config"]
     res = cfg["resolution"]
     ax.imshow(grp["raster"][row].transpose(1, 2, 0))

@@ -15,8 +15,7 @@ import numpy as np
 
 from pipeline.store.atomic import write_text
 from pipeline.store.readers import read_baselines
-
-from .report import run_predictions
+from train.eval.report import run_predictions
 
 
 def records(index, rows: np.ndarray, offsets: np.ndarray, probs: np.ndarray | None = None) -> list[dict]:

@@ -20,7 +20,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
+from train.config import ROUTINGS
+
 MAXMIN_LOW = 0.01  # Zhao et al.'s lower bound: a disagreeing input keeps a little weight
 
 

@@ -9,75 +9,13 @@ CoverNet (devkit_models.py) take the devkit's raster instead and return the same
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
-from .capsules import ROUTINGS, RoutingCapsules, squash
-from .frame import agent_states, heading_up, rotate_xy
-from .modes import loss_fn, multimodal_loss
-
-# The models of the registry (MODELS, at the end): configs are checked against it before the classes exist.
-MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    name: str = "capsule"  # "capsule" (the paper's), "resnet50" (Table I's other backbone), "states" (no map)
-    layers: int = 5  # road_segment, drivable_area, lane, walkway, agent
-    future_steps: int = 12  # tau: 6 s at 2 Hz
-    maps_of: str = "all"  # "all" = Capsule-Encoder_rho (paper's final), "last" = Capsule-Encoder_1
-    routing: str = "scaled"  # [ours] c = I * softmax over inputs; see capsules.py for the others
-    iterations: int = 3
-    hidden: int = 128
-    # [ours] "batch": standardise z over the batch (BatchNorm without affine parameters: no
-    # parameters, so the counts stay exact). The squash keeps |z| < 1 and a sum over 400 agreeing
-    # capsules makes z mostly a common mode: the part that differs between maps is ~1 % of z, far
-    # below the O(1) state features entering the same LSTM. "none" is the paper's network.
-    z_norm: str = "none"
-    # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
-    # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
-    # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
-    output_scale: float = 10.0
-    # [ours] "cv": the decoder predicts a correction to constant-velocity extrapolation of the last
-    # observed velocity (de-standardised with the training statistics, held as buffers, not
-    # parameters). The first seconds are then nearly free, and whatever the map code adds to the
-    # LSTM cannot blur them. "none" is the paper's decoder.
-    prior: str = "none"
-    hz: float = 2.0  # future sampling rate (for the prior's time steps)
-    # [ours] "agent": the model turns its inputs into the agent's frame (heading-up chunks, states
-    # rotated by the current yaw) and its outputs back to global axes (frame.py). "global": the paper's.
-    frame: str = "global"
-    # [ours] K > 1: the decoder emits K trajectories and K mode logits, trained as the devkit's MTPLoss
-    # trains them (modes.py); the prediction used for ADE/FDE is the most likely mode. 1: the paper's.
-    modes: int = 1
-    # [ours] "zero": the decoder starts at zero, so with the cv prior an untrained model *is* constant
-    # velocity and moves away from it only where the data says; "default": PyTorch's (the paper's).
-    decoder_init: str = "default"
-    # [ours] in training, this share of the samples gets a zero map code (after z-norm: the batch's mean
-    # code), so the network learns to predict with and without the map and cannot lean on memorised
-    # streets when samples are few. Off at evaluation. 0: the paper's.
-    map_dropout: float = 0.0
-    # Table II's CoverNet (name "covernet"): the fixed trajectory set it classifies over (its file, and the
-    # epsilon it was built at; modes = its size). Unused by the other models.
-    trajectory_set: str = ""
-    epsilon: float = 0.0
-
-    def __post_init__(self):
-        """Every model's options, checked once, here (a model only reads its own)."""
-        checks = (("name", self.name, MODEL_NAMES), ("maps_of", self.maps_of, ("all", "last")),
-                  ("routing", self.routing, ROUTINGS), ("z_norm", self.z_norm, ("none", "batch")),
-                  ("prior", self.prior, ("none", "cv")), ("frame", self.frame, ("global", "agent")),
-                  ("decoder_init", self.decoder_init, ("default", "zero")))
-        for what, value, allowed in checks:
-            if value not in allowed:
-                kind = "model" if what == "name" else what
-                raise ValueError(f"{kind} must be one of {', '.join(allowed)}; got {value!r}")
-        if self.modes < 1:
-            raise ValueError(f"modes must be >= 1, got {self.modes}")
-        if not 0 <= self.map_dropout < 1:
-            raise ValueError(f"map_dropout must be in [0, 1), got {self.map_dropout!r}")
+from train.config import ModelConfig
+from train.models.capsules import RoutingCapsules, squash
+from train.models.frame import agent_states, heading_up, rotate_xy
+from train.models.modes import loss_fn, multimodal_loss
 
 
 class PrimaryCapsules(nn.Module):
@@ -333,60 +271,9 @@ class ResNetPredictor(MapPredictor):
     """Table I's ResNet-50_1 / ResNet-50_rho: z_t from ResNet-50 on the 5 layers, then Linear(2048 -> 128)."""
 
     def __init__(self, cfg: ModelConfig = ModelConfig(name="resnet50")):
-        from .resnet import ResNetEncoder
+        from train.models.resnet import ResNetEncoder
 
         super().__init__(cfg, ResNetEncoder(cfg.layers, cfg.hidden))
 
     def backbone(self) -> nn.Module:
         return self.encoder.backbone
-
-
-def _devkit(name: str, uses_set: bool = False):
-    """The devkit's models load the devkit only when built; their protocol attributes are known before."""
-    def build(cfg: ModelConfig):
-        from . import devkit_models
-
-        return getattr(devkit_models, name)(cfg)
-
-    build.store, build.reads_layers, build.can_start_at_cv, build.uses_trajectory_set = "raster", False, False, uses_set
-    return build
-
-
-# Table II's MTP and CoverNet are the devkit's own (devkit_models.py), on the devkit's raster.
-MODELS = {"capsule": CapsulePredictor, "resnet50": ResNetPredictor, "states": StatesPredictor,
-          "mtp": _devkit("MTPPredictor"), "covernet": _devkit("CoverNetPredictor", uses_set=True)}
-assert tuple(MODELS) == MODEL_NAMES
-
-
-def store_of(cfg: ModelConfig) -> str:
-    """Which store the model reads: "render" or "raster"."""
-    return MODELS[cfg.name].store
-
-
-def reads_images(cfg: ModelConfig) -> bool:
-    """Whether the model reads its store's pixels (our layers, or the devkit's images): a stream for one that
-    reads none (states only) reads no pixels."""
-    cls = MODELS[cfg.name]
-    return cls.reads_layers or cls.store == "raster"
-
-
-def starts_at_constant_velocity(cfg: ModelConfig) -> bool:
-    """A zero decoder on the cv prior: the untrained model predicts constant velocity exactly."""
-    return MODELS[cfg.name].can_start_at_cv and cfg.prior == "cv" and cfg.decoder_init == "zero"
-
-
-def uses_trajectory_set(cfg: ModelConfig) -> bool:
-    return MODELS[cfg.name].uses_trajectory_set
-
-
-def get_model(cfg: ModelConfig) -> nn.Module:
-    return MODELS[cfg.name](cfg)
-
-
-def parameter_counts(model: nn.Module) -> dict[str, int]:
-    def n(m: nn.Module) -> int:
-        return sum(p.numel() for p in m.parameters())
-
-    enc = getattr(model, "encoder", None)
-    backbone = n(model.backbone()) if model.backbone() is not None else 0
-    return {"backbone": backbone, "encoder": n(enc) if enc is not None else backbone, "total": n(model)}

@@ -19,7 +19,9 @@ import warnings
 import torch
 from torch import nn
 
-from .frame import rotate_xy
+from pipeline.errors import CapsprepError
+from pipeline.store.readers import load_set
+from train.models.frame import rotate_xy
 
 # MTPLoss takes float() of a tensor that requires grad (the devkit's code, as it is): PyTorch warns on every batch.
 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True to a scalar")
@@ -41,7 +43,6 @@ def to_global(local: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
 
 class DevkitPredictor(nn.Module):
     """Common shell: the devkit network in `self.net`, agent frame inside, global axes outside."""
-
     # The protocol of model.py's StatesPredictor (the registry there mirrors these before the devkit loads).
     reads_layers = False  # not our 5 layers: the devkit's RGB raster
     store = "raster"
@@ -120,9 +121,6 @@ class CoverNetPredictor(DevkitPredictor):
 
     def prepare(self) -> None:
         """The trajectory set from the file the config names, checked to be the size the config says."""
-        from pipeline.errors import CapsprepError
-        from pipeline.store.readers import load_set
-
         members = load_set(self.cfg.trajectory_set, self.cfg.future_steps)
         if len(members) != self.cfg.modes:
             raise CapsprepError(f"{self.cfg.trajectory_set} now holds {len(members)} trajectories, the run's config "

@@ -1,6 +1,6 @@
 """The public loader: capsprep's stores as batches with named fields, for your own PyTorch model.
 
-    from train.batches import batches
+    from train.data.batches import batches
 
     for b in batches("data/processed", "train", fields=("layers", "states", "target")):
         b.layers   # uint8 [B, T, 5, 64, 64]: road_segment, drivable_area, lane, walkway, agent; T = 5 steps
@@ -23,8 +23,7 @@ from dataclasses import fields as dataclass_fields
 import torch
 
 from pipeline.errors import CapsprepError
-
-from .data import ShardStream, load_split
+from train.data.stream import ShardStream, load_split
 
 FIELDS = ("layers", "raster", "states", "target")
 

@@ -1,0 +1,145 @@
+"""Configuration of the trainer, one typed dataclass each, the paper's values as defaults: the model
+(ModelConfig, every model's options checked in one place), the run (TrainConfig), and the budget
+profiles (paper, quick, cpu)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+# The routings of capsules.py (their maths lives there): configs are checked against them here.
+ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
+# The models of the registry (models/registry.py): configs are checked against it before the classes exist.
+MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "capsule"  # "capsule" (the paper's), "resnet50" (Table I's other backbone), "states" (no map)
+    layers: int = 5  # road_segment, drivable_area, lane, walkway, agent
+    future_steps: int = 12  # tau: 6 s at 2 Hz
+    maps_of: str = "all"  # "all" = Capsule-Encoder_rho (paper's final), "last" = Capsule-Encoder_1
+    routing: str = "scaled"  # [ours] c = I * softmax over inputs; see capsules.py for the others
+    iterations: int = 3
+    hidden: int = 128
+    # [ours] "batch": standardise z over the batch (BatchNorm without affine parameters: no
+    # parameters, so the counts stay exact). The squash keeps |z| < 1 and a sum over 400 agreeing
+    # capsules makes z mostly a common mode: the part that differs between maps is ~1 % of z, far
+    # below the O(1) state features entering the same LSTM. "none" is the paper's network.
+    z_norm: str = "none"
+    # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
+    # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
+    # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
+    output_scale: float = 10.0
+    # [ours] "cv": the decoder predicts a correction to constant-velocity extrapolation of the last
+    # observed velocity (de-standardised with the training statistics, held as buffers, not
+    # parameters). The first seconds are then nearly free, and whatever the map code adds to the
+    # LSTM cannot blur them. "none" is the paper's decoder.
+    prior: str = "none"
+    hz: float = 2.0  # future sampling rate (for the prior's time steps)
+    # [ours] "agent": the model turns its inputs into the agent's frame (heading-up chunks, states
+    # rotated by the current yaw) and its outputs back to global axes (frame.py). "global": the paper's.
+    frame: str = "global"
+    # [ours] K > 1: the decoder emits K trajectories and K mode logits, trained as the devkit's MTPLoss
+    # trains them (modes.py); the prediction used for ADE/FDE is the most likely mode. 1: the paper's.
+    modes: int = 1
+    # [ours] "zero": the decoder starts at zero, so with the cv prior an untrained model *is* constant
+    # velocity and moves away from it only where the data says; "default": PyTorch's (the paper's).
+    decoder_init: str = "default"
+    # [ours] in training, this share of the samples gets a zero map code (after z-norm: the batch's mean
+    # code), so the network learns to predict with and without the map and cannot lean on memorised
+    # streets when samples are few. Off at evaluation. 0: the paper's.
+    map_dropout: float = 0.0
+    # Table II's CoverNet (name "covernet"): the fixed trajectory set it classifies over (its file, and the
+    # epsilon it was built at; modes = its size). Unused by the other models.
+    trajectory_set: str = ""
+    epsilon: float = 0.0
+
+    def __post_init__(self):
+        """Every model's options, checked once, here (a model only reads its own)."""
+        checks = (("name", self.name, MODEL_NAMES), ("maps_of", self.maps_of, ("all", "last")),
+                  ("routing", self.routing, ROUTINGS), ("z_norm", self.z_norm, ("none", "batch")),
+                  ("prior", self.prior, ("none", "cv")), ("frame", self.frame, ("global", "agent")),
+                  ("decoder_init", self.decoder_init, ("default", "zero")))
+        for what, value, allowed in checks:
+            if value not in allowed:
+                kind = "model" if what == "name" else what
+                raise ValueError(f"{kind} must be one of {', '.join(allowed)}; got {value!r}")
+        if self.modes < 1:
+            raise ValueError(f"modes must be >= 1, got {self.modes}")
+        if not 0 <= self.map_dropout < 1:
+            raise ValueError(f"map_dropout must be in [0, 1), got {self.map_dropout!r}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Defaults: the paper's profile (Adam 5e-4, x0.1 at epochs 5 and 20, 70 epochs, MAE + MSE)."""
+
+    profile: str = "paper"
+    epochs: int = 70
+    lr: float = 5e-4
+    encoder_lr_scale: float = 1.0  # [ours] the map encoder's lr relative to the rest of the network
+    milestones: tuple[int, ...] = (5, 20)
+    gamma: float = 0.1
+    batch_size: int = 64  # [ours]: the paper does not give it
+    alpha: float = 1.0
+    beta: float = 1.0
+    seed: int = 0
+    # None: the version's roles (train / train_val for trainval; mini_train / "holdout" for mini)
+    train_split: str | None = None
+    val_split: str | None = None  # a split name, or "holdout": whole scenes held out of train_split
+    holdout_frac: float = 0.2
+    workers: int = 0
+    buffer: int = 512
+    max_train_samples: int | None = None
+    # A seeded subset of the validation split (None: all of it), so that a short run's validation is as
+    # small as its training. Selection only: the test split is always scored whole.
+    max_val_samples: int | None = None
+    train_fraction: float = 1.0  # [ours] a seeded random share of the training rows (the low-data table)
+    # [ours] train (and select the checkpoint) only on the scenes of these maps; () = every map.
+    # The cross-map table trains on one map and tests on the other.
+    train_maps: tuple[str, ...] = ()
+    include_flagged: bool = False
+    augment: bool = False  # [ours] random rotations by k*90 deg and mirrors of each training sample
+    augment_group: str = "d4"  # [ours] with augment: "d4" (rotations and mirrors) or "rotations" (no mirrors)
+    # Stop after the first epoch when the map code is dead (no spread over a batch, or zeroing the
+    # map leaves the prediction where it was): training on would only fit a states-only LSTM.
+    check_map_path: bool = True
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PROFILES = {
+    "paper": TrainConfig(),
+    # CPU demo (the embedded dataset: 48 min on one shared core, less alone): Capsule_1 (the map of the current step)
+    # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs, and 14
+    # epochs beat 10. The [ours] options were chosen on real recordings (docs/real-data.md: drone
+    # recordings of 4 intersections and roundabouts, val ADE/FDE@6s, 4 epochs, seed 0):
+    # - the agent's frame and a zero decoder on the constant-velocity prior (the untrained model is
+    #   constant velocity, and best.pt's first candidate): 2.54 / 6.19 -> 2.45 / 6.13, ADE@1s 0.29 -> 0.12;
+    # - no augmentation: D4 cost 2.45 -> 2.52 in the agent frame and 2.54 -> 2.88 in the global one
+    #   (rotations alone 2.65): real streets are not symmetric, and a mirror is the other side of the road;
+    # - z standardised over the batch: the paper's z loses the map's spread (docs/decisions.md);
+    # - map dropout 0.5 (half the training samples see no map code): with 10 % / 25 % of the training
+    #   samples 3.18 -> 3.00 / 2.88 -> 2.72 (the map model memorised its few streets), at the full
+    #   budget 2.32 / 5.87 -> 2.31 / 5.90 (14 epochs): the same within a seed's noise.
+    "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=False,
+                         model=ModelConfig(maps_of="last", z_norm="batch", prior="cv", frame="agent",
+                                           decoder_init="zero", map_dropout=0.5)),
+    # `capstrain tables` on 2 cores: the quick profile's optimiser and its earlier [ours] options (D4
+    # augmentation; each row sets its frame and decoder init), under which the tables were measured, the same
+    # few epochs for every row, so that ResNet-50_rho (~10 samples/s, 18 min) fits with the other rows:
+    # 36 rows in ~2.7 h (Table II's ResNet-50 rows ~9 min each). The rows set the model; a GPU takes `--profile paper`.
+    "cpu": TrainConfig(profile="cpu", epochs=4, lr=1e-3, milestones=(3,), batch_size=32, augment=True,
+                       model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
+}
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    d = dict(d)
+    d["model"] = ModelConfig(**d["model"])  # older checkpoints lack newer fields: their defaults apply
+    d["milestones"] = tuple(d["milestones"])
+    d["train_maps"] = tuple(d.get("train_maps", ()))
+    return TrainConfig(**d)

@@ -1,0 +1,66 @@
+"""One training epoch: J = alpha * MAE + beta * MSE per batch (the model's own loss), Adam steps, the
+non-finite guard that saves the batch's rows, and the optimiser's parameter groups."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.errors import CapsprepError
+from pipeline.store.atomic import write_text
+from train.config import TrainConfig
+from train.data.stream import ShardStream, loader
+from train.engine.distributed import World, gather, local_batch, wrap
+
+
+def batch_loss(model, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,
+               cfg: TrainConfig | None = None):
+    """The model's training loss with the run's J weights, 1 and 1 without a run (MTP and CoverNet: the
+    devkit's own losses)."""
+    return model.training_loss(layers, states, target, *((1.0, 1.0) if cfg is None else (cfg.alpha, cfg.beta)))
+
+
+def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: int, run_dir: Path,
+                    progress: bool = True, world: World | None = None, step=None) -> dict:
+    """One pass over this process's shards. `step`: (the loss as a module, its uneven-inputs context)
+    from `distributed.wrap` (made here for one process)."""
+    from tqdm import tqdm
+
+    world = world or World()
+    loss_of, join = step or wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
+    model.train()
+    stream.set_epoch(epoch)
+    total, n, t0 = 0.0, 0, time.perf_counter()
+    dev = world.device
+    with tqdm(total=len(stream), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
+              disable=not progress or None, leave=False) as bar, join():
+        for rows, layers, states, target in loader(stream, local_batch(cfg.batch_size, world), cfg.workers):
+            loss = loss_of(layers.to(dev).float() / 255.0, states.to(dev), target.to(dev))
+            if not torch.isfinite(loss):  # this rank stops; torchrun then stops the others
+                bad = run_dir / (f"nonfinite_batch.rank{world.rank}.json" if world.on else "nonfinite_batch.json")
+                write_text(bad, json.dumps({"epoch": epoch, "rows": rows.tolist()}))
+                raise CapsprepError(f"non-finite loss at epoch {epoch + 1}: batch rows saved to {bad}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(rows)
+            n += len(rows)
+            bar.update(len(rows) * world.size)  # the others' share is about the same
+            bar.set_postfix(loss=f"{total / n:.3f}", sps=f"{world.size * n / (time.perf_counter() - t0):.0f}")
+    dt = time.perf_counter() - t0
+    n_all, loss_sum = gather(world, np.array([n]), np.array([total]))
+    return {"train_loss": float(loss_sum.sum() / max(n_all.sum(), 1)), "train_samples": int(n_all.sum()),
+            "train_samples_per_s": float(n_all.sum() / dt)}
+
+
+def param_groups(model, cfg: TrainConfig) -> list[dict]:
+    enc = getattr(model, "encoder", None)
+    if enc is None or cfg.encoder_lr_scale == 1.0:
+        return [{"params": list(model.parameters())}]
+    ids = {id(p) for p in enc.parameters()}
+    return [{"params": [p for p in model.parameters() if id(p) not in ids]},
+            {"params": list(enc.parameters()), "lr": cfg.lr * cfg.encoder_lr_scale}]

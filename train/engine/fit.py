@@ -1,0 +1,232 @@
+"""`fit`: the training run in named steps (splits, model, optimiser, resume, health, epochs, checkpoints):
+J = alpha * MAE + beta * MSE, Adam, step-wise learning rate, exact resume."""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.errors import CapsprepError
+from pipeline.store.atomic import write_text
+from train.config import TrainConfig, config_from_dict
+from train.data.selection import resolve as resolve_splits
+from train.data.stream import ShardStream, SplitData
+from train.engine import checkpoint
+from train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
+from train.engine.epoch import batch_loss, param_groups, train_one_epoch
+from train.engine.health import dead_reason, format_health, health_batch, measure, no_gradient
+from train.engine.inference import predict, raw_states_of, targets_of
+from train.metrics import ade_fde
+from train.models.registry import check_layers, get_model, reads_images, starts_at_constant_velocity, store_of
+
+
+def _subset(data: SplitData, n: int | None, seed: int, fraction: float = 1.0) -> np.ndarray:
+    if fraction < 1.0:
+        n = min(n or len(data.rows), max(1, int(round(fraction * len(data.rows)))))
+    if n is None or n >= len(data.rows):
+        return data.rows
+    return np.sort(np.random.default_rng(seed).choice(data.rows, size=n, replace=False))
+
+
+def _validate(model, stream: ShardStream, true: np.ndarray, cfg: TrainConfig, world: World):
+    """ADE / FDE at 1-6 s of the model on the selection split; every rank scores all of it."""
+    rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), cfg.workers)
+    rows, pred = gather(world, rows, pred)
+    return ade_fde(pred[np.argsort(rows)], true)
+
+
+def _health(model, probe, cfg: TrainConfig, when: str, progress: bool) -> dict:
+    rec = measure(model, *probe, (cfg.alpha, cfg.beta))
+    if progress:
+        print(f"health {when}:\n  " + format_health(rec).replace("\n", "\n  "), flush=True)
+    return rec
+
+
+def _metrics_upto(log: Path, epoch: int) -> None:
+    """Keep only the metrics lines of epochs <= `epoch` (a resumed run redoes the later ones)."""
+    if not log.is_file():
+        return
+    keep = []
+    for line in log.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a kill
+            continue
+        if rec.get("epoch", 0) <= epoch:
+            keep.append(line)
+    write_text(log, "".join(k + "\n" for k in keep))
+
+
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def _set_rng(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = True,
+        stop_after: int | None = None) -> dict:
+    """Train on cfg.train_split, validate each epoch on cfg.val_split, keep the best checkpoint by ADE@6s.
+
+    `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
+    Under torchrun every process runs this (`distributed.py`): each trains on its deal of the shards,
+    validation is gathered from all, and only rank 0 writes.
+    """
+    world = setup()
+    try:
+        return _fit(out, Path(run_dir), cfg, resume, progress and world.main, stop_after, world)
+    finally:
+        teardown()
+
+
+def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, stop_after: int | None,
+         world: World) -> dict:
+    cfg, train_data, val_data, split_record = resolve_splits(out, cfg, store_of(cfg.model))
+    local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
+    writes = world.main
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _seed(cfg.seed)
+    model = get_model(cfg.model)
+    for data in (train_data, val_data):
+        check_layers(model, data, cfg.model)
+    model.prepare()
+    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
+                               ranks=(world.rank, world.size), images=reads_images(cfg.model),
+                               rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
+    if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
+        model.set_standardisation(train_stream.mean, train_stream.std, centre=train_stream.centre,
+                                  raw_states=raw_states_of(train_data, train_stream.rows))
+    model.to(world.device)
+    opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
+    last = run_dir / "last.pt"
+    start, best, rng = _restore(last, model, opt, sched, cfg, world, progress) if resume else (0, float("inf"), None)
+    if not resume and last.is_file():
+        raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
+    split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
+    if writes:
+        write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
+        write_text(run_dir / "splits.json", json.dumps(split_record, indent=2))
+
+    step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
+    val_rows = _subset(val_data, cfg.max_val_samples, cfg.seed)
+    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size),
+                             rows=val_rows, images=reads_images(cfg.model))
+    val_true = targets_of(val_data, val_rows)
+    # The health probe is part of validation: at most 64 of the rows validated on (the first 64 by default).
+    probe = tuple(t.to(world.device) for t in health_batch(val_data, 64, val_rows))
+    health_path = run_dir / "health.json"
+    health = json.loads(health_path.read_text()) if resume and health_path.is_file() else {}
+    if start == 0:
+        health["init"] = _health(model, probe, cfg, "at init", progress)
+        if writes:
+            write_text(health_path, json.dumps(health, indent=2))
+    def checkpoint_of(epoch: int, best: float) -> dict:
+        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "epoch": epoch, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
+                "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
+                "splits": split_record, "world_size": world.size}
+
+    if start == 0 and starts_at_constant_velocity(cfg.model):
+        # [ours] The untrained model is constant velocity: it is the first candidate for best.pt, so that
+        # a run whose epochs all validate worse (few samples) keeps constant velocity instead.
+        ade, fde = _validate(model, val_stream, val_true, cfg, world)
+        best = float(ade[-1])
+        if writes:
+            checkpoint.save(run_dir / "best.pt", checkpoint_of(0, best))
+        if progress:
+            print(f"epoch   0 (constant velocity: cv prior, zero decoder) val ADE@6s {ade[-1]:.2f} FDE@6s "
+                  f"{fde[-1]:.2f}  *best", flush=True)
+    log = run_dir / "metrics.jsonl"
+    if writes:
+        _metrics_upto(log, start)
+    history = []
+    end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
+    if rng is not None:  # last: the setup above draws from them too (a DataLoader draws a seed per iteration)
+        _set_rng(rng)
+    for epoch in range(start, end):
+        t0 = time.perf_counter()
+        rec = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
+        rec.update(train_one_epoch(model, opt, train_stream, cfg, epoch, run_dir, progress, world, step))
+        sched.step()
+        ade, fde = _validate(model, val_stream, val_true, cfg, world)
+        rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
+        if world.on:
+            rec["world_size"] = world.size
+        if epoch == 0:
+            health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
+            if writes:
+                write_text(health_path, json.dumps(health, indent=2))
+            _refuse_dead(rec["health"], cfg, health_path)
+        elif model.reads_layers:  # the map path, watched every epoch (one batch)
+            h = _health(model, probe, cfg, "", progress=False)
+            rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
+        improved = ade[-1] < best
+        best = min(best, float(ade[-1]))
+        ck = checkpoint_of(epoch + 1, best)
+        # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
+        # and the resumed run redoes that epoch (deterministically) and rewrites the others.
+        if writes:
+            with open(log, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            if improved:
+                checkpoint.save(run_dir / "best.pt", ck)
+            checkpoint.save(last, ck)
+        history.append(rec)
+        if progress:
+            print(_epoch_line(rec, cfg.epochs, improved), flush=True)
+    return {"history": history, "best_ade6": best, "model": model}
+
+
+def _seed(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _restore(last: Path, model, opt, sched, cfg: TrainConfig, world: World,
+             progress: bool) -> tuple[int, float, dict]:
+    """--resume: model, optimiser and schedule from last.pt; (epochs done, best val ADE@6s, the generators'
+    states, to be set just before the next epoch: anything drawn in between would shift map dropout's draws)."""
+    if not last.is_file():
+        raise CapsprepError(f"--resume: no checkpoint {last}")
+    ck = checkpoint.resume_from(last, world.device)
+    if config_from_dict(ck["config"]).to_dict() != cfg.to_dict():  # fields added since: their defaults
+        raise CapsprepError(f"--resume: {last} was trained with another config (profile "
+                            f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    if progress and ck.get("world_size", 1) != world.size:
+        print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {world.size}: the same global batch, "
+              f"the shards dealt anew", flush=True)
+    return ck["epoch"], ck["best_ade6"], ck["rng"]
+
+
+def _refuse_dead(health: dict, cfg: TrainConfig, health_path: Path) -> None:
+    """Stop a run whose network (or map path, unless told not to check it) is dead after its first epoch."""
+    stuck = no_gradient(health)
+    if stuck:
+        raise CapsprepError(f"the network is dead after epoch 1: {stuck}; figures in {health_path}")
+    reason = dead_reason(health)
+    if reason and cfg.check_map_path:
+        raise CapsprepError(f"the map path is dead after epoch 1: {reason} (routing {cfg.model.routing!r}); "
+                            f"figures in {health_path}")
+
+
+def _epoch_line(rec: dict, epochs: int, improved: bool) -> str:
+    h = rec.get("health", {})
+    return (f"epoch {rec['epoch']:>3}/{epochs} loss {rec['train_loss']:.3f} ({rec['train_samples_per_s']:.0f} "
+            f"samples/s) val ADE@6s {rec['val_ade'][-1]:.2f} FDE@6s {rec['val_fde'][-1]:.2f}"
+            + (f" | z spread {h['z_spread']:.3g}, map moves it {h['map_effect_m']:.3g} m" if "z_spread" in h else "")
+            + ("  *best" if improved else ""))
+
+

@@ -1,0 +1,70 @@
+"""The registry: every model by name, and what each declares (the store it reads, whether it reads our
+layers, starts at constant velocity, or classifies over a trajectory set). Nothing outside this module
+asks a model's name or probes its attributes."""
+
+from __future__ import annotations
+
+from torch import nn
+
+from pipeline.errors import CapsprepError
+from train.config import MODEL_NAMES, ModelConfig
+from train.models.predictors import CapsulePredictor, ResNetPredictor, StatesPredictor
+
+
+def _devkit(name: str, uses_set: bool = False):
+    """The devkit's models load the devkit only when built; their protocol attributes are known before."""
+    def build(cfg: ModelConfig):
+        from train.models import devkit_models
+
+        return getattr(devkit_models, name)(cfg)
+
+    build.store, build.reads_layers, build.can_start_at_cv, build.uses_trajectory_set = "raster", False, False, uses_set
+    return build
+
+
+# Table II's MTP and CoverNet are the devkit's own (devkit_models.py), on the devkit's raster.
+MODELS = {"capsule": CapsulePredictor, "resnet50": ResNetPredictor, "states": StatesPredictor,
+          "mtp": _devkit("MTPPredictor"), "covernet": _devkit("CoverNetPredictor", uses_set=True)}
+assert tuple(MODELS) == MODEL_NAMES
+
+
+def store_of(cfg: ModelConfig) -> str:
+    """Which store the model reads: "render" or "raster"."""
+    return MODELS[cfg.name].store
+
+
+def reads_images(cfg: ModelConfig) -> bool:
+    """Whether the model reads its store's pixels (our layers, or the devkit's images): a stream for one that
+    reads none (states only) reads no pixels."""
+    cls = MODELS[cfg.name]
+    return cls.reads_layers or cls.store == "raster"
+
+
+def starts_at_constant_velocity(cfg: ModelConfig) -> bool:
+    """A zero decoder on the cv prior: the untrained model predicts constant velocity exactly."""
+    return MODELS[cfg.name].can_start_at_cv and cfg.prior == "cv" and cfg.decoder_init == "zero"
+
+
+def uses_trajectory_set(cfg: ModelConfig) -> bool:
+    return MODELS[cfg.name].uses_trajectory_set
+
+
+def get_model(cfg: ModelConfig) -> nn.Module:
+    return MODELS[cfg.name](cfg)
+
+
+def parameter_counts(model: nn.Module) -> dict[str, int]:
+    def n(m: nn.Module) -> int:
+        return sum(p.numel() for p in m.parameters())
+
+    enc = getattr(model, "encoder", None)
+    backbone = n(model.backbone()) if model.backbone() is not None else 0
+    return {"backbone": backbone, "encoder": n(enc) if enc is not None else backbone, "total": n(model)}
+
+
+def check_layers(model, data, cfg: ModelConfig) -> None:
+    """A map model needs the store's layers to be the ones it was built for (its input channels)."""
+    have = list(data.attrs.get("layer_names", []))
+    if model.reads_layers and len(have) != cfg.layers:
+        raise CapsprepError(f"--model {cfg.name} reads {cfg.layers} layers; {data.path} has {len(have)} "
+                            f"({', '.join(have) or 'none'}): render it again with the default layers")
