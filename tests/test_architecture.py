@@ -39,7 +39,7 @@ TRAIN_MAY_USE = LAYERS["pipeline"][0] | {"pipeline.store", "pipeline.maps.raster
 TRAIN_EXCEPTIONS = {("train.experiments.challenge_table", "pipeline.devkit.challenge")}
 # the modules that import nuscenes-devkit itself
 DEVKIT_USERS = {"pipeline.devkit", "pipeline.stages.baselines", "pipeline.stages.input_representation",
-                "pipeline.synth.tables", "train.models.devkit_models"}
+                "pipeline.synth.dataroot", "train.models.devkit_models"}
 
 
 def module_name(path: Path) -> str:

@@ -29,6 +29,7 @@ from pipeline import __version__
 from pipeline.errors import CapsprepError, located
 from pipeline.geometry import inside_canvas
 from pipeline.maps import tiles
+from pipeline.maps.mapindex import layer_polygons, polygon_rings
 from pipeline.maps.raster import Lattice, rasterise_tile
 from pipeline.store import layout
 
@@ -113,7 +114,6 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
     import shapely
     from shapely.geometry import box
 
-    from pipeline.maps.mapindex import layer_polygons, polygon_rings
 
     polys = {}
     for layer in layers:

@@ -10,7 +10,8 @@ import time
 import numpy as np
 
 from pipeline.devkit import door
-from pipeline.store import layout, parquet
+from pipeline.splits import check_split
+from pipeline.store import dataset, layout, parquet
 from pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
 
 
@@ -19,8 +20,6 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
     from tqdm import tqdm
 
-    from pipeline.splits import check_split
-    from pipeline.store import dataset
 
     t0 = time.perf_counter()
     check_split(version, split)

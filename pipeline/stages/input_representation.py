@@ -26,7 +26,9 @@ import schemas
 from pipeline import __version__
 from pipeline.config import RasterConfig
 from pipeline.errors import CapsprepError
+from pipeline.splits import check_split
 from pipeline.store import dataset, parquet, shard_stage, shards
+from pipeline.store.readers import open_store, read_rows
 from pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("agent_state", "target", "origin", "issue", "raster")  # commit order: the images last
@@ -115,9 +117,6 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: Raster
 def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, workers: int = 1,
                overwrite: bool = False, limit_shards: int | None = None, progress: bool = True) -> dict:
     """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption)."""
-    from pipeline.splits import check_split
-    from pipeline.store.readers import open_store, read_rows
-
     t0 = time.perf_counter()
     check_split(version, split)
     rgrp, index = open_store(out, split)

@@ -20,9 +20,12 @@ import schemas
 from pipeline import __version__
 from pipeline.config import RenderConfig
 from pipeline.errors import CapsprepError
+from pipeline.maps import map_cache
 from pipeline.maps.mapcheck import MAP_ISSUES, map_issue
+from pipeline.maps.mapindex import build_map_index
 from pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
-from pipeline.store import dataset, layout, parquet, shard_stage, shards
+from pipeline.store import cluster, dataset, layout, parquet, shard_stage, shards
+from pipeline.store.cluster import parse
 from pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
@@ -38,8 +41,6 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
     Real map-expansion files are 50-150 MB and take the devkit seconds each, so say which and how long.
     """
     from pipeline.devkit import door
-    from pipeline.maps import map_cache
-    from pipeline.maps.mapindex import build_map_index
 
     how = (str(Path(dataroot).resolve()), cfg.map_layers, cfg.map_source, cfg.px_per_m,
            str(out) if cfg.map_source == "raster" else None)
@@ -153,8 +154,6 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
 
     t0 = time.perf_counter()
     if scheduler is not None:
-        from pipeline.store.cluster import parse
-
         parse(scheduler)  # a malformed address fails before any work
     src = layout.table(out, "states", split)
     table, smeta = parquet.read_table(src, "states", f"capsprep states --split {split}")
@@ -201,8 +200,6 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
 
     runner = None
     if scheduler is not None:
-        from pipeline.store import cluster
-
         def runner(worker, tasks, total):
             with cluster.client_for(scheduler, scheduler_timeout_s) as client:
                 return cluster.run_tasks(client, worker, tasks, f"render {split}", progress, total,

@@ -7,10 +7,17 @@ timestamps (nuScenes key frames are not exactly 0.5 s apart). Rows before the re
 
 from __future__ import annotations
 
+import json
+import time
+
 import numpy as np
 
+from pipeline.config import StatesConfig
+from pipeline.errors import CapsprepError
 from pipeline.geometry import unwrap_yaw
-from pipeline.store import layout
+from pipeline.splits import splits_of
+from pipeline.store import layout, parquet
+from pipeline.store.atomic import atomic_file
 
 
 def _backfill(x: np.ndarray) -> np.ndarray:
@@ -62,10 +69,6 @@ def standardise(states: np.ndarray, mean: np.ndarray, std: np.ndarray, floor: fl
 # --- the thin shell: tracks Parquet in, states Parquet (+ statistics of the named split) out --------
 
 def read_stats(out, stats_split: str = "train") -> dict:
-    import json
-
-    from pipeline.errors import CapsprepError
-
     p = layout.stats(out, stats_split)
     if not p.is_file():
         raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split {stats_split}`")
@@ -83,12 +86,6 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     Computed from the tracks, not from that split's states output, so no stage order is imposed:
     any split may be standardised first, always with the named split's statistics.
     """
-    import json
-
-    from pipeline.errors import CapsprepError
-    from pipeline.store import parquet
-    from pipeline.store.atomic import atomic_file
-
     src = layout.table(out, "tracks", stats_split)
     if not src.is_file():
         raise CapsprepError(f"statistics split {stats_split!r} has no tracks ({src}): run "
@@ -120,13 +117,6 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
 def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: str | None = None) -> dict:
     """Stage 2 for `split`, standardised with the statistics of `stats_split` (default: the training
     split of the version the tracks came from: train for trainval, mini_train for mini)."""
-    import time
-
-    from pipeline.config import StatesConfig
-    from pipeline.errors import CapsprepError
-    from pipeline.splits import splits_of
-    from pipeline.store import parquet
-
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
     src = layout.table(out, "tracks", split)

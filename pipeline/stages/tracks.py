@@ -7,12 +7,16 @@ pointer is walked; every entry is a few vectorised index operations.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from pipeline.config import TracksConfig
-from pipeline.store import layout
+from pipeline.errors import CapsprepError
+from pipeline.geometry import unwrap_yaw
+from pipeline.splits import check_split
+from pipeline.store import dataset, layout, parquet
 
 SKIP_REASONS = ("unknown_token", "nonfinite_pose", "gap", "short_future", "not_vehicle")
 
@@ -73,13 +77,9 @@ def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray
 
 def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
     """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
-    import time
     from pathlib import Path
 
     from pipeline.devkit import annindex, door
-    from pipeline.errors import CapsprepError
-    from pipeline.splits import check_split
-    from pipeline.store import dataset, parquet
 
     t0 = time.perf_counter()
     dataroot = Path(dataroot)
@@ -115,7 +115,6 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     keep = np.flatnonzero(w.skip == "")
     skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
 
-    from pipeline.geometry import unwrap_yaw
 
     pi, fi = w.past_idx[keep], w.future_idx[keep]
     scenes = [sample_scene[sample_tok[k]] for k in keep]

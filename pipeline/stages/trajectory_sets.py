@@ -25,8 +25,10 @@ import time
 
 import numpy as np
 
+from pipeline.geometry import to_agent
 from pipeline.store import layout
 from pipeline.store.atomic import write_bytes, write_text
+from pipeline.store.readers import open_store, read_rows
 
 EPSILONS = (8.0, 4.0, 2.0)  # the CoverNet paper's (and the Dulian & Murray Table II's) sets
 
@@ -101,9 +103,6 @@ def coverage(futures: np.ndarray, members: np.ndarray) -> np.ndarray:
 
 def training_futures(out, split: str = "train") -> tuple[np.ndarray, dict]:
     """The unflagged futures of `split`'s render store in the agent frame [N, F, 2], and their provenance."""
-    from pipeline.geometry import to_agent
-    from pipeline.store.readers import open_store, read_rows
-
     grp, index = open_store(out, split)
     ok = index.map_ok.to_numpy()
     n = len(index)

@@ -12,7 +12,8 @@ import numpy as np
 
 import schemas
 from pipeline.errors import CapsprepError
-from pipeline.store import parquet
+from pipeline.store import layout, parquet
+from pipeline.store.readers import open_store, read_baselines, read_rows
 
 ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
 
@@ -27,8 +28,6 @@ def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
 
 def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     """tracks / states: schema, page checksums, finite values."""
-    from pipeline.store import layout
-
     found, problems = {}, []
     for stage, path in (("tracks", layout.table(out, "tracks", split)), ("states", layout.table(out, "states", split))):
         got, errs = _table(path, stage, f"capsprep {stage} --split {split}")
@@ -49,8 +48,6 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
 def check_store(grp, index, split: str, root: Path) -> list[str]:
     """Every shard of every array decodes with its checksums; the index describes the store (folder
     `root`), which holds nothing but its arrays."""
-    from pipeline.store.readers import read_rows
-
     problems = []
     n, s = int(grp.attrs["n"]), int(grp.attrs["shard_samples"])
     arrays = {}
@@ -96,9 +93,6 @@ def check_store(grp, index, split: str, root: Path) -> list[str]:
 
 def verify(out, split: str) -> tuple[list[str], list[str]]:
     """(summary lines, problems) for one split."""
-    from pipeline.store import layout
-    from pipeline.store.readers import open_store, read_baselines
-
     summary = []
     tables, problems = check_parquet(out, split)
     for stage, table in tables.items():
