@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import random
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -87,103 +88,170 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
         teardown()
 
 
+@dataclass
+class Run:
+    """One training run's parts, made once by `_fit` and read by its steps."""
+
+    cfg: TrainConfig
+    world: World
+    dir: Path
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LRScheduler
+    train_data: SplitData
+    val_data: SplitData
+    split_record: dict
+    train_stream: ShardStream
+    val_stream: ShardStream | None = None
+    val_true: np.ndarray | None = None
+    probe: tuple = ()  # the health probe's (layers, states, target)
+    health: dict = field(default_factory=dict)
+
+    @property
+    def writes(self) -> bool:  # under torchrun only rank 0 writes
+        return self.world.main
+
+    def checkpoint(self, epoch: int, best: float) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "scheduler": self.sched.state_dict(), "epoch": epoch, "config": self.cfg.to_dict(),
+                "rng": _rng_state(), "best_ade6": best,
+                "store_ids": {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]},
+                "splits": self.split_record, "world_size": self.world.size}
+
+    def validate(self) -> tuple[np.ndarray, np.ndarray]:
+        return _validate(self.model, self.val_stream, self.val_true, self.cfg, self.world)
+
+    def save_health(self) -> None:
+        if self.writes:
+            write_text(self.dir / "health.json", json.dumps(self.health, indent=2))
+
+
 def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, stop_after: int | None,
          world: World) -> dict:
     cfg, train_data, val_data, split_record = resolve_splits(out, cfg, store_of(cfg.model))
     local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
-    writes = world.main
     run_dir.mkdir(parents=True, exist_ok=True)
     _seed(cfg.seed)
-    model = get_model(cfg.model)
-    for data in (train_data, val_data):
-        check_layers(model, data, cfg.model)
-    model.prepare()
-    train_stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
-                               ranks=(world.rank, world.size), images=reads_images(cfg.model),
-                               rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
-    if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
-        model.set_standardisation(train_stream.mean, train_stream.std, centre=train_stream.centre,
-                                  raw_states=raw_states_of(train_data, train_stream.rows))
-    model.to(world.device)
+    model, train_stream = _model_and_stream(cfg, train_data, val_data, world)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
-    last = run_dir / "last.pt"
-    start, best, rng = _restore(last, model, opt, sched, cfg, world, progress) if resume else (0, float("inf"), None)
-    if not resume and last.is_file():
-        raise CapsprepError(f"{run_dir} already holds a run: pass --resume to continue it or choose another --run-dir")
-    split_record["stats"] = {k: train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
-    if writes:
-        write_text(run_dir / "config.json", json.dumps(cfg.to_dict(), indent=2))
-        write_text(run_dir / "splits.json", json.dumps(split_record, indent=2))
-
+    run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream)
+    start, best, rng = _start(run, resume, progress)
+    _write_record(run)
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
-    val_rows = _subset(val_data, cfg.max_val_samples, cfg.seed)
-    val_stream = ShardStream(val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size),
-                             rows=val_rows, images=reads_images(cfg.model))
-    val_true = targets_of(val_data, val_rows)
-    # The health probe is part of validation: at most 64 of the rows validated on (the first 64 by default).
-    probe = tuple(t.to(world.device) for t in health_batch(val_data, 64, val_rows))
-    health_path = run_dir / "health.json"
-    health = json.loads(health_path.read_text()) if resume and health_path.is_file() else {}
+    _open_validation(run, resume)
     if start == 0:
-        health["init"] = _health(model, probe, cfg, "at init", progress)
-        if writes:
-            write_text(health_path, json.dumps(health, indent=2))
-    def checkpoint_of(epoch: int, best: float) -> dict:
-        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                "epoch": epoch, "config": cfg.to_dict(), "rng": _rng_state(), "best_ade6": best,
-                "store_ids": {"train": train_data.attrs["store_id"], "val": val_data.attrs["store_id"]},
-                "splits": split_record, "world_size": world.size}
-
-    if start == 0 and starts_at_constant_velocity(cfg.model):
-        # [ours] The untrained model is constant velocity: it is the first candidate for best.pt, so that
-        # a run whose epochs all validate worse (few samples) keeps constant velocity instead.
-        ade, fde = _validate(model, val_stream, val_true, cfg, world)
-        best = float(ade[-1])
-        if writes:
-            checkpoint.save(run_dir / "best.pt", checkpoint_of(0, best))
-        if progress:
-            print(f"epoch   0 (constant velocity: cv prior, zero decoder) val ADE@6s {ade[-1]:.2f} FDE@6s "
-                  f"{fde[-1]:.2f}  *best", flush=True)
-    log = run_dir / "metrics.jsonl"
-    if writes:
-        _metrics_upto(log, start)
-    history = []
+        run.health["init"] = _health(model, run.probe, cfg, "at init", progress)
+        run.save_health()
+        if starts_at_constant_velocity(cfg.model):
+            best = _constant_velocity_candidate(run, progress)
+    if run.writes:
+        _metrics_upto(run_dir / "metrics.jsonl", start)
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
     if rng is not None:  # last: the setup above draws from them too (a DataLoader draws a seed per iteration)
         _set_rng(rng)
+    history = []
     for epoch in range(start, end):
-        t0 = time.perf_counter()
-        rec = {"epoch": epoch + 1, "lr": opt.param_groups[0]["lr"]}
-        rec.update(train_one_epoch(model, opt, train_stream, cfg, epoch, run_dir, progress, world, step))
-        sched.step()
-        ade, fde = _validate(model, val_stream, val_true, cfg, world)
-        rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
-        if world.on:
-            rec["world_size"] = world.size
-        if epoch == 0:
-            health["epoch_1"] = rec["health"] = _health(model, probe, cfg, "after epoch 1", progress)
-            if writes:
-                write_text(health_path, json.dumps(health, indent=2))
-            _refuse_dead(rec["health"], cfg, health_path)
-        elif model.reads_layers:  # the map path, watched every epoch (one batch)
-            h = _health(model, probe, cfg, "", progress=False)
-            rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
-        improved = ade[-1] < best
-        best = min(best, float(ade[-1]))
-        ck = checkpoint_of(epoch + 1, best)
-        # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
-        # and the resumed run redoes that epoch (deterministically) and rewrites the others.
-        if writes:
-            with open(log, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            if improved:
-                checkpoint.save(run_dir / "best.pt", ck)
-            checkpoint.save(last, ck)
+        rec, best, improved = _epoch(run, epoch, best, step, progress)
         history.append(rec)
         if progress:
             print(_epoch_line(rec, cfg.epochs, improved), flush=True)
     return {"history": history, "best_ade6": best, "model": model}
+
+
+def _model_and_stream(cfg: TrainConfig, train_data: SplitData, val_data: SplitData,
+                      world: World) -> tuple[torch.nn.Module, ShardStream]:
+    """The model, checked against both stores and prepared from the training data, and the training stream
+    (whose statistics the model de-standardises with)."""
+    model = get_model(cfg.model)
+    for data in (train_data, val_data):
+        check_layers(model, data, cfg.model)
+    model.prepare()
+    stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
+                         ranks=(world.rank, world.size), images=reads_images(cfg.model),
+                         rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
+    if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
+        model.set_standardisation(stream.mean, stream.std, centre=stream.centre,
+                                  raw_states=raw_states_of(train_data, stream.rows))
+    return model.to(world.device), stream
+
+
+def _start(run: Run, resume: bool, progress: bool) -> tuple[int, float, dict | None]:
+    """(epochs done, best val ADE@6s, the generators' states or None): last.pt's on --resume, else a fresh
+    start in a folder that holds no run."""
+    last = run.dir / "last.pt"
+    if resume:
+        return _restore(last, run.model, run.opt, run.sched, run.cfg, run.world, progress)
+    if last.is_file():
+        raise CapsprepError(f"{run.dir} already holds a run: pass --resume to continue it or choose another --run-dir")
+    return 0, float("inf"), None
+
+
+def _write_record(run: Run) -> None:
+    """config.json and splits.json (with the statistics the states were standardised with)."""
+    run.split_record["stats"] = {k: run.train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
+    if run.writes:
+        write_text(run.dir / "config.json", json.dumps(run.cfg.to_dict(), indent=2))
+        write_text(run.dir / "splits.json", json.dumps(run.split_record, indent=2))
+
+
+def _open_validation(run: Run, resume: bool) -> None:
+    """The selection split's stream and targets, and the health probe: part of validation, at most 64 of the
+    rows validated on (the first 64 by default). A resumed run keeps the health figures it has."""
+    cfg, world = run.cfg, run.world
+    rows = _subset(run.val_data, cfg.max_val_samples, cfg.seed)
+    run.val_stream = ShardStream(run.val_data, cfg.seed, buffer=0, shuffle=False, ranks=(world.rank, world.size),
+                                 rows=rows, images=reads_images(cfg.model))
+    run.val_true = targets_of(run.val_data, rows)
+    run.probe = tuple(t.to(world.device) for t in health_batch(run.val_data, 64, rows))
+    path = run.dir / "health.json"
+    run.health = json.loads(path.read_text()) if resume and path.is_file() else {}
+
+
+def _constant_velocity_candidate(run: Run, progress: bool) -> float:
+    """[ours] The untrained model is constant velocity: it is the first candidate for best.pt, so that a run
+    whose epochs all validate worse (few samples) keeps constant velocity instead. Returns its ADE@6s."""
+    ade, fde = run.validate()
+    best = float(ade[-1])
+    if run.writes:
+        checkpoint.save(run.dir / "best.pt", run.checkpoint(0, best))
+    if progress:
+        print(f"epoch   0 (constant velocity: cv prior, zero decoder) val ADE@6s {ade[-1]:.2f} FDE@6s "
+              f"{fde[-1]:.2f}  *best", flush=True)
+    return best
+
+
+def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dict, float, bool]:
+    """Train one epoch, validate, watch the map path, write metrics and checkpoints: (its record, the best
+    val ADE@6s so far, whether this epoch is the best)."""
+    t0 = time.perf_counter()
+    cfg, model = run.cfg, run.model
+    rec = {"epoch": epoch + 1, "lr": run.opt.param_groups[0]["lr"]}
+    rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step))
+    run.sched.step()
+    ade, fde = run.validate()
+    rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
+    if run.world.on:
+        rec["world_size"] = run.world.size
+    if epoch == 0:
+        run.health["epoch_1"] = rec["health"] = _health(model, run.probe, cfg, "after epoch 1", progress)
+        run.save_health()
+        _refuse_dead(rec["health"], cfg, run.dir / "health.json")
+    elif model.reads_layers:  # the map path, watched every epoch (one batch)
+        h = _health(model, run.probe, cfg, "", progress=False)
+        rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
+    improved = ade[-1] < best
+    best = min(best, float(ade[-1]))
+    ck = run.checkpoint(epoch + 1, best)
+    # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
+    # and the resumed run redoes that epoch (deterministically) and rewrites the others.
+    if run.writes:
+        with open(run.dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if improved:
+            checkpoint.save(run.dir / "best.pt", ck)
+        checkpoint.save(run.dir / "last.pt", ck)
+    return rec, best, improved
 
 
 def _seed(seed: int) -> None:
