@@ -209,3 +209,23 @@ def test_map_dropout_zeroes_the_map_code_of_some_training_samples_and_never_at_e
         torch.testing.assert_close(model(layers, states), plain(layers, states))
     with pytest.raises(ValueError, match="map_dropout"):
         get_model(dataclasses.replace(cfg, map_dropout=1.0))
+
+
+@pytest.mark.parametrize("name", ["capsule", "resnet50", "states", "mtp", "covernet"])
+def test_every_registered_model_answers_the_protocol_as_the_registry_declares_it(name):
+    # The registry's declarations (known before a devkit model is built) are the built model's, and the
+    # encoder it names is the one whose parameters Table I counts and the encoder's lr scales.
+    from train.config import MODEL_NAMES
+    from train.models.registry import MODELS, reads_images, store_of
+
+    assert set(MODEL_NAMES) == set(MODELS)
+    cfg = ModelConfig(name=name, modes=5 if name == "covernet" else 1)
+    model = get_model(cfg)
+    for what in ("store", "reads_layers", "can_start_at_cv", "uses_trajectory_set"):
+        assert getattr(model, what) == getattr(MODELS[name], what), what
+    assert store_of(cfg) in ("render", "raster") and reads_images(cfg) == (name != "states")
+    enc, blocks = model.map_encoder(), model.grad_blocks()
+    assert (enc is not None) == model.reads_layers == (name in ("capsule", "resnet50"))
+    counts = parameter_counts(model)
+    assert counts["encoder"] == (sum(p.numel() for p in enc.parameters()) if enc is not None else counts["backbone"])
+    assert list(blocks) and counts["total"] == sum(p.numel() for p in model.parameters())

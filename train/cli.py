@@ -212,7 +212,7 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
         model = get_model(model_cfg)
     for name, mod in model.named_children():
         click.echo(f"{name:<14} {sum(p.numel() for p in mod.parameters()):>10,}  {mod.__class__.__name__}")
-    for name, mod in getattr(model, "encoder", torch.nn.Module()).named_children():
+    for name, mod in (model.map_encoder() or torch.nn.Module()).named_children():
         click.echo(f"  encoder.{name:<10} {sum(p.numel() for p in mod.parameters()):>8,}")
     c = parameter_counts(model)
     click.echo(f"{model_cfg.name}: backbone {c['backbone']:,} parameters, map encoder {c['encoder']:,}; "

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-# The routings of capsules.py (their maths lives there): configs are checked against them here.
+# The routings of models/capsules.py (their maths lives there): configs are checked against them here.
 ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
 # The models of the registry (models/registry.py): configs are checked against it before the classes exist.
 MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
@@ -19,7 +19,7 @@ class ModelConfig:
     layers: int = 5  # road_segment, drivable_area, lane, walkway, agent
     future_steps: int = 12  # tau: 6 s at 2 Hz
     maps_of: str = "all"  # "all" = Capsule-Encoder_rho (paper's final), "last" = Capsule-Encoder_1
-    routing: str = "scaled"  # [ours] c = I * softmax over inputs; see capsules.py for the others
+    routing: str = "scaled"  # [ours] c = I * softmax over inputs; see models/capsules.py for the others
     iterations: int = 3
     hidden: int = 128
     # [ours] "batch": standardise z over the batch (BatchNorm without affine parameters: no
@@ -38,10 +38,10 @@ class ModelConfig:
     prior: str = "none"
     hz: float = 2.0  # future sampling rate (for the prior's time steps)
     # [ours] "agent": the model turns its inputs into the agent's frame (heading-up chunks, states
-    # rotated by the current yaw) and its outputs back to global axes (frame.py). "global": the paper's.
+    # rotated by the current yaw) and its outputs back to global axes (models/frame.py). "global": the paper's.
     frame: str = "global"
     # [ours] K > 1: the decoder emits K trajectories and K mode logits, trained as the devkit's MTPLoss
-    # trains them (modes.py); the prediction used for ADE/FDE is the most likely mode. 1: the paper's.
+    # trains them (models/modes.py); the prediction used for ADE/FDE is the most likely mode. 1: the paper's.
     modes: int = 1
     # [ours] "zero": the decoder starts at zero, so with the cv prior an untrained model *is* constant
     # velocity and moves away from it only where the data says; "default": PyTorch's (the paper's).

@@ -58,7 +58,7 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
 
 
 def param_groups(model, cfg: TrainConfig) -> list[dict]:
-    enc = getattr(model, "encoder", None)
+    enc = model.map_encoder()
     if enc is None or cfg.encoder_lr_scale == 1.0:
         return [{"params": list(model.parameters())}]
     ids = {id(p) for p in enc.parameters()}

@@ -60,6 +60,9 @@ class DevkitPredictor(nn.Module):
     def backbone(self) -> nn.Module:
         return self.net.backbone
 
+    def map_encoder(self) -> None:  # the devkit's network reads its raster whole: no encoder of our layers
+        return None
+
     def grad_blocks(self) -> dict[str, list]:
         ids = {id(p) for p in self.net.backbone.parameters()}
         return {"backbone": [p.grad for p in self.net.backbone.parameters()],

@@ -159,6 +159,10 @@ class StatesPredictor(nn.Module):
         """The part Table I counts as the backbone (none without a map encoder)."""
         return None
 
+    def map_encoder(self) -> nn.Module | None:
+        """Our layers' encoder (its own learning rate, its own parameter count), or None."""
+        return None
+
     def grad_blocks(self) -> dict[str, list]:
         """The gradients of each named block, in the order data flows through them (the health probe's)."""
         def grads(m: nn.Module) -> list:
@@ -248,6 +252,9 @@ class MapPredictor(StatesPredictor):
 
     def backbone(self) -> nn.Module:
         """The part Table I counts as the backbone."""
+        return self.encoder
+
+    def map_encoder(self) -> nn.Module:
         return self.encoder
 
     def encode_parts(self, maps: torch.Tensor) -> tuple[dict, torch.Tensor]:

@@ -57,7 +57,7 @@ def parameter_counts(model: nn.Module) -> dict[str, int]:
     def n(m: nn.Module) -> int:
         return sum(p.numel() for p in m.parameters())
 
-    enc = getattr(model, "encoder", None)
+    enc = model.map_encoder()
     backbone = n(model.backbone()) if model.backbone() is not None else 0
     return {"backbone": backbone, "encoder": n(enc) if enc is not None else backbone, "total": n(model)}
 
