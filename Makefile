@@ -82,7 +82,7 @@ TABLES_ARGS ?=
 RASTER_RES ?= 0.5
 tables: preprocess
 	$(BIN)/capsprep baselines --split $(TEST_SPLIT)
-	@for s in $(SPLITS); do $(BIN)/capsprep raster --split $$s --resolution $(RASTER_RES) --workers 2 || exit 1; done
+	@for s in $(SPLITS); do $(BIN)/capsprep input-representation --split $$s --resolution $(RASTER_RES) --workers 2 || exit 1; done
 	$(BIN)/capsprep trajectory-sets --split $(TRAIN_SPLIT)
 	$(BIN)/capstrain tables --profile $(TABLES_PROFILE) --runs-dir $(TABLES_RUNS) --tables-dir $(TABLES) $(TABLES_ARGS)
 	$(BIN)/capstrain challenge-table --split $(TEST_SPLIT) --runs-dir $(TABLES_RUNS) --tables-dir $(TABLES)

@@ -10,28 +10,29 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import RasterConfig
+from pipeline.config import InputRepresentationConfig
 
 SHARDS = 2  # of 64 samples: the stage's rate is steady after one shard per worker
 
 
-def _stage(dataroot: Path, out: Path, split: str, cfg: RasterConfig, workers: int) -> tuple[int, float]:
-    from pipeline.stages.input_representation import run_raster
+def _stage(dataroot: Path, out: Path, split: str, cfg: InputRepresentationConfig, workers: int) -> tuple[int, float]:
+    from pipeline.stages.input_representation import run_input_representation
 
     tmp = Path(tempfile.mkdtemp(prefix="capsprep-raster-"))
     try:
         (tmp / "render").symlink_to(Path(out).resolve() / "render")
         (tmp / "dataset.json").write_bytes((Path(out) / "dataset.json").read_bytes())
-        run_raster(dataroot, "v1.0-trainval", tmp, split, cfg, workers=1, limit_shards=0, progress=False)  # warm
+        run_input_representation(dataroot, "v1.0-trainval", tmp, split, cfg, workers=1, limit_shards=0,
+                                 progress=False)  # warm
         t0 = time.perf_counter()
-        res = run_raster(dataroot, "v1.0-trainval", tmp, split, cfg, workers=workers, limit_shards=SHARDS * workers,
-                         progress=False)
+        res = run_input_representation(dataroot, "v1.0-trainval", tmp, split, cfg, workers=workers,
+                                       limit_shards=SHARDS * workers, progress=False)
         return res["written"], time.perf_counter() - t0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _devkit_loop(dataroot: Path, cfg: RasterConfig, rows) -> float:
+def _devkit_loop(dataroot: Path, cfg: InputRepresentationConfig, rows) -> float:
     """samples/s of the devkit as it is: its InputRepresentation built its way (all four maps, no memo)."""
     from nuscenes.prediction import PredictHelper
     from nuscenes.prediction.input_representation.agents import AgentBoxesWithFadedHistory
@@ -56,7 +57,7 @@ def raster_stage(dataroot: Path, out: Path, split: str = "train_val") -> None:
 
     _, index = open_store(out, split)
     for res in (0.5, 0.1):
-        cfg = RasterConfig(resolution=res)
+        cfg = InputRepresentationConfig(resolution=res)
         ref = _devkit_loop(dataroot, cfg, index.iloc[:64])
         rates = {w: (lambda n_t: n_t[0] / n_t[1])(_stage(dataroot, out, split, cfg, w)) for w in (1, 2)}
         print(f"raster stage  {res} m/px ({int(50 / res)} px) | devkit make_input_representation loop {ref:5.1f} "

@@ -72,7 +72,7 @@ def cli() -> None:
     """Preprocess nuScenes for map-aware motion prediction (Dulian & Murray, Capsule Networks).
 
     Stages, in order: synth (only for the embedded dataset) -> tracks -> states -> render -> baselines;
-    raster and trajectory-sets feed Table II's MTP and CoverNet.
+    input-representation and trajectory-sets feed Table II's MTP and CoverNet.
     """
 
 
@@ -212,7 +212,7 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
                f"{res['elapsed']:.1f} s -> {res['path']}")
 
 
-@cli.command()
+@cli.command("input-representation")
 @common_options
 @split_option
 @click.option("--resolution", type=click.FloatRange(min=0, max=1, min_open=True), default=0.1, show_default=True,
@@ -223,21 +223,26 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @click.option("--shard-samples", type=click.IntRange(min=1), default=64, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
-def raster(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
+def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
            shard_samples: int, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
-    from pipeline.config import RasterConfig
-    from pipeline.stages.input_representation import run_raster
+    from pipeline.config import InputRepresentationConfig
+    from pipeline.stages.input_representation import run_input_representation
 
-    cfg = RasterConfig(resolution=resolution, shard_samples=shard_samples)
-    res = run_raster(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite)
+    cfg = InputRepresentationConfig(resolution=resolution, shard_samples=shard_samples)
+    res = run_input_representation(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite)
     if res["written"] is None:
-        click.echo(f"raster {split}: up to date ({res['path']}); --overwrite to redo")
+        click.echo(f"input-representation {split}: up to date ({res['path']}); --overwrite to redo")
         return
     h, w = res["size"]
-    click.echo(f"raster {split}: {res['samples']} samples ({res['written']} drawn now), {h}x{w} px at "
+    click.echo(f"input-representation {split}: {res['samples']} samples ({res['written']} drawn now), {h}x{w} px at "
                f"{resolution} m/px, {res['bytes'] / 1e6:.1f} MB, {res['elapsed']:.1f} s "
                f"({res['written'] / res['elapsed']:.1f} samples/s) -> {res['path']}")
+
+
+# Its name before the devkit's image was called the input representation ("raster" is our rasteriser):
+# scripts that call it keep working.
+cli.add_command(input_representation, "raster")
 
 
 @cli.command("trajectory-sets")

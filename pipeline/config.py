@@ -111,8 +111,8 @@ class RenderConfig:
 
 
 @dataclass(frozen=True)
-class RasterConfig:
-    """`capsprep raster`: the devkit's input representation for MTP / CoverNet (Table II).
+class InputRepresentationConfig:
+    """`capsprep input-representation`: the devkit's input representation for MTP / CoverNet (Table II).
 
     Defaults are the devkit's: 0.1 m/px over 40 m ahead, 10 m behind, 25 m to each side (500x500),
     agents' boxes with 1 s of faded history (the devkit tutorial's). A CPU profile takes a coarser

@@ -121,12 +121,12 @@ def rendered(processed, synth_root):
 
 @pytest.fixture(scope="session")
 def rastered(rendered, synth_root):
-    """The devkit's raster of mini_val (`capsprep raster`) at 1 m/px (50x50: quick), shards of 16."""
-    from pipeline.config import RasterConfig
-    from pipeline.stages.input_representation import run_raster
+    """The devkit's raster of mini_val (`capsprep input-representation`) at 1 m/px (50x50: quick), shards of 16."""
+    from pipeline.config import InputRepresentationConfig
+    from pipeline.stages.input_representation import run_input_representation
 
-    run_raster(synth_root, "v1.0-trainval", rendered, "mini_val", RasterConfig(resolution=1.0, shard_samples=16),
-               workers=2, progress=False)
+    run_input_representation(synth_root, "v1.0-trainval", rendered, "mini_val",
+                             InputRepresentationConfig(resolution=1.0, shard_samples=16), workers=2, progress=False)
     return rendered
 
 

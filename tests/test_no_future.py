@@ -10,8 +10,8 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.config import RasterConfig, RenderConfig, TracksConfig
-from pipeline.stages.input_representation import run_raster
+from pipeline.config import InputRepresentationConfig, RenderConfig, TracksConfig
+from pipeline.stages.input_representation import run_input_representation
 from pipeline.stages.render import run_render
 from pipeline.stages.states import run_states
 from pipeline.stages.tracks import run_tracks
@@ -29,7 +29,8 @@ def _stages(root, out) -> dict[str, np.ndarray]:
         run_tracks(root, "v1.0-trainval", out, split, TracksConfig())
     run_states(out, SPLIT, stats_split=SPLIT)  # statistics of the split itself: T shifts train's too
     run_render(root, out, SPLIT, RenderConfig(shard_samples=64), progress=False)
-    run_raster(root, "v1.0-trainval", out, SPLIT, RasterConfig(resolution=1.0, shard_samples=64), progress=False)
+    run_input_representation(root, "v1.0-trainval", out, SPLIT,
+                             InputRepresentationConfig(resolution=1.0, shard_samples=64), progress=False)
     grp, index = open_store(out, SPLIT)
     raster = zarr.open_group(out / "raster" / f"{SPLIT}.zarr", mode="r")
     keys = [f"{i}_{s}" for i, s in zip(index.instance_token, index.sample_token)]

@@ -36,7 +36,7 @@ def cli() -> None:
 @click.option("--model", "model_name", type=click.Choice(list(MODELS)), default=None,
               help="capsule: the paper's network; resnet50: Table I's ResNet-50 map encoder; "
                    "states: the same without a map encoder; mtp, covernet: the devkit's (Table II), on the "
-                   "devkit's raster (`capsprep raster`).")
+                   "devkit's raster (`capsprep input-representation`).")
 @click.option("--routing", type=click.Choice(list(ROUTINGS)), default=None,
               help="Routing couplings: scaled (ours: I x softmax over inputs), outputs (Sabour), maxmin (Zhao "
                    "et al.), inputs (plain softmax over inputs: kills the map path, for the ablation only).")

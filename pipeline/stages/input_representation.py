@@ -1,4 +1,5 @@
-"""`capsprep raster`: the devkit's own input representation of every rendered sample, for MTP and CoverNet.
+"""`capsprep input-representation`: the devkit's own input representation of every rendered sample, for
+MTP and CoverNet.
 
 Each sample gets `InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFadedHistory, Rasterizer)`
 exactly as the devkit makes it (agent-centred, heading-up, RGB), stored as [N, 3, H, W] uint8 in
@@ -24,7 +25,7 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 
 import schemas
 from pipeline import __version__
-from pipeline.config import RasterConfig
+from pipeline.config import InputRepresentationConfig
 from pipeline.errors import CapsprepError
 from pipeline.splits import check_split
 from pipeline.store import dataset, parquet, shard_stage, shards
@@ -35,7 +36,7 @@ ARRAYS = ("agent_state", "target", "origin", "issue", "raster")  # commit order:
 _REP: dict = {}  # (dataroot, version, config) -> (InputRepresentation, PredictHelper), inherited by forks
 
 
-def input_representation(dataroot, version: str, cfg: RasterConfig, map_names):
+def input_representation(dataroot, version: str, cfg: InputRepresentationConfig, map_names):
     """The devkit's InputRepresentation and PredictHelper, built once per process.
 
     `StaticLayerRasterizer.__init__` loads all four nuScenes maps; a dataset with fewer map files
@@ -103,7 +104,8 @@ def _write_shard(task) -> tuple[int, int]:
     return shard, len(arrays["issue"])
 
 
-def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: RasterConfig, attrs: dict) -> None:
+def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: InputRepresentationConfig,
+                  attrs: dict) -> None:
     s = cfg.shard_samples
     group = zarr.open_group(path, mode="w", attributes=attrs)
     comp = [ZstdCodec(level=cfg.codec_level), Crc32cCodec()]
@@ -114,7 +116,7 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: Raster
         group.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(s, *shape), compressors=comp, fill_value=0)
 
 
-def run_raster(dataroot, version: str, out, split: str, cfg: RasterConfig, workers: int = 1,
+def run_input_representation(dataroot, version: str, out, split: str, cfg: InputRepresentationConfig, workers: int = 1,
                overwrite: bool = False, limit_shards: int | None = None, progress: bool = True) -> dict:
     """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption)."""
     t0 = time.perf_counter()

@@ -54,13 +54,13 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
 def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
     """(raster store, index, render store), checked complete and row for row the render store's."""
     final, idx_path = layout.store(out, "raster", split), layout.store_index(out, "raster", split)
-    redo = f"rerun `capsprep raster --split {split} --overwrite`"
+    redo = f"rerun `capsprep input-representation --split {split} --overwrite`"
     grp = _open_complete(final, "raster_store", split, redo)
     rgrp, index = open_store(out, split)
     if grp.attrs.get("render_store_id") != rgrp.attrs.get("store_id") or int(grp.attrs["n"]) != len(index):
         raise CapsprepError(f"{final} was made from another render of {split} ({grp.attrs['n']} rows, the render "
                             f"store {len(index)}): its rows do not match: {redo}")
-    table, meta = parquet.read_table(idx_path, "render_index", f"capsprep raster --split {split}")
+    table, meta = parquet.read_table(idx_path, "render_index", f"capsprep input-representation --split {split}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{idx_path} does not belong to {final}: {redo}")
     return grp, table.to_pandas(), rgrp

@@ -9,7 +9,7 @@
         b.rows     # int64 [B]: row in the split's store and its Parquet index (render/<split>.index.parquet)
 
 `fields` chooses what is read: without "layers" no pixel is read (they are ~99 % of a shard's bytes).
-source="raster" reads the devkit's input representation (`capsprep raster`) instead: `b.raster` uint8
+source="raster" reads the devkit's input representation (`capsprep input-representation`) instead: `b.raster` uint8
 [B, 3, H, W] and `b.states` [velocity, acceleration, heading change rate, yaw]. Every unflagged sample
 comes once per epoch, shuffled by (seed, epoch) and dealt over workers shard by shard, as the trainer
 reads them (`ShardStream`).

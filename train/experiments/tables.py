@@ -7,7 +7,7 @@ beside the devkit's constant-velocity-and-heading and physics-oracle baselines, 
 - cross-map: train (and select the checkpoint) on one map's scenes, test on the other maps';
 - low-data: train on a seeded 25 % of the training samples;
 - Table II: the devkit's MTP (1 mode) and CoverNet (trajectory sets at epsilon = 8, 4, 2 m) on the
-  devkit's raster (`capsprep raster`, `capsprep trajectory-sets`), beside Table I's capsule rows.
+  devkit's raster (`capsprep input-representation`, `capsprep trajectory-sets`), beside Table I's capsule rows.
 
 A row is done when its `row.json` is written (after training and scoring): a rerun skips done rows,
 resumes an unfinished one at its last epoch, and trains the rest, so a killed run loses one epoch.

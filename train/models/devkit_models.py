@@ -1,7 +1,7 @@
 """Table II's MTP and CoverNet: the devkit's classes and losses as they are, behind our model interface.
 
 `nuscenes.prediction.models.mtp.MTP` and `covernet.CoverNet` on `ResNetBackbone('resnet50')`, fed by
-the devkit's own input (the raster store: `capsprep raster`) and trained with `MTPLoss` and
+the devkit's own input (the raster store: `capsprep input-representation`) and trained with `MTPLoss` and
 `ConstantLatticeLoss`. They predict in the devkit's agent frame (+y ahead, +x right); here their
 inputs arrive as the raster store's rows and their outputs leave as global-axes offsets like every
 other model's, so that the loop, metrics, submissions and tables treat all models alike:

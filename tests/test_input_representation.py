@@ -1,4 +1,5 @@
-"""`capsprep raster`: the devkit's own input representation, stored row for row beside the render store."""
+"""`capsprep input-representation`: the devkit's own input representation, stored row for row beside the
+render store."""
 
 from __future__ import annotations
 
@@ -10,9 +11,9 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.config import RasterConfig
+from pipeline.config import InputRepresentationConfig
 from pipeline.errors import CapsprepError
-from pipeline.stages.input_representation import run_raster
+from pipeline.stages.input_representation import run_input_representation
 from pipeline.store import layout
 from pipeline.store.readers import open_raster, open_store, read_rows
 
@@ -68,15 +69,15 @@ def test_rows_index_and_flags_are_the_render_stores(raster):
 def test_a_stopped_run_resumes_to_the_same_store(raster, synth_root, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(raster, out, ignore=shutil.ignore_patterns("raster"))
-    cfg = RasterConfig(resolution=RES, shard_samples=16)
-    first = run_raster(synth_root, "v1.0-trainval", out, "mini_val", cfg, limit_shards=1, progress=False)
+    cfg = InputRepresentationConfig(resolution=RES, shard_samples=16)
+    first = run_input_representation(synth_root, "v1.0-trainval", out, "mini_val", cfg, limit_shards=1, progress=False)
     assert not first["complete"] and not layout.store(out, "raster", "mini_val").exists()  # nothing half-written shows
-    rest = run_raster(synth_root, "v1.0-trainval", out, "mini_val", cfg, progress=False)
+    rest = run_input_representation(synth_root, "v1.0-trainval", out, "mini_val", cfg, progress=False)
     assert rest["complete"] and rest["written"] == rest["samples"] - 16
     a, b = open_raster(out, "mini_val")[0], open_raster(raster, "mini_val")[0]
     assert np.array_equal(a["raster"][:], b["raster"][:])
     assert np.array_equal(a["agent_state"][:], b["agent_state"][:], equal_nan=True)
-    again = run_raster(synth_root, "v1.0-trainval", out, "mini_val", cfg, progress=False)
+    again = run_input_representation(synth_root, "v1.0-trainval", out, "mini_val", cfg, progress=False)
     assert again["written"] is None  # up to date: nothing redone
 
 
@@ -84,16 +85,18 @@ def test_a_raster_store_of_another_render_is_refused(raster, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(raster, out)
     zarr.open_group(layout.store(out, "raster", "mini_val"), mode="r+").attrs["render_store_id"] = "someone-else"
-    with pytest.raises(CapsprepError, match="rows do not match.*capsprep raster --split mini_val --overwrite"):
+    with pytest.raises(CapsprepError,
+                       match="rows do not match.*capsprep input-representation --split mini_val --overwrite"):
         open_raster(out, "mini_val")
 
 
 def test_resolution_outside_0_1_is_one_line_and_leaves_the_store(raster):
     before = zarr.open_group(layout.store(raster, "raster", "mini_val"), mode="r").attrs["store_id"]
-    for bad in ("0", "1.5", "-0.1"):
-        res = subprocess.run([*CLI, "raster", "--split", "mini_val", "--out", str(raster),
+    for name, bad in (("input-representation", "0"), ("input-representation", "1.5"), ("raster", "-0.1")):
+        # "raster", the command's old name, is the same command
+        res = subprocess.run([*CLI, name, "--split", "mini_val", "--out", str(raster),
                               "--resolution", bad, "--overwrite"], capture_output=True, text=True)
         assert res.returncode != 0 and len(res.stderr.strip().splitlines()) == 1 and "resolution" in res.stderr
     assert zarr.open_group(layout.store(raster, "raster", "mini_val"), mode="r").attrs["store_id"] == before
     with pytest.raises(ValueError, match=r"\(0, 1\]"):
-        RasterConfig(resolution=0)
+        InputRepresentationConfig(resolution=0)
