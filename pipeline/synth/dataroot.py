@@ -114,9 +114,30 @@ class Tables:
 
 def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, log: dict,
            net: RoadNetwork, refs: dict) -> None:
+    """One scene: its traffic, key frames, sensor records, annotations and challenge entries."""
     rng = np.random.default_rng([cfg.seed, 1000 + idx])
     n_samples = cfg.samples_per_scene
-    duration = (n_samples - 1) * SAMPLE_DT_US / 1e6 + 0.2
+    ego, tracks = _traffic(net, rng, cfg, duration=(n_samples - 1) * SAMPLE_DT_US / 1e6 + 0.2)
+    # 2 Hz key frames; real nuScenes intervals wobble by some milliseconds around 0.5 s.
+    start_us = log["_epoch"] + idx * 40_000_000
+    jitter = rng.integers(-8000, 8001, size=n_samples)
+    jitter[0] = 0
+    stamps = start_us + np.arange(n_samples) * SAMPLE_DT_US + jitter
+    times = (stamps - start_us) / 1e6
+    sample_tokens = _samples(tables, tok, idx, name, log, stamps)
+    ego_xy, _ = sample_track(ego, times)
+    # The rig draws from its own generators, so the tables above are the same with or without it.
+    tables.files += sensors.scene_records(
+        tables.t, Tokens([cfg.seed, 3, idx]), refs["sensor"], log["logfile"], sample_tokens, stamps,
+        lambda us: sample_track(ego, (us - start_us) / 1e6), cfg.sweeps_per_sample,
+        np.random.default_rng([cfg.seed, 3000 + idx]))
+    tables.entries[name] = [e for tr in tracks
+                            for e in _track_records(tables, tok, cfg, refs, tr, times, ego_xy, sample_tokens)]
+
+
+def _traffic(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig,
+             duration: float) -> tuple[Track, list[Track]]:
+    """(ego, the other tracks): vehicles, pedestrians, parked cars and now and then a ghost car."""
     vehicles, t_fine = simulate_vehicles(net, rng, cfg.vehicles_per_scene, duration)
     ego = vehicles[0]
     tracks: list[Track] = vehicles[1:]
@@ -125,14 +146,12 @@ def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, l
     if cfg.ghost_every > 0 and rng.random() < 1.0 / cfg.ghost_every:
         ghosts = ghost_cars(net, rng, t_fine, ego.xy[0])
         tracks.append(ghosts[int(rng.integers(len(ghosts)))])
+    return ego, tracks
 
-    # 2 Hz key frames; real nuScenes intervals wobble by some milliseconds around 0.5 s.
-    start_us = log["_epoch"] + idx * 40_000_000
-    jitter = rng.integers(-8000, 8001, size=n_samples)
-    jitter[0] = 0
-    stamps = start_us + np.arange(n_samples) * SAMPLE_DT_US + jitter
-    times = (stamps - start_us) / 1e6
 
+def _samples(tables: Tables, tok: Tokens, idx: int, name: str, log: dict, stamps: np.ndarray) -> list[str]:
+    """The scene record and its linked key frames; their tokens."""
+    n_samples = len(stamps)
     scene_token = tok()
     sample_tokens = [tok() for _ in range(n_samples)]
     for k, st in enumerate(sample_tokens):
@@ -145,147 +164,164 @@ def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, l
         "token": scene_token, "log_token": log["token"], "nbr_samples": n_samples,
         "first_sample_token": sample_tokens[0], "last_sample_token": sample_tokens[-1],
         "name": name, "description": f"embedded synthetic scene {idx} on {log['location']}"})
+    return sample_tokens
 
-    ego_xy, _ = sample_track(ego, times)
-    # The rig draws from its own generators, so the tables above are the same with or without it.
-    tables.files += sensors.scene_records(
-        tables.t, Tokens([cfg.seed, 3, idx]), refs["sensor"], log["logfile"], sample_tokens, stamps,
-        lambda us: sample_track(ego, (us - start_us) / 1e6), cfg.sweeps_per_sample,
-        np.random.default_rng([cfg.seed, 3000 + idx]))
-    entries = []
-    for tr in tracks:
-        xy, yaw = sample_track(tr, times)
-        dist = np.linalg.norm(xy - ego_xy, axis=1)
-        present = np.ones(n_samples, bool) if tr.kind == "ghost" else dist < cfg.annotate_radius
-        ks = np.flatnonzero(present)
-        if len(ks) == 0:
-            continue
-        inst_token = tok()
-        ann_tokens = [tok() for _ in ks]
-        speed = np.linalg.norm(np.gradient(xy, times, axis=0), axis=1)
-        for j, k in enumerate(ks):
-            attr = tr.attribute
-            if tr.kind in ("vehicle", "ghost") and speed[k] < 0.2:
-                attr = "vehicle.stopped"
-            vis = int(np.clip(4 - dist[k] // 20, 1, 4))
-            tables.t["sample_annotation"].append({
-                "token": ann_tokens[j], "sample_token": sample_tokens[k], "instance_token": inst_token,
-                "visibility_token": str(vis), "attribute_tokens": [refs["attribute"][attr]],
-                "translation": [round(float(xy[k, 0]), 3), round(float(xy[k, 1]), 3),
-                                round(0.4 + tr.size[2] / 2, 3)],
-                "size": list(tr.size), "rotation": quaternion_from_yaw(float(yaw[k])),
-                "prev": ann_tokens[j - 1] if j > 0 else "", "next": ann_tokens[j + 1] if j + 1 < len(ks) else "",
-                "num_lidar_pts": int(max(1, 4000 / (dist[k] + 5))), "num_radar_pts": int(max(0, 30 - dist[k] / 3))})
-        tables.t["instance"].append({
-            "token": inst_token, "category_token": refs["category"][tr.category], "nbr_annotations": len(ks),
-            "first_annotation_token": ann_tokens[0], "last_annotation_token": ann_tokens[-1]})
-        if tr.kind not in ("vehicle", "ghost"):
-            continue
-        # Challenge entries: 4 past and 12 future annotations without a gap, every k-th sample.
-        pres = present.astype(int)
-        for k in range(4, n_samples - 12):
-            if k % cfg.entry_stride == 0 and pres[k - 4:k + 13].all():
-                entries.append(f"{inst_token}_{sample_tokens[k]}")
-    tables.entries[name] = entries
+
+def _track_records(tables: Tables, tok: Tokens, cfg: SynthConfig, refs: dict, tr: Track, times: np.ndarray,
+                   ego_xy: np.ndarray, sample_tokens: list[str]) -> list[str]:
+    """One track's instance and annotations (where it is near the ego); its challenge entries."""
+    n_samples = len(times)
+    xy, yaw = sample_track(tr, times)
+    dist = np.linalg.norm(xy - ego_xy, axis=1)
+    present = np.ones(n_samples, bool) if tr.kind == "ghost" else dist < cfg.annotate_radius
+    ks = np.flatnonzero(present)
+    if len(ks) == 0:
+        return []
+    inst_token = tok()
+    ann_tokens = [tok() for _ in ks]
+    speed = np.linalg.norm(np.gradient(xy, times, axis=0), axis=1)
+    for j, k in enumerate(ks):
+        attr = tr.attribute
+        if tr.kind in ("vehicle", "ghost") and speed[k] < 0.2:
+            attr = "vehicle.stopped"
+        vis = int(np.clip(4 - dist[k] // 20, 1, 4))
+        tables.t["sample_annotation"].append({
+            "token": ann_tokens[j], "sample_token": sample_tokens[k], "instance_token": inst_token,
+            "visibility_token": str(vis), "attribute_tokens": [refs["attribute"][attr]],
+            "translation": [round(float(xy[k, 0]), 3), round(float(xy[k, 1]), 3),
+                            round(0.4 + tr.size[2] / 2, 3)],
+            "size": list(tr.size), "rotation": quaternion_from_yaw(float(yaw[k])),
+            "prev": ann_tokens[j - 1] if j > 0 else "", "next": ann_tokens[j + 1] if j + 1 < len(ks) else "",
+            "num_lidar_pts": int(max(1, 4000 / (dist[k] + 5))), "num_radar_pts": int(max(0, 30 - dist[k] / 3))})
+    tables.t["instance"].append({
+        "token": inst_token, "category_token": refs["category"][tr.category], "nbr_annotations": len(ks),
+        "first_annotation_token": ann_tokens[0], "last_annotation_token": ann_tokens[-1]})
+    if tr.kind not in ("vehicle", "ghost"):
+        return []
+    # Challenge entries: 4 past and 12 future annotations without a gap, every k-th sample.
+    pres = present.astype(int)
+    return [f"{inst_token}_{sample_tokens[k]}" for k in range(4, n_samples - 12)
+            if k % cfg.entry_stride == 0 and pres[k - 4:k + 13].all()]
+
+
+MAP_TABLES = ("polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
+              "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
+              "traffic_light", "lane_connector")
+
+
+@dataclass
+class _MapRecords:
+    """A map expansion record set being written: geometry goes in as nodes, polygons and lines,
+    each drawing its tokens in the order of the calls (so the same network gives the same file)."""
+
+    tok: Tokens
+    out: dict
+
+    def node(self, x: float, y: float) -> str:
+        t = self.tok()
+        self.out["node"].append({"token": t, "x": round(float(x), 4), "y": round(float(y), 4)})
+        return t
+
+    def polygon(self, poly) -> str:
+        t = self.tok()
+        ext = list(poly.exterior.coords)[:-1]
+        holes = [{"node_tokens": [self.node(x, y) for x, y in list(r.coords)[:-1]]} for r in poly.interiors]
+        self.out["polygon"].append({"token": t, "exterior_node_tokens": [self.node(x, y) for x, y in ext],
+                                    "holes": holes})
+        return t
+
+    def line(self, points) -> str:
+        t = self.tok()
+        self.out["line"].append({"token": t, "node_tokens": [self.node(x, y) for x, y in points]})
+        return t
+
+    def connect(self, a: str, b: str) -> None:
+        self.out["connectivity"].setdefault(a, {"incoming": [], "outgoing": []})["outgoing"].append(b)
+        self.out["connectivity"].setdefault(b, {"incoming": [], "outgoing": []})["incoming"].append(a)
 
 
 def map_json(net: RoadNetwork, tok: Tokens, record_length: float) -> dict:
     """The map expansion v1.3 record set of one network."""
     out: dict = {"version": "1.3", "canvas_edge": [float(net.canvas[0]), float(net.canvas[1])]}
-    for key in ("polygon", "line", "node", "drivable_area", "road_segment", "road_block", "lane",
-                "ped_crossing", "walkway", "stop_line", "carpark_area", "road_divider", "lane_divider",
-                "traffic_light", "lane_connector"):
-        out[key] = []
+    out.update({key: [] for key in MAP_TABLES})
     out["arcline_path_3"], out["connectivity"] = {}, {}
+    rec = _MapRecords(tok, out)
+    _area_records(net, rec)
+    first_last = {lane.id: _lane_records(lane, rec, record_length, net.spec.lane_width) for lane in net.lanes}
+    for lane in net.lanes:
+        for s in lane.successors:
+            rec.connect(first_last[lane.id][1], first_last[s][0])
+    return out
 
-    def node(x: float, y: float) -> str:
-        t = tok()
-        out["node"].append({"token": t, "x": round(float(x), 4), "y": round(float(y), 4)})
-        return t
 
-    def polygon(poly) -> str:
-        t = tok()
-        ext = list(poly.exterior.coords)[:-1]
-        holes = [{"node_tokens": [node(x, y) for x, y in list(r.coords)[:-1]]} for r in poly.interiors]
-        out["polygon"].append({"token": t, "exterior_node_tokens": [node(x, y) for x, y in ext], "holes": holes})
-        return t
-
-    def line(points) -> str:
-        t = tok()
-        out["line"].append({"token": t, "node_tokens": [node(x, y) for x, y in points]})
-        return t
-
+def _area_records(net: RoadNetwork, rec: _MapRecords) -> None:
+    """The drivable area, road segments and blocks, crossings, walkways, stop lines and car parks."""
+    out, tok = rec.out, rec.tok
     drivable_token = tok()
     parts = list(getattr(net.drivable, "geoms", [net.drivable]))
-    out["drivable_area"].append({"token": drivable_token, "polygon_tokens": [polygon(p) for p in parts]})
+    out["drivable_area"].append({"token": drivable_token, "polygon_tokens": [rec.polygon(p) for p in parts]})
     segment_tokens = []
     for poly, attrs in net.layers["road_segment"]:
         t = tok()
         segment_tokens.append(t)
-        out["road_segment"].append({"token": t, "polygon_token": polygon(poly),
+        out["road_segment"].append({"token": t, "polygon_token": rec.polygon(poly),
                                     "is_intersection": bool(attrs["is_intersection"]),
                                     "drivable_area_token": drivable_token})
     for poly, _ in net.layers["road_block"]:
         x0, y0, x1, y1 = poly.bounds
-        out["road_block"].append({"token": tok(), "polygon_token": polygon(poly),
-                                  "from_edge_line_token": line([(x0, y0), (x0, y1)]),
-                                  "to_edge_line_token": line([(x1, y0), (x1, y1)]),
+        out["road_block"].append({"token": tok(), "polygon_token": rec.polygon(poly),
+                                  "from_edge_line_token": rec.line([(x0, y0), (x0, y1)]),
+                                  "to_edge_line_token": rec.line([(x1, y0), (x1, y1)]),
                                   "road_segment_token": segment_tokens[0]})
     for layer in ("ped_crossing", "walkway", "stop_line", "carpark_area"):
         for poly, _ in net.layers[layer]:
-            rec = {"token": tok(), "polygon_token": polygon(poly)}
+            record = {"token": tok(), "polygon_token": rec.polygon(poly)}
             if layer == "ped_crossing":
-                rec["road_segment_token"] = segment_tokens[0]
+                record["road_segment_token"] = segment_tokens[0]
             elif layer == "stop_line":
-                rec.update(stop_line_type="STOP_SIGN", ped_crossing_tokens=[], traffic_light_tokens=[],
-                           road_block_token="")
+                record.update(stop_line_type="STOP_SIGN", ped_crossing_tokens=[], traffic_light_tokens=[],
+                              road_block_token="")
             elif layer == "carpark_area":
-                rec.update(orientation=0.0, road_block_token="")
-            out[layer].append(rec)
+                record.update(orientation=0.0, road_block_token="")
+            out[layer].append(record)
 
-    # Lanes: straights are cut into records of about `record_length`, like real nuScenes lanes.
-    first_last: dict[int, tuple[str, str]] = {}
-    w = net.spec.lane_width
-    for lane in net.lanes:
-        if lane.kind == "straight":
-            n = max(1, int(round(lane.length / record_length)))
-            cuts = np.linspace(0.0, lane.length, n + 1)
-            pieces = []
-            for a, b in zip(cuts[:-1], cuts[1:]):
-                pts = lane_piece(lane, a, b)
-                _, _, ha = lane.pose_at(a)
-                _, _, hb = lane.pose_at(b - 1e-6)
-                pieces.append((pts, arcline_of(pts, float(ha), float(hb), float(b - a))))
+
+def _lane_records(lane, rec: _MapRecords, record_length: float, w: float) -> tuple[str, str]:
+    """One sim lane's lane (or connector) records, linked in order; (first, last) token.
+
+    Straights are cut into records of about `record_length`, like real nuScenes lanes."""
+    out = rec.out
+    if lane.kind == "straight":
+        n = max(1, int(round(lane.length / record_length)))
+        cuts = np.linspace(0.0, lane.length, n + 1)
+        pieces = []
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            pts = lane_piece(lane, a, b)
+            _, _, ha = lane.pose_at(a)
+            _, _, hb = lane.pose_at(b - 1e-6)
+            pieces.append((pts, arcline_of(pts, float(ha), float(hb), float(b - a))))
+    else:
+        _, _, h0 = lane.pose_at(0.0)
+        _, _, h1 = lane.pose_at(lane.length)
+        pieces = [(lane.points, arcline_of(lane.points, float(h0), float(h1), float(lane.length)))]
+    tokens = []
+    for pts, arc in pieces:
+        t = rec.tok()
+        tokens.append(t)
+        record = {"token": t, "polygon_token": rec.polygon(lane_polygon(pts, w))}
+        if lane.kind == "connector":
+            out["lane_connector"].append(record)
         else:
-            _, _, h0 = lane.pose_at(0.0)
-            _, _, h1 = lane.pose_at(lane.length)
-            arc = arcline_of(lane.points, float(h0), float(h1), float(lane.length))
-            pieces = [(lane.points, arc)]
-        tokens = []
-        for pts, arc in pieces:
-            t = tok()
-            tokens.append(t)
-            rec = {"token": t, "polygon_token": polygon(lane_polygon(pts, w))}
-            if lane.kind == "connector":
-                out["lane_connector"].append(rec)
-            else:
-                rec.update(lane_type="CAR", from_edge_line_token=line(_edge(pts[0], pts[1], w)),
-                           to_edge_line_token=line(_edge(pts[-1], pts[-2], w)),
-                           left_lane_divider_segments=[], right_lane_divider_segments=[])
-                out["lane"].append(rec)
-            out["arcline_path_3"][t] = [{k: (round(v, 5) if isinstance(v, float) else
-                                             [round(x, 5) for x in v] if isinstance(v, list) else v)
-                                         for k, v in arc.items()}]
-        for a, b in zip(tokens[:-1], tokens[1:]):
-            out["connectivity"].setdefault(a, {"incoming": [], "outgoing": []})["outgoing"].append(b)
-            out["connectivity"].setdefault(b, {"incoming": [], "outgoing": []})["incoming"].append(a)
-        first_last[lane.id] = (tokens[0], tokens[-1])
-    for lane in net.lanes:
-        for s in lane.successors:
-            a, b = first_last[lane.id][1], first_last[s][0]
-            out["connectivity"].setdefault(a, {"incoming": [], "outgoing": []})["outgoing"].append(b)
-            out["connectivity"].setdefault(b, {"incoming": [], "outgoing": []})["incoming"].append(a)
-    return out
+            record.update(lane_type="CAR", from_edge_line_token=rec.line(_edge(pts[0], pts[1], w)),
+                          to_edge_line_token=rec.line(_edge(pts[-1], pts[-2], w)),
+                          left_lane_divider_segments=[], right_lane_divider_segments=[])
+            out["lane"].append(record)
+        out["arcline_path_3"][t] = [{k: (round(v, 5) if isinstance(v, float) else
+                                         [round(x, 5) for x in v] if isinstance(v, list) else v)
+                                     for k, v in arc.items()}]
+    for a, b in zip(tokens[:-1], tokens[1:]):
+        rec.connect(a, b)
+    return tokens[0], tokens[-1]
 
 
 def lane_piece(lane, a: float, b: float) -> np.ndarray:
@@ -338,7 +374,33 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
     specs = default_specs(cfg.city)
     nets = {s.name: build_network(s) for s in specs}
     tables = Tables()
-    refs: dict[str, dict[str, str]] = {"category": {}, "attribute": {}}
+    refs = _reference_records(tables, tok, cfg)
+    logs = _logs_and_maps(tables, tok, specs)
+    names = list(MINI_ORDER) if cfg.mini else scene_names(cfg.scenes)
+    for idx, name in enumerate(names):
+        log = logs[(idx % len(specs)) * 2 + (idx // len(specs)) % 2]
+        _scene(tables, tok, cfg, idx, name, log, nets[log["location"]], refs)
+        if progress is not None:
+            progress(1)
+    nets.update({s.name: build_network(s) for s in map_only_specs()})
+    _write_files(out, cfg, tables, specs, nets)
+
+    per_split: dict[str, int] = {}
+    scenes_per_split: dict[str, int] = {}
+    for name in names:
+        for sp in split_of(name, cfg.mini):
+            per_split[sp] = per_split.get(sp, 0) + len(tables.entries[name])
+            scenes_per_split[sp] = scenes_per_split.get(sp, 0) + 1
+    return {"version": version_of(cfg), "scenes": len(names), "samples": len(tables.t["sample"]),
+            "instances": len(tables.t["instance"]),
+            "annotations": len(tables.t["sample_annotation"]), "entries_per_split": per_split,
+            "scenes_per_split": scenes_per_split,
+            "lanes": {n: len(net.lanes) for n, net in nets.items()}}
+
+
+def _reference_records(tables: Tables, tok: Tokens, cfg: SynthConfig) -> dict[str, dict]:
+    """Categories, attributes, sensors and visibility levels; the tokens the scenes refer to."""
+    refs: dict[str, dict] = {"category": {}, "attribute": {}}
     for name in CATEGORIES:
         t = tok()
         refs["category"][name] = t
@@ -351,7 +413,11 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
     tables.t["sensor"] = refs["sensor"]
     for level, desc in VISIBILITY:
         tables.t["visibility"].append({"token": level, "level": desc, "description": f"visibility {desc}"})
+    return refs
 
+
+def _logs_and_maps(tables: Tables, tok: Tokens, specs) -> list[dict]:
+    """Two logs per location and the map record of each; the logs, with the epoch their scenes start at."""
     logs = []
     for i, spec in enumerate(specs):
         for j in range(2):
@@ -366,15 +432,12 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
         tables.t["map"].append({"token": map_tok, "log_tokens": [lg["token"] for lg in logs
                                                                   if lg["location"] == spec.name],
                                 "category": "semantic_prior", "filename": f"maps/{map_tok}.png"})
+    return logs
 
-    names = list(MINI_ORDER) if cfg.mini else scene_names(cfg.scenes)
+
+def _write_files(out: Path, cfg: SynthConfig, tables: Tables, specs, nets: dict[str, RoadNetwork]) -> None:
+    """The tables, sensor placeholders, semantic priors, map expansion, prediction split and SYNTH.json."""
     version = version_of(cfg)
-    for idx, name in enumerate(names):
-        log = logs[(idx % len(specs)) * 2 + (idx // len(specs)) % 2]
-        _scene(tables, tok, cfg, idx, name, log, nets[log["location"]], refs)
-        if progress is not None:
-            progress(1)
-
     (out / version).mkdir(parents=True, exist_ok=True)
     (out / "maps" / "expansion").mkdir(parents=True, exist_ok=True)
     (out / "maps" / "prediction").mkdir(parents=True, exist_ok=True)
@@ -388,22 +451,9 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
             sensors.link(shared[modality], out / name)
     for rec, spec in zip(tables.t["map"], specs):
         (out / rec["filename"]).write_bytes(semantic_prior_png(nets[spec.name]))
-    nets.update({s.name: build_network(s) for s in map_only_specs()})
     for i, name in enumerate(MAP_NAMES):
         _dump(out / "maps" / "expansion" / f"{name}.json", map_json(nets[name], Tokens([cfg.seed, 2, i]),
                                                                     cfg.lane_record_length))
     _dump(out / "maps" / "prediction" / "prediction_scenes.json", tables.entries)
     (out / "SYNTH.json").write_text(json.dumps({"generator": "capsprep synth", "config": cfg.to_dict()},
                                                indent=2, sort_keys=True))
-
-    per_split: dict[str, int] = {}
-    scenes_per_split: dict[str, int] = {}
-    for name in names:
-        for sp in split_of(name, cfg.mini):
-            per_split[sp] = per_split.get(sp, 0) + len(tables.entries[name])
-            scenes_per_split[sp] = scenes_per_split.get(sp, 0) + 1
-    return {"version": version, "scenes": len(names), "samples": len(tables.t["sample"]),
-            "instances": len(tables.t["instance"]),
-            "annotations": len(tables.t["sample_annotation"]), "entries_per_split": per_split,
-            "scenes_per_split": scenes_per_split,
-            "lanes": {n: len(net.lanes) for n, net in nets.items()}}

@@ -1,7 +1,7 @@
 """Map geometry of the embedded dataset: a grid road network with lanes, junctions and curves.
 
 Pure geometry (numpy + shapely): `build_network` turns a `MapSpec` into simulation lanes (the
-graph cars drive on) and polygons per nuScenes map layer. `tables.py` writes them in the
+graph cars drive on) and polygons per nuScenes map layer. `dataroot.py` writes them in the
 map-expansion v1.3 schema.
 
 Layout: nodes on a grid; an edge between grid neighbours is a two-way road with
@@ -18,6 +18,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -190,42 +191,88 @@ def lane_polygon(points: np.ndarray, width: float) -> Polygon:
     return shapely.make_valid(poly) if not poly.is_valid else poly
 
 
-def build_network(spec: MapSpec) -> RoadNetwork:
-    nx, ny = len(spec.xs), len(spec.ys)
-    w, n_l = spec.lane_width, spec.lanes_per_direction
-    half_road = w * n_l
-    side = 1.0 if spec.drive_on_left else -1.0  # lanes lie on this side of the left normal
-    corners = {(0, 0): spec.corner_radii[0], (nx - 1, 0): spec.corner_radii[1],
-               (nx - 1, ny - 1): spec.corner_radii[2], (0, ny - 1): spec.corner_radii[3]}
+@dataclass(frozen=True)
+class _Grid:
+    """What every step of `build_network` derives from the spec: the grid, lane sizes and which nodes are curves."""
 
-    def pos(i: int, j: int) -> np.ndarray:
-        return np.array([spec.xs[i], spec.ys[j]], dtype=float)
+    spec: MapSpec
 
-    def arms(i: int, j: int) -> list[tuple[int, int]]:
+    @property
+    def nx(self) -> int:
+        return len(self.spec.xs)
+
+    @property
+    def ny(self) -> int:
+        return len(self.spec.ys)
+
+    @property
+    def half_road(self) -> float:
+        return self.spec.lane_width * self.spec.lanes_per_direction
+
+    @property
+    def side(self) -> float:
+        return 1.0 if self.spec.drive_on_left else -1.0  # lanes lie on this side of the left normal
+
+    @cached_property
+    def corners(self) -> dict[tuple[int, int], float]:
+        nx, ny, r = self.nx, self.ny, self.spec.corner_radii
+        return {(0, 0): r[0], (nx - 1, 0): r[1], (nx - 1, ny - 1): r[2], (0, ny - 1): r[3]}
+
+    def pos(self, i: int, j: int) -> np.ndarray:
+        return np.array([self.spec.xs[i], self.spec.ys[j]], dtype=float)
+
+    def arms(self, i: int, j: int) -> list[tuple[int, int]]:
         out = [(i + di, j + dj) for di, dj in ((1, 0), (0, 1), (-1, 0), (0, -1))]
-        return [(a, b) for a, b in out if 0 <= a < nx and 0 <= b < ny]
+        return [(a, b) for a, b in out if 0 <= a < self.nx and 0 <= b < self.ny]
 
-    def setback(node: tuple[int, int]) -> float:
-        return corners.get(node, spec.junction_half)
+    def setback(self, node: tuple[int, int]) -> float:
+        return self.corners.get(node, self.spec.junction_half)
 
+
+# node -> neighbour -> the sim lanes (k = 0 next to the centre line) between them, arriving or leaving
+LaneEnds = dict[tuple, dict[tuple, list[int]]]
+Layers = dict[str, list[tuple[Polygon, dict]]]
+
+
+def build_network(spec: MapSpec) -> RoadNetwork:
+    g = _Grid(spec)
     lanes: list[SimLane] = []
-    layers: dict[str, list[tuple[Polygon, dict]]] = {k: [] for k in (
+    layers: Layers = {k: [] for k in (
         "road_segment", "road_block", "lane", "lane_connector", "ped_crossing", "walkway",
         "stop_line", "carpark_area")}
+    in_lanes, out_lanes, edges = _straight_roads(g, lanes, layers)
+    # Nodes: curves at grid corners, junction boxes elsewhere.
+    for i in range(g.nx):
+        for j in range(g.ny):
+            if (i, j) in g.corners:
+                _corner_curve(g, (i, j), lanes, layers, in_lanes, out_lanes)
+            else:
+                _junction(g, (i, j), lanes, layers, in_lanes, out_lanes)
+    for lane in lanes:
+        layer = "lane_connector" if lane.kind == "connector" else "lane"
+        layers[layer].append((lane_polygon(lane.points, spec.lane_width), {"sim_lane": lane.id}))
+    drivable, blocks, carparks = _surfaces(spec, layers)
+    canvas = (max(spec.xs) + spec.margin, max(spec.ys) + spec.margin)
+    return RoadNetwork(spec=spec, lanes=lanes, layers=layers, drivable=drivable, blocks=blocks,
+                       carparks=carparks, canvas=canvas, edges=edges)
 
-    # Straight roads. in_lanes[node][from_node][k] = sim lane arriving at node from from_node.
-    in_lanes: dict[tuple, dict[tuple, list[int]]] = {}
-    out_lanes: dict[tuple, dict[tuple, list[int]]] = {}
-    edges = []
-    for i in range(nx):
-        for j in range(ny):
+
+def _straight_roads(g: _Grid, lanes: list[SimLane], layers: Layers) -> tuple[LaneEnds, LaneEnds, list[dict]]:
+    """A two-way road between every pair of grid neighbours: its segment, a block and lanes per
+    direction, and a crossing and stop line where it enters a junction."""
+    spec, half_road, n_l, w = g.spec, g.half_road, g.spec.lanes_per_direction, g.spec.lane_width
+    in_lanes: LaneEnds = {}
+    out_lanes: LaneEnds = {}
+    edges: list[dict] = []
+    for i in range(g.nx):
+        for j in range(g.ny):
             for nb in ((i + 1, j), (i, j + 1)):
-                if nb[0] >= nx or nb[1] >= ny:
+                if nb[0] >= g.nx or nb[1] >= g.ny:
                     continue
                 a, b = (i, j), nb
-                pa, pb = pos(*a), pos(*b)
+                pa, pb = g.pos(*a), g.pos(*b)
                 u = _unit(pb - pa)
-                start, end = pa + u * setback(a), pb - u * setback(b)
+                start, end = pa + u * g.setback(a), pb - u * g.setback(b)
                 centre = bent_road(start, end, spec.bends[len(edges) % len(spec.bends)], spec.bend_margin)
                 seg_poly = lane_polygon(centre, 2 * half_road)
                 layers["road_segment"].append((seg_poly, {"is_intersection": False, "edge": (a, b)}))
@@ -233,8 +280,8 @@ def build_network(spec: MapSpec) -> RoadNetwork:
                 for direction, (src, dst, line) in enumerate(((a, b, centre), (b, a, centre[::-1]))):
                     p1 = line[-1]
                     ud = _unit(line[-1] - line[-2])
-                    nrm = _left(ud) * side
-                    normals = left_normals(line) * side
+                    nrm = _left(ud) * g.side
+                    normals = left_normals(line) * g.side
                     layers["road_block"].append((lane_polygon(line + normals * half_road / 2, half_road),
                                                  {"edge": (a, b), "direction": direction}))
                     ids = []
@@ -248,7 +295,7 @@ def build_network(spec: MapSpec) -> RoadNetwork:
                     out_lanes.setdefault(src, {})[dst] = ids
                     edge["lanes"][direction] = ids
                     # Junction approach: pedestrian crossing, then a stop line before it.
-                    if dst not in corners:
+                    if dst not in g.corners:
                         cross = lane_polygon(np.stack([p1 - ud * 4.0, p1]), 2 * half_road)
                         layers["ped_crossing"].append((cross, {"edge": (a, b), "node": dst}))
                         stop = lane_polygon(np.stack([p1 - ud * 5.0, p1 - ud * 4.4]), half_road)
@@ -257,64 +304,67 @@ def build_network(spec: MapSpec) -> RoadNetwork:
                         for lid in ids:
                             lanes[lid].stop_s = lanes[lid].length - 5.0
                 edges.append(edge)
+    return in_lanes, out_lanes, edges
 
-    # Nodes: curves at grid corners, junction boxes elsewhere.
-    for i in range(nx):
-        for j in range(ny):
-            node = (i, j)
-            pn = pos(i, j)
-            if node in corners:
-                r = corners[node]
-                (n1, n2) = arms(i, j)
-                for src, dst in ((n1, n2), (n2, n1)):
-                    for k, lid_in in enumerate(in_lanes[node][src]):
-                        lid_out = out_lanes[node][dst][k]
-                        p0, p1 = lanes[lid_in].points[-1], lanes[lid_out].points[0]
-                        h0 = _unit(lanes[lid_in].points[-1] - lanes[lid_in].points[-2])
-                        pts, arc = quarter_arc(p0, h0, p1)
-                        lane = SimLane(id=len(lanes), kind="curve", points=pts, arc=arc)
-                        lanes.append(lane)
-                        _link(lanes, lid_in, lane.id)
-                        _link(lanes, lane.id, lid_out)
-                u1, u2 = _unit(pos(*n1) - pn), _unit(pos(*n2) - pn)
-                centre_pts, _ = quarter_arc(pn + u1 * r, -u1, pn + u2 * r)
-                layers["road_segment"].append((lane_polygon(centre_pts, 2 * half_road),
-                                               {"is_intersection": False, "node": node}))
-                for lid in range(len(lanes) - 2 * n_l, len(lanes)):
-                    lanes[lid].neighbours = _curve_neighbours(lanes, lid, n_l)
+
+def _corner_curve(g: _Grid, node: tuple[int, int], lanes: list[SimLane], layers: Layers,
+                  in_lanes: LaneEnds, out_lanes: LaneEnds) -> None:
+    """A grid corner: each lane turns through a quarter circle into the same lane of the other arm."""
+    n_l, r, pn = g.spec.lanes_per_direction, g.corners[node], g.pos(*node)
+    (n1, n2) = g.arms(*node)
+    for src, dst in ((n1, n2), (n2, n1)):
+        for k, lid_in in enumerate(in_lanes[node][src]):
+            lid_out = out_lanes[node][dst][k]
+            p0, p1 = lanes[lid_in].points[-1], lanes[lid_out].points[0]
+            h0 = _unit(lanes[lid_in].points[-1] - lanes[lid_in].points[-2])
+            pts, arc = quarter_arc(p0, h0, p1)
+            lane = SimLane(id=len(lanes), kind="curve", points=pts, arc=arc)
+            lanes.append(lane)
+            _link(lanes, lid_in, lane.id)
+            _link(lanes, lane.id, lid_out)
+    u1, u2 = _unit(g.pos(*n1) - pn), _unit(g.pos(*n2) - pn)
+    centre_pts, _ = quarter_arc(pn + u1 * r, -u1, pn + u2 * r)
+    layers["road_segment"].append((lane_polygon(centre_pts, 2 * g.half_road),
+                                   {"is_intersection": False, "node": node}))
+    for lid in range(len(lanes) - 2 * n_l, len(lanes)):
+        lanes[lid].neighbours = _curve_neighbours(lanes, lid, n_l)
+
+
+def _junction(g: _Grid, node: tuple[int, int], lanes: list[SimLane], layers: Layers,
+              in_lanes: LaneEnds, out_lanes: LaneEnds) -> None:
+    """A junction box with lane connectors from every arm to every other: straight on in every
+    lane, near-side turns from the outer lane, far-side turns from the inner one."""
+    n_l, jb, pn = g.spec.lanes_per_direction, g.spec.junction_half, g.pos(*node)
+    layers["road_segment"].append((box(pn[0] - jb, pn[1] - jb, pn[0] + jb, pn[1] + jb),
+                                   {"is_intersection": True, "node": node}))
+    for src, ids_in in in_lanes[node].items():
+        h_in = _unit(pn - g.pos(*src))
+        for dst, ids_out in out_lanes[node].items():
+            if dst == src:
+                continue  # no U-turns
+            h_out = _unit(g.pos(*dst) - pn)
+            cross = h_in[0] * h_out[1] - h_in[1] * h_out[0]
+            if abs(cross) < 1e-9:
+                turn, ks = "straight", range(n_l)
             else:
-                jb = spec.junction_half
-                layers["road_segment"].append((box(pn[0] - jb, pn[1] - jb, pn[0] + jb, pn[1] + jb),
-                                               {"is_intersection": True, "node": node}))
-                for src, ids_in in in_lanes[node].items():
-                    h_in = _unit(pn - pos(*src))
-                    for dst, ids_out in out_lanes[node].items():
-                        if dst == src:
-                            continue  # no U-turns
-                        h_out = _unit(pos(*dst) - pn)
-                        cross = h_in[0] * h_out[1] - h_in[1] * h_out[0]
-                        if abs(cross) < 1e-9:
-                            turn, ks = "straight", range(n_l)
-                        else:
-                            # near-side turns (right when driving on the right) use the outer lane
-                            near = (cross < 0) != spec.drive_on_left
-                            turn, ks = ("near", [n_l - 1]) if near else ("far", [0])
-                        for k in ks:
-                            p0, p1 = lanes[ids_in[k]].points[-1], lanes[ids_out[k]].points[0]
-                            if turn == "straight":
-                                pts, arc = np.stack([p0, p1]), None
-                            else:
-                                pts, arc = quarter_arc(p0, h_in, p1)
-                            lane = SimLane(id=len(lanes), kind="connector", points=pts, turn=turn, arc=arc)
-                            lanes.append(lane)
-                            _link(lanes, ids_in[k], lane.id)
-                            _link(lanes, lane.id, ids_out[k])
+                # near-side turns (right when driving on the right) use the outer lane
+                near = (cross < 0) != g.spec.drive_on_left
+                turn, ks = ("near", [n_l - 1]) if near else ("far", [0])
+            for k in ks:
+                p0, p1 = lanes[ids_in[k]].points[-1], lanes[ids_out[k]].points[0]
+                if turn == "straight":
+                    pts, arc = np.stack([p0, p1]), None
+                else:
+                    pts, arc = quarter_arc(p0, h_in, p1)
+                lane = SimLane(id=len(lanes), kind="connector", points=pts, turn=turn, arc=arc)
+                lanes.append(lane)
+                _link(lanes, ids_in[k], lane.id)
+                _link(lanes, lane.id, ids_out[k])
 
-    for lane in lanes:
-        layer = "lane_connector" if lane.kind == "connector" else "lane"
-        layers[layer].append((lane_polygon(lane.points, w), {"sim_lane": lane.id}))
 
-    # Car parks: a lot beside the road in some blocks, part of the drivable area.
+def _surfaces(spec: MapSpec, layers: Layers) -> tuple[Polygon | MultiPolygon, list[Polygon], list[Polygon]]:
+    """(drivable area, block interiors, car parks): the roads plus a car park beside the road in some
+    blocks, with a walkway around it all."""
     road_union = unary_union([p for p, _ in layers["road_segment"]])
     blocks_raw = _holes(road_union)
     carparks = []
@@ -330,9 +380,7 @@ def build_network(spec: MapSpec) -> RoadNetwork:
         if wp.area > 1.0:
             layers["walkway"].append((wp, {}))
     blocks = [b.buffer(-spec.walkway_width, join_style="mitre") for b in _holes(drivable)]
-    canvas = (max(spec.xs) + spec.margin, max(spec.ys) + spec.margin)
-    return RoadNetwork(spec=spec, lanes=lanes, layers=layers, drivable=drivable, blocks=blocks,
-                       carparks=carparks, canvas=canvas, edges=edges)
+    return drivable, blocks, carparks
 
 
 def _link(lanes: list[SimLane], a: int, b: int) -> None:
