@@ -174,13 +174,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg, out, progress)
 
     s = cfg.shard_samples
-    attrs = {"schema": "render_store", "schema_version": schemas.load_doc("render_store")["version"],
-             "code_version": __version__, "config": cfg.to_dict(), "layer_names": list(cfg.layer_names_out),
-             "px_per_m": cfg.px_per_m, "extent_m": cfg.extent_m, "out_px": cfg.out_px, "split": split,
-             "n": n, "shard_samples": s, "chunk_samples": min(cfg.chunk_samples, s), "map_source": cfg.map_source,
-             "stats": df_meta["stats"], "dims": df_meta["dims"],
-             "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
-             "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
+    attrs = _store_attrs(cfg, split, n, df_meta, inputs_hash)
     mnames = meta_cols.map_name.to_numpy()
 
     def task(i: int, lo: int, hi: int, partial: Path) -> tuple:
@@ -198,13 +192,8 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
                  "map_issue": [MAP_ISSUES[c] for c in issue]},
                 {"stage": "render", "split": split, "store_id": grp.attrs["store_id"]})
 
-    runner = None
-    if scheduler is not None:
-        def runner(worker, tasks, total):
-            with cluster.client_for(scheduler, scheduler_timeout_s) as client:
-                return cluster.run_tasks(client, worker, tasks, f"render {split}", progress, total,
-                                         lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
-
+    runner = None if scheduler is None else _cluster_runner(scheduler, scheduler_timeout_s, split, inputs_hash,
+                                                            progress)
     plan = Plan(n, s, lambda p: _create_store(p, n, df_meta["dims"], cfg, attrs), task, _write_shard,
                 lambda r: len(r[1]), index, runner)
     res = shard_stage.run(stage, plan, workers, progress, overwrite, limit_shards)
@@ -218,3 +207,24 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
             "flagged": counts, "bytes": res["bytes"], "elapsed": time.perf_counter() - t0}
 
 
+def _store_attrs(cfg: RenderConfig, split: str, n: int, df_meta: dict, inputs_hash: str) -> dict:
+    """The store's attributes (schemas/render_store.json): what it holds and what made it; complete
+    turns true when the last shard is in."""
+    s = cfg.shard_samples
+    return {"schema": "render_store", "schema_version": schemas.load_doc("render_store")["version"],
+            "code_version": __version__, "config": cfg.to_dict(), "layer_names": list(cfg.layer_names_out),
+            "px_per_m": cfg.px_per_m, "extent_m": cfg.extent_m, "out_px": cfg.out_px, "split": split,
+            "n": n, "shard_samples": s, "chunk_samples": min(cfg.chunk_samples, s), "map_source": cfg.map_source,
+            "stats": df_meta["stats"], "dims": df_meta["dims"],
+            "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
+            "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
+
+
+def _cluster_runner(scheduler: str, timeout_s: float, split: str, inputs_hash: str, progress: bool):
+    """Runs the shard tasks on the Dask cluster at `scheduler`, keyed by split, inputs and shard so that
+    a rerun's tasks are the same tasks."""
+    def runner(worker, tasks, total):
+        with cluster.client_for(scheduler, timeout_s) as client:
+            return cluster.run_tasks(client, worker, tasks, f"render {split}", progress, total,
+                                     lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
+    return runner
