@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -77,9 +78,7 @@ def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray
 
 def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
     """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
-    from pathlib import Path
-
-    from pipeline.devkit import annindex, door
+    from pipeline.devkit import annindex, door  # the door loads nuscenes: only when the stage runs
 
     t0 = time.perf_counter()
     dataroot = Path(dataroot)
@@ -88,11 +87,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     entries = door.challenge_entries(split, dataroot)
     dataset.claim(out, dataroot, version)
     path = layout.table(out, "tracks", split)
-    vdir = dataroot / version
-    inputs = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log",
-                                          "category")] + [dataroot / "maps" / "prediction" / "prediction_scenes.json"]
-    tables_hash = parquet.file_digest(*inputs[:-1])
-    inputs_hash = parquet.file_digest(*inputs, extra={"split": split, "version": version, "config": cfg.to_dict()})
+    tables_hash, inputs_hash = _input_hashes(dataroot, version, split, cfg)
     if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     if not entries:
@@ -100,22 +95,15 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
 
     nusc = door.open_nuscenes(dataroot, version)
     idx, _ = annindex.cached(nusc, Path(out) / "cache", tables_hash)
-    scene_of, map_of = {}, {}
-    for sc in nusc.scene:
-        scene_of[sc["token"]] = sc
-        map_of[sc["token"]] = nusc.get("log", sc["log_token"])["location"]
-    sample_scene = {s["token"]: s["scene_token"] for s in nusc.sample}
-    cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
-
     inst_tok, sample_tok = (list(x) for x in zip(*(e.split("_", 1) for e in entries)))
-    rows = idx.rows_of(inst_tok, sample_tok)
-    w = windows(idx.t_us, idx.xy, idx.inst, rows, cfg)
+    w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg)
+    cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
     category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
     w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
     keep = np.flatnonzero(w.skip == "")
     skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
 
-
+    scene_of, map_of, sample_scene = _scene_lookups(nusc)
     pi, fi = w.past_idx[keep], w.future_idx[keep]
     scenes = [sample_scene[sample_tok[k]] for k in keep]
     columns = {
@@ -136,3 +124,21 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
         "skipped": sorted(skipped.items())})
     return {"split": split, "written": len(keep), "skipped": reasons, "path": path,
             "elapsed": time.perf_counter() - t0}
+
+
+def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig) -> tuple[str, str]:
+    """(the annotation tables' digest, which keys the annotation index cache; the stage's inputs digest,
+    which also covers the prediction split, the split and the config)."""
+    vdir = dataroot / version
+    tables = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log", "category")]
+    split_file = dataroot / "maps" / "prediction" / "prediction_scenes.json"
+    return (parquet.file_digest(*tables),
+            parquet.file_digest(*tables, split_file, extra={"split": split, "version": version,
+                                                           "config": cfg.to_dict()}))
+
+
+def _scene_lookups(nusc) -> tuple[dict, dict, dict]:
+    """(scene token -> scene record, scene token -> map location, sample token -> scene token)."""
+    scene_of = {sc["token"]: sc for sc in nusc.scene}
+    map_of = {sc["token"]: nusc.get("log", sc["log_token"])["location"] for sc in nusc.scene}
+    return scene_of, map_of, {s["token"]: s["scene_token"] for s in nusc.sample}
