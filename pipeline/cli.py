@@ -224,7 +224,7 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
 def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
-           shard_samples: int, overwrite: bool) -> None:
+                         shard_samples: int, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
     from pipeline.config import InputRepresentationConfig
     from pipeline.stages.input_representation import run_input_representation

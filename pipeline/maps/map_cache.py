@@ -114,7 +114,6 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
     import shapely
     from shapely.geometry import box
 
-
     polys = {}
     for layer in layers:
         if not hasattr(nmap, layer):

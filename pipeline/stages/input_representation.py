@@ -116,8 +116,9 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: InputR
         group.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(s, *shape), compressors=comp, fill_value=0)
 
 
-def run_input_representation(dataroot, version: str, out, split: str, cfg: InputRepresentationConfig, workers: int = 1,
-               overwrite: bool = False, limit_shards: int | None = None, progress: bool = True) -> dict:
+def run_input_representation(dataroot, version: str, out, split: str, cfg: InputRepresentationConfig,
+                             workers: int = 1, overwrite: bool = False, limit_shards: int | None = None,
+                             progress: bool = True) -> dict:
     """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption)."""
     t0 = time.perf_counter()
     check_split(version, split)

@@ -131,8 +131,10 @@ def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, l
         tables.t, Tokens([cfg.seed, 3, idx]), refs["sensor"], log["logfile"], sample_tokens, stamps,
         lambda us: sample_track(ego, (us - start_us) / 1e6), cfg.sweeps_per_sample,
         np.random.default_rng([cfg.seed, 3000 + idx]))
-    tables.entries[name] = [e for tr in tracks
-                            for e in _track_records(tables, tok, cfg, refs, tr, times, ego_xy, sample_tokens)]
+    entries: list[str] = []
+    for tr in tracks:  # in track order: each draws its instance's and annotations' tokens
+        entries += _track_records(tables, tok, cfg, refs, tr, times, ego_xy, sample_tokens)
+    tables.entries[name] = entries
 
 
 def _traffic(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig,

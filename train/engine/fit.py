@@ -181,7 +181,7 @@ def _start(run: Run, resume: bool, progress: bool) -> tuple[int, float, dict | N
     start in a folder that holds no run."""
     last = run.dir / "last.pt"
     if resume:
-        return _restore(last, run.model, run.opt, run.sched, run.cfg, run.world, progress)
+        return _restore(last, run, progress)
     if last.is_file():
         raise CapsprepError(f"{run.dir} already holds a run: pass --resume to continue it or choose another --run-dir")
     return 0, float("inf"), None
@@ -260,21 +260,20 @@ def _seed(seed: int) -> None:
     random.seed(seed)
 
 
-def _restore(last: Path, model, opt, sched, cfg: TrainConfig, world: World,
-             progress: bool) -> tuple[int, float, dict]:
+def _restore(last: Path, run: Run, progress: bool) -> tuple[int, float, dict]:
     """--resume: model, optimiser and schedule from last.pt; (epochs done, best val ADE@6s, the generators'
     states, to be set just before the next epoch: anything drawn in between would shift map dropout's draws)."""
     if not last.is_file():
         raise CapsprepError(f"--resume: no checkpoint {last}")
-    ck = checkpoint.resume_from(last, world.device)
-    if config_from_dict(ck["config"]).to_dict() != cfg.to_dict():  # fields added since: their defaults
+    ck = checkpoint.resume_from(last, run.world.device)
+    if config_from_dict(ck["config"]).to_dict() != run.cfg.to_dict():  # fields added since: their defaults
         raise CapsprepError(f"--resume: {last} was trained with another config (profile "
                             f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
-    model.load_state_dict(ck["model"])
-    opt.load_state_dict(ck["optimizer"])
-    sched.load_state_dict(ck["scheduler"])
-    if progress and ck.get("world_size", 1) != world.size:
-        print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {world.size}: the same global batch, "
+    run.model.load_state_dict(ck["model"])
+    run.opt.load_state_dict(ck["optimizer"])
+    run.sched.load_state_dict(ck["scheduler"])
+    if progress and ck.get("world_size", 1) != run.world.size:
+        print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {run.world.size}: the same global batch, "
               f"the shards dealt anew", flush=True)
     return ck["epoch"], ck["best_ade6"], ck["rng"]
 

@@ -57,8 +57,8 @@ def parameter_counts(model: nn.Module) -> dict[str, int]:
     def n(m: nn.Module) -> int:
         return sum(p.numel() for p in m.parameters())
 
-    enc = model.map_encoder()
-    backbone = n(model.backbone()) if model.backbone() is not None else 0
+    enc, body = model.map_encoder(), model.backbone()
+    backbone = n(body) if body is not None else 0
     return {"backbone": backbone, "encoder": n(enc) if enc is not None else backbone, "total": n(model)}
 
 
