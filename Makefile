@@ -3,6 +3,11 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+# Where outputs go is chosen on the command line (`make demo DATAROOT=... OUT=...`), never by the
+# environment: OUT, RUN, DATAROOT and VERSION are generic names that shells and schedulers already set,
+# and `make clean` deletes what OUT names. An environment value of these is dropped here.
+PATH_VARS := DATAROOT VERSION OUT RUN STATES_RUN TABLES TABLES_RUNS IS_EMBEDDED
+$(foreach v,$(PATH_VARS),$(if $(filter environment,$(origin $v)),$(eval undefine $v)))
 # The embedded default; `make demo DATAROOT=/data/sets/nuscenes VERSION=v1.0-mini` runs on yours.
 EMBEDDED := data/nuscenes-synth
 DATAROOT ?= $(EMBEDDED)
@@ -127,9 +132,14 @@ ablate: preprocess
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline train schemas tests bench
 
-# Removes this dataset's outputs; the dataroot only when it is the embedded one (never yours).
+# Removes this dataset's outputs, and the dataroot when it is the embedded one: each only when it holds
+# our own marker (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json), so a
+# folder that the tool did not make is left alone, whatever OUT or DATAROOT name.
 clean:
-	rm -rf $(OUT) .pytest_cache .ruff_cache
+	@$(call remove_ours,$(OUT),dataset.json)
 ifeq ($(IS_EMBEDDED),1)
-	rm -rf $(DATAROOT)
+	@$(call remove_ours,$(DATAROOT),SYNTH.json)
 endif
+	rm -rf .pytest_cache .ruff_cache
+remove_ours = if [ -f '$(1)/$(2)' ]; then echo "rm -rf '$(1)'"; rm -rf '$(1)'; \
+  elif [ -e '$(1)' ]; then echo "clean: $(1) holds no $(2), so capsprep did not make it: left alone" >&2; fi

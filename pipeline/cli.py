@@ -9,7 +9,8 @@ from pathlib import Path
 import click
 
 from pipeline import __version__
-from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS, SynthConfig
+from pipeline.config import (DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, EMBEDDED_DATAROOT, SPLITS, SYNTH_MARKER,
+                             SynthConfig)
 from pipeline.errors import CapsprepError, run_cli
 
 
@@ -77,14 +78,15 @@ def cli() -> None:
 
 
 @cli.command()
-@click.argument("out", type=click.Path(path_type=Path), default=DEFAULT_DATAROOT)
+@click.argument("out", type=click.Path(path_type=Path), default=EMBEDDED_DATAROOT)
 @click.option("--seed", type=click.IntRange(min=0), default=SynthConfig.seed, show_default=True)
 @click.option("--scenes", type=click.IntRange(min=3, max=850), default=SynthConfig.scenes, show_default=True,
               help="Number of 20 s scenes (>= 3 so that every split gets one).")
 @click.option("--city", is_flag=True, help="Make boston-seaport a city-sized grid (thousands of lanes).")
 @click.option("--mini", is_flag=True, help="Write v1.0-mini as nuScenes ships it: the 10 mini scenes, whose "
                                            "prediction split has only mini_train and mini_val (ignores --scenes).")
-@click.option("--overwrite", is_flag=True, help="Replace a non-empty OUT.")
+@click.option("--overwrite", is_flag=True, help="Replace an embedded dataroot that synth wrote before (never another "
+                                                "folder: OUT must be empty, missing or hold SYNTH.json).")
 def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: bool) -> None:
     """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
     from tqdm import tqdm
@@ -92,8 +94,7 @@ def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: 
     from pipeline.store.atomic import atomic_dir
     from pipeline.synth import write_dataroot
 
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise CapsprepError(f"{out} exists and is not empty; pass --overwrite to replace it")
+    _check_synth_target(out, overwrite)
     cfg = SynthConfig(seed=seed, scenes=10 if mini else scenes, city=city, mini=mini)
     t0 = time.perf_counter()
     with tqdm(total=cfg.scenes, desc="synth scenes", unit="scene", disable=None) as bar, \
@@ -106,6 +107,20 @@ def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: 
         click.echo(f"  {split:<10} {summary['scenes_per_split'].get(split, 0):>4} scenes "
                    f"{summary['entries_per_split'].get(split, 0):>6} challenge entries")
     click.echo("  lanes (graph): " + ", ".join(f"{k} {v}" for k, v in summary["lanes"].items()))
+
+
+def _check_synth_target(out: Path, overwrite: bool) -> None:
+    """synth replaces only what it wrote: an empty or missing folder, or (with --overwrite) an embedded dataroot.
+    Anything else may be a user's own nuScenes, and is refused before anything is written."""
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise CapsprepError(f"{out} is not a folder: synth writes a dataroot folder")
+    if not out.exists() or not any(out.iterdir()):
+        return
+    if not (out / SYNTH_MARKER).is_file():
+        raise CapsprepError(f"{out} is not empty and is no embedded dataroot (no {SYNTH_MARKER}): synth never "
+                            f"replaces a folder it did not write; choose an empty or new folder")
+    if not overwrite:
+        raise CapsprepError(f"{out} already holds an embedded dataroot; pass --overwrite to replace it")
 
 
 @cli.command("splits")

@@ -8,8 +8,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-# The embedded default dataroot (written by `capsprep synth`); CAPSPREP_DATAROOT points elsewhere.
-DEFAULT_DATAROOT = Path(os.environ.get("CAPSPREP_DATAROOT", REPO_ROOT / "data" / "nuscenes-synth"))
+# Where `capsprep synth` writes the embedded dataroot. It never follows CAPSPREP_DATAROOT: that variable
+# points the readers at a user's own nuScenes, and synth writes (it would replace what is there).
+EMBEDDED_DATAROOT = REPO_ROOT / "data" / "nuscenes-synth"
+# The marker synth writes into every embedded dataroot: the only non-empty folder it may replace.
+SYNTH_MARKER = "SYNTH.json"
+# The dataroot every reading stage opens: the embedded one unless CAPSPREP_DATAROOT names another.
+DEFAULT_DATAROOT = Path(os.environ.get("CAPSPREP_DATAROOT", EMBEDDED_DATAROOT))
 DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-trainval")
 DEFAULT_OUT = Path(os.environ.get("CAPSPREP_OUT", REPO_ROOT / "data" / "processed"))
 

@@ -146,11 +146,12 @@ def test_same_seed_gives_the_same_bytes_and_another_seed_differs(tmp_path):
     assert digests[0] == digests[1] != digests[2]
 
 
-def test_synth_refuses_a_non_empty_directory_without_overwrite(tmp_path):
+@pytest.mark.parametrize("overwrite", [[], ["--overwrite"]])
+def test_synth_refuses_a_non_empty_folder_it_did_not_write(tmp_path, overwrite):
     (tmp_path / "keep.txt").write_text("mine")
-    r = capsprep("synth", str(tmp_path), "--scenes", "3")
+    r = capsprep("synth", str(tmp_path), "--scenes", "3", *overwrite)
     assert r.returncode != 0
-    assert "--overwrite" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "did not write" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert (tmp_path / "keep.txt").read_text() == "mine"
 
 

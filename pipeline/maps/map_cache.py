@@ -32,6 +32,7 @@ from pipeline.maps import tiles
 from pipeline.maps.mapindex import layer_polygons, polygon_rings
 from pipeline.maps.raster import Lattice, rasterise_tile
 from pipeline.store import layout
+from pipeline.store.atomic import tmp_dir, write_text
 
 # Bumped whenever the raster convention or the build changes: old caches then miss and are rebuilt.
 CACHE_VERSION = 2  # 2: compressed tiles (1: a raw memory-mapped .store, ~300x the size)
@@ -195,10 +196,9 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
         from pipeline.devkit.door import open_map
     t0 = time.perf_counter()
     store, side = _paths(cache, name, key)
-    tmp = store.with_name(f".{store.name}.tmp-{os.getpid()}")
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_dir(store)  # a fresh path of ours: tiles.create makes the store inside it
     try:
-        cache.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(tmp, ignore_errors=True)
         nmap = open_map(Path(dataroot), name)
         meta = build(nmap, tuple(layers), ppm, tmp, progress)
         meta.update({"key": key, "map": name, "map_file": str(src), "map_sha256": file_sha256(src),
@@ -208,9 +208,7 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
                      "seconds": round(time.perf_counter() - t0, 3)})
         shutil.rmtree(store, ignore_errors=True)  # a damaged store under this key
         os.replace(tmp, store)
-        tmp_side = side.with_name(f".{side.name}.tmp-{os.getpid()}")
-        tmp_side.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp_side, side)  # the sidecar, last, is what makes the cache exist
+        write_text(side, json.dumps(meta, indent=1))  # the sidecar, last, is what makes the cache exist
     except OSError as e:
         raise located(e, store) from e
     finally:

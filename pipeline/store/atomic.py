@@ -1,18 +1,31 @@
-"""Write-then-rename helpers: a reader never sees a half-written file or directory."""
+"""Write-then-rename helpers: a reader never sees a half-written file or directory.
+
+Temporary names are made by `tempfile` (O_EXCL, a random suffix), never a predictable name that may
+already be a symlink to somewhere else: what is written lands in a file or folder this process created.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
 import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.errors import located
 
 
-def tmp_sibling(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+def tmp_file(path: Path) -> Path:
+    """A new, empty file beside `path`, created by this call (O_EXCL), to be renamed onto it."""
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
+    os.close(fd)
+    return Path(name)
+
+
+def tmp_dir(path: Path, what: str = "tmp") -> Path:
+    """A new, empty folder beside `path`, created by this call."""
+    return Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.{what}-"))
 
 
 @contextlib.contextmanager
@@ -23,9 +36,7 @@ def atomic_dir(path: Path, overwrite: bool = False) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_sibling(path)
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    tmp = tmp_dir(path)
     try:
         yield tmp
     except OSError as e:
@@ -39,7 +50,7 @@ def atomic_dir(path: Path, overwrite: bool = False) -> Iterator[Path]:
         if not overwrite and any(path.iterdir()):
             shutil.rmtree(tmp, ignore_errors=True)
             raise FileExistsError(path)
-        old = path.with_name(f".{path.name}.old-{os.getpid()}")
+        old = tmp_dir(path, "old")  # empty: a folder renames onto it
         os.replace(path, old)
     os.replace(tmp, path)
     if old is not None:
@@ -51,14 +62,14 @@ def atomic_file(path: Path) -> Iterator[Path]:
     """Yield a temporary file name beside `path`; on success it is renamed onto `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_sibling(path)
+    tmp = tmp_file(path)
     try:
         yield tmp
         os.replace(tmp, path)
     except OSError as e:
         raise located(e, path) from e
     finally:
-        if tmp.exists():
+        if tmp.exists() or tmp.is_symlink():
             tmp.unlink()
 
 

@@ -34,6 +34,12 @@ def store_index(out, kind: str, split: str) -> Path:
     return store(out, kind, split).with_name(f"{split}.index.parquet")
 
 
+def store_index_pending(out, kind: str, split: str) -> Path:
+    """The finished index, written before the store is swapped in and renamed onto `store_index` after it."""
+    index = store_index(out, kind, split)
+    return index.with_name(f".{index.name}.partial")
+
+
 def store_partial(out, kind: str, split: str) -> Path:
     return store(out, kind, split).with_name(f".{split}.zarr.partial")
 

@@ -3,25 +3,44 @@
 A second run of the same stage on the same split and output refuses at once with a line naming
 the process that holds the lock. The kernel drops a flock when its process dies (even by kill -9),
 so a lock left by a killed run never blocks: the file may stay, the lock does not.
+
+The lock file is written (the holder's pid), so it is opened with O_NOFOLLOW and must be a regular
+file: a symlink planted in OUT/.locks would otherwise make a stage write wherever it points.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
+import stat
 from collections.abc import Iterator
 from pathlib import Path
 
 from pipeline.errors import CapsprepError
 
 
+def _open_lock(path: Path) -> int:
+    if path.parent.is_symlink():
+        raise CapsprepError(f"{path.parent} is a symbolic link, not a folder of ours: remove it")
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise CapsprepError(f"lock {path} is a symbolic link: remove it (a stage never writes through one)") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise CapsprepError(f"lock {path} is not a regular file: remove it")
+    return fd
+
+
 @contextlib.contextmanager
 def output_lock(out: Path, name: str) -> Iterator[None]:
     lock_dir = Path(out) / ".locks"
     lock_dir.mkdir(parents=True, exist_ok=True)
-    path = lock_dir / f"{name}.lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_lock(lock_dir / f"{name}.lock")
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -47,7 +47,8 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
     grp = _open_complete(final, "render_store", split, f"rerun `capsprep render --split {split} --overwrite`")
     table, meta = parquet.read_table(index, "render_index", f"capsprep render --split {split}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
-        raise CapsprepError(f"{index} does not belong to {final}: rerun `capsprep render --split {split}`")
+        raise CapsprepError(f"{index} does not belong to {final} (a run stopped while swapping them in): rerun "
+                            f"`capsprep render --split {split}`, which pairs them again")
     return grp, table.to_pandas()
 
 
@@ -62,7 +63,8 @@ def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
                             f"store {len(index)}): its rows do not match: {redo}")
     table, meta = parquet.read_table(idx_path, "render_index", f"capsprep input-representation --split {split}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
-        raise CapsprepError(f"{idx_path} does not belong to {final}: {redo}")
+        raise CapsprepError(f"{idx_path} does not belong to {final} (a run stopped while swapping them in): rerun "
+                            f"`capsprep input-representation --split {split}`, which pairs them again")
     return grp, table.to_pandas(), rgrp
 
 

@@ -37,9 +37,13 @@ class ShardStage:
     def index(self) -> Path:
         return layout.store_index(self.out, self.kind, self.split)
 
+    @property
+    def pending_index(self) -> Path:
+        return layout.store_index_pending(self.out, self.kind, self.split)
+
     def up_to_date(self, overwrite: bool) -> bool:
         """True when the final store is complete and made from these inputs; raises when it is another's."""
-        return shards.check_final(self.final, self.index, self.inputs_hash, overwrite, self.kind)
+        return shards.check_final(self.final, self.index, self.pending_index, self.inputs_hash, overwrite)
 
 
 @dataclass
@@ -77,7 +81,6 @@ def run(stage: ShardStage, plan: Plan, workers: int = 1, progress: bool = True, 
     grp = zarr.open_group(stage.partial, mode="r+")
     grp.attrs.update({"complete": True})
     columns, meta = plan.index(grp)
-    tmp_index = stage.index.with_name(f".{stage.index.name}.partial")
-    parquet.write_table(tmp_index, "render_index", {}, columns, {**meta, "inputs_hash": stage.inputs_hash})
-    shards.swap_in(stage.partial, stage.final, tmp_index, stage.index)
+    parquet.write_table(stage.pending_index, "render_index", {}, columns, {**meta, "inputs_hash": stage.inputs_hash})
+    shards.swap_in(stage.partial, stage.final, stage.pending_index, stage.index)
     return {"complete": True, "path": stage.final, "results": results, "bytes": shards.du(stage.final)}

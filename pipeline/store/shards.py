@@ -16,6 +16,7 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
+import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -23,14 +24,14 @@ import numpy as np
 import zarr
 
 from pipeline.errors import CapsprepError, located
+from pipeline.store import parquet
 
 TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
 
 
 def commit_shard(partial: Path, shard: int, lo: int, arrays: dict[str, np.ndarray], order: Iterable[str]) -> None:
     """Write rows lo.. of each array (in `order`: the biggest last) and commit them as shard `shard`."""
-    tmp = partial / f"{TMP_PREFIX}{shard}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(dir=partial, prefix=f"{TMP_PREFIX}{shard}-"))  # new, ours alone
     order = list(order)
     try:
         for name in order:
@@ -77,6 +78,8 @@ def attrs_of(path: Path) -> dict:
 
 def open_partial(partial: Path, inputs_hash: str, overwrite: bool, create: Callable[[Path], None]) -> None:
     """Reuse a partial store made from the same inputs (resume); otherwise start a new one with `create`."""
+    if partial.is_symlink():
+        raise CapsprepError(f"{partial} is a symbolic link, not a store of ours: remove it")
     if partial.exists() and (overwrite or attrs_of(partial).get("inputs_hash") != inputs_hash):
         shutil.rmtree(partial)
     if not partial.exists():
@@ -87,18 +90,29 @@ def open_partial(partial: Path, inputs_hash: str, overwrite: bool, create: Calla
         remove_leftovers(partial)
 
 
-def check_final(final: Path, index: Path, inputs_hash: str, overwrite: bool, redo: str) -> bool:
-    """True when `final` is complete and made from these inputs (nothing to do); raises when it is another's."""
+def check_final(final: Path, index: Path, pending: Path, inputs_hash: str, overwrite: bool) -> bool:
+    """True when `final` is complete, made from these inputs and paired with its index (nothing to do); raises
+    when it is another config's. A run killed between swap-in's two renames leaves the new store beside the old
+    index: the store_ids tell, and the pending index, when it is the store's, finishes the swap. An index that
+    is missing or another store's (and no pending one) means the pair is built again."""
     if not final.exists() or overwrite:
         return False
     attrs = attrs_of(final)
-    if attrs.get("inputs_hash") == inputs_hash and index.is_file():
+    if attrs.get("inputs_hash") != inputs_hash:
+        raise CapsprepError(f"{final} was written with a different config, schema or input "
+                            f"(schema v{attrs.get('schema_version')}); pass --overwrite to replace it")
+    store_id = attrs.get("store_id")
+    if store_id is not None and _store_id_of(index) == store_id:
         return True
-    if attrs.get("inputs_hash") == inputs_hash:
-        raise CapsprepError(f"{index} is missing beside {final} (a run stopped while swapping them in): "
-                            f"pass --overwrite to {redo} it again")
-    raise CapsprepError(f"{final} was written with a different config, schema or input "
-                        f"(schema v{attrs.get('schema_version')}); pass --overwrite to replace it")
+    if store_id is not None and _store_id_of(pending) == store_id:
+        os.replace(pending, index)
+        return True
+    return False
+
+
+def _store_id_of(index: Path) -> str | None:
+    meta = parquet.read_meta(index) if index.is_file() else None
+    return (meta or {}).get("store_id")
 
 
 def _quiet_worker() -> None:
@@ -137,7 +151,10 @@ def leftovers(store: Path) -> list[Path]:
 
 def remove_leftovers(store: Path) -> None:
     for p in leftovers(store):
-        shutil.rmtree(p, ignore_errors=True)
+        if p.is_symlink():  # never followed: only the link goes
+            p.unlink()
+        else:
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def swap_in(partial: Path, final: Path, tmp_index: Path, index: Path) -> None:
@@ -146,13 +163,16 @@ def swap_in(partial: Path, final: Path, tmp_index: Path, index: Path) -> None:
     reaches the final store."""
     shutil.rmtree(partial / ".committed", ignore_errors=True)
     remove_leftovers(partial)
-    old = final.with_name(f".{final.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
+    old = None
     if final.exists():
+        old = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.old-"))  # empty: final renames onto it
         os.replace(final, old)
     os.replace(partial, final)
+    # A kill here leaves the new store beside the old index: `check_final` sees their store_ids differ
+    # and finishes this rename from the pending index.
     os.replace(tmp_index, index)
-    shutil.rmtree(old, ignore_errors=True)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def du(path: Path) -> int:

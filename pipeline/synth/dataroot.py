@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from nuscenes.utils.splits import create_splits_scenes, mini_train, mini_val
 
-from pipeline.config import SynthConfig
+from pipeline.config import SYNTH_MARKER, SynthConfig
 from pipeline.devkit.door import MAP_NAMES
 from pipeline.geometry import quaternion_from_yaw
 from pipeline.synth import sensors
@@ -457,5 +457,5 @@ def _write_files(out: Path, cfg: SynthConfig, tables: Tables, specs, nets: dict[
         _dump(out / "maps" / "expansion" / f"{name}.json", map_json(nets[name], Tokens([cfg.seed, 2, i]),
                                                                     cfg.lane_record_length))
     _dump(out / "maps" / "prediction" / "prediction_scenes.json", tables.entries)
-    (out / "SYNTH.json").write_text(json.dumps({"generator": "capsprep synth", "config": cfg.to_dict()},
+    (out / SYNTH_MARKER).write_text(json.dumps({"generator": "capsprep synth", "config": cfg.to_dict()},
                                                indent=2, sort_keys=True))
