@@ -9,8 +9,15 @@ from pathlib import Path
 import click
 
 from pipeline import __version__
-from pipeline.config import (DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, EMBEDDED_DATAROOT, SPLITS, SYNTH_MARKER,
-                             SynthConfig)
+from pipeline.config import (
+    DEFAULT_DATAROOT,
+    DEFAULT_OUT,
+    DEFAULT_VERSION,
+    EMBEDDED_DATAROOT,
+    SPLITS,
+    SYNTH_MARKER,
+    SynthConfig,
+)
 from pipeline.errors import CapsprepError, run_cli
 
 

@@ -94,6 +94,20 @@ def tiny_root(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="module")
+def tiny_out(tiny_root, tmp_path_factory):
+    """Every stage done on the tiny dataroot's val split (train gives the statistics), through the CLI: one
+    per test module, which may break copies of it."""
+    from tests import cli
+
+    out = tmp_path_factory.mktemp("tiny-out")
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val"), ("render", "--split", "val"), ("baselines", "--split", "val")):
+        r = cli.capsprep(*args, "--dataroot", tiny_root, "--out", out)
+        assert r.returncode == 0, r.stderr
+    return out
+
+
 @pytest.fixture(scope="session")
 def processed(synth_root, tmp_path_factory):
     """tracks + states of every split of the default embedded dataset."""

@@ -69,17 +69,6 @@ def one_line(r) -> str:
     return lines[0]
 
 
-@pytest.fixture(scope="module")
-def tiny_out(tiny_root, tmp_path_factory):
-    """Every stage done on the tiny dataroot's val split (train gives the statistics)."""
-    out = tmp_path_factory.mktemp("tiny-out")
-    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
-                 ("states", "--split", "val"), ("render", "--split", "val"), ("baselines", "--split", "val")):
-        r = capsprep_here(*args, root=tiny_root, out=out)
-        assert r.returncode == 0, r.stderr
-    return out
-
-
 STAGES = {"tracks": ("tracks", "--split", "val", "--overwrite"),
           "states": ("states", "--split", "val", "--overwrite"),
           "render": ("render", "--split", "val", "--overwrite"),

@@ -12,9 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_faults import capsprep_here, digest, one_line, tiny_out  # noqa: F401 (tiny_out: a fixture)
-
 from . import cli
+from .test_faults import capsprep_here, digest, one_line
 
 REPO = Path(__file__).resolve().parents[1]
 
