@@ -28,7 +28,7 @@ def _open_lock(path: Path) -> int:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
     except OSError as e:
         if e.errno == errno.ELOOP:
-            raise CapsprepError(f"lock {path} is a symbolic link: remove it (a stage never writes through one)") from None
+            raise CapsprepError(f"lock {path} is a symbolic link: remove it (a stage writes through none)") from None
         raise
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
