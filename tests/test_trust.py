@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -128,3 +129,194 @@ def test_a_kill_between_the_two_renames_of_swap_in_is_repaired_by_the_rerun(tiny
     r = capsprep_here("render", "--split", "val", root=tiny_root, out=out)
     assert r.returncode == 0 and "samples" in r.stdout, r.stdout
     open_store(out, "val")
+
+
+# --- 2. never run code from a file ---------------------------------------------------------------------
+
+class _Plant:
+    """What a crafted file unpickles into with a permissive loader: a call that leaves a mark on disk."""
+
+    def __init__(self, mark: Path):
+        self.mark = mark
+
+    def __reduce__(self):
+        return (Path.write_text, (self.mark, "ran"))
+
+
+def _crafted_checkpoint(path: Path, mark: Path) -> None:
+    """A checkpoint with a valid SHA-256 header (anyone can write one) and code inside."""
+    import hashlib
+    import io
+
+    import torch
+
+    from train.engine.checkpoint import MAGIC
+
+    buf = io.BytesIO()
+    torch.save({"model": {}, "config": {}, "epoch": 1, "payload": _Plant(mark)}, buf)
+    payload = buf.getvalue()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+
+
+def test_a_crafted_checkpoint_is_refused_in_one_line_and_runs_nothing(tmp_path):
+    run, mark = tmp_path / "run", tmp_path / "pwned"
+    _crafted_checkpoint(run / "best.pt", mark)
+    r = cli.capstrain("summary", "--run-dir", run)
+    assert r.returncode == 2 and "refused" in one_line(r) and "never unpickled" in r.stderr
+    assert not mark.exists()
+
+
+def test_an_old_checkpoint_with_numpy_inside_is_refused_in_one_line(tmp_path):
+    import io
+
+    import numpy as np
+    import torch
+
+    path = tmp_path / "run" / "last.pt"
+    path.parent.mkdir()
+    buf = io.BytesIO()
+    torch.save({"model": {}, "rng": {"numpy": np.random.get_state()}}, buf)  # as fit saved it before
+    path.write_bytes(buf.getvalue())
+    r = cli.capstrain("summary", "--run-dir", tmp_path / "run")
+    assert r.returncode == 2, r.stderr
+    from train.engine import checkpoint
+
+    with pytest.raises(checkpoint.UnsafeCheckpoint, match="numpy"):
+        checkpoint.load(path)
+
+
+def test_a_checkpoint_holds_its_config_as_json_and_loads_weights_only(tmp_path):
+    import io
+    import zipfile
+
+    import torch
+
+    from train.engine import checkpoint
+
+    path = tmp_path / "ck.pt"
+    checkpoint.save(path, {"model": {"w": torch.ones(2)}, "config": {"profile": "quick", "seed": 3}})
+    raw = path.read_bytes().split(b"\n", 1)[1]
+    with zipfile.ZipFile(io.BytesIO(raw)) as z:  # torch.save's zip: the pickle names no class of ours
+        pickled = next(z.read(n) for n in z.namelist() if n.endswith("data.pkl"))
+    assert b"train.config" not in pickled and b'"profile": "quick"' in pickled
+    assert checkpoint.load(path)["config"] == {"profile": "quick", "seed": 3}
+
+
+def test_a_crafted_trajectory_set_is_refused_and_runs_nothing(tmp_path):
+    import pickle
+
+    from pipeline.errors import CapsprepError
+    from pipeline.store.readers import load_set
+
+    path, mark = tmp_path / "epsilon_2.pkl", tmp_path / "pwned"
+    path.write_bytes(pickle.dumps([[[0.0, 1.0]] * 12, _Plant(mark)]))
+    with pytest.raises(CapsprepError, match="refused"):
+        load_set(path)
+    assert not mark.exists()
+    r = cli.capstrain("fit", "--model", "covernet", "--trajectory-set", path, "--run-dir", tmp_path / "run")
+    assert r.returncode == 2 and "refused" in one_line(r) and not mark.exists()
+
+
+def test_the_published_trajectory_set_format_still_loads(tmp_path):
+    import pickle
+
+    from pipeline.store.readers import load_set
+
+    path = tmp_path / "epsilon_8.pkl"  # the devkit's published sets: lists of [12, 2] lists of floats
+    path.write_bytes(pickle.dumps([[[float(k), 0.5 * t] for t in range(12)] for k in range(3)]))
+    assert load_set(path).shape == (3, 12, 2)
+
+
+# --- 3. never train on a store that changed ------------------------------------------------------------
+
+def _train_copy(stores: Path, dst: Path) -> Path:
+    """train, train_val and val of the shared stores, copied: a test that renders again works on its own."""
+    shutil.copytree(stores, dst, ignore=shutil.ignore_patterns(".locks", "map_cache", "cache", "raster"))
+    return dst
+
+
+def test_a_store_rendered_again_during_fit_stops_the_run_in_one_line(stores, synth_root, tmp_path):
+    out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
+    fit = subprocess.Popen([sys.executable, "-c", "from train.cli import main; main()", "fit", "--model", "states",
+                            "--epochs", "500", "--batch-size", "8", "--max-train-samples", "16",
+                            "--max-val-samples", "8", "--out", str(out), "--run-dir", str(run)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not (run / "last.pt").exists() and fit.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        assert (run / "last.pt").exists(), fit.stderr.read() if fit.poll() is not None else "no checkpoint"
+        r = cli.capsprep("render", "--split", "train_val", "--overwrite", "--rotate", "--dataroot", synth_root,
+                         "--out", out)
+        assert r.returncode == 0, r.stderr
+        rc = fit.wait(timeout=120)
+    finally:
+        fit.kill()
+    err = fit.stderr.read()
+    assert rc == 2 and "changed under this run" in err and len(err.strip().splitlines()) == 1, err[-2000:]
+
+
+def test_resume_and_eval_refuse_a_checkpoint_of_stores_rendered_again(stores, synth_root, tmp_path):
+    import dataclasses
+
+    from pipeline.errors import CapsprepError
+    from train.config import PROFILES
+    from train.engine.fit import fit
+
+    out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
+    cfg = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=16, max_val_samples=8,
+                              model=dataclasses.replace(PROFILES["quick"].model, name="states"))
+    fit(out, run, cfg, progress=False, stop_after=1)
+    r = cli.capsprep("render", "--split", "train", "--overwrite", "--rotate", "--dataroot", synth_root, "--out", out)
+    assert r.returncode == 0, r.stderr
+    with pytest.raises(CapsprepError, match="rendered again since"):
+        fit(out, run, cfg, resume=True, progress=False)
+    r = cli.capstrain("eval", "--out", out, "--run-dir", run)
+    assert r.returncode == 2 and "--allow-changed-stores" in one_line(r)
+    assert cli.capstrain("eval", "--out", out, "--run-dir", run, "--allow-changed-stores").returncode == 0
+    res = fit(out, run, cfg, resume=True, progress=False, allow_changed_stores=True)
+    assert [h["epoch"] for h in res["history"]] == [2]
+
+
+def _store_copy(tiny_out: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "out"
+    shutil.copytree(tiny_out, out, ignore=shutil.ignore_patterns(".locks"))
+    return out
+
+
+def _rewrite_target_as_float64(out: Path) -> None:
+    import zarr
+
+    grp = zarr.open_group(out / "render" / "val.zarr", mode="r+")
+    n = grp["target"].shape[0]
+    old = grp["target"][:]
+    del grp["target"]
+    grp.create_array("target", shape=(n, 6, 2), dtype="float64", chunks=(n, 6, 2))[:] = old[:, :6]
+
+
+@pytest.mark.parametrize("damage, why", [
+    (_rewrite_target_as_float64, "array target is float64"),
+    (lambda out: (out / "render" / "val.zarr" / "zarr.json").write_text('{"zarr_format": 3, "node'), "unreadable"),
+    (lambda out: (out / "render" / "val.zarr" / "zarr.json").unlink(), "unreadable"),
+    (lambda out: _extra_index_row(out), "rows"),
+])
+def test_a_store_that_does_not_match_its_schema_is_one_line_for_every_reader(tiny_root, tiny_out, tmp_path,
+                                                                          damage, why):
+    out = _store_copy(tiny_out, tmp_path)
+    damage(out)
+    for r in (capsprep_here("verify", "--split", "val", root=tiny_root, out=out),
+              capsprep_here("show", "--split", "val", "--index", "0", root=tiny_root, out=out),
+              cli.capstrain("fit", "--model", "states", "--epochs", "1", "--train-split", "val",
+                            "--val-split", "holdout", "--out", out, "--run-dir", tmp_path / "run")):
+        assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def _extra_index_row(out: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = out / "render" / "val.index.parquet"
+    table = pq.read_table(path)
+    pq.write_table(pa.concat_tables([table, table.slice(0, 1)]), path)

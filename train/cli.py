@@ -18,6 +18,12 @@ run_option = click.option("--run-dir", type=click.Path(path_type=Path), default=
                           show_default=True, help="Where checkpoints, metrics and results go.")
 
 
+allow_changed_option = click.option(
+    "--allow-changed-stores", is_flag=True,
+    help="Use a checkpoint on stores rendered again since its run read them (refused by default: its weights, "
+         "statistics and selection describe the stores it was trained on).")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def cli() -> None:
     """Train and evaluate the Capsule Network of Dulian & Murray on rendered shards."""
@@ -86,10 +92,11 @@ def cli() -> None:
                    "the road, as where the data was recorded).")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
+@allow_changed_option
 def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, z_norm, prior, frame, modes,
         decoder_init, map_dropout, epsilon, trajectory_set, workers,
         max_train_samples, max_val_samples, train_fraction, lr, milestones, encoder_lr_scale, train_split, val_split,
-        augment, augment_group, seed, resume):
+        augment, augment_group, seed, resume, allow_changed_stores):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s.
 
     Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
@@ -127,7 +134,7 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     world = from_env()
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock.
     with output_lock(run_dir, "fit") if world.main else contextlib.nullcontext():
-        res = run_fit(out, run_dir, cfg, resume=resume)
+        res = run_fit(out, run_dir, cfg, resume=resume, allow_changed_stores=allow_changed_stores)
     if world.main:
         click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
 
@@ -157,11 +164,12 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
               help="Split to report on (any rendered one; default: the version's test split, val or mini_val).")
 @click.option("--compare", "compare", multiple=True, type=click.Path(path_type=Path),
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
-def eval_cmd(out, run_dir, split, compare):
+@allow_changed_option
+def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
     """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
     from train.eval.report import evaluate
 
-    res = evaluate(out, run_dir, split, compare=compare)
+    res = evaluate(out, run_dir, split, compare=compare, allow_changed_stores=allow_changed_stores)
     click.echo(res["table"])
     click.echo(f"wrote {run_dir}/results.json, results.md, ade_fde.png, trajectories.png")
 
@@ -171,11 +179,12 @@ def eval_cmd(out, run_dir, split, compare):
 @run_option
 @click.option("--split", type=click.Choice(SPLITS), default=None,
               help="Split to predict (default: the version's test split).")
-def predict_cmd(out, run_dir, split):
+@allow_changed_option
+def predict_cmd(out, run_dir, split, allow_changed_stores):
     """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
     from train.eval.submission import run_predict
 
-    res = run_predict(out, run_dir, split)
+    res = run_predict(out, run_dir, split, allow_changed_stores=allow_changed_stores)
     for name, path in res["paths"].items():
         click.echo(f"predict {res['split']}: {res['n']} samples, {name} -> {path}")
     click.echo(f"score one with `capsprep metrics --submission {res['paths'][next(iter(res['paths']))]} "

@@ -6,6 +6,8 @@ the store it describes) and says, in one line, the command that rewrites what is
 
 from __future__ import annotations
 
+import io
+import json
 import pickle
 from pathlib import Path
 
@@ -29,16 +31,54 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
 
 
 def _open_complete(final: Path, schema: str, split: str, redo: str) -> zarr.Group:
-    """A finished store of the schema's version, or one line saying what to run."""
+    """A finished store of the schema's version whose arrays are the schema's, or one line saying what to run."""
     stage = "render" if schema == "render_store" else "raster"
     if not final.exists():
         raise CapsprepError(f"{final} is missing: run `capsprep {stage} --split {split}` first")
-    grp = zarr.open_group(final, mode="r")
+    try:
+        grp = zarr.open_group(final, mode="r")
+        attrs = dict(grp.attrs)
+    except Exception as e:  # zarr says a cut or missing zarr.json in many ways (JSONDecodeError, GroupNotFound...)
+        why = (str(e).splitlines() or [""])[0][:80]
+        raise CapsprepError(f"{final} is unreadable ({type(e).__name__}: {why}): {redo}") from None
     want = schemas.load_doc(schema)["version"]
-    if grp.attrs.get("schema_version") != want or not grp.attrs.get("complete"):
-        raise CapsprepError(f"{final} has schema v{grp.attrs.get('schema_version')} (want v{want}) or is "
+    if attrs.get("schema_version") != want or not attrs.get("complete"):
+        raise CapsprepError(f"{final} has schema v{attrs.get('schema_version')} (want v{want}) or is "
                             f"incomplete: {redo}")
+    problems = array_problems(grp, schema)
+    if problems:
+        raise CapsprepError(f"{problems[0]}: {redo}")
     return grp
+
+
+def array_problems(grp: zarr.Group, schema: str) -> list[str]:
+    """Each array of the schema is there with its dtype and shape: N from attrs.n, T and F from attrs.dims,
+    P from attrs.out_px; a size the attributes do not give (the raster's H, W) must agree across arrays."""
+    attrs = dict(grp.attrs)
+    try:
+        sizes = {"N": int(attrs["n"]), **{k: int(v) for k, v in (attrs.get("dims") or {}).items()}}
+        if "out_px" in attrs:
+            sizes["P"] = int(attrs["out_px"])
+    except (KeyError, TypeError, ValueError):
+        return [f"{grp.store_path} has no row count (attrs.n) or sizes (attrs.dims)"]
+    problems = []
+    for spec in schemas.load_doc(schema)["arrays"]:
+        name = spec["name"]
+        try:
+            arr = grp[name]
+        except Exception:
+            problems.append(f"{grp.store_path} has no array {name!r} (schema {schema})")
+            continue
+        if not isinstance(arr, zarr.Array) or str(arr.dtype) != spec["dtype"]:
+            problems.append(f"{grp.store_path}: array {name} is {getattr(arr, 'dtype', 'a group')}, the schema "
+                            f"{schema} says {spec['dtype']}")
+            continue
+        want = [sizes.setdefault(d, arr.shape[i]) if isinstance(d, str) and i < arr.ndim else d
+                for i, d in enumerate(spec["shape"])]
+        if list(arr.shape) != want:
+            problems.append(f"{grp.store_path}: array {name} has shape {list(arr.shape)}, the schema {schema} says "
+                            f"{spec['shape']} = {want}")
+    return problems
 
 
 def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
@@ -46,6 +86,9 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
     final, index = layout.store(out, "render", split), layout.store_index(out, "render", split)
     grp = _open_complete(final, "render_store", split, f"rerun `capsprep render --split {split} --overwrite`")
     table, meta = parquet.read_table(index, "render_index", f"capsprep render --split {split}")
+    if table.num_rows != int(grp.attrs["n"]):
+        raise CapsprepError(f"{index} has {table.num_rows} rows, {final} {grp.attrs['n']}: rerun "
+                            f"`capsprep render --split {split} --overwrite`")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{index} does not belong to {final} (a run stopped while swapping them in): rerun "
                             f"`capsprep render --split {split}`, which pairs them again")
@@ -62,10 +105,22 @@ def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
         raise CapsprepError(f"{final} was made from another render of {split} ({grp.attrs['n']} rows, the render "
                             f"store {len(index)}): its rows do not match: {redo}")
     table, meta = parquet.read_table(idx_path, "render_index", f"capsprep input-representation --split {split}")
+    if table.num_rows != int(grp.attrs["n"]):
+        raise CapsprepError(f"{idx_path} has {table.num_rows} rows, {final} {grp.attrs['n']}: {redo}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{idx_path} does not belong to {final} (a run stopped while swapping them in): rerun "
                             f"`capsprep input-representation --split {split}`, which pairs them again")
     return grp, table.to_pandas(), rgrp
+
+
+def current_store_id(out, split: str, kind: str = "render") -> str | None:
+    """The store_id of a split's store as it is on disk now (None when it is missing or unreadable): what a long
+    reader compares with the id it opened, to see that the store was not rendered again under it."""
+    try:
+        meta = json.loads((layout.store(out, kind, split) / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return (meta.get("attributes") or {}).get("store_id") if isinstance(meta, dict) else None
 
 
 def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
@@ -78,14 +133,43 @@ def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
     return {m: parquet.column_array(table, m) for m in BASELINE_MODELS}
 
 
+MAX_SET = 100_000  # trajectories in a set: the CoverNet paper's largest (epsilon 2 m) has 2,206
+
+
+class _Refused(pickle.UnpicklingError):
+    """A pickle asked for more than plain data."""
+
+
+class _PlainData(pickle.Unpickler):
+    """An unpickler that builds only what pickle's own opcodes make (lists, tuples, numbers, strings): it
+    resolves no global, and without one a pickle can call nothing. The devkit's published sets are lists."""
+
+    def find_class(self, module, name):
+        raise _Refused(f"it names {module}.{name}, and a trajectory set is plain lists of numbers")
+
+    def persistent_load(self, pid):
+        raise _Refused("it refers to a persistent object")
+
+
 def load_set(path, steps: int = 12) -> np.ndarray:
-    """A trajectory set [K, steps, 2] from a pickle of lists (ours or a published one), checked."""
+    """A trajectory set [K, steps, 2] from a pickle of lists (ours or a published one), checked; read with an
+    unpickler that runs no code (a set from elsewhere is data, never a program)."""
     path = Path(path)
     if not path.is_file():
         raise CapsprepError(f"trajectory set {path} is missing: run `capsprep trajectory-sets` "
                             "(or pass a published epsilon_*.pkl)")
     try:
-        arr = np.asarray(pickle.loads(path.read_bytes()), np.float64)
+        obj = _PlainData(io.BytesIO(path.read_bytes())).load()
+    except _Refused as e:
+        raise CapsprepError(f"trajectory set {path} is refused (never run as code): {e}") from None
+    except Exception as e:
+        raise CapsprepError(f"trajectory set {path} is not a pickled list of [{steps}, 2] trajectories: "
+                            f"{type(e).__name__}: {str(e)[:80]}") from None
+    if not isinstance(obj, (list, tuple)) or len(obj) > MAX_SET:
+        raise CapsprepError(f"trajectory set {path} is not a list of at most {MAX_SET} trajectories "
+                            f"({type(obj).__name__})")
+    try:
+        arr = np.asarray(obj, np.float64)
     except Exception as e:
         raise CapsprepError(f"trajectory set {path} is not a pickled list of [{steps}, 2] trajectories: "
                             f"{type(e).__name__}: {str(e)[:80]}") from None

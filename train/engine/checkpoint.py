@@ -8,18 +8,29 @@ The file is one header line, `capsprep-checkpoint 1 <sha256 of the rest>`, then 
 of the checkpoint itself: one serialisation and one hash (a ResNet-50 run's 300 MB with Adam's moments
 hashes in under a second). Checkpoints from before this format (a bare torch.save) still load; there is
 nothing to check them against.
+
+The hash says a file is whole, not that it is safe: anyone can write a valid header. So a checkpoint is
+loaded with `weights_only=True`, torch's unpickler that builds tensors and plain data (dicts, lists, numbers,
+strings) and calls no code named in the file; the config is a JSON string inside it, and the generators'
+states are tensors and numbers. A checkpoint that needs anything more (an old one with numpy's RNG state, or
+a crafted one) is refused in one line.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import json
+import pickle
+import re
 from pathlib import Path
 
 import torch
 
 from pipeline.errors import CapsprepError
+from pipeline.splits import HOLDOUT
 from pipeline.store.atomic import write_bytes
+from pipeline.store.readers import current_store_id
 from train.config import config_from_dict
 from train.models.registry import get_model
 
@@ -30,10 +41,14 @@ class DamagedCheckpoint(CapsprepError):
     """The file is there but is not a whole checkpoint."""
 
 
+class UnsafeCheckpoint(CapsprepError):
+    """The file is whole but holds more than weights and plain data: it is never loaded."""
+
+
 def save(path: Path, obj: dict) -> None:
-    """Serialise in memory, checksum, then one atomic, fsynced write."""
+    """Serialise in memory (the config as JSON), checksum, then one atomic, fsynced write."""
     buf = io.BytesIO()
-    torch.save(obj, buf)
+    torch.save({**obj, "config": json.dumps(obj["config"])} if isinstance(obj.get("config"), dict) else obj, buf)
     payload = buf.getbuffer()
     write_bytes(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
 
@@ -50,11 +65,21 @@ def load(path: Path, map_location=None) -> dict:
     else:  # written before checkpoints carried a checksum
         payload = memoryview(data)
     try:
-        obj = torch.load(io.BytesIO(payload), weights_only=False, map_location=map_location)
+        obj = torch.load(io.BytesIO(payload), weights_only=True, map_location=map_location)
+    except pickle.UnpicklingError as e:  # the weights-only unpickler met a global it does not build
+        m = re.search(r"GLOBAL (\S+)", str(e))
+        what = f" (it names {m.group(1)})" if m else ""
+        raise UnsafeCheckpoint(f"checkpoint {path} holds more than weights and plain data{what}: refused, it is "
+                               f"never unpickled (an old or a foreign checkpoint: retrain it)") from None
     except Exception as e:  # torch's zip reader and the unpickler say it in many ways
         raise DamagedCheckpoint(f"checkpoint {path} is damaged (unreadable: {type(e).__name__})") from None
     if not isinstance(obj, dict):
         raise DamagedCheckpoint(f"checkpoint {path} is damaged (holds a {type(obj).__name__}, not a checkpoint)")
+    if isinstance(obj.get("config"), str):
+        try:
+            obj["config"] = json.loads(obj["config"])
+        except json.JSONDecodeError:
+            raise DamagedCheckpoint(f"checkpoint {path} is damaged (its config is not JSON)") from None
     return obj
 
 
@@ -78,7 +103,18 @@ def resume_from(last: Path, device) -> dict:
         raise DamagedCheckpoint(f"{e}; {way}") from None
 
 
-def load_model(path: Path):
+def check_trained_stores(trained: dict, today: dict, path: Path, allow: bool) -> None:
+    """Refuse a checkpoint whose run read other stores than today's (rendered again since), unless allowed:
+    its weights, statistics and selection describe the stores it read. `today`: role -> store_id (None: gone)."""
+    changed = [f"{role} ({trained[role]} -> {today[role]})" for role in ("train", "val")
+               if role in trained and today.get(role) is not None and today[role] != trained[role]]
+    if changed and not allow:
+        raise CapsprepError(f"{path} was trained on other stores than today's: {', '.join(changed)} were rendered "
+                            f"again since; retrain, or pass --allow-changed-stores to use it on them anyway")
+
+
+def load_model(path: Path, out=None, allow_changed_stores: bool = False):
+    """(model, config) of a checkpoint; with `out`, refused when the stores its run read were rendered again."""
     path = Path(path)
     if not path.is_file():
         raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
@@ -88,6 +124,10 @@ def load_model(path: Path):
         raise DamagedCheckpoint(f"{e}: restore it from a copy, or train the run again (`capstrain fit "
                                            f"--resume` continues from a sound last.pt)") from None
     cfg = config_from_dict(ck["config"])
+    if out is not None:
+        roles = {"train": cfg.train_split, "val": cfg.train_split if cfg.val_split == HOLDOUT else cfg.val_split}
+        today = {role: current_store_id(out, split) for role, split in roles.items() if split}
+        check_trained_stores(ck.get("store_ids", {}), today, path, allow_changed_stores)
     model = get_model(cfg.model)
     try:
         model.load_state_dict(ck["model"])

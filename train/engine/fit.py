@@ -14,10 +14,12 @@ import torch
 
 from pipeline.errors import CapsprepError
 from pipeline.store.atomic import write_text
+from pipeline.store.readers import current_store_id
 from train.config import TrainConfig, config_from_dict
 from train.data.selection import resolve as resolve_splits
 from train.data.stream import ShardStream, SplitData
 from train.engine import checkpoint
+from train.engine.checkpoint import check_trained_stores
 from train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
 from train.engine.epoch import batch_loss, param_groups, train_one_epoch
 from train.engine.health import dead_reason, format_health, health_batch, measure, no_gradient
@@ -64,26 +66,35 @@ def _metrics_upto(log: Path, epoch: int) -> None:
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The generators' states as tensors and numbers (a checkpoint loads weights-only: no numpy arrays)."""
+    kind, key, pos, has_gauss, cached = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": random.getstate(),
+            "numpy": {"kind": kind, "key": torch.from_numpy(key.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}}
 
 
 def _set_rng(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
     random.setstate(state["python"])
 
 
 def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = True,
-        stop_after: int | None = None) -> dict:
+        stop_after: int | None = None, allow_changed_stores: bool = False) -> dict:
     """Train on cfg.train_split, validate each epoch on cfg.val_split, keep the best checkpoint by ADE@6s.
 
     `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
+    A store rendered again while the run reads it stops the run (checked before and after every epoch);
+    `allow_changed_stores` lets --resume continue on stores other than those its checkpoint was trained on.
     Under torchrun every process runs this (`distributed.py`): each trains on its deal of the shards,
     validation is gathered from all, and only rank 0 writes.
     """
     world = setup()
     try:
-        return _fit(out, Path(run_dir), cfg, resume, progress and world.main, stop_after, world)
+        return _fit(out, Path(run_dir), cfg, resume, progress and world.main, stop_after, world,
+                    allow_changed_stores)
     finally:
         teardown()
 
@@ -106,6 +117,8 @@ class Run:
     val_true: np.ndarray | None = None
     probe: tuple = ()  # the health probe's (layers, states, target)
     health: dict = field(default_factory=dict)
+    out: Path = Path(".")
+    allow_changed_stores: bool = False
 
     @property
     def writes(self) -> bool:  # under torchrun only rank 0 writes
@@ -115,8 +128,28 @@ class Run:
         return {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "scheduler": self.sched.state_dict(), "epoch": epoch, "config": self.cfg.to_dict(),
                 "rng": _rng_state(), "best_ade6": best,
-                "store_ids": {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]},
+                "store_ids": self.store_ids(),
                 "splits": self.split_record, "world_size": self.world.size}
+
+    def store_ids(self) -> dict:
+        return {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]}
+
+    def check_stores(self, when: str) -> None:
+        """Stop when a store this run reads was rendered again since it was opened: its index, rows and statistics
+        would no longer describe what the epochs read (a silent mix of two stores)."""
+        for role, data in (("train", self.train_data), ("val", self.val_data)):
+            split = data.attrs["split"]
+            ids = [(data.attrs["store_id"], "render")]
+            if data.source == "raster":
+                ids.append((data.attrs["raster_store_id"], "raster"))
+            for opened, kind in ids:
+                now = current_store_id(self.out, split, kind)
+                if now != opened:
+                    stage = "render" if kind == "render" else "input-representation"
+                    raise CapsprepError(
+                        f"the {kind} store of {split} (the run's {role} split) changed under this run {when}: "
+                        f"opened as {opened}, now {now or 'missing'} (`capsprep {stage}` ran again); this epoch is "
+                        f"not saved: start a new --run-dir, or --resume --allow-changed-stores to go on with it")
 
     def validate(self) -> tuple[np.ndarray, np.ndarray]:
         return _validate(self.model, self.val_stream, self.val_true, self.cfg, self.world)
@@ -127,7 +160,7 @@ class Run:
 
 
 def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, stop_after: int | None,
-         world: World) -> dict:
+         world: World, allow_changed_stores: bool = False) -> dict:
     cfg, train_data, val_data, split_record = resolve_splits(out, cfg, store_of(cfg.model))
     local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -135,7 +168,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     model, train_stream = _model_and_stream(cfg, train_data, val_data, world)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
-    run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream)
+    run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream, out=Path(out),
+              allow_changed_stores=allow_changed_stores)
     start, best, rng = _start(run, resume, progress)
     _write_record(run)
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
@@ -226,6 +260,7 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
     val ADE@6s so far, whether this epoch is the best)."""
     t0 = time.perf_counter()
     cfg, model = run.cfg, run.model
+    run.check_stores(f"before epoch {epoch + 1}")
     rec = {"epoch": epoch + 1, "lr": run.opt.param_groups[0]["lr"]}
     rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step))
     run.sched.step()
@@ -240,6 +275,7 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
     elif model.reads_layers:  # the map path, watched every epoch (one batch)
         h = _health(model, run.probe, cfg, "", progress=False)
         rec["health"] = {k: h[k] for k in ("z_norm", "z_spread", "map_effect_m")}
+    run.check_stores(f"during epoch {epoch + 1}")  # before anything of the epoch is written
     improved = ade[-1] < best
     best = min(best, float(ade[-1]))
     ck = run.checkpoint(epoch + 1, best)
@@ -269,6 +305,7 @@ def _restore(last: Path, run: Run, progress: bool) -> tuple[int, float, dict]:
     if config_from_dict(ck["config"]).to_dict() != run.cfg.to_dict():  # fields added since: their defaults
         raise CapsprepError(f"--resume: {last} was trained with another config (profile "
                             f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
+    check_trained_stores(ck.get("store_ids", {}), run.store_ids(), last, run.allow_changed_stores)
     run.model.load_state_dict(ck["model"])
     run.opt.load_state_dict(ck["optimizer"])
     run.sched.load_state_dict(ck["scheduler"])

@@ -28,14 +28,15 @@ def model_key(cfg) -> str:
 
 
 def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-                    modes: bool = False, min_ade: bool = False):
+                    modes: bool = False, min_ade: bool = False, allow_changed_stores: bool = False):
     """(split, data, cfg, rows, predictions) of a run's model on `split` (default: the version's test
     split), after checking that the run may report on it and was standardised like it. Predictions
     are [N, tau, 2] (the most likely mode), or with `modes` (trajectories [N, K, tau, 2], probabilities [N, K]),
-    and with `min_ade` too each row's ADE@6s of its closest mode over all modes: (trajectories, probabilities, best)."""
+    and with `min_ade` too each row's ADE@6s of its closest mode over all modes: (trajectories, probabilities, best).
+    A run whose training or selection store was rendered again since is refused unless `allow_changed_stores`."""
     run_dir = Path(run_dir)
     split = split or dataset_splits(out).test
-    model, cfg = load_model(run_dir / checkpoint)
+    model, cfg = load_model(run_dir / checkpoint, out, allow_changed_stores)
     record = run_record(run_dir)
     check_report_split(split, record)
     data = load_split(out, split, cfg.include_flagged, store_of(cfg.model))
@@ -54,17 +55,18 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
 
 
 def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-             compare: tuple = ()) -> dict:
+             compare: tuple = (), allow_changed_stores: bool = False) -> dict:
     """The run's model on `split` (default: the version's test split), beside other runs (`compare`,
     e.g. the states-only one) and the devkit's physics baselines, all on exactly the same samples."""
     run_dir = Path(run_dir)
-    split, data, cfg, rows, pred = run_predictions(out, run_dir, split, checkpoint, batch_size)
+    split, data, cfg, rows, pred = run_predictions(out, run_dir, split, checkpoint, batch_size,
+                                                   allow_changed_stores=allow_changed_stores)
     stream = ShardStream(data, buffer=0, shuffle=False)  # the same samples for the compared runs
     true = targets_of(data, rows)
     base = read_baselines(out, split, data.attrs["store_id"])
     preds = {model_key(cfg): pred}
     for other in compare:
-        m, c = load_model(Path(other) / checkpoint)
+        m, c = load_model(Path(other) / checkpoint, out, allow_changed_stores)
         check_report_split(split, run_record(other))
         if c.include_flagged != cfg.include_flagged:
             raise CapsprepError(f"{other} was trained with include_flagged={c.include_flagged}, {run_dir} with "

@@ -34,8 +34,10 @@ def submission_path(run_dir: Path, split: str, model: str | None = None) -> Path
     return Path(run_dir) / (f"predictions_{split}.json" if model is None else f"predictions_{split}_{model}.json")
 
 
-def run_predict(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64) -> dict:
-    split, data, cfg, rows, (trajs, probs) = run_predictions(out, run_dir, split, checkpoint, batch_size, modes=True)
+def run_predict(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
+                allow_changed_stores: bool = False) -> dict:
+    split, data, cfg, rows, (trajs, probs) = run_predictions(out, run_dir, split, checkpoint, batch_size, modes=True,
+                                                             allow_changed_stores=allow_changed_stores)
     written = {cfg.model.name: submission_path(run_dir, split)}
     write_text(written[cfg.model.name], json.dumps(records(data.index, rows, trajs, probs)))
     for name, p in read_baselines(out, split, data.attrs["store_id"]).items():
