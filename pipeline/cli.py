@@ -14,6 +14,10 @@ from pipeline.config import (
     DEFAULT_OUT,
     DEFAULT_VERSION,
     EMBEDDED_DATAROOT,
+    MAX_EXTENT_M,
+    MAX_RASTER_SHARD,
+    MAX_SHARD_SAMPLES,
+    MAX_WORKERS,
     SPLITS,
     SYNTH_MARKER,
     SynthConfig,
@@ -189,16 +193,22 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
     _print_stage("states", res)
     click.echo(f"  standardised with the statistics of {res['stats_split']} "
                f"({out}/states/stats-{res['stats_split']}.json)")
+    if res["unscaled"]:
+        from pipeline.config import StatesConfig
+
+        click.echo(f"  {', '.join(res['unscaled'])}: no spread on {res['stats_split']} (std below "
+                   f"{StatesConfig().std_floor:g}): left unscaled (divided by 1)")
 
 
 @cli.command()
 @common_options
 @split_option
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Worker processes; each writes whole shards.")
-@click.option("--shard-samples", type=click.IntRange(min=1), default=256, show_default=True)
+@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
+              help="Worker processes; each writes whole shards (never more than there are shards).")
+@click.option("--shard-samples", type=click.IntRange(min=1, max=MAX_SHARD_SAMPLES), default=256, show_default=True)
 @click.option("--rotate", is_flag=True, help="Rotate chunks to the agent's heading (ablation; paper: global).")
-@click.option("--extent-m", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
+@click.option("--extent-m", type=click.FloatRange(min=0, max=MAX_EXTENT_M, min_open=True), default=10.0,
+              show_default=True,
               help="Half side of the chunk in metres (paper: lambda = 10, a 20 m x 20 m window).")
 @click.option("--px-per-m", type=click.FloatRange(min=0, min_open=True), default=3.0, show_default=True,
               help="Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).")
@@ -221,8 +231,11 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 
     if scheduler is not None and workers != 1:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
-    cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source,
-                       extent_m=extent_m, px_per_m=px_per_m)
+    try:
+        cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source,
+                           extent_m=extent_m, px_per_m=px_per_m)
+    except ValueError as e:
+        raise CapsprepError(str(e)) from None
     res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler,
                      scheduler_timeout_s=scheduler_timeout)
     if res["written"] is None:
@@ -232,6 +245,9 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
     click.echo(f"render {split}: {res['samples']} samples ({res['written']} rendered now), flagged: {flagged}, "
                f"{res['bytes'] / 1e6:.1f} MB ({res['bytes'] / res['samples'] / 1e3:.1f} kB/sample), "
                f"{res['elapsed']:.1f} s -> {res['path']}")
+    for name, layers in res["dropped"].items():
+        click.echo(f"  map {name}: invalid polygons left out (not drawn): " + ", ".join(
+            f"{layer} {n} ({area:,.0f} m2)" for layer, (n, area) in layers.items()))
 
 
 @cli.command("input-representation")
@@ -240,9 +256,9 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @click.option("--resolution", type=click.FloatRange(min=0, max=1, min_open=True), default=0.1, show_default=True,
               help="m/px over the devkit's 50 m x 50 m field: 0.1 is the devkit's 500x500; the tables' CPU "
                    "profile uses 0.5 (100x100).")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="Worker processes; each writes whole shards.")
-@click.option("--shard-samples", type=click.IntRange(min=1), default=64, show_default=True)
+@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
+              help="Worker processes; each writes whole shards (never more than there are shards).")
+@click.option("--shard-samples", type=click.IntRange(min=1, max=MAX_RASTER_SHARD), default=64, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
 def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,

@@ -7,6 +7,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # Where `capsprep synth` writes the embedded dataroot. It never follows CAPSPREP_DATAROOT: that variable
 # points the readers at a user's own nuScenes, and synth writes (it would replace what is there).
@@ -57,6 +59,10 @@ class TracksConfig:
     future_s: float = 6.0
     hz: float = 2.0
     max_gap_s: float = 1.5  # consecutive annotations further apart than this break a track
+    # [ours] Plausibility: an entry whose window moves faster than this between two annotations (250 km/h), or
+    # whose box is larger than this on a side, is damaged data (skipped with a reason, never a sample).
+    max_speed_mps: float = 70.0
+    max_size_m: float = 30.0
 
     @property
     def n_past(self) -> int:
@@ -75,10 +81,24 @@ class StatesConfig:
     """Stage 2. State rows s_t = [v_x, v_y, a_x, a_y, yaw] in the global frame."""
 
     features: tuple[str, ...] = ("vx", "vy", "ax", "ay", "yaw")
-    std_floor: float = 1e-6  # a feature with (near) zero spread is left unscaled, not divided by ~0
+    # A feature whose spread on the statistics split is below this (1 mm/s, 1 mm/s^2, 1 mrad: none) is left
+    # unscaled, divided by 1: divided by its ~0 std, another split's values would reach millions.
+    std_floor: float = 1e-3
+
+    def scale(self, std) -> np.ndarray:
+        """What each feature is divided by: its std, or 1 where the std is below the floor."""
+        std = np.asarray(std, np.float64)
+        return np.where(std < self.std_floor, 1.0, std)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+MAX_RAW_PX = 2048  # a chunk's side before the resize: 2048^2 px x 5 layers x T steps is ~100 MB a sample
+MAX_EXTENT_M = 200.0  # half side of a chunk: ten times the paper's lambda
+MAX_SHARD_SAMPLES = 4096  # a render shard in memory: ~100 kB a sample, so ~400 MB
+MAX_RASTER_SHARD = 512  # an input-representation shard in memory: 750 kB a 500 x 500 sample, so ~400 MB
+MAX_WORKERS = 256  # worker processes on one machine (capped again at the number of tasks)
 
 
 @dataclass(frozen=True)
@@ -106,6 +126,9 @@ class RenderConfig:
             raise ValueError(f"map_source must be 'raster' or 'polygons', got {self.map_source!r}")
         if self.chunk_samples < 1:
             raise ValueError(f"chunk_samples must be >= 1, got {self.chunk_samples}")
+        if not 0 < self.raw_px <= MAX_RAW_PX:
+            raise ValueError(f"a chunk of 2 x {self.extent_m:g} m at {self.px_per_m:g} px/m is {self.raw_px} px a "
+                             f"side: at most {MAX_RAW_PX} are drawn (lower --px-per-m or --extent-m)")
 
     @property
     def raw_px(self) -> int:

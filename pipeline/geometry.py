@@ -38,6 +38,17 @@ def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+# Larger than any real city's map (nuScenes' largest canvas is 3.7 km): a map canvas, polygon or pose beyond
+# this is damaged data, refused or skipped, never drawn (a 1e7 m canvas alone asks for terabytes).
+MAX_MAP_M = 50_000.0
+
+
+def valid_quaternion(q: np.ndarray) -> np.ndarray:
+    """Which (w, x, y, z) quaternions [..., 4] are finite and of non-zero length (all zeros gives yaw 0: no
+    rotation at all, not a heading)."""
+    return np.isfinite(q).all(axis=-1) & (np.linalg.norm(np.nan_to_num(q), axis=-1) > 1e-6)
+
+
 def inside_canvas(xy: np.ndarray, canvas: tuple[float, float]) -> np.ndarray:
     """Which points [..., 2] lie on a map's canvas, [0, width] x [0, height] (its canvas_edge)."""
     return (xy[..., 0] >= 0) & (xy[..., 1] >= 0) & (xy[..., 0] <= canvas[0]) & (xy[..., 1] <= canvas[1])

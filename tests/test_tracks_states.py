@@ -259,7 +259,7 @@ def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_pat
     again, now_cached = annindex.cached(nusc, tmp_path, "abc")
     assert (was_cached, now_cached) == (False, True)
     np.testing.assert_array_equal(first.xy, again.xy)
-    (tmp_path / "annotations-abc.npz").write_bytes(b"not an npz")  # a damaged cache is rebuilt
+    (tmp_path / f"annotations-v{annindex.INDEX_VERSION}-abc.npz").write_bytes(b"not an npz")  # rebuilt
     rebuilt, flag = annindex.cached(nusc, tmp_path, "abc")
     assert flag is False and np.array_equal(rebuilt.t_us, first.t_us)
 

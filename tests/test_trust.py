@@ -4,6 +4,7 @@ careful user or a reviewer reproduced: what they did, and what they must see."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -320,3 +321,159 @@ def _extra_index_row(out: Path) -> None:
     path = out / "render" / "val.index.parquet"
     table = pq.read_table(path)
     pq.write_table(pa.concat_tables([table, table.slice(0, 1)]), path)
+
+
+# --- 4. never pass absurd data silently -------------------------------------------------------------------
+
+def _copy_root(tiny_root: Path, tmp_path: Path) -> Path:
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root, symlinks=True)
+    return root
+
+
+def _table(root: Path, name: str) -> list:
+    return json.loads((root / "v1.0-trainval" / f"{name}.json").read_text())
+
+
+def _write(root: Path, name: str, records: list) -> None:
+    (root / "v1.0-trainval" / f"{name}.json").write_text(json.dumps(records))
+
+
+def _current_annotation(root: Path, split: str = "val") -> tuple[list, int]:
+    """(sample_annotation records, position of the current annotation of the split's first entry)."""
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    inst, sample = get_prediction_challenge_split(split, str(root))[0].split("_")
+    anns = _table(root, "sample_annotation")
+    return anns, next(i for i, a in enumerate(anns) if a["instance_token"] == inst and a["sample_token"] == sample)
+
+
+def test_a_feature_without_spread_is_left_unscaled_and_said_so(tiny_root, tiny_out, tmp_path):
+    import numpy as np
+
+    from train.data.stream import ShardStream, load_split
+
+    out = _store_copy(tiny_out, tmp_path)
+    stats = json.loads((out / "states" / "stats-train.json").read_text())
+    assert min(stats["std"]) < 1e-3  # the tiny dataroot's train split: vehicles that never move in y
+    r = capsprep_here("states", "--split", "val", "--overwrite", root=tiny_root, out=out)
+    assert r.returncode == 0 and "left unscaled (divided by 1)" in r.stdout, r.stdout
+    z = np.concatenate([s.numpy() for _, _, s, _ in ShardStream(load_split(out, "val"), shuffle=False, images=False)])
+    assert np.abs(z).max() < 1e3  # divided by 1e-6 before: 1.1e7
+    assert stats["unscaled"] and all(stats["scale"][stats["features"].index(f)] == 1.0 for f in stats["unscaled"])
+
+
+@pytest.mark.parametrize("break_it, reason", [
+    (lambda a: a.update(translation=[1e30, 1e30, 0.0]), "implausible_pose"),
+    (lambda a: a.update(translation=[a["translation"][0] + 900.0, *a["translation"][1:]]), "implausible_pose"),
+    (lambda a: a.update(rotation=[0.0, 0.0, 0.0, 0.0]), "bad_rotation"),
+    (lambda a: a.update(rotation=[1.0, 0.0, 0.0]), "bad_rotation"),
+    (lambda a: a.update(size=[2.0, -4.0, 1.5]), "bad_size"),
+    (lambda a: a.update(translation=[float("nan"), 0.0, 0.0]), "nonfinite_pose"),
+    ("repeat", "nonmonotonic_time"),
+])
+def test_an_absurd_annotation_skips_its_entries_with_a_reason(tiny_root, tmp_path, break_it, reason):
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    root = _copy_root(tiny_root, tmp_path)
+    anns, i = _current_annotation(root)
+    if break_it == "repeat":  # the same annotation twice (another token): a step of dt = 0
+        anns.insert(i + 1, {**anns[i], "token": "f" * 32})
+    else:
+        break_it(anns[i])
+    _write(root, "sample_annotation", anns)
+    out = tmp_path / "out"
+    r = capsprep_here("tracks", "--split", "val", root=root, out=out)
+    assert r.returncode == 0, r.stderr
+    assert f"{reason} " in r.stdout, r.stdout
+    from pipeline.store.parquet import column_array
+
+    table = pq.read_table(out / "tracks" / "val.parquet")
+    for col in ("past_xy", "future_xy", "past_yaw", "size_wlh"):
+        assert np.isfinite(column_array(table, col)).all()
+    assert (np.diff(column_array(table, "future_t_us"), axis=1) > 0).all()
+
+
+def test_a_split_entry_without_its_separator_is_skipped_not_a_traceback(tiny_root, tmp_path):
+    root = _copy_root(tiny_root, tmp_path)
+    path = root / "maps" / "prediction" / "prediction_scenes.json"
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    first = get_prediction_challenge_split("val", str(root))[0]
+    split = json.loads(path.read_text())
+    scene = next(name for name, entries in split.items() if first in entries)
+    split[scene] = ["no-separator-here", *split[scene]]
+    path.write_text(json.dumps(split))
+    r = capsprep_here("tracks", "--split", "val", root=root, out=tmp_path / "o")
+    assert r.returncode == 0 and "unknown_token 1" in r.stdout, r.stderr + r.stdout
+
+
+def _outputs_of(tiny_out: Path, tmp_path: Path) -> Path:
+    """A copy of the tiny outputs claimed by the copied dataroot (`_copy_root`), whose maps a test breaks."""
+    out = _store_copy(tiny_out, tmp_path)
+    (out / "dataset.json").write_text(json.dumps({"dataroot": str((tmp_path / "root").resolve()),
+                                                  "version": "v1.0-trainval"}))
+    return out
+
+
+def _map_json(root: Path, name: str = "boston-seaport") -> tuple[Path, dict]:
+    path = root / "maps" / "expansion" / f"{name}.json"
+    return path, json.loads(path.read_text())
+
+
+@pytest.mark.parametrize("damage, why", [
+    (lambda m: m["node"][0].update(x=2e7), "beyond any real city"),
+    (lambda m: m.update(canvas_edge=[1e7, 1e7]), "no city's"),
+])
+def test_a_damaged_map_is_refused_in_one_line(tiny_root, tiny_out, tmp_path, damage, why):
+    root, out = _copy_root(tiny_root, tmp_path), _outputs_of(tiny_out, tmp_path)
+    before = digest(out)
+    path, m = _map_json(root)
+    damage(m)
+    path.write_text(json.dumps(m))
+    r = capsprep_here("render", "--split", "val", "--overwrite", root=root, out=out)
+    assert r.returncode == 2 and why in one_line(r)
+    assert digest(out) == before
+
+
+def test_an_invalid_polygon_is_left_out_and_reported_with_its_area(tiny_root, tiny_out, tmp_path):
+    from shapely.geometry import Polygon
+
+    root, out = _copy_root(tiny_root, tmp_path), _outputs_of(tiny_out, tmp_path)
+    path, m = _map_json(root)
+    nodes = {n["token"]: n for n in m["node"]}
+    poly = next(p for p in m["polygon"] if len(p["exterior_node_tokens"]) >= 4 and not p["holes"])
+    ring = poly["exterior_node_tokens"]
+    ring[0], ring[1] = ring[1], ring[0]  # a bow tie: the ring crosses itself
+    assert not Polygon([(nodes[t]["x"], nodes[t]["y"]) for t in ring]).is_valid
+    path.write_text(json.dumps(m))
+    r = capsprep_here("render", "--split", "val", "--overwrite", root=root, out=out)
+    assert r.returncode == 0, r.stderr
+    assert "invalid polygons left out" in r.stdout and "m2)" in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("args, why", [
+    (["--extent-m", "100000"], "--extent-m"),
+    (["--shard-samples", "100000000"], "--shard-samples"),
+    (["--px-per-m", "1000"], "px a side"),
+    (["--workers", "100000"], "--workers"),
+])
+def test_resource_options_are_bounded_before_any_work(tiny_root, tiny_out, tmp_path, args, why):
+    out = _store_copy(tiny_out, tmp_path)
+    before = digest(out)
+    r = capsprep_here("render", "--split", "val", "--overwrite", *args, root=tiny_root, out=out)
+    assert r.returncode == 2 and why in one_line(r)
+    assert digest(out) == before
+
+
+def test_no_more_worker_processes_than_tasks():
+    from pipeline.store.shards import run_tasks
+
+    pids = run_tasks(_pid, [0, 1], workers=24, desc="", progress=False, total=2, size=lambda r: 1)
+    assert len(set(pids)) <= 2
+
+
+def _pid(_task) -> int:
+    time.sleep(0.2)  # long enough that every pool process would take a task
+    return os.getpid()

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS
+from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, MAX_WORKERS, SPLITS
 from pipeline.errors import run_cli
 from train.config import ROUTINGS
 from train.models.registry import MODELS, store_of, uses_trajectory_set
@@ -68,7 +68,8 @@ def cli() -> None:
                    "(OUT/trajectory_sets/epsilon_E.pkl).")
 @click.option("--trajectory-set", type=click.Path(path_type=Path), default=None,
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
-@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="DataLoader workers.")
+@click.option("--workers", type=click.IntRange(min=0, max=MAX_WORKERS), default=0, show_default=True,
+              help="DataLoader workers (never more than the split has shards).")
 @click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
 @click.option("--max-val-samples", type=click.IntRange(min=1), default=None,
               help="A seeded subset of the validation split (default: all of it); the test split is scored whole.")

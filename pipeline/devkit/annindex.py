@@ -15,15 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.geometry import yaw_from_quaternion
+from pipeline.geometry import valid_quaternion, yaw_from_quaternion
 from pipeline.store.atomic import write_bytes
+
+INDEX_VERSION = 2  # bumped when what the index holds changes (2: NaN yaw for no rotation, BAD_TIME): old caches miss
+BAD_TIME = -1  # a sample whose timestamp is not a positive whole number of microseconds
 
 
 @dataclass
 class AnnotationIndex:
-    t_us: np.ndarray  # (A,) int64, sorted by (instance, time)
+    t_us: np.ndarray  # (A,) int64, sorted by (instance, time); BAD_TIME where the sample's timestamp is not one
     xy: np.ndarray  # (A, 2)
-    yaw: np.ndarray  # (A,)
+    yaw: np.ndarray  # (A,) NaN where the rotation is no rotation (not 4 finite numbers, or all zero)
     size: np.ndarray  # (A, 3) width, length, height
     inst: np.ndarray  # (A,) instance id
     sample: np.ndarray  # (A,) sample id
@@ -76,21 +79,48 @@ def build(nusc) -> AnnotationIndex:
                                e.astype(np.int64), e.astype("U32"), np.array(list(sample_ids), dtype="U32"))
     sample_tok, inst_tok, trans, rot, size = zip(*map(
         itemgetter("sample_token", "instance_token", "translation", "rotation", "size"), anns))
+    sample_t = {tok: _timestamp(v) for tok, v in sample_t.items()}
     t = np.fromiter(map(sample_t.__getitem__, sample_tok), np.int64, n)
     smp = np.fromiter(map(sample_ids.__getitem__, sample_tok), np.int64, n)
     ids = {tok: i for i, tok in enumerate(dict.fromkeys(inst_tok))}
     inst = np.fromiter(map(ids.__getitem__, inst_tok), np.int64, n)
-    xy = np.array(trans, dtype=float).reshape(n, -1)[:, :2]
-    q = np.array(rot, dtype=float).reshape(n, 4)
-    wlh = np.array(size, dtype=float).reshape(n, 3)
+    xy = numbers(trans, 3)[:, :2]
+    q = numbers(rot, 4)
+    yaw = np.where(valid_quaternion(q), yaw_from_quaternion(np.nan_to_num(q)), np.nan)
+    wlh = numbers(size, 3)
     order = np.lexsort((t, inst))
-    return AnnotationIndex(t[order], xy[order], yaw_from_quaternion(q[order]), wlh[order], inst[order], smp[order],
+    return AnnotationIndex(t[order], xy[order], yaw[order], wlh[order], inst[order], smp[order],
                            np.array(list(ids), dtype="U32"), np.array(list(sample_ids), dtype="U32"))
+
+
+def numbers(values, k: int) -> np.ndarray:
+    """(n, k) floats from n records' lists of k numbers (one C-level conversion when all are well formed);
+    a record that is not k numbers is a row of NaN, which the stages skip with a reason."""
+    try:
+        return np.array(values, dtype=float).reshape(len(values), k)
+    except (ValueError, TypeError):
+        return np.array([_row(v, k) for v in values], dtype=float).reshape(len(values), k)
+
+
+def _row(v, k: int) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=float).reshape(-1)
+    except (ValueError, TypeError):
+        return np.full(k, np.nan)
+    return a if a.shape == (k,) else np.full(k, np.nan)
+
+
+def _timestamp(v) -> int:
+    """A sample's timestamp in microseconds, or BAD_TIME when it is not a positive whole number."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0 or v != int(v) \
+            or v > 2**62:
+        return BAD_TIME
+    return int(v)
 
 
 def cached(nusc, cache_dir: Path, tables_hash: str) -> tuple[AnnotationIndex, bool]:
     """The index of these tables, from `cache_dir` when present (returns it and whether it was cached)."""
-    path = Path(cache_dir) / f"annotations-{tables_hash}.npz"
+    path = Path(cache_dir) / f"annotations-v{INDEX_VERSION}-{tables_hash}.npz"
     if path.is_file():
         try:
             return AnnotationIndex.load(path), True

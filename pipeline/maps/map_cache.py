@@ -29,7 +29,7 @@ from pipeline import __version__
 from pipeline.errors import CapsprepError, located
 from pipeline.geometry import inside_canvas
 from pipeline.maps import tiles
-from pipeline.maps.mapindex import layer_polygons, polygon_rings
+from pipeline.maps.mapindex import layer_polygons, map_canvas, polygon_rings
 from pipeline.maps.raster import Lattice, rasterise_tile
 from pipeline.store import layout
 from pipeline.store.atomic import tmp_dir, write_text
@@ -48,6 +48,7 @@ class MapRaster:
     lattice: Lattice
     canvas: tuple[float, float]  # map extent (width, height) in metres, from canvas_edge
     pixels: tiles.TiledLayers  # [rows, cols] slices give [h, w, L] uint8 windows
+    dropped: dict = None  # layer -> [count, area m^2] of the invalid polygons left out
 
     def inside_extent(self, xy: np.ndarray) -> np.ndarray:
         return inside_canvas(xy, self.canvas)
@@ -115,12 +116,12 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
     import shapely
     from shapely.geometry import box
 
-    polys = {}
+    canvas = map_canvas(nmap)  # refused before anything the size of the canvas is allocated
+    polys, dropped = {}, {}
     for layer in layers:
         if not hasattr(nmap, layer):
             raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
-        polys[layer] = layer_polygons(nmap, layer)
-    canvas = tuple(float(v) for v in nmap.canvas_edge)
+        polys[layer] = layer_polygons(nmap, layer, dropped)
     every = [p for ps in polys.values() for p in ps]
     b = shapely.total_bounds(every) if every else np.zeros(4)
     bounds = (min(0.0, b[0]), min(0.0, b[1]), max(canvas[0], b[2]), max(canvas[1], b[3]))
@@ -144,7 +145,8 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
                 block[:, :, i] = rasterise_tile([rings[k] for k in hit], lat, r0, c0, TILE_PX)[:h, :w]
         if block is not None:  # an empty tile is never written: it reads as the fill value, 0
             out[r0:r0 + h, c0:c0 + w] = block
-    return {"lattice": [lat.ppm, lat.col0, lat.row0, lat.height, lat.width], "canvas": list(canvas)}
+    return {"lattice": [lat.ppm, lat.col0, lat.row0, lat.height, lat.width], "canvas": list(canvas),
+            "dropped": dropped}
 
 
 def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: float, progress: bool = True,
@@ -173,7 +175,7 @@ def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: floa
     pixels = tiles.TiledLayers(store)
     if pixels.shape != (lat.height, lat.width, len(layers)):
         raise CapsprepError(f"map cache {store} has shape {pixels.shape}, its sidecar says otherwise: delete it")
-    return MapRaster(name, tuple(layers), lat, tuple(meta["canvas"]), pixels)
+    return MapRaster(name, tuple(layers), lat, tuple(meta["canvas"]), pixels, meta.get("dropped", {}))
 
 
 def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float) -> None:

@@ -13,7 +13,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 
 from pipeline.errors import CapsprepError
-from pipeline.geometry import inside_canvas
+from pipeline.geometry import MAX_MAP_M, inside_canvas
 
 
 @dataclass
@@ -27,6 +27,7 @@ class MapIndex:
     name: str
     layers: dict[str, LayerIndex]
     canvas: tuple[float, float]  # map extent (width, height) in metres, from canvas_edge
+    dropped: dict = None  # layer -> [count, area m^2] of the invalid polygons left out
 
     def query(self, layer: str, centre: tuple[float, float], half: float) -> list[list[np.ndarray]]:
         li = self.layers[layer]
@@ -41,29 +42,52 @@ def polygon_rings(poly: Polygon) -> list[np.ndarray]:
     return [np.asarray(poly.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in poly.interiors]
 
 
-def layer_polygons(nmap, layer: str) -> list[Polygon]:
-    """Every valid polygon of a layer, as the devkit builds them (drivable areas have several)."""
+def layer_polygons(nmap, layer: str, dropped: dict | None = None) -> list[Polygon]:
+    """Every valid polygon of a layer, as the devkit builds them (drivable areas have several). An invalid one
+    is left out, as the devkit's mask code does, and counted in `dropped[layer]` ([count, area m^2]); one that
+    reaches beyond any real city (MAX_MAP_M) is a damaged map file: refused in one line."""
     records = getattr(nmap, layer)
     tokens = [t for r in records for t in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
     out = []
     for t in tokens:
         p = nmap.extract_polygon(t)
+        far = np.abs(shapely.get_coordinates(p)).max(initial=0.0)  # holes too: the bounds are the exterior's
+        if not far <= MAX_MAP_M:
+            raise CapsprepError(f"map {nmap.map_name}: {layer} polygon {t} has a node {far:.3g} m out, beyond any "
+                                f"real city ({MAX_MAP_M / 1000:g} km): the map expansion file is damaged")
         if not p.is_valid or p.is_empty:
-            continue  # the devkit's mask code skips invalid polygons too
+            if dropped is not None:
+                n, area = dropped.get(layer, [0, 0.0])
+                dropped[layer] = [n + 1, area + abs(float(p.area))]
+            continue
         out.extend(p.geoms if isinstance(p, MultiPolygon) else [p])
     return out
 
 
-def index_polygons(name: str, polygons: dict[str, list[Polygon]], canvas: tuple[float, float]) -> MapIndex:
+def map_canvas(nmap) -> tuple[float, float]:
+    """The map's (width, height) in metres, refused in one line when it is not the size of a city."""
+    try:
+        w, h = (float(v) for v in nmap.canvas_edge)
+    except (TypeError, ValueError):
+        raise CapsprepError(f"map {nmap.map_name}: canvas_edge {nmap.canvas_edge!r} is not two numbers") from None
+    if not (0 < w <= MAX_MAP_M and 0 < h <= MAX_MAP_M):
+        raise CapsprepError(f"map {nmap.map_name}: canvas_edge {w:g} x {h:g} m is no city's (at most "
+                            f"{MAX_MAP_M / 1000:g} km a side): the map expansion file is damaged")
+    return w, h
+
+
+def index_polygons(name: str, polygons: dict[str, list[Polygon]], canvas: tuple[float, float],
+                   dropped: dict | None = None) -> MapIndex:
     layers = {layer: LayerIndex(shapely.STRtree(polys), [polygon_rings(p) for p in polys])
               for layer, polys in polygons.items()}
-    return MapIndex(name, layers, canvas)
+    return MapIndex(name, layers, canvas, dropped or {})
 
 
 def build_map_index(nmap, layers: tuple[str, ...]) -> MapIndex:
-    polygons = {}
+    canvas = map_canvas(nmap)
+    polygons, dropped = {}, {}
     for layer in layers:
         if not hasattr(nmap, layer):
             raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
-        polygons[layer] = layer_polygons(nmap, layer)
-    return index_polygons(nmap.map_name, polygons, tuple(float(v) for v in nmap.canvas_edge))
+        polygons[layer] = layer_polygons(nmap, layer, dropped)
+    return index_polygons(nmap.map_name, polygons, canvas, dropped)

@@ -204,7 +204,13 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     issue = zarr.open_group(stage.final, mode="r")["issue"][:]
     counts = {c: int((issue == i).sum()) for i, c in enumerate(MAP_ISSUES) if c}
     return {"split": split, "written": rendered, "complete": True, "path": stage.final, "samples": n,
-            "flagged": counts, "bytes": res["bytes"], "elapsed": time.perf_counter() - t0}
+            "flagged": counts, "bytes": res["bytes"], "elapsed": time.perf_counter() - t0,
+            "dropped": dropped_polygons(sorted(set(mnames)))}
+
+
+def dropped_polygons(names: list[str]) -> dict[str, dict[str, list]]:
+    """map -> layer -> [count, area m^2] of the invalid polygons each loaded map left out (none: not listed)."""
+    return {name: dict(_map(name).dropped) for name in names if _map(name).dropped}
 
 
 def _store_attrs(cfg: RenderConfig, split: str, n: int, df_meta: dict, inputs_hash: str) -> dict:
@@ -224,7 +230,7 @@ def _cluster_runner(scheduler: str, timeout_s: float, split: str, inputs_hash: s
     """Runs the shard tasks on the Dask cluster at `scheduler`, keyed by split, inputs and shard so that
     a rerun's tasks are the same tasks."""
     def runner(worker, tasks, total):
-        with cluster.client_for(scheduler, timeout_s) as client:
+        with cluster.client_for(scheduler, timeout_s, len(tasks)) as client:
             return cluster.run_tasks(client, worker, tasks, f"render {split}", progress, total,
                                      lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
     return runner

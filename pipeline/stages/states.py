@@ -62,8 +62,9 @@ def standardisation(states: np.ndarray, history_len: np.ndarray) -> tuple[np.nda
     return rows.mean(axis=0), rows.std(axis=0), int(rows.shape[0])
 
 
-def standardise(states: np.ndarray, mean: np.ndarray, std: np.ndarray, floor: float = 1e-6) -> np.ndarray:
-    return (states - mean) / np.maximum(std, floor)
+def standardise(states: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(states - mean) / scale, with the statistics' `scale` (StatesConfig.scale: the std, or 1 for no spread)."""
+    return (states - mean) / scale
 
 
 # --- the thin shell: tracks Parquet in, states Parquet (+ statistics of the named split) out --------
@@ -106,7 +107,9 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     if not np.isfinite(raw).all():
         raise CapsprepError(f"non-finite states in {stats_split}: check the tracks in {src}")
     mean, std, n = standardisation(raw, cols["history_len"])
-    stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "rows": n,
+    scale = cfg.scale(std)
+    stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "scale": scale.tolist(),
+             "unscaled": [f for f, s, x in zip(cfg.features, std, scale) if x != s], "rows": n,
              "computed_on": stats_split, "tracks_file": f"tracks/{src.name}", "tracks_hash": tracks_hash,
              "config": cfg.to_dict()}
     with atomic_file(path) as tmp:
@@ -131,7 +134,7 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
     path = layout.table(out, "states", split)
     if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "stats_split": stats_split,
-                "elapsed": time.perf_counter() - t0}
+                "unscaled": stats.get("unscaled", []), "elapsed": time.perf_counter() - t0}
     cols, raw = _raw_states(table, parquet)
     cols["states"] = raw
     cols["target_xy"] = targets(cols["past_xy"], cols["future_xy"])
@@ -141,4 +144,4 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
         "stage": "states", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
         "stats": stats, "tracks_meta": {k: tmeta[k] for k in ("inputs_hash", "dataroot", "version", "config")}})
     return {"split": split, "written": len(raw), "path": path, "stats_split": stats_split,
-            "elapsed": time.perf_counter() - t0}
+            "unscaled": stats["unscaled"], "elapsed": time.perf_counter() - t0}

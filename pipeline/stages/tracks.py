@@ -15,11 +15,16 @@ import numpy as np
 
 from pipeline.config import TracksConfig
 from pipeline.errors import CapsprepError
-from pipeline.geometry import unwrap_yaw
+from pipeline.geometry import MAX_MAP_M, unwrap_yaw
 from pipeline.splits import check_split
 from pipeline.store import dataset, layout, parquet
 
-SKIP_REASONS = ("unknown_token", "nonfinite_pose", "gap", "short_future", "not_vehicle")
+# Why an entry is skipped, each counted in the stage's summary. implausible_pose: beyond any city's map
+# (MAX_MAP_M) or faster than a car between two annotations; nonmonotonic_time: a step of dt <= 0 (a repeated
+# annotation) or a timestamp that is none; bad_rotation: a rotation that is not one; bad_size: a box size
+# that is not a vehicle's.
+SKIP_REASONS = ("unknown_token", "nonfinite_pose", "implausible_pose", "nonmonotonic_time", "bad_rotation",
+                "bad_size", "gap", "short_future", "not_vehicle")
 
 
 @dataclass
@@ -30,13 +35,16 @@ class Windows:
     skip: np.ndarray  # (N,) object: "" or a reason in SKIP_REASONS
 
 
-def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray, cfg: TracksConfig) -> Windows:
+def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray, cfg: TracksConfig,
+            yaw: np.ndarray | None = None, size: np.ndarray | None = None) -> Windows:
     """Past (current + n_past) and future (n_future) annotation rows around each current row.
 
-    :param t_us: (A,) timestamps, sorted by (instance, time).
+    :param t_us: (A,) timestamps, sorted by (instance, time); negative: no timestamp.
     :param xy: (A, 2) positions, same order.
     :param inst: (A,) instance id of each row.
     :param rows: (N,) flat row of each entry's current annotation; -1 for an unknown token.
+    :param yaw: (A,) headings, NaN for a rotation that is none (checked when given).
+    :param size: (A, 3) box sizes w, l, h (checked when given).
     """
     a = len(t_us)
     n_p, n_f = cfg.n_past, cfg.n_future
@@ -65,13 +73,44 @@ def windows(t_us: np.ndarray, xy: np.ndarray, inst: np.ndarray, rows: np.ndarray
     gap_past = same_p[:, :-1] & (dt_p > max_gap)
     window = np.concatenate([past_idx, cf], axis=1)
     finite = np.isfinite(xy[window]).all(axis=(1, 2))
+    in_track = np.concatenate([np.ones_like(same_p), same_f], axis=1)  # past rows are the instance's (padded)
+    step_dt, step_m = _steps(t_us, xy, window, in_track)
 
     skip = np.full(len(rows), "", dtype=object)
     skip[~same_f.all(axis=1)] = "short_future"
     skip[gap_future.any(axis=1) | gap_past.any(axis=1)] = "gap"
+    bad = _implausible(t_us[window], xy[window], step_dt, step_m, in_track, cfg,
+                       None if yaw is None else yaw[window], None if size is None else size[r])
+    skip[(skip == "") & (bad != "")] = bad[(skip == "") & (bad != "")]
     skip[~finite] = "nonfinite_pose"
     skip[~known] = "unknown_token"
     return Windows(past_idx, cf, history_len, skip)
+
+
+def _steps(t_us: np.ndarray, xy: np.ndarray, window: np.ndarray, in_track: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(dt in us, distance in m) between consecutive annotations of each window's track; a pair that is the same
+    annotation twice (the edge padding of a short history) or leaves the track counts as dt 1 us, 0 m: no step."""
+    none = (window[:, 1:] == window[:, :-1]) | ~(in_track[:, 1:] & in_track[:, :-1])
+    dt = np.where(none, 1, np.diff(t_us[window], axis=1))
+    with np.errstate(invalid="ignore", over="ignore"):
+        dist = np.where(none, 0.0, np.linalg.norm(np.diff(xy[window], axis=1), axis=-1))
+    return dt, dist
+
+
+def _implausible(t_w: np.ndarray, xy_w: np.ndarray, step_dt: np.ndarray, step_m: np.ndarray, in_track: np.ndarray,
+                 cfg: TracksConfig, yaw_w: np.ndarray | None, wlh: np.ndarray | None) -> np.ndarray:
+    """Per window, the first reason its annotations are damaged data ("" when none), over its track's rows."""
+    out = np.full(len(t_w), "", dtype=object)
+    if wlh is not None:
+        out[~(np.isfinite(wlh).all(axis=1) & (wlh > 0).all(axis=1) & (wlh <= cfg.max_size_m).all(axis=1))] = "bad_size"
+    if yaw_w is not None:
+        out[~(np.isfinite(yaw_w) | ~in_track).all(axis=1)] = "bad_rotation"
+    with np.errstate(invalid="ignore"):
+        too_fast = (step_dt > 0) & (step_m > cfg.max_speed_mps * np.maximum(step_dt, 0) / 1e6)
+        far = ((np.abs(xy_w) > MAX_MAP_M).any(axis=2) & in_track).any(axis=1)
+    out[too_fast.any(axis=1) | far] = "implausible_pose"
+    out[(step_dt <= 0).any(axis=1) | ((t_w < 0) & in_track).any(axis=1)] = "nonmonotonic_time"
+    return out
 
 
 # --- the thin shell: devkit in, Parquet out -------------------------------------------------------
@@ -95,8 +134,9 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
 
     nusc = door.open_nuscenes(dataroot, version)
     idx, _ = annindex.cached(nusc, Path(out) / "cache", tables_hash)
-    inst_tok, sample_tok = (list(x) for x in zip(*(e.split("_", 1) for e in entries)))
-    w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg)
+    # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
+    inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
+    w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)
     cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
     category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
     w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"

@@ -15,6 +15,7 @@ import contextlib
 import logging
 from collections.abc import Callable, Iterator
 
+from pipeline.config import MAX_WORKERS
 from pipeline.errors import CapsprepError
 
 
@@ -25,8 +26,8 @@ def parse(scheduler: str) -> tuple[str, str | int]:
             n = int(scheduler.split(":", 1)[1])
         except ValueError:
             n = 0
-        if n < 1:
-            raise CapsprepError(f"--scheduler {scheduler!r}: local:N needs N >= 1 workers")
+        if not 1 <= n <= MAX_WORKERS:
+            raise CapsprepError(f"--scheduler {scheduler!r}: local:N needs 1 <= N <= {MAX_WORKERS} workers")
         return "local", n
     if "://" not in scheduler:
         raise CapsprepError(f"--scheduler {scheduler!r}: give a scheduler address (tcp://host:8786) or local:N")
@@ -34,11 +35,14 @@ def parse(scheduler: str) -> tuple[str, str | int]:
 
 
 @contextlib.contextmanager
-def client_for(scheduler: str, timeout_s: float = 10.0) -> Iterator:
-    """A dask.distributed Client for `scheduler`; a scheduler that does not answer is one line."""
+def client_for(scheduler: str, timeout_s: float = 10.0, tasks: int | None = None) -> Iterator:
+    """A dask.distributed Client for `scheduler`; a scheduler that does not answer is one line. A local
+    cluster starts no more workers than there are `tasks`."""
     from distributed import Client, LocalCluster
 
     kind, where = parse(scheduler)
+    if kind == "local" and tasks is not None:
+        where = max(1, min(int(where), tasks))
     cluster = None
     try:
         if kind == "local":

@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 
 import schemas
+from pipeline.config import StatesConfig
 from pipeline.errors import CapsprepError
 from pipeline.store import layout, parquet
 from pipeline.store.readers import open_store, read_baselines, read_rows
 
+ABSURD_Z = 1e3  # a standardised state this far out is no outlier: the statistics do not fit the split
 ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
 
 
@@ -88,6 +90,13 @@ def check_store(grp, index, split: str, root: Path) -> list[str]:
     if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std >= 0).all()):
         problems.append(f"the standardisation statistics are not finite: rerun `capsprep states --split train` "
                         f"and {redo.removeprefix('rerun ')}")
+    elif "states" in arrays and ok.any():
+        z = np.abs((arrays["states"][ok] - mean) / np.asarray(stats.get("scale", StatesConfig().scale(std))))
+        if z.max() > ABSURD_Z:
+            f = int(np.argmax(z.reshape(-1, z.shape[-1]).max(axis=0)))
+            problems.append(f"standardised states reach {z.max():.3g} (feature {stats.get('features', ['?'] * 5)[f]}, "
+                            f"std {std[f]:.3g} on {stats.get('computed_on')}): the statistics do not describe this "
+                            f"split; rerun `capsprep states` on a statistics split with spread, then {redo}")
     return problems
 
 

@@ -16,6 +16,7 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
+from pipeline.config import StatesConfig
 from pipeline.errors import CapsprepError
 from pipeline.maps.raster import centre_index
 from pipeline.store import layout, readers
@@ -32,7 +33,7 @@ class SplitData:
     rows: np.ndarray  # rows used (unflagged by default), ascending
     shard_samples: int
     stats_mean: np.ndarray
-    stats_std: np.ndarray
+    stats_std: np.ndarray  # what the states are divided by: the statistics' scale (std, or 1 where it has none)
     attrs: dict
     source: str = "render"  # "render": our layers and states; "raster": the devkit's images and state vector
 
@@ -49,8 +50,9 @@ def load_split(out, split: str, include_flagged: bool = False, source: str = "re
     rows = np.flatnonzero(ok)
     if len(rows) == 0:
         raise CapsprepError(f"split {split} has no samples left after the broken-map filter")
+    scale = stats.get("scale", StatesConfig().scale(stats["std"]))  # stores written before the scale was recorded
     return SplitData(Path(out) / "render" / f"{split}.zarr", index, rows, int(grp.attrs["shard_samples"]),
-                     np.asarray(stats["mean"], np.float32), np.asarray(stats["std"], np.float32), dict(grp.attrs))
+                     np.asarray(stats["mean"], np.float32), np.asarray(scale, np.float32), dict(grp.attrs))
 
 
 def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
@@ -98,11 +100,11 @@ class ShardStream(IterableDataset):
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
-                 rows: np.ndarray | None = None, std_floor: float = 1e-6, augment: bool | str = False,
+                 rows: np.ndarray | None = None, augment: bool | str = False,
                  ranks: tuple[int, int] = (0, 1), images: bool = True):
         self.path, self.s = data.path, data.shard_samples
         self.rows = np.asarray(data.rows if rows is None else rows)
-        self.mean, self.std = data.stats_mean, np.maximum(data.stats_std, std_floor)
+        self.mean, self.std = data.stats_mean, data.stats_std
         if augment is True:
             augment = "d4"
         if augment and augment not in augment_module.GROUPS:
@@ -183,5 +185,7 @@ def collate(batch):
 
 
 def loader(stream: ShardStream, batch_size: int, workers: int = 0):
+    """Batches of the stream; no more DataLoader workers than this rank has shards (a worker without one idles)."""
+    workers = min(workers, max(1, -(-len(stream.shards) // stream.world))) if workers else 0
     return torch.utils.data.DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate,
                                        persistent_workers=False)
