@@ -477,3 +477,117 @@ def test_no_more_worker_processes_than_tasks():
 def _pid(_task) -> int:
     time.sleep(0.2)  # long enough that every pool process would take a task
     return os.getpid()
+
+
+# --- 5. prove it stays that way: the dataroot fuzzed ------------------------------------------------------
+
+FUZZED = ("sample_annotation", "sample_annotation", "sample_annotation", "sample", "instance", "category", "scene",
+          "log", "prediction_scenes")
+ODD = (float("nan"), float("inf"), -float("inf"), 1e30, -1e30, -1.0, 0.0)
+PIPELINE = (("tracks", "train"), ("tracks", "val"), ("states", "train"), ("states", "val"), ("render", "val"),
+            ("baselines", "val"))
+
+
+def _mutations():
+    from hypothesis import strategies as st
+
+    one = st.tuples(st.sampled_from(FUZZED), st.integers(0, 10**6), st.integers(0, 10**6),
+                    st.sampled_from(("number", "string", "drop", "duplicate", "reorder")), st.sampled_from(ODD))
+    return st.lists(one, min_size=1, max_size=3)
+
+
+def _mutate(root: Path, mutations) -> None:
+    """Each (table, record, key, how, value): a number (or a number in a list) becomes an odd value, a string is
+    emptied, a key dropped, a record duplicated, or the table reversed. Records are drawn from the annotations
+    and samples that the splits' entries use, so that a mutation reaches what the stages read."""
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    used = {e.split("_")[0] for s in ("train", "val") for e in get_prediction_challenge_split(s, str(root))}
+    for table, i, j, how, value in mutations:
+        path = (root / "maps" / "prediction" / "prediction_scenes.json" if table == "prediction_scenes"
+                else root / "v1.0-trainval" / f"{table}.json")
+        doc = json.loads(path.read_text())
+        records = doc if isinstance(doc, list) else [{"scene": k, "entries": v} for k, v in doc.items()]
+        pool = [k for k, r in enumerate(records) if table != "sample_annotation" or r.get("instance_token") in used]
+        k = pool[i % len(pool)]
+        rec = records[k]
+        key = sorted(rec)[j % len(rec)]
+        if how == "reorder":
+            records.reverse()
+        elif how == "duplicate":
+            records.insert(k, json.loads(json.dumps(rec)))
+        elif how == "drop":
+            del rec[key]
+        elif how == "string" and isinstance(rec[key], str):
+            rec[key] = ""
+        elif how == "string" and isinstance(rec[key], list) and rec[key] and isinstance(rec[key][0], str):
+            rec[key][j % len(rec[key])] = ""
+        elif isinstance(rec[key], (int, float)) and not isinstance(rec[key], bool):
+            rec[key] = value
+        elif isinstance(rec[key], list) and rec[key] and all(isinstance(v, (int, float)) for v in rec[key]):
+            rec[key][j % len(rec[key])] = value
+        if not isinstance(doc, list):
+            doc = {r["scene"]: r["entries"] for r in records if "scene" in r and "entries" in r}
+        else:
+            doc = records
+        path.write_text(json.dumps(doc))
+
+
+def _outputs_finite(out: Path) -> None:
+    import numpy as np
+    import pyarrow.parquet as pq
+    import zarr
+
+    from pipeline.store.parquet import column_array
+
+    for path in out.glob("*/*.parquet"):
+        table = pq.read_table(path)
+        for name, typ in zip(table.column_names, table.schema.types):
+            if "double" in str(typ) or "float" in str(typ):
+                assert np.isfinite(column_array(table, name)).all(), f"{path}: {name} is not finite"
+    for store in out.glob("render/*.zarr"):
+        grp = zarr.open_group(store, mode="r")
+        ok = grp["issue"][:] == 0
+        for name in ("states", "target", "origin"):
+            assert np.isfinite(grp[name][:][ok]).all(), f"{store}: {name} is not finite"
+
+
+def _fuzz_once(tiny_root: Path, tiny_out: Path, mutations) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        root = _copy_root(tiny_root, tmp)
+        out = _outputs_of(tiny_out, tmp)
+        _mutate(root, mutations)
+        for stage, split in PIPELINE:
+            before = digest(out)
+            r = capsprep_here(stage, "--split", split, "--overwrite", root=root, out=out)
+            if r.returncode != 0:  # refused: one line, and everything written before is as it was
+                assert r.returncode in (1, 2) and len(r.stderr.strip().splitlines()) == 1, r.stderr[-3000:]
+                after = digest(out)
+                assert "Traceback" not in r.stderr and {p: after.get(p) for p in before} == before, r.stderr
+                assert not [p for p in out.rglob("*") if ".tmp-" in p.name], r.stderr
+                return
+            assert "Traceback" not in r.stderr, r.stderr[-3000:]
+            _outputs_finite(out)
+
+
+def _fuzz_test(max_examples: int):
+    from hypothesis import HealthCheck, given, settings
+
+    @settings(max_examples=max_examples, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(mutations=_mutations())
+    def run(tiny_root, tiny_out, mutations):
+        _fuzz_once(tiny_root, tiny_out, mutations)
+
+    return run
+
+
+def test_every_stage_on_a_fuzzed_dataroot_succeeds_or_refuses_in_one_line(tiny_root, tiny_out):
+    _fuzz_test(max_examples=8)(tiny_root, tiny_out)
+
+
+@pytest.mark.slow
+def test_every_stage_on_a_fuzzed_dataroot_succeeds_or_refuses_in_one_line_long(tiny_root, tiny_out):
+    _fuzz_test(max_examples=120)(tiny_root, tiny_out)

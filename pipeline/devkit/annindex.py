@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import CapsprepError
 from pipeline.geometry import valid_quaternion, yaw_from_quaternion
 from pipeline.store.atomic import write_bytes
 
@@ -77,8 +78,14 @@ def build(nusc) -> AnnotationIndex:
         e = np.zeros(0)
         return AnnotationIndex(e.astype(np.int64), e.reshape(0, 2), e, e.reshape(0, 3), e.astype(np.int64),
                                e.astype(np.int64), e.astype("U32"), np.array(list(sample_ids), dtype="U32"))
-    sample_tok, inst_tok, trans, rot, size = zip(*map(
-        itemgetter("sample_token", "instance_token", "translation", "rotation", "size"), anns))
+    fields = ("sample_token", "instance_token", "translation", "rotation", "size")
+    try:
+        sample_tok, inst_tok, trans, rot, size = zip(*map(itemgetter(*fields), anns))
+    except (KeyError, TypeError):
+        bad = next(a for a in anns if not isinstance(a, dict) or not all(f in a for f in fields))
+        missing = [f for f in fields if not isinstance(bad, dict) or f not in bad]
+        raise CapsprepError(f"a sample_annotation record ({bad.get('token', '?') if isinstance(bad, dict) else bad!r}) "
+                            f"lacks {', '.join(missing)}: the table is malformed") from None
     sample_t = {tok: _timestamp(v) for tok, v in sample_t.items()}
     t = np.fromiter(map(sample_t.__getitem__, sample_tok), np.int64, n)
     smp = np.fromiter(map(sample_ids.__getitem__, sample_tok), np.int64, n)

@@ -81,6 +81,18 @@ def open_nuscenes(dataroot: Path, version: str, sensors: bool = False):
     return nusc
 
 
+@contextlib.contextmanager
+def reading_tables(dataroot: Path, version: str):
+    """Around code that follows the devkit's records from one table to another: a token that names no record
+    (the devkit's `get` raises KeyError) or a record without a field is a malformed table, said in one line."""
+    try:
+        yield
+    except (KeyError, TypeError, AttributeError) as e:
+        what = f"names no record or field {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {str(e)[:80]}"
+        raise CapsprepError(f"a record in {Path(dataroot) / version} refers to what is not there ({what}): the "
+                            f"tables are malformed") from None
+
+
 def read_json(path: Path, what: str, missing_hint: str = ""):
     """Parse a JSON input file; a missing or malformed file becomes one CapsprepError naming it."""
     if not path.is_file():

@@ -10,9 +10,26 @@ import time
 import numpy as np
 
 from pipeline.devkit import door
+from pipeline.errors import CapsprepError
 from pipeline.splits import check_split
 from pipeline.store import dataset, layout, parquet
 from pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
+
+
+def _predict(model, name: str, entry: str) -> np.ndarray:
+    """The devkit model's [F, 2] prediction for one entry. The devkit walks the annotations' prev / next pointers
+    where tracks sorts them by time: where the two disagree (a table edited by hand, a pointer cut), the devkit
+    fails deep inside or predicts NaN, and the tables are what is wrong: one line naming the entry."""
+    try:
+        pred = np.asarray(model(entry).prediction[0], float)
+    except (AssertionError, KeyError, ValueError, IndexError, TypeError, ZeroDivisionError) as e:
+        raise CapsprepError(f"the devkit's {name} fails on {entry} ({type(e).__name__}: {str(e)[:80]}): its "
+                            f"annotations' prev / next pointers or timestamps disagree with their order in time; "
+                            f"fix the tables") from None
+    if not np.isfinite(pred).all():
+        raise CapsprepError(f"the devkit's {name} predicts non-finite positions for {entry}: its annotations' "
+                            f"prev / next pointers or timestamps disagree with their order in time; fix the tables")
+    return pred
 
 
 def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = False) -> dict:
@@ -30,14 +47,15 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     meta = parquet.read_meta(path) if path.is_file() else None
     if meta and meta.get("store_id") == store_id and not overwrite:
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
-    helper = PredictHelper(door.open_nuscenes(dataroot, version))
+    with door.reading_tables(dataroot, version):
+        helper = PredictHelper(door.open_nuscenes(dataroot, version))
     sec = grp.attrs["dims"]["F"] / 2.0
     models = {"const_vel_heading": ConstantVelocityHeading(sec, helper), "physics_oracle": PhysicsOracle(sec, helper)}
     origin = read_rows(grp, "origin", 0, len(index))[:, :2]
     preds = {m: np.zeros((len(index), grp.attrs["dims"]["F"], 2)) for m in BASELINE_MODELS}
     for k, entry in enumerate(tqdm(index.entry, desc=f"baselines {split}", unit="sample", disable=None)):
         for name, model in models.items():
-            preds[name][k] = model(entry).prediction[0] - origin[k]
+            preds[name][k] = _predict(model, name, entry) - origin[k]
     parquet.write_table(path, "baselines", {"F": grp.attrs["dims"]["F"]},
                         {"entry": index.entry.tolist(), "row": index.row.to_numpy(), **preds},
                         {"stage": "baselines", "split": split, "store_id": store_id})

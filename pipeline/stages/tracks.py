@@ -132,25 +132,26 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     if not entries:
         raise CapsprepError(f"split {split!r} has no challenge entries in {dataroot}")
 
-    nusc = door.open_nuscenes(dataroot, version)
-    idx, _ = annindex.cached(nusc, Path(out) / "cache", tables_hash)
-    # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
-    inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
-    w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)
-    cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
-    category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
-    w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
-    keep = np.flatnonzero(w.skip == "")
-    skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
+    with door.reading_tables(dataroot, version):  # a token that names no record: one line
+        nusc = door.open_nuscenes(dataroot, version)
+        idx, _ = annindex.cached(nusc, Path(out) / "cache", tables_hash)
+        # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
+        inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
+        w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)
+        cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
+        category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
+        w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
+        keep = np.flatnonzero(w.skip == "")
+        skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
 
-    scene_of, map_of, sample_scene = _scene_lookups(nusc)
-    pi, fi = w.past_idx[keep], w.future_idx[keep]
-    scenes = [sample_scene[sample_tok[k]] for k in keep]
+        scene_name, map_of, sample_scene = _scene_lookups(nusc)
+        pi, fi = w.past_idx[keep], w.future_idx[keep]
+        scenes = [sample_scene[sample_tok[k]] for k in keep]
+        scene_names, map_names = [scene_name[s] for s in scenes], [map_of[s] for s in scenes]
     columns = {
         "entry": [entries[k] for k in keep], "instance_token": [inst_tok[k] for k in keep],
         "sample_token": [sample_tok[k] for k in keep],
-        "scene_name": [scene_of[s]["name"] for s in scenes], "scene_token": scenes,
-        "map_name": [map_of[s] for s in scenes], "split": [split] * len(keep),
+        "scene_name": scene_names, "scene_token": scenes, "map_name": map_names, "split": [split] * len(keep),
         "category": [str(category[k]) for k in keep],
         "timestamp_us": idx.t_us[pi[:, -1]], "history_len": w.history_len[keep].astype(np.int32),
         "past_t_us": idx.t_us[pi], "past_xy": idx.xy[pi], "past_yaw": unwrap_yaw(idx.yaw[pi]),
@@ -178,7 +179,7 @@ def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig) -
 
 
 def _scene_lookups(nusc) -> tuple[dict, dict, dict]:
-    """(scene token -> scene record, scene token -> map location, sample token -> scene token)."""
-    scene_of = {sc["token"]: sc for sc in nusc.scene}
+    """(scene token -> scene name, scene token -> map location, sample token -> scene token)."""
+    scene_name = {sc["token"]: sc["name"] for sc in nusc.scene}
     map_of = {sc["token"]: nusc.get("log", sc["log_token"])["location"] for sc in nusc.scene}
-    return scene_of, map_of, {s["token"]: s["scene_token"] for s in nusc.sample}
+    return scene_name, map_of, {s["token"]: s["scene_token"] for s in nusc.sample}
