@@ -38,6 +38,7 @@ def _out(stores: Path, path: Path) -> Path:
     return path
 
 
+@pytest.mark.slow  # a Dask cluster started and a worker killed: the engine's resume is in make test (render)
 def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root, tmp_path):
     from distributed import Client, LocalCluster
 

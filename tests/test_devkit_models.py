@@ -175,6 +175,7 @@ def test_each_model_overfits_16_samples(rastered, name, modes):
     assert float(loss.detach()) <= share * first
 
 
+@pytest.mark.slow  # a whole CoverNet fit; its loss, modes and checkpoint format are tested in make test
 def test_fit_trains_covernet_on_the_raster_and_its_checkpoint_predicts(rastered, tmp_path):
     import dataclasses
 

@@ -169,6 +169,7 @@ def _one_step(rank: int, world: int, out: str, path: str) -> None:
     teardown()
 
 
+@pytest.mark.slow  # two torchrun processes; the exactly-once deal over ranks is in make test
 def test_one_step_on_two_processes_equals_one_step_on_one(stores, tmp_path):
     path = tmp_path / "ddp.pt"
     _spawn(_one_step, str(stores), str(path))

@@ -194,7 +194,8 @@ def test_a_lock_left_by_a_killed_run_does_not_block(tiny_root, tiny_out):
     assert r.returncode == 0, r.stderr
 
 
-@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143),
+                                         pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow)])
 def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, status, stores, synth_root,
                                                                             tmp_path):
     out = tmp_path / "out"
@@ -330,6 +331,7 @@ def test_fit_stopped_by_sigterm_says_rerun_and_resumes(stores, tmp_path):
     assert _fit(stores, run, "--resume").wait() == 0
 
 
+@pytest.mark.slow  # two renders at once; the lock's refusal alone is in make test
 def test_two_renders_at_once_one_refuses_and_the_store_equals_a_clean_run(stores, synth_root, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(stores / "states", out / "states")

@@ -66,6 +66,7 @@ def test_rows_index_and_flags_are_the_render_stores(raster):
         assert np.array_equal(grp[name][:], rgrp[name][:])
 
 
+@pytest.mark.slow  # the shard engine's resume is also render's, tested in make test
 def test_a_stopped_run_resumes_to_the_same_store(raster, synth_root, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(raster, out, ignore=shutil.ignore_patterns("raster"))

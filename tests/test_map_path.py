@@ -39,7 +39,8 @@ def _health(routing: str, batch, maps_of: str = "last", name: str = "capsule") -
     return measure(model, *batch)
 
 
-@pytest.mark.parametrize("routing", ["scaled", "outputs", "maxmin"])
+@pytest.mark.parametrize("routing", ["scaled", pytest.param("outputs", marks=pytest.mark.slow),
+                                     pytest.param("maxmin", marks=pytest.mark.slow)])
 def test_at_init_the_map_code_is_alive_on_real_batches(routing, batch):
     h = _health(routing, batch)
     assert h["z_norm"] > 1e-3

@@ -95,6 +95,7 @@ def test_ade_fde_match_a_direct_computation_and_the_devkit_definitions():
     assert np.allclose(ade, 5.0) and np.allclose(fde, 5.0)
 
 
+@pytest.mark.slow  # the killed-fit proofs (test_faults) resume exactly too; this one in a single process
 def test_resume_continues_exactly(stores, tmp_path):
     full = fit(stores, tmp_path / "full", TINY, progress=False)["model"]
     fit(stores, tmp_path / "split", TINY, progress=False, stop_after=1)

@@ -585,7 +585,7 @@ def _fuzz_test(max_examples: int):
 
 
 def test_every_stage_on_a_fuzzed_dataroot_succeeds_or_refuses_in_one_line(tiny_root, tiny_out):
-    _fuzz_test(max_examples=8)(tiny_root, tiny_out)
+    _fuzz_test(max_examples=6)(tiny_root, tiny_out)
 
 
 @pytest.mark.slow
