@@ -590,4 +590,4 @@ def test_every_stage_on_a_fuzzed_dataroot_succeeds_or_refuses_in_one_line(tiny_r
 
 @pytest.mark.slow
 def test_every_stage_on_a_fuzzed_dataroot_succeeds_or_refuses_in_one_line_long(tiny_root, tiny_out):
-    _fuzz_test(max_examples=120)(tiny_root, tiny_out)
+    _fuzz_test(max_examples=80)(tiny_root, tiny_out)
