@@ -130,7 +130,7 @@ ablate: preprocess
 	$(BIN)/python -m bench.ablate --runs-dir $(dir $(RUN))ablate $(ABLATE_ARGS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check pipeline train schemas tests bench
+	$(BIN)/ruff check capsprep pipeline train schemas tests bench
 
 # Removes this dataset's outputs, and the dataroot when it is the embedded one: each only when it holds
 # our own marker (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json), so a

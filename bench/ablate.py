@@ -97,7 +97,7 @@ def _mean(runs: list[dict], model: str) -> dict[str, list[float]]:
 
 def table(rows: dict) -> str:
     """One line per variant (mean over its seeds), the map's gain against the states run of the same recipe."""
-    from train.eval.report import yardstick
+    from capsprep.train.eval.report import yardstick
 
     lines = ["| variant | seeds | ADE/FDE 1 s | ADE/FDE 6 s | ADE@6s / CV | ADE@6s / oracle | worst ADE / CV, 1-6 s "
              "| map gain FDE@6s |", "|---|---|---|---|---|---|---|---|"]

@@ -43,11 +43,11 @@ def ours_build(dataroot: str, version: str, out: str, maps: bool) -> dict:
     t0 = time.perf_counter()
     import nuscenes  # noqa: F401 - the devkit's import, timed with ours
 
-    from pipeline.config import RenderConfig, TracksConfig
-    from pipeline.devkit import door
-    from pipeline.stages.render import run_render
-    from pipeline.stages.states import run_states
-    from pipeline.stages.tracks import run_tracks
+    from capsprep.pipeline.config import RenderConfig, TracksConfig
+    from capsprep.pipeline.devkit import door
+    from capsprep.pipeline.stages.render import run_render
+    from capsprep.pipeline.stages.states import run_states
+    from capsprep.pipeline.stages.tracks import run_tracks
 
     rec = {"import_s": time.perf_counter() - t0}
     t = time.perf_counter()
@@ -81,7 +81,7 @@ def fresh(args: list[str]) -> tuple[dict, float]:
 def loader_rate(out: Path, fields: tuple, workers: int, batches: int) -> float:
     import torch
 
-    from train.data.batches import batches as make
+    from capsprep.train.data.batches import batches as make
 
     torch.set_num_threads(1)
     it = iter(make(out, "train", fields=fields, batch_size=32, workers=workers))
@@ -140,7 +140,7 @@ def table(theirs: dict, ours: dict) -> str:
 @click.option("--ours", "ours_only", type=click.Choice(["full", "traj"]), default=None, hidden=True)
 @click.option("--out", type=click.Path(path_type=Path), default=None, hidden=True)
 def main(dataroot, version, peers_python, batches, ours_only, out):
-    from pipeline.config import DEFAULT_DATAROOT
+    from capsprep.pipeline.config import DEFAULT_DATAROOT
 
     dataroot = Path(dataroot or os.environ.get("CAPSPREP_DATAROOT", DEFAULT_DATAROOT))
     if ours_only:  # the fresh process of one of our builds

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.config import RenderConfig
-from pipeline.devkit import door
-from pipeline.maps import map_cache
-from pipeline.maps.mapindex import build_map_index
-from pipeline.maps.raster import crop_chunk, render_chunk
+from capsprep.pipeline.config import RenderConfig
+from capsprep.pipeline.devkit import door
+from capsprep.pipeline.maps import map_cache
+from capsprep.pipeline.maps.mapindex import build_map_index
+from capsprep.pipeline.maps.raster import crop_chunk, render_chunk
 
 LAYERS = RenderConfig().map_layers
 
@@ -76,7 +76,7 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
 
 def _stage(dataroot: Path, out: Path, source: str, workers: int, cache: Path | None) -> tuple[float, int]:
     """Seconds for `capsprep render --split train` (map loading included; the raster cache warm)."""
-    from pipeline.stages.render import run_render
+    from capsprep.pipeline.stages.render import run_render
 
     tmp = Path(tempfile.mkdtemp(prefix="capsprep-render-"))
     try:
@@ -92,8 +92,8 @@ def _stage(dataroot: Path, out: Path, source: str, workers: int, cache: Path | N
 
 def run(dataroot: Path, out: Path) -> None:
 
-    from pipeline.config import SynthConfig
-    from pipeline.synth import write_dataroot
+    from capsprep.pipeline.config import SynthConfig
+    from capsprep.pipeline.synth import write_dataroot
 
     cache_out = Path(tempfile.mkdtemp(prefix="capsprep-cache-"))
     city = Path(tempfile.mkdtemp(prefix="capsprep-city-"))
@@ -113,7 +113,7 @@ def run(dataroot: Path, out: Path) -> None:
 
         # The stage, both paths with their maps ready: the polygons indexed in this process (forks
         # inherit them), the raster cache built above (its build time is printed there).
-        from pipeline.stages.render import load_maps
+        from capsprep.pipeline.stages.render import load_maps
 
         load_maps(dataroot, sorted(df.map_name.unique()), RenderConfig(map_source="polygons"), progress=False)
         times = {}

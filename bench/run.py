@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT
+from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT
 
 
 def main() -> None:

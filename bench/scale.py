@@ -16,8 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.config import RenderConfig
-from pipeline.stages.render import run_render
+from capsprep.pipeline.config import RenderConfig
+from capsprep.pipeline.stages.render import run_render
 
 
 def _render(dataroot: Path, out: Path, **how) -> tuple[float, int]:

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import InputRepresentationConfig
+from capsprep.pipeline.config import InputRepresentationConfig
 
 SHARDS = 2  # of 64 samples: the stage's rate is steady after one shard per worker
 
 
 def _stage(dataroot: Path, out: Path, split: str, cfg: InputRepresentationConfig, workers: int) -> tuple[int, float]:
-    from pipeline.stages.input_representation import run_input_representation
+    from capsprep.pipeline.stages.input_representation import run_input_representation
 
     tmp = Path(tempfile.mkdtemp(prefix="capsprep-raster-"))
     try:
@@ -40,7 +40,7 @@ def _devkit_loop(dataroot: Path, cfg: InputRepresentationConfig, rows) -> float:
     from nuscenes.prediction.input_representation.interface import InputRepresentation
     from nuscenes.prediction.input_representation.static_layers import StaticLayerRasterizer
 
-    from pipeline.devkit import door
+    from capsprep.pipeline.devkit import door
 
     helper = PredictHelper(door.open_nuscenes(dataroot, "v1.0-trainval"))
     rep = InputRepresentation(StaticLayerRasterizer(helper, resolution=cfg.resolution),
@@ -53,7 +53,7 @@ def _devkit_loop(dataroot: Path, cfg: InputRepresentationConfig, rows) -> float:
 
 
 def raster_stage(dataroot: Path, out: Path, split: str = "train_val") -> None:
-    from pipeline.store.readers import open_store
+    from capsprep.pipeline.store.readers import open_store
 
     _, index = open_store(out, split)
     for res in (0.5, 0.1):
@@ -88,7 +88,7 @@ def _eager(futures: np.ndarray, eps: float) -> int:
 
 
 def trajectory_sets() -> None:
-    from pipeline.stages.trajectory_sets import coverage, greedy_cover
+    from capsprep.pipeline.stages.trajectory_sets import coverage, greedy_cover
 
     small = kinematic_futures(3000, seed=1)
     t0 = time.perf_counter()

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import SPLITS, TracksConfig
-from pipeline.devkit import annindex, door
-from pipeline.stages.states import state_rows, targets
-from pipeline.stages.tracks import windows
+from capsprep.pipeline.config import SPLITS, TracksConfig
+from capsprep.pipeline.devkit import annindex, door
+from capsprep.pipeline.stages.states import state_rows, targets
+from capsprep.pipeline.stages.tracks import windows
 
 
 def ours(nusc, entries: list[str], cfg: TracksConfig, cache: Path | None = None) -> np.ndarray:

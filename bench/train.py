@@ -12,11 +12,11 @@ import numpy as np
 import torch
 import zarr
 
-from train.config import ModelConfig
-from train.data.stream import ShardStream, collate, load_split, loader
-from train.models.modes import loss_fn
-from train.models.predictors import PrimaryCapsules, UnfusedPrimaryCapsules
-from train.models.registry import get_model
+from capsprep.train.config import ModelConfig
+from capsprep.train.data.stream import ShardStream, collate, load_split, loader
+from capsprep.train.models.modes import loss_fn
+from capsprep.train.models.predictors import PrimaryCapsules, UnfusedPrimaryCapsules
+from capsprep.train.models.registry import get_model
 
 
 def _loader_rate(stream, workers: int, batch: int = 64) -> float:

@@ -1,3 +1,5 @@
-"""capsprep: the offline side. Reads nuScenes through the devkit and writes our stores."""
+"""capsprep.pipeline: the offline side. Reads nuScenes through the devkit and writes our stores."""
 
-__version__ = "0.1.0"
+from capsprep import __version__  # one version for the distribution, the stores' code_version and the CLIs
+
+__all__ = ["__version__"]

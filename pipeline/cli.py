@@ -8,8 +8,8 @@ from pathlib import Path
 
 import click
 
-from pipeline import __version__
-from pipeline.config import (
+from capsprep.pipeline import __version__
+from capsprep.pipeline.config import (
     DEFAULT_DATAROOT,
     DEFAULT_OUT,
     DEFAULT_VERSION,
@@ -22,7 +22,7 @@ from pipeline.config import (
     SYNTH_MARKER,
     SynthConfig,
 )
-from pipeline.errors import CapsprepError, run_cli
+from capsprep.pipeline.errors import CapsprepError, run_cli
 
 
 def common_options(f):
@@ -52,10 +52,10 @@ def locked(reads: str):
     def wrap(f):
         @functools.wraps(f)
         def wrapper(*args, **kwargs):
-            from pipeline.devkit.door import check_dataroot
-            from pipeline.splits import check_split
-            from pipeline.store import dataset
-            from pipeline.store.lock import output_lock
+            from capsprep.pipeline.devkit.door import check_dataroot
+            from capsprep.pipeline.splits import check_split
+            from capsprep.pipeline.store import dataset
+            from capsprep.pipeline.store.lock import output_lock
 
             out = Path(kwargs["out"])
             if out.exists() and not out.is_dir():
@@ -79,7 +79,7 @@ split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, "-V", "--version-info", prog_name="capsprep")
+@click.version_option(__version__, "-V", "--version", "--version-info", prog_name="capsprep")
 def cli() -> None:
     """Preprocess nuScenes for map-aware motion prediction (Dulian & Murray, Capsule Networks).
 
@@ -102,8 +102,8 @@ def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: 
     """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
     from tqdm import tqdm
 
-    from pipeline.store.atomic import atomic_dir
-    from pipeline.synth import write_dataroot
+    from capsprep.pipeline.store.atomic import atomic_dir
+    from capsprep.pipeline.synth import write_dataroot
 
     _check_synth_target(out, overwrite)
     cfg = SynthConfig(seed=seed, scenes=10 if mini else scenes, city=city, mini=mini)
@@ -140,7 +140,7 @@ def _check_synth_target(out: Path, overwrite: bool) -> None:
               help="own: the splits `make preprocess` processes; train / val / test: the one that plays that role.")
 def splits_cmd(version: str, role: str) -> None:
     """Print the prediction-challenge splits of a nuScenes version (e.g. for the Makefile)."""
-    from pipeline.splits import splits_of
+    from capsprep.pipeline.splits import splits_of
 
     vs = splits_of(version)
     click.echo(" ".join(vs.own) if role == "own" else getattr(vs, role))
@@ -167,8 +167,8 @@ def _print_stage(name: str, summary: dict) -> None:
 def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float, future_s: float,
            overwrite: bool) -> None:
     """Stage 1: past/future windows of every challenge entry -> OUT/tracks/SPLIT.parquet."""
-    from pipeline.config import TracksConfig
-    from pipeline.stages.tracks import run_tracks
+    from capsprep.pipeline.config import TracksConfig
+    from capsprep.pipeline.stages.tracks import run_tracks
 
     cfg = TracksConfig(history_s=history_s, future_s=future_s)
     _print_stage("tracks", run_tracks(dataroot, version, out, split, cfg, overwrite))
@@ -187,14 +187,14 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 
     Every split is standardised with one named split's statistics (states/stats-<split>.json).
     """
-    from pipeline.stages.states import run_states
+    from capsprep.pipeline.stages.states import run_states
 
     res = run_states(out, split, overwrite=overwrite, stats_split=stats_split)
     _print_stage("states", res)
     click.echo(f"  standardised with the statistics of {res['stats_split']} "
                f"({out}/states/stats-{res['stats_split']}.json)")
     if res["unscaled"]:
-        from pipeline.config import StatesConfig
+        from capsprep.pipeline.config import StatesConfig
 
         click.echo(f"  {', '.join(res['unscaled'])}: no spread on {res['stats_split']} (std below "
                    f"{StatesConfig().std_floor:g}): left unscaled (divided by 1)")
@@ -226,8 +226,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
            extent_m: float, px_per_m: float, map_source: str, scheduler: str | None, scheduler_timeout: float,
            overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
-    from pipeline.config import RenderConfig
-    from pipeline.stages.render import run_render
+    from capsprep.pipeline.config import RenderConfig
+    from capsprep.pipeline.stages.render import run_render
 
     if scheduler is not None and workers != 1:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
@@ -264,8 +264,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
                          shard_samples: int, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
-    from pipeline.config import InputRepresentationConfig
-    from pipeline.stages.input_representation import run_input_representation
+    from capsprep.pipeline.config import InputRepresentationConfig
+    from capsprep.pipeline.stages.input_representation import run_input_representation
 
     cfg = InputRepresentationConfig(resolution=resolution, shard_samples=shard_samples)
     res = run_input_representation(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite)
@@ -293,7 +293,7 @@ cli.add_command(input_representation, "raster")
 @locked(reads="out")
 def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilons: tuple, overwrite: bool) -> None:
     """CoverNet's fixed trajectory sets by greedy set cover -> OUT/trajectory_sets/epsilon_E.pkl."""
-    from pipeline.stages.trajectory_sets import EPSILONS, build_sets
+    from capsprep.pipeline.stages.trajectory_sets import EPSILONS, build_sets
 
     for rec in build_sets(out, epsilons or EPSILONS, split, overwrite, progress=False):
         state = "built" if rec["written"] else "up to date"
@@ -308,7 +308,7 @@ def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilon
 @locked(reads="tables")
 def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
     """The devkit's ConstantVelocityHeading and PhysicsOracle on every rendered sample -> OUT/baselines/."""
-    from pipeline.stages.baselines import run_baselines
+    from capsprep.pipeline.stages.baselines import run_baselines
 
     res = run_baselines(dataroot, version, out, split, overwrite)
     if res["written"] is None:
@@ -326,7 +326,7 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,
          png: Path | None) -> None:
     """Picture of one sample: 5 layers x T steps, with past and future path over the last chunk."""
-    from pipeline.tools.show import show_sample
+    from capsprep.pipeline.tools.show import show_sample
 
     path = show_sample(out, split, row=row, token=token, png=png)
     click.echo(f"wrote {path}")
@@ -337,7 +337,7 @@ def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, t
 @split_option
 def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
     """Check a split's outputs end to end: every shard decodes, checksums hold, the index matches the store."""
-    from pipeline.tools.verify import verify as run_verify
+    from capsprep.pipeline.tools.verify import verify as run_verify
 
     summary, problems = run_verify(out, split)
     click.echo(f"verify {split} ({out}):")
@@ -359,7 +359,7 @@ def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: st
     """The prediction challenge's metrics (devkit compute_metrics, predict_2020_icra.json).
 
     Writes SUBMISSION_metrics.json beside the submission."""
-    from pipeline.devkit.challenge import metrics_table, run_metrics
+    from capsprep.pipeline.devkit.challenge import metrics_table, run_metrics
 
     res = run_metrics(dataroot, version, submission, split)
     click.echo(f"metrics {split}: {res['n']} of {res['entries']} challenge entries predicted "

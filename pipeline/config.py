@@ -9,16 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+# Defaults are relative to the working folder (the repository's root for `make`, which passes absolute paths),
+# never to where the package is installed: an installed wheel has no repository around it.
 # Where `capsprep synth` writes the embedded dataroot. It never follows CAPSPREP_DATAROOT: that variable
 # points the readers at a user's own nuScenes, and synth writes (it would replace what is there).
-EMBEDDED_DATAROOT = REPO_ROOT / "data" / "nuscenes-synth"
+EMBEDDED_DATAROOT = Path("data") / "nuscenes-synth"
 # The marker synth writes into every embedded dataroot: the only non-empty folder it may replace.
 SYNTH_MARKER = "SYNTH.json"
 # The dataroot every reading stage opens: the embedded one unless CAPSPREP_DATAROOT names another.
 DEFAULT_DATAROOT = Path(os.environ.get("CAPSPREP_DATAROOT", EMBEDDED_DATAROOT))
 DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-trainval")
-DEFAULT_OUT = Path(os.environ.get("CAPSPREP_OUT", REPO_ROOT / "data" / "processed"))
+DEFAULT_OUT = Path(os.environ.get("CAPSPREP_OUT", Path("data") / "processed"))
 
 SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError
 
 HOLDOUT = "holdout"  # [ours] validation on whole scenes held out of the training split
 

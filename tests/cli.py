@@ -34,12 +34,12 @@ def run(main, *args: str) -> Result:
 
 
 def capsprep(*args) -> Result:
-    from pipeline.cli import main
+    from capsprep.pipeline.cli import main
 
     return run(main, *args)
 
 
 def capstrain(*args) -> Result:
-    from train.cli import main
+    from capsprep.train.cli import main
 
     return run(main, *args)

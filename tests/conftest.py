@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 import pytest
 from hypothesis import settings
 
-from pipeline.config import SynthConfig
-from pipeline.synth import write_dataroot
+from capsprep.pipeline.config import SynthConfig
+from capsprep.pipeline.synth import write_dataroot
 
 SMALL = SynthConfig(scenes=20)  # the default suite's dataset
 
@@ -111,9 +111,9 @@ def tiny_out(tiny_root, tmp_path_factory):
 @pytest.fixture(scope="session")
 def processed(synth_root, tmp_path_factory):
     """tracks + states of every split of the default embedded dataset."""
-    from pipeline.config import SPLITS, TracksConfig
-    from pipeline.stages.states import run_states
-    from pipeline.stages.tracks import run_tracks
+    from capsprep.pipeline.config import SPLITS, TracksConfig
+    from capsprep.pipeline.stages.states import run_states
+    from capsprep.pipeline.stages.tracks import run_tracks
 
     out = tmp_path_factory.mktemp("processed")
     for split in SPLITS:
@@ -126,8 +126,8 @@ def processed(synth_root, tmp_path_factory):
 @pytest.fixture(scope="session")
 def rendered(processed, synth_root):
     """render of mini_val (small) on top of `processed`: shards of 32 samples, chunks of 8 inside."""
-    from pipeline.config import RenderConfig
-    from pipeline.stages.render import run_render
+    from capsprep.pipeline.config import RenderConfig
+    from capsprep.pipeline.stages.render import run_render
 
     run_render(synth_root, processed, "mini_val", RenderConfig(shard_samples=32, chunk_samples=8), progress=False)
     return processed
@@ -136,8 +136,8 @@ def rendered(processed, synth_root):
 @pytest.fixture(scope="session")
 def rastered(rendered, synth_root):
     """The devkit's raster of mini_val (`capsprep input-representation`) at 1 m/px (50x50: quick), shards of 16."""
-    from pipeline.config import InputRepresentationConfig
-    from pipeline.stages.input_representation import run_input_representation
+    from capsprep.pipeline.config import InputRepresentationConfig
+    from capsprep.pipeline.stages.input_representation import run_input_representation
 
     run_input_representation(synth_root, "v1.0-trainval", rendered, "mini_val",
                              InputRepresentationConfig(resolution=1.0, shard_samples=16), workers=2, progress=False)
@@ -147,9 +147,9 @@ def rastered(rendered, synth_root):
 @pytest.fixture(scope="session")
 def stores(processed, synth_root):
     """train / train_val / val rendered (shards of 64) + the devkit baselines on val."""
-    from pipeline.config import RenderConfig
-    from pipeline.stages.baselines import run_baselines
-    from pipeline.stages.render import run_render
+    from capsprep.pipeline.config import RenderConfig
+    from capsprep.pipeline.stages.baselines import run_baselines
+    from capsprep.pipeline.stages.render import run_render
 
     for split in ("train", "train_val", "val"):
         run_render(synth_root, processed, split, RenderConfig(shard_samples=64), workers=2, progress=False)
@@ -168,10 +168,10 @@ def mini_root(tmp_path_factory):
 @pytest.fixture(scope="session")
 def mini_stores(mini_root, tmp_path_factory):
     """tracks, states and render of mini_train and mini_val (in that order of nothing: val first)."""
-    from pipeline.config import RenderConfig, TracksConfig
-    from pipeline.stages.render import run_render
-    from pipeline.stages.states import run_states
-    from pipeline.stages.tracks import run_tracks
+    from capsprep.pipeline.config import RenderConfig, TracksConfig
+    from capsprep.pipeline.stages.render import run_render
+    from capsprep.pipeline.stages.states import run_states
+    from capsprep.pipeline.stages.tracks import run_tracks
 
     out = tmp_path_factory.mktemp("processed-mini")
     for split in ("mini_val", "mini_train"):
@@ -179,7 +179,7 @@ def mini_stores(mini_root, tmp_path_factory):
     for split in ("mini_val", "mini_train"):  # val first: the statistics come from mini_train's tracks
         run_states(out, split)
         run_render(mini_root, out, split, RenderConfig(shard_samples=64), progress=False)
-    from pipeline.stages.baselines import run_baselines
+    from capsprep.pipeline.stages.baselines import run_baselines
 
     run_baselines(mini_root, "v1.0-mini", out, "mini_val")
     return out
@@ -191,7 +191,7 @@ def devkit_masks(processed, maps):
     of their past positions [rows][T] -> [4, 60, 60], north-up as our chunks), computed once for every
     test that compares a rasteriser with the devkit (~0.1 s a chunk: the devkit is the slow side)."""
 
-    from pipeline.config import RenderConfig
+    from capsprep.pipeline.config import RenderConfig
 
     layers, cache = list(RenderConfig().map_layers), {}
 
@@ -215,11 +215,11 @@ def overfit_16(stores):
 
     import torch
 
-    from train.config import ModelConfig
-    from train.data.stream import load_split
-    from train.engine.health import health_batch
-    from train.models.modes import loss_fn
-    from train.models.registry import get_model
+    from capsprep.train.config import ModelConfig
+    from capsprep.train.data.stream import load_split
+    from capsprep.train.engine.health import health_batch
+    from capsprep.train.models.modes import loss_fn
+    from capsprep.train.models.registry import get_model
 
     cache = {}
 

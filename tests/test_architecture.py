@@ -13,38 +13,41 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Each side's layers, bottom up: a module may import its own package and the layers below it, never above.
 LAYERS = {
-    "pipeline": [
-        {"pipeline", "pipeline.config", "pipeline.errors", "pipeline.splits", "pipeline.geometry"},  # shared
-        {"pipeline.store"},
-        {"pipeline.devkit"},
-        {"pipeline.maps"},
-        {"pipeline.stages"},
-        {"pipeline.tools", "pipeline.synth"},
-        {"pipeline.cli"},
+    "capsprep.pipeline": [
+        {"capsprep.pipeline", "capsprep.pipeline.config", "capsprep.pipeline.errors", "capsprep.pipeline.splits",
+         "capsprep.pipeline.geometry"},  # shared
+        {"capsprep.pipeline.store"},
+        {"capsprep.pipeline.devkit"},
+        {"capsprep.pipeline.maps"},
+        {"capsprep.pipeline.stages"},
+        {"capsprep.pipeline.tools", "capsprep.pipeline.synth"},
+        {"capsprep.pipeline.cli"},
     ],
-    "train": [
-        {"train", "train.config", "train.metrics"},  # shared: the configs and profiles, ADE / FDE
-        {"train.data"},
-        {"train.models"},
-        {"train.engine"},
-        {"train.eval"},
-        {"train.experiments"},
-        {"train.cli"},
+    "capsprep.train": [
+        {"capsprep.train", "capsprep.train.config", "capsprep.train.metrics"},  # shared: configs, profiles, ADE / FDE
+        {"capsprep.train.data"},
+        {"capsprep.train.models"},
+        {"capsprep.train.engine"},
+        {"capsprep.train.eval"},
+        {"capsprep.train.experiments"},
+        {"capsprep.train.cli"},
     ],
 }
 # what the trainer may use of the pipeline: the shared modules, the store (readers, layout, atomic writes,
 # locks) and the rasteriser's pure geometry (where the agent sits in a chunk) - never a stage or the devkit door
-TRAIN_MAY_USE = LAYERS["pipeline"][0] | {"pipeline.store", "pipeline.maps.raster"}
+TRAIN_MAY_USE = LAYERS["capsprep.pipeline"][0] | {"capsprep.pipeline.store", "capsprep.pipeline.maps.raster"}
 # ... with one exception: the challenge table scores the experiments' submissions with the devkit's metrics
-TRAIN_EXCEPTIONS = {("train.experiments.challenge_table", "pipeline.devkit.challenge")}
+TRAIN_EXCEPTIONS = {("capsprep.train.experiments.challenge_table", "capsprep.pipeline.devkit.challenge")}
 # the modules that import nuscenes-devkit itself
-DEVKIT_USERS = {"pipeline.devkit", "pipeline.stages.baselines", "pipeline.stages.input_representation",
-                "pipeline.synth.dataroot", "train.models.devkit_models"}
+DEVKIT_USERS = {"capsprep.pipeline.devkit", "capsprep.pipeline.stages.baselines",
+                "capsprep.pipeline.stages.input_representation", "capsprep.pipeline.synth.dataroot",
+                "capsprep.train.models.devkit_models"}
 
 
 def module_name(path: Path) -> str:
+    """The installed name: the repository's pipeline/ and train/ are capsprep.pipeline and capsprep.train."""
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+    return ".".join(["capsprep"] + (parts[:-1] if parts[-1] == "__init__" else parts))
 
 
 def import_graph() -> dict[str, set[str]]:
@@ -64,12 +67,22 @@ def import_graph() -> dict[str, set[str]]:
                     deps.add(full if full in files else base)
             elif isinstance(node, ast.Import):
                 deps.update(alias.name for alias in node.names)
-        graph[mod] = {d if d in files else d.split(".")[0] for d in deps} - {mod}
+        graph[mod] = {d if d in files else _outside(d) for d in deps} - {mod}
     return graph
 
 
+def _outside(dep: str) -> str:
+    """A module that is not a file of pipeline/ or train/, by its package: capsprep.schemas, capsprep, numpy..."""
+    parts = dep.split(".")
+    return ".".join(parts[:2]) if parts[0] == "capsprep" else parts[0]
+
+
+def side_of(mod: str) -> str:
+    return ".".join(mod.split(".")[:2])  # capsprep.pipeline or capsprep.train
+
+
 def layer_of(mod: str) -> int | None:
-    side = mod.split(".")[0]
+    side = side_of(mod)
     for i, layer in enumerate(LAYERS[side]):
         if any(mod == p or mod.startswith(p + ".") for p in layer if p != side) or mod == side and i == 0:
             return i
@@ -77,7 +90,7 @@ def layer_of(mod: str) -> int | None:
 
 
 def package_of(mod: str) -> str:
-    return ".".join(mod.split(".")[:2])
+    return ".".join(mod.split(".")[:3])
 
 
 def upward_imports(side: str) -> list[str]:
@@ -97,22 +110,22 @@ def upward_imports(side: str) -> list[str]:
 
 
 def test_every_pipeline_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below():
-    assert upward_imports("pipeline") == []
+    assert upward_imports("capsprep.pipeline") == []
 
 
 def test_every_trainer_module_sits_in_one_layer_and_imports_only_its_own_package_and_the_layers_below():
-    assert upward_imports("train") == []
+    assert upward_imports("capsprep.train") == []
 
 
 def test_the_pipeline_never_imports_the_trainer():
-    assert sorted(f"{m} -> {d}" for m, ds in import_graph().items() if m.startswith("pipeline")
-                  for d in ds if d.startswith("train")) == []
+    assert sorted(f"{m} -> {d}" for m, ds in import_graph().items() if m.startswith("capsprep.pipeline")
+                  for d in ds if d.startswith("capsprep.train")) == []
 
 
 def test_the_trainer_uses_only_the_pipelines_shared_modules_store_and_rasteriser():
     graph = import_graph()
-    bad = sorted(f"{mod} -> {dep}" for mod, deps in graph.items() if mod.startswith("train")
-                 for dep in deps if dep.startswith("pipeline") and (mod, dep) not in TRAIN_EXCEPTIONS
+    bad = sorted(f"{mod} -> {dep}" for mod, deps in graph.items() if mod.startswith("capsprep.train")
+                 for dep in deps if dep.startswith("capsprep.pipeline") and (mod, dep) not in TRAIN_EXCEPTIONS
                  and not any(dep == p or dep.startswith(p + ".") for p in TRAIN_MAY_USE))
     assert bad == []
 
@@ -146,16 +159,30 @@ def test_only_the_devkit_door_the_stages_that_run_a_devkit_model_and_table_twos_
         == []  # the list names no module that no longer needs the devkit
 
 
+def test_every_import_of_ours_goes_through_the_capsprep_namespace():
+    # pipeline, train and schemas are folders of the repository, not packages of the user's environment: a
+    # user's own train.py or pipeline.py must neither shadow them nor be shadowed (issue 33)
+    old = {"pipeline", "train", "schemas"}
+    for folder in ("pipeline", "train", "schemas", "tests", "bench", "capsprep"):
+        for path in (ROOT / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = ([node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else
+                         [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+                bad = [n for n in names if n.split(".")[0] in old]
+                assert not bad, f"{path.relative_to(ROOT)} imports {bad[0]}: import capsprep.{bad[0]}"
+
+
 def test_the_rule_catches_an_upward_import_and_a_cycle(tmp_path, monkeypatch):
     # the checks above can fail: a store module that imports a stage is upward, and a pair that import each
     # other is a cycle
     graph = import_graph()
-    graph["pipeline.store.atomic"] = graph["pipeline.store.atomic"] | {"pipeline.stages.render"}
-    graph["train.models.registry"] = graph["train.models.registry"] | {"train.engine.fit"}
+    atomic, registry = "capsprep.pipeline.store.atomic", "capsprep.train.models.registry"
+    graph[atomic] = graph[atomic] | {"capsprep.pipeline.stages.render"}
+    graph[registry] = graph[registry] | {"capsprep.train.engine.fit"}
     monkeypatch.setattr(__import__(__name__, fromlist=["x"]), "import_graph", lambda: graph)
     import pytest
 
-    assert upward_imports("pipeline") == ["pipeline.store.atomic -> pipeline.stages.render"]
-    assert upward_imports("train") == ["train.models.registry -> train.engine.fit"]
+    assert upward_imports("capsprep.pipeline") == [f"{atomic} -> capsprep.pipeline.stages.render"]
+    assert upward_imports("capsprep.train") == [f"{registry} -> capsprep.train.engine.fit"]
     with pytest.raises(AssertionError, match="cycle"):
         test_there_is_no_import_cycle()

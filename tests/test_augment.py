@@ -11,14 +11,14 @@ from hypothesis import strategies as st
 from shapely.affinity import rotate, scale
 from shapely.geometry import Polygon
 
-from pipeline.maps.raster import centre_index
-from train.data import augment
+from capsprep.pipeline.maps.raster import centre_index
+from capsprep.train.data import augment
 
 EXTENT, PPM, PX = 10.0, 3.0, 64
 
 
 def _chunk(polys, yaw, lw=(4.6, 1.9)):
-    from pipeline.maps.raster import render_chunk
+    from capsprep.pipeline.maps.raster import render_chunk
 
     rings = [[[np.asarray(p.exterior.coords)[:-1]] for p in polys]]
     return render_chunk(rings, (0.0, 0.0), yaw, lw, EXTENT, PPM, PX)
@@ -108,7 +108,7 @@ def test_unknown_element_is_refused():
 def test_a_stream_draws_only_its_groups_elements(rendered, group, mirrors):
     """"rotations" never mirrors (one side of the road stays that side); "d4" does. A rotation keeps
     the target's handedness: its cross product with the velocity keeps its sign; a mirror flips it."""
-    from train.data.stream import ShardStream, load_split
+    from capsprep.train.data.stream import ShardStream, load_split
 
     data = load_split(rendered, "mini_val")
     plain = {int(r): y for r, _, _, y in ShardStream(data, shuffle=False, buffer=0)}
@@ -131,8 +131,8 @@ def test_a_stream_draws_only_its_groups_elements(rendered, group, mirrors):
 
 
 def test_an_unknown_group_is_refused(rendered):
-    from pipeline.errors import CapsprepError
-    from train.data.stream import ShardStream, load_split
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.data.stream import ShardStream, load_split
 
     with pytest.raises(CapsprepError, match="augmentation group must be one of"):
         ShardStream(load_split(rendered, "mini_val"), augment="c4")

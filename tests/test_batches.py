@@ -1,5 +1,5 @@
-"""The public loader (`train.data.batches`): named fields, only the chosen arrays read, and the README's
-example runs as written."""
+"""The public loader (`capsprep.batches`, `capsprep.StoreDataset`): named fields, only the chosen arrays read,
+the README's examples run as written, and the public API is what the README uses."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import CapsprepError
-from train.data.batches import batches
-from train.data.stream import ShardStream, load_split
+from capsprep import StoreDataset, batches
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.data.stream import ShardStream, load_split
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -64,11 +64,52 @@ def test_a_wrong_choice_is_one_clear_error(stores, kwargs, message):
         batches(stores, "val", **kwargs)
 
 
-def test_the_readme_example_trains_a_users_model_as_written(stores):
-    block = re.search(r"<!-- loader-example[^>]*-->\n```python\n(.*?)```", README.read_text(), re.S).group(1)
-    assert len(block.strip().splitlines()) <= 14
+def _readme_block(marker: str) -> str:
+    return re.search(rf"<!-- {marker}[^>]*-->\n```python\n(.*?)```", README.read_text(), re.S).group(1)
+
+
+def test_the_readme_examples_train_a_users_model_as_written_beside_their_own_train_and_pipeline(stores, tmp_path):
+    # a user's project has its own train.py and pipeline.py: they must shadow nothing of ours (issue 33)
+    (tmp_path / "train.py").write_text("raise SystemExit('the user train.py was imported')\n")
+    (tmp_path / "pipeline.py").write_text("raise SystemExit('the user pipeline.py was imported')\n")
+    loader, dataset = _readme_block("loader-example"), _readme_block("dataset-example")
+    assert len(loader.strip().splitlines()) <= 14
+    (tmp_path / "use.py").write_text(loader + dataset)
     env = {**os.environ, "CAPSPREP_OUT": str(stores), "OMP_NUM_THREADS": "1"}
-    res = subprocess.run([sys.executable, "-c", block], capture_output=True, text=True, env=env, timeout=300)
-    assert res.returncode == 0, res.stderr[-2000:]
+    res = subprocess.run([sys.executable, "use.py"], cwd=tmp_path, capture_output=True, text=True, env=env,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:] + res.stdout[-500:]
     ades = [float(v) for v in re.findall(r"ADE ([0-9.]+) m", res.stdout)]
     assert len(ades) == 2 and all(np.isfinite(ades))
+    assert re.findall(r"epoch \d: (\d+) samples, batch \(\d+, 5, 5, 64, 64\)", res.stdout) == \
+        [str(len(load_split(stores, "train").rows))] * 2
+
+
+def test_the_readme_uses_only_the_public_api_and_every_public_name_is_documented():
+    import capsprep
+
+    code = "\n".join(re.findall(r"```python\n(.*?)```", README.read_text(), re.S))
+    imported = {n.strip() for names in re.findall(r"from capsprep import ([\w, ]+)", code) for n in names.split(",")}
+    assert imported and imported <= set(capsprep.__all__), imported - set(capsprep.__all__)
+    assert not re.search(r"(from|import) capsprep\.(pipeline|train)", code)  # internals stay internal
+    for name in capsprep.__all__:
+        assert name == "__version__" or getattr(capsprep, name).__doc__, f"capsprep.{name} has no docstring"
+
+
+def test_store_dataset_deals_every_sample_once_over_ranks_and_dataloader_workers(stores):
+    from torch.utils.data import DataLoader
+
+    want = sorted(load_split(stores, "val").rows.tolist())
+    seen = []
+    for rank in range(2):
+        ds = StoreDataset(stores, "val", fields=("target",), seed=3, ranks=(rank, 2))
+        ds.set_epoch(1)
+        for b in DataLoader(ds, batch_size=16, num_workers=2, collate_fn=StoreDataset.collate):
+            assert b.layers is None and b.target.shape[1:] == (12, 2)
+            seen += b.rows.tolist()
+    assert sorted(seen) == want  # exactly once over 2 ranks x 2 workers
+    a = [b.rows for b in batches(stores, "val", fields=("target",), seed=3, epoch=1)]
+    ds = StoreDataset(stores, "val", fields=("target",), seed=3)
+    ds.set_epoch(1)
+    b = [x.rows for x in DataLoader(ds, batch_size=32, collate_fn=StoreDataset.collate)]
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))  # batches() is that DataLoader

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from nuscenes.eval.prediction.data_classes import Prediction
 
-from pipeline.devkit.challenge import Scorer, check_submission, metrics_path, metrics_table
-from pipeline.errors import CapsprepError
-from pipeline.store.readers import read_baselines
-from train.data.stream import load_split
-from train.engine.inference import targets_of
-from train.eval.submission import records
-from train.metrics import ade_fde
+from capsprep.pipeline.devkit.challenge import Scorer, check_submission, metrics_path, metrics_table
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.readers import read_baselines
+from capsprep.train.data.stream import load_split
+from capsprep.train.engine.inference import targets_of
+from capsprep.train.eval.submission import records
+from capsprep.train.metrics import ade_fde
 
 from . import cli
 
@@ -106,7 +106,7 @@ def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(syn
 
 def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(baseline_submission, synth_root,
                                                                               scorer, tmp_path):
-    from train.experiments.challenge_table import run_challenge_table
+    from capsprep.train.experiments.challenge_table import run_challenge_table
 
     path, pred, true = baseline_submission
     runs = tmp_path / "runs"

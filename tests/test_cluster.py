@@ -16,11 +16,11 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.config import RenderConfig
-from pipeline.errors import CapsprepError
-from pipeline.maps import map_cache
-from pipeline.stages.render import _write_shard, run_render
-from pipeline.store.cluster import parse
+from capsprep.pipeline.config import RenderConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.maps import map_cache
+from capsprep.pipeline.stages.render import _write_shard, run_render
+from capsprep.pipeline.store.cluster import parse
 
 from . import cli
 

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from train.config import ModelConfig
-from train.data.stream import ShardStream, load_split, loader
-from train.engine.epoch import batch_loss
-from train.engine.inference import predict_modes
-from train.models.devkit_models import to_agent
-from train.models.registry import get_model, parameter_counts
+from capsprep.train.config import ModelConfig
+from capsprep.train.data.stream import ShardStream, load_split, loader
+from capsprep.train.engine.epoch import batch_loss
+from capsprep.train.engine.inference import predict_modes
+from capsprep.train.models.devkit_models import to_agent
+from capsprep.train.models.registry import get_model, parameter_counts
 
 # Checked with torch 2.14.1 / torchvision 0.29.1 (issue 11): the devkit classes on ResNetBackbone('resnet50').
 COUNTS = {("mtp", 1): 32_015_449, ("covernet", 64): 32_175_232, ("covernet", 415): 33_613_279,
@@ -88,7 +88,7 @@ def test_nan_states_are_fed_as_zero():
 
 @pytest.mark.parametrize("name, modes", [("mtp", 1), ("covernet", 40)])
 def test_gradients_reach_every_block(name, modes):
-    from train.engine.health import blocks
+    from capsprep.train.engine.health import blocks
 
     model = model_of(name, modes).train()
     images, states, target = batch()
@@ -179,11 +179,11 @@ def test_each_model_overfits_16_samples(rastered, name, modes):
 def test_fit_trains_covernet_on_the_raster_and_its_checkpoint_predicts(rastered, tmp_path):
     import dataclasses
 
-    from pipeline.stages.trajectory_sets import build_sets
-    from pipeline.store import layout
-    from train.config import TrainConfig
-    from train.engine.checkpoint import load_model
-    from train.engine.fit import fit
+    from capsprep.pipeline.stages.trajectory_sets import build_sets
+    from capsprep.pipeline.store import layout
+    from capsprep.train.config import TrainConfig
+    from capsprep.train.engine.checkpoint import load_model
+    from capsprep.train.engine.fit import fit
 
     out = tmp_path / "out"
     out.mkdir()

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import CapsprepError
-from train.config import PROFILES, ModelConfig
-from train.data.stream import ShardStream, collate, load_split, loader
-from train.engine import checkpoint
-from train.engine.distributed import World, local_batch, wrap
-from train.engine.epoch import batch_loss
-from train.engine.fit import fit
-from train.models.registry import get_model
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.config import PROFILES, ModelConfig
+from capsprep.train.data.stream import ShardStream, collate, load_split, loader
+from capsprep.train.engine import checkpoint
+from capsprep.train.engine.distributed import World, local_batch, wrap
+from capsprep.train.engine.epoch import batch_loss
+from capsprep.train.engine.fit import fit
+from capsprep.train.models.registry import get_model
 
 # The paper's network without batch statistics (z_norm none): one DDP step equals one process's step.
 CFG = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=48, max_val_samples=16,
@@ -52,7 +52,7 @@ def _entry(rank: int, world: int, port: int, fn, args) -> None:
 def _deal(rank: int, world: int, out: str, path: str) -> None:
     import torch.distributed as dist
 
-    from train.engine.distributed import gather, setup, teardown
+    from capsprep.train.engine.distributed import gather, setup, teardown
 
     w = setup()
     data = load_split(Path(out), "val")  # 8 shards of 64 for 2 ranks x 2 workers: 2 shards a reader
@@ -87,7 +87,7 @@ def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stor
 
 
 def test_a_rank_dealt_no_shard_predicts_nothing_and_its_share_still_concatenates(stores):
-    from train.engine.inference import predict, predict_modes
+    from capsprep.train.engine.inference import predict, predict_modes
 
     data = load_split(stores, "val")
     one = data.rows[data.rows < data.shard_samples]  # the first shard only: 2 ranks, one of them idle
@@ -109,8 +109,8 @@ def _fit_one_shard(rank: int, world: int, out: str, run_dir: str) -> None:
 
 @pytest.mark.slow
 def test_two_ranks_train_and_validate_on_a_split_of_one_shard(stores, synth_root, tmp_path):
-    from pipeline.config import RenderConfig
-    from pipeline.stages.render import run_render
+    from capsprep.pipeline.config import RenderConfig
+    from capsprep.pipeline.stages.render import run_render
 
     out = tmp_path / "out"
     shutil.copytree(stores / "states", out / "states")
@@ -148,7 +148,7 @@ def _model(data, stream):
 
 
 def _one_step(rank: int, world: int, out: str, path: str) -> None:
-    from train.engine.distributed import setup, teardown
+    from capsprep.train.engine.distributed import setup, teardown
 
     w = setup()
     data, stream, items = _batch(Path(out))

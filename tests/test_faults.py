@@ -22,13 +22,13 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.errors import describe_os_error, os_error_in
-from pipeline.store.atomic import atomic_file, write_text
-from pipeline.store.lock import output_lock
+from capsprep.pipeline.errors import describe_os_error, os_error_in
+from capsprep.pipeline.store.atomic import atomic_file, write_text
+from capsprep.pipeline.store.lock import output_lock
 
 from . import cli
 
-CLI = [sys.executable, "-c", "from pipeline.cli import main; main()"]
+CLI = [sys.executable, "-c", "from capsprep.pipeline.cli import main; main()"]
 
 
 def fsize_limit(nbytes: int | None):
@@ -182,7 +182,7 @@ def test_a_second_run_on_the_same_split_refuses_and_names_the_first(tiny_root, t
 
 def test_a_lock_left_by_a_killed_run_does_not_block(tiny_root, tiny_out):
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; from pipeline.store.lock import output_lock\n"
+        "import sys, time; from capsprep.pipeline.store.lock import output_lock\n"
         f"with output_lock({str(tiny_out)!r}, 'states-val'):\n"
         "    print('held', flush=True); time.sleep(60)")], stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
@@ -248,8 +248,8 @@ def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_
     line = one_line(r)
     assert r.returncode == 2 and "is damaged: array layers, shard 0" in line
     assert "capsprep render --split val --overwrite" in line
-    from pipeline.errors import CapsprepError
-    from train.data.stream import ShardStream, load_split
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.data.stream import ShardStream, load_split
 
     with pytest.raises(CapsprepError, match="is damaged: array layers, shard 0"):
         next(iter(ShardStream(load_split(out, "val"), shuffle=False)))
@@ -268,8 +268,9 @@ def test_a_parquet_file_cut_in_half_is_caught_by_verify_and_the_next_stage(tiny_
     assert r.returncode == 2 and "states/val.parquet is damaged" in r.stdout
 
 
-FIT = [sys.executable, "-c", "from train.cli import main; main()", "fit", "--profile", "quick", "--epochs", "3",
-       "--batch-size", "8", "--max-train-samples", "24", "--max-val-samples", "16", "--milestones", "2"]
+FIT = [sys.executable, "-c", "from capsprep.train.cli import main; main()", "fit", "--profile", "quick",
+       "--epochs", "3", "--batch-size", "8", "--max-train-samples", "24", "--max-val-samples", "16",
+       "--milestones", "2"]
 
 
 def _fit(stores: Path, run: Path, *extra) -> subprocess.Popen:
@@ -278,7 +279,7 @@ def _fit(stores: Path, run: Path, *extra) -> subprocess.Popen:
 
 
 def _weights(path: Path) -> dict:
-    from train.engine import checkpoint
+    from capsprep.train.engine import checkpoint
 
     return checkpoint.load(path)["model"]
 
@@ -356,7 +357,7 @@ def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(s
 
 
 def test_a_dead_workers_temporary_shard_never_reaches_the_final_store(tmp_path):
-    from pipeline.store.shards import leftovers, swap_in
+    from capsprep.pipeline.store.shards import leftovers, swap_in
 
     partial, final = tmp_path / ".val.zarr.partial", tmp_path / "val.zarr"
     (partial / ".committed").mkdir(parents=True)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from train.config import ModelConfig
-from train.data import augment
-from train.models.frame import agent_states, heading_up
-from train.models.registry import get_model
+from capsprep.train.config import ModelConfig
+from capsprep.train.data import augment
+from capsprep.train.models.frame import agent_states, heading_up
+from capsprep.train.models.registry import get_model
 
 CENTRE = torch.tensor([31.5, 31.5])  # (row, col): the array's centre, so rot90 is exact about it
 
@@ -93,8 +93,8 @@ def test_with_a_silent_decoder_the_agent_frame_model_is_exactly_constant_velocit
 
 
 def test_every_input_and_block_of_the_agent_frame_model_matters(stores):
-    from train.data.stream import load_split
-    from train.engine.health import blocks, health_batch, map_effect, measure
+    from capsprep.train.data.stream import load_split
+    from capsprep.train.engine.health import blocks, health_batch, map_effect, measure
 
     layers, states, target = health_batch(load_split(stores, "train"), 16)
     model = _agent_model("capsule").train()

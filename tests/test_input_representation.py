@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.config import InputRepresentationConfig
-from pipeline.errors import CapsprepError
-from pipeline.stages.input_representation import run_input_representation
-from pipeline.store import layout
-from pipeline.store.readers import open_raster, open_store, read_rows
+from capsprep.pipeline.config import InputRepresentationConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.stages.input_representation import run_input_representation
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.readers import open_raster, open_store, read_rows
 
 RES = 1.0  # the `rastered` fixture's: 50x50 px, the devkit's field at its coarsest allowed resolution
-CLI = [sys.executable, "-c", "from pipeline.cli import main; main()"]
+CLI = [sys.executable, "-c", "from capsprep.pipeline.cli import main; main()"]
 
 
 @pytest.fixture(scope="module")

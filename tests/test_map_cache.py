@@ -15,12 +15,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import box
 
-from pipeline.config import RenderConfig
-from pipeline.maps import map_cache
-from pipeline.maps.mapindex import build_map_index
-from pipeline.maps.raster import Lattice, agent_boxes, crop_chunk, rasterise_tile, render_chunk, to_out_px
-from pipeline.stages.render import run_render
-from pipeline.store.readers import open_store
+from capsprep.pipeline.config import RenderConfig
+from capsprep.pipeline.maps import map_cache
+from capsprep.pipeline.maps.mapindex import build_map_index
+from capsprep.pipeline.maps.raster import Lattice, agent_boxes, crop_chunk, rasterise_tile, render_chunk, to_out_px
+from capsprep.pipeline.stages.render import run_render
+from capsprep.pipeline.store.readers import open_store
 from tests.conftest import WHOLE_OR_SAMPLE
 from tests.geometry import iou, rings
 

@@ -11,13 +11,13 @@ import dataclasses
 import pytest
 import torch
 
-from pipeline.errors import CapsprepError
-from train.config import PROFILES, ModelConfig
-from train.data.stream import load_split
-from train.engine.fit import fit
-from train.engine.health import blocks, dead_reason, health_batch, map_effect, measure, no_gradient
-from train.models.predictors import CapsulePredictor
-from train.models.registry import get_model
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.config import PROFILES, ModelConfig
+from capsprep.train.data.stream import load_split
+from capsprep.train.engine.fit import fit
+from capsprep.train.engine.health import blocks, dead_reason, health_batch, map_effect, measure, no_gradient
+from capsprep.train.models.predictors import CapsulePredictor
+from capsprep.train.models.registry import get_model
 
 
 @pytest.fixture(scope="module")

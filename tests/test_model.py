@@ -8,10 +8,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from train.config import ROUTINGS, ModelConfig
-from train.models.capsules import route, squash
-from train.models.predictors import CapsulePredictor, PrimaryCapsules, UnfusedPrimaryCapsules
-from train.models.registry import get_model, parameter_counts
+from capsprep.train.config import ROUTINGS, ModelConfig
+from capsprep.train.models.capsules import route, squash
+from capsprep.train.models.predictors import CapsulePredictor, PrimaryCapsules, UnfusedPrimaryCapsules
+from capsprep.train.models.registry import get_model, parameter_counts
 
 
 def test_parameter_counts_are_exactly_the_papers():
@@ -38,7 +38,7 @@ def test_resnet50_is_torchvisions_with_the_five_layers_as_input_channels_and_a_l
 def test_a_missing_torchvision_is_one_clear_error(monkeypatch):
     import sys
 
-    from pipeline.errors import CapsprepError
+    from capsprep.pipeline.errors import CapsprepError
 
     monkeypatch.setitem(sys.modules, "torchvision.models", None)  # `import` then raises ImportError
     with pytest.raises(CapsprepError, match="needs torchvision.*torchvision==0.29.1"):
@@ -215,8 +215,8 @@ def test_map_dropout_zeroes_the_map_code_of_some_training_samples_and_never_at_e
 def test_every_registered_model_answers_the_protocol_as_the_registry_declares_it(name):
     # The registry's declarations (known before a devkit model is built) are the built model's, and the
     # encoder it names is the one whose parameters Table I counts and the encoder's lr scales.
-    from train.config import MODEL_NAMES
-    from train.models.registry import MODELS, reads_images, store_of
+    from capsprep.train.config import MODEL_NAMES
+    from capsprep.train.models.registry import MODELS, reads_images, store_of
 
     assert set(MODEL_NAMES) == set(MODELS)
     cfg = ModelConfig(name=name, modes=5 if name == "covernet" else 1)

@@ -12,9 +12,9 @@ import pytest
 import torch
 from nuscenes.prediction.models.mtp import MTPLoss
 
-from train.config import ModelConfig
-from train.models.modes import best_mode, multimodal_loss
-from train.models.registry import get_model, parameter_counts
+from capsprep.train.config import ModelConfig
+from capsprep.train.models.modes import best_mode, multimodal_loss
+from capsprep.train.models.registry import get_model, parameter_counts
 
 T = torch.arange(1, 13, dtype=torch.float32)
 
@@ -87,11 +87,11 @@ def test_k_modes_add_only_the_decoders_outputs_and_k_1_is_the_papers_network():
 @pytest.mark.slow
 @pytest.mark.parametrize("k", [1, 3])
 def test_the_devkits_min_ade_1_of_a_k_mode_run_is_its_ade_at_6s(stores, synth_root, tmp_path, k):
-    from pipeline.devkit.challenge import metrics_table, run_metrics
-    from train.config import PROFILES
-    from train.engine.fit import fit
-    from train.eval.report import evaluate
-    from train.eval.submission import run_predict
+    from capsprep.pipeline.devkit.challenge import metrics_table, run_metrics
+    from capsprep.train.config import PROFILES
+    from capsprep.train.engine.fit import fit
+    from capsprep.train.eval.report import evaluate
+    from capsprep.train.eval.submission import run_predict
 
     cfg = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=8, max_train_samples=32, max_val_samples=16,
                               milestones=(1,),

@@ -10,11 +10,11 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.config import InputRepresentationConfig, RenderConfig, TracksConfig
-from pipeline.stages.input_representation import run_input_representation
-from pipeline.stages.render import run_render
-from pipeline.stages.states import run_states
-from pipeline.stages.tracks import run_tracks
+from capsprep.pipeline.config import InputRepresentationConfig, RenderConfig, TracksConfig
+from capsprep.pipeline.stages.input_representation import run_input_representation
+from capsprep.pipeline.stages.render import run_render
+from capsprep.pipeline.stages.states import run_states
+from capsprep.pipeline.stages.tracks import run_tracks
 
 SPLIT = "val"
 
@@ -23,7 +23,7 @@ def _stages(root, out) -> dict[str, np.ndarray]:
     """Every array a model reads, keyed by (instance, sample) so two runs line up row by row."""
     import zarr
 
-    from pipeline.store.readers import open_store
+    from capsprep.pipeline.store.readers import open_store
 
     for split in ("train", SPLIT):
         run_tracks(root, "v1.0-trainval", out, split, TracksConfig())

@@ -13,15 +13,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import box
 
-from pipeline.config import RenderConfig
-from pipeline.devkit import door
-from pipeline.errors import CapsprepError
-from pipeline.maps.mapcheck import map_issue
-from pipeline.maps.mapindex import build_map_index
-from pipeline.maps.raster import render_chunk
-from pipeline.stages.render import run_render
-from pipeline.store import layout
-from pipeline.store.readers import open_store
+from capsprep.pipeline.config import RenderConfig
+from capsprep.pipeline.devkit import door
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.maps.mapcheck import map_issue
+from capsprep.pipeline.maps.mapindex import build_map_index
+from capsprep.pipeline.maps.raster import render_chunk
+from capsprep.pipeline.stages.render import run_render
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.readers import open_store
 from tests.conftest import WHOLE_OR_SAMPLE
 from tests.geometry import iou, rings
 
@@ -217,7 +217,7 @@ def test_render_killed_with_sigkill_resumes_to_a_clean_runs_arrays(processed, sy
     for d in (clean, killed):
         shutil.copytree(processed / "states", d / "states")
     run_render(synth_root, clean, "val", RenderConfig(shard_samples=16), progress=False)
-    cmd = [sys.executable, "-c", "from pipeline.cli import main; main()", "render", "--split", "val",
+    cmd = [sys.executable, "-c", "from capsprep.pipeline.cli import main; main()", "render", "--split", "val",
            "--shard-samples", "16", "--dataroot", str(synth_root), "--out", str(killed)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     marks = layout.store_partial(killed, "render", "val") / ".committed"

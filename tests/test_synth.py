@@ -10,9 +10,9 @@ import pytest
 from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
 
-from pipeline.config import SPLITS, SynthConfig
-from pipeline.synth import write_dataroot
-from pipeline.synth.roads import build_network, default_specs
+from capsprep.pipeline.config import SPLITS, SynthConfig
+from capsprep.pipeline.synth import write_dataroot
+from capsprep.pipeline.synth.roads import build_network, default_specs
 
 from .cli import capsprep
 from .conftest import SMALL, location_of

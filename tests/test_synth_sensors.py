@@ -9,8 +9,8 @@ from nuscenes import NuScenes
 from nuscenes.map_expansion.map_api import NuScenesMap
 from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
 
-from pipeline.devkit import door
-from pipeline.synth.sensors import CHANNELS
+from capsprep.pipeline.devkit import door
+from capsprep.pipeline.synth.sensors import CHANNELS
 
 CHANNEL_NAMES = {"CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
                  "RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT",

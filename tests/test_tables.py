@@ -9,9 +9,9 @@ import pickle
 import numpy as np
 import pytest
 
-from pipeline.errors import CapsprepError
-from train.data.stream import load_split
-from train.experiments.tables import TablesConfig, all_rows, row_config, run_tables, worse_than_cv
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.data.stream import load_split
+from capsprep.train.experiments.tables import TablesConfig, all_rows, row_config, run_tables, worse_than_cv
 
 TINY = TablesConfig(profile="cpu", epochs=1, max_train_samples=64, max_val_samples=16, rows=("capsule_1", "states"))
 
@@ -38,7 +38,7 @@ def test_the_rows_are_table_one_then_cross_map_per_map_then_low_data():
 
 
 def test_table_two_rows_read_the_raster_unaugmented_and_covernet_takes_its_set(tmp_path):
-    from pipeline.store import layout
+    from capsprep.pipeline.store import layout
 
     path = layout.trajectory_set(tmp_path, 4.0)
     path.parent.mkdir(parents=True)
@@ -63,12 +63,11 @@ def test_tables_write_both_files_with_the_right_rows_and_a_second_run_is_a_no_op
     assert (tmp_path / "tables" / "table1.png").stat().st_size > 1000
     assert res["rows"][0]["ade"] != res["rows"][1]["ade"]
 
-    import train.experiments.tables
-
+    import capsprep.train.experiments.tables
     def no_training(*a, **k):
         raise AssertionError("a finished row was trained again")
 
-    monkeypatch.setattr(train.experiments.tables, "fit", no_training)
+    monkeypatch.setattr(capsprep.train.experiments.tables, "fit", no_training)
     before = (tmp_path / "runs" / "capsule_1" / "row.json").stat().st_mtime_ns
     again = run_tables(stores, tmp_path / "runs", tmp_path / "tables", TINY, progress=False)
     assert [r["ade"] for r in again["rows"]] == [r["ade"] for r in res["rows"]]
@@ -76,7 +75,7 @@ def test_tables_write_both_files_with_the_right_rows_and_a_second_run_is_a_no_op
 
 
 def test_a_killed_row_resumes_at_its_epoch(stores, tmp_path):
-    from train.engine.fit import fit
+    from capsprep.train.engine.fit import fit
 
     cfg = TablesConfig(profile="cpu", epochs=2, max_train_samples=32, max_val_samples=16, rows=("states",))
     row = next(r for r in all_rows([]) if r.key == "states")
@@ -96,7 +95,7 @@ def test_the_cross_map_rows_train_on_one_map_and_test_on_the_other(stores, tmp_p
     val = load_split(stores, "val")
     assert rec["n"] == int((val.index.map_name.to_numpy()[val.rows] == "singapore-onenorth").sum())
     # the rows it trained and selected on are all Boston's: disjoint by map from the test rows
-    from train.data.selection import resolve
+    from capsprep.train.data.selection import resolve
 
     _, train, sel, _ = resolve(stores, row_config(next(r for r in all_rows(["boston-seaport", "singapore-onenorth"])
                                                         if r.key == "cross_boston_seaport_states"), cfg))

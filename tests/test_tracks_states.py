@@ -11,13 +11,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import schemas
-from pipeline.config import SPLITS, TracksConfig
-from pipeline.errors import CapsprepError
-from pipeline.geometry import unwrap_yaw
-from pipeline.stages.states import run_states, standardise, state_rows
-from pipeline.stages.tracks import run_tracks
-from pipeline.store import parquet
+from capsprep import schemas
+from capsprep.pipeline.config import SPLITS, TracksConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import unwrap_yaw
+from capsprep.pipeline.stages.states import run_states, standardise, state_rows
+from capsprep.pipeline.stages.tracks import run_tracks
+from capsprep.pipeline.store import parquet
 
 DIMS = {"T": 5, "F": 12}
 
@@ -253,7 +253,7 @@ def test_states_without_tracks_says_which_command_to_run(tmp_path):
 
 
 def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_path):
-    from pipeline.devkit import annindex
+    from capsprep.pipeline.devkit import annindex
 
     first, was_cached = annindex.cached(nusc, tmp_path, "abc")
     again, now_cached = annindex.cached(nusc, tmp_path, "abc")
@@ -265,7 +265,7 @@ def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_pat
 
 
 def test_rows_of_finds_every_annotation_and_misses_unknown_pairs(nusc):
-    from pipeline.devkit import annindex
+    from capsprep.pipeline.devkit import annindex
 
     idx = annindex.build(nusc)
     anns = nusc.sample_annotation[:50]

@@ -11,11 +11,11 @@ import pytest
 import torch
 import zarr
 
-from pipeline.errors import CapsprepError
-from train.config import PROFILES, ModelConfig
-from train.data.stream import ShardStream, load_split, loader
-from train.engine.fit import fit
-from train.metrics import ade_fde
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.config import PROFILES, ModelConfig
+from capsprep.train.data.stream import ShardStream, load_split, loader
+from capsprep.train.engine.fit import fit
+from capsprep.train.metrics import ade_fde
 
 TINY = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=24, max_val_samples=16,
                            milestones=(1,), model=ModelConfig(maps_of="last"))
@@ -115,7 +115,7 @@ def test_resume_with_another_config_is_refused(stores, tmp_path):
 
 
 def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, runs, tmp_path):
-    from train.eval.report import evaluate
+    from capsprep.train.eval.report import evaluate
 
     run = tmp_path / "e"
     shutil.copytree(runs / "capsule", run)
@@ -138,9 +138,9 @@ def test_a_model_that_starts_at_constant_velocity_keeps_it_when_training_only_hu
     """Zero decoder + cv prior: the untrained model is constant velocity and the first candidate for
     best.pt. An epoch at an absurd learning rate validates worse, so best.pt stays epoch 0, and it
     predicts the last observed velocity times t."""
-    from train.engine import checkpoint
-    from train.engine.checkpoint import load_model
-    from train.engine.inference import predict, raw_states_of
+    from capsprep.train.engine import checkpoint
+    from capsprep.train.engine.checkpoint import load_model
+    from capsprep.train.engine.inference import predict, raw_states_of
 
     cfg = dataclasses.replace(TINY, epochs=1, lr=0.5, check_map_path=False,
                               model=ModelConfig(name="states", prior="cv", decoder_init="zero"))
@@ -156,7 +156,7 @@ def test_a_model_that_starts_at_constant_velocity_keeps_it_when_training_only_hu
 
 
 def test_the_yardstick_gives_the_ratios_to_the_baselines_and_the_maps_gain():
-    from train.eval.report import yardstick, yardstick_line
+    from capsprep.train.eval.report import yardstick, yardstick_line
 
     r = {"capsule": {"ade": [0.2, 1, 1, 1, 1, 2.0], "fde": [0.3, 1, 1, 1, 1, 6.0]},
          "states": {"ade": [0.2, 1, 1, 1, 1, 2.2], "fde": [0.3, 1, 1, 1, 1, 8.0]},
@@ -207,8 +207,8 @@ def test_an_empty_split_after_filtering_is_refused(stores, tmp_path):
 
 
 def test_a_checkpoint_whose_weights_are_another_models_is_refused(runs, tmp_path):
-    from train.engine import checkpoint
-    from train.engine.checkpoint import load_model
+    from capsprep.train.engine import checkpoint
+    from capsprep.train.engine.checkpoint import load_model
 
     ck = checkpoint.load(runs / "states" / "best.pt")
     ck["config"]["model"]["name"] = "capsule"  # a states-only checkpoint presented as a capsule one
@@ -230,7 +230,7 @@ def test_a_map_model_on_a_store_without_its_layers_is_refused(stores, tmp_path):
 
 
 def test_a_fraction_of_the_training_split_is_a_seeded_subset(stores):
-    from train.engine.fit import _subset
+    from capsprep.train.engine.fit import _subset
 
     data = load_split(stores, "train")
     quarter = _subset(data, None, 0, 0.25)
@@ -288,8 +288,8 @@ def test_a_damaged_best_checkpoint_is_refused_by_eval_predict_and_summary(stores
 
 
 def test_a_checkpoint_written_before_checksums_still_loads(runs, tmp_path):
-    from train.engine import checkpoint
-    from train.engine.checkpoint import load_model
+    from capsprep.train.engine import checkpoint
+    from capsprep.train.engine.checkpoint import load_model
 
     ck = checkpoint.load(runs / "states" / "best.pt")
     torch.save(ck, tmp_path / "best.pt")  # the plain format of earlier releases
@@ -299,7 +299,7 @@ def test_a_checkpoint_written_before_checksums_still_loads(runs, tmp_path):
 
 def test_every_ablation_variant_is_a_valid_fit_command_and_has_its_states_twin_where_named():
     from bench.ablate import CHOSEN, VARIANTS, flags
-    from train.cli import fit as fit_command
+    from capsprep.train.cli import fit as fit_command
 
     for name, variant_flags in VARIANTS.items():
         ctx = fit_command.make_context("fit", list(variant_flags))  # raises on a typo or a bad value

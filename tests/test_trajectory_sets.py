@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from pyquaternion import Quaternion
 
-from pipeline.errors import CapsprepError
-from pipeline.geometry import to_agent, to_global
-from pipeline.stages.trajectory_sets import build_sets, coverage, greedy_cover, training_futures
-from pipeline.store import layout
-from pipeline.store.readers import load_set
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import to_agent, to_global
+from capsprep.pipeline.stages.trajectory_sets import build_sets, coverage, greedy_cover, training_futures
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.readers import load_set
 
 from . import cli
 
@@ -42,8 +42,8 @@ def test_agent_frame_is_the_devkits_and_round_trips_exactly():
 def test_the_torch_frame_equals_numpys():
     import torch
 
-    from train.models.devkit_models import to_agent as t_agent
-    from train.models.devkit_models import to_global as t_global
+    from capsprep.train.models.devkit_models import to_agent as t_agent
+    from capsprep.train.models.devkit_models import to_global as t_global
 
     rng = np.random.default_rng(1)
     off, yaw = rng.normal(size=(5, 3, 12, 2)), rng.uniform(-np.pi, np.pi, 5)

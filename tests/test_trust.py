@@ -39,7 +39,7 @@ def test_synth_overwrite_refuses_a_folder_that_is_not_an_embedded_dataroot(tmp_p
 
 def test_synth_never_writes_where_capsprep_dataroot_points():
     # CAPSPREP_DATAROOT names the user's own nuScenes for the readers; synth's default is the embedded path.
-    code = ("from pipeline.cli import synth; from pipeline.config import EMBEDDED_DATAROOT, DEFAULT_DATAROOT; "
+    code = ("from capsprep.pipeline.cli import synth; from pipeline.config import EMBEDDED_DATAROOT, DEFAULT_DATAROOT; "
             "print(synth.params[0].default == EMBEDDED_DATAROOT, str(DEFAULT_DATAROOT))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env={**os.environ, "CAPSPREP_DATAROOT": "/their/nuscenes"})
@@ -97,7 +97,7 @@ def test_a_symlinked_lock_is_refused_and_its_target_untouched(tiny_root, tmp_pat
 
 
 def test_a_symlink_at_an_old_temporary_name_is_never_written_through(tmp_path):
-    from pipeline.store.atomic import write_text
+    from capsprep.pipeline.store.atomic import write_text
 
     victim = tmp_path / "victim"
     victim.write_text("precious")
@@ -108,8 +108,8 @@ def test_a_symlink_at_an_old_temporary_name_is_never_written_through(tmp_path):
 
 
 def test_a_kill_between_the_two_renames_of_swap_in_is_repaired_by_the_rerun(tiny_root, tiny_out, tmp_path):
-    from pipeline.store import layout
-    from pipeline.store.readers import open_store
+    from capsprep.pipeline.store import layout
+    from capsprep.pipeline.store.readers import open_store
 
     out = tmp_path / "out"
     shutil.copytree(tiny_out, out)
@@ -151,7 +151,7 @@ def _crafted_checkpoint(path: Path, mark: Path) -> None:
 
     import torch
 
-    from train.engine.checkpoint import MAGIC
+    from capsprep.train.engine.checkpoint import MAGIC
 
     buf = io.BytesIO()
     torch.save({"model": {}, "config": {}, "epoch": 1, "payload": _Plant(mark)}, buf)
@@ -181,7 +181,7 @@ def test_an_old_checkpoint_with_numpy_inside_is_refused_in_one_line(tmp_path):
     path.write_bytes(buf.getvalue())
     r = cli.capstrain("summary", "--run-dir", tmp_path / "run")
     assert r.returncode == 2, r.stderr
-    from train.engine import checkpoint
+    from capsprep.train.engine import checkpoint
 
     with pytest.raises(checkpoint.UnsafeCheckpoint, match="numpy"):
         checkpoint.load(path)
@@ -193,22 +193,22 @@ def test_a_checkpoint_holds_its_config_as_json_and_loads_weights_only(tmp_path):
 
     import torch
 
-    from train.engine import checkpoint
+    from capsprep.train.engine import checkpoint
 
     path = tmp_path / "ck.pt"
     checkpoint.save(path, {"model": {"w": torch.ones(2)}, "config": {"profile": "quick", "seed": 3}})
     raw = path.read_bytes().split(b"\n", 1)[1]
     with zipfile.ZipFile(io.BytesIO(raw)) as z:  # torch.save's zip: the pickle names no class of ours
         pickled = next(z.read(n) for n in z.namelist() if n.endswith("data.pkl"))
-    assert b"train.config" not in pickled and b'"profile": "quick"' in pickled
+    assert b"capsprep.train.config" not in pickled and b'"profile": "quick"' in pickled
     assert checkpoint.load(path)["config"] == {"profile": "quick", "seed": 3}
 
 
 def test_a_crafted_trajectory_set_is_refused_and_runs_nothing(tmp_path):
     import pickle
 
-    from pipeline.errors import CapsprepError
-    from pipeline.store.readers import load_set
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.pipeline.store.readers import load_set
 
     path, mark = tmp_path / "epsilon_2.pkl", tmp_path / "pwned"
     path.write_bytes(pickle.dumps([[[0.0, 1.0]] * 12, _Plant(mark)]))
@@ -222,7 +222,7 @@ def test_a_crafted_trajectory_set_is_refused_and_runs_nothing(tmp_path):
 def test_the_published_trajectory_set_format_still_loads(tmp_path):
     import pickle
 
-    from pipeline.store.readers import load_set
+    from capsprep.pipeline.store.readers import load_set
 
     path = tmp_path / "epsilon_8.pkl"  # the devkit's published sets: lists of [12, 2] lists of floats
     path.write_bytes(pickle.dumps([[[float(k), 0.5 * t] for t in range(12)] for k in range(3)]))
@@ -239,8 +239,8 @@ def _train_copy(stores: Path, dst: Path) -> Path:
 
 def test_a_store_rendered_again_during_fit_stops_the_run_in_one_line(stores, synth_root, tmp_path):
     out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
-    fit = subprocess.Popen([sys.executable, "-c", "from train.cli import main; main()", "fit", "--model", "states",
-                            "--epochs", "500", "--batch-size", "8", "--max-train-samples", "16",
+    fit = subprocess.Popen([sys.executable, "-c", "from capsprep.train.cli import main; main()", "fit",
+                            "--model", "states", "--epochs", "500", "--batch-size", "8", "--max-train-samples", "16",
                             "--max-val-samples", "8", "--out", str(out), "--run-dir", str(run)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -261,9 +261,9 @@ def test_a_store_rendered_again_during_fit_stops_the_run_in_one_line(stores, syn
 def test_resume_and_eval_refuse_a_checkpoint_of_stores_rendered_again(stores, synth_root, tmp_path):
     import dataclasses
 
-    from pipeline.errors import CapsprepError
-    from train.config import PROFILES
-    from train.engine.fit import fit
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.config import PROFILES
+    from capsprep.train.engine.fit import fit
 
     out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
     cfg = dataclasses.replace(PROFILES["quick"], epochs=2, batch_size=8, max_train_samples=16, max_val_samples=8,
@@ -351,7 +351,7 @@ def _current_annotation(root: Path, split: str = "val") -> tuple[list, int]:
 def test_a_feature_without_spread_is_left_unscaled_and_said_so(tiny_root, tiny_out, tmp_path):
     import numpy as np
 
-    from train.data.stream import ShardStream, load_split
+    from capsprep.train.data.stream import ShardStream, load_split
 
     out = _store_copy(tiny_out, tmp_path)
     stats = json.loads((out / "states" / "stats-train.json").read_text())
@@ -387,7 +387,7 @@ def test_an_absurd_annotation_skips_its_entries_with_a_reason(tiny_root, tmp_pat
     r = capsprep_here("tracks", "--split", "val", root=root, out=out)
     assert r.returncode == 0, r.stderr
     assert f"{reason} " in r.stdout, r.stdout
-    from pipeline.store.parquet import column_array
+    from capsprep.pipeline.store.parquet import column_array
 
     table = pq.read_table(out / "tracks" / "val.parquet")
     for col in ("past_xy", "future_xy", "past_yaw", "size_wlh"):
@@ -468,7 +468,7 @@ def test_resource_options_are_bounded_before_any_work(tiny_root, tiny_out, tmp_p
 
 
 def test_no_more_worker_processes_than_tasks():
-    from pipeline.store.shards import run_tasks
+    from capsprep.pipeline.store.shards import run_tasks
 
     pids = run_tasks(_pid, [0, 1], workers=24, desc="", progress=False, total=2, size=lambda r: 1)
     assert len(set(pids)) <= 2
@@ -538,7 +538,7 @@ def _outputs_finite(out: Path) -> None:
     import pyarrow.parquet as pq
     import zarr
 
-    from pipeline.store.parquet import column_array
+    from capsprep.pipeline.store.parquet import column_array
 
     for path in out.glob("*/*.parquet"):
         table = pq.read_table(path)

@@ -15,14 +15,14 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.config import TracksConfig
-from pipeline.errors import CapsprepError
-from pipeline.splits import splits_of
-from pipeline.stages.tracks import run_tracks
-from pipeline.store import parquet
-from train.config import PROFILES, ModelConfig
-from train.data.selection import holdout_scenes
-from train.engine.fit import fit
+from capsprep.pipeline.config import TracksConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.splits import splits_of
+from capsprep.pipeline.stages.tracks import run_tracks
+from capsprep.pipeline.store import parquet
+from capsprep.train.config import PROFILES, ModelConfig
+from capsprep.train.data.selection import holdout_scenes
+from capsprep.train.engine.fit import fit
 
 TINY = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=16, max_train_samples=48, max_val_samples=16,
                            model=ModelConfig(maps_of="last"))
@@ -101,7 +101,7 @@ def test_holdout_takes_whole_scenes_deterministically_and_never_all():
 
 
 def test_mini_trains_on_mini_train_selects_on_held_out_scenes_and_reports_on_mini_val(mini_stores, tmp_path):
-    from train.eval.report import evaluate
+    from capsprep.train.eval.report import evaluate
 
     res = fit(mini_stores, tmp_path / "r", TINY, progress=False)
     assert res["history"]
@@ -119,7 +119,7 @@ def test_mini_trains_on_mini_train_selects_on_held_out_scenes_and_reports_on_min
 
 
 def test_validating_on_the_training_split_or_reporting_on_the_selection_split_is_refused(stores, tmp_path):
-    from train.eval.report import evaluate
+    from capsprep.train.eval.report import evaluate
 
     with pytest.raises(CapsprepError, match="is the training split"):
         fit(stores, tmp_path / "a", dataclasses.replace(TINY, val_split="train"), progress=False)

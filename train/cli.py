@@ -7,10 +7,11 @@ from pathlib import Path
 
 import click
 
-from pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, MAX_WORKERS, SPLITS
-from pipeline.errors import run_cli
-from train.config import ROUTINGS
-from train.models.registry import MODELS, store_of, uses_trajectory_set
+from capsprep import __version__
+from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, MAX_WORKERS, SPLITS
+from capsprep.pipeline.errors import run_cli
+from capsprep.train.config import ROUTINGS
+from capsprep.train.models.registry import MODELS, store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs (env CAPSPREP_OUT).")
@@ -25,6 +26,7 @@ allow_changed_option = click.option(
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, "-V", "--version", prog_name="capstrain")
 def cli() -> None:
     """Train and evaluate the Capsule Network of Dulian & Murray on rendered shards."""
 
@@ -102,8 +104,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
 
     Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
     (NCCL on GPUs, gloo on CPUs), the global batch and lr unchanged."""
-    from train.config import PROFILES
-    from train.engine.fit import fit as run_fit
+    from capsprep.train.config import PROFILES
+    from capsprep.train.engine.fit import fit as run_fit
 
     cfg = PROFILES[profile]
     if milestones is not None:
@@ -129,8 +131,8 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
     import contextlib
 
-    from pipeline.store.lock import output_lock
-    from train.engine.distributed import from_env
+    from capsprep.pipeline.store.lock import output_lock
+    from capsprep.train.engine.distributed import from_env
 
     world = from_env()
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock.
@@ -146,8 +148,8 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
         if epsilon is not None or trajectory_set is not None:
             raise click.UsageError("--epsilon / --trajectory-set are CoverNet's: pass --model covernet")
         return model
-    from pipeline.store import layout
-    from pipeline.store.readers import load_set
+    from capsprep.pipeline.store import layout
+    from capsprep.pipeline.store.readers import load_set
 
     if (epsilon is None) == (trajectory_set is None):
         raise click.UsageError("--model covernet needs --epsilon E (a set from `capsprep trajectory-sets`) "
@@ -168,7 +170,7 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
 @allow_changed_option
 def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
     """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
-    from train.eval.report import evaluate
+    from capsprep.train.eval.report import evaluate
 
     res = evaluate(out, run_dir, split, compare=compare, allow_changed_stores=allow_changed_stores)
     click.echo(res["table"])
@@ -183,7 +185,7 @@ def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
 @allow_changed_option
 def predict_cmd(out, run_dir, split, allow_changed_stores):
     """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
-    from train.eval.submission import run_predict
+    from capsprep.train.eval.submission import run_predict
 
     res = run_predict(out, run_dir, split, allow_changed_stores=allow_changed_stores)
     for name, path in res["paths"].items():
@@ -208,11 +210,11 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
     """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
     import torch
 
-    from train.config import ModelConfig
-    from train.models.registry import get_model, parameter_counts
+    from capsprep.train.config import ModelConfig
+    from capsprep.train.models.registry import get_model, parameter_counts
 
     if run_dir is not None:
-        from train.engine.checkpoint import load_model
+        from capsprep.train.engine.checkpoint import load_model
 
         model, cfg = load_model(Path(run_dir) / "best.pt")
         model_cfg = cfg.model
@@ -228,8 +230,8 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
     click.echo(f"{model_cfg.name}: backbone {c['backbone']:,} parameters, map encoder {c['encoder']:,}; "
                f"whole model {c['total']:,}")
     if health:
-        from train.data.stream import load_split
-        from train.engine.health import dead_reason, format_health, health_batch, measure
+        from capsprep.train.data.stream import load_split
+        from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure
 
         rec = measure(model, *health_batch(load_split(out, split)))
         state = "trained (" + str(run_dir) + ")" if run_dir else f"at init (routing {model_cfg.routing})"
@@ -257,7 +259,7 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
 @click.option("--seed", type=int, default=0, show_default=True)
 def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_val_samples, rows, split, seed):
     """Table I and the cross-map and low-data tables: every row trained, then scored beside the baselines."""
-    from train.experiments.tables import TablesConfig, run_tables
+    from capsprep.train.experiments.tables import TablesConfig, run_tables
 
     keys = tuple(k.strip() for k in rows.split(",") if k.strip()) if rows else ()
     cfg = TablesConfig(profile=profile, epochs=epochs, max_train_samples=max_train_samples,
@@ -280,7 +282,7 @@ def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_va
 @click.option("--split", type=click.Choice(SPLITS), required=True, help="The test split the rows were scored on.")
 def challenge_table(dataroot: Path, version: str, runs_dir: Path, tables_dir: Path, split: str) -> None:
     """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""
-    from train.experiments.challenge_table import run_challenge_table
+    from capsprep.train.experiments.challenge_table import run_challenge_table
 
     res = run_challenge_table(dataroot, version, runs_dir, tables_dir, split)
     click.echo(res["markdown"])

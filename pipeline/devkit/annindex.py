@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CapsprepError
-from pipeline.geometry import valid_quaternion, yaw_from_quaternion
-from pipeline.store.atomic import write_bytes
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import valid_quaternion, yaw_from_quaternion
+from capsprep.pipeline.store.atomic import write_bytes
 
 INDEX_VERSION = 2  # bumped when what the index holds changes (2: NaN yaw for no rotation, BAD_TIME): old caches miss
 BAD_TIME = -1  # a sample whose timestamp is not a positive whole number of microseconds

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.devkit import door
-from pipeline.errors import CapsprepError
-from pipeline.store.atomic import write_text
+from capsprep.pipeline.devkit import door
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.atomic import write_text
 
 CONFIG = "predict_2020_icra.json"
 MAX_MODES = 25  # nuscenes.eval.prediction.data_classes.MAX_NUMBER_OF_MODES
@@ -73,7 +73,7 @@ class Scorer:
     so that a bad file is refused in milliseconds."""
 
     def __init__(self, dataroot, version: str, split: str):
-        from pipeline.splits import check_split
+        from capsprep.pipeline.splits import check_split
 
         check_split(version, split)
         door.check_dataroot(dataroot, version)

@@ -11,7 +11,7 @@ import io
 import json
 from pathlib import Path
 
-from pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
           "sample_annotation", "sample_data", "scene", "sensor", "visibility")

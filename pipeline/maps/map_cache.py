@@ -25,14 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import __version__
-from pipeline.errors import CapsprepError, located
-from pipeline.geometry import inside_canvas
-from pipeline.maps import tiles
-from pipeline.maps.mapindex import layer_polygons, map_canvas, polygon_rings
-from pipeline.maps.raster import Lattice, rasterise_tile
-from pipeline.store import layout
-from pipeline.store.atomic import tmp_dir, write_text
+from capsprep.pipeline import __version__
+from capsprep.pipeline.errors import CapsprepError, located
+from capsprep.pipeline.geometry import inside_canvas
+from capsprep.pipeline.maps import tiles
+from capsprep.pipeline.maps.mapindex import layer_polygons, map_canvas, polygon_rings
+from capsprep.pipeline.maps.raster import Lattice, rasterise_tile
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.atomic import tmp_dir, write_text
 
 # Bumped whenever the raster convention or the build changes: old caches then miss and are rebuilt.
 CACHE_VERSION = 2  # 2: compressed tiles (1: a raw memory-mapped .store, ~300x the size)
@@ -195,7 +195,7 @@ def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float) -> N
 def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src: Path, progress: bool,
              open_map) -> dict:
     if open_map is None:
-        from pipeline.devkit.door import open_map
+        from capsprep.pipeline.devkit.door import open_map
     t0 = time.perf_counter()
     store, side = _paths(cache, name, key)
     cache.mkdir(parents=True, exist_ok=True)

@@ -12,8 +12,8 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
 
-from pipeline.errors import CapsprepError
-from pipeline.geometry import MAX_MAP_M, inside_canvas
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import MAX_MAP_M, inside_canvas
 
 
 @dataclass

@@ -9,11 +9,11 @@ import time
 
 import numpy as np
 
-from pipeline.devkit import door
-from pipeline.errors import CapsprepError
-from pipeline.splits import check_split
-from pipeline.store import dataset, layout, parquet
-from pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
+from capsprep.pipeline.devkit import door
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.splits import check_split
+from capsprep.pipeline.store import dataset, layout, parquet
+from capsprep.pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
 
 
 def _predict(model, name: str, entry: str) -> np.ndarray:

@@ -23,14 +23,14 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-import schemas
-from pipeline import __version__
-from pipeline.config import InputRepresentationConfig
-from pipeline.errors import CapsprepError
-from pipeline.splits import check_split
-from pipeline.store import dataset, parquet, shard_stage, shards
-from pipeline.store.readers import open_store, read_rows
-from pipeline.store.shard_stage import Plan, ShardStage
+from capsprep import schemas
+from capsprep.pipeline import __version__
+from capsprep.pipeline.config import InputRepresentationConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.splits import check_split
+from capsprep.pipeline.store import dataset, parquet, shard_stage, shards
+from capsprep.pipeline.store.readers import open_store, read_rows
+from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("agent_state", "target", "origin", "issue", "raster")  # commit order: the images last
 _REP: dict = {}  # (dataroot, version, config) -> (InputRepresentation, PredictHelper), inherited by forks
@@ -53,7 +53,7 @@ def input_representation(dataroot, version: str, cfg: InputRepresentationConfig,
     from nuscenes.prediction.input_representation.combinators import Rasterizer
     from nuscenes.prediction.input_representation.interface import InputRepresentation
 
-    from pipeline.devkit import door
+    from capsprep.pipeline.devkit import door
 
     key = (str(Path(dataroot).resolve()), version, tuple(sorted(cfg.to_dict().items())), tuple(sorted(map_names)))
     if key not in _REP:

@@ -16,17 +16,17 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-import schemas
-from pipeline import __version__
-from pipeline.config import RenderConfig
-from pipeline.errors import CapsprepError
-from pipeline.maps import map_cache
-from pipeline.maps.mapcheck import MAP_ISSUES, map_issue
-from pipeline.maps.mapindex import build_map_index
-from pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
-from pipeline.store import cluster, dataset, layout, parquet, shard_stage, shards
-from pipeline.store.cluster import parse
-from pipeline.store.shard_stage import Plan, ShardStage
+from capsprep import schemas
+from capsprep.pipeline import __version__
+from capsprep.pipeline.config import RenderConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.maps import map_cache
+from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
+from capsprep.pipeline.maps.mapindex import build_map_index
+from capsprep.pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
+from capsprep.pipeline.store import cluster, dataset, layout, parquet, shard_stage, shards
+from capsprep.pipeline.store.cluster import parse
+from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
 # map name -> (how it was loaded, MapRaster or MapIndex): loaded once per process, inherited by forks
@@ -40,7 +40,7 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
 
     Real map-expansion files are 50-150 MB and take the devkit seconds each, so say which and how long.
     """
-    from pipeline.devkit import door
+    from capsprep.pipeline.devkit import door
 
     how = (str(Path(dataroot).resolve()), cfg.map_layers, cfg.map_source, cfg.px_per_m,
            str(out) if cfg.map_source == "raster" else None)

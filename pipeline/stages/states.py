@@ -12,12 +12,12 @@ import time
 
 import numpy as np
 
-from pipeline.config import StatesConfig
-from pipeline.errors import CapsprepError
-from pipeline.geometry import unwrap_yaw
-from pipeline.splits import splits_of
-from pipeline.store import layout, parquet
-from pipeline.store.atomic import atomic_file
+from capsprep.pipeline.config import StatesConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import unwrap_yaw
+from capsprep.pipeline.splits import splits_of
+from capsprep.pipeline.store import layout, parquet
+from capsprep.pipeline.store.atomic import atomic_file
 
 
 def _backfill(x: np.ndarray) -> np.ndarray:

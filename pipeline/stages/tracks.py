@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import TracksConfig
-from pipeline.errors import CapsprepError
-from pipeline.geometry import MAX_MAP_M, unwrap_yaw
-from pipeline.splits import check_split
-from pipeline.store import dataset, layout, parquet
+from capsprep.pipeline.config import TracksConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import MAX_MAP_M, unwrap_yaw
+from capsprep.pipeline.splits import check_split
+from capsprep.pipeline.store import dataset, layout, parquet
 
 # Why an entry is skipped, each counted in the stage's summary. implausible_pose: beyond any city's map
 # (MAX_MAP_M) or faster than a car between two annotations; nonmonotonic_time: a step of dt <= 0 (a repeated
@@ -117,7 +117,7 @@ def _implausible(t_w: np.ndarray, xy_w: np.ndarray, step_dt: np.ndarray, step_m:
 
 def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
     """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
-    from pipeline.devkit import annindex, door  # the door loads nuscenes: only when the stage runs
+    from capsprep.pipeline.devkit import annindex, door  # the door loads nuscenes: only when the stage runs
 
     t0 = time.perf_counter()
     dataroot = Path(dataroot)

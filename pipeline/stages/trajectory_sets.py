@@ -25,10 +25,10 @@ import time
 
 import numpy as np
 
-from pipeline.geometry import to_agent
-from pipeline.store import layout
-from pipeline.store.atomic import write_bytes, write_text
-from pipeline.store.readers import open_store, read_rows
+from capsprep.pipeline.geometry import to_agent
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.atomic import write_bytes, write_text
+from capsprep.pipeline.store.readers import open_store, read_rows
 
 EPSILONS = (8.0, 4.0, 2.0)  # the CoverNet paper's (and the Dulian & Murray Table II's) sets
 

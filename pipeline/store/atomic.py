@@ -13,7 +13,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from pipeline.errors import located
+from capsprep.pipeline.errors import located
 
 
 def tmp_file(path: Path) -> Path:

@@ -15,8 +15,8 @@ import contextlib
 import logging
 from collections.abc import Callable, Iterator
 
-from pipeline.config import MAX_WORKERS
-from pipeline.errors import CapsprepError
+from capsprep.pipeline.config import MAX_WORKERS
+from capsprep.pipeline.errors import CapsprepError
 
 
 def parse(scheduler: str) -> tuple[str, str | int]:

@@ -11,9 +11,9 @@ import json
 import re
 from pathlib import Path
 
-from pipeline.errors import CapsprepError
-from pipeline.store import layout
-from pipeline.store.atomic import atomic_file
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.atomic import atomic_file
 
 
 def slug(dataroot, version: str) -> str:

@@ -18,7 +18,7 @@ import stat
 from collections.abc import Iterator
 from pathlib import Path
 
-from pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError
 
 
 def _open_lock(path: Path) -> int:

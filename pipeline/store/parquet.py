@@ -16,10 +16,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-import schemas
-from pipeline import __version__
-from pipeline.errors import CapsprepError
-from pipeline.store.atomic import atomic_file
+from capsprep import schemas
+from capsprep.pipeline import __version__
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.atomic import atomic_file
 
 META_KEY = b"capsprep"
 

@@ -15,9 +15,9 @@ import numpy as np
 import pandas as pd
 import zarr
 
-import schemas
-from pipeline.errors import CapsprepError
-from pipeline.store import layout, parquet, shards
+from capsprep import schemas
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import layout, parquet, shards
 
 BASELINE_MODELS = ("const_vel_heading", "physics_oracle")
 

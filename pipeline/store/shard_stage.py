@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zarr
 
-from pipeline.store import layout, parquet, shards
+from capsprep.pipeline.store import layout, parquet, shards
 
 
 @dataclass

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from pipeline.errors import CapsprepError, located
-from pipeline.store import parquet
+from capsprep.pipeline.errors import CapsprepError, located
+from capsprep.pipeline.store import parquet
 
 TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
 

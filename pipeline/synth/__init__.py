@@ -1,5 +1,5 @@
 """The embedded default: a small, realistic nuScenes-format dataroot that the real devkit loads."""
 
-from pipeline.synth.dataroot import write_dataroot
+from capsprep.pipeline.synth.dataroot import write_dataroot
 
 __all__ = ["write_dataroot"]

@@ -15,12 +15,12 @@ import cv2
 import numpy as np
 from nuscenes.utils.splits import create_splits_scenes, mini_train, mini_val
 
-from pipeline.config import SYNTH_MARKER, SynthConfig
-from pipeline.devkit.door import MAP_NAMES
-from pipeline.geometry import quaternion_from_yaw
-from pipeline.synth import sensors
-from pipeline.synth.roads import RoadNetwork, build_network, default_specs, lane_polygon, map_only_specs
-from pipeline.synth.traffic import (
+from capsprep.pipeline.config import SYNTH_MARKER, SynthConfig
+from capsprep.pipeline.devkit.door import MAP_NAMES
+from capsprep.pipeline.geometry import quaternion_from_yaw
+from capsprep.pipeline.synth import sensors
+from capsprep.pipeline.synth.roads import RoadNetwork, build_network, default_specs, lane_polygon, map_only_specs
+from capsprep.pipeline.synth.traffic import (
     Track,
     ghost_cars,
     parked_cars,

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from pyquaternion import Quaternion
 
-from pipeline.geometry import quaternion_from_yaw
+from capsprep.pipeline.geometry import quaternion_from_yaw
 
 CAMERA_SIZE = (1600, 900)  # width, height of every nuScenes camera image
 

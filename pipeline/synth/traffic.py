@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point
 
-from pipeline.synth.roads import RoadNetwork, SimLane
+from capsprep.pipeline.synth.roads import RoadNetwork, SimLane
 
 DT = 0.1
 A_MAX, B_COMF, A_LAT = 1.6, 2.2, 2.2  # m/s^2: IDM acceleration, comfortable braking, lateral bound

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CapsprepError
-from pipeline.store.atomic import save_figure
-from pipeline.store.readers import open_store, read_rows
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.atomic import save_figure
+from capsprep.pipeline.store.readers import open_store, read_rows
 
 
 def show_sample(out, split: str, row: int | None = None, token: str | None = None, png: Path | None = None) -> Path:

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-import schemas
-from pipeline.config import StatesConfig
-from pipeline.errors import CapsprepError
-from pipeline.store import layout, parquet
-from pipeline.store.readers import open_store, read_baselines, read_rows
+from capsprep import schemas
+from capsprep.pipeline.config import StatesConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import layout, parquet
+from capsprep.pipeline.store.readers import open_store, read_baselines, read_rows
 
 ABSURD_Z = 1e3  # a standardised state this far out is no outlier: the statistics do not fit the split
 ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])

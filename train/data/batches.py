@@ -1,6 +1,6 @@
 """The public loader: capsprep's stores as batches with named fields, for your own PyTorch model.
 
-    from train.data.batches import batches
+    from capsprep.train.data.batches import batches
 
     for b in batches("data/processed", "train", fields=("layers", "states", "target")):
         b.layers   # uint8 [B, T, 5, 64, 64]: road_segment, drivable_area, lane, walkway, agent; T = 5 steps
@@ -13,6 +13,11 @@ source="raster" reads the devkit's input representation (`capsprep input-represe
 [B, 3, H, W] and `b.states` [velocity, acceleration, heading change rate, yaw]. Every unflagged sample
 comes once per epoch, shuffled by (seed, epoch) and dealt over workers shard by shard, as the trainer
 reads them (`ShardStream`).
+
+`StoreDataset` is the same stream as a PyTorch `IterableDataset`, for a loop that makes its own DataLoader
+(Lightning, Accelerate): `DataLoader(ds, batch_size=32, collate_fn=StoreDataset.collate)` gives the same
+`Batch`es; `ds.set_epoch(e)` reshuffles; under torch.distributed each rank reads its own deal of the shards.
+`batches()` is exactly that DataLoader.
 """
 
 from __future__ import annotations
@@ -22,14 +27,16 @@ from dataclasses import fields as dataclass_fields
 
 import torch
 
-from pipeline.errors import CapsprepError
-from train.data.stream import ShardStream, load_split
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.data.stream import ShardStream, load_split
 
 FIELDS = ("layers", "raster", "states", "target")
 
 
 @dataclass
 class Batch:
+    """One batch with named fields; a field that was not asked for is None. `to(device)` moves them all."""
+
     rows: torch.Tensor
     states: torch.Tensor | None = None
     target: torch.Tensor | None = None
@@ -41,26 +48,8 @@ class Batch:
                         for f in dataclass_fields(self)})
 
 
-class _Collate:
-    """Stacks the stream's (row, pixels, states, target) items into a Batch of the chosen fields (a class,
-    not a closure, so that DataLoader workers can pickle it)."""
-
-    def __init__(self, chosen: tuple[str, ...], pixels: str):
-        self.chosen, self.pixels = chosen, pixels
-
-    def __call__(self, items) -> Batch:
-        rows, pix, states, target = zip(*items)
-        out = {"rows": torch.tensor(rows), "states": torch.stack(states), "target": torch.stack(target)}
-        if self.pixels in self.chosen:
-            out[self.pixels] = torch.stack(pix)
-        return Batch(**{k: v for k, v in out.items() if k == "rows" or k in self.chosen})
-
-
-def batches(out, split: str, fields=("layers", "states", "target"), batch_size: int = 32, shuffle: bool = True,
-            seed: int = 0, epoch: int = 0, workers: int = 0, source: str = "render",
-            include_flagged: bool = False) -> torch.utils.data.DataLoader:
-    """A DataLoader of `Batch`es over one split of the stores in `out` (what `make preprocess` wrote)."""
-    chosen = tuple(fields)
+def _pixels_of(source: str, chosen: tuple[str, ...]) -> str:
+    """The image field of a store ("layers" for ours, "raster" for the devkit's), after checking the choice."""
     unknown = sorted(set(chosen) - set(FIELDS))
     if unknown:
         raise CapsprepError(f"unknown field(s) {', '.join(unknown)}; the fields are {', '.join(FIELDS)}")
@@ -70,8 +59,59 @@ def batches(out, split: str, fields=("layers", "states", "target"), batch_size: 
     other = "raster" if pixels == "layers" else "layers"
     if other in chosen:
         raise CapsprepError(f"field {other!r} is not in the {source} store; its images are {pixels!r}")
-    stream = ShardStream(load_split(out, split, include_flagged, source), seed=seed, shuffle=shuffle,
-                         buffer=512 if shuffle else 0, images=pixels in chosen)
-    stream.set_epoch(epoch)
-    return torch.utils.data.DataLoader(stream, batch_size=batch_size, num_workers=workers,
-                                       collate_fn=_Collate(chosen, pixels))
+    return pixels
+
+
+def _ranks() -> tuple[int, int]:
+    """(rank, world size) of the torch.distributed group this process is in, (0, 1) outside one."""
+    import torch.distributed as dist
+
+    return (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+
+
+class StoreDataset(torch.utils.data.IterableDataset):
+    """One split of capsprep's stores as a PyTorch IterableDataset of samples with named fields (dicts of the
+    chosen fields and "rows"). Whole shards are read, dealt over ranks x DataLoader workers after a seeded
+    per-epoch permutation: every unflagged sample exactly once per epoch, whatever the worker count.
+
+    :param fields: what is read, of FIELDS; without "layers" (or "raster") no pixel is read.
+    :param ranks: (rank, world size); default: torch.distributed's group when one is initialised.
+    """
+
+    def __init__(self, out, split: str, fields=("layers", "states", "target"), shuffle: bool = True,
+                 seed: int = 0, source: str = "render", include_flagged: bool = False,
+                 ranks: tuple[int, int] | None = None):
+        self.fields = tuple(fields)
+        self.pixels = _pixels_of(source, self.fields)
+        self.stream = ShardStream(load_split(out, split, include_flagged, source), seed=seed, shuffle=shuffle,
+                                  buffer=512 if shuffle else 0, images=self.pixels in self.fields,
+                                  ranks=ranks or _ranks())
+
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch whose permutation the next iteration deals (call it before each epoch, as with a sampler)."""
+        self.stream.set_epoch(epoch)
+
+    def __len__(self) -> int:  # samples of the whole split, over every rank
+        return len(self.stream)
+
+    def __iter__(self):
+        for row, pix, states, target in self.stream:
+            item = {"rows": row, "states": states, "target": target, self.pixels: pix}
+            yield {k: v for k, v in item.items() if k == "rows" or k in self.fields}
+
+    @staticmethod
+    def collate(items: list[dict]) -> Batch:
+        """A list of samples -> one `Batch` (pass it as the DataLoader's collate_fn)."""
+        return Batch(**{k: torch.tensor([it[k] for it in items]) if k == "rows" else
+                        torch.stack([it[k] for it in items]) for k in items[0]})
+
+
+def batches(out, split: str, fields=("layers", "states", "target"), batch_size: int = 32, shuffle: bool = True,
+            seed: int = 0, epoch: int = 0, workers: int = 0, source: str = "render",
+            include_flagged: bool = False) -> torch.utils.data.DataLoader:
+    """A DataLoader of `Batch`es over one split of the stores in `out` (what `make preprocess` wrote): the
+    `StoreDataset` of the split at `epoch`, batched."""
+    ds = StoreDataset(out, split, fields, shuffle, seed, source, include_flagged)
+    ds.set_epoch(epoch)
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers,
+                                       collate_fn=StoreDataset.collate)

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CapsprepError
-from pipeline.splits import HOLDOUT, TRAINVAL, splits_of
-from pipeline.store import layout
-from train.data.stream import SplitData, load_split
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.splits import HOLDOUT, TRAINVAL, splits_of
+from capsprep.pipeline.store import layout
+from capsprep.train.data.stream import SplitData, load_split
 
 
 def dataset_splits(out):

@@ -16,12 +16,12 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from pipeline.config import StatesConfig
-from pipeline.errors import CapsprepError
-from pipeline.maps.raster import centre_index
-from pipeline.store import layout, readers
-from pipeline.store.readers import open_store, read_rows
-from train.data import augment as augment_module
+from capsprep.pipeline.config import StatesConfig
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.maps.raster import centre_index
+from capsprep.pipeline.store import layout, readers
+from capsprep.pipeline.store.readers import open_store, read_rows
+from capsprep.train.data import augment as augment_module
 
 
 @dataclass

@@ -27,12 +27,12 @@ from pathlib import Path
 
 import torch
 
-from pipeline.errors import CapsprepError
-from pipeline.splits import HOLDOUT
-from pipeline.store.atomic import write_bytes
-from pipeline.store.readers import current_store_id
-from train.config import config_from_dict
-from train.models.registry import get_model
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.splits import HOLDOUT
+from capsprep.pipeline.store.atomic import write_bytes
+from capsprep.pipeline.store.readers import current_store_id
+from capsprep.train.config import config_from_dict
+from capsprep.train.models.registry import get_model
 
 MAGIC = b"capsprep-checkpoint 1 "
 

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError
 
 
 @dataclass(frozen=True)

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.errors import CapsprepError
-from pipeline.store.atomic import write_text
-from train.config import TrainConfig
-from train.data.stream import ShardStream, loader
-from train.engine.distributed import World, gather, local_batch, wrap
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.atomic import write_text
+from capsprep.train.config import TrainConfig
+from capsprep.train.data.stream import ShardStream, loader
+from capsprep.train.engine.distributed import World, gather, local_batch, wrap
 
 
 def batch_loss(model, layers: torch.Tensor, states: torch.Tensor, target: torch.Tensor,

@@ -12,20 +12,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.errors import CapsprepError
-from pipeline.store.atomic import write_text
-from pipeline.store.readers import current_store_id
-from train.config import TrainConfig, config_from_dict
-from train.data.selection import resolve as resolve_splits
-from train.data.stream import ShardStream, SplitData
-from train.engine import checkpoint
-from train.engine.checkpoint import check_trained_stores
-from train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
-from train.engine.epoch import batch_loss, param_groups, train_one_epoch
-from train.engine.health import dead_reason, format_health, health_batch, measure, no_gradient
-from train.engine.inference import predict, raw_states_of, targets_of
-from train.metrics import ade_fde
-from train.models.registry import check_layers, get_model, reads_images, starts_at_constant_velocity, store_of
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store.readers import current_store_id
+from capsprep.train.config import TrainConfig, config_from_dict
+from capsprep.train.data.selection import resolve as resolve_splits
+from capsprep.train.data.stream import ShardStream, SplitData
+from capsprep.train.engine import checkpoint
+from capsprep.train.engine.checkpoint import check_trained_stores
+from capsprep.train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
+from capsprep.train.engine.epoch import batch_loss, param_groups, train_one_epoch
+from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure, no_gradient
+from capsprep.train.engine.inference import predict, raw_states_of, targets_of
+from capsprep.train.metrics import ade_fde
+from capsprep.train.models.registry import check_layers, get_model, reads_images, starts_at_constant_velocity, store_of
 
 
 def _subset(data: SplitData, n: int | None, seed: int, fraction: float = 1.0) -> np.ndarray:

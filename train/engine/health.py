@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from train.data.stream import ShardStream, SplitData, loader
+from capsprep.train.data.stream import ShardStream, SplitData, loader
 
 # Dead means no signal at all, not a weak one: the broken routing gives |z| spread ~1e-17 and a
 # map effect of exactly 0 m, a live network at init ~1e-2 and a few mm. Thresholds sit far from both.

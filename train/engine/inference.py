@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pipeline.store.readers import read_rows
-from train.data.stream import ShardStream, SplitData, loader
+from capsprep.pipeline.store.readers import read_rows
+from capsprep.train.data.stream import ShardStream, SplitData, loader
 
 
 @torch.no_grad()

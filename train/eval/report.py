@@ -7,16 +7,16 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CapsprepError
-from pipeline.geometry import to_agent
-from pipeline.store.atomic import save_figure, write_text
-from pipeline.store.readers import read_baselines
-from train.data.selection import check_report_split, dataset_splits, run_record
-from train.data.stream import ShardStream, load_split
-from train.engine.checkpoint import load_model
-from train.engine.inference import predict, predict_modes, targets_of
-from train.metrics import HORIZONS_S, ade_fde
-from train.models.registry import check_layers, reads_images, store_of
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.geometry import to_agent
+from capsprep.pipeline.store.atomic import save_figure, write_text
+from capsprep.pipeline.store.readers import read_baselines
+from capsprep.train.data.selection import check_report_split, dataset_splits, run_record
+from capsprep.train.data.stream import ShardStream, load_split
+from capsprep.train.engine.checkpoint import load_model
+from capsprep.train.engine.inference import predict, predict_modes, targets_of
+from capsprep.train.metrics import HORIZONS_S, ade_fde
+from capsprep.train.models.registry import check_layers, reads_images, store_of
 
 NAMES = {"capsule": "Capsule (ours)", "states": "States only (no map)", "resnet50": "ResNet-50 encoder",
          "mtp": "MTP (devkit)", "covernet": "CoverNet (devkit)", "const_vel_heading": "Const. vel. & heading",

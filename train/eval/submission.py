@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.store.atomic import write_text
-from pipeline.store.readers import read_baselines
-from train.eval.report import run_predictions
+from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store.readers import read_baselines
+from capsprep.train.eval.report import run_predictions
 
 
 def records(index, rows: np.ndarray, offsets: np.ndarray, probs: np.ndarray | None = None) -> list[dict]:

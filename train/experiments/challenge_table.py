@@ -14,10 +14,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pipeline.devkit.challenge import Scorer, metrics_path, metrics_table
-from pipeline.errors import CapsprepError
-from pipeline.store.atomic import write_text
-from train.experiments.tables import BASELINES, CHALLENGE_TABLES, PAPER_6S
+from capsprep.pipeline.devkit.challenge import Scorer, metrics_path, metrics_table
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.atomic import write_text
+from capsprep.train.experiments.tables import BASELINES, CHALLENGE_TABLES, PAPER_6S
 
 COLUMNS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MissRate_2_5",
            "MissRate_2_10", "OffRoadRate")

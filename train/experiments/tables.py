@@ -24,20 +24,20 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import CapsprepError
-from pipeline.store import layout
-from pipeline.store.atomic import write_text
-from pipeline.store.lock import output_lock
-from pipeline.store.readers import load_set, read_baselines
-from train.config import PROFILES, config_from_dict
-from train.data.selection import dataset_splits
-from train.data.stream import load_split
-from train.engine.fit import fit
-from train.engine.inference import most_likely, targets_of
-from train.eval.report import plot_horizons, run_predictions
-from train.eval.submission import records, submission_path
-from train.metrics import HORIZONS_S, ade_fde
-from train.models.registry import get_model, parameter_counts, store_of, uses_trajectory_set
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store.lock import output_lock
+from capsprep.pipeline.store.readers import load_set, read_baselines
+from capsprep.train.config import PROFILES, config_from_dict
+from capsprep.train.data.selection import dataset_splits
+from capsprep.train.data.stream import load_split
+from capsprep.train.engine.fit import fit
+from capsprep.train.engine.inference import most_likely, targets_of
+from capsprep.train.eval.report import plot_horizons, run_predictions
+from capsprep.train.eval.submission import records, submission_path
+from capsprep.train.metrics import HORIZONS_S, ade_fde
+from capsprep.train.models.registry import get_model, parameter_counts, store_of, uses_trajectory_set
 
 BASELINES = {"const_vel_heading": "Const. vel. & heading (devkit)", "physics_oracle": "Physics oracle (devkit)"}
 

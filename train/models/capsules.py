@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from train.config import ROUTINGS
+from capsprep.train.config import ROUTINGS
 
 MAXMIN_LOW = 0.01  # Zhao et al.'s lower bound: a disagreeing input keeps a little weight
 

@@ -19,9 +19,9 @@ import warnings
 import torch
 from torch import nn
 
-from pipeline.errors import CapsprepError
-from pipeline.store.readers import load_set
-from train.models.frame import rotate_xy
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.readers import load_set
+from capsprep.train.models.frame import rotate_xy
 
 # MTPLoss takes float() of a tensor that requires grad (the devkit's code, as it is): PyTorch warns on every batch.
 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True to a scalar")

@@ -12,10 +12,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from train.config import ModelConfig
-from train.models.capsules import RoutingCapsules, squash
-from train.models.frame import agent_states, heading_up, rotate_xy
-from train.models.modes import loss_fn, multimodal_loss
+from capsprep.train.config import ModelConfig
+from capsprep.train.models.capsules import RoutingCapsules, squash
+from capsprep.train.models.frame import agent_states, heading_up, rotate_xy
+from capsprep.train.models.modes import loss_fn, multimodal_loss
 
 
 class PrimaryCapsules(nn.Module):
@@ -278,7 +278,7 @@ class ResNetPredictor(MapPredictor):
     """Table I's ResNet-50_1 / ResNet-50_rho: z_t from ResNet-50 on the 5 layers, then Linear(2048 -> 128)."""
 
     def __init__(self, cfg: ModelConfig = ModelConfig(name="resnet50")):
-        from train.models.resnet import ResNetEncoder
+        from capsprep.train.models.resnet import ResNetEncoder
 
         super().__init__(cfg, ResNetEncoder(cfg.layers, cfg.hidden))
 

@@ -6,15 +6,15 @@ from __future__ import annotations
 
 from torch import nn
 
-from pipeline.errors import CapsprepError
-from train.config import MODEL_NAMES, ModelConfig
-from train.models.predictors import CapsulePredictor, ResNetPredictor, StatesPredictor
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.config import MODEL_NAMES, ModelConfig
+from capsprep.train.models.predictors import CapsulePredictor, ResNetPredictor, StatesPredictor
 
 
 def _devkit(name: str, uses_set: bool = False):
     """The devkit's models load the devkit only when built; their protocol attributes are known before."""
     def build(cfg: ModelConfig):
-        from train.models import devkit_models
+        from capsprep.train.models import devkit_models
 
         return getattr(devkit_models, name)(cfg)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError
 
 TORCHVISION_HINT = "pip install torch==2.14.1 torchvision==0.29.1 (the pair the project pins; `make install`)"
 
