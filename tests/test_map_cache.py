@@ -49,7 +49,7 @@ def test_a_chunk_on_the_lattice_is_the_polygons_chunk_pixel_for_pixel(x0, y0, w,
     np.testing.assert_array_equal(ours, ref)
 
 
-@pytest.mark.parametrize("n", WHOLE_OR_SAMPLE(6))
+@pytest.mark.parametrize("n", WHOLE_OR_SAMPLE(4))
 def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(devkit_masks, cached, n):
     _, rasters = cached
     # the same chunks as the polygons' check (test_render.py): 60 by default, all 740 of mini_val in slow

@@ -56,7 +56,9 @@ def test_the_plain_softmax_over_inputs_is_caught_as_dead(batch):
     assert "does not vary" in dead_reason(h)
 
 
-MAP_MODELS = [("capsule", "all"), ("capsule", "last"), ("resnet50", "all"), ("resnet50", "last")]
+# ResNet-50 over every step is the costly one: behind slow (its last-step twin checks the same blocks in make test)
+MAP_MODELS = [("capsule", "all"), ("capsule", "last"), pytest.param("resnet50", "all", marks=pytest.mark.slow),
+              ("resnet50", "last")]
 
 
 @pytest.mark.parametrize("name, maps_of", MAP_MODELS)
@@ -76,7 +78,7 @@ def test_measuring_health_leaves_batch_norm_statistics_untouched(few):
     assert all(torch.equal(before[k], v) for k, v in model.named_buffers())  # the val batch teaches nothing
 
 
-@pytest.mark.parametrize("name", ["capsule", "resnet50"])
+@pytest.mark.parametrize("name", ["capsule", pytest.param("resnet50", marks=pytest.mark.slow)])
 def test_each_input_moves_the_prediction(name, few):
     layers, states, _ = few
     torch.manual_seed(0)

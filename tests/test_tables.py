@@ -50,6 +50,7 @@ def test_table_two_rows_read_the_raster_unaugmented_and_covernet_takes_its_set(t
     assert cov.model.trajectory_set == str(path.resolve()) and cov.model.epsilon == 4.0
 
 
+@pytest.mark.slow  # every row trained and scored once; the rows, their configs and the markdown are tested in make test
 def test_tables_write_both_files_with_the_right_rows_and_a_second_run_is_a_no_op(stores, tmp_path, monkeypatch):
     res = run_tables(stores, tmp_path / "runs", tmp_path / "tables", TINY, progress=False)
     doc = json.loads((tmp_path / "tables" / "table1.json").read_text())

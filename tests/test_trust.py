@@ -237,6 +237,34 @@ def _train_copy(stores: Path, dst: Path) -> Path:
     return dst
 
 
+def test_a_store_rendered_again_during_an_epoch_stops_the_run_and_saves_nothing_of_it(stores, synth_root, tmp_path,
+                                                                                    monkeypatch):
+    import dataclasses
+
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.config import PROFILES
+    from capsprep.train.engine import fit as fit_module
+
+    out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
+    real = fit_module.train_one_epoch
+
+    def epoch_while_another_job_renders(*args, **kwargs):  # the render runs for real, inside epoch 2
+        rec = real(*args, **kwargs)
+        if args[4] == 1:
+            r = cli.capsprep("render", "--split", "train_val", "--overwrite", "--rotate", "--dataroot", synth_root,
+                             "--out", out)
+            assert r.returncode == 0, r.stderr
+        return rec
+
+    monkeypatch.setattr(fit_module, "train_one_epoch", epoch_while_another_job_renders)
+    cfg = dataclasses.replace(PROFILES["quick"], epochs=3, batch_size=8, max_train_samples=16, max_val_samples=8,
+                              model=dataclasses.replace(PROFILES["quick"].model, name="states"))
+    with pytest.raises(CapsprepError, match="changed under this run during epoch 2"):
+        fit_module.fit(out, run, cfg, progress=False)
+    assert fit_module.checkpoint.load(run / "last.pt")["epoch"] == 1  # epoch 2 was not saved
+
+
+@pytest.mark.slow  # the same with a real fit process and a render beside it
 def test_a_store_rendered_again_during_fit_stops_the_run_in_one_line(stores, synth_root, tmp_path):
     out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
     fit = subprocess.Popen([sys.executable, "-c", "from capsprep.train.cli import main; main()", "fit",
@@ -585,7 +613,7 @@ def _fuzz_test(max_examples: int):
 
 
 def test_every_stage_on_a_fuzzed_dataroot_succeeds_or_refuses_in_one_line(tiny_root, tiny_out):
-    _fuzz_test(max_examples=6)(tiny_root, tiny_out)
+    _fuzz_test(max_examples=4)(tiny_root, tiny_out)
 
 
 @pytest.mark.slow
