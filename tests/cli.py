@@ -18,7 +18,8 @@ class Result:
 
 
 def run(main, *args: str) -> Result:
-    """`main(args)` (pipeline.cli.main or train.cli.main) as the shell runs it: its exit status and output."""
+    """`main(args)` (capsprep.pipeline.cli.main or capsprep.train.cli.main) as the shell runs it: its exit status
+    and output."""
     out, err = io.StringIO(), io.StringIO()
     handler = signal.getsignal(signal.SIGTERM)  # run_cli installs its own: this process keeps pytest's
     try:
