@@ -48,7 +48,7 @@ class MapRaster:
     lattice: Lattice
     canvas: tuple[float, float]  # map extent (width, height) in metres, from canvas_edge
     pixels: tiles.TiledLayers  # [rows, cols] slices give [h, w, L] uint8 windows
-    dropped: dict = None  # layer -> [count, area m^2] of the invalid polygons left out
+    dropped: dict | None = None  # layer -> [count, area m^2] of the invalid polygons left out
 
     def inside_extent(self, xy: np.ndarray) -> np.ndarray:
         return inside_canvas(xy, self.canvas)

@@ -27,7 +27,7 @@ class MapIndex:
     name: str
     layers: dict[str, LayerIndex]
     canvas: tuple[float, float]  # map extent (width, height) in metres, from canvas_edge
-    dropped: dict = None  # layer -> [count, area m^2] of the invalid polygons left out
+    dropped: dict | None = None  # layer -> [count, area m^2] of the invalid polygons left out
 
     def query(self, layer: str, centre: tuple[float, float], half: float) -> list[list[np.ndarray]]:
         li = self.layers[layer]
