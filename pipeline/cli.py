@@ -20,6 +20,7 @@ from capsprep.pipeline.config import (
     MAX_WORKERS,
     SPLITS,
     SYNTH_MARKER,
+    StatesConfig,
     SynthConfig,
 )
 from capsprep.pipeline.errors import CapsprepError, run_cli
@@ -194,8 +195,6 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
     click.echo(f"  standardised with the statistics of {res['stats_split']} "
                f"({out}/states/stats-{res['stats_split']}.json)")
     if res["unscaled"]:
-        from capsprep.pipeline.config import StatesConfig
-
         click.echo(f"  {', '.join(res['unscaled'])}: no spread on {res['stats_split']} (std below "
                    f"{StatesConfig().std_floor:g}): left unscaled (divided by 1)")
 

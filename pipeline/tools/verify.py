@@ -49,13 +49,12 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
 
 def check_store(grp, index, split: str, root: Path) -> list[str]:
     """Every shard of every array decodes with its checksums; the index describes the store (folder
-    `root`), which holds nothing but its arrays."""
+    `root`), which holds nothing but its arrays. `grp` and `index` come from open_store, which checked them
+    against the schema (dtypes, shapes, the index's length)."""
     problems = []
     n, s = int(grp.attrs["n"]), int(grp.attrs["shard_samples"])
     arrays = {}
-    for name in ARRAYS:
-        if grp[name].shape[0] != n:
-            problems.append(f"{grp.store_path}: array {name} has {grp[name].shape[0]} rows, the store says {n}")
+    for name in ARRAYS:  # dtypes, shapes and the index length were checked by open_store (schemas/)
         parts = []
         for lo in range(0, n, s):
             try:
@@ -71,9 +70,6 @@ def check_store(grp, index, split: str, root: Path) -> list[str]:
     if stray:
         problems.append(f"{root} holds files that are not the store's: {', '.join(stray)} (a dead worker's "
                         f"temporaries): delete them, or {redo}")
-    if len(index) != n:
-        problems.append(f"the index has {len(index)} rows, the store {n}: {redo}")
-        return problems
     if not np.array_equal(index.row.to_numpy(), np.arange(n)) or \
             not np.array_equal(index.shard.to_numpy(), np.arange(n) // s):
         problems.append(f"the index rows / shards do not count 0..{n - 1}: {redo}")
