@@ -25,6 +25,7 @@ import zarr
 
 from capsprep.pipeline.errors import CapsprepError, located
 from capsprep.pipeline.store import parquet
+from capsprep.pipeline.store.atomic import tmp_dir
 
 TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
 
@@ -166,7 +167,7 @@ def swap_in(partial: Path, final: Path, tmp_index: Path, index: Path) -> None:
     remove_leftovers(partial)
     old = None
     if final.exists():
-        old = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}.old-"))  # empty: final renames onto it
+        old = tmp_dir(final, "old")  # empty: final renames onto it
         os.replace(final, old)
     os.replace(partial, final)
     # A kill here leaves the new store beside the old index: `check_final` sees their store_ids differ
