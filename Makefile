@@ -34,7 +34,7 @@ export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
 export CAPSPREP_VERSION := $(VERSION)
 export CAPSPREP_OUT := $(abspath $(OUT))
 
-.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench bench-peers ablate lint clean
+.PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench bench-scale bench-peers ablate lint clean
 
 install: $(STAMP)
 $(STAMP): pyproject.toml
@@ -53,8 +53,11 @@ synth: | $(STAMP)
 	@echo "dataroot $(DATAROOT) ($(VERSION)): no synth; outputs in $(OUT), runs in $(RUN)"
 endif
 
+# The plan first (`capsprep plan`: each stage's entries, disk, memory and time, measured on a sample), which
+# refuses to start when OUT's disk has less free than the run needs.
 preprocess: synth
 	@$(BIN)/capsprep splits --version $(VERSION) > /dev/null
+	@$(BIN)/capsprep plan --workers 2 --require-disk
 	@for s in $(SPLITS); do $(BIN)/capsprep tracks --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep states --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep render --split $$s --workers 2 || exit 1; done
@@ -109,6 +112,13 @@ test-slow: $(STAMP)
 
 bench: preprocess
 	$(BIN)/python -m bench.run
+
+# How each stage's time, memory and disk grow with the data (bench/growth.py): synth --full at each size,
+# every stage in its own process, the plan checked against the run. Not part of `make test`; ~45 min on 2 cores.
+SCALE_SIZES ?= 60,240,850
+SCALE_WORK ?= data/bench-scale
+bench-scale: $(STAMP)
+	$(BIN)/python -m bench.growth --sizes $(SCALE_SIZES) --work $(SCALE_WORK)
 
 # capsprep beside trajdata 1.4.0 (bench/peers.py), which lives in its own venv with its own pins
 # (numpy < 2, zarr 2): never in the project's. Not part of `make test`.

@@ -92,24 +92,30 @@ def cli() -> None:
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path), default=EMBEDDED_DATAROOT)
 @click.option("--seed", type=click.IntRange(min=0), default=SynthConfig.seed, show_default=True)
-@click.option("--scenes", type=click.IntRange(min=3, max=850), default=SynthConfig.scenes, show_default=True,
-              help="Number of 20 s scenes (>= 3 so that every split gets one).")
+@click.option("--scenes", type=click.IntRange(min=3, max=SynthConfig.FULL_SCENES), default=None,
+              help=f"Number of 20 s scenes (>= 3 so that every split gets one)  [default: {SynthConfig.scenes}; "
+                   f"{SynthConfig.FULL_SCENES} with --full]")
 @click.option("--city", is_flag=True, help="Make boston-seaport a city-sized grid (thousands of lanes).")
+@click.option("--full", is_flag=True, help="v1.0-trainval's size: all four maps city-sized (40-85 MB each) and driven "
+                                           "on in its shares, and all 850 trainval scenes (nuScenes' 500 train / 200 "
+                                           "train_val / 150 val) unless --scenes says fewer.")
 @click.option("--mini", is_flag=True, help="Write v1.0-mini as nuScenes ships it: the 10 mini scenes, whose "
                                            "prediction split has only mini_train and mini_val (ignores --scenes).")
 @click.option("--overwrite", is_flag=True, help="Replace an embedded dataroot that synth wrote before (never another "
                                                 "folder: OUT must be empty, missing or hold SYNTH.json).")
-def synth(out: Path, seed: int, scenes: int, city: bool, mini: bool, overwrite: bool) -> None:
+def synth(out: Path, seed: int, scenes: int | None, city: bool, full: bool, mini: bool, overwrite: bool) -> None:
     """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
-    from tqdm import tqdm
-
+    from capsprep.pipeline.progress import bar as progress_bar
     from capsprep.pipeline.store.atomic import atomic_dir
     from capsprep.pipeline.synth import write_dataroot
 
     _check_synth_target(out, overwrite)
-    cfg = SynthConfig(seed=seed, scenes=10 if mini else scenes, city=city, mini=mini)
+    if full and mini:
+        raise CapsprepError("--full and --mini: choose one (the full trainval, or the mini download)")
+    scenes = 10 if mini else scenes or (SynthConfig.FULL_SCENES if full else SynthConfig.scenes)
+    cfg = SynthConfig(seed=seed, scenes=scenes, city=city or full, four_cities=full, mini=mini)
     t0 = time.perf_counter()
-    with tqdm(total=cfg.scenes, desc="synth scenes", unit="scene", disable=None) as bar, \
+    with progress_bar(cfg.scenes, "synth scenes", "scene") as bar, \
             atomic_dir(out, overwrite=True) as tmp:
         summary = write_dataroot(tmp, cfg, progress=bar.update)
     dt = time.perf_counter() - t0
@@ -145,6 +151,32 @@ def splits_cmd(version: str, role: str) -> None:
 
     vs = splits_of(version)
     click.echo(" ".join(vs.own) if role == "own" else getattr(vs, role))
+
+
+@cli.command()
+@common_options
+@click.option("--split", "split_names", type=click.Choice(SPLITS), multiple=True,
+              help="A split to plan (repeatable; default: the ones make preprocess processes).")
+@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=2, show_default=True,
+              help="Render workers, as the run will use them (make preprocess: 2).")
+@click.option("--json", "as_json", is_flag=True, help="One object per split and stage: split, stage, entries, "
+                                                      "disk_bytes, peak_rss_bytes, seconds, done.")
+@click.option("--require-disk", is_flag=True, help="Exit non-zero when the disk free at OUT is below the plan's need.")
+def plan(dataroot: Path, version: str, out: Path, split_names: tuple[str, ...], workers: int, as_json: bool,
+         require_disk: bool) -> None:
+    """What each stage of make preprocess will cost here (entries, disk, peak memory, time), measured on a
+    sample before anything is built."""
+    from capsprep.pipeline.config import RenderConfig
+    from capsprep.pipeline.splits import splits_of
+    from capsprep.pipeline.tools import plan as planner
+
+    names = list(split_names) or list(splits_of(version).own)
+    result = planner.plan(dataroot, version, out, names, workers, RenderConfig().shard_samples)
+    free, need = planner.free_bytes(out), sum(c.disk_bytes for c in result["costs"])
+    click.echo(planner.to_json(result["costs"]) if as_json else planner.format_plan(result, free, out))
+    problem = planner.disk_problem(need, free, out)
+    if require_disk and problem:
+        raise CapsprepError(problem)
 
 
 def _print_stage(name: str, summary: dict) -> None:

@@ -6,6 +6,7 @@ import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -30,6 +31,8 @@ class SynthConfig:
 
     seed: int = 0
     scenes: int = 60  # 10 real mini scene names + 3:1:1 train / train_val / val
+    # every v1.0-trainval scene: the devkit's 500 train / 200 train_val / 150 val
+    FULL_SCENES: ClassVar[int] = 850
     samples_per_scene: int = 40  # 20 s at 2 Hz, as in nuScenes
     vehicles_per_scene: int = 22
     pedestrians_per_scene: int = 6
@@ -37,6 +40,11 @@ class SynthConfig:
     ghost_every: int = 4  # about one scene in k gets a car on unmapped ground (broken-map filter work)
     entry_stride: int = 2  # challenge entries every k-th eligible sample of a track
     city: bool = False  # boston-seaport becomes a city-sized grid (thousands of lanes)
+    # All four maps city-sized and driven on, in v1.0-trainval's shares (`synth --full`: with its 850 scenes).
+    four_cities: bool = False
+    # On city-sized maps the cars spread over more road and drive out of the ego's range: this many instead
+    # of vehicles_per_scene keep v1.0-trainval's ~64 challenge entries per scene (32k train in 500 scenes).
+    city_vehicles_per_scene: int = 40
     mini: bool = False  # write v1.0-mini as the download has it: the 10 mini scenes, mini splits only
     lane_width: float = 3.5
     lanes_per_direction: int = 2

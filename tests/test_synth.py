@@ -175,3 +175,43 @@ def test_city_sized_map_has_thousands_of_lane_records(tmp_path):
     write_dataroot(tmp_path, SynthConfig(scenes=3, city=True))
     m = json.loads((tmp_path / "maps" / "expansion" / "boston-seaport.json").read_text())
     assert len(m["lane"]) + len(m["lane_connector"]) > 5000
+
+
+def test_the_full_preset_takes_every_trainval_scene_in_nuscenes_split_sizes():
+    from collections import Counter
+
+    from nuscenes.utils.splits import create_splits_scenes
+
+    from capsprep.pipeline.synth.dataroot import scene_names, split_of
+
+    names = scene_names(SynthConfig.FULL_SCENES)
+    splits = create_splits_scenes()
+    assert sorted(names) == sorted(splits["train"] + splits["val"])
+    per_split = Counter(s for n in names for s in split_of(n) if s in ("train", "train_val", "val"))
+    assert per_split == {"train": 500, "train_val": 200, "val": 150}
+
+
+def test_four_cities_drive_about_half_of_the_scenes_in_boston_as_trainval_does():
+    from collections import Counter
+
+    from capsprep.pipeline.synth.dataroot import _log_of
+
+    locs = Counter(_log_of(i, 4, True) // 2 for i in range(SynthConfig.FULL_SCENES))
+    assert locs[0] / SynthConfig.FULL_SCENES == pytest.approx(0.5, abs=0.01) and set(locs) == {0, 1, 2, 3}
+    assert [_log_of(i, 2, False) for i in range(4)] == [0, 2, 1, 3]  # the embedded default, as before
+
+
+@pytest.mark.slow
+@pytest.mark.dataset
+def test_the_full_preset_maps_are_city_sized_like_the_real_ones(tmp_path):
+    """Every map of --full has thousands of lane records and a 40-85 MB map-expansion file (real: 50-150 MB)."""
+    import json
+
+    write_dataroot(tmp_path, SynthConfig(scenes=3, city=True, four_cities=True))
+    for name in ("boston-seaport", "singapore-onenorth", "singapore-queenstown", "singapore-hollandvillage"):
+        path = tmp_path / "maps" / "expansion" / f"{name}.json"
+        m = json.loads(path.read_text())
+        assert len(m["lane"]) + len(m["lane_connector"]) > 2500, name
+        assert 40e6 < path.stat().st_size < 90e6, name
+    logs = json.loads((tmp_path / "v1.0-trainval" / "log.json").read_text())
+    assert len({lg["location"] for lg in logs}) == 4 and len({lg["date_captured"] for lg in logs}) == 4

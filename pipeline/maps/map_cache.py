@@ -129,22 +129,23 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
     trees = {layer: (shapely.STRtree(ps), [polygon_rings(p) for p in ps]) for layer, ps in polys.items()}
     out = tiles.create(store, lat.height, lat.width, len(layers))
     todo = [(r, c) for r in range(0, lat.height, TILE_PX) for c in range(0, lat.width, TILE_PX)]
-    from tqdm import tqdm
+    from capsprep.pipeline.progress import bar as progress_bar
 
-    for r0, c0 in tqdm(todo, desc=f"map raster {nmap.map_name}", unit="tile", disable=not progress or None,
-                       leave=False):
-        h, w = min(TILE_PX, lat.height - r0), min(TILE_PX, lat.width - c0)
-        x0, y1 = (lat.col0 + c0) / ppm, (lat.row0 - r0) / ppm
-        near = box(x0 - 1 / ppm, y1 - (TILE_PX + 1) / ppm, x0 + (TILE_PX + 1) / ppm, y1 + 1 / ppm)
-        block = None
-        for i, layer in enumerate(layers):
-            tree, rings = trees[layer]
-            hit = np.sort(tree.query(near))
-            if len(hit):
-                block = np.zeros((h, w, len(layers)), np.uint8) if block is None else block
-                block[:, :, i] = rasterise_tile([rings[k] for k in hit], lat, r0, c0, TILE_PX)[:h, :w]
-        if block is not None:  # an empty tile is never written: it reads as the fill value, 0
-            out[r0:r0 + h, c0:c0 + w] = block
+    with progress_bar(len(todo), f"map raster {nmap.map_name}", "tile", progress, leave=False) as tick:
+        for r0, c0 in todo:
+            h, w = min(TILE_PX, lat.height - r0), min(TILE_PX, lat.width - c0)
+            x0, y1 = (lat.col0 + c0) / ppm, (lat.row0 - r0) / ppm
+            near = box(x0 - 1 / ppm, y1 - (TILE_PX + 1) / ppm, x0 + (TILE_PX + 1) / ppm, y1 + 1 / ppm)
+            block = None
+            for i, layer in enumerate(layers):
+                tree, rings = trees[layer]
+                hit = np.sort(tree.query(near))
+                if len(hit):
+                    block = np.zeros((h, w, len(layers)), np.uint8) if block is None else block
+                    block[:, :, i] = rasterise_tile([rings[k] for k in hit], lat, r0, c0, TILE_PX)[:h, :w]
+            if block is not None:  # an empty tile is never written: it reads as the fill value, 0
+                out[r0:r0 + h, c0:c0 + w] = block
+            tick.update()
     return {"lattice": [lat.ppm, lat.col0, lat.row0, lat.height, lat.width], "canvas": list(canvas),
             "dropped": dropped}
 

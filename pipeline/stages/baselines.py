@@ -11,6 +11,7 @@ import numpy as np
 
 from capsprep.pipeline.devkit import door
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.progress import bar as progress_bar
 from capsprep.pipeline.splits import check_split
 from capsprep.pipeline.store import dataset, layout, parquet
 from capsprep.pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
@@ -35,7 +36,6 @@ def _predict(model, name: str, entry: str) -> np.ndarray:
 def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = False) -> dict:
     from nuscenes.prediction import PredictHelper
     from nuscenes.prediction.models.physics import ConstantVelocityHeading, PhysicsOracle
-    from tqdm import tqdm
 
 
     t0 = time.perf_counter()
@@ -53,9 +53,11 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     models = {"const_vel_heading": ConstantVelocityHeading(sec, helper), "physics_oracle": PhysicsOracle(sec, helper)}
     origin = read_rows(grp, "origin", 0, len(index))[:, :2]
     preds = {m: np.zeros((len(index), grp.attrs["dims"]["F"], 2)) for m in BASELINE_MODELS}
-    for k, entry in enumerate(tqdm(index.entry, desc=f"baselines {split}", unit="sample", disable=None)):
-        for name, model in models.items():
-            preds[name][k] = _predict(model, name, entry) - origin[k]
+    with progress_bar(len(index), f"baselines {split}", "sample") as tick:
+        for k, entry in enumerate(index.entry):
+            for name, model in models.items():
+                preds[name][k] = _predict(model, name, entry) - origin[k]
+            tick.update()
     parquet.write_table(path, "baselines", {"F": grp.attrs["dims"]["F"]},
                         {"entry": index.entry.tolist(), "row": index.row.to_numpy(), **preds},
                         {"stage": "baselines", "split": split, "store_id": store_id})

@@ -115,8 +115,10 @@ def _implausible(t_w: np.ndarray, xy_w: np.ndarray, step_dt: np.ndarray, step_m:
 
 # --- the thin shell: devkit in, Parquet out -------------------------------------------------------
 
-def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False) -> dict:
-    """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically."""
+def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overwrite: bool = False,
+               only: list[str] | None = None) -> dict:
+    """Stage 1 for one split. Returns a summary; writes tracks/<split>.parquet atomically. `only`: these of the
+    split's entries, in the split's order (`capsprep plan` measures the stages on a sample of a split)."""
     from capsprep.pipeline.devkit import annindex, door  # the door loads nuscenes: only when the stage runs
 
     t0 = time.perf_counter()
@@ -124,9 +126,12 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     check_split(version, split)
     door.check_dataroot(dataroot, version)
     entries = door.challenge_entries(split, dataroot)
+    if only is not None:
+        wanted = set(only)
+        entries = [e for e in entries if e in wanted]
     dataset.claim(out, dataroot, version)
     path = layout.table(out, "tracks", split)
-    tables_hash, inputs_hash = _input_hashes(dataroot, version, split, cfg)
+    tables_hash, inputs_hash = _input_hashes(dataroot, version, split, cfg, only)
     if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     if not entries:
@@ -167,15 +172,17 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
             "elapsed": time.perf_counter() - t0}
 
 
-def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig) -> tuple[str, str]:
+def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig,
+                  only: list[str] | None = None) -> tuple[str, str]:
     """(the annotation tables' digest, which keys the annotation index cache; the stage's inputs digest,
     which also covers the prediction split, the split and the config)."""
     vdir = dataroot / version
     tables = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log", "category")]
     split_file = dataroot / "maps" / "prediction" / "prediction_scenes.json"
-    return (parquet.file_digest(*tables),
-            parquet.file_digest(*tables, split_file, extra={"split": split, "version": version,
-                                                           "config": cfg.to_dict()}))
+    tables_hash = parquet.file_digest(*tables)  # read once: trainval's tables are hundreds of MB
+    return tables_hash, parquet.file_digest(split_file, extra={"tables": tables_hash, "split": split,
+                                                               "version": version, "config": cfg.to_dict(),
+                                                               **({"only": only} if only is not None else {})})
 
 
 def _scene_lookups(nusc) -> tuple[dict, dict, dict]:

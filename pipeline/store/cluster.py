@@ -70,11 +70,12 @@ def run_tasks(client, fn: Callable, tasks: list, desc: str, progress: bool, tota
     (the same name for the same shard: the scheduler then never runs two of it at once)."""
     from distributed import as_completed
     from distributed.scheduler import KilledWorker
-    from tqdm import tqdm
+
+    from capsprep.pipeline.progress import bar as progress_bar
 
     futures = [client.submit(fn, t, key=key(t), pure=False) for t in tasks]
     results = []
-    with tqdm(total=total, desc=desc, unit="sample", disable=not progress or None) as bar:
+    with progress_bar(total, desc, "sample", progress) as bar:
         try:
             for fut in as_completed(futures):
                 try:

@@ -128,10 +128,10 @@ def _quiet_worker() -> None:
 def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool, total: int, size: Callable) -> list:
     """fn over tasks (forked workers when > 1, never more than tasks), with one progress bar of `total` samples
     (`size` of a result)."""
-    from tqdm import tqdm
+    from capsprep.pipeline.progress import bar as progress_bar
 
     results = []
-    with tqdm(total=total, desc=desc, unit="sample", disable=not progress or None) as bar:
+    with progress_bar(total, desc, "sample", progress) as bar:
         if workers > 1 and len(tasks) > 1:
             with mp.get_context("fork").Pool(min(workers, len(tasks)), initializer=_quiet_worker) as pool:
                 for res in pool.imap_unordered(fn, tasks):

@@ -41,7 +41,12 @@ CATEGORIES = ("vehicle.car", "vehicle.truck", "vehicle.bus.rigid", "human.pedest
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "pedestrian.moving")
 VISIBILITY = (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100"))
 SAMPLE_DT_US = 500_000
-LOG_EPOCH_US = (1531883530_449377, 1533151603_547590)  # 2018-07-18 (Boston), 2018-08-01 (Singapore)
+# 2018-07-18 (Boston), 2018-08-01, 2018-08-27, 2018-09-18 (Singapore): one capture day per location.
+LOG_EPOCH_US = (1531883530_449377, 1533151603_547590, 1535385092_648042, 1537295813_662460)
+# Where four cities' scenes drive, as v1.0-trainval shares them out (about half in Boston): an index
+# into `default_specs(four_cities=True)` for scene k, cycled.
+FULL_LOCATIONS = (0, 1, 0, 2, 0, 1, 0, 3)
+LOG_DAYS = ("2018-07-18", "2018-08-01", "2018-08-27", "2018-09-18")
 
 
 class Tokens:
@@ -78,7 +83,8 @@ def scene_names(n: int) -> list[str]:
     i = 0
     while len(names) < n:
         pool = pools[pattern[i % len(pattern)]]
-        names.append(pool.pop(0))
+        if pool:  # a split whose scenes are all used is passed over: 850 takes every trainval scene
+            names.append(pool.pop(0))
         i += 1
     return names
 
@@ -140,7 +146,8 @@ def _scene(tables: Tables, tok: Tokens, cfg: SynthConfig, idx: int, name: str, l
 def _traffic(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig,
              duration: float) -> tuple[Track, list[Track]]:
     """(ego, the other tracks): vehicles, pedestrians, parked cars and now and then a ghost car."""
-    vehicles, t_fine = simulate_vehicles(net, rng, cfg.vehicles_per_scene, duration)
+    n_cars = cfg.city_vehicles_per_scene if cfg.four_cities else cfg.vehicles_per_scene
+    vehicles, t_fine = simulate_vehicles(net, rng, n_cars, duration)
     ego = vehicles[0]
     tracks: list[Track] = vehicles[1:]
     tracks += simulate_pedestrians(net, rng, cfg.pedestrians_per_scene, t_fine, ego.xy[0])
@@ -373,18 +380,18 @@ def _dump(path: Path, obj) -> None:
 def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
     """Write the whole dataroot into `out` (an empty or new directory). Returns a size summary."""
     tok = Tokens([cfg.seed, 1])
-    specs = default_specs(cfg.city)
+    specs = default_specs(cfg.city, cfg.four_cities)
     nets = {s.name: build_network(s) for s in specs}
     tables = Tables()
     refs = _reference_records(tables, tok, cfg)
     logs = _logs_and_maps(tables, tok, specs)
     names = list(MINI_ORDER) if cfg.mini else scene_names(cfg.scenes)
     for idx, name in enumerate(names):
-        log = logs[(idx % len(specs)) * 2 + (idx // len(specs)) % 2]
+        log = logs[_log_of(idx, len(specs), cfg.four_cities)]
         _scene(tables, tok, cfg, idx, name, log, nets[log["location"]], refs)
         if progress is not None:
             progress(1)
-    nets.update({s.name: build_network(s) for s in map_only_specs()})
+    nets.update({s.name: build_network(s) for s in map_only_specs() if s.name not in nets})
     _write_files(out, cfg, tables, specs, nets)
 
     per_split: dict[str, int] = {}
@@ -398,6 +405,12 @@ def write_dataroot(out: Path, cfg: SynthConfig, progress=None) -> dict:
             "annotations": len(tables.t["sample_annotation"]), "entries_per_split": per_split,
             "scenes_per_split": scenes_per_split,
             "lanes": {n: len(net.lanes) for n, net in nets.items()}}
+
+
+def _log_of(idx: int, n_locations: int, four_cities: bool) -> int:
+    """Scene idx's log (two per location): locations in turn, or in v1.0-trainval's shares on four cities."""
+    cycle = FULL_LOCATIONS if four_cities else tuple(range(n_locations))
+    return cycle[idx % len(cycle)] * 2 + (idx // len(cycle)) % 2
 
 
 def _reference_records(tables: Tables, tok: Tokens, cfg: SynthConfig) -> dict[str, dict]:
@@ -424,9 +437,9 @@ def _logs_and_maps(tables: Tables, tok: Tokens, specs) -> list[dict]:
     for i, spec in enumerate(specs):
         for j in range(2):
             t = tok()
-            log = {"token": t, "logfile": f"n{'008' if i == 0 else '015'}-2018-0{7 + i}-{18 - 17 * i:02d}-synth-{j}",
-                   "vehicle": "n008" if i == 0 else "n015", "date_captured": f"2018-0{7 + i}-{18 - 17 * i:02d}",
-                   "location": spec.name}
+            day = LOG_DAYS[i]
+            log = {"token": t, "logfile": f"n{'008' if i == 0 else '015'}-{day}-synth-{j}",
+                   "vehicle": "n008" if i == 0 else "n015", "date_captured": day, "location": spec.name}
             tables.t["log"].append(log)
             logs.append({**log, "_epoch": LOG_EPOCH_US[i] + j * 3_600_000_000})
     for spec in specs:

@@ -401,17 +401,31 @@ def _holes(geom: Polygon | MultiPolygon) -> list[Polygon]:
     return sorted(holes, key=lambda h: (round(h.centroid.y, 3), round(h.centroid.x, 3)))
 
 
-def default_specs(city: bool = False) -> list[MapSpec]:
-    """The two locations the embedded scenes drive on (the other two maps: `map_only_specs`)."""
-    if city:
-        # ~16 x 16 junctions at 110 m: thousands of lane records, like the real nuScenes maps.
-        xs = tuple(100.0 + 110.0 * i for i in range(16))
-        boston = MapSpec("boston-seaport", xs, xs, (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 7, 40),
-                         bends=(0.0, 6.0, -4.0, 0.0, 5.0, -7.0, 3.0))
-    else:
-        boston = MapSpec("boston-seaport", (100.0, 280.0, 500.0), (100.0, 300.0, 480.0),
-                         (15.0, 25.0, 40.0, 60.0), carpark_blocks=(0, 3),
-                         bends=(10.0, -14.0, 0.0, 7.0, -9.0, 12.0, -6.0))
+def city_spec(name: str, junctions: int, corner_radii: tuple[float, float, float, float], drive_on_left: bool,
+              carpark_blocks: tuple[int, ...], bends: tuple[float, ...]) -> MapSpec:
+    """A city-sized grid: `junctions` x `junctions` nodes 110 m apart (thousands of lane records, and a
+    map-expansion file of 40-85 MB, like the real nuScenes maps)."""
+    xs = tuple(100.0 + 110.0 * i for i in range(junctions))
+    return MapSpec(name, xs, xs, corner_radii, drive_on_left=drive_on_left, carpark_blocks=carpark_blocks,
+                   bends=bends)
+
+
+def default_specs(city: bool = False, four_cities: bool = False) -> list[MapSpec]:
+    """The locations the embedded scenes drive on: two (the other two maps: `map_only_specs`), or with
+    `four_cities` all four, city-sized, as in v1.0-trainval."""
+    boston_city = city_spec("boston-seaport", 16, (15.0, 25.0, 40.0, 60.0), False, (0, 7, 40),
+                            (0.0, 6.0, -4.0, 0.0, 5.0, -7.0, 3.0))
+    if four_cities:
+        return [boston_city,
+                city_spec("singapore-onenorth", 14, (20.0, 50.0, 30.0, 35.0), True, (1, 20),
+                          (-8.0, 0.0, 12.0, -11.0, 6.0, 0.0, 9.0, -13.0)),
+                city_spec("singapore-queenstown", 13, (25.0, 20.0, 30.0, 40.0), True, (1, 30),
+                          (0.0, 8.0, -6.0, 4.0, 0.0, -9.0)),
+                city_spec("singapore-hollandvillage", 12, (20.0, 30.0, 25.0, 35.0), True, (2,),
+                          (6.0, -5.0, 0.0, 7.0, -3.0))]
+    boston = boston_city if city else MapSpec(
+        "boston-seaport", (100.0, 280.0, 500.0), (100.0, 300.0, 480.0), (15.0, 25.0, 40.0, 60.0),
+        carpark_blocks=(0, 3), bends=(10.0, -14.0, 0.0, 7.0, -9.0, 12.0, -6.0))
     onenorth = MapSpec("singapore-onenorth", (100.0, 250.0, 450.0), (100.0, 270.0, 430.0, 640.0),
                        (20.0, 50.0, 30.0, 35.0), drive_on_left=True, carpark_blocks=(1,),
                        bends=(-8.0, 0.0, 12.0, -11.0, 6.0, 0.0, 9.0, -13.0))

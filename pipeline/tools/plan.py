@@ -1,0 +1,341 @@
+"""`capsprep plan`: what each stage will cost on this machine, told before anything is built.
+
+For every split and stage of `make preprocess` (tracks, states, render): the entries, the bytes it
+adds to OUT, the peak memory of its process tree and its time. The entries come from the split file;
+the rest from a calibration: the three stages run for real, in a temporary folder, on two samples of
+one split (n1 and n2 entries, n1 < n2, each a few render shards per worker), in a fresh process per
+stage as `make preprocess` runs them. Two sizes separate what a run pays once (imports, the devkit's
+tables, building a map's raster) from what it pays per sample; the real run is then
+
+    seconds = imports + once + per_sample * samples        bytes = fixed + per_sample * samples
+
+A map cache is built once per map in OUT; the calibration builds the one its sample drives on and
+scales that to the others by the size of their map files. Memory: the tracks and states stages hold
+their split in memory (their calibrated peak plus what a sample adds, measured between the two
+sizes); render streams shards, so its peak is the calibrated one with the same workers, plus, in the
+split that draws the maps, what drawing them keeps (measured on one map, scaled by file size).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from capsprep.pipeline.errors import CapsprepError
+
+STAGES = ("tracks", "states", "render")
+CAL_SHARDS = (1, 3)  # render shards per worker in the two calibration samples
+
+
+@dataclass(frozen=True)
+class Cost:
+    """One split's stage, estimated (schemas: the `capsprep plan --json` objects)."""
+
+    split: str
+    stage: str
+    entries: int
+    disk_bytes: int
+    peak_rss_bytes: int
+    seconds: float
+    done: bool = False  # its output is already in OUT: the run skips it, and it needs no disk
+
+
+@dataclass(frozen=True)
+class Line:
+    """cost = fixed + per * n, from two measured points."""
+
+    fixed: float
+    per: float
+
+    @classmethod
+    def through(cls, n1: int, y1: float, n2: int, y2: float) -> Line:
+        per = max(0.0, (y2 - y1) / (n2 - n1)) if n2 > n1 else 0.0
+        return cls(max(0.0, y1 - per * n1), per)
+
+    def at(self, n: float) -> float:
+        return self.fixed + self.per * n
+
+
+def sample_sizes(entries: int, workers: int, shard_samples: int) -> tuple[int, int]:
+    """The two calibration sizes: CAL_SHARDS render shards per worker, no more than the split has."""
+    n1, n2 = (k * shard_samples * max(1, workers) for k in CAL_SHARDS)
+    return min(n1, max(1, entries // 3)), min(n2, entries)
+
+
+def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], map_bytes: dict[str, int],
+             done: dict[tuple[str, str], bool]) -> list[Cost]:
+    """The costs of every split in `entries`, in the order make preprocess runs them (pure: `cal` is the
+    calibration record). `maps_of[split]`: the maps its samples drive on; a map's raster is built by the
+    first split that needs it. `done[(split, stage)]`: its output is already in OUT."""
+    costs: list[Cost] = []
+    built: set[str] = set(cal.get("maps_cached", []))
+    keep = cal["kept"] / max(1, cal["n"][1])  # the share of entries tracks keeps (vehicles with history)
+    for stage in STAGES:
+        c = cal["stages"][stage]
+        t, b, m = Line(**c["seconds"]), Line(**c["bytes"]), Line(**c["rss"])
+        for i, (split, e) in enumerate(entries.items()):
+            n = e if stage == "tracks" else round(e * keep)
+            seconds = c["import_s"] + t.at(n)
+            if stage == "tracks":
+                seconds += c["load_s"] + (c["index_s"] if i == 0 else 0.0)
+            disk, rss = b.at(n), m.at(n)
+            if stage == "tracks" and i == 0:
+                disk += c["index_bytes"]
+            if stage == "render":
+                new = [x for x in maps_of.get(split, []) if x not in built]
+                built.update(new)
+                size = map_bytes.get(cal["map"], 1) or 1
+                seconds += c["map_build_s"] * sum(map_bytes.get(x, 0) for x in new) / size
+                disk += c["map_cache_bytes"] * sum(map_bytes.get(x, 0) for x in new) / size
+                # drawing a map's raster parses its JSON into the devkit's records, and the process keeps most
+                # of that memory after the build (the allocator's): the split that draws maps holds them all
+                rss += max(0.0, c["build_rss"] - rss) * sum(map_bytes.get(x, 0) for x in new) / size
+            is_done = done.get((split, stage), False)
+            costs.append(Cost(split, stage, e, 0 if is_done else round(disk), round(rss),
+                              0.0 if is_done else round(seconds, 1), is_done))
+    return costs
+
+
+# ---------------------------------------------------------------- the calibration (each stage in a fresh process)
+
+def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
+    """One stage's calibration in a spawned process: its imports timed, then `runs` in turn ("cold": sample A
+    with nothing cached, "a" and "b": samples A and B once caches are warm), each with the tree's peak RSS.
+    Sends a dict, or an error line."""
+    import os
+
+    import psutil
+
+    try:
+        t_start = psutil.Process().create_time()
+        from capsprep.pipeline.tools.peak_rss import PeakRSS
+
+        if stage == "tracks":
+            from capsprep.pipeline.config import TracksConfig
+            from capsprep.pipeline.devkit import door
+            from capsprep.pipeline.stages.tracks import run_tracks
+        elif stage == "states":
+            from capsprep.pipeline.config import StatesConfig
+            from capsprep.pipeline.stages.states import run_states
+        else:
+            from capsprep.pipeline.config import RenderConfig
+            from capsprep.pipeline.stages.render import run_render
+        res: dict = {"import_s": time.time() - t_start}
+        a, b = Path(args["a"]), Path(args["b"])
+        dataroot, version, split = Path(args["dataroot"]), args["version"], args["split"]
+
+        def run(out: Path) -> dict:
+            if stage == "tracks":
+                only = args["sample_a"] if out == a else args["sample_b"]
+                return run_tracks(dataroot, version, out, split, TracksConfig(), overwrite=True, only=only)
+            if stage == "states":
+                return run_states(out, split, StatesConfig(), overwrite=True, stats_split=split)
+            return run_render(dataroot, out, split, RenderConfig(), workers=args["workers"], overwrite=True,
+                              progress=False)
+
+        if stage == "tracks":
+            t = time.perf_counter()
+            door.open_nuscenes(dataroot, version)
+            res["load_s"] = time.perf_counter() - t
+        for name in runs:
+            out = b if name == "b" else a
+            if name == "b" and stage != "states":  # B starts from what A built: the index, the map rasters
+                cache = "cache" if stage == "tracks" else "map_cache"
+                shutil.copytree(a / cache, b / cache, dirs_exist_ok=True)
+            with PeakRSS(os.getpid()) as peak:
+                t = time.perf_counter()
+                run(out)
+                res[f"t_{name}"] = time.perf_counter() - t
+            res[f"rss_{name}"] = peak.peak
+        conn.send(res)
+    except CapsprepError as e:
+        conn.send({"error": str(e)})
+    except Exception as e:  # noqa: BLE001 - the parent turns it into one line
+        conn.send({"error": f"{stage} calibration failed: {type(e).__name__}: {e}"})
+    finally:
+        conn.close()
+
+
+def _run_child(stage: str, runs: tuple[str, ...], args: dict) -> dict:
+    ctx = mp.get_context("spawn")  # a fresh interpreter: the imports and memory a stage's own process has
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(stage, runs, args, child))
+    proc.start()
+    child.close()
+    try:
+        res = parent.recv()
+    except EOFError:
+        res = {"error": f"{stage} calibration ended without a result (exit {proc.exitcode})"}
+    proc.join()
+    if "error" in res:
+        raise CapsprepError(res["error"])
+    return res
+
+
+def _bytes_under(*paths: Path) -> int:
+    return sum(f.stat().st_size for p in paths if p.exists() for f in ([p] if p.is_file() else p.rglob("*"))
+               if f.is_file())
+
+
+def calibrate(dataroot: Path, version: str, split: str, sample: list[str], workers: int, shard_samples: int) -> dict:
+    """Runs tracks, states and render on two samples of `split` (prefixes of `sample`) in a temporary folder."""
+    from capsprep.pipeline.store import layout
+
+    n1, n2 = sample_sizes(len(sample), workers, shard_samples)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="capsprep-plan-") as tmp:
+        a, b = Path(tmp) / "a", Path(tmp) / "b"
+        args = {"dataroot": str(dataroot), "version": version, "split": split, "a": str(a), "b": str(b),
+                "sample_a": sample[:n1], "sample_b": sample[:n2], "workers": workers}
+        stages: dict[str, dict] = {}
+        rss: dict[str, tuple[int, int]] = {}
+        for stage in STAGES:
+            if stage == "render":  # a later split's render opens the rasters that the first one drew
+                r = {**_run_child(stage, ("cold",), args), **_run_child(stage, ("a", "b"), args)}
+            else:
+                r = _run_child(stage, ("cold", "a", "b"), args)
+            rss[stage] = (r["rss_a"], r["rss_b"])
+            cold_rss = r["rss_cold"]
+            if stage == "tracks":
+                import pyarrow.parquet as pq
+
+                na, nb = (pq.read_metadata(layout.table(o, "tracks", split)).num_rows for o in (a, b))
+            out_path = {"tracks": lambda o: layout.table(o, "tracks", split),
+                        "states": lambda o: layout.table(o, "states", split),
+                        "render": lambda o: layout.store(o, "render", split)}[stage]
+            index = [layout.store_index(o, "render", split) for o in (a, b)] if stage == "render" else [None, None]
+            size_a, size_b = (_bytes_under(out_path(o), *([i] if i else [])) for o, i in zip((a, b), index))
+            xa, xb = (n1, n2) if stage == "tracks" else (na, nb)
+            stages[stage] = {
+                "import_s": r["import_s"], "load_s": r.get("load_s", 0.0),
+                "seconds": dataclasses.asdict(Line.through(xa, r["t_a"], xb, r["t_b"])),
+                "bytes": dataclasses.asdict(Line.through(xa, size_a, xb, size_b)),
+                "rss": dataclasses.asdict(Line.through(xa, r["rss_a"], xb, r["rss_b"])),
+                "once_s": max(0.0, r["t_cold"] - r["t_a"])}
+        stages["tracks"]["index_s"] = stages["tracks"]["once_s"]
+        stages["tracks"]["index_bytes"] = _bytes_under(a / "cache")
+        stages["render"]["map_build_s"] = stages["render"]["once_s"]
+        stages["render"]["map_cache_bytes"] = _bytes_under(a / "map_cache")
+        # render streams: its memory is the shards in flight with these workers, whatever the split's size;
+        # drawing a map's raster takes more, once, in the split that draws it
+        stages["render"]["rss"] = {"fixed": max(rss["render"]), "per": 0.0}
+        stages["render"]["build_rss"] = cold_rss
+    return {"split": split, "n": [n1, n2], "kept": nb, "workers": workers, "stages": stages,
+            "seconds": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------- the shell: what to plan, and the plan
+
+def _scene_maps(dataroot: Path, version: str) -> dict[str, str]:
+    """scene name -> map location, from the scene and log tables alone (small even for trainval)."""
+    from capsprep.pipeline.devkit import door
+
+    logs = {lg["token"]: lg["location"] for lg in door.read_json(dataroot / version / "log.json", "log table")}
+    return {sc["name"]: logs.get(sc["log_token"], "") for sc in door.read_json(dataroot / version / "scene.json",
+                                                                                 "scene table")}
+
+
+def _split_scenes(dataroot: Path, version: str, split: str) -> dict[str, list[str]]:
+    """scene name -> its entries in `split`, in the split's order."""
+    from capsprep.pipeline.devkit import door
+
+    entries = set(door.challenge_entries(split, dataroot))
+    per_scene = door.read_json(dataroot / "maps" / "prediction" / "prediction_scenes.json", "prediction split file")
+    return {name: [e for e in es if e in entries] for name, es in per_scene.items() if any(e in entries for e in es)}
+
+
+def _done(out: Path, split: str, stage: str) -> bool:
+    from capsprep.pipeline.store import layout
+
+    if stage == "render":
+        return layout.store_index(out, "render", split).is_file() and layout.store(out, "render", split).is_dir()
+    return layout.table(out, stage, split).is_file()
+
+
+def plan(dataroot: Path, version: str, out: Path, splits: list[str], workers: int = 1,
+         shard_samples: int = 256) -> dict:
+    """The plan of make preprocess for `splits` (in that order): {"costs": [Cost], "calibration": {...} | None}."""
+    from capsprep.pipeline.devkit import door
+    from capsprep.pipeline.splits import check_split
+    from capsprep.pipeline.store import layout
+
+    door.check_dataroot(dataroot, version)
+    for s in splits:
+        check_split(version, s)
+    scene_map = _scene_maps(dataroot, version)
+    scenes = {s: _split_scenes(dataroot, version, s) for s in splits}
+    entries = {s: sum(len(v) for v in scenes[s].values()) for s in splits}
+    maps_of = {s: sorted({scene_map.get(n, "") for n in scenes[s]} - {""}) for s in splits}
+    map_bytes = {m: (dataroot / "maps" / "expansion" / f"{m}.json").stat().st_size
+                 for ms in maps_of.values() for m in ms if (dataroot / "maps" / "expansion" / f"{m}.json").is_file()}
+    done = {(s, st): _done(out, s, st) for s in splits for st in STAGES}
+    if all(done.values()):
+        return {"costs": [Cost(s, st, entries[s], 0, 0, 0.0, True) for st in STAGES for s in splits],
+                "calibration": None}
+    # the sample: the biggest split's entries on its most used map, scene by scene
+    big = max(splits, key=lambda s: entries[s])
+    by_map: dict[str, list[str]] = {}
+    for name, es in scenes[big].items():
+        by_map.setdefault(scene_map.get(name, ""), []).extend(es)
+    cal_map = max(by_map, key=lambda m: len(by_map[m]))
+    cal = calibrate(dataroot, version, big, by_map[cal_map], workers, shard_samples)
+    cal["map"] = cal_map
+    cache = layout.map_cache(out)  # a map already drawn there (any key: close enough for a plan) is not built again
+    cal["maps_cached"] = sorted({p.name.rsplit("-", 1)[0] for p in cache.glob("*.json")}) if cache.is_dir() else []
+    return {"costs": estimate(cal, entries, maps_of, map_bytes, done), "calibration": cal}
+
+
+def free_bytes(out: Path) -> int:
+    """Free bytes on the filesystem that holds (or will hold) `out`."""
+    p = Path(out).resolve()
+    while not p.exists():
+        p = p.parent
+    return shutil.disk_usage(p).free
+
+
+def disk_problem(need: int, free: int, out: Path) -> str | None:
+    """The one line that refuses a run whose outputs do not fit (None when they do)."""
+    if need <= free:
+        return None
+    return (f"the plan needs {need / 1e9:.2f} GB in {out} and {free / 1e9:.2f} GB is free there: free some space "
+            f"or choose another --out")
+
+
+def to_json(costs: list[Cost]) -> str:
+    return json.dumps([dataclasses.asdict(c) for c in costs], indent=1)
+
+
+def _size(b: float) -> str:
+    for unit, k in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if b >= k:
+            return f"{b / k:.1f} {unit}"
+    return f"{b:.0f} B"
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
+
+
+def format_plan(result: dict, free: int, where: Path) -> str:
+    """The plan as a table and a total line, for people."""
+    costs, cal = result["costs"], result["calibration"]
+    lines = [f"{'split':<11}{'stage':<8}{'entries':>9}{'disk':>10}{'peak RSS':>10}{'time':>9}"]
+    for c in costs:
+        lines.append(f"{c.split:<11}{c.stage:<8}{c.entries:>9,}{_size(c.disk_bytes):>10}{_size(c.peak_rss_bytes):>10}"
+                     f"{'done' if c.done else _duration(c.seconds):>9}")
+    need = sum(c.disk_bytes for c in costs)
+    peak = max((c.peak_rss_bytes for c in costs if not c.done), default=0)
+    lines.append(f"total: {_size(need)} on disk ({_size(free)} free at {where}), peak {_size(peak)} of memory, "
+                 f"about {_duration(sum(c.seconds for c in costs))}")
+    if cal is not None:
+        lines.insert(0, f"plan: calibrated on {cal['n'][0]} and {cal['n'][1]} entries of {cal['split']} "
+                        f"({cal['map']}, {cal['workers']} render worker(s)) in {cal['seconds']:.0f} s")
+    else:
+        lines.insert(0, "plan: every stage's output is already in OUT: nothing to build")
+    return "\n".join(lines)

@@ -1,0 +1,137 @@
+"""`capsprep plan`: each stage's cost told before the work, from a calibration on a sample.
+
+The estimates are checked against the real run (every stage in its own process, as `make
+preprocess` runs them) on the embedded data; the arithmetic that turns a calibration into a plan is
+checked on its own.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from capsprep.pipeline.cli import cli
+from capsprep.pipeline.tools import plan as planner
+from capsprep.pipeline.tools.peak_rss import PeakRSS
+
+BIN = Path(sys.executable).parent
+FIELDS = {"split", "stage", "entries", "disk_bytes", "peak_rss_bytes", "seconds", "done"}
+
+
+def _cal(**over) -> dict:
+    line = {"fixed": 1.0, "per": 0.01}
+    stages = {s: {"import_s": 2.0, "load_s": 0.0, "seconds": line, "bytes": {"fixed": 100.0, "per": 10.0},
+                  "rss": {"fixed": 1e8, "per": 1e3}, "once_s": 0.0} for s in planner.STAGES}
+    stages["tracks"].update(load_s=3.0, index_s=5.0, index_bytes=1000)
+    stages["render"].update(map_build_s=4.0, map_cache_bytes=2000, build_rss=3e8, rss={"fixed": 2e8, "per": 0.0})
+    return {"n": [100, 300], "kept": 150, "map": "m1", "stages": stages, **over}
+
+
+def test_a_line_through_two_measured_points_splits_once_from_per_sample():
+    line = planner.Line.through(100, 3.0, 300, 7.0)
+    assert (line.fixed, line.per) == pytest.approx((1.0, 0.02))
+    assert line.at(1000) == pytest.approx(21.0)
+    assert planner.Line.through(100, 5.0, 300, 4.0).per == 0.0  # noise never makes a cost shrink with size
+
+
+def test_calibration_samples_are_render_shards_per_worker_and_never_more_than_the_split():
+    assert planner.sample_sizes(10_000, 2, 256) == (512, 1536)
+    assert planner.sample_sizes(900, 2, 256) == (300, 900)
+    n1, n2 = planner.sample_sizes(5, 1, 256)
+    assert 1 <= n1 < n2 == 5
+
+
+def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_nothing():
+    entries = {"train": 1000, "train_val": 400, "val": 500}
+    maps_of = {"train": ["m1", "m2"], "train_val": ["m1"], "val": ["m1", "m3"]}
+    costs = planner.estimate(_cal(), entries, maps_of, {"m1": 10, "m2": 20, "m3": 5},
+                             {("train_val", "states"): True})
+    by = {(c.split, c.stage): c for c in costs}
+    assert [c.stage for c in costs] == ["tracks"] * 3 + ["states"] * 3 + ["render"] * 3
+    # tracks: imports + the devkit's tables every time, the annotation index only in the first split
+    assert by["train", "tracks"].seconds == pytest.approx(2 + 3 + 5 + 1 + 0.01 * 1000)
+    assert by["val", "tracks"].seconds == pytest.approx(2 + 3 + 1 + 0.01 * 500)
+    assert by["train", "tracks"].disk_bytes == 100 + 10 * 1000 + 1000
+    # later stages run on the entries tracks keeps (150 of 300 in the calibration)
+    assert by["val", "states"].seconds == pytest.approx(2 + 1 + 0.01 * 250)
+    # render: train draws m1 and m2 (3x the calibrated map's file), val only m3; train_val none
+    assert by["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 3)
+    assert by["train_val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 200)
+    assert by["val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 250 + 4.0 * 0.5)
+    assert by["train", "render"].peak_rss_bytes == pytest.approx(2e8 + 1e8 * 3)
+    assert by["train_val", "render"].peak_rss_bytes == pytest.approx(2e8)
+    # memory of a stage that holds its split grows with it
+    assert by["train", "tracks"].peak_rss_bytes > by["train_val", "tracks"].peak_rss_bytes
+    assert by["train_val", "states"].done and by["train_val", "states"].disk_bytes == 0
+    assert by["train_val", "states"].seconds == 0.0
+
+
+def test_a_run_that_does_not_fit_the_disk_is_refused_in_one_line_with_the_numbers():
+    assert planner.disk_problem(10, 20, Path("out")) is None
+    line = planner.disk_problem(3_000_000_000, 1_000_000_000, Path("out"))
+    assert "\n" not in line and "3.00 GB" in line and "1.00 GB" in line and "out" in line
+
+
+@pytest.fixture(scope="module")
+def planned(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("plan-out")
+    res = CliRunner().invoke(cli, ["plan", "--dataroot", str(synth_root), "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    return out, json.loads(res.output)
+
+
+def test_plan_json_is_one_object_per_split_and_stage_and_builds_nothing(planned, synth_root):
+    out, costs = planned
+    assert [(c["split"], c["stage"]) for c in costs] == [(s, st) for st in planner.STAGES
+                                                         for s in ("train", "train_val", "val")]
+    assert all(set(c) == FIELDS for c in costs)
+    entries = ast.literal_eval(Path(synth_root, ".summary").read_text())["entries_per_split"]
+    assert {c["split"]: c["entries"] for c in costs} == {s: entries[s] for s in ("train", "train_val", "val")}
+    assert all(c["seconds"] > 0 and c["disk_bytes"] > 0 and c["peak_rss_bytes"] > 50e6 for c in costs)
+    assert not any(Path(out).iterdir())  # the calibration ran elsewhere: OUT is as it was
+
+
+def test_a_plan_that_needs_more_disk_than_is_free_refuses_in_one_line(synth_root, tmp_path, monkeypatch):
+    monkeypatch.setattr(planner, "free_bytes", lambda out: 1000)
+    monkeypatch.setattr(planner, "plan", lambda *a, **k: {"costs": [planner.Cost("train", "tracks", 1, 5000, 1, 1.0)],
+                                                         "calibration": None})
+    res = CliRunner().invoke(cli, ["plan", "--dataroot", str(synth_root), "--out", str(tmp_path / "o"),
+                                   "--require-disk"])
+    assert res.exit_code != 0 and "Traceback" not in res.output
+    assert "needs 0.00 GB" in res.output and "free there" in res.output
+
+
+@pytest.mark.slow
+def test_the_plan_is_within_a_quarter_of_the_real_run_on_the_embedded_data(planned, synth_root, tmp_path):
+    """Every stage as make preprocess runs it, each in its own process: disk and memory within 25 % per split
+    and stage, time within 25 % per stage over the splits (a second-long stage's noise is not the plan's)."""
+    _, costs = planned
+    out = tmp_path / "out"
+    env = {**os.environ, "CAPSPREP_DATAROOT": str(synth_root), "CAPSPREP_OUT": str(out)}
+    real: dict = {}
+    for stage in planner.STAGES:
+        for split in ("train", "train_val", "val"):
+            before = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) if out.exists() else 0
+            t = time.perf_counter()
+            proc = subprocess.Popen([str(BIN / "capsprep"), stage, "--split", split,
+                                     *(["--workers", "2"] if stage == "render" else [])], env=env,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            with PeakRSS(proc.pid) as peak:
+                assert proc.wait() == 0
+            real[split, stage] = {"seconds": time.perf_counter() - t, "peak_rss_bytes": peak.peak,
+                                  "disk_bytes": sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) - before}
+    for c in costs:
+        r = real[c["split"], c["stage"]]
+        for key in ("disk_bytes", "peak_rss_bytes"):
+            assert c[key] == pytest.approx(r[key], rel=0.25), (c, r)
+    for stage in planner.STAGES:
+        est = sum(c["seconds"] for c in costs if c["stage"] == stage)
+        assert est == pytest.approx(sum(r["seconds"] for (s, st), r in real.items() if st == stage), rel=0.25)
