@@ -69,6 +69,15 @@ print(json.dumps({"seconds": time.perf_counter() - t, "rss": psutil.Process().me
 """
 
 
+LOADER_EPOCH = """
+import sys
+import capsprep
+n = sum(len(b.states) for b in capsprep.batches(sys.argv[1], "train", batch_size=64))
+print(n)
+"""
+FIT_SAMPLES = 1024
+
+
 def run_size(scenes: int, work: Path, epoch: bool, log, city: bool = True) -> dict:
     """Every measurement at one size; the dataroot is made once and kept in `work` (city: synth --full's four
     city-sized maps; else the embedded default's two small ones)."""
@@ -117,13 +126,18 @@ def run_size(scenes: int, work: Path, epoch: bool, log, city: bool = True) -> di
     before = bytes_under(out)
     m = measure([*cap, "baselines", "--split", "val"], env, log)
     row("baselines", "val", m, entries["val"], n_val, bytes_under(out) - before)
-    if epoch:
+    # the trainer's stream: one shuffled epoch of the whole train split through our loader, maps included
+    m = measure([sys.executable, "-c", LOADER_EPOCH, str(out)], env, log)
+    row("loader epoch", "train", m, entries["train"], n_train, 0)
+    if epoch:  # training proper: FIT_SAMPLES of train per epoch (the quick profile runs ~15 samples/s on 2 cores),
+        # validated on the whole train_val, which grows with the size
         run = work / f"run{scenes}"
         if run.exists() and (run / "config.json").is_file():
             shutil.rmtree(run)  # ours, from an earlier run of this benchmark
         m = measure([str(BIN / "capstrain"), "fit", "--profile", "quick", "--epochs", "1", "--out", str(out),
-                     "--run-dir", str(run)], env, log)
-        row("fit epoch", "train", m, entries["train"], n_train, 0)
+                     "--run-dir", str(run), "--max-train-samples", str(FIT_SAMPLES)], env, log)
+        row("fit epoch", "train", m, entries["train"], min(FIT_SAMPLES, n_train), 0,
+            val_samples=pq.read_metadata(out / "tracks" / "train_val.parquet").num_rows)
     return rec
 
 
@@ -194,7 +208,7 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
     first, last = recs[0], recs[-1]
     for x in first["rows"]:
         pts = [next(y for y in r["rows"] if (y["stage"], y["split"]) == (x["stage"], x["split"])) for r in recs]
-        k = slope([p["samples"] for p in pts], [p["seconds"] for p in pts])
+        k = slope([p["entries"] for p in pts], [p["seconds"] for p in pts])
         lo, hi = pts[0], pts[-1]
         tables = x["stage"] in ("tracks", "baselines")
         beyond = ((hi["peak_rss"] - last["devkit"]["rss"]) / max(1, lo["peak_rss"] - first["devkit"]["rss"])
@@ -229,22 +243,28 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
 @click.option("--work", type=click.Path(path_type=Path), default=Path("data/bench-scale"), show_default=True,
               help="Where the dataroots (kept: synth at 850 scenes takes minutes), outputs and the report go.")
 @click.option("--epoch/--no-epoch", default=True, help="One training epoch of the quick profile at each size.")
-@click.option("--kill/--no-kill", default=True, help="Kill and resume a render at the largest size.")
+@click.option("--kill/--no-kill", default=True, help="Kill and resume a render at the largest size measured.")
 @click.option("--maps", type=click.Choice(["city", "embedded"]), default="city", show_default=True,
               help="city: synth --full's four city-sized maps; embedded: the default's two small ones (tests).")
-def main(sizes: str, work: Path, epoch: bool, kill: bool, maps: str) -> None:
+@click.option("--merge", is_flag=True, help="Keep the other sizes already measured in WORK/growth.json (and its "
+                                            "kill record) and measure only these again.")
+def main(sizes: str, work: Path, epoch: bool, kill: bool, maps: str, merge: bool) -> None:
     import platform
 
     import psutil
 
     work.mkdir(parents=True, exist_ok=True)
-    recs = []
+    saved = json.loads((work / "growth.json").read_text()) if merge and (work / "growth.json").is_file() else []
+    wanted = [int(s) for s in sizes.split(",")]
+    recs = [r for r in saved if r["scenes"] not in wanted]
     with open(work / "bench.log", "a") as log:
-        for n in (int(s) for s in sizes.split(",")):
+        for n in wanted:
             print(f"bench-scale: {n} scenes", flush=True)
-            recs.append(run_size(n, work, epoch, log, city=maps == "city"))
+            recs = sorted([*recs, run_size(n, work, epoch, log, city=maps == "city")], key=lambda r: r["scenes"])
             (work / "growth.json").write_text(json.dumps(recs, indent=1))
-        k = kill_and_resume(recs[-1]["scenes"], work, log) if kill else None
+        if kill:
+            (work / "kill.json").write_text(json.dumps(kill_and_resume(recs[-1]["scenes"], work, log)))
+    k = json.loads((work / "kill.json").read_text()) if (work / "kill.json").is_file() else None
     machine = (f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
                f"{psutil.virtual_memory().total / 2**30:.0f} GiB, Python {platform.python_version()}")
     text = report(recs, k, machine)

@@ -8,6 +8,7 @@ cache of decoded tiles (zarr's per-read overhead, ~4 ms, is paid once per tile, 
 
 from __future__ import annotations
 
+import itertools
 from collections import OrderedDict
 
 import numpy as np
@@ -18,7 +19,11 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 # time (57 % at 256): crops from tiles then cost what crops from a raw array do (`make bench`).
 TILE = 512
 SHARD = 2048  # tiles are grouped in shard files of this side: one file per 64 tiles, written whole
-CACHE_TILES = 128  # decoded tiles kept per process: 128 MB at 4 layers, ~2 km x 2 km of map at 3 px/m
+# Decoded tiles kept per process, over all its maps (one budget: a cache per map grew with how much of
+# each map a split covers, 4 city maps x 128 MB): 128 MB at 4 layers, ~2 km x 2 km of map at 3 px/m.
+CACHE_TILES = 128
+_CACHE: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()  # least recently used first
+_OPENED = itertools.count()  # each opening's own key: a cache rebuilt at the same path is read anew
 
 
 def create(path, height: int, width: int, layers: int, level: int = 3):
@@ -32,23 +37,23 @@ class TiledLayers:
     """A read-only [H, W, L] uint8 raster in compressed tiles; index it with two slices (a window inside one
     tile comes back as a view of the decoded tile: read it, never write it)."""
 
-    def __init__(self, path, cache_tiles: int = CACHE_TILES):
+    def __init__(self, path):
         self.array = zarr.open_array(str(path), mode="r")
+        self.key = next(_OPENED)
         self.shape = tuple(self.array.shape)
         self.dtype = np.dtype(np.uint8)
-        self.cache_tiles = cache_tiles
-        self._tiles: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
 
     def _tile(self, i: int, j: int) -> np.ndarray:
-        t = self._tiles.get((i, j))
+        key = (self.key, i, j)
+        t = _CACHE.get(key)
         if t is None:
             t = self.array[i * TILE:(i + 1) * TILE, j * TILE:(j + 1) * TILE]
             t.flags.writeable = False
-            self._tiles[(i, j)] = t
-            if len(self._tiles) > self.cache_tiles:
-                self._tiles.popitem(last=False)
+            _CACHE[key] = t
+            while len(_CACHE) > CACHE_TILES:
+                _CACHE.popitem(last=False)
         else:
-            self._tiles.move_to_end((i, j))
+            _CACHE.move_to_end(key)
         return t
 
     def __getitem__(self, key) -> np.ndarray:

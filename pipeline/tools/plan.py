@@ -139,10 +139,10 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
             return run_render(dataroot, out, split, RenderConfig(), workers=args["workers"], overwrite=True,
                               progress=False)
 
-        if stage == "tracks":
-            t = time.perf_counter()
+        if stage == "tracks":  # the devkit's own load, timed and weighed alone: ours to tell, not to shrink
+            t, before = time.perf_counter(), psutil.Process().memory_info().rss
             door.open_nuscenes(dataroot, version)
-            res["load_s"] = time.perf_counter() - t
+            res["load_s"], res["load_rss"] = time.perf_counter() - t, psutil.Process().memory_info().rss - before
         for name in runs:
             out = b if name == "b" else a
             if name == "b" and stage != "states":  # B starts from what A built: the index, the map rasters
@@ -213,7 +213,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
             size_a, size_b = (_bytes_under(out_path(o), *([i] if i else [])) for o, i in zip((a, b), index))
             xa, xb = (n1, n2) if stage == "tracks" else (na, nb)
             stages[stage] = {
-                "import_s": r["import_s"], "load_s": r.get("load_s", 0.0),
+                "import_s": r["import_s"], "load_s": r.get("load_s", 0.0), "load_rss": r.get("load_rss", 0),
                 "seconds": dataclasses.asdict(Line.through(xa, r["t_a"], xb, r["t_b"])),
                 "bytes": dataclasses.asdict(Line.through(xa, size_a, xb, size_b)),
                 "rss": dataclasses.asdict(Line.through(xa, r["rss_a"], xb, r["rss_b"])),
@@ -334,6 +334,9 @@ def format_plan(result: dict, free: int, where: Path) -> str:
     lines.append(f"total: {_size(need)} on disk ({_size(free)} free at {where}), peak {_size(peak)} of memory, "
                  f"about {_duration(sum(c.seconds for c in costs))}")
     if cal is not None:
+        t = cal["stages"]["tracks"]
+        lines.append(f"of which the devkit's tables (tracks, baselines): {_size(t['load_rss'])} and "
+                     f"{t['load_s']:.0f} s to load, per process: the devkit's own, not ours to shrink")
         lines.insert(0, f"plan: calibrated on {cal['n'][0]} and {cal['n'][1]} entries of {cal['split']} "
                         f"({cal['map']}, {cal['workers']} render worker(s)) in {cal['seconds']:.0f} s")
     else:

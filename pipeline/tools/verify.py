@@ -58,11 +58,13 @@ def check_store(grp, index, split: str, root: Path) -> list[str]:
         parts = []
         for lo in range(0, n, s):
             try:
-                parts.append(read_rows(grp, name, lo, min(n, lo + s)))
+                rows = read_rows(grp, name, lo, min(n, lo + s))
             except CapsprepError as e:
                 problems.append(str(e))
                 parts = None
                 break
+            if name != "layers":  # the layers are only decoded (checksums): kept, they would be the whole split
+                parts.append(rows)
         if parts is not None and name != "layers":
             arrays[name] = np.concatenate(parts)
     redo = f"rerun `capsprep render --split {split} --overwrite`"

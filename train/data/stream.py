@@ -164,10 +164,12 @@ class ShardStream(IterableDataset):
                     else:
                         _, sk, yk = augment_module.apply(g, np.zeros((1, 1, 2, 2), np.uint8), sk, yk)
                 sk = ((sk - self.mean) / self.std).astype(np.float32)
-                item = (lo + int(k), torch.from_numpy(lk), torch.from_numpy(sk), torch.from_numpy(yk))
                 if not self.shuffle or self.buffer <= 0:
-                    yield item
+                    yield lo + int(k), torch.from_numpy(lk), torch.from_numpy(sk), torch.from_numpy(yk)
                     continue
+                # a buffered sample owns its pixels: a view would keep its whole shard (~26 MB) alive for as
+                # long as any one of its samples waits in the buffer, dozens of shards at once
+                item = (lo + int(k), torch.from_numpy(lk.copy()), torch.from_numpy(sk), torch.from_numpy(yk.copy()))
                 if len(buf) < self.buffer:
                     buf.append(item)
                 else:
