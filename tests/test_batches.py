@@ -113,3 +113,13 @@ def test_store_dataset_deals_every_sample_once_over_ranks_and_dataloader_workers
     ds.set_epoch(1)
     b = [x.rows for x in DataLoader(ds, batch_size=32, collate_fn=StoreDataset.collate)]
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))  # batches() is that DataLoader
+
+
+def test_a_shuffled_sample_owns_its_pixels_so_memory_is_the_buffer_not_the_split(stores):
+    """A sample waiting in the shuffle buffer holds its own 5 x 5 x 64 x 64 bytes, never a view into the
+    shard it was read with: a view keeps the whole shard alive, and a buffer of 512 samples drawn from
+    hundreds of shards then held most of the split."""
+    stream = ShardStream(load_split(stores, "train"), buffer=64, shuffle=True)
+    for _, layers, _, target in stream:
+        assert layers.untyped_storage().nbytes() == layers.numel()
+        assert target.untyped_storage().nbytes() == target.numel() * target.element_size()

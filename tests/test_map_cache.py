@@ -202,3 +202,23 @@ def test_the_cache_is_compressed_tiles_and_crops_read_the_same_as_the_raw_raster
                                           crop_chunk(raw, mr.lattice, c, 10.0, angle))
     window = mr.pixels[250:530, 700:1030]  # across tile borders
     np.testing.assert_array_equal(window, raw[250:530, 700:1030])
+
+
+def test_decoded_tiles_share_one_budget_per_process_over_every_map(tmp_path, monkeypatch):
+    """The tile cache is bounded per process whatever the number of maps: four city maps once each kept
+    their own 128 tiles, and render's memory grew with how much of them a split covered."""
+    from capsprep.pipeline.maps import tiles
+
+    monkeypatch.setattr(tiles, "CACHE_TILES", 3)
+    monkeypatch.setattr(tiles, "_CACHE", type(tiles._CACHE)())
+    maps = []
+    for k in range(2):
+        arr = tiles.create(tmp_path / f"m{k}.zarr", 2 * tiles.TILE, 2 * tiles.TILE, 1)
+        full = np.arange(4 * tiles.TILE ** 2, dtype=np.uint32).reshape(2 * tiles.TILE, 2 * tiles.TILE, 1)
+        arr[:] = ((full + k) % 251).astype(np.uint8)
+        maps.append((tiles.TiledLayers(tmp_path / f"m{k}.zarr"), ((full + k) % 251).astype(np.uint8)))
+    for raster, want in maps:
+        for r in (0, tiles.TILE):
+            for c in (0, tiles.TILE):
+                np.testing.assert_array_equal(raster[r:r + 7, c:c + 9], want[r:r + 7, c:c + 9])
+                assert len(tiles._CACHE) <= 3

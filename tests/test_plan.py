@@ -21,6 +21,7 @@ from click.testing import CliRunner
 from capsprep.pipeline.cli import cli
 from capsprep.pipeline.tools import plan as planner
 from capsprep.pipeline.tools.peak_rss import PeakRSS
+from tests.cli import capsprep
 
 BIN = Path(sys.executable).parent
 FIELDS = {"split", "stage", "entries", "disk_bytes", "peak_rss_bytes", "seconds", "done"}
@@ -66,7 +67,7 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     assert by["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 3)
     assert by["train_val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 200)
     assert by["val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 250 + 4.0 * 0.5)
-    assert by["train", "render"].peak_rss_bytes == pytest.approx(2e8 + 1e8 * 3)
+    assert by["train", "render"].peak_rss_bytes == pytest.approx(2e8 + 1e8 * 2)  # m2's drawing, the biggest
     assert by["train_val", "render"].peak_rss_bytes == pytest.approx(2e8)
     # memory of a stage that holds its split grows with it
     assert by["train", "tracks"].peak_rss_bytes > by["train_val", "tracks"].peak_rss_bytes
@@ -103,10 +104,10 @@ def test_a_plan_that_needs_more_disk_than_is_free_refuses_in_one_line(synth_root
     monkeypatch.setattr(planner, "free_bytes", lambda out: 1000)
     monkeypatch.setattr(planner, "plan", lambda *a, **k: {"costs": [planner.Cost("train", "tracks", 1, 5000, 1, 1.0)],
                                                          "calibration": None})
-    res = CliRunner().invoke(cli, ["plan", "--dataroot", str(synth_root), "--out", str(tmp_path / "o"),
-                                   "--require-disk"])
-    assert res.exit_code != 0 and "Traceback" not in res.output
-    assert "needs 0.00 GB" in res.output and "free there" in res.output
+    res = capsprep("plan", "--dataroot", synth_root, "--out", tmp_path / "o", "--require-disk")
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    line, = res.stderr.splitlines()
+    assert line.startswith("capsprep: error: the plan needs") and "free there" in line
 
 
 @pytest.mark.slow

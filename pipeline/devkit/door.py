@@ -7,6 +7,7 @@ here first, so that a user sees what to fix ("dataroot X has no folder v1.0-trai
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import json
 from pathlib import Path
@@ -76,8 +77,13 @@ def open_nuscenes(dataroot: Path, version: str, sensors: bool = False):
         raise CapsprepError(f"a table in {Path(dataroot) / version} is not valid JSON: {e}") from None
     except (AssertionError, KeyError, TypeError, ValueError) as e:
         raise CapsprepError(f"the devkit could not load {Path(dataroot) / version}: {type(e).__name__}: {e}") from None
+    if _OPENED:  # the dataset before, frozen below: collectable again once it is dropped
+        gc.unfreeze()
     _OPENED.clear()  # keep one: a process moves from dataset to dataset (tests), never back and forth
     _OPENED[key] = nusc
+    # The tables stay alive as long as the process uses them: frozen, the cyclic GC stops walking their
+    # millions of records on every full collection (tracks train at 850 scenes: 1.74 -> 0.51 s).
+    gc.freeze()
     return nusc
 
 

@@ -20,8 +20,9 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 TILE = 512
 SHARD = 2048  # tiles are grouped in shard files of this side: one file per 64 tiles, written whole
 # Decoded tiles kept per process, over all its maps (one budget: a cache per map grew with how much of
-# each map a split covers, 4 city maps x 128 MB): 128 MB at 4 layers, ~2 km x 2 km of map at 3 px/m.
-CACHE_TILES = 128
+# each map a split covers, 4 city maps x 128 MB): 32 MB at 4 layers, ~1 km x 1 km of map at 3 px/m, several
+# times what one shard's scenes drive over (render reads a shard's samples scene by scene).
+CACHE_TILES = 32
 _CACHE: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()  # least recently used first
 _OPENED = itertools.count()  # each opening's own key: a cache rebuilt at the same path is read anew
 

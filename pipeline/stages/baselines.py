@@ -5,6 +5,7 @@ They run here, in the pipeline, so that the trainer can compare against them wit
 
 from __future__ import annotations
 
+import gc
 import time
 
 import numpy as np
@@ -49,6 +50,7 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     with door.reading_tables(dataroot, version):
         helper = PredictHelper(door.open_nuscenes(dataroot, version))
+    gc.freeze()  # the helper's own indexes, like the tables (door.open_nuscenes): alive for the whole stage
     sec = grp.attrs["dims"]["F"] / 2.0
     models = {"const_vel_heading": ConstantVelocityHeading(sec, helper), "physics_oracle": PhysicsOracle(sec, helper)}
     origin = read_rows(grp, "origin", 0, len(index))[:, :2]

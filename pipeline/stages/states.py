@@ -76,8 +76,16 @@ def read_stats(out, stats_split: str = "train") -> dict:
     return json.loads(p.read_text())
 
 
-def _raw_states(table, parquet) -> tuple[dict, np.ndarray]:
-    cols = {name: parquet.column_array(table, name) for name in table.column_names}
+STATE_INPUTS = ("past_t_us", "past_xy", "past_yaw", "history_len")  # what a state row is computed from
+
+
+def _raw_states(table, parquet, names=None) -> tuple[dict, np.ndarray]:
+    """The columns `names` (default: all) and the raw state rows. Text columns stay Arrow arrays, passed
+    through to the writer: as numpy they are a Python str per cell, most of a split's memory."""
+    import pyarrow as pa
+
+    cols = {name: table.column(name) if pa.types.is_string(table.schema.field(name).type)
+            else parquet.column_array(table, name) for name in (names or table.column_names)}
     return cols, state_rows(cols["past_t_us"], cols["past_xy"], cols["past_yaw"], cols["history_len"])
 
 
@@ -101,7 +109,7 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
         except ValueError:
             pass  # a damaged statistics file is recomputed
     table, _ = parquet.read_table(src, "tracks", f"capsprep tracks --split {stats_split}")
-    cols, raw = _raw_states(table, parquet)
+    cols, raw = _raw_states(table, parquet, STATE_INPUTS)
     if len(raw) == 0:
         raise CapsprepError(f"statistics split {stats_split!r} has no entries: cannot standardise with it")
     if not np.isfinite(raw).all():

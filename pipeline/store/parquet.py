@@ -37,7 +37,9 @@ def file_digest(*paths: Path, extra: object = None) -> str:
 
 
 def _arrow_column(values: np.ndarray | list, typ: pa.DataType) -> pa.Array:
-    """Fixed-size list columns from an (N, d1, d2, ...) ndarray without a Python loop."""
+    """Fixed-size list columns from an (N, d1, d2, ...) ndarray without a Python loop; an Arrow column as it is."""
+    if isinstance(values, (pa.Array, pa.ChunkedArray)):
+        return values.cast(typ)
     if not pa.types.is_fixed_size_list(typ):
         return pa.array(values, type=typ)
     arr = np.ascontiguousarray(values)

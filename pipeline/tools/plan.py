@@ -13,7 +13,7 @@ A map cache is built once per map in OUT; the calibration builds the one its sam
 scales that to the others by the size of their map files. Memory: the tracks and states stages hold
 their split in memory (their calibrated peak plus what a sample adds, measured between the two
 sizes); render streams shards, so its peak is the calibrated one with the same workers, plus, in the
-split that draws the maps, what drawing them keeps (measured on one map, scaled by file size).
+split that draws the maps, what drawing the biggest one takes (measured on one map, scaled by file size).
 """
 
 from __future__ import annotations
@@ -93,9 +93,10 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
                 size = map_bytes.get(cal["map"], 1) or 1
                 seconds += c["map_build_s"] * sum(map_bytes.get(x, 0) for x in new) / size
                 disk += c["map_cache_bytes"] * sum(map_bytes.get(x, 0) for x in new) / size
-                # drawing a map's raster parses its JSON into the devkit's records, and the process keeps most
-                # of that memory after the build (the allocator's): the split that draws maps holds them all
-                rss += max(0.0, c["build_rss"] - rss) * sum(map_bytes.get(x, 0) for x in new) / size
+                # drawing a map's raster parses its JSON into the devkit's records; maps are drawn one after
+                # another, each reusing what the one before freed: the biggest one's drawing is the peak
+                if new:
+                    rss += max(0.0, c["build_rss"] - rss) * max(map_bytes.get(x, 0) for x in new) / size
             is_done = done.get((split, stage), False)
             costs.append(Cost(split, stage, e, 0 if is_done else round(disk), round(rss),
                               0.0 if is_done else round(seconds, 1), is_done))
