@@ -24,6 +24,7 @@ from capsprep.pipeline.config import (
     SynthConfig,
 )
 from capsprep.pipeline.errors import CapsprepError, run_cli
+from capsprep.pipeline.store import location
 
 
 def common_options(f):
@@ -33,8 +34,9 @@ def common_options(f):
                   help="nuScenes dataroot (env CAPSPREP_DATAROOT); default: the embedded synthetic one.")
     @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
                   help="nuScenes version folder inside the dataroot, e.g. v1.0-trainval.")
-    @click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
-                  help="Directory of processed outputs (env CAPSPREP_OUT).")
+    @click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
+                  help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix, gs://...; "
+                       "credentials from the environment) (env CAPSPREP_OUT).")
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
         return f(*args, **kwargs)
@@ -58,8 +60,10 @@ def locked(reads: str):
             from capsprep.pipeline.store import dataset
             from capsprep.pipeline.store.lock import output_lock
 
-            out = Path(kwargs["out"])
-            if out.exists() and not out.is_dir():
+            out = kwargs["out"]
+            if location.is_remote(out):
+                location.check_reachable(out)
+            elif Path(out).exists() and not Path(out).is_dir():
                 raise CapsprepError(f"--out {out} is a file, not a folder")
             if reads == "tables":
                 check_split(kwargs["version"], kwargs["split"])
@@ -67,6 +71,8 @@ def locked(reads: str):
                 dataset.check(out, kwargs["dataroot"], kwargs["version"])
             elif reads == "maps":
                 dataset.check(out, kwargs["dataroot"], None)
+            if location.is_remote(out):  # no flock there: a store's manifest is written conditionally instead
+                return f(*args, **kwargs)
             with output_lock(out, f"{f.__name__}-{kwargs['split']}"):
                 return f(*args, **kwargs)
 

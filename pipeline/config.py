@@ -20,7 +20,8 @@ SYNTH_MARKER = "SYNTH.json"
 # The dataroot every reading stage opens: the embedded one unless CAPSPREP_DATAROOT names another.
 DEFAULT_DATAROOT = Path(os.environ.get("CAPSPREP_DATAROOT", EMBEDDED_DATAROOT))
 DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-trainval")
-DEFAULT_OUT = Path(os.environ.get("CAPSPREP_OUT", Path("data") / "processed"))
+_OUT = os.environ.get("CAPSPREP_OUT", str(Path("data") / "processed"))
+DEFAULT_OUT = _OUT.rstrip("/") if "://" in _OUT and not _OUT.startswith("file://") else Path(_OUT.removeprefix("file://"))
 
 SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
 

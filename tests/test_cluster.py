@@ -21,6 +21,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.stages.render import _write_shard, run_render
 from capsprep.pipeline.store.cluster import parse
+from capsprep.pipeline.store.commit import LocalPartial
 
 from . import cli
 
@@ -93,7 +94,7 @@ def test_a_scheduler_that_does_not_answer_is_one_line_and_the_store_stays(stores
 
 def test_a_worker_that_cannot_see_the_output_folder_says_so(stores, synth_root, tmp_path):
     data = {"map_name": np.array(["boston-seaport"])}
-    missing = tmp_path / "elsewhere" / ".val.zarr.partial"
+    missing = LocalPartial(tmp_path / "elsewhere" / ".val.zarr.partial")
     with pytest.raises(CapsprepError, match="cannot see .*shared filesystem"):
         _write_shard((0, 0, data, missing, CFG, synth_root, tmp_path / "elsewhere"))
     with pytest.raises(CapsprepError, match="map cache .* is missing: the workers must see the output folder"):

@@ -10,11 +10,12 @@ import click
 from capsprep import __version__
 from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, MAX_WORKERS, SPLITS
 from capsprep.pipeline.errors import run_cli
+from capsprep.pipeline.store import location
 from capsprep.train.config import ROUTINGS
 from capsprep.train.models.registry import MODELS, store_of, uses_trajectory_set
 
-out_option = click.option("--out", type=click.Path(path_type=Path), default=DEFAULT_OUT, show_default=True,
-                          help="capsprep's processed outputs (env CAPSPREP_OUT).")
+out_option = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
+                          help="capsprep's processed outputs: a folder or an object store URL (env CAPSPREP_OUT).")
 run_option = click.option("--run-dir", type=click.Path(path_type=Path), default=Path("runs/quick"),
                           show_default=True, help="Where checkpoints, metrics and results go.")
 

@@ -31,7 +31,7 @@ from capsprep.pipeline.geometry import inside_canvas
 from capsprep.pipeline.maps import tiles
 from capsprep.pipeline.maps.mapindex import layer_polygons, map_canvas, polygon_rings
 from capsprep.pipeline.maps.raster import Lattice, rasterise_tile
-from capsprep.pipeline.store import layout
+from capsprep.pipeline.store import layout, location
 from capsprep.pipeline.store.atomic import tmp_dir, write_text
 
 # Bumped whenever the raster convention or the build changes: old caches then miss and are rebuilt.
@@ -158,25 +158,58 @@ def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: floa
     :param build: False on a cluster's workers: the client built the cache, so a worker that does not
         find it whole does not see the shared output folder (it never rebuilds it per task).
     """
-    cache = layout.map_cache(out)
+    remote = location.is_remote(out)
+    cache = layout.local_cache(out, "map_cache") if remote else layout.map_cache(out)
     src = map_file(dataroot, name)
     key = cache_key(file_sha256(src), tuple(layers), ppm)
     store, side = _paths(cache, name, key)
     meta, why = _check(store, side, key)
+    if meta is None and remote:  # this host's copy of the bucket's cache, fetched once and checked
+        meta, why = _fetch(out, cache, name, key)
     if meta is None and not build:
         import socket
 
-        raise CapsprepError(f"worker {socket.gethostname()}: map cache {store} is {why}: the workers must see the "
-                            f"output folder at the same path (a shared filesystem)")
+        where = f"{layout.map_cache(out)}" if remote else f"{store}"
+        raise CapsprepError(f"worker {socket.gethostname()}: map cache {where} is {why}: the workers must see the "
+                            f"output folder at the same path (a shared filesystem), or write to a bucket")
     if meta is None:
         if why != "missing":
             print(f"map cache {store}: {why}; rebuilding it", file=sys.stderr, flush=True)
         meta = _rebuild(dataroot, cache, name, key, layers, ppm, src, progress, open_map)
+        if remote:
+            _publish(out, cache, name, key)
     lat = Lattice(*meta["lattice"][:1], *(int(v) for v in meta["lattice"][1:]))
     pixels = tiles.TiledLayers(store)
     if pixels.shape != (lat.height, lat.width, len(layers)):
         raise CapsprepError(f"map cache {store} has shape {pixels.shape}, its sidecar says otherwise: delete it")
     return MapRaster(name, tuple(layers), lat, tuple(meta["canvas"]), pixels, meta.get("dropped", {}))
+
+
+def _fetch(out, cache: Path, name: str, key: str) -> tuple[dict | None, str]:
+    """The bucket's cache of this map into this host's cache folder, checked against its sidecar (CRC32)."""
+    fs, root = location.filesystem(str(layout.map_cache(out)))
+    store, side = _paths(cache, name, key)
+    if not fs.isfile(f"{root}/{side.name}"):
+        return None, "missing"
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_dir(store)
+    try:
+        fs.get(f"{root}/{store.name}/", str(tmp), recursive=True)
+        shutil.rmtree(store, ignore_errors=True)
+        os.replace(tmp, store)
+        write_text(side, fs.cat_file(f"{root}/{side.name}").decode())  # last, as in a build
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return _check(store, side, key)
+
+
+def _publish(out, cache: Path, name: str, key: str) -> None:
+    """This host's new cache into the bucket: the tiles first, the sidecar (what makes it exist) last."""
+    fs, root = location.filesystem(str(layout.map_cache(out)))
+    store, side = _paths(cache, name, key)
+    for f in _files(store):
+        fs.put_file(str(f), f"{root}/{store.name}/{f.relative_to(store).as_posix()}")
+    fs.put_file(str(side), f"{root}/{side.name}")
 
 
 def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float) -> None:

@@ -45,7 +45,7 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     dataset.claim(out, dataroot, version)
     path = layout.table(out, "baselines", split)
     store_id = grp.attrs["store_id"]
-    meta = parquet.read_meta(path) if path.is_file() else None
+    meta = parquet.read_meta(path) if parquet.exists(path) else None
     if meta and meta.get("store_id") == store_id and not overwrite:
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     with door.reading_tables(dataroot, version):

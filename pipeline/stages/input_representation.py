@@ -28,7 +28,8 @@ from capsprep.pipeline import __version__
 from capsprep.pipeline.config import InputRepresentationConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import check_split
-from capsprep.pipeline.store import dataset, parquet, shard_stage, shards
+from capsprep.pipeline.store import dataset, parquet, shard_stage
+from capsprep.pipeline.store.commit import commit_shard
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
@@ -99,8 +100,8 @@ def _raster_rows(rep, helper, data: dict, size: tuple[int, int]) -> dict[str, np
 def _write_shard(task) -> tuple[int, int]:
     shard, lo, data, partial, key = task
     rep, helper = _REP[key]
-    arrays = _raster_rows(rep, helper, data, tuple(zarr.open_array(partial / "raster", mode="r").shape[2:]))
-    shards.commit_shard(partial, shard, lo, arrays, ARRAYS)
+    arrays = _raster_rows(rep, helper, data, tuple(partial.group()["raster"].shape[2:]))
+    commit_shard(partial, shard, lo, arrays, ARRAYS)
     return shard, len(arrays["issue"])
 
 

@@ -24,8 +24,9 @@ from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
-from capsprep.pipeline.store import cluster, dataset, layout, parquet, shard_stage, shards
+from capsprep.pipeline.store import cluster, dataset, layout, location, parquet, readers, shard_stage
 from capsprep.pipeline.store.cluster import parse
+from capsprep.pipeline.store.commit import commit_shard
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
@@ -122,14 +123,10 @@ def _write_shard(task) -> tuple[int, np.ndarray]:
     Forked workers inherit the maps; a cluster's worker loads them once per process, from the cache
     the client built (never rebuilding it)."""
     shard, lo, data, partial, cfg, dataroot, out = task
-    if not partial.is_dir():
-        import socket
-
-        raise CapsprepError(f"worker {socket.gethostname()} cannot see {partial}: the workers must see the "
-                            f"output folder at the same path (a shared filesystem)")
+    partial.check_visible()
     load_maps(dataroot, sorted(set(data["map_name"])), cfg, out, progress=False, build=False)
     arrays = _render_rows(data, cfg)
-    shards.commit_shard(partial, shard, lo, arrays, ARRAYS)
+    commit_shard(partial, shard, lo, arrays, ARRAYS)
     return shard, arrays["issue"]
 
 
@@ -161,7 +158,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
     inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
-    stage = ShardStage("render", Path(out), split, inputs_hash)
+    stage = ShardStage("render", out if location.is_remote(out) else Path(out), split, inputs_hash)
     if stage.up_to_date(overwrite):
         return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
 
@@ -177,10 +174,12 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     attrs = _store_attrs(cfg, split, n, df_meta, inputs_hash)
     mnames = meta_cols.map_name.to_numpy()
 
-    def task(i: int, lo: int, hi: int, partial: Path) -> tuple:
+    where = str(out) if location.is_remote(out) else Path(out).resolve()
+
+    def task(i: int, lo: int, hi: int, partial) -> tuple:
         data = {k: v[lo:hi] for k, v in cols.items()}
         data["map_name"] = mnames[lo:hi]
-        return (i, lo, data, partial.resolve(), cfg, Path(dataroot).resolve(), Path(out).resolve())
+        return (i, lo, data, partial, cfg, Path(dataroot).resolve(), where)
 
     def index(grp) -> tuple[dict, dict]:
         issue, origin = grp["issue"][:], grp["origin"][:]
@@ -201,7 +200,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     if not res["complete"]:
         return {"split": split, "written": rendered, "complete": False, "path": res["path"],
                 "elapsed": time.perf_counter() - t0}
-    issue = zarr.open_group(stage.final, mode="r")["issue"][:]
+    issue = readers.open_group(stage.final)["issue"][:]
     counts = {c: int((issue == i).sum()) for i, c in enumerate(MAP_ISSUES) if c}
     return {"split": split, "written": rendered, "complete": True, "path": stage.final, "samples": n,
             "flagged": counts, "bytes": res["bytes"], "elapsed": time.perf_counter() - t0,

@@ -16,8 +16,7 @@ from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import unwrap_yaw
 from capsprep.pipeline.splits import splits_of
-from capsprep.pipeline.store import layout, parquet
-from capsprep.pipeline.store.atomic import atomic_file
+from capsprep.pipeline.store import layout, location, parquet
 
 
 def _backfill(x: np.ndarray) -> np.ndarray:
@@ -71,9 +70,9 @@ def standardise(states: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.n
 
 def read_stats(out, stats_split: str = "train") -> dict:
     p = layout.stats(out, stats_split)
-    if not p.is_file():
+    if not location.is_file(p):
         raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split {stats_split}`")
-    return json.loads(p.read_text())
+    return json.loads(location.read_text(p))
 
 
 STATE_INPUTS = ("past_t_us", "past_xy", "past_yaw", "history_len")  # what a state row is computed from
@@ -96,14 +95,14 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     any split may be standardised first, always with the named split's statistics.
     """
     src = layout.table(out, "tracks", stats_split)
-    if not src.is_file():
+    if not location.is_file(src):
         raise CapsprepError(f"statistics split {stats_split!r} has no tracks ({src}): run "
                             f"`capsprep tracks --split {stats_split}` first")
     tracks_hash = parquet.file_digest(src)
     path = layout.stats(out, stats_split)
-    if path.is_file():
+    if location.is_file(path):
         try:
-            old = json.loads(path.read_text())
+            old = json.loads(location.read_text(path))
             if old.get("tracks_hash") == tracks_hash and old.get("config") == cfg.to_dict():
                 return old
         except ValueError:
@@ -118,10 +117,9 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     scale = cfg.scale(std)
     stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "scale": scale.tolist(),
              "unscaled": [f for f, s, x in zip(cfg.features, std, scale) if x != s], "rows": n,
-             "computed_on": stats_split, "tracks_file": f"tracks/{src.name}", "tracks_hash": tracks_hash,
-             "config": cfg.to_dict()}
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(stats, indent=2))
+             "computed_on": stats_split, "tracks_file": f"tracks/{str(src).rsplit('/', 1)[-1]}",
+             "tracks_hash": tracks_hash, "config": cfg.to_dict()}
+    location.put_bytes(path, json.dumps(stats, indent=2).encode())
     return stats
 
 

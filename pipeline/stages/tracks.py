@@ -139,7 +139,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
 
     with door.reading_tables(dataroot, version):  # a token that names no record: one line
         nusc = door.open_nuscenes(dataroot, version)
-        idx, _ = annindex.cached(nusc, Path(out) / "cache", tables_hash)
+        idx, _ = annindex.cached(nusc, layout.local_cache(out, "cache"), tables_hash)
         # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
         inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
         w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)

@@ -12,8 +12,7 @@ import re
 from pathlib import Path
 
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import layout
-from capsprep.pipeline.store.atomic import atomic_file
+from capsprep.pipeline.store import layout, location
 
 
 def slug(dataroot, version: str) -> str:
@@ -27,10 +26,10 @@ def check(out, dataroot, version: str | None) -> bool:
     lock, so a refused run writes nothing."""
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
     path = layout.dataset_marker(out)
-    if not path.is_file():
+    if not location.is_file(path):
         return False
     try:
-        have = json.loads(path.read_text())
+        have = json.loads(location.read_text(path))
     except ValueError:
         return False
     if version is None:
@@ -48,5 +47,4 @@ def claim(out, dataroot, version: str) -> None:
     path = layout.dataset_marker(out)
     if check(out, dataroot, version):
         return
-    with atomic_file(path) as tmp:
-        tmp.write_text(json.dumps(want, indent=2) + "\n")
+    location.put_bytes(path, (json.dumps(want, indent=2) + "\n").encode())

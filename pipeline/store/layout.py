@@ -1,36 +1,48 @@
 """Where every output lives inside OUT: one module, used by the stage that writes a file and by every reader.
 
 A store is built beside its final place (`.<split>.zarr.partial`) and swapped in whole, so a reader
-never sees a half-written one.
+never sees a half-written one. OUT may be an object store's URL (`s3://bucket/prefix`): its paths are
+then URLs (strings), and a store is published by its manifest instead (`commit.py`): its index objects
+sit in `<split>.index/`, one per version, named by the manifest.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from capsprep.pipeline.store import location
+
+
+def at(out, *parts: str):
+    """OUT/parts...: a Path in a folder, a URL string on an object store."""
+    return location.join(out, *parts) if location.is_remote(out) else location.local_path(out).joinpath(*parts)
+
 TABLES = ("tracks", "states", "baselines")  # one Parquet file per split
 STORES = ("render", "raster")  # a Zarr store + its Parquet index per split (raster: the devkit input representation)
 
 
 def dataset_marker(out) -> Path:
-    return Path(out) / "dataset.json"
+    return at(out, "dataset.json")
 
 
 def table(out, stage: str, split: str) -> Path:
     assert stage in TABLES, stage
-    return Path(out) / stage / f"{split}.parquet"
+    return at(out, stage, f"{split}.parquet")
 
 
 def stats(out, stats_split: str = "train") -> Path:
-    return Path(out) / "states" / f"stats-{stats_split}.json"
+    return at(out, "states", f"stats-{stats_split}.json")
 
 
 def store(out, kind: str, split: str) -> Path:
     assert kind in STORES, kind
-    return Path(out) / kind / f"{split}.zarr"
+    return at(out, kind, f"{split}.zarr")
 
 
 def store_index(out, kind: str, split: str) -> Path:
+    """The index beside the store; on an object store, the folder of its versions' indexes."""
+    if location.is_remote(out):
+        return at(out, kind, f"{split}.index")
     return store(out, kind, split).with_name(f"{split}.index.parquet")
 
 
@@ -45,8 +57,20 @@ def store_partial(out, kind: str, split: str) -> Path:
 
 
 def trajectory_set(out, epsilon: float) -> Path:
-    return Path(out) / "trajectory_sets" / f"epsilon_{epsilon:g}.pkl"
+    return at(out, "trajectory_sets", f"epsilon_{epsilon:g}.pkl")
 
 
 def map_cache(out) -> Path:
-    return Path(out) / "map_cache"
+    return at(out, "map_cache")
+
+
+def local_cache(out, name: str) -> Path:
+    """A cache that only this host reads (the annotation index, a worker's copy of the map cache): in OUT when
+    OUT is a folder; for a bucket, under CAPSPREP_CACHE (default ~/.cache/capsprep), one folder per OUT URL."""
+    if not location.is_remote(out):
+        return location.local_path(out) / name
+    import hashlib
+    import os
+
+    root = Path(os.environ.get("CAPSPREP_CACHE") or Path.home() / ".cache" / "capsprep")
+    return root / hashlib.sha256(str(out).rstrip("/").encode()).hexdigest()[:16] / name

@@ -19,6 +19,7 @@ import pyarrow.parquet as pq
 from capsprep import schemas
 from capsprep.pipeline import __version__
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import atomic_file
 
 META_KEY = b"capsprep"
@@ -28,7 +29,7 @@ def file_digest(*paths: Path, extra: object = None) -> str:
     """sha256 over file contents (and a JSON-able extra), as a short hex string."""
     h = hashlib.sha256()
     for p in paths:
-        with open(p, "rb") as f:
+        with _open(p) as f:
             for block in iter(lambda: f.read(1 << 22), b""):
                 h.update(block)
     if extra is not None:
@@ -78,14 +79,38 @@ def write_table(path: Path, schema_name: str, dims: dict[str, int], columns: dic
                  **meta}
     table = pa.Table.from_arrays(arrays, schema=arrow_schema.with_metadata(
         {META_KEY: json.dumps(full_meta, sort_keys=True, default=str).encode()}))
+    if location.is_remote(path):  # one object, put whole: readers see the old file or the new one
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix="capsprep-parquet-") as tmp:
+            pq.write_table(table, f"{tmp}/t.parquet", compression="zstd", write_page_checksum=True)
+            fs, key = location.filesystem(path)
+            fs.put_file(f"{tmp}/t.parquet", key)
+        return
     with atomic_file(path) as tmp:  # an OSError here becomes one line in run_cli
         pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+
+
+def _open(path):
+    """A binary file object of a local path or a URL."""
+    if location.is_remote(path):
+        fs, key = location.filesystem(str(path))
+        return fs.open(key, "rb")
+    return open(path, "rb")
+
+
+def exists(path) -> bool:
+    if location.is_remote(path):
+        fs, key = location.filesystem(str(path))
+        return fs.isfile(key)
+    return Path(path).is_file()
 
 
 def read_meta(path: Path) -> dict | None:
     """The capsprep metadata of a Parquet file, or None when it is absent / not ours."""
     try:
-        md = pq.read_schema(path).metadata or {}
+        with _open(path) as f:
+            md = pq.read_schema(f).metadata or {}
     except (OSError, pa.ArrowInvalid):
         return None
     raw = md.get(META_KEY)
@@ -93,7 +118,7 @@ def read_meta(path: Path) -> dict | None:
 
 
 def _has_footer(path: Path) -> bool:
-    with open(path, "rb") as f:
+    with _open(path) as f:
         f.seek(0, os.SEEK_END)
         if f.tell() < 8:
             return False
@@ -103,8 +128,8 @@ def _has_footer(path: Path) -> bool:
 
 def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Table, dict]:
     """Read a stage output, checking schema name, version and columns. `missing_hint`: what to run."""
-    path = Path(path)
-    if not path.is_file():
+    path = path if location.is_remote(path) else Path(path)
+    if not exists(path):
         raise CapsprepError(f"{path} is missing: run `{missing_hint}` first")
     meta = read_meta(path)
     sch = schemas.load(schema_name)
@@ -116,7 +141,8 @@ def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Tabl
         raise CapsprepError(f"{path} has {schema_name} schema v{meta.get('schema_version')}, this code reads "
                             f"v{sch.version}: rerun `{missing_hint} --overwrite`")
     try:
-        table = pq.read_table(path, page_checksum_verification=True)
+        with _open(path) as f:
+            table = pq.read_table(f, page_checksum_verification=True)
     except (OSError, pa.ArrowException) as e:
         first = str(e).splitlines()[0]
         raise CapsprepError(f"{path} is damaged ({first}): rerun `{missing_hint} --overwrite`") from None
@@ -128,5 +154,5 @@ def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Tabl
 
 
 def up_to_date(path: Path, inputs_hash: str) -> bool:
-    meta = read_meta(path) if Path(path).is_file() else None
+    meta = read_meta(path) if exists(path) else None
     return bool(meta) and meta.get("inputs_hash") == inputs_hash and meta.get("code_version") == __version__

@@ -17,7 +17,7 @@ import zarr
 
 from capsprep import schemas
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import layout, parquet, shards
+from capsprep.pipeline.store import commit, layout, location, parquet, shards
 
 BASELINE_MODELS = ("const_vel_heading", "physics_oracle")
 
@@ -30,13 +30,39 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
     return shards.read_rows(grp, name, lo, hi, f"capsprep {stage} --split {split} --overwrite")
 
 
-def _open_complete(final: Path, schema: str, split: str, redo: str) -> zarr.Group:
+def open_group(final) -> zarr.Group:
+    """A published store's group, read-only: its folder, or on an object store the version its manifest names
+    (opened through the manifest, never by listing: what is there beside it is not published)."""
+    if not location.is_remote(final):
+        return zarr.open_group(final, mode="r")
+    manifest = commit.read_manifest(str(final))
+    if manifest is None:
+        raise FileNotFoundError(final)
+    return commit.open_group_url(location.join(final, manifest["prefix"]))
+
+
+def _exists(final) -> bool:
+    if location.is_remote(final):
+        return commit.read_manifest(str(final)) is not None
+    return Path(final).exists()
+
+
+def index_of(out, kind: str, split: str):
+    """The index of a published store: beside it, or on an object store the one its manifest names."""
+    index = layout.store_index(out, kind, split)
+    if location.is_remote(out):
+        manifest = commit.read_manifest(str(layout.store(out, kind, split))) or {}
+        return location.join(index, manifest.get("index", "missing.parquet"))
+    return index
+
+
+def _open_complete(final, schema: str, split: str, redo: str) -> zarr.Group:
     """A finished store of the schema's version whose arrays are the schema's, or one line saying what to run."""
     stage = "render" if schema == "render_store" else "raster"
-    if not final.exists():
+    if not _exists(final):
         raise CapsprepError(f"{final} is missing: run `capsprep {stage} --split {split}` first")
     try:
-        grp = zarr.open_group(final, mode="r")
+        grp = open_group(final)
         attrs = dict(grp.attrs)
     except Exception as e:  # zarr says a cut or missing zarr.json in many ways (JSONDecodeError, GroupNotFound...)
         why = (str(e).splitlines() or [""])[0][:80]
@@ -83,7 +109,7 @@ def array_problems(grp: zarr.Group, schema: str) -> list[str]:
 
 def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
     """The render store of a split and its index, with schema / completeness / pairing checks."""
-    final, index = layout.store(out, "render", split), layout.store_index(out, "render", split)
+    final, index = layout.store(out, "render", split), index_of(out, "render", split)
     grp = _open_complete(final, "render_store", split, f"rerun `capsprep render --split {split} --overwrite`")
     table, meta = parquet.read_table(index, "render_index", f"capsprep render --split {split}")
     if table.num_rows != int(grp.attrs["n"]):
@@ -97,7 +123,7 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
 
 def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
     """(raster store, index, render store), checked complete and row for row the render store's."""
-    final, idx_path = layout.store(out, "raster", split), layout.store_index(out, "raster", split)
+    final, idx_path = layout.store(out, "raster", split), index_of(out, "raster", split)
     redo = f"rerun `capsprep input-representation --split {split} --overwrite`"
     grp = _open_complete(final, "raster_store", split, redo)
     rgrp, index = open_store(out, split)
@@ -117,6 +143,8 @@ def current_store_id(out, split: str, kind: str = "render") -> str | None:
     """The store_id of a split's store as it is on disk now (None when it is missing or unreadable): what a long
     reader compares with the id it opened, to see that the store was not rendered again under it."""
     try:
+        if location.is_remote(out):  # the manifest names the published version's store_id
+            return (commit.read_manifest(str(layout.store(out, kind, split))) or {}).get("store_id")
         meta = json.loads((layout.store(out, kind, split) / "zarr.json").read_text())
     except (OSError, ValueError):
         return None

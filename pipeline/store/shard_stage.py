@@ -10,40 +10,48 @@ rows are (`index`): `render.py` and `input_representation.py`.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zarr
 
-from capsprep.pipeline.store import layout, parquet, shards
+from capsprep.pipeline.store import layout, location, parquet, shards
+from capsprep.pipeline.store.commit import LocalCommit, LocalPartial, ObjectCommit, Partial, StoreCommit, read_manifest
 
 
 @dataclass
 class ShardStage:
     kind: str  # "render" | "raster": the store's name in OUT's layout, and the command that redoes it
-    out: Path
+    out: Path | str  # a folder, or an object store's URL
     split: str
     inputs_hash: str
+    commit: StoreCommit = field(init=False)  # how the store becomes visible there (`commit.py`)
+
+    def __post_init__(self):
+        if location.is_remote(self.out):
+            self.commit = ObjectCommit(str(self.final), layout.store_index(self.out, self.kind, self.split))
+        else:
+            self.commit = LocalCommit(Path(self.final), Path(self.partial), Path(self.index), Path(self.pending_index))
 
     @property
-    def final(self) -> Path:
+    def final(self):
         return layout.store(self.out, self.kind, self.split)
 
     @property
-    def partial(self) -> Path:
+    def partial(self):
         return layout.store_partial(self.out, self.kind, self.split)
 
     @property
-    def index(self) -> Path:
+    def index(self):
         return layout.store_index(self.out, self.kind, self.split)
 
     @property
-    def pending_index(self) -> Path:
+    def pending_index(self):
         return layout.store_index_pending(self.out, self.kind, self.split)
 
     def up_to_date(self, overwrite: bool) -> bool:
         """True when the final store is complete and made from these inputs; raises when it is another's."""
-        return shards.check_final(self.final, self.index, self.pending_index, self.inputs_hash, overwrite)
+        return self.commit.up_to_date(self.inputs_hash, overwrite)
 
 
 @dataclass
@@ -53,7 +61,7 @@ class Plan:
     n: int
     shard_samples: int
     create: Callable[[Path], None]  # makes the empty partial store
-    task: Callable[[int, int, int, Path], tuple]  # (shard, lo, hi, partial) -> the worker's argument
+    task: Callable[[int, int, int, Partial], tuple]  # (shard, lo, hi, partial) -> the worker's argument
     worker: Callable[[tuple], object]  # computes and commits one shard (picklable: forked or sent)
     size: Callable[[object], int]  # samples in a worker's result (for the progress bar)
     index: Callable[[zarr.Group], tuple[dict, dict]]  # the finished store -> (index columns, index metadata)
@@ -64,23 +72,33 @@ def run(stage: ShardStage, plan: Plan, workers: int = 1, progress: bool = True, 
         limit_shards: int | None = None) -> dict:
     """Compute the shards not yet committed and, once all are, swap the store and its index in.
     Returns {"complete", "path", "results"} (+ "bytes" when complete); `limit_shards` stops early."""
-    shards.open_partial(stage.partial, stage.inputs_hash, overwrite, plan.create)
+    partial = stage.commit.open(stage.inputs_hash, overwrite, plan.create)
     s = plan.shard_samples
     n_shards = (plan.n + s - 1) // s
-    done = shards.committed(stage.partial, n_shards)
+    done = partial.committed(n_shards)
     todo = [i for i in range(n_shards) if i not in done][:limit_shards]
-    tasks = [plan.task(i, i * s, min(plan.n, (i + 1) * s), stage.partial) for i in todo]
+    tasks = [plan.task(i, i * s, min(plan.n, (i + 1) * s), partial) for i in todo]
     total = sum(min(plan.n, (i + 1) * s) - i * s for i in todo)
     if plan.runner is None:
         results = shards.run_tasks(plan.worker, tasks, workers, f"{stage.kind} {stage.split}", progress, total,
                                    plan.size)
     else:
         results = plan.runner(plan.worker, tasks, total)
-    if len(shards.committed(stage.partial, n_shards)) < n_shards:
-        return {"complete": False, "path": stage.partial, "results": results}
-    grp = zarr.open_group(stage.partial, mode="r+")
+    if len(partial.committed(n_shards)) < n_shards:
+        return {"complete": False, "path": stage.partial if isinstance(partial, LocalPartial) else partial.url,
+                "results": results}
+    grp = partial.group("r+")
     grp.attrs.update({"complete": True})
     columns, meta = plan.index(grp)
-    parquet.write_table(stage.pending_index, "render_index", {}, columns, {**meta, "inputs_hash": stage.inputs_hash})
-    shards.swap_in(stage.partial, stage.final, stage.pending_index, stage.index)
-    return {"complete": True, "path": stage.final, "results": results, "bytes": shards.du(stage.final)}
+    final = stage.commit.publish(partial, lambda path: parquet.write_table(
+        path, "render_index", {}, columns, {**meta, "inputs_hash": stage.inputs_hash}))
+    return {"complete": True, "path": stage.final, "results": results, "bytes": store_bytes(final)}
+
+
+def store_bytes(store) -> int:
+    """Bytes of a published store: its folder, or its manifest's version on the object store."""
+    if not location.is_remote(store):
+        return shards.du(Path(store))
+    fs, path = location.filesystem(str(store))
+    prefix = read_manifest(str(store))["prefix"]
+    return int(fs.du(f"{path}/{prefix}", total=True))

@@ -1,0 +1,133 @@
+"""Where OUT is: a local folder, or a prefix on an object store (s3://, gs://, any fsspec URL).
+
+fsspec's filesystems do all the talking (s3fs, gcsfs): credentials and the endpoint come the way each
+library takes them (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; GOOGLE_APPLICATION_CREDENTIALS), so
+MinIO, Ceph or any S3-compatible store works with no flag of ours, and no credential is ever in our
+arguments, outputs or logs. What the object side cannot do (rename, flock) the commit protocol
+(`commit.py`) does with one conditional write instead.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+from capsprep.pipeline.errors import CapsprepError
+
+LOCAL = ("", "file", "local")
+
+
+def scheme(out) -> str:
+    text = str(out)
+    return text.split("://", 1)[0].lower() if "://" in text else ""
+
+
+def is_remote(out) -> bool:
+    return scheme(out) not in LOCAL
+
+
+def local_path(out) -> Path:
+    """A local OUT as a Path (file://… and plain paths)."""
+    text = str(out)
+    return Path(text.split("://", 1)[1]) if "://" in text else Path(text)
+
+
+def join(out, *parts: str) -> str:
+    """A key under a remote OUT: 's3://b/p' + 'render', 'x' -> 's3://b/p/render/x'."""
+    return "/".join([str(out).rstrip("/"), *(p.strip("/") for p in parts)])
+
+
+@functools.cache
+def _filesystem(proto: str):
+    import fsspec
+
+    try:
+        # listings cached by s3fs would hide another writer's objects: this code never lists to decide
+        # what exists, but a cache of "absent" after a write would still lie.
+        return fsspec.filesystem(proto, use_listings_cache=False, skip_instance_cache=True)
+    except (ImportError, ValueError) as e:
+        raise CapsprepError(f"{proto}:// needs its fsspec filesystem ({e})") from None
+
+
+def filesystem(url: str):
+    """(fsspec filesystem, path inside it) of a remote URL."""
+    proto = scheme(url)
+    return _filesystem(proto), str(url).split("://", 1)[1]
+
+
+def check_reachable(url: str) -> None:
+    """One line when the bucket cannot be used: the endpoint down, credentials missing or refused, the bucket
+    missing. Called before a stage starts, so that the failure comes before any work."""
+    fs, path = filesystem(url)
+    bucket = path.split("/", 1)[0]
+    try:
+        fs.ls(bucket, detail=False, refresh=True)  # one request that needs the bucket and the right to read it
+    except FileNotFoundError:
+        raise CapsprepError(f"{url}: the bucket {bucket!r} does not exist (create it first: no stage creates "
+                            f"a bucket)") from None
+    except PermissionError as e:
+        raise CapsprepError(f"{url}: access denied ({_first_line(e)}): check the credentials in the "
+                            f"environment or profile") from None
+    except Exception as e:  # botocore's NoCredentialsError, aiohttp's connection errors, ...
+        raise CapsprepError(f"{url}: {describe(e)}") from None
+
+
+def describe(e: BaseException) -> str:
+    """An object store's failure in words, without a traceback and without a secret."""
+    name, text = type(e).__name__, _first_line(e)
+    if "Credential" in name or "credentials" in text.lower():
+        return "no credentials found (set AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY or a profile)"
+    if "InvalidAccessKeyId" in text or "SignatureDoesNotMatch" in text or "Forbidden" in text:
+        return "the credentials were refused (InvalidAccessKeyId / SignatureDoesNotMatch)"
+    if "Connect" in name or "connect" in text.lower() or "Endpoint" in name:
+        return f"the endpoint does not answer ({text[:100]})"
+    return f"{name}: {text[:120]}"
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).splitlines() or [""])[0]
+
+
+def is_file(path) -> bool:
+    if is_remote(path):
+        fs, key = filesystem(str(path))
+        return fs.isfile(key)
+    return Path(path).is_file()
+
+
+def read_text(path) -> str:
+    if is_remote(path):
+        fs, key = filesystem(str(path))
+        return fs.cat_file(key).decode()
+    return Path(path).read_text()
+
+
+def put_bytes(path, data: bytes) -> None:
+    """One object PUT on an object store (atomic per object); locally, the atomic write's rename."""
+    if is_remote(path):
+        fs, key = filesystem(str(path))
+        fs.pipe_file(key, data)
+        return
+    from capsprep.pipeline.store.atomic import write_bytes
+
+    write_bytes(Path(path), data)
+
+
+def as_out(value):
+    """A command line's OUT: a Path for a folder (file:// included), the URL itself for an object store."""
+    if value is None or isinstance(value, Path):
+        return value
+    return str(value).rstrip("/") if is_remote(value) else local_path(value)
+
+
+def click_type():
+    """--out's click type: a folder or a URL (click.Path would fold s3://b/p into s3:/b/p)."""
+    import click
+
+    class Out(click.ParamType):
+        name = "PATH|URL"
+
+        def convert(self, value, param, ctx):
+            return as_out(value)
+
+    return Out()
