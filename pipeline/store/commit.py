@@ -242,6 +242,8 @@ class ObjectCommit(StoreCommit):
         assert isinstance(partial, ObjectPartial)
         fs, path = self._fs()
         prefix = partial.url[len(self.store) + 1:]
+        if self._read(MANIFEST)[1] != self._etag:  # the conditional write below decides; this says it early
+            raise self._refused()
         attrs = dict(partial.group().attrs)
         index = location.join(self.index_dir, f"{attrs['store_id']}.parquet")
         write_index(index)
@@ -253,16 +255,19 @@ class ObjectCommit(StoreCommit):
             fs.pipe_file(f"{path}/{MANIFEST}", json.dumps(manifest, sort_keys=True).encode(), **cond)
         except (FileExistsError, OSError) as e:
             if "pre-condition" in str(e) or isinstance(e, FileExistsError):
-                raise CapsprepError(f"{self.store} was committed by another writer while this run built it: "
-                                    f"nothing of this run was published; rerun to build on theirs") from None
+                raise self._refused() from None
             raise
-        self._gc(keep={prefix, (previous or {}).get("prefix")},
+        pending, _ = self._read(PENDING)
+        building = (pending or {}).get("prefix")  # another writer's version in progress, if not ours: kept
+        self._gc(keep={prefix, (previous or {}).get("prefix"), building},
                  keep_index={manifest["index"], (previous or {}).get("index")})
-        try:
+        if building == prefix:
             fs.rm_file(f"{path}/{PENDING}")
-        except FileNotFoundError:
-            pass
         return self.store
+
+    def _refused(self) -> CapsprepError:
+        return CapsprepError(f"{self.store} was committed by another writer while this run built it: nothing of "
+                             f"this run was published; rerun to build on theirs")
 
     def _gc(self, keep: set, keep_index: set) -> None:
         """Versions no manifest names: an older run's, or one killed before its manifest."""

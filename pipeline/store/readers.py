@@ -41,6 +41,23 @@ def open_group(final) -> zarr.Group:
     return commit.open_group_url(location.join(final, manifest["prefix"]))
 
 
+def version_of(out, kind: str, split: str):
+    """Where the published store of a split is read from: its folder, or the version its manifest names (a
+    reader that keeps this keeps reading that version, whatever is published after)."""
+    final = layout.store(out, kind, split)
+    if not location.is_remote(out):
+        return final
+    manifest = commit.read_manifest(str(final))
+    if manifest is None:
+        raise CapsprepError(f"{final} is missing: run `capsprep {kind} --split {split}` first")
+    return location.join(final, manifest["prefix"])
+
+
+def open_at(where) -> zarr.Group:
+    """A store's group at what `version_of` gave."""
+    return commit.open_group_url(str(where)) if location.is_remote(where) else zarr.open_group(where, mode="r")
+
+
 def _exists(final) -> bool:
     if location.is_remote(final):
         return commit.read_manifest(str(final)) is not None

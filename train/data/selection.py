@@ -16,16 +16,16 @@ import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import HOLDOUT, TRAINVAL, splits_of
-from capsprep.pipeline.store import layout
+from capsprep.pipeline.store import layout, location
 from capsprep.train.data.stream import SplitData, load_split
 
 
 def dataset_splits(out):
     """The version's split roles for the outputs in OUT (trainval's when OUT predates the marker)."""
     path = layout.dataset_marker(out)
-    if not path.is_file():
+    if not location.is_file(path):
         return TRAINVAL
-    return splits_of(json.loads(path.read_text())["version"])
+    return splits_of(json.loads(location.read_text(path))["version"])
 
 
 def holdout_scenes(scenes: np.ndarray, frac: float, seed: int) -> list[str]:

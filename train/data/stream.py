@@ -19,7 +19,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.maps.raster import centre_index
-from capsprep.pipeline.store import layout, readers
+from capsprep.pipeline.store import location, readers
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.train.data import augment as augment_module
 
@@ -28,7 +28,7 @@ from capsprep.train.data import augment as augment_module
 class SplitData:
     """What the loop needs from one split's store, without the layer pixels."""
 
-    path: Path
+    path: Path | str  # the store's folder, or its published version's URL (readers.version_of)
     index: object  # pandas DataFrame (the render index)
     rows: np.ndarray  # rows used (unflagged by default), ascending
     shard_samples: int
@@ -51,7 +51,7 @@ def load_split(out, split: str, include_flagged: bool = False, source: str = "re
     if len(rows) == 0:
         raise CapsprepError(f"split {split} has no samples left after the broken-map filter")
     scale = stats.get("scale", StatesConfig().scale(stats["std"]))  # stores written before the scale was recorded
-    return SplitData(Path(out) / "render" / f"{split}.zarr", index, rows, int(grp.attrs["shard_samples"]),
+    return SplitData(readers.version_of(out, "render", split), index, rows, int(grp.attrs["shard_samples"]),
                      np.asarray(stats["mean"], np.float32), np.asarray(scale, np.float32), dict(grp.attrs))
 
 
@@ -62,7 +62,7 @@ def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
     grp, index, render = readers.open_raster(out, split)
     ok = np.ones(len(index), bool) if include_flagged else index.map_ok.to_numpy()
     attrs = {**dict(grp.attrs), "raster_store_id": grp.attrs["store_id"], "store_id": render.attrs["store_id"]}
-    return SplitData(layout.store(out, "raster", split), index, np.flatnonzero(ok),
+    return SplitData(readers.version_of(out, "raster", split), index, np.flatnonzero(ok),
                      int(grp.attrs["shard_samples"]), np.zeros(4, np.float32), np.ones(4, np.float32),
                      attrs, source="raster")
 
@@ -84,6 +84,9 @@ def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tupl
     return x, read_rows(grp, "states", lo, hi), read_rows(grp, "target", lo, hi)
 
 
+PREFETCH_REMOTE = 3  # shards read ahead per reader from an object store (docs/object-storage.md)
+
+
 class ShardStream(IterableDataset):
     """Yields (row, layers uint8 [T,5,64,64], standardised states [T,5], target [F,2]) tuples (from a raster
     split: (row, image uint8 [3,H,W], [v, a, heading rate, yaw], target [F,2]), the state fed raw).
@@ -101,8 +104,11 @@ class ShardStream(IterableDataset):
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
                  rows: np.ndarray | None = None, augment: bool | str = False,
-                 ranks: tuple[int, int] = (0, 1), images: bool = True):
+                 ranks: tuple[int, int] = (0, 1), images: bool = True, prefetch: int | None = None):
         self.path, self.s = data.path, data.shard_samples
+        # shards read ahead per reader, in a thread, so that a bucket's latency overlaps the compute: a few on
+        # an object store, none from a local disk (the page cache reads ahead already)
+        self.prefetch = (PREFETCH_REMOTE if location.is_remote(self.path) else 0) if prefetch is None else prefetch
         self.rows = np.asarray(data.rows if rows is None else rows)
         self.mean, self.std = data.stats_mean, data.stats_std
         if augment is True:
@@ -142,19 +148,17 @@ class ShardStream(IterableDataset):
 
     def __iter__(self):
         wid = self._reader()[0]
-        grp = zarr.open_group(self.path, mode="r")  # opened per worker: handles do not cross forks
+        grp = readers.open_at(self.path)  # opened per worker: handles do not cross forks
         n = int(grp.attrs["n"])
         rng = np.random.default_rng([self.seed, self.epoch, wid, 1])
         aug_rng = np.random.default_rng([self.seed, self.epoch, wid, 2])
         keep = np.zeros(n, bool)
         keep[self.rows] = True
         buf: list = []
-        for shard in self._my_shards():
-            lo, hi = int(shard) * self.s, min(int(shard + 1) * self.s, n)
+        spans = [(int(sh) * self.s, min(int(sh + 1) * self.s, n)) for sh in self._my_shards()]
+        spans = [(lo, hi) for lo, hi in spans if keep[lo:hi].any()]
+        for (lo, hi), (L, S, Y) in zip(spans, _read_ahead(grp, self.source, spans, self.images, self.prefetch)):
             sel = np.flatnonzero(keep[lo:hi])
-            if len(sel) == 0:
-                continue
-            L, S, Y = read_inputs(grp, self.source, lo, hi, self.images)
             for k in sel:
                 lk, sk, yk = L[k], S[k], Y[k]
                 if self.augment:  # the same draws with or without images: a states-only run is the same run
@@ -179,6 +183,25 @@ class ShardStream(IterableDataset):
         if buf:
             for j in rng.permutation(len(buf)):
                 yield buf[j]
+
+
+def _read_ahead(grp, source: str, spans: list, images: bool, depth: int):
+    """read_inputs of each span in order, up to `depth` of them read ahead in a thread (0: read on demand)."""
+    if depth <= 0:
+        for lo, hi in spans:
+            yield read_inputs(grp, source, lo, hi, images)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:
+        ahead: deque = deque()
+        for lo, hi in spans:
+            ahead.append(pool.submit(read_inputs, grp, source, lo, hi, images))
+            if len(ahead) > depth:
+                yield ahead.popleft().result()
+        while ahead:
+            yield ahead.popleft().result()
 
 
 def collate(batch):

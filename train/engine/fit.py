@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.readers import current_store_id
 from capsprep.train.config import TrainConfig, config_from_dict
@@ -117,7 +118,7 @@ class Run:
     val_true: np.ndarray | None = None
     probe: tuple = ()  # the health probe's (layers, states, target)
     health: dict = field(default_factory=dict)
-    out: Path = Path(".")
+    out: Path | str = Path(".")
     allow_changed_stores: bool = False
 
     @property
@@ -168,8 +169,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     model, train_stream = _model_and_stream(cfg, train_data, val_data, world)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
-    run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream, out=Path(out),
-              allow_changed_stores=allow_changed_stores)
+    run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
+              out=location.as_out(out), allow_changed_stores=allow_changed_stores)
     start, best, rng = _start(run, resume, progress)
     _write_record(run)
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)

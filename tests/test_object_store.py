@@ -1,0 +1,200 @@
+"""OUT on an object store: the stages and the trainer against a real S3 endpoint on 127.0.0.1.
+
+moto's server speaks S3's HTTP API (conditional writes included), so s3fs talks to it as to AWS: the
+endpoint and credentials come from the environment, as a user's would (AWS_ENDPOINT_URL, ...).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import zarr
+
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import commit, location, readers
+from tests.cli import capsprep, capstrain
+
+_BUCKETS = itertools.count()
+ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION")
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """An S3 endpoint for this module: moto's threaded server, its address in the environment."""
+    from moto.server import ThreadedMotoServer
+
+    import logging
+
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)  # a line per request otherwise
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    saved = {k: os.environ.get(k) for k in ENV}
+    os.environ.update({"AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_ACCESS_KEY_ID": "testing",
+                       "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"})
+    location._filesystem.cache_clear()  # made with the environment it was first asked in
+    yield f"http://{host}:{port}"
+    server.stop()
+    for k, v in saved.items():
+        os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    location._filesystem.cache_clear()
+
+
+@pytest.fixture
+def bucket(s3):
+    """A new, empty bucket: s3://capsprep-test-<n>."""
+    name = f"capsprep-test-{next(_BUCKETS)}"
+    location.filesystem(f"s3://{name}")[0].mkdir(name)
+    return f"s3://{name}"
+
+
+def _stages(root, out, split="val"):
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", split), ("states", "--split", "train"),
+                 ("states", "--split", split), ("render", "--split", split), ("baselines", "--split", split)):
+        r = capsprep(*args, "--dataroot", root, "--out", out)
+        assert r.returncode == 0, r.stderr
+
+
+def _same_store(a_out, b_out, split="val"):
+    ga, ia = readers.open_store(a_out, split)
+    gb, ib = readers.open_store(b_out, split)
+    for name in ("layers", "states", "target", "issue", "origin", "history_len"):
+        np.testing.assert_array_equal(ga[name][:], gb[name][:], err_msg=name)
+    pd.testing.assert_frame_equal(ia, ib)
+    for k in ("inputs_hash", "n", "dims", "stats", "layer_names"):
+        assert ga.attrs.get(k) == gb.attrs.get(k), k
+    return ga, gb
+
+
+def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(tiny_root, tiny_out, bucket):
+    out = f"{bucket}/out"
+    _stages(tiny_root, out)
+    ga, gb = _same_store(tiny_out, out)
+    for stage in ("tracks", "states"):
+        from capsprep.pipeline.store import layout, parquet
+
+        a, _ = parquet.read_table(layout.table(tiny_out, stage, "val"), stage, "-")
+        b, _ = parquet.read_table(layout.table(out, stage, "val"), stage, "-")
+        assert a.equals(b), stage
+    want = readers.read_baselines(tiny_out, "val", ga.attrs["store_id"])
+    got = readers.read_baselines(out, "val", gb.attrs["store_id"])
+    for m in want:
+        np.testing.assert_allclose(got[m], want[m])
+    # the published store is a version prefix named by one manifest; a rerun has nothing to do
+    manifest = commit.read_manifest(f"{out}/render/val.zarr")
+    assert manifest["store_id"] == gb.attrs["store_id"] and manifest["prefix"].startswith("v/")
+    r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out)
+    assert r.returncode == 0 and "(0 rendered now)" in r.stdout + r.stderr or "up to date" in r.stdout + r.stderr
+    assert commit.read_manifest(f"{out}/render/val.zarr") == manifest
+
+
+def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_and_the_rerun_resumes(
+        tiny_root, tiny_out, bucket):
+    from capsprep.pipeline.config import RenderConfig
+    from capsprep.pipeline.stages.render import run_render
+
+    out, fresh = f"{bucket}/out", f"{bucket}/fresh"
+    _stages(tiny_root, out)
+    old = commit.read_manifest(f"{out}/render/val.zarr")
+    n = len(readers.open_store(out, "val")[1])
+    cfg = RenderConfig(shard_samples=32)  # another config: a new version, replacing the published one
+    with pytest.raises(CapsprepError, match="different config"):
+        run_render(tiny_root, out, "val", cfg, progress=False)
+    res = run_render(tiny_root, out, "val", cfg, overwrite=True, progress=False, limit_shards=1)  # killed
+    assert res["complete"] is False and res["written"] == 32
+    assert commit.read_manifest(f"{out}/render/val.zarr") == old  # readers still open the old version, whole
+    grp, _ = readers.open_store(out, "val")
+    assert grp.attrs["store_id"] == old["store_id"] and grp.attrs["shard_samples"] == 256
+    killed = res["path"]
+    res = run_render(tiny_root, out, "val", cfg, overwrite=True, progress=False)  # --overwrite starts anew
+    assert res["complete"] and res["written"] == n
+    # garbage: the new version and the one it replaced stay (a reader of the old has a stage's time); the
+    # killed run's version is gone
+    fs, path = location.filesystem(f"{out}/render/val.zarr")
+    versions = {v.rsplit("/", 1)[-1] for v in fs.ls(f"{path}/v", detail=False, refresh=True)}
+    assert versions == {commit.read_manifest(f"{out}/render/val.zarr")["prefix"][2:], old["prefix"][2:]}
+    assert not fs.exists(location.filesystem(killed)[1]) and not fs.exists(f"{path}/{commit.PENDING}")
+
+    # a run killed where nothing was published yet: the rerun resumes its version, shard by shard
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val")):
+        assert capsprep(*args, "--dataroot", tiny_root, "--out", fresh).returncode == 0
+    assert run_render(tiny_root, fresh, "val", cfg, progress=False, limit_shards=1)["written"] == 32
+    r = capsprep("baselines", "--split", "val", "--dataroot", tiny_root, "--out", fresh)
+    assert r.returncode != 0 and "render/val.zarr is missing" in r.stderr  # unpublished: not there for readers
+    assert run_render(tiny_root, fresh, "val", cfg, progress=False, limit_shards=1)["written"] == 32
+    assert run_render(tiny_root, fresh, "val", cfg, progress=False)["written"] == n - 64
+    _same_store(out, fresh)
+
+
+def _tiny_store(path: Path, store_id: str) -> None:
+    grp = zarr.open_group(path, mode="w", attributes={"store_id": store_id, "inputs_hash": "h", "schema_version": 3})
+    grp.create_array("x", shape=(4,), dtype="int8", chunks=(4,))
+
+
+def test_two_writers_at_once_one_commits_and_the_other_refuses_in_one_line(bucket):
+    store, index = f"{bucket}/o/render/val.zarr", f"{bucket}/o/render/val.index"
+    a, b = commit.ObjectCommit(store, index), commit.ObjectCommit(store, index)
+    assert not a.up_to_date("h", False) and not b.up_to_date("h", True)  # both start from no manifest
+    pa = a.open("h", True, lambda p: _tiny_store(p, "aaa"))
+    pb = b.open("h", True, lambda p: _tiny_store(p, "bbb"))
+    assert pa.url != pb.url  # each run builds its own version
+    write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
+    b.publish(pb, write)
+    with pytest.raises(CapsprepError, match="committed by another writer") as e:
+        a.publish(pa, write)
+    assert "\n" not in str(e.value)
+    assert commit.read_manifest(store)["store_id"] == "bbb"  # the winner's, untouched
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_missing_bucket_or_an_endpoint_that_does_not_answer_is_one_line(tiny_root, s3, monkeypatch):
+    r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", "s3://no-such-bucket/out")
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert r.stderr.splitlines() == [r.stderr.strip()] and "bucket 'no-such-bucket' does not exist" in r.stderr
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_closed_port()}")
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+    location._filesystem.cache_clear()
+    try:
+        r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", "s3://any/out")
+    finally:
+        location._filesystem.cache_clear()
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "endpoint does not answer" in r.stderr
+    assert "testing" not in r.stderr  # no credential in what is said
+
+
+def _epoch_losses(run: Path) -> list:
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    return [(r["epoch"], r["train_loss"], r["val_ade"], r["val_fde"]) for r in rows]
+
+
+@pytest.mark.slow  # two fits: a minute
+def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(tiny_root, tiny_out, bucket, tmp_path):
+    out = f"{bucket}/out"
+    _stages(tiny_root, out, split="train_val")
+    for where in (tiny_out, out):
+        for stage in ("tracks", "states", "render"):
+            for split in ("train", "train_val"):
+                r = capsprep(stage, "--split", split, "--dataroot", tiny_root, "--out", where)
+                assert r.returncode == 0, r.stderr
+    losses = {}
+    for name, where in (("folder", tiny_out), ("bucket", out)):
+        run = tmp_path / name
+        r = capstrain("fit", "--profile", "quick", "--epochs", "1", "--out", where, "--run-dir", run,
+                      "--max-train-samples", "64", "--seed", "0")
+        assert r.returncode == 0, r.stderr
+        losses[name] = _epoch_losses(run)
+    assert losses["bucket"] == losses["folder"]
