@@ -1,4 +1,5 @@
-"""The shard writer every sharded store shares (render/, raster/): build, commit, resume, swap in.
+"""The folder side of the shard writer every sharded store shares (render/, raster/): build, resume, swap in
+(`commit.py` holds the interface, its object-store side, and `commit_shard`, which both sides share).
 
 The protocol:
 - a store is built in a hidden partial folder beside its final path; the previous complete store
@@ -16,54 +17,17 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
-import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import zarr
 
-from capsprep.pipeline.errors import CapsprepError, located
+from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import parquet
 from capsprep.pipeline.store.atomic import tmp_dir
 
 TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
-
-
-def commit_shard(partial: Path, shard: int, lo: int, arrays: dict[str, np.ndarray], order: Iterable[str]) -> None:
-    """Write rows lo.. of each array (in `order`: the biggest last) and commit them as shard `shard`."""
-    tmp = Path(tempfile.mkdtemp(dir=partial, prefix=f"{TMP_PREFIX}{shard}-"))  # new, ours alone
-    order = list(order)
-    try:
-        for name in order:
-            (tmp / name).mkdir(parents=True)
-            shutil.copy(partial / name / "zarr.json", tmp / name / "zarr.json")
-            # Every chunk is written, none compared with the fill value first: that comparison (zarr
-            # makes it per inner chunk unless told not to, and open_array's config= does not tell it)
-            # cost more than compressing (measured: 270 vs 43 us per render sample).
-            with zarr.config.set({"array.write_empty_chunks": True}):
-                arr = zarr.open_array(tmp / name, mode="r+")
-            arr[lo:lo + len(arrays[name])] = arrays[name]
-        for name in order:
-            key = _shard_key(partial, name, shard)
-            dst = partial / name / key
-            if (tmp / name / key).is_file():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                os.replace(tmp / name / key, dst)
-            elif dst.exists():  # zarr skips all-fill chunks: absence means zeros
-                dst.unlink()
-        # The marker, created by rename, is what makes the shard count as committed.
-        (tmp / "marker").write_text(str(len(arrays[order[0]])))
-        os.replace(tmp / "marker", partial / ".committed" / f"{shard}")
-    except OSError as e:  # zarr's store errors carry no path: name the shard being written
-        raise located(e, tmp) from e
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _shard_key(root: Path, name: str, shard: int) -> str:
-    arr = zarr.open_array(root / name, mode="r")
-    return arr.metadata.encode_chunk_key((shard,) + (0,) * (arr.ndim - 1))
 
 
 def committed(partial: Path, n_shards: int) -> set[int]:
