@@ -30,32 +30,35 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
     return shards.read_rows(grp, name, lo, hi, f"capsprep {stage} --split {split} --overwrite")
 
 
-def open_group(final) -> zarr.Group:
-    """A published store's group, read-only: its folder, or on an object store the version its manifest names
-    (opened through the manifest, never by listing: what is there beside it is not published)."""
+def _published(final):
+    """Where a published store is read: its folder, or on an object store the version its manifest names
+    (found through the manifest, never by listing: what lies beside it is not published)."""
     if not location.is_remote(final):
-        return zarr.open_group(final, mode="r")
-    manifest = commit.read_manifest(str(final))
-    if manifest is None:
-        raise FileNotFoundError(final)
-    return commit.open_group_url(location.join(final, manifest["prefix"]))
-
-
-def version_of(out, kind: str, split: str):
-    """Where the published store of a split is read from: its folder, or the version its manifest names (a
-    reader that keeps this keeps reading that version, whatever is published after)."""
-    final = layout.store(out, kind, split)
-    if not location.is_remote(out):
         return final
     manifest = commit.read_manifest(str(final))
     if manifest is None:
-        raise CapsprepError(f"{final} is missing: run `capsprep {kind} --split {split}` first")
+        raise FileNotFoundError(final)
     return location.join(final, manifest["prefix"])
 
 
 def open_at(where) -> zarr.Group:
-    """A store's group at what `version_of` gave."""
+    """A store's group, read-only, at what `version_of` gave."""
     return commit.open_group_url(str(where)) if location.is_remote(where) else zarr.open_group(where, mode="r")
+
+
+def open_group(final) -> zarr.Group:
+    """A published store's group, read-only."""
+    return open_at(_published(final))
+
+
+def version_of(out, kind: str, split: str):
+    """Where the published store of a split is read from (a reader that keeps this keeps reading that version,
+    whatever is published after)."""
+    final = layout.store(out, kind, split)
+    try:
+        return _published(final)
+    except FileNotFoundError:
+        raise CapsprepError(f"{final} is missing: run `capsprep {kind} --split {split}` first") from None
 
 
 def _exists(final) -> bool:
