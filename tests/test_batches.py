@@ -123,3 +123,12 @@ def test_a_shuffled_sample_owns_its_pixels_so_memory_is_the_buffer_not_the_split
     for _, layers, _, target in stream:
         assert layers.untyped_storage().nbytes() == layers.numel()
         assert target.untyped_storage().nbytes() == target.numel() * target.element_size()
+
+
+def test_reading_shards_ahead_changes_nothing_but_when_they_are_read(stores):
+    """The read-ahead a bucket gets (a thread, a few shards ahead) yields the same samples in the same order."""
+    data = load_split(stores, "train")
+    on_demand = [(r, layers) for r, layers, _, _ in ShardStream(data, buffer=64, prefetch=0)]
+    ahead = [(r, layers) for r, layers, _, _ in ShardStream(data, buffer=64, prefetch=2)]
+    assert [r for r, _ in on_demand] == [r for r, _ in ahead]
+    assert all(torch.equal(a, b) for (_, a), (_, b) in zip(on_demand, ahead, strict=True))
