@@ -55,7 +55,10 @@ def slope(xs: list[float], ys: list[float]) -> float:
     """Least-squares slope of log y against log x: 1 is linear."""
     lx, ly = [math.log(x) for x in xs], [math.log(max(y, 1e-9)) for y in ys]
     mx, my = sum(lx) / len(lx), sum(ly) / len(ly)
-    return sum((a - mx) * (b - my) for a, b in zip(lx, ly)) / sum((a - mx) ** 2 for a in lx)
+    spread = sum((a - mx) ** 2 for a in lx)
+    if spread == 0:  # the same entries at every size (a split of one scene at small sizes): no slope to tell
+        return math.nan
+    return sum((a - mx) * (b - my) for a, b in zip(lx, ly)) / spread
 
 
 DEVKIT_LOAD = """
@@ -209,14 +212,15 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
     for x in first["rows"]:
         pts = [next(y for y in r["rows"] if (y["stage"], y["split"]) == (x["stage"], x["split"])) for r in recs]
         k = slope([p["entries"] for p in pts], [p["seconds"] for p in pts])
+        ks = "–" if math.isnan(k) else f"{k:.2f}"
         lo, hi = pts[0], pts[-1]
         tables = x["stage"] in ("tracks", "baselines")
         beyond = ((hi["peak_rss"] - last["devkit"]["rss"]) / max(1, lo["peak_rss"] - first["devkit"]["rss"])
                   if tables else hi["peak_rss"] / lo["peak_rss"])
         bps = [p["bytes"] / max(1, p["samples"]) for p in pts]
-        lines.append(f"| {x['stage']} | {x['split']} | {k:.2f} | {hi['peak_rss'] / lo['peak_rss']:.2f}x | "
+        lines.append(f"| {x['stage']} | {x['split']} | {ks} | {hi['peak_rss'] / lo['peak_rss']:.2f}x | "
                      f"{beyond:.2f}x{' (tables taken off)' if tables else ''} | "
-                     f"{bps[-1] / bps[0]:.2f}x |" if bps[0] else f"| {x['stage']} | {x['split']} | {k:.2f} | "
+                     f"{bps[-1] / bps[0]:.2f}x |" if bps[0] else f"| {x['stage']} | {x['split']} | {ks} | "
                      f"{hi['peak_rss'] / lo['peak_rss']:.2f}x | {beyond:.2f}x | - |")
     lines += ["", "The devkit's table load alone (no sensor tables), by size: " + ", ".join(
         f"{r['scenes']} scenes {r['devkit']['seconds']:.1f} s, {r['devkit']['rss'] / 1e6:,.0f} MB" for r in recs)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
@@ -14,6 +15,7 @@ def test_the_growth_exponent_is_the_log_log_slope():
     assert slope([10, 100, 1000], [2, 20, 200]) == pytest.approx(1.0)
     assert slope([10, 100], [5, 5]) == pytest.approx(0.0)
     assert slope([10, 100], [1, 100]) == pytest.approx(2.0)
+    assert math.isnan(slope([40, 40], [1, 2]))  # a split as big at both sizes has no slope
 
 
 @pytest.mark.slow
