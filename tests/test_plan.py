@@ -32,8 +32,10 @@ def _cal(**over) -> dict:
     stages = {s: {"import_s": 2.0, "load_s": 0.0, "seconds": line, "bytes": {"fixed": 100.0, "per": 10.0},
                   "rss": {"fixed": 1e8, "per": 1e3}, "once_s": 0.0} for s in planner.STAGES}
     stages["tracks"].update(load_s=3.0, index_s=5.0, index_bytes=1000)
-    stages["render"].update(map_build_s=4.0, map_cache_bytes=2000, build_rss=3e8, rss={"fixed": 2e8, "per": 0.0})
-    return {"n": [100, 300], "kept": 150, "map": "m1", "stages": stages, **over}
+    stages["render"].update(map_build_s=4.0, map_import_s=0.5, map_cache_bytes=2000, build_rss=3e8, rss={"fixed": 2e8, "per": 0.0},
+                            rss_single=1e8, rss_forked=2e8)  # sample A in one process, B over 2 forked workers
+    return {"n": [100, 300], "n_render": [50, 150], "kept": 150, "map": "m1", "workers": 2, "shard_samples": 100,
+            "stages": stages, **over}
 
 
 def test_a_line_through_two_measured_points_splits_once_from_per_sample():
@@ -63,12 +65,16 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     assert by["train", "tracks"].disk_bytes == 100 + 10 * 1000 + 1000
     # later stages run on the entries tracks keeps (150 of 300 in the calibration)
     assert by["val", "states"].seconds == pytest.approx(2 + 1 + 0.01 * 250)
-    # render: train draws m1 and m2 (3x the calibrated map's file), val only m3; train_val none
-    assert by["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 3)
+    # render: train draws m1 and m2 (3x the calibrated map's file), val only m3; train_val none; a split that
+    # draws a map imports the devkit's map API first, once
+    assert by["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 3 + 0.5)
     assert by["train_val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 200)
-    assert by["val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 250 + 4.0 * 0.5)
+    assert by["val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 250 + 4.0 * 0.5 + 0.5)
     assert by["train", "render"].peak_rss_bytes == pytest.approx(2e8 + 1e8 * 2)  # m2's drawing, the biggest
     assert by["train_val", "render"].peak_rss_bytes == pytest.approx(2e8)
+    # a split of one shard renders in the process itself: no worker is forked
+    one, = [c for c in planner.estimate(_cal(maps_cached=["m1"]), {"val": 150}, {"val": ["m1"]}, {"m1": 10}, {}) if c.stage == "render"]
+    assert one.peak_rss_bytes == pytest.approx(1e8)
     # memory of a stage that holds its split grows with it
     assert by["train", "tracks"].peak_rss_bytes > by["train_val", "tracks"].peak_rss_bytes
     assert by["train_val", "states"].done and by["train_val", "states"].disk_bytes == 0
@@ -135,4 +141,4 @@ def test_the_plan_is_within_a_quarter_of_the_real_run_on_the_embedded_data(plann
             assert c[key] == pytest.approx(r[key], rel=0.25), (c, r)
     for stage in planner.STAGES:
         est = sum(c["seconds"] for c in costs if c["stage"] == stage)
-        assert est == pytest.approx(sum(r["seconds"] for (s, st), r in real.items() if st == stage), rel=0.25)
+        assert est == pytest.approx(sum(r["seconds"] for (s, st), r in real.items() if st == stage), rel=0.25), stage

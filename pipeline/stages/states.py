@@ -107,8 +107,11 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
                 return old
         except ValueError:
             pass  # a damaged statistics file is recomputed
-    table, _ = parquet.read_table(src, "tracks", f"capsprep tracks --split {stats_split}")
-    cols, raw = _raw_states(table, parquet, STATE_INPUTS)
+    import pyarrow as pa
+
+    _, parts = parquet.read_groups(src, "tracks", f"capsprep tracks --split {stats_split}", parquet.ROW_GROUP,
+                                   list(STATE_INPUTS))  # only what a state row is made of
+    cols, raw = _raw_states(pa.concat_tables(list(parts)), parquet, STATE_INPUTS)
     if len(raw) == 0:
         raise CapsprepError(f"statistics split {stats_split!r} has no entries: cannot standardise with it")
     if not np.isfinite(raw).all():
@@ -129,7 +132,7 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
     src = layout.table(out, "tracks", split)
-    table, tmeta = parquet.read_table(src, "tracks", f"capsprep tracks --split {split}")
+    tmeta, parts = parquet.read_groups(src, "tracks", f"capsprep tracks --split {split}", parquet.ROW_GROUP)
     stats_split = stats_split or splits_of(tmeta["version"]).train
     stats_src = parquet.read_meta(layout.table(out, "tracks", stats_split))
     if stats_src and (stats_src.get("dataroot"), stats_src.get("version")) != (tmeta["dataroot"], tmeta["version"]):
@@ -141,13 +144,15 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
     if not overwrite and parquet.up_to_date(path, inputs_hash):
         return {"split": split, "written": None, "path": path, "stats_split": stats_split,
                 "unscaled": stats.get("unscaled", []), "elapsed": time.perf_counter() - t0}
-    cols, raw = _raw_states(table, parquet)
-    cols["states"] = raw
-    cols["target_xy"] = targets(cols["past_xy"], cols["future_xy"])
-    if not np.isfinite(raw).all():
-        raise CapsprepError(f"non-finite states in {split}: check the tracks in {src}")
-    parquet.write_table(path, "states", tmeta["dims"], cols, {
-        "stage": "states", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
-        "stats": stats, "tracks_meta": {k: tmeta[k] for k in ("inputs_hash", "dataroot", "version", "config")}})
-    return {"split": split, "written": len(raw), "path": path, "stats_split": stats_split,
+    meta = {"stage": "states", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash, "stats": stats,
+            "tracks_meta": {k: tmeta[k] for k in ("inputs_hash", "dataroot", "version", "config")}}
+    with parquet.table_writer(path, "states", tmeta["dims"], meta) as table:  # a row group at a time
+        for part in parts:
+            cols, raw = _raw_states(part, parquet)
+            if not np.isfinite(raw).all():
+                raise CapsprepError(f"non-finite states in {split}: check the tracks in {src}")
+            cols["states"] = raw
+            cols["target_xy"] = targets(cols["past_xy"], cols["future_xy"])
+            table.write(cols)
+    return {"split": split, "written": table.rows, "path": path, "stats_split": stats_split,
             "unscaled": stats["unscaled"], "elapsed": time.perf_counter() - t0}

@@ -137,39 +137,50 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     if not entries:
         raise CapsprepError(f"split {split!r} has no challenge entries in {dataroot}")
 
+    dims = {"T": cfg.n_past + 1, "F": cfg.n_future}
+    meta = {"stage": "tracks", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
+            "dataroot": str(dataroot), "version": version}
+    skipped: dict[str, str] = {}
     with door.reading_tables(dataroot, version):  # a token that names no record: one line
         nusc = door.open_nuscenes(dataroot, version)
         idx, _ = annindex.cached(nusc, layout.local_cache(out, "cache"), tables_hash)
-        # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
-        inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
-        w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)
-        cat_of_inst = {i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance}
-        category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
-        w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
-        keep = np.flatnonzero(w.skip == "")
-        skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
+        lookups = ({i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance},
+                   *_scene_lookups(nusc))
+        # entries a row group at a time: beyond the tables and their index the stage holds one group, not its split
+        with parquet.table_writer(path, "tracks", dims, meta) as table:
+            for lo in range(0, len(entries), parquet.ROW_GROUP):
+                columns, skip = _track_rows(entries[lo:lo + parquet.ROW_GROUP], idx, cfg, lookups, split)
+                skipped.update(skip)
+                table.write(columns)
+            reasons = {r: int(sum(1 for v in skipped.values() if v == r)) for r in SKIP_REASONS}
+            table.meta.update({"skip_counts": reasons, "skipped": sorted(skipped.items())})
+    written = table.rows
+    return {"split": split, "written": written, "skipped": reasons, "path": path,
+            "elapsed": time.perf_counter() - t0}
 
-        scene_name, map_of, sample_scene = _scene_lookups(nusc)
-        pi, fi = w.past_idx[keep], w.future_idx[keep]
-        scenes = [sample_scene[sample_tok[k]] for k in keep]
-        scene_names, map_names = [scene_name[s] for s in scenes], [map_of[s] for s in scenes]
+
+def _track_rows(entries: list[str], idx, cfg: TracksConfig, lookups: tuple, split: str) -> tuple[dict, dict]:
+    """The tracks rows of these entries (the columns of the schema) and the skipped ones with their reason."""
+    cat_of_inst, scene_name, map_of, sample_scene = lookups
+    # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
+    inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
+    w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)
+    category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
+    w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
+    keep = np.flatnonzero(w.skip == "")
+    skipped = {entries[k]: w.skip[k] for k in np.flatnonzero(w.skip != "")}
+    pi, fi = w.past_idx[keep], w.future_idx[keep]
+    scenes = [sample_scene[sample_tok[k]] for k in keep]
     columns = {
         "entry": [entries[k] for k in keep], "instance_token": [inst_tok[k] for k in keep],
         "sample_token": [sample_tok[k] for k in keep],
-        "scene_name": scene_names, "scene_token": scenes, "map_name": map_names, "split": [split] * len(keep),
-        "category": [str(category[k]) for k in keep],
+        "scene_name": [scene_name[s] for s in scenes], "scene_token": scenes, "map_name": [map_of[s] for s in scenes],
+        "split": [split] * len(keep), "category": [str(category[k]) for k in keep],
         "timestamp_us": idx.t_us[pi[:, -1]], "history_len": w.history_len[keep].astype(np.int32),
         "past_t_us": idx.t_us[pi], "past_xy": idx.xy[pi], "past_yaw": unwrap_yaw(idx.yaw[pi]),
         "future_t_us": idx.t_us[fi], "future_xy": idx.xy[fi], "size_wlh": idx.size[pi[:, -1]],
     }
-    dims = {"T": cfg.n_past + 1, "F": cfg.n_future}
-    reasons = {r: int(sum(1 for v in skipped.values() if v == r)) for r in SKIP_REASONS}
-    parquet.write_table(path, "tracks", dims, columns, {
-        "stage": "tracks", "split": split, "config": cfg.to_dict(), "inputs_hash": inputs_hash,
-        "dataroot": str(dataroot), "version": version, "skip_counts": reasons,
-        "skipped": sorted(skipped.items())})
-    return {"split": split, "written": len(keep), "skipped": reasons, "path": path,
-            "elapsed": time.perf_counter() - t0}
+    return columns, skipped
 
 
 def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig,

@@ -7,6 +7,7 @@ was made and a stage can tell when a rerun has nothing to do.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -23,6 +24,9 @@ from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import atomic_file
 
 META_KEY = b"capsprep"
+# Rows a table stage computes and writes at once (tracks, states): beyond the devkit's tables it holds one
+# group, never its split (at v1.0-trainval's size a split held whole was 4-5 KB a row).
+ROW_GROUP = 8192
 
 
 def file_digest(*paths: Path, extra: object = None) -> str:
@@ -72,23 +76,57 @@ def column_array(table: pa.Table, name: str) -> np.ndarray:
 
 def write_table(path: Path, schema_name: str, dims: dict[str, int], columns: dict[str, object],
                 meta: dict) -> None:
-    sch = schemas.load(schema_name)
-    arrow_schema = sch.arrow(dims)
-    arrays = [_arrow_column(columns[f.name], f.type) for f in arrow_schema]
-    full_meta = {"schema": sch.name, "schema_version": sch.version, "dims": dims, "code_version": __version__,
-                 **meta}
-    table = pa.Table.from_arrays(arrays, schema=arrow_schema.with_metadata(
-        {META_KEY: json.dumps(full_meta, sort_keys=True, default=str).encode()}))
-    if location.is_remote(path):  # one object, put whole: readers see the old file or the new one
-        import tempfile
+    """A stage's whole table in one call (`table_writer` for one written in row groups)."""
+    with table_writer(path, schema_name, dims, meta) as w:
+        w.write(columns)
 
-        with tempfile.TemporaryDirectory(prefix="capsprep-parquet-") as tmp:
-            pq.write_table(table, f"{tmp}/t.parquet", compression="zstd", write_page_checksum=True)
+
+class TableWriter:
+    """Row groups of one stage table: `write(columns)` per group, so that a stage holds one group, never its
+    whole split. What `meta` gains while writing (skip counts) is added to the provenance at the end."""
+
+    def __init__(self, writer: pq.ParquetWriter, arrow_schema: pa.Schema, meta: dict):
+        self._w, self._schema, self.meta, self.rows = writer, arrow_schema, meta, 0
+
+    def write(self, columns: dict[str, object]) -> None:
+        arrays = [_arrow_column(columns[f.name], f.type) for f in self._schema]
+        table = pa.Table.from_arrays(arrays, schema=self._schema)
+        self._w.write_table(table)
+        self.rows += table.num_rows
+
+
+@contextlib.contextmanager
+def table_writer(path, schema_name: str, dims: dict[str, int], meta: dict):
+    """A TableWriter onto `path`, published whole on success (a rename; one PUT on an object store), nothing
+    on failure. The provenance (`meta`) is in the Arrow schema's metadata, which pandas and pyarrow keep
+    when they rewrite a file, and, with what was added while writing, in the file's key-value metadata
+    in the footer, which `read_meta` reads."""
+    sch = schemas.load(schema_name)
+    head = {"schema": sch.name, "schema_version": sch.version, "dims": dims, "code_version": __version__}
+    arrow_schema = sch.arrow(dims).with_metadata({META_KEY: _meta_json({**head, **meta})})
+
+    import tempfile
+
+    remote = location.is_remote(path)
+    with (tempfile.TemporaryDirectory(prefix="capsprep-parquet-") if remote else _atomic_str(path)) as tmp:
+        target = f"{tmp}/t.parquet" if remote else tmp
+        with pq.ParquetWriter(target, arrow_schema, compression="zstd", write_page_checksum=True) as pw:
+            w = TableWriter(pw, arrow_schema, dict(meta))
+            yield w
+            pw.add_key_value_metadata({META_KEY.decode(): _meta_json({**head, **w.meta}).decode()})
+        if remote:
             fs, key = location.filesystem(path)
-            fs.put_file(f"{tmp}/t.parquet", key)
-        return
-    with atomic_file(path) as tmp:  # an OSError here becomes one line in run_cli
-        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+            fs.put_file(target, key)
+
+
+def _meta_json(meta: dict) -> bytes:
+    return json.dumps(meta, sort_keys=True, default=str).encode()
+
+
+@contextlib.contextmanager
+def _atomic_str(path):
+    with atomic_file(Path(path)) as tmp:  # an OSError here becomes one line in run_cli
+        yield str(tmp)
 
 
 def _open(path):
@@ -109,8 +147,8 @@ def exists(path) -> bool:
 def read_meta(path: Path) -> dict | None:
     """The capsprep metadata of a Parquet file, or None when it is absent / not ours."""
     try:
-        with _open(path) as f:
-            md = pq.read_schema(f).metadata or {}
+        with _open(path) as f:  # the file's key-value metadata (what the footer holds), not the Arrow schema's
+            md = pq.read_metadata(f).metadata or {}
     except (OSError, pa.ArrowInvalid):
         return None
     raw = md.get(META_KEY)
@@ -126,8 +164,8 @@ def _has_footer(path: Path) -> bool:
         return f.read(4) == b"PAR1"
 
 
-def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Table, dict]:
-    """Read a stage output, checking schema name, version and columns. `missing_hint`: what to run."""
+def _checked_meta(path, schema_name: str, missing_hint: str) -> tuple[object, dict]:
+    """(path, its capsprep metadata) once the file is there, ours, of this schema and its version."""
     path = path if location.is_remote(path) else Path(path)
     if not exists(path):
         raise CapsprepError(f"{path} is missing: run `{missing_hint}` first")
@@ -140,17 +178,52 @@ def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Tabl
     if meta.get("schema_version") != sch.version:
         raise CapsprepError(f"{path} has {schema_name} schema v{meta.get('schema_version')}, this code reads "
                             f"v{sch.version}: rerun `{missing_hint} --overwrite`")
+    return path, meta
+
+
+def _damaged(path, missing_hint: str, e: BaseException) -> CapsprepError:
+    first = str(e).splitlines()[0]
+    return CapsprepError(f"{path} is damaged ({first}): rerun `{missing_hint} --overwrite`")
+
+
+def _check_schema(schema_name: str, arrow_schema: pa.Schema, meta: dict, path) -> None:
+    try:
+        schemas.load(schema_name).check(arrow_schema, meta["dims"], str(path))
+    except schemas.SchemaError as e:
+        raise CapsprepError(str(e)) from None
+
+
+def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Table, dict]:
+    """Read a stage output, checking schema name, version and columns. `missing_hint`: what to run."""
+    path, meta = _checked_meta(path, schema_name, missing_hint)
     try:
         with _open(path) as f:
             table = pq.read_table(f, page_checksum_verification=True)
     except (OSError, pa.ArrowException) as e:
-        first = str(e).splitlines()[0]
-        raise CapsprepError(f"{path} is damaged ({first}): rerun `{missing_hint} --overwrite`") from None
-    try:
-        sch.check(table.schema, meta["dims"], str(path))
-    except schemas.SchemaError as e:
-        raise CapsprepError(str(e)) from None
+        raise _damaged(path, missing_hint, e) from None
+    _check_schema(schema_name, table.schema, meta, path)
     return table, meta
+
+
+def read_groups(path: Path, schema_name: str, missing_hint: str, rows: int, columns: list[str] | None = None):
+    """(metadata, an iterator of tables of at most `rows` rows): a stage output read a part at a time, with the
+    checks of `read_table` (the schema before the first part, each page's checksum as it is read)."""
+    path, meta = _checked_meta(path, schema_name, missing_hint)
+    try:
+        with _open(path) as f:
+            _check_schema(schema_name, pq.ParquetFile(f).schema_arrow, meta, path)
+    except (OSError, pa.ArrowException) as e:
+        raise _damaged(path, missing_hint, e) from None
+
+    def parts():
+        try:
+            with _open(path) as f:
+                for batch in pq.ParquetFile(f, page_checksum_verification=True).iter_batches(rows, columns=columns):
+                    yield pa.Table.from_batches([batch])
+        except (OSError, pa.ArrowException) as e:
+            raise _damaged(path, missing_hint, e) from None
+
+    return meta, parts()
 
 
 def up_to_date(path: Path, inputs_hash: str) -> bool:

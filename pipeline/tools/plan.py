@@ -68,6 +68,21 @@ def sample_sizes(entries: int, workers: int, shard_samples: int) -> tuple[int, i
     return min(n1, max(1, entries // 3)), min(n2, entries)
 
 
+def _forked(workers: int, n: int, shard_samples: int) -> int:
+    """Worker processes render forks for n samples: none for one shard (it runs in the process itself)."""
+    shards = -(-n // shard_samples)
+    return min(workers, shards) if workers > 1 and shards > 1 else 0
+
+
+def _render_rss(c: dict, cal: dict, n: int) -> float:
+    """Render's peak for n samples: sample A's (one process) plus what each forked worker adds (sample B's)."""
+    w, s = cal["workers"], cal.get("shard_samples", 256)
+    single, forked = c["rss_single"], c["rss_forked"]
+    k_b = _forked(w, cal["n_render"][1], s)
+    per = (forked - single) / k_b if k_b else 0.0
+    return single + per * _forked(w, n, s)
+
+
 def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], map_bytes: dict[str, int],
              done: dict[tuple[str, str], bool]) -> list[Cost]:
     """The costs of every split in `entries`, in the order make preprocess runs them (pure: `cal` is the
@@ -85,6 +100,8 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
             if stage == "tracks":
                 seconds += c["load_s"] + (c["index_s"] if i == 0 else 0.0)
             disk, rss = b.at(n), m.at(n)
+            if stage == "render":
+                rss = _render_rss(c, cal, n)
             if stage == "tracks" and i == 0:
                 disk += c["index_bytes"]
             if stage == "render":
@@ -92,9 +109,11 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
                 built.update(new)
                 size = map_bytes.get(cal["map"], 1) or 1
                 seconds += c["map_build_s"] * sum(map_bytes.get(x, 0) for x in new) / size
+                seconds += c.get("map_import_s", 0.0) if new else 0.0
                 disk += c["map_cache_bytes"] * sum(map_bytes.get(x, 0) for x in new) / size
                 # drawing a map's raster parses its JSON into the devkit's records; maps are drawn one after
-                # another, each reusing what the one before freed: the biggest one's drawing is the peak
+                # another, each reusing what the one before freed, and the workers forked after inherit what
+                # the parent kept: the calibrated cold run of the first split with its biggest map's drawing
                 if new:
                     rss += max(0.0, c["build_rss"] - rss) * max(map_bytes.get(x, 0) for x in new) / size
             is_done = done.get((split, stage), False)
@@ -114,8 +133,12 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
     import psutil
 
     try:
-        t_start = psutil.Process().create_time()
+        from capsprep.pipeline.allocator import return_big_buffers
         from capsprep.pipeline.tools.peak_rss import PeakRSS
+
+        return_big_buffers()  # as in a stage's own process (run_cli)
+
+        t_start = time.perf_counter()  # the stage's own imports (a fresh process's start-up: `_startup_s`)
 
         if stage == "tracks":
             from capsprep.pipeline.config import TracksConfig
@@ -127,7 +150,7 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
         else:
             from capsprep.pipeline.config import RenderConfig
             from capsprep.pipeline.stages.render import run_render
-        res: dict = {"import_s": time.time() - t_start}
+        res: dict = {"import_s": time.perf_counter() - t_start}
         a, b = Path(args["a"]), Path(args["b"])
         dataroot, version, split = Path(args["dataroot"]), args["version"], args["split"]
 
@@ -140,15 +163,22 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
             return run_render(dataroot, out, split, RenderConfig(), workers=args["workers"], overwrite=True,
                               progress=False)
 
+        if "cold_b" in runs:  # drawing a map imports the devkit's map API first: once per process, not per map
+            t = time.perf_counter()
+            import nuscenes.map_expansion.map_api  # noqa: F401
+
+            res["map_import_s"] = time.perf_counter() - t
         if stage == "tracks":  # the devkit's own load, timed and weighed alone: ours to tell, not to shrink
             t, before = time.perf_counter(), psutil.Process().memory_info().rss
             door.open_nuscenes(dataroot, version)
             res["load_s"], res["load_rss"] = time.perf_counter() - t, psutil.Process().memory_info().rss - before
         for name in runs:
-            out = b if name == "b" else a
+            out = b if name in ("b", "cold_b") else a  # "a2": sample A again, in the same process
+            cache = "cache" if stage == "tracks" else "map_cache"
             if name == "b" and stage != "states":  # B starts from what A built: the index, the map rasters
-                cache = "cache" if stage == "tracks" else "map_cache"
                 shutil.copytree(a / cache, b / cache, dirs_exist_ok=True)
+            if name == "a" and stage == "render" and (b / cache).is_dir():  # what the cold run on B drew
+                shutil.copytree(b / cache, a / cache, dirs_exist_ok=True)
             with PeakRSS(os.getpid()) as peak:
                 t = time.perf_counter()
                 run(out)
@@ -184,12 +214,24 @@ def _bytes_under(*paths: Path) -> int:
                if f.is_file())
 
 
+def _startup_s() -> float:
+    """A stage process's start-up before its stage's imports: the interpreter and the CLI, as `make preprocess`
+    starts each stage (the spawned calibration process's own bootstrap is no stage's: 0.6 s more)."""
+    import subprocess
+    import sys
+
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import capsprep.pipeline.cli"], check=True)
+    return time.perf_counter() - t
+
+
 def calibrate(dataroot: Path, version: str, split: str, sample: list[str], workers: int, shard_samples: int) -> dict:
     """Runs tracks, states and render on two samples of `split` (prefixes of `sample`) in a temporary folder."""
     from capsprep.pipeline.store import layout
 
     n1, n2 = sample_sizes(len(sample), workers, shard_samples)
     t0 = time.perf_counter()
+    startup = _startup_s()
     with tempfile.TemporaryDirectory(prefix="capsprep-plan-") as tmp:
         a, b = Path(tmp) / "a", Path(tmp) / "b"
         args = {"dataroot": str(dataroot), "version": version, "split": split, "a": str(a), "b": str(b),
@@ -197,8 +239,19 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
         stages: dict[str, dict] = {}
         rss: dict[str, tuple[int, int]] = {}
         for stage in STAGES:
-            if stage == "render":  # a later split's render opens the rasters that the first one drew
-                r = {**_run_child(stage, ("cold",), args), **_run_child(stage, ("a", "b"), args)}
+            if stage == "render":
+                # a later split's render opens the rasters that the first one drew: cold and warm in two
+                # processes; cold on sample B, whose shards are forked to the workers as a split's are (they
+                # inherit what drawing the map left in the parent)
+                cold = _run_child(stage, ("cold_b",), args)
+                map_import_s = cold["map_import_s"]
+                r = {**_run_child(stage, ("a", "a2", "b"), args), "rss_cold": cold["rss_cold_b"]}
+                # a process's first render pays its lazy imports and first calls (A, then A again): each
+                # split's, not the map's; what the cold run takes beyond that and B is drawing the map
+                first = max(0.0, r["t_a"] - r["t_a2"])
+                r["import_s"] = cold["import_s"] + first
+                r["t_a"] = r["t_a2"]
+                r["t_cold"] = r["t_a"] + max(0.0, cold["t_cold_b"] - r["t_b"] - first)
             else:
                 r = _run_child(stage, ("cold", "a", "b"), args)
             rss[stage] = (r["rss_a"], r["rss_b"])
@@ -214,21 +267,25 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
             size_a, size_b = (_bytes_under(out_path(o), *([i] if i else [])) for o, i in zip((a, b), index))
             xa, xb = (n1, n2) if stage == "tracks" else (na, nb)
             stages[stage] = {
-                "import_s": r["import_s"], "load_s": r.get("load_s", 0.0), "load_rss": r.get("load_rss", 0),
+                "import_s": startup + r["import_s"], "load_s": r.get("load_s", 0.0), "load_rss": r.get("load_rss", 0),
                 "seconds": dataclasses.asdict(Line.through(xa, r["t_a"], xb, r["t_b"])),
                 "bytes": dataclasses.asdict(Line.through(xa, size_a, xb, size_b)),
                 "rss": dataclasses.asdict(Line.through(xa, r["rss_a"], xb, r["rss_b"])),
                 "once_s": max(0.0, r["t_cold"] - r["t_a"])}
+        # states' first run in a process pays what it imports lazily, nothing cached: every process's cost
+        stages["states"]["import_s"] += stages["states"]["once_s"]
         stages["tracks"]["index_s"] = stages["tracks"]["once_s"]
         stages["tracks"]["index_bytes"] = _bytes_under(a / "cache")
         stages["render"]["map_build_s"] = stages["render"]["once_s"]
+        stages["render"]["map_import_s"] = map_import_s
         stages["render"]["map_cache_bytes"] = _bytes_under(a / "map_cache")
         # render streams: its memory is the shards in flight with these workers, whatever the split's size;
         # drawing a map's raster takes more, once, in the split that draws it
         stages["render"]["rss"] = {"fixed": max(rss["render"]), "per": 0.0}
+        stages["render"]["rss_single"], stages["render"]["rss_forked"] = rss["render"]
         stages["render"]["build_rss"] = cold_rss
-    return {"split": split, "n": [n1, n2], "kept": nb, "workers": workers, "stages": stages,
-            "seconds": time.perf_counter() - t0}
+    return {"split": split, "n": [n1, n2], "n_render": [na, nb], "kept": nb, "workers": workers,
+            "shard_samples": shard_samples, "stages": stages, "seconds": time.perf_counter() - t0}
 
 
 # ---------------------------------------------------------------- the shell: what to plan, and the plan
