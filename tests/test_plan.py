@@ -32,8 +32,9 @@ def _cal(**over) -> dict:
     stages = {s: {"import_s": 2.0, "load_s": 0.0, "seconds": line, "bytes": {"fixed": 100.0, "per": 10.0},
                   "rss": {"fixed": 1e8, "per": 1e3}, "once_s": 0.0} for s in planner.STAGES}
     stages["tracks"].update(load_s=3.0, index_s=5.0, index_bytes=1000)
-    stages["render"].update(map_build_s=4.0, map_import_s=0.5, map_cache_bytes=2000, build_rss=3e8, rss={"fixed": 2e8, "per": 0.0},
-                            rss_single=1e8, rss_forked=2e8)  # sample A in one process, B over 2 forked workers
+    # render's memory: sample A in one process, B over 2 forked workers
+    stages["render"].update(map_build_s=4.0, map_import_s=0.5, map_cache_bytes=2000, build_rss=3e8,
+                            rss={"fixed": 2e8, "per": 0.0}, rss_single=1e8, rss_forked=2e8)
     return {"n": [100, 300], "n_render": [50, 150], "kept": 150, "map": "m1", "workers": 2, "shard_samples": 100,
             "stages": stages, **over}
 
@@ -73,7 +74,8 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     assert by["train", "render"].peak_rss_bytes == pytest.approx(2e8 + 1e8 * 2)  # m2's drawing, the biggest
     assert by["train_val", "render"].peak_rss_bytes == pytest.approx(2e8)
     # a split of one shard renders in the process itself: no worker is forked
-    one, = [c for c in planner.estimate(_cal(maps_cached=["m1"]), {"val": 150}, {"val": ["m1"]}, {"m1": 10}, {}) if c.stage == "render"]
+    costs = planner.estimate(_cal(maps_cached=["m1"]), {"val": 150}, {"val": ["m1"]}, {"m1": 10}, {})
+    one, = [c for c in costs if c.stage == "render"]
     assert one.peak_rss_bytes == pytest.approx(1e8)
     # memory of a stage that holds its split grows with it
     assert by["train", "tracks"].peak_rss_bytes > by["train_val", "tracks"].peak_rss_bytes

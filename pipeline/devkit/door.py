@@ -123,6 +123,13 @@ def challenge_entries(split: str, dataroot: Path) -> list[str]:
         raise CapsprepError(str(e)) from None
 
 
+def map_api():
+    """The devkit's NuScenesMap class (its import is a second of scipy, shapely and matplotlib, once per process)."""
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    return NuScenesMap
+
+
 def open_map(dataroot: Path, map_name: str):
     """The devkit's NuScenesMap, after checking the map-expansion JSON."""
     if map_name not in MAP_NAMES:
@@ -130,10 +137,8 @@ def open_map(dataroot: Path, map_name: str):
     path = Path(dataroot) / "maps" / "expansion" / f"{map_name}.json"
     if not path.is_file():  # existence only: the devkit parses it next, and its errors are caught below
         raise CapsprepError(f"map expansion file {path} is missing (map expansion pack v1.3)")
-    from nuscenes.map_expansion.map_api import NuScenesMap
-
     try:
-        return NuScenesMap(dataroot=str(dataroot), map_name=map_name)
+        return map_api()(dataroot=str(dataroot), map_name=map_name)
     except json.JSONDecodeError as e:
         raise CapsprepError(f"map expansion file {path} is not valid JSON: {e}") from None
     except KeyError as e:

@@ -164,9 +164,10 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
                               progress=False)
 
         if "cold_b" in runs:  # drawing a map imports the devkit's map API first: once per process, not per map
-            t = time.perf_counter()
-            import nuscenes.map_expansion.map_api  # noqa: F401
+            from capsprep.pipeline.devkit import door
 
+            t = time.perf_counter()
+            door.map_api()
             res["map_import_s"] = time.perf_counter() - t
         if stage == "tracks":  # the devkit's own load, timed and weighed alone: ours to tell, not to shrink
             t, before = time.perf_counter(), psutil.Process().memory_info().rss
