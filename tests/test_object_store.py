@@ -198,3 +198,47 @@ def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(tiny_root, t
         assert r.returncode == 0, r.stderr
         losses[name] = _epoch_losses(run)
     assert losses["bucket"] == losses["folder"]
+
+
+@pytest.mark.slow  # a LocalCluster's start
+def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, tiny_out, bucket, tmp_path,
+                                                                     monkeypatch):
+    """The workers get their map cache from the bucket into a folder of their own, never the client's."""
+    import dask
+
+    out = f"{bucket}/out"
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val")):
+        assert capsprep(*args, "--dataroot", tiny_root, "--out", out).returncode == 0
+    client_cache, worker_cache = tmp_path / "client", tmp_path / "workers"
+    monkeypatch.setenv("CAPSPREP_CACHE", str(client_cache))
+    with dask.config.set({"distributed.nanny.environ": {"CAPSPREP_CACHE": str(worker_cache)}}):
+        r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out, "--scheduler", "local:2")
+    assert r.returncode == 0, r.stderr
+    _same_store(tiny_out, out)
+    fetched = sorted(p.name for p in worker_cache.rglob("*.json") if p.parent.name == "map_cache")
+    built = sorted(p.name for p in client_cache.rglob("*.json") if p.parent.name == "map_cache")
+    assert fetched and fetched == built  # each map drawn once, by the client; the workers read the bucket's copy
+
+
+@pytest.mark.slow  # torchrun: two processes and their imports
+def test_torchrun_two_ranks_train_an_epoch_from_the_bucket(tiny_root, bucket, tmp_path):
+    import subprocess
+    import sys
+
+    out = f"{bucket}/out"
+    for stage in ("tracks", "states", "render"):
+        for split in ("train", "train_val"):
+            assert capsprep(stage, "--split", split, "--dataroot", tiny_root, "--out", out).returncode == 0
+    bin_ = Path(sys.executable).parent
+    run = tmp_path / "run"
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    r = subprocess.run([str(bin_ / "torchrun"), "--nproc-per-node", "2", "--master-port", str(port),
+                        str(bin_ / "capstrain"), "fit", "--out", out, "--run-dir", str(run), "--epochs", "1",
+                        "--batch-size", "8", "--max-train-samples", "48", "--no-augment"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rec, = (json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines())
+    assert rec["world_size"] == 2 and rec["train_samples"] == 48 and np.isfinite(rec["train_loss"])
