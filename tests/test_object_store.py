@@ -182,19 +182,18 @@ def _epoch_losses(run: Path) -> list:
 
 
 @pytest.mark.slow  # two fits: a minute
-def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(tiny_root, tiny_out, bucket, tmp_path):
-    out = f"{bucket}/out"
-    _stages(tiny_root, out, split="train_val")
-    for where in (tiny_out, out):
+def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(synth_root, bucket, tmp_path):
+    out, folder = f"{bucket}/out", tmp_path / "out"
+    for where in (folder, out):
         for stage in ("tracks", "states", "render"):
             for split in ("train", "train_val"):
-                r = capsprep(stage, "--split", split, "--dataroot", tiny_root, "--out", where)
+                r = capsprep(stage, "--split", split, "--dataroot", synth_root, "--out", where)
                 assert r.returncode == 0, r.stderr
     losses = {}
-    for name, where in (("folder", tiny_out), ("bucket", out)):
+    for name, where in (("folder", folder), ("bucket", out)):
         run = tmp_path / name
         r = capstrain("fit", "--profile", "quick", "--epochs", "1", "--out", where, "--run-dir", run,
-                      "--max-train-samples", "64", "--seed", "0")
+                      "--max-train-samples", "128", "--seed", "0")
         assert r.returncode == 0, r.stderr
         losses[name] = _epoch_losses(run)
     assert losses["bucket"] == losses["folder"]
@@ -204,7 +203,7 @@ def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(tiny_root, t
 def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, tiny_out, bucket, tmp_path,
                                                                      monkeypatch):
     """The workers get their map cache from the bucket into a folder of their own, never the client's."""
-    import dask
+    from distributed import LocalCluster
 
     out = f"{bucket}/out"
     for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
@@ -212,8 +211,11 @@ def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, t
         assert capsprep(*args, "--dataroot", tiny_root, "--out", out).returncode == 0
     client_cache, worker_cache = tmp_path / "client", tmp_path / "workers"
     monkeypatch.setenv("CAPSPREP_CACHE", str(client_cache))
-    with dask.config.set({"distributed.nanny.environ": {"CAPSPREP_CACHE": str(worker_cache)}}):
-        r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out, "--scheduler", "local:2")
+    # a cluster as on other hosts: its own scheduler, workers whose local folder is not the client's
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                      env={"CAPSPREP_CACHE": str(worker_cache)}) as cluster:
+        r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out,
+                     "--scheduler", cluster.scheduler_address)
     assert r.returncode == 0, r.stderr
     _same_store(tiny_out, out)
     fetched = sorted(p.name for p in worker_cache.rglob("*.json") if p.parent.name == "map_cache")
@@ -222,14 +224,14 @@ def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, t
 
 
 @pytest.mark.slow  # torchrun: two processes and their imports
-def test_torchrun_two_ranks_train_an_epoch_from_the_bucket(tiny_root, bucket, tmp_path):
+def test_torchrun_two_ranks_train_an_epoch_from_the_bucket(synth_root, bucket, tmp_path):
     import subprocess
     import sys
 
     out = f"{bucket}/out"
     for stage in ("tracks", "states", "render"):
         for split in ("train", "train_val"):
-            assert capsprep(stage, "--split", split, "--dataroot", tiny_root, "--out", out).returncode == 0
+            assert capsprep(stage, "--split", split, "--dataroot", synth_root, "--out", out).returncode == 0
     bin_ = Path(sys.executable).parent
     run = tmp_path / "run"
     with socket.socket() as sock:
