@@ -67,8 +67,12 @@ from pathlib import Path
 from capsprep.pipeline.devkit import door
 before = psutil.Process().memory_info().rss
 t = time.perf_counter()
-door.open_nuscenes(Path(sys.argv[1]), "v1.0-trainval")
-print(json.dumps({"seconds": time.perf_counter() - t, "rss": psutil.Process().memory_info().rss - before}))
+nusc = door.open_nuscenes(Path(sys.argv[1]), "v1.0-trainval")
+seconds, tables = time.perf_counter() - t, psutil.Process().memory_info().rss - before
+from nuscenes.prediction import PredictHelper
+PredictHelper(nusc)  # the baselines stage's: the devkit's own indexes over the tables
+helper = psutil.Process().memory_info().rss - before - tables
+print(json.dumps({"seconds": seconds, "rss": tables, "helper_rss": helper}))
 """
 
 
@@ -215,15 +219,22 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
         ks = "–" if math.isnan(k) else f"{k:.2f}"
         lo, hi = pts[0], pts[-1]
         tables = x["stage"] in ("tracks", "baselines")
-        beyond = ((hi["peak_rss"] - last["devkit"]["rss"]) / max(1, lo["peak_rss"] - first["devkit"]["rss"])
+
+        def devkit(r, stage=x["stage"]):  # the devkit's own memory in that stage: its tables (+ PredictHelper)
+            return r["devkit"]["rss"] + (r["devkit"].get("helper_rss", 0) if stage == "baselines" else 0)
+
+        beyond = ((hi["peak_rss"] - devkit(last)) / max(1, lo["peak_rss"] - devkit(first))
                   if tables else hi["peak_rss"] / lo["peak_rss"])
         bps = [p["bytes"] / max(1, p["samples"]) for p in pts]
+        note = " (the devkit's taken off)" if tables else ""
         lines.append(f"| {x['stage']} | {x['split']} | {ks} | {hi['peak_rss'] / lo['peak_rss']:.2f}x | "
-                     f"{beyond:.2f}x{' (tables taken off)' if tables else ''} | "
+                     f"{beyond:.2f}x{note} | "
                      f"{bps[-1] / bps[0]:.2f}x |" if bps[0] else f"| {x['stage']} | {x['split']} | {ks} | "
                      f"{hi['peak_rss'] / lo['peak_rss']:.2f}x | {beyond:.2f}x | - |")
     lines += ["", "The devkit's table load alone (no sensor tables), by size: " + ", ".join(
-        f"{r['scenes']} scenes {r['devkit']['seconds']:.1f} s, {r['devkit']['rss'] / 1e6:,.0f} MB" for r in recs)]
+        f"{r['scenes']} scenes {r['devkit']['seconds']:.1f} s, {r['devkit']['rss'] / 1e6:,.0f} MB"
+        + (f" (+ PredictHelper {r['devkit']['helper_rss'] / 1e6:,.0f} MB)" if "helper_rss" in r["devkit"] else "")
+        for r in recs)]
     lines += ["", "| scenes | plan's own time (s) | time error, worst | disk error, worst | peak RSS error, worst |",
               "|---|---|---|---|---|"]
     for r in recs:

@@ -11,13 +11,14 @@ from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT
 def main() -> None:
     dataroot = Path(os.environ.get("CAPSPREP_DATAROOT", DEFAULT_DATAROOT))
     out = Path(os.environ.get("CAPSPREP_OUT", DEFAULT_OUT))
-    from . import render, scale, table2, tracks_states, train
+    from . import bucket, render, scale, table2, tracks_states, train
 
     tracks_states.run(dataroot)
     render.run(dataroot, out)
     table2.run(dataroot, out)
     train.run(out)
     scale.run(dataroot, out)
+    bucket.run(dataroot, out)  # last: it points this process's AWS_* environment at its own endpoint
 
 
 if __name__ == "__main__":

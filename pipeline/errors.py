@@ -86,9 +86,6 @@ def run_cli(group, prog: str, args: list[str] | None = None) -> None:
 
     import click
 
-    from capsprep.pipeline.allocator import return_big_buffers
-
-    return_big_buffers()  # every stage's and the trainer's process, and the workers they fork
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
         signal.signal(signal.SIGTERM, _terminate)
     try:

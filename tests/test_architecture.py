@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = {
     "capsprep.pipeline": [
         {"capsprep.pipeline", "capsprep.pipeline.config", "capsprep.pipeline.errors", "capsprep.pipeline.splits",
-         "capsprep.pipeline.geometry", "capsprep.pipeline.progress", "capsprep.pipeline.allocator"},  # shared
+         "capsprep.pipeline.geometry", "capsprep.pipeline.progress"},  # shared
         {"capsprep.pipeline.store"},
         {"capsprep.pipeline.devkit"},
         {"capsprep.pipeline.maps"},

@@ -96,7 +96,7 @@ def test_a_worker_that_cannot_see_the_output_folder_says_so(stores, synth_root, 
     data = {"map_name": np.array(["boston-seaport"])}
     missing = LocalPartial(tmp_path / "elsewhere" / ".val.zarr.partial")
     with pytest.raises(CapsprepError, match="cannot see .*shared filesystem"):
-        _write_shard((0, 0, data, missing, CFG, synth_root, tmp_path / "elsewhere"))
+        _write_shard((0, 0, data, missing, CFG, synth_root, tmp_path / "elsewhere", None))
     with pytest.raises(CapsprepError, match="map cache .* is missing: the workers must see the output folder"):
         map_cache.open_map_raster(synth_root, tmp_path / "nowhere", "boston-seaport", CFG.map_layers, 3.0,
                                   progress=False, build=False)

@@ -47,8 +47,8 @@ def test_a_line_through_two_measured_points_splits_once_from_per_sample():
 
 
 def test_calibration_samples_are_render_shards_per_worker_and_never_more_than_the_split():
-    assert planner.sample_sizes(10_000, 2, 256) == (512, 1536)
-    assert planner.sample_sizes(900, 2, 256) == (300, 900)
+    assert planner.sample_sizes(10_000, 2, 256) == (256, 1536)  # A: one shard; B: 3 per worker
+    assert planner.sample_sizes(900, 2, 256) == (256, 900)
     n1, n2 = planner.sample_sizes(5, 1, 256)
     assert 1 <= n1 < n2 == 5
 

@@ -65,6 +65,12 @@ def file_sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+def key_of(dataroot, name: str, layers: tuple[str, ...], ppm: float) -> str:
+    """The cache key of a map as the dataroot holds it now: what a worker on a host without the dataroot is
+    given with its task (it then needs no map file)."""
+    return cache_key(file_sha256(map_file(dataroot, name)), tuple(layers), ppm)
+
+
 def cache_key(map_sha: str, layers: tuple[str, ...], ppm: float) -> str:
     blob = json.dumps({"map": map_sha, "layers": list(layers), "ppm": ppm, "cache": CACHE_VERSION,
                        "code": __version__}, sort_keys=True)
@@ -151,17 +157,18 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
 
 
 def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: float, progress: bool = True,
-                    open_map=None, build: bool = True) -> MapRaster:
+                    open_map=None, build: bool = True, key: str | None = None) -> MapRaster:
     """The cached raster of one map, built (or rebuilt) first when it is missing, stale or damaged.
 
     :param open_map: how to load the devkit map when a build is needed (default `nusc.open_map`).
     :param build: False on a cluster's workers: the client built the cache, so a worker that does not
         find it whole does not see the shared output folder (it never rebuilds it per task).
+    :param key: the cache key, when the client gave it (`key_of`): the map file is then not read.
     """
     remote = location.is_remote(out)
     cache = layout.local_cache(out, "map_cache") if remote else layout.map_cache(out)
     src = map_file(dataroot, name)
-    key = cache_key(file_sha256(src), tuple(layers), ppm)
+    key = key or cache_key(file_sha256(src), tuple(layers), ppm)
     store, side = _paths(cache, name, key)
     meta, why = _check(store, side, key)
     if meta is None and remote:  # this host's copy of the bucket's cache, fetched once and checked

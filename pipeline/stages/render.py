@@ -35,7 +35,7 @@ _MAPS: dict = {}
 
 
 def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress: bool = True,
-              build: bool = True) -> None:
+              build: bool = True, keys: dict[str, str] | None = None) -> None:
     """Load each map at most once per process (forked workers inherit them): its cached raster
     (`map_cache.py`, built on first use) or, with map_source "polygons", its STRtree-indexed polygons.
 
@@ -58,7 +58,8 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
         print(f"loading maps ({cfg.map_source}): {', '.join(todo)} ...", end="", flush=True)
     for name in todo:
         if cfg.map_source == "raster":
-            m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress, build=build)
+            m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress, build=build,
+                                          key=(keys or {}).get(name))
         else:
             m = build_map_index(door.open_map(Path(dataroot), name), cfg.map_layers)
         _MAPS[name] = (stamp(name), m)
@@ -122,9 +123,9 @@ def _write_shard(task) -> tuple[int, np.ndarray]:
 
     Forked workers inherit the maps; a cluster's worker loads them once per process, from the cache
     the client built (never rebuilding it)."""
-    shard, lo, data, partial, cfg, dataroot, out = task
+    shard, lo, data, partial, cfg, dataroot, out, keys = task
     partial.check_visible()
-    load_maps(dataroot, sorted(set(data["map_name"])), cfg, out, progress=False, build=False)
+    load_maps(dataroot, sorted(set(data["map_name"])), cfg, out, progress=False, build=False, keys=keys)
     arrays = _render_rows(data, cfg)
     commit_shard(partial, shard, lo, arrays, ARRAYS)
     return shard, arrays["issue"]
@@ -175,11 +176,14 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     mnames = meta_cols.map_name.to_numpy()
 
     where = str(out) if location.is_remote(out) else Path(out).resolve()
+    # a worker with a bucket for OUT may have no dataroot either: it gets each map's cache key with its task
+    keys = ({n: map_cache.key_of(dataroot, n, cfg.map_layers, cfg.px_per_m) for n in sorted(set(mnames))}
+            if location.is_remote(out) and cfg.map_source == "raster" else None)
 
     def task(i: int, lo: int, hi: int, partial) -> tuple:
         data = {k: v[lo:hi] for k, v in cols.items()}
         data["map_name"] = mnames[lo:hi]
-        return (i, lo, data, partial, cfg, Path(dataroot).resolve(), where)
+        return (i, lo, data, partial, cfg, Path(dataroot).resolve(), where, keys)
 
     def index(grp) -> tuple[dict, dict]:
         issue, origin = grp["issue"][:], grp["origin"][:]

@@ -147,9 +147,14 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
         lookups = ({i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance},
                    *_scene_lookups(nusc))
         # entries a row group at a time: beyond the tables and their index the stage holds one group, not its split
+        # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
+        inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
+        rows = idx.rows_of(inst_tok, sample_tok)  # once: each call indexes all the tables' annotations
         with parquet.table_writer(path, "tracks", dims, meta) as table:
             for lo in range(0, len(entries), parquet.ROW_GROUP):
-                columns, skip = _track_rows(entries[lo:lo + parquet.ROW_GROUP], idx, cfg, lookups, split)
+                part = slice(lo, lo + parquet.ROW_GROUP)
+                columns, skip = _track_rows(entries[part], inst_tok[part], sample_tok[part], rows[part], idx, cfg,
+                                            lookups, split)
                 skipped.update(skip)
                 table.write(columns)
             reasons = {r: int(sum(1 for v in skipped.values() if v == r)) for r in SKIP_REASONS}
@@ -159,12 +164,12 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
             "elapsed": time.perf_counter() - t0}
 
 
-def _track_rows(entries: list[str], idx, cfg: TracksConfig, lookups: tuple, split: str) -> tuple[dict, dict]:
-    """The tracks rows of these entries (the columns of the schema) and the skipped ones with their reason."""
+def _track_rows(entries: list[str], inst_tok: list[str], sample_tok: list[str], rows: np.ndarray, idx,
+                cfg: TracksConfig, lookups: tuple, split: str) -> tuple[dict, dict]:
+    """The tracks rows of these entries (the columns of the schema) and the skipped ones with their reason.
+    `rows`: each entry's annotation row in the index (-1: none)."""
     cat_of_inst, scene_name, map_of, sample_scene = lookups
-    # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
-    inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
-    w = windows(idx.t_us, idx.xy, idx.inst, idx.rows_of(inst_tok, sample_tok), cfg, idx.yaw, idx.size)
+    w = windows(idx.t_us, idx.xy, idx.inst, rows, cfg, idx.yaw, idx.size)
     category = np.array([cat_of_inst.get(i, "") for i in inst_tok], dtype=object)
     w.skip[(w.skip == "") & ~np.char.startswith(category.astype(str), "vehicle.")] = "not_vehicle"
     keep = np.flatnonzero(w.skip == "")

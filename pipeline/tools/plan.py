@@ -10,10 +10,12 @@ tables, building a map's raster) from what it pays per sample; the real run is t
     seconds = imports + once + per_sample * samples        bytes = fixed + per_sample * samples
 
 A map cache is built once per map in OUT; the calibration builds the one its sample drives on and
-scales that to the others by the size of their map files. Memory: the tracks and states stages hold
-their split in memory (their calibrated peak plus what a sample adds, measured between the two
-sizes); render streams shards, so its peak is the calibrated one with the same workers, plus, in the
-split that draws the maps, what drawing the biggest one takes (measured on one map, scaled by file size).
+scales that to the others by the size of their map files (plus the devkit's map API's import, once).
+Memory: tracks and states hold a row group at a time (their calibrated peak plus what a sample adds,
+measured between the two sizes, nearly nothing); render streams shards, so its peak is one process's
+(sample A's) plus what each forked worker adds (sample B's, forked as a split's shards are), plus, in
+the split that draws the maps, what drawing the biggest one leaves to the workers forked after it
+(a cold run on sample B, scaled by map file size).
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ class Line:
 def sample_sizes(entries: int, workers: int, shard_samples: int) -> tuple[int, int]:
     """The two calibration sizes: CAL_SHARDS render shards per worker, no more than the split has."""
     n1, n2 = (k * shard_samples * max(1, workers) for k in CAL_SHARDS)
-    return min(n1, max(1, entries // 3)), min(n2, entries)
+    # A: one shard, rendered in the process itself; B: several shards per worker, forked as a split's are
+    return min(shard_samples, n1, max(1, entries // 3)), min(n2, entries)
 
 
 def _forked(workers: int, n: int, shard_samples: int) -> int:
@@ -75,12 +78,17 @@ def _forked(workers: int, n: int, shard_samples: int) -> int:
 
 
 def _render_rss(c: dict, cal: dict, n: int) -> float:
-    """Render's peak for n samples: sample A's (one process) plus what each forked worker adds (sample B's)."""
+    """Render's peak for n samples. Calibrated: sample A (one shard, one process), A again in that process
+    (what a process that rendered a shard keeps), sample B (several shards per forked worker). A worker
+    adds B's share; one that renders a single shard, that less what a second shard keeps."""
     w, s = cal["workers"], cal.get("shard_samples", 256)
-    single, forked = c["rss_single"], c["rss_forked"]
+    single, again, forked = c["rss_single"], c.get("rss_again", c["rss_single"]), c["rss_forked"]
+    shards, k = -(-n // s), _forked(w, n, s)
+    if k == 0:
+        return again if shards > 1 else single
     k_b = _forked(w, cal["n_render"][1], s)
     per = (forked - single) / k_b if k_b else 0.0
-    return single + per * _forked(w, n, s)
+    return single + k * (per if shards > k else max(0.0, per - max(0.0, again - single)))
 
 
 def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], map_bytes: dict[str, int],
@@ -133,10 +141,7 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
     import psutil
 
     try:
-        from capsprep.pipeline.allocator import return_big_buffers
         from capsprep.pipeline.tools.peak_rss import PeakRSS
-
-        return_big_buffers()  # as in a stage's own process (run_cli)
 
         t_start = time.perf_counter()  # the stage's own imports (a fresh process's start-up: `_startup_s`)
 
@@ -246,11 +251,16 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 # inherit what drawing the map left in the parent)
                 cold = _run_child(stage, ("cold_b",), args)
                 map_import_s = cold["map_import_s"]
-                r = {**_run_child(stage, ("a", "a2", "b"), args), "rss_cold": cold["rss_cold_b"]}
+                # B in a process of its own, as a split's run forks its workers from a process that rendered
+                # nothing yet (they inherit what it holds); A, then A again, in another
+                r = {**_run_child(stage, ("a", "a2"), args), "rss_cold": cold["rss_cold_b"]}
+                warm_b = _run_child(stage, ("b",), args)
                 # a process's first render pays its lazy imports and first calls (A, then A again): each
                 # split's, not the map's; what the cold run takes beyond that and B is drawing the map
                 first = max(0.0, r["t_a"] - r["t_a2"])
+                r["t_b"], r["rss_b"] = max(0.0, warm_b["t_b"] - first), warm_b["rss_b"]
                 r["import_s"] = cold["import_s"] + first
+                render_again_rss = r["rss_a2"]
                 r["t_a"] = r["t_a2"]
                 r["t_cold"] = r["t_a"] + max(0.0, cold["t_cold_b"] - r["t_b"] - first)
             else:
@@ -284,6 +294,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
         # drawing a map's raster takes more, once, in the split that draws it
         stages["render"]["rss"] = {"fixed": max(rss["render"]), "per": 0.0}
         stages["render"]["rss_single"], stages["render"]["rss_forked"] = rss["render"]
+        stages["render"]["rss_again"] = render_again_rss
         stages["render"]["build_rss"] = cold_rss
     return {"split": split, "n": [n1, n2], "n_render": [na, nb], "kept": nb, "workers": workers,
             "shard_samples": shard_samples, "stages": stages, "seconds": time.perf_counter() - t0}
