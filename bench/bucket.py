@@ -1,7 +1,7 @@
 """The loader from an S3 endpoint against the same split on disk, with the round trip a bucket adds.
 
-moto's S3 server runs on 127.0.0.1 behind a small TCP relay that holds each request for `latency` before
-passing it on (a cloud bucket answers in 10-50 ms; moto on this machine in well under 1 ms). The split is
+moto's S3 server runs on 127.0.0.1, in its own process, behind a small TCP relay that holds each request
+for `latency` before passing it on (a cloud bucket answers in 10-50 ms; moto here in well under 1 ms). The split is
 written to the bucket by the stages themselves (tracks, states, render). Then one epoch of the trainer's
 stream (`ShardStream`, the order and samples of `capstrain fit`) is read from the folder and from the
 bucket at several latencies and read-ahead depths; each line is its samples/s as a ratio to the folder's.
@@ -71,13 +71,21 @@ def epoch_rate(out, split: str, prefetch: int) -> float:
 
 
 def run(dataroot: Path, out: Path, split: str = "train", latencies=(0.0, 0.02, 0.05), depths=(0, 1, 3)) -> list:
-    from moto.server import ThreadedMotoServer
+    import socket
 
     from capsprep.pipeline.store import location
 
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
-    server.start()
-    host, port = server.get_host_and_port()
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        host, port = sock.getsockname()
+    # its own process, as an endpoint is: in this one it would share the reader's interpreter lock
+    server = subprocess.Popen([str(BIN / "moto_server"), "-H", host, "-p", str(port)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    for _ in range(100):
+        with socket.socket() as sock:
+            if sock.connect_ex((host, port)) == 0:
+                break
+        time.sleep(0.1)
     os.environ.update({"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION":
                        "us-east-1", "AWS_ENDPOINT_URL": f"http://{host}:{port}"})
     location._filesystem.cache_clear()
@@ -96,7 +104,8 @@ def run(dataroot: Path, out: Path, split: str = "train", latencies=(0.0, 0.02, 0
         location._filesystem.cache_clear()
         for depth in depths:
             rows.append(("bucket", latency, depth, epoch_rate(url, split, depth)))
-    server.stop()
+    server.terminate()
+    server.wait()
     print(f"| {split}: one epoch of the trainer's stream | samples/s | against the folder |")
     print("|---|---|---|")
     for where, latency, depth, rate in rows:

@@ -77,8 +77,10 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     costs = planner.estimate(_cal(maps_cached=["m1"]), {"val": 150}, {"val": ["m1"]}, {"m1": 10}, {})
     one, = [c for c in costs if c.stage == "render"]
     assert one.peak_rss_bytes == pytest.approx(1e8)
-    # memory of a stage that holds its split grows with it
+    # tracks and states hold a row group: their memory grows with the entries up to a group's, then stays
     assert by["train", "tracks"].peak_rss_bytes > by["train_val", "tracks"].peak_rss_bytes
+    big = {(c.split, c.stage): c for c in planner.estimate(_cal(), {"train": 100_000, "val": 20_000}, {}, {}, {})}
+    assert big["train", "tracks"].peak_rss_bytes == big["val", "tracks"].peak_rss_bytes == 1e8 + 1e3 * planner.ROW_GROUP
     assert by["train_val", "states"].done and by["train_val", "states"].disk_bytes == 0
     assert by["train_val", "states"].seconds == 0.0
 

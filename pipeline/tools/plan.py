@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store.parquet import ROW_GROUP
 
 STAGES = ("tracks", "states", "render")
 CAL_SHARDS = (1, 3)  # render shards per worker in the two calibration samples
@@ -107,7 +108,8 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
             seconds = c["import_s"] + t.at(n)
             if stage == "tracks":
                 seconds += c["load_s"] + (c["index_s"] if i == 0 else 0.0)
-            disk, rss = b.at(n), m.at(n)
+            # tracks and states hold one row group: their memory grows with the entries up to a group's
+            disk, rss = b.at(n), m.at(min(n, ROW_GROUP))
             if stage == "render":
                 rss = _render_rss(c, cal, n)
             if stage == "tracks" and i == 0:
