@@ -146,10 +146,10 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
         idx, _ = annindex.cached(nusc, layout.local_cache(out, "cache"), tables_hash)
         lookups = ({i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance},
                    *_scene_lookups(nusc))
-        # entries a row group at a time: beyond the tables and their index the stage holds one group, not its split
         # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
         inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
         rows = idx.rows_of(inst_tok, sample_tok)  # once: each call indexes all the tables' annotations
+        # entries a row group at a time: beyond the tables and their index the stage holds one group, not its split
         with parquet.table_writer(path, "tracks", dims, meta) as table:
             for lo in range(0, len(entries), parquet.ROW_GROUP):
                 part = slice(lo, lo + parquet.ROW_GROUP)

@@ -11,6 +11,7 @@ import contextlib
 import hashlib
 import json
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -104,9 +105,6 @@ def table_writer(path, schema_name: str, dims: dict[str, int], meta: dict):
     sch = schemas.load(schema_name)
     head = {"schema": sch.name, "schema_version": sch.version, "dims": dims, "code_version": __version__}
     arrow_schema = sch.arrow(dims).with_metadata({META_KEY: _meta_json({**head, **meta})})
-
-    import tempfile
-
     remote = location.is_remote(path)
     with (tempfile.TemporaryDirectory(prefix="capsprep-parquet-") if remote else _atomic_str(path)) as tmp:
         target = f"{tmp}/t.parquet" if remote else tmp
