@@ -244,3 +244,16 @@ def test_torchrun_two_ranks_train_an_epoch_from_the_bucket(synth_root, bucket, t
     assert r.returncode == 0, r.stderr[-3000:]
     rec, = (json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines())
     assert rec["world_size"] == 2 and rec["train_samples"] == 48 and np.isfinite(rec["train_loss"])
+
+
+@pytest.mark.parametrize("command", [["verify", "--split", "val"], ["show", "--split", "val", "--index", "0"],
+                                     ["input-representation", "--split", "val"], ["trajectory-sets"], ["plan"]])
+def test_a_command_not_built_for_a_bucket_says_so_in_one_line_and_writes_nothing(tiny_root, bucket, command,
+                                                                                 tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a URL taken for a path would land here, as a folder named "s3:"
+    r = capsprep(*command, "--dataroot", tiny_root, "--out", f"{bucket}/out")
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "takes --out as a folder only" in r.stderr
+    assert not any(tmp_path.iterdir())
+    fs, path = location.filesystem(bucket)
+    assert fs.ls(path, detail=False, refresh=True) == []
