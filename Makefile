@@ -32,7 +32,8 @@ TEST_SPLIT = $$($(BIN)/capsprep splits --version $(VERSION) --role test)
 TRAIN_SPLIT = $$($(BIN)/capsprep splits --version $(VERSION) --role train)
 export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
 export CAPSPREP_VERSION := $(VERSION)
-export CAPSPREP_OUT := $(abspath $(OUT))
+# OUT may be an object store's URL (s3://bucket/prefix: docs/object-storage.md), which abspath would mangle.
+export CAPSPREP_OUT := $(if $(findstring ://,$(OUT)),$(OUT),$(abspath $(OUT)))
 
 .PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench bench-scale bench-peers ablate lint clean
 
