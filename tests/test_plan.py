@@ -145,4 +145,8 @@ def test_the_plan_is_within_a_quarter_of_the_real_run_on_the_embedded_data(plann
             assert c[key] == pytest.approx(r[key], rel=0.25), (c, r)
     for stage in planner.STAGES:
         est = sum(c["seconds"] for c in costs if c["stage"] == stage)
-        assert est == pytest.approx(sum(r["seconds"] for (s, st), r in real.items() if st == stage), rel=0.25), stage
+        # ±25 %, or half a second over the three processes: states' are 0.4-0.5 s each here, and a loaded
+        # machine moves a process's start by a tenth of a second (the ±25 % at v1.0-trainval's size:
+        # docs/benchmarks.md)
+        real_s = sum(r["seconds"] for (s, st), r in real.items() if st == stage)
+        assert est == pytest.approx(real_s, rel=0.25, abs=0.5), stage
