@@ -14,7 +14,7 @@ from capsprep.pipeline.devkit import door
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.progress import bar as progress_bar
 from capsprep.pipeline.splits import check_split
-from capsprep.pipeline.store import dataset, layout, parquet
+from capsprep.pipeline.store import dataset, layout, location, parquet
 from capsprep.pipeline.store.readers import BASELINE_MODELS, open_store, read_rows
 
 
@@ -45,7 +45,7 @@ def run_baselines(dataroot, version: str, out, split: str, overwrite: bool = Fal
     dataset.claim(out, dataroot, version)
     path = layout.table(out, "baselines", split)
     store_id = grp.attrs["store_id"]
-    meta = parquet.read_meta(path) if parquet.exists(path) else None
+    meta = parquet.read_meta(path) if location.is_file(path) else None
     if meta and meta.get("store_id") == store_id and not overwrite:
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     with door.reading_tables(dataroot, version):

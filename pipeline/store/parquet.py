@@ -135,13 +135,6 @@ def _open(path):
     return open(path, "rb")
 
 
-def exists(path) -> bool:
-    if location.is_remote(path):
-        fs, key = location.filesystem(str(path))
-        return fs.isfile(key)
-    return Path(path).is_file()
-
-
 def read_meta(path: Path) -> dict | None:
     """The capsprep metadata of a Parquet file, or None when it is absent / not ours."""
     try:
@@ -165,7 +158,7 @@ def _has_footer(path: Path) -> bool:
 def _checked_meta(path, schema_name: str, missing_hint: str) -> tuple[object, dict]:
     """(path, its capsprep metadata) once the file is there, ours, of this schema and its version."""
     path = path if location.is_remote(path) else Path(path)
-    if not exists(path):
+    if not location.is_file(path):
         raise CapsprepError(f"{path} is missing: run `{missing_hint}` first")
     meta = read_meta(path)
     sch = schemas.load(schema_name)
@@ -225,5 +218,5 @@ def read_groups(path: Path, schema_name: str, missing_hint: str, rows: int, colu
 
 
 def up_to_date(path: Path, inputs_hash: str) -> bool:
-    meta = read_meta(path) if exists(path) else None
+    meta = read_meta(path) if location.is_file(path) else None
     return bool(meta) and meta.get("inputs_hash") == inputs_hash and meta.get("code_version") == __version__
