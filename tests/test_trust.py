@@ -264,6 +264,31 @@ def test_a_store_rendered_again_during_an_epoch_stops_the_run_and_saves_nothing_
     assert fit_module.checkpoint.load(run / "last.pt")["epoch"] == 1  # epoch 2 was not saved
 
 
+def test_a_read_that_fails_because_the_store_was_rendered_again_says_that_it_changed(stores, synth_root, tmp_path,
+                                                                                      monkeypatch):
+    """A render swapped in mid-read can give a reader the new shard under the old metadata: the read fails to
+    decode. The run names the cause, not a "damaged" shard."""
+    import dataclasses
+
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.config import PROFILES
+    from capsprep.train.engine import fit as fit_module
+
+    out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"
+
+    def epoch_that_reads_a_swapped_shard(*args, **kwargs):
+        r = cli.capsprep("render", "--split", "train_val", "--overwrite", "--rotate", "--dataroot", synth_root,
+                         "--out", out)
+        assert r.returncode == 0, r.stderr
+        raise CapsprepError(f"{out}/render/train_val.zarr is damaged: array target, shard 0: cannot reshape")
+
+    monkeypatch.setattr(fit_module, "train_one_epoch", epoch_that_reads_a_swapped_shard)
+    cfg = dataclasses.replace(PROFILES["quick"], epochs=1, batch_size=8, max_train_samples=16, max_val_samples=8,
+                              model=dataclasses.replace(PROFILES["quick"].model, name="states"))
+    with pytest.raises(CapsprepError, match="changed under this run during epoch 1"):
+        fit_module.fit(out, run, cfg, progress=False)
+
+
 @pytest.mark.slow  # the same with a real fit process and a render beside it
 def test_a_store_rendered_again_during_fit_stops_the_run_in_one_line(stores, synth_root, tmp_path):
     out, run = _train_copy(stores, tmp_path / "out"), tmp_path / "run"

@@ -263,9 +263,15 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
     cfg, model = run.cfg, run.model
     run.check_stores(f"before epoch {epoch + 1}")
     rec = {"epoch": epoch + 1, "lr": run.opt.param_groups[0]["lr"]}
-    rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step))
-    run.sched.step()
-    ade, fde = run.validate()
+    try:
+        rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step))
+        run.sched.step()
+        ade, fde = run.validate()
+    except Exception:
+        # A store swapped in mid-read can hand a reader the new shard under the old metadata: it fails to
+        # decode. Say the cause (the store changed), not the symptom (a "damaged" shard), when that is it.
+        run.check_stores(f"during epoch {epoch + 1}")
+        raise
     rec.update({"val_ade": ade.tolist(), "val_fde": fde.tolist(), "seconds": time.perf_counter() - t0})
     if run.world.on:
         rec["world_size"] = run.world.size
