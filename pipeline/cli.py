@@ -45,13 +45,14 @@ def common_options(f):
 
 
 def folder_out(f):
-    """A command not built for an object store yet: --out as a URL is one line, before any work."""
+    """A command that measures a local folder (the plan: its free disk, its calibration's writes): --out as a
+    URL is one line, before any work."""
 
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
         if location.is_remote(kwargs.get("out")):
-            raise CapsprepError(f"`capsprep {f.__name__.replace('_', '-')}` takes --out as a folder only; on an "
-                                f"object store tracks, states, render and baselines run (docs/object-storage.md)")
+            raise CapsprepError(f"`capsprep {f.__name__.replace('_', '-')}` takes --out as a folder only (it measures "
+                                f"local disk); every stage runs on an object store (docs/object-storage.md)")
         return f(*args, **kwargs)
 
     return wrapper
@@ -312,7 +313,6 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @click.option("--shard-samples", type=click.IntRange(min=1, max=MAX_RASTER_SHARD), default=64, show_default=True)
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
-@folder_out
 def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
                          shard_samples: int, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
@@ -343,7 +343,6 @@ cli.add_command(input_representation, "raster")
               help="Coverage radius in m (repeatable; default 8, 4 and 2, the CoverNet paper's).")
 @click.option("--overwrite", is_flag=True, help="Rebuild even when a set is up to date.")
 @locked(reads="out")
-@folder_out
 def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilons: tuple, overwrite: bool) -> None:
     """CoverNet's fixed trajectory sets by greedy set cover -> OUT/trajectory_sets/epsilon_E.pkl."""
     from capsprep.pipeline.stages.trajectory_sets import EPSILONS, build_sets
@@ -376,7 +375,6 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 @click.option("--index", "row", type=click.IntRange(min=0), default=None, help="Row of the sample in the store.")
 @click.option("--token", default=None, help="Entry '<instance>_<sample>' (or a sample token).")
 @click.option("--png", type=click.Path(path_type=Path), default=None, help="Output PNG (default OUT/show/...).")
-@folder_out
 def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,
          png: Path | None) -> None:
     """Picture of one sample: 5 layers x T steps, with past and future path over the last chunk."""
@@ -389,7 +387,6 @@ def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, t
 @cli.command()
 @common_options
 @split_option
-@folder_out
 def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
     """Check a split's outputs end to end: every shard decodes, checksums hold, the index matches the store."""
     from capsprep.pipeline.tools.verify import verify as run_verify
@@ -410,7 +407,6 @@ def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
 @click.option("--submission", type=click.Path(path_type=Path), required=True,
               help="JSON list of serialised devkit Predictions (`capstrain predict` writes them).")
 @split_option
-@folder_out
 def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: str) -> None:
     """The prediction challenge's metrics (devkit compute_metrics, predict_2020_icra.json).
 

@@ -22,12 +22,13 @@ from capsprep.pipeline.store import commit, location, readers
 from tests.cli import capsprep, capstrain
 
 _BUCKETS = itertools.count()
-ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION")
+ENV = ("AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION", "CAPSPREP_CACHE")
 
 
 @pytest.fixture(scope="module")
-def s3():
-    """An S3 endpoint for this module: moto's threaded server, its address in the environment."""
+def s3(tmp_path_factory):
+    """An S3 endpoint for this module: moto's threaded server, its address in the environment (and this host's
+    cache of a bucket's OUT in a temporary folder, not the user's ~/.cache)."""
     import logging
 
     from moto.server import ThreadedMotoServer
@@ -38,7 +39,8 @@ def s3():
     host, port = server.get_host_and_port()
     saved = {k: os.environ.get(k) for k in ENV}
     os.environ.update({"AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_ACCESS_KEY_ID": "testing",
-                       "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"})
+                       "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+                       "CAPSPREP_CACHE": str(tmp_path_factory.mktemp("capsprep-cache"))})
     location._filesystem.cache_clear()  # made with the environment it was first asked in
     yield f"http://{host}:{port}"
     server.stop()
@@ -176,6 +178,40 @@ def test_a_missing_bucket_or_an_endpoint_that_does_not_answer_is_one_line(tiny_r
     assert "testing" not in r.stderr  # no credential in what is said
 
 
+def test_credentials_missing_or_refused_are_one_line_that_never_shows_the_secret(tiny_root, bucket, s3, monkeypatch):
+    import urllib.request
+
+    def tracks() -> str:
+        location._filesystem.cache_clear()  # made with the environment it was first asked in
+        try:
+            r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", f"{bucket}/out")
+        finally:
+            location._filesystem.cache_clear()
+        assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        return r.stderr
+
+    with monkeypatch.context() as m:  # none anywhere: environment, profile files, instance metadata
+        for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_PROFILE"):
+            m.delenv(k, raising=False)
+        m.setenv("AWS_SHARED_CREDENTIALS_FILE", "/nonexistent")
+        m.setenv("AWS_CONFIG_FILE", "/nonexistent")
+        m.setenv("AWS_EC2_METADATA_DISABLED", "true")
+        assert "no credentials found" in tracks()
+
+    def enforce(count: str) -> None:  # moto checks signatures from the next request on
+        urllib.request.urlopen(urllib.request.Request(f"{s3}/moto-api/reset-auth", data=count.encode(),
+                                                      headers={"Content-Type": "text/plain"}))
+
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "AKIAWRONGWRONGWRONG1")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "not-the-secret-0123456789")
+    enforce("0")
+    try:
+        err = tracks()
+    finally:
+        enforce("inf")
+    assert "access denied" in err and "check the credentials" in err and "not-the-secret" not in err, err
+
+
 def _epoch_losses(run: Path) -> list:
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     return [(r["epoch"], r["train_loss"], r["val_ade"], r["val_fde"]) for r in rows]
@@ -224,7 +260,7 @@ def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, t
 
 
 @pytest.mark.slow  # torchrun: two processes and their imports
-def test_torchrun_two_ranks_train_an_epoch_from_the_bucket(synth_root, bucket, tmp_path):
+def test_torchrun_two_ranks_train_an_epoch_from_the_bucket_into_a_run_dir_there(synth_root, bucket, tmp_path):
     import subprocess
     import sys
 
@@ -233,27 +269,112 @@ def test_torchrun_two_ranks_train_an_epoch_from_the_bucket(synth_root, bucket, t
         for split in ("train", "train_val"):
             assert capsprep(stage, "--split", split, "--dataroot", synth_root, "--out", out).returncode == 0
     bin_ = Path(sys.executable).parent
-    run = tmp_path / "run"
+    run = f"{bucket}/runs/ddp"  # each rank mirrors it apart; rank 0 puts the run there
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     r = subprocess.run([str(bin_ / "torchrun"), "--nproc-per-node", "2", "--master-port", str(port),
-                        str(bin_ / "capstrain"), "fit", "--out", out, "--run-dir", str(run), "--epochs", "1",
+                        str(bin_ / "capstrain"), "fit", "--out", out, "--run-dir", run, "--epochs", "1",
                         "--batch-size", "8", "--max-train-samples", "48", "--no-augment"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
-    rec, = (json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines())
+    rec, = (json.loads(x) for x in location.read_text(f"{run}/metrics.jsonl").splitlines())
     assert rec["world_size"] == 2 and rec["train_samples"] == 48 and np.isfinite(rec["train_loss"])
 
 
-@pytest.mark.parametrize("command", [["verify", "--split", "val"], ["show", "--split", "val", "--index", "0"],
-                                     ["input-representation", "--split", "val"], ["trajectory-sets"], ["plan"]])
-def test_a_command_not_built_for_a_bucket_says_so_in_one_line_and_writes_nothing(tiny_root, bucket, command,
-                                                                                 tmp_path, monkeypatch):
+def test_the_later_stages_and_the_tools_on_a_bucket_give_what_they_give_in_a_folder(tiny_root, tiny_out, bucket,
+                                                                                    tmp_path):
+    import shutil
+
+    folder, out = shutil.copytree(tiny_out, tmp_path / "folder"), f"{bucket}/out"
+    _stages(tiny_root, out)
+    for where in (folder, out):
+        for args in (("input-representation", "--split", "val", "--resolution", "0.5"),
+                     ("trajectory-sets", "--split", "val", "--epsilon", "8"), ("verify", "--split", "val"),
+                     ("show", "--split", "val", "--index", "0")):
+            r = capsprep(*args, "--dataroot", tiny_root, "--out", where)
+            assert r.returncode == 0, (where, args, r.stderr)
+            assert args[0] != "verify" or "all outputs are intact" in r.stdout, r.stdout
+    (ga, ia, _), (gb, ib, _) = readers.open_raster(folder, "val"), readers.open_raster(out, "val")
+    for name in ("raster", "agent_state", "target", "origin", "issue"):
+        np.testing.assert_array_equal(ga[name][:], gb[name][:], err_msg=name)
+    pd.testing.assert_frame_equal(ia, ib)
+    from capsprep.pipeline.store import layout
+
+    np.testing.assert_array_equal(readers.load_set(layout.trajectory_set(folder, 8)),
+                                  readers.load_set(layout.trajectory_set(out, 8)))
+    png = location.read_bytes(layout.picture(out, "val", 0))
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and png == layout.picture(folder, "val", 0).read_bytes()
+
+
+def test_verify_finds_a_damaged_shard_on_the_bucket_in_the_published_version(tiny_root, bucket):
+    out = f"{bucket}/out"
+    _stages(tiny_root, out)
+    fs, _ = location.filesystem(out)
+    version = readers.version_of(out, "render", "val")
+    shard = f"{version.split('://', 1)[1]}/layers/c/0/0/0/0/0"
+    data = bytearray(fs.cat_file(shard))
+    data[len(data) // 2] ^= 0xFF
+    fs.pipe_file(shard, bytes(data))
+    r = capsprep("verify", "--split", "val", "--dataroot", tiny_root, "--out", out)
+    assert r.returncode != 0 and "BAD" in r.stdout and "array layers, shard 0" in r.stdout, r.stdout + r.stderr
+
+
+def test_the_plan_takes_a_folder_only_and_says_so_in_one_line_writing_nothing(tiny_root, bucket, tmp_path,
+                                                                            monkeypatch):
     monkeypatch.chdir(tmp_path)  # a URL taken for a path would land here, as a folder named "s3:"
-    r = capsprep(*command, "--dataroot", tiny_root, "--out", f"{bucket}/out")
+    r = capsprep("plan", "--dataroot", tiny_root, "--out", f"{bucket}/out")
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "takes --out as a folder only" in r.stderr
     assert not any(tmp_path.iterdir())
     fs, path = location.filesystem(bucket)
     assert fs.ls(path, detail=False, refresh=True) == []
+
+
+
+
+FIT = ("fit", "--model", "states", "--train-split", "train", "--val-split", "val", "--batch-size", "8",
+       "--max-train-samples", "32", "--no-augment", "--seed", "0", "--epochs", "3")
+
+
+@pytest.mark.slow  # four fits, one in its own process: 20 s
+def test_a_fit_killed_on_one_host_resumes_from_the_bucket_on_another_and_ends_as_a_folder_run(
+        tiny_root, tiny_out, bucket, tmp_path, monkeypatch):
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    runs, out = f"{bucket}/runs/states", shutil.copytree(tiny_out, tmp_path / "out")
+    for args in (("render", "--split", "train"), ("tracks", "--split", "train_val"), ("states", "--split", "train_val"),
+                 ("render", "--split", "train_val"), ("baselines", "--split", "train_val")):
+        # train to train on, val to select the checkpoint on, train_val to report on
+        assert capsprep(*args, "--dataroot", tiny_root, "--out", out).returncode == 0
+    folder = tmp_path / "folder"
+    assert capstrain(*FIT, "--out", out, "--run-dir", folder).returncode == 0
+    # host A: killed (SIGKILL) once the bucket holds its first epoch
+    fs, path = location.filesystem(runs)
+    fit = subprocess.Popen([sys.executable, "-c", "from capsprep.train.cli import main; main()", *FIT, "--out",
+                            str(out), "--run-dir", runs], env={**os.environ, "CAPSPREP_CACHE": str(tmp_path / "a")},
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not fs.exists(f"{path}/last.pt") and fit.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    fit.kill()
+    fit.wait()
+    done = len(location.read_text(f"{runs}/metrics.jsonl").splitlines())
+    assert 1 <= done < 3, fit.stderr.read()
+    names = {k[len(path) + 1:] for k in fs.find(path)}
+    assert {"best.pt", "last.pt", "metrics.jsonl", "config.json", "splits.json"} <= names, names
+    assert not any(n.startswith(".") for n in names)  # no lock, no temporary: only the run's files
+    # host B: nothing of the run on its disk
+    monkeypatch.setenv("CAPSPREP_CACHE", str(tmp_path / "b"))
+    r = capstrain(*FIT, "--out", out, "--run-dir", runs, "--resume")
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(x) for x in location.read_text(f"{runs}/metrics.jsonl").splitlines()]
+    assert [(r["epoch"], r["train_loss"], r["val_ade"], r["val_fde"]) for r in rows] == _epoch_losses(folder)
+    for run in (runs, folder):
+        r = capstrain("eval", "--out", out, "--run-dir", run, "--split", "train_val")
+        assert r.returncode == 0, r.stderr
+    assert json.loads(location.read_text(f"{runs}/results.json")) == json.loads((folder / "results.json").read_text())
+    assert location.read_bytes(f"{runs}/ade_fde.png")[:4] == b"\x89PNG"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from pathlib import Path
 
@@ -16,8 +17,9 @@ from capsprep.train.models.registry import MODELS, store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs: a folder or an object store URL (env CAPSPREP_OUT).")
-run_option = click.option("--run-dir", type=click.Path(path_type=Path), default=Path("runs/quick"),
-                          show_default=True, help="Where checkpoints, metrics and results go.")
+run_option = click.option("--run-dir", type=location.click_type(), default=Path("runs/quick"), show_default=True,
+                          help="Where checkpoints, metrics and results go: a folder, or an object store URL "
+                               "(mirrored under CAPSPREP_CACHE, each file put whole).")
 
 
 allow_changed_option = click.option(
@@ -130,15 +132,16 @@ def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing,
                                       "milestones": milestones}
                .items() if v is not None}
     cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
-    import contextlib
-
     from capsprep.pipeline.store.lock import output_lock
     from capsprep.train.engine.distributed import from_env
+    from capsprep.train.engine.run_dir import synced
 
     world = from_env()
-    # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock.
-    with output_lock(run_dir, "fit") if world.main else contextlib.nullcontext():
-        res = run_fit(out, run_dir, cfg, resume=resume, allow_changed_stores=allow_changed_stores)
+    # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock (on a bucket,
+    # of its mirror: two hosts' fits into one URL are not kept apart, docs/object-storage.md).
+    with synced(run_dir) as rd, output_lock(rd.local, "fit") if world.main else contextlib.nullcontext():
+        res = run_fit(out, rd.local, cfg, resume=resume, allow_changed_stores=allow_changed_stores,
+                      after_epoch=rd.push)
     if world.main:
         click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
 
@@ -155,10 +158,10 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
     if (epsilon is None) == (trajectory_set is None):
         raise click.UsageError("--model covernet needs --epsilon E (a set from `capsprep trajectory-sets`) "
                                "or --trajectory-set PATH")
-    path = Path(trajectory_set) if trajectory_set is not None else layout.trajectory_set(out, epsilon)
+    path = location.as_out(trajectory_set) if trajectory_set is not None else layout.trajectory_set(out, epsilon)
     members = load_set(path, model.future_steps)
-    return dataclasses.replace(model, trajectory_set=str(path.resolve()), epsilon=epsilon or 0.0,
-                               modes=len(members))
+    return dataclasses.replace(model, trajectory_set=str(path if location.is_remote(path) else path.resolve()),
+                               epsilon=epsilon or 0.0, modes=len(members))
 
 
 @cli.command("eval")
@@ -166,14 +169,18 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
 @run_option
 @click.option("--split", type=click.Choice(SPLITS), default=None,
               help="Split to report on (any rendered one; default: the version's test split, val or mini_val).")
-@click.option("--compare", "compare", multiple=True, type=click.Path(path_type=Path),
+@click.option("--compare", "compare", multiple=True, type=location.click_type(),
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
 @allow_changed_option
 def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
     """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
+    from capsprep.train.engine.run_dir import synced
     from capsprep.train.eval.report import evaluate
 
-    res = evaluate(out, run_dir, split, compare=compare, allow_changed_stores=allow_changed_stores)
+    with contextlib.ExitStack() as stack:
+        rd = stack.enter_context(synced(run_dir))
+        others = [stack.enter_context(synced(c, push=False)).local for c in compare]
+        res = evaluate(out, rd.local, split, compare=others, allow_changed_stores=allow_changed_stores)
     click.echo(res["table"])
     click.echo(f"wrote {run_dir}/results.json, results.md, ade_fde.png, trajectories.png")
 
@@ -186,9 +193,11 @@ def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
 @allow_changed_option
 def predict_cmd(out, run_dir, split, allow_changed_stores):
     """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
+    from capsprep.train.engine.run_dir import synced
     from capsprep.train.eval.submission import run_predict
 
-    res = run_predict(out, run_dir, split, allow_changed_stores=allow_changed_stores)
+    with synced(run_dir) as rd:
+        res = run_predict(out, rd.local, split, allow_changed_stores=allow_changed_stores)
     for name, path in res["paths"].items():
         click.echo(f"predict {res['split']}: {res['n']} samples, {name} -> {path}")
     click.echo(f"score one with `capsprep metrics --submission {res['paths'][next(iter(res['paths']))]} "
@@ -202,7 +211,7 @@ def predict_cmd(out, run_dir, split, allow_changed_stores):
 @click.option("--health", is_flag=True,
               help="Also measure the map path on a real batch: capsule lengths, |z| and its spread, gradient "
                    "norm per block, and how far the prediction moves when the map is zeroed.")
-@click.option("--run-dir", type=click.Path(path_type=Path), default=None,
+@click.option("--run-dir", type=location.click_type(), default=None,
               help="With --health: measure this run's best.pt instead of a freshly initialised model.")
 @out_option
 @click.option("--split", default="train_val", show_default=True,
@@ -216,8 +225,10 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
 
     if run_dir is not None:
         from capsprep.train.engine.checkpoint import load_model
+        from capsprep.train.engine.run_dir import synced
 
-        model, cfg = load_model(Path(run_dir) / "best.pt")
+        with synced(run_dir, push=False) as rd:
+            model, cfg = load_model(rd.local / "best.pt")
         model_cfg = cfg.model
     else:
         torch.manual_seed(0)

@@ -127,7 +127,7 @@ def run_input_representation(dataroot, version: str, out, split: str, cfg: Input
     dataset.claim(out, dataroot, version)
     inputs_hash = parquet.file_digest(extra={"config": cfg.to_dict(), "code": __version__,
                                              "render": rgrp.attrs["inputs_hash"], "render_id": rgrp.attrs["store_id"]})
-    stage = ShardStage("raster", Path(out), split, inputs_hash)
+    stage = ShardStage("raster", out, split, inputs_hash)
     if stage.up_to_date(overwrite):
         return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
     n = len(index)

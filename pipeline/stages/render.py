@@ -159,7 +159,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
     inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
-    stage = ShardStage("render", out if location.is_remote(out) else Path(out), split, inputs_hash)
+    stage = ShardStage("render", out, split, inputs_hash)
     if stage.up_to_date(overwrite):
         return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
 

@@ -26,8 +26,7 @@ import time
 import numpy as np
 
 from capsprep.pipeline.geometry import to_agent
-from capsprep.pipeline.store import layout
-from capsprep.pipeline.store.atomic import write_bytes, write_text
+from capsprep.pipeline.store import layout, location
 from capsprep.pipeline.store.readers import open_store, read_rows
 
 EPSILONS = (8.0, 4.0, 2.0)  # the CoverNet paper's (and the Dulian & Murray Table II's) sets
@@ -118,9 +117,9 @@ def build_sets(out, epsilons=EPSILONS, split: str = "train", overwrite: bool = F
     done = []
     for eps in epsilons:
         path = layout.trajectory_set(out, eps)
-        side = path.with_suffix(".json")
-        if side.is_file() and path.is_file() and not overwrite:
-            meta = json.loads(side.read_text())
+        side = location.with_suffix(path, ".json")
+        if location.is_file(side) and location.is_file(path) and not overwrite:
+            meta = json.loads(location.read_text(side))
             if {k: meta.get(k) for k in source} == source:
                 done.append({**meta, "path": path, "written": False})
                 continue
@@ -128,8 +127,8 @@ def build_sets(out, epsilons=EPSILONS, split: str = "train", overwrite: bool = F
         members = futures[greedy_cover(futures, eps)]
         meta = {**source, "epsilon": eps, "size": len(members), "seconds": round(time.perf_counter() - t0, 2),
                 "distance": "max over the points of the pointwise L2, agent frame (+y ahead, +x right)"}
-        write_bytes(path, pickle.dumps([m.tolist() for m in members]))
-        write_text(side, json.dumps(meta, indent=2))  # written last: the pair is complete when it exists
+        location.put_bytes(path, pickle.dumps([m.tolist() for m in members]))
+        location.put_bytes(side, json.dumps(meta, indent=2).encode())  # last: the pair is complete when it exists
         done.append({**meta, "path": path, "written": True})
         if progress:
             print(f"trajectory set epsilon {eps:g} m: {len(members)} trajectories covering {len(futures)} "

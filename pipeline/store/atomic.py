@@ -85,11 +85,3 @@ def write_bytes(path: Path, data: bytes) -> None:
 def write_text(path: Path, text: str) -> None:
     write_bytes(path, text.encode())
 
-
-def save_figure(fig, path: Path, dpi: int = 90) -> None:
-    """A matplotlib figure as a PNG, atomically (a reader never sees half a picture); then closed."""
-    import matplotlib.pyplot as plt
-
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)

@@ -90,7 +90,7 @@ class LocalPartial(Partial):
         fd, tmp = tempfile.mkstemp(dir=self.root, prefix=f"{shards.TMP_PREFIX}marker-")
         with os.fdopen(fd, "w") as f:
             f.write(str(rows))
-        os.replace(tmp, self.root / ".committed" / str(shard))
+        os.replace(tmp, self.root / shards.COMMITTED / str(shard))
 
     def committed(self, n_shards: int) -> set[int]:
         return shards.committed(self.root, n_shards)
@@ -133,14 +133,14 @@ class ObjectPartial(Partial):
 
     def mark(self, shard: int, rows: int) -> None:
         fs, path = self._fs()
-        fs.pipe_file(f"{path}/.committed/{shard}", str(rows).encode())
+        fs.pipe_file(f"{path}/{shards.COMMITTED}/{shard}", str(rows).encode())
 
     def committed(self, n_shards: int) -> set[int]:
         fs, path = self._fs()
         # the only listing: of this run's own markers, each written after its shard (S3 and GCS list
         # consistently after a write)
         try:
-            names = fs.ls(f"{path}/.committed", detail=False, refresh=True)
+            names = fs.ls(f"{path}/{shards.COMMITTED}", detail=False, refresh=True)
         except FileNotFoundError:
             return set()
         have = {n.rsplit("/", 1)[-1] for n in names}

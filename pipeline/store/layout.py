@@ -60,6 +60,11 @@ def trajectory_set(out, epsilon: float) -> Path:
     return at(out, "trajectory_sets", f"epsilon_{epsilon:g}.pkl")
 
 
+def picture(out, split: str, row: int) -> Path:
+    """`capsprep show`'s picture of one sample."""
+    return at(out, "show", f"{split}-{row}.png")
+
+
 def map_cache(out) -> Path:
     return at(out, "map_cache")
 

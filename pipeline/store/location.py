@@ -95,11 +95,23 @@ def is_file(path) -> bool:
     return Path(path).is_file()
 
 
-def read_text(path) -> str:
+def read_bytes(path) -> bytes:
     if is_remote(path):
         fs, key = filesystem(str(path))
-        return fs.cat_file(key).decode()
-    return Path(path).read_text()
+        return fs.cat_file(key)
+    return Path(path).read_bytes()
+
+
+def read_text(path) -> str:
+    return read_bytes(path).decode()
+
+
+def with_suffix(path, suffix: str):
+    """`path` with its suffix replaced (a Path's with_suffix, for a URL too)."""
+    if not is_remote(path):
+        return Path(path).with_suffix(suffix)
+    head, name = str(path).rsplit("/", 1)
+    return f"{head}/{name.rsplit('.', 1)[0] if '.' in name else name}{suffix}"
 
 
 def put_bytes(path, data: bytes) -> None:
@@ -111,6 +123,18 @@ def put_bytes(path, data: bytes) -> None:
     from capsprep.pipeline.store.atomic import write_bytes
 
     write_bytes(Path(path), data)
+
+
+def save_figure(fig, path, dpi: int = 90) -> None:
+    """A matplotlib figure as a PNG, whole or not at all (put_bytes), to a file or an object; then closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=dpi, format="png")
+    plt.close(fig)
+    put_bytes(path, buf.getvalue())
 
 
 def as_out(value):

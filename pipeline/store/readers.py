@@ -202,12 +202,12 @@ class _PlainData(pickle.Unpickler):
 def load_set(path, steps: int = 12) -> np.ndarray:
     """A trajectory set [K, steps, 2] from a pickle of lists (ours or a published one), checked; read with an
     unpickler that runs no code (a set from elsewhere is data, never a program)."""
-    path = Path(path)
-    if not path.is_file():
+    path = path if location.is_remote(path) else Path(path)
+    if not location.is_file(path):
         raise CapsprepError(f"trajectory set {path} is missing: run `capsprep trajectory-sets` "
                             "(or pass a published epsilon_*.pkl)")
     try:
-        obj = _PlainData(io.BytesIO(path.read_bytes())).load()
+        obj = _PlainData(io.BytesIO(location.read_bytes(path))).load()
     except _Refused as e:
         raise CapsprepError(f"trajectory set {path} is refused (never run as code): {e}") from None
     except Exception as e:

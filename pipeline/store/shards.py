@@ -28,10 +28,11 @@ from capsprep.pipeline.store import parquet
 from capsprep.pipeline.store.atomic import tmp_dir
 
 TMP_PREFIX = ".tmp-shard-"  # a worker's private copy of the shard it writes, inside the partial store
+COMMITTED = ".committed"  # a shard's marker folder: a shard counts iff its marker is there
 
 
 def committed(partial: Path, n_shards: int) -> set[int]:
-    return {i for i in range(n_shards) if (partial / ".committed" / str(i)).is_file()}
+    return {i for i in range(n_shards) if (partial / COMMITTED / str(i)).is_file()}
 
 
 def attrs_of(path: Path) -> dict:
@@ -50,7 +51,7 @@ def open_partial(partial: Path, inputs_hash: str, overwrite: bool, create: Calla
     if not partial.exists():
         partial.parent.mkdir(parents=True, exist_ok=True)
         create(partial)
-        (partial / ".committed").mkdir()
+        (partial / COMMITTED).mkdir()
     else:  # resuming: this run holds the stage's lock, so no worker of another writes here now
         remove_leftovers(partial)
 
@@ -127,7 +128,7 @@ def swap_in(partial: Path, final: Path, tmp_index: Path, index: Path) -> None:
     """Replace the old store and index by the finished ones (the old store is kept until the rename).
     Every shard is committed by now, so a temporary shard still there is a dead worker's: it never
     reaches the final store."""
-    shutil.rmtree(partial / ".committed", ignore_errors=True)
+    shutil.rmtree(partial / COMMITTED, ignore_errors=True)
     remove_leftovers(partial)
     old = None
     if final.exists():

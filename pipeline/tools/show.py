@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store.atomic import save_figure
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.location import save_figure
 from capsprep.pipeline.store.readers import open_store, read_rows
 
 
@@ -59,7 +60,6 @@ def show_sample(out, split: str, row: int | None = None, token: str | None = Non
                     f"speed {np.hypot(*states[-1, :2]):.1f} m/s\nmap_issue: {info.map_issue or 'none'}",
                     fontsize=7, transform=axes[1, t].transAxes, va="center")
     fig.tight_layout()
-    png = Path(png) if png else Path(out) / "show" / f"{split}-{row}.png"
-    png.parent.mkdir(parents=True, exist_ok=True)
+    png = Path(png) if png else layout.picture(out, split, row)
     save_figure(fig, png)
     return png

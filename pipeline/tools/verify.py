@@ -13,11 +13,12 @@ import numpy as np
 from capsprep import schemas
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import layout, parquet
+from capsprep.pipeline.store import layout, location, parquet, readers, shards
 from capsprep.pipeline.store.readers import open_store, read_baselines, read_rows
 
 ABSURD_Z = 1e3  # a standardised state this far out is no outlier: the statistics do not fit the split
 ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
+KEPT = (shards.COMMITTED,)  # a version on an object store keeps its shards' markers: nothing renames them away
 
 
 def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
@@ -47,10 +48,18 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     return found, problems
 
 
-def check_store(grp, index, split: str, root: Path) -> list[str]:
-    """Every shard of every array decodes with its checksums; the index describes the store (folder
-    `root`), which holds nothing but its arrays. `grp` and `index` come from open_store, which checked them
-    against the schema (dtypes, shapes, the index's length)."""
+def _names(root) -> list[str]:
+    """What lies in a store's folder or version prefix (a checker lists; readers never do)."""
+    if not location.is_remote(root):
+        return [p.name for p in Path(root).iterdir()]
+    fs, path = location.filesystem(str(root))
+    return [n.rstrip("/").rsplit("/", 1)[-1] for n in fs.ls(path, detail=False, refresh=True)]
+
+
+def check_store(grp, index, split: str, root) -> list[str]:
+    """Every shard of every array decodes with its checksums; the index describes the store (its folder or
+    its published version's prefix `root`), which holds nothing but its arrays. `grp` and `index` come from
+    open_store, which checked them against the schema (dtypes, shapes, the index's length)."""
     problems = []
     n, s = int(grp.attrs["n"]), int(grp.attrs["shard_samples"])
     arrays = {}
@@ -68,7 +77,7 @@ def check_store(grp, index, split: str, root: Path) -> list[str]:
         if parts is not None and name != "layers":
             arrays[name] = np.concatenate(parts)
     redo = f"rerun `capsprep render --split {split} --overwrite`"
-    stray = sorted(p.name for p in root.iterdir() if p.name not in ("zarr.json", *ARRAYS))
+    stray = sorted(name for name in _names(root) if name not in ("zarr.json", *ARRAYS, *KEPT))
     if stray:
         problems.append(f"{root} holds files that are not the store's: {', '.join(stray)} (a dead worker's "
                         f"temporaries): delete them, or {redo}")
@@ -108,7 +117,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
         grp, index = open_store(out, split)
     except CapsprepError as e:
         return summary, problems + [str(e)]
-    store_problems = check_store(grp, index, split, layout.store(out, "render", split))
+    store_problems = check_store(grp, index, split, readers.version_of(out, "render", split))
     problems += store_problems
     n_shards = -(-int(grp.attrs["n"]) // int(grp.attrs["shard_samples"]))
     if not store_problems:
@@ -120,7 +129,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
     elif "states" in tables and tables["states"].column("entry").to_pylist() != index.entry.tolist():
         problems.append(f"the render store's entries are not the states' entries: rerun "
                         f"`capsprep render --split {split} --overwrite`")
-    if layout.table(out, "baselines", split).is_file():
+    if location.is_file(layout.table(out, "baselines", split)):
         try:
             preds = read_baselines(out, split, grp.attrs["store_id"])
             summary.append(f"{'baselines':<10} {len(next(iter(preds.values()))):>7} rows, belong to this store")

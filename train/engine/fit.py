@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -83,19 +84,21 @@ def _set_rng(state: dict) -> None:
 
 
 def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = True,
-        stop_after: int | None = None, allow_changed_stores: bool = False) -> dict:
+        stop_after: int | None = None, allow_changed_stores: bool = False,
+        after_epoch: Callable[[], None] | None = None) -> dict:
     """Train on cfg.train_split, validate each epoch on cfg.val_split, keep the best checkpoint by ADE@6s.
 
     `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
     A store rendered again while the run reads it stops the run (checked before and after every epoch);
     `allow_changed_stores` lets --resume continue on stores other than those its checkpoint was trained on.
+    `after_epoch` runs once an epoch's files are written (the run dir's push to a bucket: `run_dir.py`).
     Under torchrun every process runs this (`distributed.py`): each trains on its deal of the shards,
     validation is gathered from all, and only rank 0 writes.
     """
     world = setup()
     try:
         return _fit(out, Path(run_dir), cfg, resume, progress and world.main, stop_after, world,
-                    allow_changed_stores)
+                    allow_changed_stores, after_epoch)
     finally:
         teardown()
 
@@ -120,6 +123,7 @@ class Run:
     health: dict = field(default_factory=dict)
     out: Path | str = Path(".")
     allow_changed_stores: bool = False
+    after_epoch: Callable[[], None] | None = None
 
     @property
     def writes(self) -> bool:  # under torchrun only rank 0 writes
@@ -161,7 +165,7 @@ class Run:
 
 
 def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, stop_after: int | None,
-         world: World, allow_changed_stores: bool = False) -> dict:
+         world: World, allow_changed_stores: bool = False, after_epoch: Callable[[], None] | None = None) -> dict:
     cfg, train_data, val_data, split_record = resolve_splits(out, cfg, store_of(cfg.model))
     local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -170,7 +174,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
-              out=location.as_out(out), allow_changed_stores=allow_changed_stores)
+              out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch)
     start, best, rng = _start(run, resume, progress)
     _write_record(run)
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
@@ -294,6 +298,8 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
         if improved:
             checkpoint.save(run.dir / "best.pt", ck)
         checkpoint.save(run.dir / "last.pt", ck)
+    if run.after_epoch is not None:
+        run.after_epoch()
     return rec, best, improved
 
 

@@ -9,7 +9,8 @@ import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import to_agent
-from capsprep.pipeline.store.atomic import save_figure, write_text
+from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store.location import save_figure
 from capsprep.pipeline.store.readers import read_baselines
 from capsprep.train.data.selection import check_report_split, dataset_splits, run_record
 from capsprep.train.data.stream import ShardStream, load_split
