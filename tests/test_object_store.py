@@ -212,6 +212,25 @@ def test_credentials_missing_or_refused_are_one_line_that_never_shows_the_secret
     assert "access denied" in err and "check the credentials" in err and "not-the-secret" not in err, err
 
 
+def test_a_store_is_not_published_where_the_manifest_cannot_be_written_conditionally(tiny_root, tiny_out):
+    """Two writers there could overwrite each other's commit unseen: refused in one line, before any shard."""
+    import fsspec
+
+    fs = fsspec.filesystem("memory")  # a remote scheme with no conditional write (in this process: the CLI's too)
+    fs.mkdir("/nocond")
+    out = "memory://nocond/out"
+    for name in ("tracks", "states"):
+        fs.put(str(tiny_out / name), f"/nocond/out/{name}", recursive=True)
+    fs.pipe_file("/nocond/out/dataset.json", (tiny_out / "dataset.json").read_bytes())
+    try:
+        r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out)
+        assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert "conditional" in r.stderr and "s3://" in r.stderr
+        assert not fs.exists("/nocond/out/render")
+    finally:
+        fs.rm("/nocond", recursive=True)
+
+
 def _epoch_losses(run: Path) -> list:
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     return [(r["epoch"], r["train_loss"], r["val_ade"], r["val_fde"]) for r in rows]

@@ -35,6 +35,10 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import location, shards
 
 MANIFEST = "manifest.json"
+# Schemes whose manifest write is conditional here (If-Match / If-None-Match, tested against an S3 endpoint).
+# GCS's equivalent is a generation match, which gcsfs's writes do not take (only "create if absent"): a store
+# published there could overwrite another writer's commit unseen, so publishing is refused instead.
+CONDITIONAL = ("s3", "s3a")
 PENDING = "pending.json"  # the version a run is building: a killed run's successor resumes it
 
 
@@ -215,6 +219,11 @@ class ObjectCommit(StoreCommit):
             raise CapsprepError(f"{self.store}/{name} is not valid JSON: not ours to replace; remove it") from None
 
     def up_to_date(self, inputs_hash: str, overwrite: bool) -> bool:
+        scheme = location.scheme(self.store)
+        if scheme not in CONDITIONAL:
+            raise CapsprepError(f"{self.store}: a sharded store is published on {scheme}:// only with a conditional "
+                                f"write of its manifest, built for {', '.join(s + '://' for s in CONDITIONAL)} (and "
+                                f"S3-compatible stores); write it to one of those or to a folder")
         manifest, self._etag = self._read(MANIFEST)
         if manifest is None or overwrite:
             return False
