@@ -55,10 +55,11 @@ synth: | $(STAMP)
 endif
 
 # The plan first (`capsprep plan`: each stage's entries, disk, memory and time, measured on a sample), which
-# refuses to start when OUT's disk has less free than the run needs.
+# refuses to start when OUT's disk has less free than the run needs (an object store's OUT has no disk to plan).
 preprocess: synth
 	@$(BIN)/capsprep splits --version $(VERSION) > /dev/null
-	@$(BIN)/capsprep plan --workers 2 --require-disk
+	@case "$(OUT)" in *://*) echo "plan: skipped ($(OUT) is an object store: the plan measures a folder)";; \
+	  *) $(BIN)/capsprep plan --workers 2 --require-disk;; esac
 	@for s in $(SPLITS); do $(BIN)/capsprep tracks --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep states --split $$s || exit 1; done
 	@for s in $(SPLITS); do $(BIN)/capsprep render --split $$s --workers 2 || exit 1; done

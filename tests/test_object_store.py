@@ -97,6 +97,19 @@ def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(t
     assert commit.read_manifest(f"{out}/render/val.zarr") == manifest
 
 
+def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_out, bucket):
+    """Each forked worker makes its own connection (fsspec's asynchronous filesystems are not fork-safe)."""
+    out = f"{bucket}/out"
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val"), ("render", "--split", "val", "--workers", "2", "--shard-samples", "16")):
+        r = capsprep(*args, "--dataroot", tiny_root, "--out", out)
+        assert r.returncode == 0, r.stderr
+    (ga, ia), (gb, ib) = readers.open_store(tiny_out, "val"), readers.open_store(out, "val")
+    assert int(gb.attrs["n"]) > 16  # more than one shard: both workers wrote
+    for name in ("layers", "states", "target", "issue"):
+        np.testing.assert_array_equal(ga[name][:], gb[name][:], err_msg=name)
+
+
 def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_and_the_rerun_resumes(
         tiny_root, tiny_out, bucket):
     from capsprep.pipeline.config import RenderConfig

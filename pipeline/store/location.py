@@ -10,6 +10,7 @@ arguments, outputs or logs. What the object side cannot do (rename, flock) the c
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 
 from capsprep.pipeline.errors import CapsprepError
@@ -47,6 +48,11 @@ def _filesystem(proto: str):
         return fsspec.filesystem(proto, use_listings_cache=False, skip_instance_cache=True)
     except (ImportError, ValueError) as e:
         raise CapsprepError(f"{proto}:// needs its fsspec filesystem ({e})") from None
+
+
+# A forked worker must not use its parent's filesystem (fsspec's asynchronous ones refuse: not fork-safe): each
+# process makes its own.
+os.register_at_fork(after_in_child=_filesystem.cache_clear)
 
 
 def filesystem(url: str):
