@@ -105,7 +105,7 @@ def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_
         r = capsprep(*args, "--dataroot", tiny_root, "--out", out)
         assert r.returncode == 0, r.stderr
     (ga, ia), (gb, ib) = readers.open_store(tiny_out, "val"), readers.open_store(out, "val")
-    assert int(gb.attrs["n"]) > 16  # more than one shard: both workers wrote
+    assert int(gb.attrs["n"]) > 16 and ia.entry.tolist() == ib.entry.tolist()  # more than one shard: both wrote
     for name in ("layers", "states", "target", "issue"):
         np.testing.assert_array_equal(ga[name][:], gb[name][:], err_msg=name)
 
