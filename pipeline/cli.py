@@ -30,7 +30,7 @@ from capsprep.pipeline.store import location
 def common_options(f):
     """--dataroot / --version / --out, shared by every stage so that stages chain without glue."""
 
-    @click.option("--dataroot", type=click.Path(path_type=Path), default=DEFAULT_DATAROOT, show_default=True,
+    @click.option("--dataroot", type=location.folder_type(), default=DEFAULT_DATAROOT, show_default=True,
                   help="nuScenes dataroot (env CAPSPREP_DATAROOT); default: the embedded synthetic one.")
     @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
                   help="nuScenes version folder inside the dataroot, e.g. v1.0-trainval.")
@@ -110,7 +110,7 @@ def cli() -> None:
 
 
 @cli.command()
-@click.argument("out", type=click.Path(path_type=Path), default=EMBEDDED_DATAROOT)
+@click.argument("out", type=location.folder_type(), default=EMBEDDED_DATAROOT)
 @click.option("--seed", type=click.IntRange(min=0), default=SynthConfig.seed, show_default=True)
 @click.option("--scenes", type=click.IntRange(min=3, max=SynthConfig.FULL_SCENES), default=None,
               help=f"Number of 20 s scenes (>= 3 so that every split gets one)  [default: {SynthConfig.scenes}; "
@@ -374,7 +374,7 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 @split_option
 @click.option("--index", "row", type=click.IntRange(min=0), default=None, help="Row of the sample in the store.")
 @click.option("--token", default=None, help="Entry '<instance>_<sample>' (or a sample token).")
-@click.option("--png", type=click.Path(path_type=Path), default=None, help="Output PNG (default OUT/show/...).")
+@click.option("--png", type=location.folder_type(), default=None, help="Output PNG (default OUT/show/...).")
 def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,
          png: Path | None) -> None:
     """Picture of one sample: 5 layers x T steps, with past and future path over the last chunk."""
@@ -404,7 +404,7 @@ def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
 
 @cli.command()
 @common_options
-@click.option("--submission", type=click.Path(path_type=Path), required=True,
+@click.option("--submission", type=location.folder_type(), required=True,
               help="JSON list of serialised devkit Predictions (`capstrain predict` writes them).")
 @split_option
 def metrics(dataroot: Path, version: str, out: Path, submission: Path, split: str) -> None:

@@ -352,6 +352,17 @@ def test_verify_finds_a_damaged_shard_on_the_bucket_in_the_published_version(tin
     assert r.returncode != 0 and "BAD" in r.stdout and "array layers, shard 0" in r.stdout, r.stdout + r.stderr
 
 
+@pytest.mark.parametrize("cli_, args", [(capsprep, ["tracks", "--split", "val", "--dataroot", "s3://b/nuscenes"]),
+                                        (capstrain, ["tables", "--runs-dir", "s3://b/runs"]),
+                                        (capsprep, ["show", "--split", "val", "--png", "s3://b/a.png"])])
+def test_an_option_that_takes_a_local_path_refuses_a_url_instead_of_folding_it_into_a_folder(cli_, args, tmp_path,
+                                                                                            monkeypatch):
+    monkeypatch.chdir(tmp_path)  # click.Path would make s3://b/x the folder ./s3:/b/x
+    r = cli_(*args)
+    assert r.returncode == 2 and "takes a local path" in r.stderr and "Traceback" not in r.stderr
+    assert not any(tmp_path.iterdir())
+
+
 def test_the_plan_takes_a_folder_only_and_says_so_in_one_line_writing_nothing(tiny_root, bucket, tmp_path,
                                                                             monkeypatch):
     monkeypatch.chdir(tmp_path)  # a URL taken for a path would land here, as a folder named "s3:"

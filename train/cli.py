@@ -71,7 +71,7 @@ def cli() -> None:
 @click.option("--epsilon", type=click.FloatRange(min=0, min_open=True), default=None,
               help="covernet: the trajectory set built at this epsilon (m) by `capsprep trajectory-sets` "
                    "(OUT/trajectory_sets/epsilon_E.pkl).")
-@click.option("--trajectory-set", type=click.Path(path_type=Path), default=None,
+@click.option("--trajectory-set", type=location.click_type(), default=None,
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
 @click.option("--workers", type=click.IntRange(min=0, max=MAX_WORKERS), default=0, show_default=True,
               help="DataLoader workers (never more than the split has shards).")
@@ -255,9 +255,9 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
 
 @cli.command()
 @out_option
-@click.option("--runs-dir", type=click.Path(path_type=Path), default=Path("runs/tables"), show_default=True,
+@click.option("--runs-dir", type=location.folder_type(), default=Path("runs/tables"), show_default=True,
               help="One run folder per row.")
-@click.option("--tables-dir", type=click.Path(path_type=Path), default=Path("tables"), show_default=True,
+@click.option("--tables-dir", type=location.folder_type(), default=Path("tables"), show_default=True,
               help="Where table1.md / .json, cross_map.*, low_data.* and table1.png go.")
 @click.option("--profile", type=click.Choice(["cpu", "quick", "paper"]), default="cpu", show_default=True,
               help="The budget every row trains under: cpu (4 epochs; all 36 rows in ~2.7 h on 2 cores), "
@@ -284,13 +284,13 @@ def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_va
 
 
 @cli.command("challenge-table")
-@click.option("--dataroot", type=click.Path(path_type=Path), default=DEFAULT_DATAROOT, show_default=True,
+@click.option("--dataroot", type=location.folder_type(), default=DEFAULT_DATAROOT, show_default=True,
               help="nuScenes dataroot (env CAPSPREP_DATAROOT): the devkit's metrics read its maps and annotations.")
 @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
               help="nuScenes version folder inside the dataroot (env CAPSPREP_VERSION).")
-@click.option("--runs-dir", type=click.Path(path_type=Path), default=Path("runs/tables"), show_default=True,
+@click.option("--runs-dir", type=location.folder_type(), default=Path("runs/tables"), show_default=True,
               help="`capstrain tables`' run folders (each row's predictions_SPLIT.json).")
-@click.option("--tables-dir", type=click.Path(path_type=Path), default=Path("tables"), show_default=True)
+@click.option("--tables-dir", type=location.folder_type(), default=Path("tables"), show_default=True)
 @click.option("--split", type=click.Choice(SPLITS), required=True, help="The test split the rows were scored on.")
 def challenge_table(dataroot: Path, version: str, runs_dir: Path, tables_dir: Path, split: str) -> None:
     """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""

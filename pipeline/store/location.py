@@ -161,3 +161,19 @@ def click_type():
             return as_out(value)
 
     return Out()
+
+
+def folder_type():
+    """A local path's click type that refuses a URL (click.Path would fold s3://b/p into the folder s3:/b/p)."""
+    import click
+
+    class Local(click.ParamType):
+        name = "PATH"
+
+        def convert(self, value, param, ctx):
+            if isinstance(value, str) and is_remote(value):
+                self.fail(f"{value} is an object store's URL; this option takes a local path (a URL goes to --out, "
+                          f"--run-dir or --trajectory-set)", param, ctx)
+            return local_path(value) if value is not None else None
+
+    return Local()
