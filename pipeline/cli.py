@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from capsprep.pipeline import __version__
+from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.config import (
     DEFAULT_DATAROOT,
     DEFAULT_OUT,
@@ -20,6 +21,7 @@ from capsprep.pipeline.config import (
     MAX_WORKERS,
     SPLITS,
     SYNTH_MARKER,
+    RenderConfig,
     StatesConfig,
     SynthConfig,
 )
@@ -187,7 +189,6 @@ def plan(dataroot: Path, version: str, out: Path, split_names: tuple[str, ...], 
          require_disk: bool) -> None:
     """What each stage of make preprocess will cost here (entries, disk, peak memory, time), measured on a
     sample before anything is built."""
-    from capsprep.pipeline.config import RenderConfig
     from capsprep.pipeline.splits import splits_of
     from capsprep.pipeline.tools import plan as planner
 
@@ -267,6 +268,12 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--map-source", type=click.Choice(["raster", "polygons"]), default="raster", show_default=True,
               help="raster: crop each chunk from the map drawn once (cached in OUT/map_cache); polygons: fill "
                    "the polygons near each chunk (the reference).")
+@click.option("--layers", "layer_list", default=",".join(RenderConfig.layers), show_default=True,
+              metavar="NAME,NAME,...",
+              help=f"The layers the store holds, in this order: any of {', '.join(maplayers.KNOWN)} "
+                   f"(line layers drawn --line-width-m wide; the paper's five by default).")
+@click.option("--line-width-m", type=click.FloatRange(min=0, min_open=True), default=RenderConfig.line_width_m,
+              show_default=True, help="Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.")
 @click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
               help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the workers "
                    "must see OUT at the same path) or local:N for a LocalCluster of N workers here.")
@@ -275,17 +282,17 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked(reads="maps")
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
-           extent_m: float, px_per_m: float, map_source: str, scheduler: str | None, scheduler_timeout: float,
-           overwrite: bool) -> None:
+           extent_m: float, px_per_m: float, map_source: str, layer_list: str, line_width_m: float,
+           scheduler: str | None, scheduler_timeout: float, overwrite: bool) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
-    from capsprep.pipeline.config import RenderConfig
     from capsprep.pipeline.stages.render import run_render
 
     if scheduler is not None and workers != 1:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
     try:
         cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source,
-                           extent_m=extent_m, px_per_m=px_per_m)
+                           extent_m=extent_m, px_per_m=px_per_m, layers=maplayers.parse(layer_list),
+                           line_width_m=line_width_m)
     except ValueError as e:
         raise CapsprepError(str(e)) from None
     res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler,

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
+
+from capsprep.pipeline import layers as maplayers
 
 # Defaults are relative to the working folder (the repository's root for `make`, which passes absolute paths),
 # never to where the package is installed: an installed wheel has no repository around it.
@@ -115,7 +117,10 @@ MAX_WORKERS = 256  # worker processes on one machine (capped again at the number
 class RenderConfig:
     """Stage 3. Paper: λ = 10 m offset, 3 px/m → 60×60 px over 20 m × 20 m, resized to 64×64."""
 
-    map_layers: tuple[str, ...] = ("road_segment", "drivable_area", "lane", "walkway")
+    # What the store holds, in its order (pipeline/layers.py: any map layer the devkit knows, and the agent);
+    # the paper's five by default.
+    layers: tuple[str, ...] = maplayers.PAPER
+    line_width_m: float = maplayers.LINE_WIDTH_M  # a line layer's width (dividers, lane centre lines)
     extent_m: float = 10.0  # λ: half side of the chunk
     px_per_m: float = 3.0
     out_px: int = 64
@@ -129,9 +134,11 @@ class RenderConfig:
     map_source: str = "raster"
     codec_level: int = 3  # zstd: binary layers are long runs; ~100x smaller, fast to decode
     min_drivable_frac: float = 0.0  # a vehicle chunk with drivable share <= this is flagged
-    layer_names_out: tuple[str, ...] = field(default=("road_segment", "drivable_area", "lane", "walkway", "agent"))
 
     def __post_init__(self):
+        object.__setattr__(self, "layers", maplayers.check(self.layers))
+        if not 0 < self.line_width_m <= self.extent_m:
+            raise ValueError(f"line_width_m must be in (0, extent_m], got {self.line_width_m}")
         if self.map_source not in ("raster", "polygons"):
             raise ValueError(f"map_source must be 'raster' or 'polygons', got {self.map_source!r}")
         if self.chunk_samples < 1:
@@ -143,6 +150,16 @@ class RenderConfig:
     @property
     def raw_px(self) -> int:
         return int(round(2 * self.extent_m * self.px_per_m))
+
+    @property
+    def map_layers(self) -> tuple[str, ...]:
+        """The stored layers drawn from the map (all but the agent)."""
+        return maplayers.map_layers(self.layers)
+
+    @property
+    def drawn(self) -> tuple[str, ...]:
+        """What is drawn from the map (and cached): the map layers, and drivable_area for the broken-map check."""
+        return maplayers.drawn(self.layers)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = {
     "capsprep.pipeline": [
         {"capsprep.pipeline", "capsprep.pipeline.config", "capsprep.pipeline.errors", "capsprep.pipeline.splits",
-         "capsprep.pipeline.geometry", "capsprep.pipeline.progress"},  # shared
+         "capsprep.pipeline.geometry", "capsprep.pipeline.progress", "capsprep.pipeline.layers"},  # shared
         {"capsprep.pipeline.store"},
         {"capsprep.pipeline.devkit"},
         {"capsprep.pipeline.maps"},
@@ -33,9 +33,10 @@ LAYERS = {
         {"capsprep.train.cli"},
     ],
 }
-# what the trainer may use of the pipeline: the shared modules, the store (readers, layout, atomic writes,
-# locks) and the rasteriser's pure geometry (where the agent sits in a chunk) - never a stage or the devkit door
-TRAIN_MAY_USE = LAYERS["capsprep.pipeline"][0] | {"capsprep.pipeline.store", "capsprep.pipeline.maps.raster"}
+# what the trainer may use of the pipeline: the shared modules (the layers' names and colours among them) and
+# the store (readers, layout, atomic writes, locks) - never a stage, the devkit door or the rasteriser (cv2):
+# where the agent sits in a chunk is in the store's attributes
+TRAIN_MAY_USE = LAYERS["capsprep.pipeline"][0] | {"capsprep.pipeline.store"}
 # ... with one exception: the challenge table scores the experiments' submissions with the devkit's metrics
 TRAIN_EXCEPTIONS = {("capsprep.train.experiments.challenge_table", "capsprep.pipeline.devkit.challenge")}
 # the modules that import nuscenes-devkit itself

@@ -16,6 +16,7 @@ from shapely.geometry import box
 from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.devkit import door
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.layers import PAPER
 from capsprep.pipeline.maps.mapcheck import map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import render_chunk
@@ -118,9 +119,9 @@ def test_empty_map_regions_give_empty_layers_and_no_drivable_issue():
     assert not layers[:4].any() and layers[4].any()
     t = np.repeat(layers[None], 5, axis=0)
     xy = np.zeros((5, 2))
-    assert map_issue(t, xy, np.zeros(5), np.ones(5, bool), 5) == "no_drivable_area"
-    assert map_issue(t, xy, np.zeros(5), np.array([1, 1, 1, 1, 0], bool), 5) == "off_map_extent"
-    assert map_issue(t, xy * np.nan, np.zeros(5), np.ones(5, bool), 5) == "nonfinite_pose"
+    assert map_issue(t, PAPER, xy, np.zeros(5), np.ones(5, bool), 5) == "no_drivable_area"
+    assert map_issue(t, PAPER, xy, np.zeros(5), np.array([1, 1, 1, 1, 0], bool), 5) == "off_map_extent"
+    assert map_issue(t, PAPER, xy * np.nan, np.zeros(5), np.ones(5, bool), 5) == "nonfinite_pose"
 
 
 def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):

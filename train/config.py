@@ -7,6 +7,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from capsprep.pipeline.layers import PAPER as PAPER_LAYERS
+
 # The routings of models/capsules.py (their maths lives there): configs are checked against them here.
 ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
 # The models of the registry (models/registry.py): configs are checked against it before the classes exist.
@@ -16,7 +18,9 @@ MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
 @dataclass(frozen=True)
 class ModelConfig:
     name: str = "capsule"  # "capsule" (the paper's), "resnet50" (Table I's other backbone), "states" (no map)
-    layers: int = 5  # road_segment, drivable_area, lane, walkway, agent
+    # the store's layers (its attrs.layer_names, set from the training store by fit): the map encoder's input
+    # channels; the paper's five until a store says otherwise
+    layer_names: tuple[str, ...] = PAPER_LAYERS
     future_steps: int = 12  # tau: 6 s at 2 Hz
     maps_of: str = "all"  # "all" = Capsule-Encoder_rho (paper's final), "last" = Capsule-Encoder_1
     routing: str = "scaled"  # [ours] c = I * softmax over inputs; see models/capsules.py for the others
@@ -55,8 +59,13 @@ class ModelConfig:
     trajectory_set: str = ""
     epsilon: float = 0.0
 
+    @property
+    def layers(self) -> int:
+        return len(self.layer_names)
+
     def __post_init__(self):
         """Every model's options, checked once, here (a model only reads its own)."""
+        object.__setattr__(self, "layer_names", tuple(self.layer_names))
         checks = (("name", self.name, MODEL_NAMES), ("maps_of", self.maps_of, ("all", "last")),
                   ("routing", self.routing, ROUTINGS), ("z_norm", self.z_norm, ("none", "batch")),
                   ("prior", self.prior, ("none", "cv")), ("frame", self.frame, ("global", "agent")),
@@ -139,7 +148,10 @@ PROFILES = {
 
 def config_from_dict(d: dict) -> TrainConfig:
     d = dict(d)
-    d["model"] = ModelConfig(**d["model"])  # older checkpoints lack newer fields: their defaults apply
+    m = dict(d["model"])
+    if isinstance(m.pop("layers", None), int) and "layer_names" not in m:  # before layers had names: the five
+        m["layer_names"] = PAPER_LAYERS
+    d["model"] = ModelConfig(**m)  # older checkpoints lack newer fields: their defaults apply
     d["milestones"] = tuple(d["milestones"])
     d["train_maps"] = tuple(d.get("train_maps", ()))
     return TrainConfig(**d)

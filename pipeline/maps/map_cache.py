@@ -28,6 +28,7 @@ import numpy as np
 from capsprep.pipeline import __version__
 from capsprep.pipeline.errors import CapsprepError, located
 from capsprep.pipeline.geometry import inside_canvas
+from capsprep.pipeline.layers import LINE_WIDTH_M, is_line
 from capsprep.pipeline.maps import tiles
 from capsprep.pipeline.maps.mapindex import layer_polygons, map_canvas, polygon_rings
 from capsprep.pipeline.maps.raster import Lattice, rasterise_tile
@@ -65,16 +66,17 @@ def file_sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def key_of(dataroot, name: str, layers: tuple[str, ...], ppm: float) -> str:
+def key_of(dataroot, name: str, layers: tuple[str, ...], ppm: float, line_width_m: float = LINE_WIDTH_M) -> str:
     """The cache key of a map as the dataroot holds it now: what a worker on a host without the dataroot is
     given with its task (it then needs no map file)."""
-    return cache_key(file_sha256(map_file(dataroot, name)), tuple(layers), ppm)
+    return cache_key(file_sha256(map_file(dataroot, name)), tuple(layers), ppm, line_width_m)
 
 
-def cache_key(map_sha: str, layers: tuple[str, ...], ppm: float) -> str:
-    blob = json.dumps({"map": map_sha, "layers": list(layers), "ppm": ppm, "cache": CACHE_VERSION,
-                       "code": __version__}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+def cache_key(map_sha: str, layers: tuple[str, ...], ppm: float, line_width_m: float = LINE_WIDTH_M) -> str:
+    what = {"map": map_sha, "layers": list(layers), "ppm": ppm, "cache": CACHE_VERSION, "code": __version__}
+    if any(is_line(n) for n in layers):  # only then is the width drawn (a polygon-only cache keeps its key)
+        what["line_width_m"] = line_width_m
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _files(store: Path) -> list[Path]:
@@ -117,7 +119,8 @@ def _check(store: Path, side: Path, key: str) -> tuple[dict | None, str]:
     return meta, ""
 
 
-def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool = True) -> dict:
+def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool = True,
+          line_width_m: float = LINE_WIDTH_M) -> dict:
     """Draw every layer of `nmap` on one lattice, tile by tile, into the tiled store `store` (a fresh path)."""
     import shapely
     from shapely.geometry import box
@@ -125,9 +128,7 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
     canvas = map_canvas(nmap)  # refused before anything the size of the canvas is allocated
     polys, dropped = {}, {}
     for layer in layers:
-        if not hasattr(nmap, layer):
-            raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
-        polys[layer] = layer_polygons(nmap, layer, dropped)
+        polys[layer] = layer_polygons(nmap, layer, dropped, line_width_m)
     every = [p for ps in polys.values() for p in ps]
     b = shapely.total_bounds(every) if every else np.zeros(4)
     bounds = (min(0.0, b[0]), min(0.0, b[1]), max(canvas[0], b[2]), max(canvas[1], b[3]))
@@ -157,7 +158,8 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
 
 
 def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: float, progress: bool = True,
-                    open_map=None, build: bool = True, key: str | None = None) -> MapRaster:
+                    open_map=None, build: bool = True, key: str | None = None,
+                    line_width_m: float = LINE_WIDTH_M) -> MapRaster:
     """The cached raster of one map, built (or rebuilt) first when it is missing, stale or damaged.
 
     :param open_map: how to load the devkit map when a build is needed (default `nusc.open_map`).
@@ -168,7 +170,7 @@ def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: floa
     remote = location.is_remote(out)
     cache = layout.local_cache(out, "map_cache") if remote else layout.map_cache(out)
     src = map_file(dataroot, name)
-    key = key or cache_key(file_sha256(src), tuple(layers), ppm)
+    key = key or cache_key(file_sha256(src), tuple(layers), ppm, line_width_m)
     store, side = _paths(cache, name, key)
     meta, why = _check(store, side, key)
     if meta is None and remote:  # this host's copy of the bucket's cache, fetched once and checked
@@ -182,7 +184,7 @@ def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: floa
     if meta is None:
         if why != "missing":
             print(f"map cache {store}: {why}; rebuilding it", file=sys.stderr, flush=True)
-        meta = _rebuild(dataroot, cache, name, key, layers, ppm, src, progress, open_map)
+        meta = _rebuild(dataroot, cache, name, key, layers, ppm, src, progress, open_map, line_width_m)
         if remote:
             _publish(out, cache, name, key)
     lat = Lattice(*meta["lattice"][:1], *(int(v) for v in meta["lattice"][1:]))
@@ -219,22 +221,23 @@ def _publish(out, cache: Path, name: str, key: str) -> None:
     fs.put_file(str(side), f"{root}/{side.name}")
 
 
-def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float) -> None:
+def _prune(cache: Path, name: str, key: str, layers: list[str], ppm: float, width: float | None) -> None:
     """Remove this map's caches for the same layers and resolution under another key (an older map
     file or code): stale for good. Other resolutions and layer sets stay (ablations share the cache)."""
     for side in cache.glob(f"{name}-*.json"):
         try:
             meta = json.loads(side.read_text())
         except (OSError, json.JSONDecodeError):
-            meta = {"layers": layers, "px_per_m": ppm}
-        if side.stem != f"{name}-{key}" and meta.get("layers") == layers and meta.get("px_per_m") == ppm:
+            meta = {"layers": layers, "px_per_m": ppm, "line_width_m": width}
+        if side.stem != f"{name}-{key}" and meta.get("layers") == layers and meta.get("px_per_m") == ppm \
+                and meta.get("line_width_m") == width:
             side.unlink(missing_ok=True)
             side.with_suffix(".store").unlink(missing_ok=True)  # a cache of version 1
             shutil.rmtree(side.with_suffix(".zarr"), ignore_errors=True)
 
 
 def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src: Path, progress: bool,
-             open_map) -> dict:
+             open_map, line_width_m: float) -> dict:
     if open_map is None:
         from capsprep.pipeline.devkit.door import open_map
     t0 = time.perf_counter()
@@ -243,9 +246,10 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
     tmp = tmp_dir(store)  # a fresh path of ours: tiles.create makes the store inside it
     try:
         nmap = open_map(Path(dataroot), name)
-        meta = build(nmap, tuple(layers), ppm, tmp, progress)
+        meta = build(nmap, tuple(layers), ppm, tmp, progress, line_width_m)
         meta.update({"key": key, "map": name, "map_file": str(src), "map_sha256": file_sha256(src),
                      "layers": list(layers), "px_per_m": ppm, "cache_version": CACHE_VERSION,
+                     **({"line_width_m": line_width_m} if any(is_line(n) for n in layers) else {}),
                      "code_version": __version__, "bytes": _bytes(tmp), "crc32": _crc32(tmp),
                      "raw_bytes": int(np.prod(meta["lattice"][3:]) * len(layers)),
                      "seconds": round(time.perf_counter() - t0, 3)})
@@ -256,7 +260,7 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
         raise located(e, store) from e
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    _prune(cache, name, key, list(layers), ppm)
+    _prune(cache, name, key, list(layers), ppm, meta.get("line_width_m"))
     if progress:  # on its own line, after the stage's "loading maps ..."
         print(f"\nmap raster {name}: {meta['lattice'][3]}x{meta['lattice'][4]} px x {len(layers)} layers, "
               f"{meta['bytes'] / 1e6:.2f} MB ({meta['raw_bytes'] / 1e6:.0f} MB raw), {meta['seconds']:.1f} s "

@@ -8,15 +8,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from capsprep.pipeline.layers import DRIVABLE
+
 MAP_ISSUES = ("", "nonfinite_pose", "off_map_extent", "no_drivable_area", "agent_off_drivable")
-DRIVABLE = 1  # index of drivable_area in the paper's layer order
 
 
-def map_issue(layers: np.ndarray, xy: np.ndarray, yaw: np.ndarray, inside_extent: np.ndarray,
+def map_issue(layers: np.ndarray, names, xy: np.ndarray, yaw: np.ndarray, inside_extent: np.ndarray,
               history_len: int, min_drivable_frac: float = 0.0) -> str:
     """Reason code for one sample.
 
-    :param layers: [T, 5, H, W] uint8 chunks of the observed steps (oldest first).
+    :param layers: [T, L, H, W] uint8 chunks of the observed steps (oldest first); `names` their L layers, which
+        hold drivable_area (the render draws it for this check when the store does not keep it).
     :param xy: [T, 2] agent positions; :param yaw: [T]; :param inside_extent: [T] bool.
     :param history_len: real observed steps (only those are judged; padded rows repeat them).
     """
@@ -25,7 +27,7 @@ def map_issue(layers: np.ndarray, xy: np.ndarray, yaw: np.ndarray, inside_extent
         return "nonfinite_pose"
     if not inside_extent[real].all():
         return "off_map_extent"
-    drivable = layers[real, DRIVABLE] > 0
+    drivable = layers[real, list(names).index(DRIVABLE)] > 0
     frac = drivable.reshape(drivable.shape[0], -1).mean(axis=1)
     if np.any(frac <= min_drivable_frac):
         return "no_drivable_area"

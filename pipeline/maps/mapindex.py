@@ -10,8 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import LineString, MultiPolygon, Polygon, box
 
+from capsprep.pipeline import layers
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import MAX_MAP_M, inside_canvas
 
@@ -42,25 +43,58 @@ def polygon_rings(poly: Polygon) -> list[np.ndarray]:
     return [np.asarray(poly.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in poly.interiors]
 
 
-def layer_polygons(nmap, layer: str, dropped: dict | None = None) -> list[Polygon]:
-    """Every valid polygon of a layer, as the devkit builds them (drivable areas have several). An invalid one
-    is left out, as the devkit's mask code does, and counted in `dropped[layer]` ([count, area m^2]); one that
-    reaches beyond any real city (MAX_MAP_M) is a damaged map file: refused in one line."""
+def layer_polygons(nmap, layer: str, dropped: dict | None = None, line_width_m: float = layers.LINE_WIDTH_M
+                   ) -> list[Polygon]:
+    """Every valid polygon of a layer, as the devkit builds them (drivable areas have several); a line layer's
+    lines buffered `line_width_m` wide (`pipeline/layers.py`). An invalid polygon is left out, as the devkit's
+    mask code does, and counted in `dropped[layer]` ([count, area m^2]); one that reaches beyond any real city
+    (MAX_MAP_M) is a damaged map file: refused in one line."""
+    if layers.is_line(layer):
+        return _line_polygons(nmap, layer, line_width_m)
+    if not hasattr(nmap, layer):
+        raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
     records = getattr(nmap, layer)
     tokens = [t for r in records for t in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
     out = []
     for t in tokens:
         p = nmap.extract_polygon(t)
-        far = np.abs(shapely.get_coordinates(p)).max(initial=0.0)  # holes too: the bounds are the exterior's
-        if not far <= MAX_MAP_M:
-            raise CapsprepError(f"map {nmap.map_name}: {layer} polygon {t} has a node {far:.3g} m out, beyond any "
-                                f"real city ({MAX_MAP_M / 1000:g} km): the map expansion file is damaged")
+        _check_far(nmap, f"{layer} polygon {t}", p)
         if not p.is_valid or p.is_empty:
             if dropped is not None:
                 n, area = dropped.get(layer, [0, 0.0])
                 dropped[layer] = [n + 1, area + abs(float(p.area))]
             continue
         out.extend(p.geoms if isinstance(p, MultiPolygon) else [p])
+    return out
+
+
+def _check_far(nmap, what: str, geom) -> None:
+    far = np.abs(shapely.get_coordinates(geom)).max(initial=0.0)  # holes too: the bounds are the exterior's
+    if not far <= MAX_MAP_M:
+        raise CapsprepError(f"map {nmap.map_name}: {what} has a node {far:.3g} m out, beyond any "
+                            f"real city ({MAX_MAP_M / 1000:g} km): the map expansion file is damaged")
+
+
+def _line_polygons(nmap, layer: str, width: float) -> list[Polygon]:
+    """A line layer as polygons: each line (a divider's, or a lane's centre line from its arcline path) buffered
+    width / 2 to each side, its ends cut square."""
+    if layer == layers.CENTERLINE:
+        if not hasattr(nmap, "arcline_path_3"):
+            raise CapsprepError(f"map {nmap.map_name} has no arcline paths (arcline_path_3): no lane centre lines")
+        tokens = [r["token"] for r in (*nmap.lane, *getattr(nmap, "lane_connector", []))]
+        paths = nmap.discretize_lanes(tokens, layers.CENTERLINE_STEP_M)
+        lines = [(t, LineString(np.asarray(paths[t], float)[:, :2])) for t in tokens if len(paths.get(t, [])) >= 2]
+    else:
+        if not hasattr(nmap, layer):
+            raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
+        lines = [(r["token"], nmap.extract_line(r["line_token"])) for r in getattr(nmap, layer)]
+    out = []
+    for token, line in lines:
+        _check_far(nmap, f"{layer} line {token}", line)
+        if line.is_empty or line.length == 0:
+            continue
+        poly = line.buffer(width / 2, cap_style="flat")
+        out.extend(poly.geoms if isinstance(poly, MultiPolygon) else [poly])
     return out
 
 
@@ -83,11 +117,9 @@ def index_polygons(name: str, polygons: dict[str, list[Polygon]], canvas: tuple[
     return MapIndex(name, layers, canvas, dropped or {})
 
 
-def build_map_index(nmap, layers: tuple[str, ...]) -> MapIndex:
+def build_map_index(nmap, names: tuple[str, ...], line_width_m: float = layers.LINE_WIDTH_M) -> MapIndex:
     canvas = map_canvas(nmap)
     polygons, dropped = {}, {}
-    for layer in layers:
-        if not hasattr(nmap, layer):
-            raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
-        polygons[layer] = layer_polygons(nmap, layer, dropped)
+    for layer in names:
+        polygons[layer] = layer_polygons(nmap, layer, dropped, line_width_m)
     return index_polygons(nmap.map_name, polygons, canvas, dropped)

@@ -18,12 +18,13 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from capsprep import schemas
 from capsprep.pipeline import __version__
+from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
-from capsprep.pipeline.maps.raster import agent_boxes, crop_chunk, render_chunk, to_out_px
+from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_chunk, render_chunk, to_out_px
 from capsprep.pipeline.store import cluster, dataset, layout, location, parquet, readers, shard_stage
 from capsprep.pipeline.store.cluster import parse
 from capsprep.pipeline.store.commit import commit_shard
@@ -43,7 +44,7 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
     """
     from capsprep.pipeline.devkit import door
 
-    how = (str(Path(dataroot).resolve()), cfg.map_layers, cfg.map_source, cfg.px_per_m,
+    how = (str(Path(dataroot).resolve()), cfg.drawn, cfg.line_width_m, cfg.map_source, cfg.px_per_m,
            str(out) if cfg.map_source == "raster" else None)
 
     def stamp(name: str) -> tuple:  # a map file edited since it was loaded is loaded again
@@ -58,10 +59,10 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
         print(f"loading maps ({cfg.map_source}): {', '.join(todo)} ...", end="", flush=True)
     for name in todo:
         if cfg.map_source == "raster":
-            m = map_cache.open_map_raster(dataroot, out, name, cfg.map_layers, cfg.px_per_m, progress, build=build,
-                                          key=(keys or {}).get(name))
+            m = map_cache.open_map_raster(dataroot, out, name, cfg.drawn, cfg.px_per_m, progress, build=build,
+                                          key=(keys or {}).get(name), line_width_m=cfg.line_width_m)
         else:
-            m = build_map_index(door.open_map(Path(dataroot), name), cfg.map_layers)
+            m = build_map_index(door.open_map(Path(dataroot), name), cfg.drawn, cfg.line_width_m)
         _MAPS[name] = (stamp(name), m)
     if progress:
         print(f" {time.perf_counter() - t0:.1f} s", flush=True)
@@ -71,14 +72,26 @@ def _map(name: str):
     return _MAPS[name][1]
 
 
+def drawn_names(cfg: RenderConfig) -> tuple[str, ...]:
+    """The layers `render_sample` returns: what is drawn from the map, then the agent."""
+    return (*cfg.drawn, maplayers.AGENT)
+
+
+def stored(cfg: RenderConfig) -> list[int]:
+    """Where each of the store's layers is in `render_sample`'s output."""
+    names = drawn_names(cfg)
+    return [names.index(n) for n in cfg.layers]
+
+
 def render_sample(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig):
-    """[T, 5, P, P] layers of one sample: a chunk per observed step, centred on that step's position.
+    """[T, D + 1, P, P] layers of one sample (`drawn_names`: the D drawn from the map, then the agent): a chunk
+    per observed step, centred on that step's position.
 
     :param m: the map as a `MapRaster` (chunks are crops of it) or a `MapIndex` (polygons are filled).
     """
     if not hasattr(m, "lattice"):
         return _render_polygons(m, past_xy, past_yaw, size_wlh, cfg)
-    nl, raw, t_n = len(cfg.map_layers), cfg.raw_px, len(past_xy)
+    nl, raw, t_n = len(cfg.drawn), cfg.raw_px, len(past_xy)
     out = np.zeros((t_n, nl + 1, raw, raw), np.uint8)
     ok = np.isfinite(past_xy).all(axis=1) & np.isfinite(past_yaw)
     for t in np.flatnonzero(ok):
@@ -92,12 +105,12 @@ def render_sample(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.nda
 
 def _render_polygons(mi, past_xy, past_yaw, size_wlh, cfg: RenderConfig):
     half = cfg.extent_m * (1.5 if cfg.rotate_to_heading else 1.0) + 1.0
-    out = np.zeros((len(past_xy), len(cfg.map_layers) + 1, cfg.out_px, cfg.out_px), np.uint8)
+    out = np.zeros((len(past_xy), len(cfg.drawn) + 1, cfg.out_px, cfg.out_px), np.uint8)
     for t, (c, yaw) in enumerate(zip(past_xy, past_yaw)):
         if not (np.isfinite(c).all() and np.isfinite(yaw)):
             continue
         centre = (float(c[0]), float(c[1]))
-        rings = [mi.query(layer, centre, half) for layer in cfg.map_layers]
+        rings = [mi.query(layer, centre, half) for layer in cfg.drawn]
         out[t] = render_chunk(rings, centre, float(yaw), (float(size_wlh[1]), float(size_wlh[0])),
                               cfg.extent_m, cfg.px_per_m, cfg.out_px, cfg.rotate_to_heading)
     return out
@@ -105,13 +118,16 @@ def _render_polygons(mi, past_xy, past_yaw, size_wlh, cfg: RenderConfig):
 
 def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
     n = len(data["map_name"])
-    layers = np.zeros((n, data["past_xy"].shape[1], len(cfg.layer_names_out), cfg.out_px, cfg.out_px), np.uint8)
+    layers = np.zeros((n, data["past_xy"].shape[1], len(cfg.layers), cfg.out_px, cfg.out_px), np.uint8)
     issue = np.zeros(n, np.int8)
+    names, keep = drawn_names(cfg), stored(cfg)
     for k in range(n):
         mi = _map(data["map_name"][k])
         xy, yaw = data["past_xy"][k], data["past_yaw"][k]
-        layers[k] = render_sample(mi, xy, yaw, data["size_wlh"][k], cfg)
-        code = map_issue(layers[k], xy, yaw, mi.inside_extent(xy), int(data["history_len"][k]), cfg.min_drivable_frac)
+        full = render_sample(mi, xy, yaw, data["size_wlh"][k], cfg)
+        layers[k] = full[:, keep]
+        code = map_issue(full, names, xy, yaw, mi.inside_extent(xy), int(data["history_len"][k]),
+                         cfg.min_drivable_frac)
         issue[k] = MAP_ISSUES.index(code)
     origin = np.concatenate([data["past_xy"][:, -1], data["past_yaw"][:, -1:]], axis=1)
     return {"layers": layers, "issue": issue, "origin": origin, "states": data["states"].astype(np.float32),
@@ -133,7 +149,7 @@ def _write_shard(task) -> tuple[int, np.ndarray]:
 
 def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict) -> None:
     s = cfg.shard_samples
-    t, f, p, nl = dims["T"], dims["F"], cfg.out_px, len(cfg.layer_names_out)
+    t, f, p, nl = dims["T"], dims["F"], cfg.out_px, len(cfg.layers)
     group = zarr.open_group(path, mode="w", attributes=attrs)
     comp = [ZstdCodec(level=cfg.codec_level), Crc32cCodec()]  # a checksum on every chunk (and shard index)
     group.create_array("layers", shape=(n, t, nl, p, p), dtype="uint8", chunks=(min(cfg.chunk_samples, s), t, nl, p, p),
@@ -177,7 +193,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
 
     where = str(out) if location.is_remote(out) else Path(out).resolve()
     # a worker with a bucket for OUT may have no dataroot either: it gets each map's cache key with its task
-    keys = ({n: map_cache.key_of(dataroot, n, cfg.map_layers, cfg.px_per_m) for n in sorted(set(mnames))}
+    keys = ({n: map_cache.key_of(dataroot, n, cfg.drawn, cfg.px_per_m, cfg.line_width_m) for n in sorted(set(mnames))}
             if location.is_remote(out) and cfg.map_source == "raster" else None)
 
     def task(i: int, lo: int, hi: int, partial) -> tuple:
@@ -221,8 +237,10 @@ def _store_attrs(cfg: RenderConfig, split: str, n: int, df_meta: dict, inputs_ha
     turns true when the last shard is in."""
     s = cfg.shard_samples
     return {"schema": "render_store", "schema_version": schemas.load_doc("render_store")["version"],
-            "code_version": __version__, "config": cfg.to_dict(), "layer_names": list(cfg.layer_names_out),
+            "code_version": __version__, "config": cfg.to_dict(), "layer_names": list(cfg.layers),
             "px_per_m": cfg.px_per_m, "extent_m": cfg.extent_m, "out_px": cfg.out_px, "split": split,
+            # where the agent's centre lands in a chunk: what augmentation turns about (the trainer draws nothing)
+            "centre_px": list(centre_index(cfg.extent_m, cfg.px_per_m, cfg.out_px)),
             "n": n, "shard_samples": s, "chunk_samples": min(cfg.chunk_samples, s), "map_source": cfg.map_source,
             "stats": df_meta["stats"], "dims": df_meta["dims"],
             "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,

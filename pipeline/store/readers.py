@@ -99,12 +99,15 @@ def _open_complete(final, schema: str, split: str, redo: str) -> zarr.Group:
 
 def array_problems(grp: zarr.Group, schema: str) -> list[str]:
     """Each array of the schema is there with its dtype and shape: N from attrs.n, T and F from attrs.dims,
-    P from attrs.out_px; a size the attributes do not give (the raster's H, W) must agree across arrays."""
+    P from attrs.out_px, L from attrs.layer_names; a size the attributes do not give (the raster's H, W) must
+    agree across arrays."""
     attrs = dict(grp.attrs)
     try:
         sizes = {"N": int(attrs["n"]), **{k: int(v) for k, v in (attrs.get("dims") or {}).items()}}
         if "out_px" in attrs:
             sizes["P"] = int(attrs["out_px"])
+        if "layer_names" in attrs:
+            sizes["L"] = len(attrs["layer_names"])
     except (KeyError, TypeError, ValueError):
         return [f"{grp.store_path} has no row count (attrs.n) or sizes (attrs.dims)"]
     problems = []

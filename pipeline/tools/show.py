@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.layers import composite
 from capsprep.pipeline.store import layout
 from capsprep.pipeline.store.location import save_figure
 from capsprep.pipeline.store.readers import open_store, read_rows
@@ -43,12 +44,8 @@ def show_sample(out, split: str, row: int | None = None, token: str | None = Non
             if j == 0:
                 ax.set_ylabel(names[i], fontsize=8)
     # Overlay: every layer of the current step in colour, past (from velocities) and future path.
-    comp = np.zeros(layers.shape[2:] + (3,))
-    for i, colour in zip(range(nl), ((0.3, 0.3, 0.3), (0.25, 0.25, 0.25), (0.1, 0.1, 0.5), (0.1, 0.5, 0.1),
-                                     (0.9, 0.9, 0.0))):
-        comp += (layers[-1, i, ..., None] > 0) * np.array(colour)
     ax = axes[0, t]
-    ax.imshow(np.clip(comp, 0, 1))
+    ax.imshow(composite(layers[-1], names))
     c = layers.shape[-1] / 2 - 0.5
     fut = np.vstack([[0, 0], target])
     ax.plot(c + fut[:, 0] * ppm, c - fut[:, 1] * ppm, "r.-", lw=1, ms=3, label="future (6 s)")
@@ -56,9 +53,12 @@ def show_sample(out, split: str, row: int | None = None, token: str | None = Non
     ax.set_title("now + future", fontsize=8), ax.legend(fontsize=6, loc="lower right")
     for i in range(1, nl):
         axes[i, t].axis("off")
-    axes[1, t].text(0, 0.5, f"{info.entry[:8]}...\n{info.scene_name} {info.map_name}\n"
-                    f"speed {np.hypot(*states[-1, :2]):.1f} m/s\nmap_issue: {info.map_issue or 'none'}",
-                    fontsize=7, transform=axes[1, t].transAxes, va="center")
+    text = (f"{info.entry[:8]}...\n{info.scene_name} {info.map_name}\n"
+            f"speed {np.hypot(*states[-1, :2]):.1f} m/s\nmap_issue: {info.map_issue or 'none'}")
+    if nl > 1:
+        axes[1, t].text(0, 0.5, text, fontsize=7, transform=axes[1, t].transAxes, va="center")
+    else:  # one layer: no free panel below the overlay
+        ax.set_xlabel(text, fontsize=6)
     fig.tight_layout()
     png = Path(png) if png else layout.picture(out, split, row)
     save_figure(fig, png)

@@ -63,6 +63,9 @@ def resolve(out, cfg, source: str = "render"):
         raise CapsprepError(f"--val-split {val_split} is the training split: pass another split or 'holdout'")
     cfg = dataclasses.replace(cfg, train_split=train_split, val_split=val_split)
     train = load_split(out, train_split, cfg.include_flagged, source)
+    if source == "render":  # a map encoder's input channels are the training store's layers, by name
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
+                                                                 layer_names=tuple(train.attrs["layer_names"])))
     record = {"train": train_split, "val": val_split}
     if val_split == HOLDOUT:
         scenes = train.index.scene_name.to_numpy()

@@ -18,7 +18,6 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.maps.raster import centre_index
 from capsprep.pipeline.store import location, readers
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.train.data import augment as augment_module
@@ -122,8 +121,7 @@ class ShardStream(IterableDataset):
             raise CapsprepError("augmentation turns north-up chunks and global-axes states; the devkit's raster "
                                 "is heading-up: train MTP / CoverNet with --no-augment")
         self.epoch, self.images = 0, images
-        self.centre = (centre_index(data.attrs["extent_m"], data.attrs["px_per_m"], data.attrs["out_px"])
-                       if self.source == "render" else None)
+        self.centre = tuple(data.attrs["centre_px"]) if self.source == "render" else None
         self.shards = np.unique(self.rows // self.s)
         self.rank, self.world = ranks
 

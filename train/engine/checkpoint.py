@@ -113,8 +113,9 @@ def check_trained_stores(trained: dict, today: dict, path: Path, allow: bool) ->
                             f"again since; retrain, or pass --allow-changed-stores to use it on them anyway")
 
 
-def load_model(path: Path, out=None, allow_changed_stores: bool = False):
-    """(model, config) of a checkpoint; with `out`, refused when the stores its run read were rendered again."""
+def load_model(path: Path, out=None, allow_changed_stores: bool = False, check=None):
+    """(model, config) of a checkpoint; with `out`, refused when the stores its run read were rendered again.
+    `check(model, config)` runs before that: what no flag can allow (a store of other layers) is said first."""
     path = Path(path)
     if not path.is_file():
         raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
@@ -124,10 +125,6 @@ def load_model(path: Path, out=None, allow_changed_stores: bool = False):
         raise DamagedCheckpoint(f"{e}: restore it from a copy, or train the run again (`capstrain fit "
                                            f"--resume` continues from a sound last.pt)") from None
     cfg = config_from_dict(ck["config"])
-    if out is not None:
-        roles = {"train": cfg.train_split, "val": cfg.train_split if cfg.val_split == HOLDOUT else cfg.val_split}
-        today = {role: current_store_id(out, split) for role, split in roles.items() if split}
-        check_trained_stores(ck.get("store_ids", {}), today, path, allow_changed_stores)
     model = get_model(cfg.model)
     try:
         model.load_state_dict(ck["model"])
@@ -135,4 +132,10 @@ def load_model(path: Path, out=None, allow_changed_stores: bool = False):
         msg = (f"{path} holds weights of another model than its config's {cfg.model.name!r} "
                f"(maps of {cfg.model.maps_of}): it was copied or edited; retrain with `capstrain fit`")
         raise CapsprepError(msg) from None
+    if check is not None:
+        check(model, cfg)
+    if out is not None:
+        roles = {"train": cfg.train_split, "val": cfg.train_split if cfg.val_split == HOLDOUT else cfg.val_split}
+        today = {role: current_store_id(out, split) for role, split in roles.items() if split}
+        check_trained_stores(ck.get("store_ids", {}), today, path, allow_changed_stores)
     return model, cfg

@@ -9,6 +9,7 @@ import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import to_agent
+from capsprep.pipeline.layers import composite
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.location import save_figure
 from capsprep.pipeline.store.readers import read_baselines
@@ -37,11 +38,16 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
     A run whose training or selection store was rendered again since is refused unless `allow_changed_stores`."""
     run_dir = Path(run_dir)
     split = split or dataset_splits(out).test
-    model, cfg = load_model(run_dir / checkpoint, out, allow_changed_stores)
     record = run_record(run_dir)
     check_report_split(split, record)
-    data = load_split(out, split, cfg.include_flagged, store_of(cfg.model))
-    check_layers(model, data, cfg.model)
+    opened = {}
+
+    def layers_first(model, cfg) -> None:  # a store of other layers cannot be used at all, allowed or not
+        opened["data"] = load_split(out, split, cfg.include_flagged, store_of(cfg.model))
+        check_layers(model, opened["data"], cfg.model)
+
+    model, cfg = load_model(run_dir / checkpoint, out, allow_changed_stores, check=layers_first)
+    data = opened["data"]
     trained_on = record.get("stats")
     if trained_on and {k: data.attrs["stats"].get(k) for k in trained_on} != trained_on:
         raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
@@ -177,9 +183,8 @@ def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, pat
             continue
         img = grp["layers"][int(rows[i])][-1]
         ppm = data.attrs["out_px"] / (2 * data.attrs["extent_m"])
-        comp = np.clip((img[1] > 0) * 0.35 + (img[3] > 0) * 0.2 + (img[4] > 0) * 0.6, 0, 1)
         ax.set_facecolor("black")  # outside the 20 m chunk: unknown map, not empty road
-        ax.imshow(comp, cmap="gray", vmin=0, vmax=1)
+        ax.imshow(composite(img, data.attrs["layer_names"]))
         c = img.shape[-1] / 2 - 0.5
         # 6 s can leave the 20 m chunk: draw in metres-scaled pixels and let it run off.
         for name, p in curves:

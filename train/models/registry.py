@@ -63,8 +63,10 @@ def parameter_counts(model: nn.Module) -> dict[str, int]:
 
 
 def check_layers(model, data, cfg: ModelConfig) -> None:
-    """A map model needs the store's layers to be the ones it was built for (its input channels)."""
-    have = list(data.attrs.get("layer_names", []))
-    if model.reads_layers and len(have) != cfg.layers:
-        raise CapsprepError(f"--model {cfg.name} reads {cfg.layers} layers; {data.path} has {len(have)} "
-                            f"({', '.join(have) or 'none'}): render it again with the default layers")
+    """A map model needs the store's layers to be the ones it was built for (its input channels), by name and
+    in order: a store with other layers, or the same in another order, would feed one channel for another."""
+    have = tuple(data.attrs.get("layer_names", ()))
+    if model.reads_layers and have != tuple(cfg.layer_names):
+        raise CapsprepError(f"--model {cfg.name} was built for the layers {','.join(cfg.layer_names)}; {data.path} "
+                            f"holds {','.join(have) or 'none'}: render it with --layers {','.join(cfg.layer_names)} "
+                            f"or train on it")

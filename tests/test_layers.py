@@ -1,0 +1,103 @@
+"""Layers as data: any map layer the devkit knows is one word of `capsprep render --layers`, and everything
+downstream (the store, the broken-map check, the model's channels, the checkpoint, the pictures) reads the
+store's `layer_names`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from capsprep.pipeline import layers
+from capsprep.pipeline.store import readers
+from tests.cli import capsprep, capstrain
+
+SEVEN = ("ped_crossing", "lane_centerline", "road_segment", "lane", "walkway", "stop_line", "agent")  # no drivable
+
+
+def _preprocess(root, out, *render_args, splits=("train", "train_val", "val")):
+    for split in splits:
+        for args in (("tracks", "--split", split), ("states", "--split", split),
+                     ("render", "--split", split, *render_args)):
+            r = capsprep(*args, "--dataroot", root, "--out", out)
+            assert r.returncode == 0, r.stderr
+
+
+@pytest.fixture(scope="module")
+def two_renders(tiny_root, tmp_path_factory):
+    """The tiny dataroot preprocessed twice: the paper's five layers, and seven others without drivable_area."""
+    paper, seven = tmp_path_factory.mktemp("paper"), tmp_path_factory.mktemp("seven")
+    _preprocess(tiny_root, paper)
+    _preprocess(tiny_root, seven, "--layers", ",".join(SEVEN))
+    return paper, seven
+
+
+def test_the_store_holds_the_chosen_layers_in_their_order_and_the_paper_default_is_five(two_renders):
+    paper, seven = two_renders
+    (g5, i5), (g7, i7) = readers.open_store(paper, "val"), readers.open_store(seven, "val")
+    assert i5.entry.tolist() == i7.entry.tolist()
+    assert tuple(g5.attrs["layer_names"]) == layers.PAPER and g5["layers"].shape[2] == 5
+    assert tuple(g7.attrs["layer_names"]) == SEVEN and g7["layers"].shape[2] == 7
+    a, b = g5["layers"][:], g7["layers"][:]
+    for name in ("road_segment", "lane", "walkway", "agent"):  # a layer is the same pixels in either store
+        np.testing.assert_array_equal(a[:, :, layers.PAPER.index(name)], b[:, :, SEVEN.index(name)], err_msg=name)
+    assert b[:, :, SEVEN.index("lane_centerline")].any() and b[:, :, SEVEN.index("ped_crossing")].any()
+    # the broken-map check reads drivable_area by name, drawn for it though this store does not keep it
+    np.testing.assert_array_equal(g5["issue"][:], g7["issue"][:])
+    assert g5.attrs["inputs_hash"] != g7.attrs["inputs_hash"] and g7.attrs["config"]["layers"] == list(SEVEN)
+
+
+def test_a_lane_centre_line_is_drawn_line_width_wide(synth_root):
+    from capsprep.pipeline.devkit import door
+    from capsprep.pipeline.maps.mapindex import layer_polygons
+
+    nmap = door.open_map(synth_root, "boston-seaport")
+    tokens = [r["token"] for r in (*nmap.lane, *nmap.lane_connector)]
+    length = sum(np.hypot(*np.diff(np.asarray(p)[:, :2], axis=0).T).sum()
+                 for p in nmap.discretize_lanes(tokens, layers.CENTERLINE_STEP_M).values())
+    for width in (0.5, 1.0):
+        area = sum(p.area for p in layer_polygons(nmap, "lane_centerline", line_width_m=width))
+        assert area == pytest.approx(width * length, rel=0.02)
+
+
+def test_seven_layers_train_evaluate_and_draw_and_a_checkpoint_refuses_a_store_of_other_layers(two_renders, tiny_root,
+                                                                                              tmp_path):
+    paper, seven = two_renders
+    run = tmp_path / "run"
+    r = capstrain("fit", "--model", "capsule", "--out", seven, "--run-dir", run, "--epochs", "1", "--batch-size", "8",
+                  "--max-train-samples", "16", "--max-val-samples", "8", "--train-split", "train_val",
+                  "--val-split", "val")
+    assert r.returncode == 0, r.stderr
+    config = json.loads((run / "config.json").read_text())
+    assert tuple(config["model"]["layer_names"]) == SEVEN
+    other = shutil.copytree(paper, tmp_path / "paper")
+    for out in (seven, other):
+        assert capsprep("baselines", "--split", "train", "--dataroot", tiny_root, "--out", out).returncode == 0
+    r = capstrain("eval", "--out", seven, "--run-dir", run, "--split", "train")
+    assert r.returncode == 0, r.stderr
+    assert (run / "trajectories.png").stat().st_size > 0
+    r = capsprep("show", "--split", "val", "--index", "0", "--dataroot", tiny_root, "--out", seven, "--png",
+                 tmp_path / "seven.png")
+    assert r.returncode == 0 and (tmp_path / "seven.png").stat().st_size > 0, r.stderr
+    # the same checkpoint on the paper's layers: one line naming both lists
+    r = capstrain("eval", "--out", other, "--run-dir", run, "--split", "train")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert ",".join(SEVEN) in r.stderr and ",".join(layers.PAPER) in r.stderr
+
+
+@pytest.mark.parametrize("given, says", [("road_segment,crosswalk,agent", "unknown layer(s) crosswalk"),
+                                         ("lane,lane,agent", "given twice")])
+def test_an_unknown_or_repeated_layer_is_one_line_before_any_work(tiny_root, tmp_path, given, says):
+    r = capsprep("render", "--split", "val", "--layers", given, "--dataroot", tiny_root, "--out", tmp_path / "out")
+    assert r.returncode != 0 and says in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "render").exists()
+
+
+def test_a_rerun_with_other_layers_is_refused_without_overwrite_never_mixed(two_renders, tiny_root, tmp_path):
+    paper, _ = two_renders
+    out = shutil.copytree(paper, tmp_path / "out")
+    r = capsprep("render", "--split", "val", "--layers", "lane,agent", "--dataroot", tiny_root, "--out", out)
+    assert r.returncode != 0 and "--overwrite" in r.stderr
+    assert tuple(readers.open_store(out, "val")[0].attrs["layer_names"]) == layers.PAPER
