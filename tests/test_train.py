@@ -217,15 +217,17 @@ def test_a_checkpoint_whose_weights_are_another_models_is_refused(runs, tmp_path
         load_model(tmp_path / "best.pt")
 
 
-def test_a_map_model_on_a_store_without_its_layers_is_refused(stores, tmp_path):
+def test_a_map_model_validated_on_a_store_of_other_layers_is_refused_naming_both(stores, tmp_path):
+    """The model's channels are the training store's layers, by name and order: a validation store whose
+    layers differ (here the same five in another order) would feed one channel for another."""
     out = tmp_path / "out"
     shutil.copytree(stores / "render", out / "render")
-    for split in ("train", "train_val"):
-        grp = zarr.open_group(out / "render" / f"{split}.zarr", mode="r+")
-        grp.attrs["layer_names"] = ["drivable_area", "agent"]
-    with pytest.raises(CapsprepError, match="reads 5 layers.*has 2 .drivable_area, agent"):
+    grp = zarr.open_group(out / "render" / "train_val.zarr", mode="r+")
+    grp.attrs["layer_names"] = list(reversed(grp.attrs["layer_names"]))
+    with pytest.raises(CapsprepError, match="built for the layers road_segment,drivable_area,lane,walkway,agent; "
+                                            ".* holds agent,walkway,lane,drivable_area,road_segment"):
         fit(out, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
-    # states only reads no layers: it trains on the same store
+    # states only reads no layers: it trains on the same stores
     fit(out, tmp_path / "s", dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states")), progress=False)
 
 
