@@ -87,7 +87,7 @@ PREFETCH_REMOTE = 3  # shards read ahead per reader from an object store (docs/o
 
 
 class ShardStream(IterableDataset):
-    """Yields (row, layers uint8 [T,5,64,64], standardised states [T,5], target [F,2]) tuples (from a raster
+    """Yields (row, layers uint8 [T,L,64,64], standardised states [T,5], target [F,2]) tuples (from a raster
     split: (row, image uint8 [3,H,W], [v, a, heading rate, yaw], target [F,2]), the state fed raw).
 
     :param buffer: shuffle-buffer size in samples (memory is bounded by it plus one shard);

@@ -2,8 +2,8 @@
 the same network with Table I's ResNet-50 map encoder, and the same without a map encoder (states
 only), which measures what the map adds.
 
-Every model takes (layers [B, T, 5, 64, 64] in [0, 1], standardised states [B, T, 5]) and returns
-future offsets [B, tau, 2]; `get_model(cfg)` builds the one `cfg.name` names. Table II's MTP and
+Every model takes (layers [B, T, L, 64, 64] in [0, 1], L the store's layer_names; standardised states
+[B, T, 5]) and returns future offsets [B, tau, 2]; `get_model(cfg)` builds the one `cfg.name` names. Table II's MTP and
 CoverNet (devkit_models.py) take the devkit's raster instead and return the same offsets.
 """
 
@@ -81,13 +81,13 @@ class CapsuleEncoder(nn.Module):
         self.final = RoutingCapsules(cfg.layers, 32, 1, cfg.hidden, cfg.iterations, cfg.routing)
 
     def parts(self, maps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(primary capsules [B, 5, 400, 4], layer capsules [B, 5, 32], z [B, 128]) of maps [B, 5, 64, 64]."""
+        """(primary capsules [B, L, 400, 4], layer capsules [B, L, 32], z [B, 128]) of maps [B, L, 64, 64]."""
         b, nl = maps.shape[:2]
         prim = self.primary(maps.reshape(b * nl, 1, *maps.shape[2:])).reshape(b, nl, 400, 4)
         layer_caps = torch.cat([h(prim[:, i]) for i, h in enumerate(self.higher)], dim=1)
         return prim, layer_caps, self.final(layer_caps)[:, 0]
 
-    def forward(self, maps: torch.Tensor) -> torch.Tensor:  # maps: [B, 5, 64, 64] in [0, 1]
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:  # maps: [B, L, 64, 64] in [0, 1]
         return self.parts(maps)[2]
 
     def grad_blocks(self) -> dict[str, list]:
@@ -215,7 +215,7 @@ class StatesPredictor(nn.Module):
         return out, (raw[:, k * 2 * f:] if k > 1 else None)
 
     def forward(self, layers: torch.Tensor | None, states: torch.Tensor) -> torch.Tensor:
-        """layers [B, T, 5, 64, 64] in [0, 1] (ignored here), standardised states [B, T, 5] -> [B, tau, 2]
+        """layers [B, T, L, 64, 64] in [0, 1] (ignored here), standardised states [B, T, 5] -> [B, tau, 2]
         (with several modes, the most likely one)."""
         trajs, logits = self.forward_modes(layers, states)
         if logits is None:
@@ -247,7 +247,7 @@ class MapPredictor(StatesPredictor):
         return norm(z)
 
     def current_maps(self, layers: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
-        """The chunk every variant encodes, as the encoder sees it: the current step's [B, 5, 64, 64]."""
+        """The chunk every variant encodes, as the encoder sees it: the current step's [B, L, 64, 64]."""
         return self.inputs(layers, states)[0][:, -1]
 
     def backbone(self) -> nn.Module:
@@ -258,7 +258,7 @@ class MapPredictor(StatesPredictor):
         return self.encoder
 
     def encode_parts(self, maps: torch.Tensor) -> tuple[dict, torch.Tensor]:
-        """(figures of the encoder's inside for the health probe, z) of the maps [B, 5, 64, 64]."""
+        """(figures of the encoder's inside for the health probe, z) of the maps [B, L, 64, 64]."""
         return {}, self.encoder(maps)
 
 

@@ -31,7 +31,7 @@ def resnet50_trunk(in_channels: int) -> nn.Module:
 
 
 class ResNetEncoder(nn.Module):
-    """One step's 5 layer images [B, 5, 64, 64] -> z_t [B, 128]: ResNet-50 trunk, then Linear(2048 -> 128)."""
+    """One step's L layer images [B, L, 64, 64] -> z_t [B, 128]: ResNet-50 trunk, then Linear(2048 -> 128)."""
 
     def __init__(self, layers: int = 5, hidden: int = 128):
         super().__init__()
