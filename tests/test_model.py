@@ -213,14 +213,17 @@ def test_map_dropout_zeroes_the_map_code_of_some_training_samples_and_never_at_e
 
 @pytest.mark.parametrize("name", ["capsule", "resnet50", "states", "mtp", "covernet"])
 def test_every_registered_model_answers_the_protocol_as_the_registry_declares_it(name):
-    # The registry's declarations (known before a devkit model is built) are the built model's, and the
-    # encoder it names is the one whose parameters Table I counts and the encoder's lr scales.
+    # Every model is a Predictor (protocol.py: built at all, it implements every method); the registry reads its
+    # class's declarations before it is built (the devkit's only then load the devkit), and the encoder it names
+    # is the one whose parameters Table I counts and the encoder's lr scales.
     from capsprep.train.config import MODEL_NAMES
+    from capsprep.train.models.protocol import Predictor
     from capsprep.train.models.registry import MODELS, reads_images, store_of
 
     assert set(MODEL_NAMES) == set(MODELS)
     cfg = ModelConfig(name=name, modes=5 if name == "covernet" else 1)
     model = get_model(cfg)
+    assert isinstance(model, Predictor) and type(model) is MODELS[name]
     for what in ("store", "reads_layers", "can_start_at_cv", "uses_trajectory_set"):
         assert getattr(model, what) == getattr(MODELS[name], what), what
     assert store_of(cfg) in ("render", "raster") and reads_images(cfg) == (name != "states")

@@ -22,6 +22,7 @@ from torch import nn
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store.readers import load_set
 from capsprep.train.models.frame import rotate_xy
+from capsprep.train.models.protocol import Predictor
 
 # MTPLoss takes float() of a tensor that requires grad (the devkit's code, as it is): PyTorch warns on every batch.
 warnings.filterwarnings("ignore", message="Converting a tensor with requires_grad=True to a scalar")
@@ -41,13 +42,11 @@ def to_global(local: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     return rotate_xy(local, (yaw - math.pi / 2).reshape(-1, *[1] * (local.ndim - 2)))
 
 
-class DevkitPredictor(nn.Module):
-    """Common shell: the devkit network in `self.net`, agent frame inside, global axes outside."""
-    # The protocol of model.py's StatesPredictor (the registry there mirrors these before the devkit loads).
-    reads_layers = False  # not our 5 layers: the devkit's RGB raster
-    store = "raster"
-    can_start_at_cv = False
-    uses_trajectory_set = False
+class DevkitPredictor(Predictor):
+    """Common shell: the devkit network in `self.net`, agent frame inside, global axes outside. The devkit is
+    imported when a model is built, so the registry reads these classes' protocol without loading it."""
+
+    store = "raster"  # the devkit's RGB raster, not our layers
 
     def __init__(self, cfg):
         super().__init__()

@@ -16,6 +16,7 @@ from capsprep.train.config import ModelConfig
 from capsprep.train.models.capsules import RoutingCapsules, squash
 from capsprep.train.models.frame import agent_states, heading_up, rotate_xy
 from capsprep.train.models.modes import loss_fn, multimodal_loss
+from capsprep.train.models.protocol import Predictor
 
 
 class PrimaryCapsules(nn.Module):
@@ -105,18 +106,13 @@ class CapsuleEncoder(nn.Module):
         return out
 
 
-class StatesPredictor(nn.Module):
+class StatesPredictor(Predictor):
     """State encoder Linear(5->128) + ELU, LSTM(hidden 128) over the T steps, Linear decoder to [tau, 2].
 
     The paper's network without its map encoder (the LSTM sees only the state features).
     """
 
-    # The protocol every model follows (the devkit's MTP and CoverNet too, devkit_models.py): the trainer asks
-    # these, never a model's name or attributes.
-    reads_layers = False  # reads our 5 layers (a map model)
-    store = "render"  # the store the model reads: render (our layers) or raster (the devkit's images)
-    can_start_at_cv = True  # with the cv prior and a zero decoder, the untrained model is constant velocity
-    uses_trajectory_set = False  # CoverNet: a fixed set built from the training data (`prepare`)
+    can_start_at_cv = True  # the protocol (protocol.py): with the cv prior and a zero decoder, it starts as cv
 
     def __init__(self, cfg: ModelConfig = ModelConfig(name="states"), map_features: int = 0):
         super().__init__()

@@ -8,23 +8,14 @@ from torch import nn
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.config import MODEL_NAMES, ModelConfig
+from capsprep.train.models.devkit_models import CoverNetPredictor, MTPPredictor
 from capsprep.train.models.predictors import CapsulePredictor, ResNetPredictor, StatesPredictor
+from capsprep.train.models.protocol import Predictor
 
-
-def _devkit(name: str, uses_set: bool = False):
-    """The devkit's models load the devkit only when built; their protocol attributes are known before."""
-    def build(cfg: ModelConfig):
-        from capsprep.train.models import devkit_models
-
-        return getattr(devkit_models, name)(cfg)
-
-    build.store, build.reads_layers, build.can_start_at_cv, build.uses_trajectory_set = "raster", False, False, uses_set
-    return build
-
-
-# Table II's MTP and CoverNet are the devkit's own (devkit_models.py), on the devkit's raster.
-MODELS = {"capsule": CapsulePredictor, "resnet50": ResNetPredictor, "states": StatesPredictor,
-          "mtp": _devkit("MTPPredictor"), "covernet": _devkit("CoverNetPredictor", uses_set=True)}
+# Table II's MTP and CoverNet are the devkit's own (devkit_models.py), on the devkit's raster; every class answers
+# the protocol (protocol.py) as class attributes, read here before a model is built.
+MODELS: dict[str, type[Predictor]] = {"capsule": CapsulePredictor, "resnet50": ResNetPredictor,
+                                      "states": StatesPredictor, "mtp": MTPPredictor, "covernet": CoverNetPredictor}
 assert tuple(MODELS) == MODEL_NAMES
 
 
