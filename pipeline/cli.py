@@ -101,6 +101,22 @@ split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
                             help="Prediction-challenge split.")
 
 
+def scheduler_options(f):
+    """--scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
+    f = click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0,
+                     show_default=True, metavar="SECONDS",
+                     help="How long to wait for the --scheduler to answer before giving up.")(f)
+    return click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+                        help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the "
+                             "workers must see OUT at the same path, or OUT is a bucket) or local:N for a "
+                             "LocalCluster of N workers here.")(f)
+
+
+def one_runner(workers: int, scheduler: str | None) -> None:
+    if scheduler is not None and workers != 1:
+        raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, "-V", "--version", "--version-info", prog_name="capsprep")
 def cli() -> None:
@@ -274,11 +290,7 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
                    f"(line layers drawn --line-width-m wide; the paper's five by default).")
 @click.option("--line-width-m", type=click.FloatRange(min=0, min_open=True), default=RenderConfig.line_width_m,
               show_default=True, help="Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.")
-@click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
-              help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the workers "
-                   "must see OUT at the same path) or local:N for a LocalCluster of N workers here.")
-@click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0, show_default=True,
-              metavar="SECONDS", help="How long to wait for the --scheduler to answer before giving up.")
+@scheduler_options
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked(reads="maps")
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
@@ -287,8 +299,7 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
     from capsprep.pipeline.stages.render import run_render
 
-    if scheduler is not None and workers != 1:
-        raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
+    one_runner(workers, scheduler)
     try:
         cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source,
                            extent_m=extent_m, px_per_m=px_per_m, layers=maplayers.parse(layer_list),
@@ -318,16 +329,19 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
               help="Worker processes; each writes whole shards (never more than there are shards).")
 @click.option("--shard-samples", type=click.IntRange(min=1, max=MAX_RASTER_SHARD), default=64, show_default=True)
+@scheduler_options
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
 def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
-                         shard_samples: int, overwrite: bool) -> None:
+                         shard_samples: int, scheduler: str | None, scheduler_timeout: float, overwrite: bool) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
     from capsprep.pipeline.config import InputRepresentationConfig
     from capsprep.pipeline.stages.input_representation import run_input_representation
 
+    one_runner(workers, scheduler)
     cfg = InputRepresentationConfig(resolution=resolution, shard_samples=shard_samples)
-    res = run_input_representation(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite)
+    res = run_input_representation(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite,
+                                   scheduler=scheduler, scheduler_timeout_s=scheduler_timeout)
     if res["written"] is None:
         click.echo(f"input-representation {split}: up to date ({res['path']}); --overwrite to redo")
         return

@@ -19,7 +19,7 @@ import pytest
 from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.maps import map_cache
-from capsprep.pipeline.stages.render import _write_shard, run_render
+from capsprep.pipeline.stages.render import RenderTask, _write_shard, run_render
 from capsprep.pipeline.store.cluster import parse
 from capsprep.pipeline.store.commit import LocalPartial
 
@@ -96,9 +96,9 @@ def test_a_worker_that_cannot_see_the_output_folder_says_so(stores, synth_root, 
     data = {"map_name": np.array(["boston-seaport"])}
     missing = LocalPartial(tmp_path / "elsewhere" / ".val.zarr.partial")
     with pytest.raises(CapsprepError, match="cannot see .*shared filesystem"):
-        _write_shard((0, 0, data, missing, CFG, synth_root, tmp_path / "elsewhere", None))
+        _write_shard(RenderTask(0, 0, data, missing, CFG, synth_root, tmp_path / "elsewhere", None))
     with pytest.raises(CapsprepError, match="map cache .* is missing: the workers must see the output folder"):
-        map_cache.open_map_raster(synth_root, tmp_path / "nowhere", "boston-seaport", CFG.map_layers, 3.0,
+        map_cache.open_map_raster(synth_root, tmp_path / "nowhere", "boston-seaport", CFG.drawn, 3.0,
                                   progress=False, build=False)
 
 
@@ -106,3 +106,22 @@ def test_a_worker_that_cannot_see_the_output_folder_says_so(stores, synth_root, 
 def test_a_malformed_scheduler_is_refused(bad):
     with pytest.raises(CapsprepError, match="--scheduler"):
         parse(bad)
+
+
+@pytest.mark.slow  # a LocalCluster, each worker loading the devkit
+def test_the_devkits_input_representation_on_a_dask_cluster_equals_forked_workers(tiny_root, tiny_out, tmp_path):
+    """Its typed task carries what a worker rebuilds the devkit's InputRepresentation from: nothing inherited."""
+    from capsprep.pipeline.store import readers
+
+    stores = {}
+    for name, how in (("forked", ("--workers", "2")), ("dask", ("--scheduler", "local:2"))):
+        out = shutil.copytree(tiny_out, tmp_path / name)
+        r = cli.capsprep("input-representation", "--split", "val", "--resolution", "0.5", "--shard-samples", "16",
+                         *how, "--dataroot", tiny_root, "--out", out)
+        assert r.returncode == 0, r.stderr
+        stores[name] = readers.open_raster(out, "val")
+    (a, ia, _), (b, ib, _) = stores["forked"], stores["dask"]
+    assert int(a.attrs["n"]) > 16  # several shards, so both workers had some
+    for name in ("raster", "agent_state", "target", "origin", "issue"):
+        np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)
+    pd.testing.assert_frame_equal(ia, ib)

@@ -16,6 +16,7 @@ import functools
 import io
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from unittest import mock
 
@@ -28,8 +29,8 @@ from capsprep.pipeline import __version__
 from capsprep.pipeline.config import InputRepresentationConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import check_split
-from capsprep.pipeline.store import dataset, parquet, shard_stage
-from capsprep.pipeline.store.commit import commit_shard
+from capsprep.pipeline.store import cluster, dataset, parquet, shard_stage
+from capsprep.pipeline.store.commit import Partial, commit_shard
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
@@ -97,12 +98,27 @@ def _raster_rows(rep, helper, data: dict, size: tuple[int, int]) -> dict[str, np
             "issue": data["issue"]}
 
 
-def _write_shard(task) -> tuple[int, int]:
-    shard, lo, data, partial, key = task
-    rep, helper = _REP[key]
-    arrays = _raster_rows(rep, helper, data, tuple(partial.group()["raster"].shape[2:]))
-    commit_shard(partial, shard, lo, arrays, ARRAYS)
-    return shard, len(arrays["issue"])
+@dataclass(frozen=True)
+class RasterTask:
+    """One shard's work, whole: a worker rebuilds the devkit's input representation from it (once per process;
+    forked workers inherit the parent's), so a Dask worker needs only the dataroot and OUT at the same paths."""
+
+    shard: int
+    lo: int  # the shard's first row
+    data: dict  # its rows: instance and sample tokens, and the render store's target, origin and issue
+    partial: Partial
+    dataroot: Path
+    version: str
+    cfg: InputRepresentationConfig
+    map_names: tuple[str, ...]  # the maps of the whole split (one representation serves every shard)
+
+
+def _write_shard(task: RasterTask) -> tuple[int, int]:
+    task.partial.check_visible()
+    rep, helper = input_representation(task.dataroot, task.version, task.cfg, task.map_names)
+    arrays = _raster_rows(rep, helper, task.data, tuple(task.partial.group()["raster"].shape[2:]))
+    commit_shard(task.partial, task.shard, task.lo, arrays, ARRAYS)
+    return task.shard, len(arrays["issue"])
 
 
 def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: InputRepresentationConfig,
@@ -119,9 +135,13 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: InputR
 
 def run_input_representation(dataroot, version: str, out, split: str, cfg: InputRepresentationConfig,
                              workers: int = 1, overwrite: bool = False, limit_shards: int | None = None,
-                             progress: bool = True) -> dict:
-    """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption)."""
+                             progress: bool = True, scheduler: str | None = None,
+                             scheduler_timeout_s: float = 10.0) -> dict:
+    """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption).
+    `scheduler`: the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks."""
     t0 = time.perf_counter()
+    if scheduler is not None:
+        cluster.parse(scheduler)  # a malformed address fails before any work
     check_split(version, split)
     rgrp, index = open_store(out, split)
     dataset.claim(out, dataroot, version)
@@ -135,8 +155,8 @@ def run_input_representation(dataroot, version: str, out, split: str, cfg: Input
             **{k: read_rows(rgrp, k, 0, n) for k in ("target", "origin", "issue")}}
     if progress:
         print(f"loading the devkit's tables and maps ({', '.join(sorted(index.map_name.unique()))}) ...", flush=True)
-    rep, _ = input_representation(dataroot, version, cfg, index.map_name.unique())
-    key = next(iter(_REP))
+    map_names = tuple(sorted(index.map_name.unique()))
+    rep, _ = input_representation(dataroot, version, cfg, map_names)
     first = int(np.flatnonzero(cols["issue"] == 0)[0]) if (cols["issue"] == 0).any() else 0
     size = rep.make_input_representation(cols["instance"][first], cols["sample"][first]).shape[:2]
 
@@ -155,9 +175,14 @@ def run_input_representation(dataroot, version: str, out, split: str, cfg: Input
                 {"stage": "raster", "split": split, "store_id": grp.attrs["store_id"],
                  "render_store_id": rgrp.attrs["store_id"]})
 
+    root = Path(dataroot).resolve()
+    runner = None if scheduler is None else cluster.runner(scheduler, scheduler_timeout_s,
+                                                           f"input-representation {split}",
+                                                           f"raster-{split}-{inputs_hash}", progress, lambda r: r[1])
     plan = Plan(n, s, lambda p: _create_store(p, n, size, f, cfg, attrs),
-                lambda i, lo, hi, partial: (i, lo, {k: v[lo:hi] for k, v in cols.items()}, partial, key),
-                _write_shard, lambda r: r[1], index_of)
+                lambda i, lo, hi, partial: RasterTask(i, lo, {k: v[lo:hi] for k, v in cols.items()}, partial, root,
+                                                      version, cfg, map_names),
+                _write_shard, lambda r: r[1], index_of, runner)
     res = shard_stage.run(stage, plan, workers, progress, overwrite, limit_shards)
     written = sum(r[1] for r in res["results"])
     if not res["complete"]:

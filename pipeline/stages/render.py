@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,7 @@ from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_chunk, render_chunk, to_out_px
 from capsprep.pipeline.store import cluster, dataset, layout, location, parquet, readers, shard_stage
-from capsprep.pipeline.store.cluster import parse
-from capsprep.pipeline.store.commit import commit_shard
+from capsprep.pipeline.store.commit import Partial, commit_shard
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
 ARRAYS = ("states", "target", "history_len", "origin", "issue", "layers")  # commit order: layers last
@@ -134,17 +134,32 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
             "target": data["target_xy"].astype(np.float32), "history_len": data["history_len"].astype(np.int8)}
 
 
-def _write_shard(task) -> tuple[int, np.ndarray]:
+@dataclass(frozen=True)
+class RenderTask:
+    """One shard's work, whole: a worker anywhere (forked, or a cluster's on another host) rebuilds what it
+    needs from it (the maps from their cache, by key) and needs nothing inherited."""
+
+    shard: int
+    lo: int  # the shard's first row
+    data: dict  # its rows of the states table, and each row's map_name
+    partial: Partial  # where it is committed
+    cfg: RenderConfig
+    dataroot: Path
+    out: Path | str  # OUT: the map cache's folder or bucket
+    keys: dict | None  # map name -> cache key, for a worker with no dataroot (a bucket's OUT)
+
+
+def _write_shard(task: RenderTask) -> tuple[int, np.ndarray]:
     """Render one shard and commit it into the partial store. Returns (shard, issue codes).
 
     Forked workers inherit the maps; a cluster's worker loads them once per process, from the cache
     the client built (never rebuilding it)."""
-    shard, lo, data, partial, cfg, dataroot, out, keys = task
-    partial.check_visible()
-    load_maps(dataroot, sorted(set(data["map_name"])), cfg, out, progress=False, build=False, keys=keys)
-    arrays = _render_rows(data, cfg)
-    commit_shard(partial, shard, lo, arrays, ARRAYS)
-    return shard, arrays["issue"]
+    task.partial.check_visible()
+    load_maps(task.dataroot, sorted(set(task.data["map_name"])), task.cfg, task.out, progress=False, build=False,
+              keys=task.keys)
+    arrays = _render_rows(task.data, task.cfg)
+    commit_shard(task.partial, task.shard, task.lo, arrays, ARRAYS)
+    return task.shard, arrays["issue"]
 
 
 def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict) -> None:
@@ -168,7 +183,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
 
     t0 = time.perf_counter()
     if scheduler is not None:
-        parse(scheduler)  # a malformed address fails before any work
+        cluster.parse(scheduler)  # a malformed address fails before any work
     src = layout.table(out, "states", split)
     table, smeta = parquet.read_table(src, "states", f"capsprep states --split {split}")
     tracks_meta = smeta.get("tracks_meta", {})
@@ -196,10 +211,10 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     keys = ({n: map_cache.key_of(dataroot, n, cfg.drawn, cfg.px_per_m, cfg.line_width_m) for n in sorted(set(mnames))}
             if location.is_remote(out) and cfg.map_source == "raster" else None)
 
-    def task(i: int, lo: int, hi: int, partial) -> tuple:
+    def task(i: int, lo: int, hi: int, partial) -> RenderTask:
         data = {k: v[lo:hi] for k, v in cols.items()}
         data["map_name"] = mnames[lo:hi]
-        return (i, lo, data, partial, cfg, Path(dataroot).resolve(), where, keys)
+        return RenderTask(i, lo, data, partial, cfg, Path(dataroot).resolve(), where, keys)
 
     def index(grp) -> tuple[dict, dict]:
         issue, origin = grp["issue"][:], grp["origin"][:]
@@ -211,8 +226,9 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
                  "map_issue": [MAP_ISSUES[c] for c in issue]},
                 {"stage": "render", "split": split, "store_id": grp.attrs["store_id"]})
 
-    runner = None if scheduler is None else _cluster_runner(scheduler, scheduler_timeout_s, split, inputs_hash,
-                                                            progress)
+    runner = None if scheduler is None else cluster.runner(scheduler, scheduler_timeout_s, f"render {split}",
+                                                           f"render-{split}-{inputs_hash}", progress,
+                                                           lambda r: len(r[1]))
     plan = Plan(n, s, lambda p: _create_store(p, n, df_meta["dims"], cfg, attrs), task, _write_shard,
                 lambda r: len(r[1]), index, runner)
     res = shard_stage.run(stage, plan, workers, progress, overwrite, limit_shards)
@@ -246,12 +262,3 @@ def _store_attrs(cfg: RenderConfig, split: str, n: int, df_meta: dict, inputs_ha
             "map_issues": list(MAP_ISSUES), "inputs_hash": inputs_hash, "store_id": uuid.uuid4().hex,
             "codec": f"zstd level {cfg.codec_level} + crc32c", "complete": False}
 
-
-def _cluster_runner(scheduler: str, timeout_s: float, split: str, inputs_hash: str, progress: bool):
-    """Runs the shard tasks on the Dask cluster at `scheduler`, keyed by split, inputs and shard so that
-    a rerun's tasks are the same tasks."""
-    def runner(worker, tasks, total):
-        with cluster.client_for(scheduler, timeout_s, len(tasks)) as client:
-            return cluster.run_tasks(client, worker, tasks, f"render {split}", progress, total,
-                                     lambda r: len(r[1]), key=lambda t: f"render-{split}-{inputs_hash}-{t[0]}")
-    return runner

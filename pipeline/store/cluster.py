@@ -64,6 +64,16 @@ def client_for(scheduler: str, timeout_s: float = 10.0, tasks: int | None = None
             cluster.close()
 
 
+def runner(scheduler: str, timeout_s: float, desc: str, key_prefix: str, progress: bool, size: Callable) -> Callable:
+    """A shard stage's `Plan.runner`: its tasks on the Dask cluster at `scheduler`, each keyed by `key_prefix`
+    and its shard (`task.shard`), so that a rerun's tasks are the same tasks."""
+    def run(worker, tasks, total):
+        with client_for(scheduler, timeout_s, len(tasks)) as client:
+            return run_tasks(client, worker, tasks, desc, progress, total, size,
+                             key=lambda t: f"{key_prefix}-{t.shard}")
+    return run
+
+
 def run_tasks(client, fn: Callable, tasks: list, desc: str, progress: bool, total: int, size: Callable,
               key: Callable) -> list:
     """fn over tasks on the cluster, one progress bar of `total` samples. `key(task)` names each task
