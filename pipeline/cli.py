@@ -9,23 +9,22 @@ from pathlib import Path
 import click
 
 from capsprep.pipeline import __version__
-from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.config import (
     DEFAULT_DATAROOT,
     DEFAULT_OUT,
     DEFAULT_VERSION,
     EMBEDDED_DATAROOT,
-    MAX_EXTENT_M,
-    MAX_RASTER_SHARD,
-    MAX_SHARD_SAMPLES,
     MAX_WORKERS,
     SPLITS,
     SYNTH_MARKER,
+    InputRepresentationConfig,
     RenderConfig,
     StatesConfig,
     SynthConfig,
+    TracksConfig,
 )
 from capsprep.pipeline.errors import CapsprepError, run_cli
+from capsprep.pipeline.options import options, values
 from capsprep.pipeline.store import location
 
 
@@ -230,18 +229,14 @@ def _print_stage(name: str, summary: dict) -> None:
 @cli.command()
 @common_options
 @split_option
-@click.option("--history-s", type=click.FloatRange(min=0.5), default=2.0, show_default=True,
-              help="Observed history in seconds (current + history_s * 2 Hz past annotations).")
-@click.option("--future-s", type=click.FloatRange(min=0.5), default=6.0, show_default=True)
+@options(TracksConfig, "history_s", "future_s")
 @click.option("--overwrite", is_flag=True, help="Recompute even when the output is up to date.")
 @locked(reads="tables")
-def tracks(dataroot: Path, version: str, out: Path, split: str, history_s: float, future_s: float,
-           overwrite: bool) -> None:
+def tracks(dataroot: Path, version: str, out: Path, split: str, overwrite: bool, **given) -> None:
     """Stage 1: past/future windows of every challenge entry -> OUT/tracks/SPLIT.parquet."""
-    from capsprep.pipeline.config import TracksConfig
     from capsprep.pipeline.stages.tracks import run_tracks
 
-    cfg = TracksConfig(history_s=history_s, future_s=future_s)
+    cfg = TracksConfig(**values(TracksConfig, given))
     _print_stage("tracks", run_tracks(dataroot, version, out, split, cfg, overwrite))
 
 
@@ -274,36 +269,19 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @split_option
 @click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
               help="Worker processes; each writes whole shards (never more than there are shards).")
-@click.option("--shard-samples", type=click.IntRange(min=1, max=MAX_SHARD_SAMPLES), default=256, show_default=True)
-@click.option("--rotate", is_flag=True, help="Rotate chunks to the agent's heading (ablation; paper: global).")
-@click.option("--extent-m", type=click.FloatRange(min=0, max=MAX_EXTENT_M, min_open=True), default=10.0,
-              show_default=True,
-              help="Half side of the chunk in metres (paper: lambda = 10, a 20 m x 20 m window).")
-@click.option("--px-per-m", type=click.FloatRange(min=0, min_open=True), default=3.0, show_default=True,
-              help="Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).")
-@click.option("--map-source", type=click.Choice(["raster", "polygons"]), default="raster", show_default=True,
-              help="raster: crop each chunk from the map drawn once (cached in OUT/map_cache); polygons: fill "
-                   "the polygons near each chunk (the reference).")
-@click.option("--layers", "layer_list", default=",".join(RenderConfig.layers), show_default=True,
-              metavar="NAME,NAME,...",
-              help=f"The layers the store holds, in this order: any of {', '.join(maplayers.KNOWN)} "
-                   f"(line layers drawn --line-width-m wide; the paper's five by default).")
-@click.option("--line-width-m", type=click.FloatRange(min=0, min_open=True), default=RenderConfig.line_width_m,
-              show_default=True, help="Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.")
+@options(RenderConfig, "shard_samples", "rotate_to_heading", "extent_m", "px_per_m", "map_source", "layers",
+         "line_width_m")
 @scheduler_options
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked(reads="maps")
-def render(dataroot: Path, version: str, out: Path, split: str, workers: int, shard_samples: int, rotate: bool,
-           extent_m: float, px_per_m: float, map_source: str, layer_list: str, line_width_m: float,
-           scheduler: str | None, scheduler_timeout: float, overwrite: bool) -> None:
+def render(dataroot: Path, version: str, out: Path, split: str, workers: int, scheduler: str | None,
+           scheduler_timeout: float, overwrite: bool, **given) -> None:
     """Stage 3: 64x64 semantic layers -> OUT/render/SPLIT.zarr + SPLIT.index.parquet."""
     from capsprep.pipeline.stages.render import run_render
 
     one_runner(workers, scheduler)
     try:
-        cfg = RenderConfig(shard_samples=shard_samples, rotate_to_heading=rotate, map_source=map_source,
-                           extent_m=extent_m, px_per_m=px_per_m, layers=maplayers.parse(layer_list),
-                           line_width_m=line_width_m)
+        cfg = RenderConfig(**values(RenderConfig, given))
     except ValueError as e:
         raise CapsprepError(str(e)) from None
     res = run_render(dataroot, out, split, cfg, workers=workers, overwrite=overwrite, scheduler=scheduler,
@@ -323,23 +301,21 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sh
 @cli.command("input-representation")
 @common_options
 @split_option
-@click.option("--resolution", type=click.FloatRange(min=0, max=1, min_open=True), default=0.1, show_default=True,
-              help="m/px over the devkit's 50 m x 50 m field: 0.1 is the devkit's 500x500; the tables' CPU "
-                   "profile uses 0.5 (100x100).")
+@options(InputRepresentationConfig, "resolution")
 @click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
               help="Worker processes; each writes whole shards (never more than there are shards).")
-@click.option("--shard-samples", type=click.IntRange(min=1, max=MAX_RASTER_SHARD), default=64, show_default=True)
+@options(InputRepresentationConfig, "shard_samples")
 @scheduler_options
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
-def input_representation(dataroot: Path, version: str, out: Path, split: str, resolution: float, workers: int,
-                         shard_samples: int, scheduler: str | None, scheduler_timeout: float, overwrite: bool) -> None:
+def input_representation(dataroot: Path, version: str, out: Path, split: str, workers: int, scheduler: str | None,
+                         scheduler_timeout: float, overwrite: bool, **given) -> None:
     """The devkit's input representation for MTP / CoverNet -> OUT/raster/SPLIT.zarr (render's rows)."""
-    from capsprep.pipeline.config import InputRepresentationConfig
     from capsprep.pipeline.stages.input_representation import run_input_representation
 
     one_runner(workers, scheduler)
-    cfg = InputRepresentationConfig(resolution=resolution, shard_samples=shard_samples)
+    cfg = InputRepresentationConfig(**values(InputRepresentationConfig, given))
+    resolution = cfg.resolution
     res = run_input_representation(dataroot, version, out, split, cfg, workers=workers, overwrite=overwrite,
                                    scheduler=scheduler, scheduler_timeout_s=scheduler_timeout)
     if res["written"] is None:

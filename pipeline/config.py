@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
 
 from capsprep.pipeline import layers as maplayers
+from capsprep.pipeline.options import doc
 
 # Defaults are relative to the working folder (the repository's root for `make`, which passes absolute paths),
 # never to where the package is installed: an installed wheel has no repository around it.
@@ -67,8 +68,9 @@ class SynthConfig:
 class TracksConfig:
     """Stage 1. [ours] 2 s of history at 2 Hz = current + 4 past annotations; 6 s of future."""
 
-    history_s: float = 2.0
-    future_s: float = 6.0
+    history_s: float = field(default=2.0, metadata=doc(
+        "Observed history in seconds (current + history_s * 2 Hz past annotations).", min=0.5))
+    future_s: float = field(default=6.0, metadata=doc("Future to predict, in seconds.", min=0.5))
     hz: float = 2.0
     max_gap_s: float = 1.5  # consecutive annotations further apart than this break a track
     # [ours] Plausibility: an entry whose window moves faster than this between two annotations (250 km/h), or
@@ -119,19 +121,29 @@ class RenderConfig:
 
     # What the store holds, in its order (pipeline/layers.py: any map layer the devkit knows, and the agent);
     # the paper's five by default.
-    layers: tuple[str, ...] = maplayers.PAPER
-    line_width_m: float = maplayers.LINE_WIDTH_M  # a line layer's width (dividers, lane centre lines)
-    extent_m: float = 10.0  # λ: half side of the chunk
-    px_per_m: float = 3.0
+    layers: tuple[str, ...] = field(default=maplayers.PAPER, metadata=doc(
+        f"The layers the store holds, in this order: any of {', '.join(maplayers.KNOWN)} (line layers drawn "
+        f"--line-width-m wide; the paper's five by default)."))
+    line_width_m: float = field(default=maplayers.LINE_WIDTH_M, metadata=doc(
+        "Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.", min=0, min_open=True))
+    extent_m: float = field(default=10.0, metadata=doc(  # λ
+        "Half side of the chunk in metres (paper: lambda = 10, a 20 m x 20 m window).", min=0, max=MAX_EXTENT_M,
+        min_open=True))
+    px_per_m: float = field(default=3.0, metadata=doc(
+        "Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).", min=0,
+        min_open=True))
     out_px: int = 64
-    rotate_to_heading: bool = False  # paper: global orientation; [ours] rotation kept for ablation
-    shard_samples: int = 256  # samples per Zarr shard
+    rotate_to_heading: bool = field(default=False, metadata=doc(  # [ours] rotation kept for the ablation
+        "Rotate chunks to the agent's heading (ablation; paper: global).", flag="--rotate"))
+    shard_samples: int = field(default=256, metadata=doc("Samples per Zarr shard.", min=1, max=MAX_SHARD_SAMPLES))
     # [ours] samples per compressed chunk inside a shard: zarr decodes a one-sample chunk in ~0.26 ms,
     # mostly overhead; 32 cut a shuffled epoch's reads ~5x and a single sample still reads in ~3 ms.
     chunk_samples: int = 32
     # [ours] "raster": chunks are crops of each map drawn once (map_cache.py); "polygons": each chunk
     # fills the polygons near it (the reference the raster is checked against).
-    map_source: str = "raster"
+    map_source: str = field(default="raster", metadata=doc(
+        "raster: crop each chunk from the map drawn once (cached in OUT/map_cache); polygons: fill the polygons "
+        "near each chunk (the reference).", choices=("raster", "polygons")))
     codec_level: int = 3  # zstd: binary layers are long runs; ~100x smaller, fast to decode
     min_drivable_frac: float = 0.0  # a vehicle chunk with drivable share <= this is flagged
 
@@ -175,13 +187,16 @@ class InputRepresentationConfig:
     do not change.
     """
 
-    resolution: float = 0.1  # m / px, in (0, 1]
+    resolution: float = field(default=0.1, metadata=doc(
+        "m/px over the devkit's 50 m x 50 m field: 0.1 is the devkit's 500x500; the tables' CPU profile uses 0.5 "
+        "(100x100).", min=0, max=1, min_open=True))
     meters_ahead: float = 40.0
     meters_behind: float = 10.0
     meters_left: float = 25.0
     meters_right: float = 25.0
     seconds_of_history: float = 1.0
-    shard_samples: int = 64  # samples per Zarr shard (one-sample chunks inside): 500x500 RGB are 750 kB raw
+    shard_samples: int = field(default=64, metadata=doc(  # one-sample chunks inside: 500x500 RGB are 750 kB raw
+        "Samples per Zarr shard.", min=1, max=MAX_RASTER_SHARD))
     codec_level: int = 3
 
     def __post_init__(self):

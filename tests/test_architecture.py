@@ -15,7 +15,8 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = {
     "capsprep.pipeline": [
         {"capsprep.pipeline", "capsprep.pipeline.config", "capsprep.pipeline.errors", "capsprep.pipeline.splits",
-         "capsprep.pipeline.geometry", "capsprep.pipeline.progress", "capsprep.pipeline.layers"},  # shared
+         "capsprep.pipeline.geometry", "capsprep.pipeline.progress", "capsprep.pipeline.layers",
+         "capsprep.pipeline.options"},  # shared
         {"capsprep.pipeline.store"},
         {"capsprep.pipeline.devkit"},
         {"capsprep.pipeline.maps"},

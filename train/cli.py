@@ -9,10 +9,11 @@ from pathlib import Path
 import click
 
 from capsprep import __version__
-from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, MAX_WORKERS, SPLITS
+from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS
 from capsprep.pipeline.errors import run_cli
+from capsprep.pipeline.options import options, values
 from capsprep.pipeline.store import location
-from capsprep.train.config import ROUTINGS
+from capsprep.train.config import PROFILES, ROUTINGS, ModelConfig, TrainConfig
 from capsprep.train.models.registry import MODELS, store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
@@ -37,105 +38,42 @@ def cli() -> None:
 @cli.command()
 @out_option
 @run_option
-@click.option("--profile", type=click.Choice(["paper", "quick", "cpu"]), default="quick", show_default=True,
+@click.option("--profile", type=click.Choice(list(PROFILES)), default="quick", show_default=True,
               help="paper: Capsule_rho, 70 epochs, lr x0.1 at 5 and 20; "
                    "quick: a CPU demo (Capsule_1, 14 epochs, lr 1e-3); cpu: the tables' 4-epoch budget.")
-@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the profile's epochs.")
-@click.option("--batch-size", type=click.IntRange(min=1), default=None)
-@click.option("--maps-of", type=click.Choice(["all", "last"]), default=None,
-              help="all: Capsule-Encoder_rho (every observed step); last: Capsule-Encoder_1.")
-@click.option("--model", "model_name", type=click.Choice(list(MODELS)), default=None,
-              help="capsule: the paper's network; resnet50: Table I's ResNet-50 map encoder; "
-                   "states: the same without a map encoder; mtp, covernet: the devkit's (Table II), on the "
-                   "devkit's raster (`capsprep input-representation`).")
-@click.option("--routing", type=click.Choice(list(ROUTINGS)), default=None,
-              help="Routing couplings: scaled (ours: I x softmax over inputs), outputs (Sabour), maxmin (Zhao "
-                   "et al.), inputs (plain softmax over inputs: kills the map path, for the ablation only).")
-@click.option("--z-norm", type=click.Choice(["none", "batch"]), default=None,
-              help="[ours] batch: standardise the map code z over the batch (no parameters); none: the paper's.")
-@click.option("--prior", type=click.Choice(["none", "cv"]), default=None,
-              help="[ours] cv: predict a correction to constant-velocity extrapolation; none: the paper's decoder.")
-@click.option("--frame", type=click.Choice(["global", "agent"]), default=None,
-              help="[ours] agent: heading-up chunks and agent-frame states inside the model, outputs turned back "
-                   "to global axes; global: the paper's.")
-@click.option("--modes", type=click.IntRange(min=1, max=25), default=None,
-              help="[ours] K trajectories with probabilities, trained as the devkit's MTPLoss trains them "
-                   "(default 1: the paper's single trajectory).")
-@click.option("--decoder-init", type=click.Choice(["default", "zero"]), default=None,
-              help="[ours] zero: the decoder starts at zero (with --prior cv the untrained model is constant "
-                   "velocity); default: PyTorch's.")
-@click.option("--map-dropout", type=click.FloatRange(min=0, max=1, max_open=True), default=None,
-              help="[ours] share of training samples whose map code is zeroed (the batch's mean code): the "
-                   "network must also predict without the map, so few samples cannot make it lean on "
-                   "memorised streets (default 0: the paper's).")
-@click.option("--epsilon", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="covernet: the trajectory set built at this epsilon (m) by `capsprep trajectory-sets` "
-                   "(OUT/trajectory_sets/epsilon_E.pkl).")
+@options(TrainConfig, "epochs", "batch_size", override=True)
+@options(ModelConfig, "maps_of", "name", "routing", "z_norm", "prior", "frame", "modes", "decoder_init", "map_dropout",
+         "epsilon", override=True)
 @click.option("--trajectory-set", type=location.click_type(), default=None,
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
-@click.option("--workers", type=click.IntRange(min=0, max=MAX_WORKERS), default=0, show_default=True,
-              help="DataLoader workers (never more than the split has shards).")
-@click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
-@click.option("--max-val-samples", type=click.IntRange(min=1), default=None,
-              help="A seeded subset of the validation split (default: all of it); the test split is scored whole.")
-@click.option("--train-fraction", type=click.FloatRange(min=0, max=1, min_open=True), default=None,
-              help="[ours] Train on a seeded random share of the training rows (the low-data table).")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Override the profile's lr.")
-@click.option("--milestones", default=None, metavar="E1,E2,...",
-              help="Override the profile's epochs at which the lr is multiplied by 0.1, e.g. 16,24.")
-@click.option("--encoder-lr-scale", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="[ours] The map encoder's learning rate relative to the rest (default 1).")
-@click.option("--train-split", type=click.Choice(SPLITS), default=None,
-              help="Split to train on (default: the version's: train for trainval, mini_train for mini).")
-@click.option("--val-split", type=click.Choice([*SPLITS, "holdout"]), default=None,
-              help="Split that selects the checkpoint (default: train_val for trainval; 'holdout' = whole scenes "
-                   "held out of the training split, the default for mini).")
-@click.option("--augment/--no-augment", default=None,
-              help="[ours] Random rotations by k x 90 deg and mirrors of each training sample "
-                   "(default: the profile's).")
-@click.option("--augment-group", type=click.Choice(["d4", "rotations"]), default=None,
-              help="[ours] With augmentation: d4 (rotations and mirrors) or rotations (no mirrors: one side of "
-                   "the road, as where the data was recorded).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@options(TrainConfig, "workers")
+@options(TrainConfig, "max_train_samples", "max_val_samples", "train_fraction", "lr", "milestones",
+         "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", override=True)
+@options(TrainConfig, "seed")
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 @allow_changed_option
-def fit(out, run_dir, profile, epochs, batch_size, maps_of, model_name, routing, z_norm, prior, frame, modes,
-        decoder_init, map_dropout, epsilon, trajectory_set, workers,
-        max_train_samples, max_val_samples, train_fraction, lr, milestones, encoder_lr_scale, train_split, val_split,
-        augment, augment_group, seed, resume, allow_changed_stores):
+def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **given):
     """Train on the training split, validate each epoch, keep the best checkpoint by ADE@6s.
 
     Under `torchrun --nproc-per-node N $(which capstrain) fit ...` it trains with DistributedDataParallel
-    (NCCL on GPUs, gloo on CPUs), the global batch and lr unchanged."""
-    from capsprep.train.config import PROFILES
-    from capsprep.train.engine.fit import fit as run_fit
+    (NCCL on GPUs, gloo on CPUs), the global batch and lr unchanged.
 
-    cfg = PROFILES[profile]
-    if milestones is not None:
-        try:
-            milestones = tuple(int(x) for x in milestones.split(",") if x.strip())
-        except ValueError:
-            raise click.BadParameter(f"expected comma-separated epochs, got {milestones!r}",
-                                     param_hint="--milestones") from None
-    model_changes = {"maps_of": maps_of, "routing": routing, "name": model_name, "z_norm": z_norm, "prior": prior,
-                     "frame": frame, "modes": modes, "decoder_init": decoder_init,
-                     "map_dropout": map_dropout}
-    model = dataclasses.replace(cfg.model, **{k: v for k, v in model_changes.items() if v is not None})
-    model = devkit_options(out, model, epsilon, trajectory_set)
-    if augment is None and store_of(model) == "raster":
-        augment = False  # the profiles' augmentation turns north-up chunks; the devkit's raster is heading-up
-    changes = {k: v for k, v in {"epochs": epochs, "batch_size": batch_size, "max_train_samples": max_train_samples,
-                                      "max_val_samples": max_val_samples, "train_fraction": train_fraction,
-                                      "augment": augment, "augment_group": augment_group,
-                                      "train_split": train_split, "val_split": val_split,
-                                      "lr": lr, "encoder_lr_scale": encoder_lr_scale,
-                                      "milestones": milestones}
-               .items() if v is not None}
-    cfg = dataclasses.replace(cfg, model=model, workers=workers, seed=seed, **changes)
+    The options change the profile's values (train/config.py, where each option is defined once)."""
+    import contextlib
+
     from capsprep.pipeline.store.lock import output_lock
     from capsprep.train.engine.distributed import from_env
+    from capsprep.train.engine.fit import fit as run_fit
     from capsprep.train.engine.run_dir import synced
 
+    cfg = PROFILES[profile]
+    model_changes = values(ModelConfig, given, override=True)
+    epsilon = model_changes.pop("epsilon", None)
+    model = devkit_options(out, dataclasses.replace(cfg.model, **model_changes), epsilon, trajectory_set)
+    changes = values(TrainConfig, given, override=True)  # workers and seed too: their defaults are never None
+    if changes.get("augment") is None and store_of(model) == "raster":
+        changes["augment"] = False  # the profiles' augmentation turns north-up chunks; the raster is heading-up
+    cfg = dataclasses.replace(cfg, model=model, **changes)
     world = from_env()
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock (on a bucket,
     # of its mirror: two hosts' fits into one URL are not kept apart, docs/object-storage.md).

@@ -7,7 +7,9 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from capsprep.pipeline.config import MAX_WORKERS, SPLITS
 from capsprep.pipeline.layers import PAPER as PAPER_LAYERS
+from capsprep.pipeline.options import doc
 
 # The routings of models/capsules.py (their maths lives there): configs are checked against them here.
 ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
@@ -17,20 +19,28 @@ MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    name: str = "capsule"  # "capsule" (the paper's), "resnet50" (Table I's other backbone), "states" (no map)
+    name: str = field(default="capsule", metadata=doc(
+        "capsule: the paper's network; resnet50: Table I's ResNet-50 map encoder; states: the same without a map "
+        "encoder; mtp, covernet: the devkit's (Table II), on the devkit's raster (`capsprep input-representation`).",
+        flag="--model", choices=MODEL_NAMES))
     # the store's layers (its attrs.layer_names, set from the training store by fit): the map encoder's input
     # channels; the paper's five until a store says otherwise
     layer_names: tuple[str, ...] = PAPER_LAYERS
     future_steps: int = 12  # tau: 6 s at 2 Hz
-    maps_of: str = "all"  # "all" = Capsule-Encoder_rho (paper's final), "last" = Capsule-Encoder_1
-    routing: str = "scaled"  # [ours] c = I * softmax over inputs; see models/capsules.py for the others
+    maps_of: str = field(default="all", metadata=doc(
+        "all: Capsule-Encoder_rho (every observed step); last: Capsule-Encoder_1.", choices=("all", "last")))
+    routing: str = field(default="scaled", metadata=doc(  # models/capsules.py
+        "Routing couplings: scaled (ours: I x softmax over inputs), outputs (Sabour), maxmin (Zhao et al.), inputs "
+        "(plain softmax over inputs: kills the map path, for the ablation only).", choices=ROUTINGS))
     iterations: int = 3
     hidden: int = 128
     # [ours] "batch": standardise z over the batch (BatchNorm without affine parameters: no
     # parameters, so the counts stay exact). The squash keeps |z| < 1 and a sum over 400 agreeing
     # capsules makes z mostly a common mode: the part that differs between maps is ~1 % of z, far
     # below the O(1) state features entering the same LSTM. "none" is the paper's network.
-    z_norm: str = "none"
+    z_norm: str = field(default="none", metadata=doc(
+        "[ours] batch: standardise the map code z over the batch (no parameters); none: the paper's.",
+        choices=("none", "batch")))
     # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
     # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
     # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
@@ -39,25 +49,38 @@ class ModelConfig:
     # observed velocity (de-standardised with the training statistics, held as buffers, not
     # parameters). The first seconds are then nearly free, and whatever the map code adds to the
     # LSTM cannot blur them. "none" is the paper's decoder.
-    prior: str = "none"
+    prior: str = field(default="none", metadata=doc(
+        "[ours] cv: predict a correction to constant-velocity extrapolation; none: the paper's decoder.",
+        choices=("none", "cv")))
     hz: float = 2.0  # future sampling rate (for the prior's time steps)
     # [ours] "agent": the model turns its inputs into the agent's frame (heading-up chunks, states
     # rotated by the current yaw) and its outputs back to global axes (models/frame.py). "global": the paper's.
-    frame: str = "global"
+    frame: str = field(default="global", metadata=doc(
+        "[ours] agent: heading-up chunks and agent-frame states inside the model, outputs turned back to global "
+        "axes; global: the paper's.", choices=("global", "agent")))
     # [ours] K > 1: the decoder emits K trajectories and K mode logits, trained as the devkit's MTPLoss
     # trains them (models/modes.py); the prediction used for ADE/FDE is the most likely mode. 1: the paper's.
-    modes: int = 1
+    modes: int = field(default=1, metadata=doc(
+        "[ours] K trajectories with probabilities, trained as the devkit's MTPLoss trains them (1: the paper's "
+        "single trajectory).", min=1, max=25))
     # [ours] "zero": the decoder starts at zero, so with the cv prior an untrained model *is* constant
     # velocity and moves away from it only where the data says; "default": PyTorch's (the paper's).
-    decoder_init: str = "default"
+    decoder_init: str = field(default="default", metadata=doc(
+        "[ours] zero: the decoder starts at zero (with --prior cv the untrained model is constant velocity); "
+        "default: PyTorch's.", choices=("default", "zero")))
     # [ours] in training, this share of the samples gets a zero map code (after z-norm: the batch's mean
     # code), so the network learns to predict with and without the map and cannot lean on memorised
     # streets when samples are few. Off at evaluation. 0: the paper's.
-    map_dropout: float = 0.0
+    map_dropout: float = field(default=0.0, metadata=doc(
+        "[ours] share of training samples whose map code is zeroed (the batch's mean code): the network must also "
+        "predict without the map, so few samples cannot make it lean on memorised streets (0: the paper's).",
+        min=0, max=1, max_open=True))
     # Table II's CoverNet (name "covernet"): the fixed trajectory set it classifies over (its file, and the
     # epsilon it was built at; modes = its size). Unused by the other models.
     trajectory_set: str = ""
-    epsilon: float = 0.0
+    epsilon: float = field(default=0.0, metadata=doc(
+        "covernet: the trajectory set built at this epsilon (m) by `capsprep trajectory-sets` "
+        "(OUT/trajectory_sets/epsilon_E.pkl).", min=0, min_open=True))
 
     @property
     def layers(self) -> int:
@@ -66,12 +89,9 @@ class ModelConfig:
     def __post_init__(self):
         """Every model's options, checked once, here (a model only reads its own)."""
         object.__setattr__(self, "layer_names", tuple(self.layer_names))
-        checks = (("name", self.name, MODEL_NAMES), ("maps_of", self.maps_of, ("all", "last")),
-                  ("routing", self.routing, ROUTINGS), ("z_norm", self.z_norm, ("none", "batch")),
-                  ("prior", self.prior, ("none", "cv")), ("frame", self.frame, ("global", "agent")),
-                  ("decoder_init", self.decoder_init, ("default", "zero")))
-        for what, value, allowed in checks:
-            if value not in allowed:
+        for f in dataclasses.fields(self):  # the choices the command line offers, checked here for every caller
+            what, value, allowed = f.name, getattr(self, f.name), f.metadata.get("choices")
+            if allowed and value not in allowed:
                 kind = "model" if what == "name" else what
                 raise ValueError(f"{kind} must be one of {', '.join(allowed)}; got {value!r}")
         if self.modes < 1:
@@ -85,32 +105,44 @@ class TrainConfig:
     """Defaults: the paper's profile (Adam 5e-4, x0.1 at epochs 5 and 20, 70 epochs, MAE + MSE)."""
 
     profile: str = "paper"
-    epochs: int = 70
-    lr: float = 5e-4
-    encoder_lr_scale: float = 1.0  # [ours] the map encoder's lr relative to the rest of the network
-    milestones: tuple[int, ...] = (5, 20)
+    epochs: int = field(default=70, metadata=doc("Epochs (default: the profile's).", min=1))
+    lr: float = field(default=5e-4, metadata=doc("Learning rate (default: the profile's).", min=0, min_open=True))
+    encoder_lr_scale: float = field(default=1.0, metadata=doc(
+        "[ours] The map encoder's learning rate relative to the rest (default 1).", min=0, min_open=True))
+    milestones: tuple[int, ...] = field(default=(5, 20), metadata=doc(
+        "Epochs at which the lr is multiplied by 0.1, e.g. 16,24 (default: the profile's)."))
     gamma: float = 0.1
-    batch_size: int = 64  # [ours]: the paper does not give it
+    batch_size: int = field(default=64, metadata=doc("Batch size (default: the profile's).", min=1))  # not in the paper
     alpha: float = 1.0
     beta: float = 1.0
-    seed: int = 0
+    seed: int = field(default=0, metadata=doc("Seed of the weights, the shuffles and the subsets."))
     # None: the version's roles (train / train_val for trainval; mini_train / "holdout" for mini)
-    train_split: str | None = None
-    val_split: str | None = None  # a split name, or "holdout": whole scenes held out of train_split
+    train_split: str | None = field(default=None, metadata=doc(
+        "Split to train on (default: the version's: train for trainval, mini_train for mini).", choices=SPLITS))
+    val_split: str | None = field(default=None, metadata=doc(
+        "Split that selects the checkpoint (default: train_val for trainval; 'holdout' = whole scenes held out of "
+        "the training split, the default for mini).", choices=(*SPLITS, "holdout")))
     holdout_frac: float = 0.2
-    workers: int = 0
+    workers: int = field(default=0, metadata=doc("DataLoader workers (never more than the split has shards).",
+                                                 min=0, max=MAX_WORKERS))
     buffer: int = 512
-    max_train_samples: int | None = None
+    max_train_samples: int | None = field(default=None, metadata=doc("A seeded subset of the training split.", min=1))
     # A seeded subset of the validation split (None: all of it), so that a short run's validation is as
     # small as its training. Selection only: the test split is always scored whole.
-    max_val_samples: int | None = None
-    train_fraction: float = 1.0  # [ours] a seeded random share of the training rows (the low-data table)
+    max_val_samples: int | None = field(default=None, metadata=doc(
+        "A seeded subset of the validation split (default: all of it); the test split is scored whole.", min=1))
+    train_fraction: float = field(default=1.0, metadata=doc(
+        "[ours] Train on a seeded random share of the training rows (the low-data table).", min=0, max=1,
+        min_open=True))
     # [ours] train (and select the checkpoint) only on the scenes of these maps; () = every map.
     # The cross-map table trains on one map and tests on the other.
     train_maps: tuple[str, ...] = ()
     include_flagged: bool = False
-    augment: bool = False  # [ours] random rotations by k*90 deg and mirrors of each training sample
-    augment_group: str = "d4"  # [ours] with augment: "d4" (rotations and mirrors) or "rotations" (no mirrors)
+    augment: bool = field(default=False, metadata=doc(
+        "[ours] Random rotations by k x 90 deg and mirrors of each training sample (default: the profile's)."))
+    augment_group: str = field(default="d4", metadata=doc(
+        "[ours] With augmentation: d4 (rotations and mirrors) or rotations (no mirrors: one side of the road, as "
+        "where the data was recorded).", choices=("d4", "rotations")))
     # Stop after the first epoch when the map code is dead (no spread over a batch, or zeroing the
     # map leaves the prediction where it was): training on would only fit a states-only LSTM.
     check_map_path: bool = True
