@@ -100,15 +100,17 @@ split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
                             help="Prediction-challenge split.")
 
 
-def scheduler_options(f):
-    """--scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
+def runner_options(f):
+    """--workers / --scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
     f = click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0,
                      show_default=True, metavar="SECONDS",
                      help="How long to wait for the --scheduler to answer before giving up.")(f)
-    return click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
-                        help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the "
-                             "workers must see OUT at the same path, or OUT is a bucket) or local:N for a "
-                             "LocalCluster of N workers here.")(f)
+    f = click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
+                     help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the "
+                          "workers must see OUT at the same path, or OUT is a bucket) or local:N for a "
+                          "LocalCluster of N workers here.")(f)
+    return click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
+                        help="Worker processes; each writes whole shards (never more than there are shards).")(f)
 
 
 def one_runner(workers: int, scheduler: str | None) -> None:
@@ -267,11 +269,9 @@ def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str
 @cli.command()
 @common_options
 @split_option
-@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
-              help="Worker processes; each writes whole shards (never more than there are shards).")
+@runner_options
 @options(RenderConfig, "shard_samples", "rotate_to_heading", "extent_m", "px_per_m", "map_source", "layers",
          "line_width_m")
-@scheduler_options
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or schema.")
 @locked(reads="maps")
 def render(dataroot: Path, version: str, out: Path, split: str, workers: int, scheduler: str | None,
@@ -301,11 +301,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sc
 @cli.command("input-representation")
 @common_options
 @split_option
-@options(InputRepresentationConfig, "resolution")
-@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
-              help="Worker processes; each writes whole shards (never more than there are shards).")
-@options(InputRepresentationConfig, "shard_samples")
-@scheduler_options
+@options(InputRepresentationConfig, "resolution", "shard_samples")
+@runner_options
 @click.option("--overwrite", is_flag=True, help="Replace a store made with another config or render.")
 @locked(reads="tables")
 def input_representation(dataroot: Path, version: str, out: Path, split: str, workers: int, scheduler: str | None,
