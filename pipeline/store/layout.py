@@ -65,6 +65,11 @@ def picture(out, split: str, row: int) -> Path:
     return at(out, "show", f"{split}-{row}.png")
 
 
+def locks(folder) -> Path:
+    """The stage locks of an OUT folder (or a run dir): one file per stage and split (`lock.py`)."""
+    return location.local_path(folder) / ".locks"
+
+
 def map_cache(out) -> Path:
     return at(out, "map_cache")
 

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import layout
 
 
 def _open_lock(path: Path) -> int:
@@ -38,7 +39,7 @@ def _open_lock(path: Path) -> int:
 
 @contextlib.contextmanager
 def output_lock(out: Path, name: str) -> Iterator[None]:
-    lock_dir = Path(out) / ".locks"
+    lock_dir = layout.locks(out)
     lock_dir.mkdir(parents=True, exist_ok=True)
     fd = _open_lock(lock_dir / f"{name}.lock")
     try:
