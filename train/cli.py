@@ -13,8 +13,8 @@ from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERS
 from capsprep.pipeline.errors import run_cli
 from capsprep.pipeline.options import options, values
 from capsprep.pipeline.store import location
-from capsprep.train.config import PROFILES, ROUTINGS, ModelConfig, TrainConfig
-from capsprep.train.models.registry import MODELS, store_of, uses_trajectory_set
+from capsprep.train.config import PROFILES, ModelConfig, TablesConfig, TrainConfig
+from capsprep.train.models.registry import store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
                           help="capsprep's processed outputs: a folder or an object store URL (env CAPSPREP_OUT).")
@@ -143,9 +143,7 @@ def predict_cmd(out, run_dir, split, allow_changed_stores):
 
 
 @cli.command()
-@click.option("--model", "model_name", type=click.Choice(list(MODELS)), default="capsule", show_default=True)
-@click.option("--maps-of", type=click.Choice(["all", "last"]), default="all", show_default=True)
-@click.option("--routing", type=click.Choice(list(ROUTINGS)), default="scaled", show_default=True)
+@options(ModelConfig, "name", "maps_of", "routing")
 @click.option("--health", is_flag=True,
               help="Also measure the map path on a real batch: capsule lengths, |z| and its spread, gradient "
                    "norm per block, and how far the prediction moves when the map is zeroed.")
@@ -154,7 +152,7 @@ def predict_cmd(out, run_dir, split, allow_changed_stores):
 @out_option
 @click.option("--split", default="train_val", show_default=True,
               help="With --health: the split to take the batch from.")
-def summary(model_name, maps_of, routing, health, run_dir, out, split):
+def summary(health, run_dir, out, split, **given):
     """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
     import torch
 
@@ -170,7 +168,7 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
         model_cfg = cfg.model
     else:
         torch.manual_seed(0)
-        model_cfg = ModelConfig(name=model_name, maps_of=maps_of, routing=routing)
+        model_cfg = ModelConfig(**values(ModelConfig, given))
         model = get_model(model_cfg)
     for name, mod in model.named_children():
         click.echo(f"{name:<14} {sum(p.numel() for p in mod.parameters()):>10,}  {mod.__class__.__name__}")
@@ -197,24 +195,12 @@ def summary(model_name, maps_of, routing, health, run_dir, out, split):
               help="One run folder per row.")
 @click.option("--tables-dir", type=location.folder_type(), default=Path("tables"), show_default=True,
               help="Where table1.md / .json, cross_map.*, low_data.* and table1.png go.")
-@click.option("--profile", type=click.Choice(["cpu", "quick", "paper"]), default="cpu", show_default=True,
-              help="The budget every row trains under: cpu (4 epochs; all 36 rows in ~2.7 h on 2 cores), "
-                   "paper (70 epochs, for a GPU).")
-@click.option("--epochs", type=click.IntRange(min=1), default=None, help="Override the profile's epochs.")
-@click.option("--max-train-samples", type=click.IntRange(min=1), default=None)
-@click.option("--max-val-samples", type=click.IntRange(min=1), default=None,
-              help="A seeded subset of each row's selection split (the test split is scored whole).")
-@click.option("--rows", default=None, metavar="KEY,KEY,...", help="Only these rows (default: all; see the README).")
-@click.option("--split", type=click.Choice(SPLITS), default=None, help="Test split (default: the version's).")
-@click.option("--seed", type=int, default=0, show_default=True)
-def tables(out, runs_dir, tables_dir, profile, epochs, max_train_samples, max_val_samples, rows, split, seed):
+@options(TablesConfig, "profile", "epochs", "max_train_samples", "max_val_samples", "rows", "split", "seed")
+def tables(out, runs_dir, tables_dir, **given):
     """Table I and the cross-map and low-data tables: every row trained, then scored beside the baselines."""
-    from capsprep.train.experiments.tables import TablesConfig, run_tables
+    from capsprep.train.experiments.tables import run_tables
 
-    keys = tuple(k.strip() for k in rows.split(",") if k.strip()) if rows else ()
-    cfg = TablesConfig(profile=profile, epochs=epochs, max_train_samples=max_train_samples,
-                       max_val_samples=max_val_samples, rows=keys,
-                       seed=seed, split=split)
+    cfg = TablesConfig(**values(TablesConfig, given))
     res = run_tables(out, runs_dir, tables_dir, cfg)
     for path in res["written"].values():
         click.echo(path.read_text())

@@ -152,6 +152,24 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
+@dataclass(frozen=True)
+class TablesConfig:
+    """`capstrain tables`: every row of Table I and ours under one budget profile."""
+
+    profile: str = field(default="cpu", metadata=doc(
+        "The budget every row trains under: cpu (4 epochs; all 36 rows in ~2.7 h on 2 cores), paper (70 epochs, "
+        "for a GPU).", choices=("cpu", "quick", "paper")))
+    epochs: int | None = field(default=None, metadata=doc("Override the profile's epochs.", min=1))
+    max_train_samples: int | None = field(default=None, metadata=doc("A seeded subset of each row's training "
+                                                                     "split.", min=1))
+    max_val_samples: int | None = field(default=None, metadata=doc(
+        "A seeded subset of each row's selection split (the test split is scored whole).", min=1))
+    rows: tuple[str, ...] = field(default=(), metadata=doc("Only these rows (default: all; see the README)."))
+    seed: int = field(default=0, metadata=doc("Seed of every row's run."))
+    low_data_fraction: float = 0.25
+    split: str | None = field(default=None, metadata=doc("Test split (default: the version's).", choices=SPLITS))
+
+
 PROFILES = {
     "paper": TrainConfig(),
     # CPU demo (the embedded dataset: 48 min on one shared core, less alone): Capsule_1 (the map of the current step)

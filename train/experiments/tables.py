@@ -29,7 +29,7 @@ from capsprep.pipeline.store import layout
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.lock import output_lock
 from capsprep.pipeline.store.readers import load_set, read_baselines
-from capsprep.train.config import PROFILES, config_from_dict
+from capsprep.train.config import PROFILES, TablesConfig, config_from_dict
 from capsprep.train.data.selection import dataset_splits
 from capsprep.train.data.stream import load_split
 from capsprep.train.engine.fit import fit
@@ -68,18 +68,6 @@ class Row:
     epsilon: float = 0.0  # CoverNet's trajectory set (OUT/trajectory_sets/epsilon_<e>.pkl)
     modes: int = 1  # K trajectories with probabilities (capsule: [ours] modes.py; MTP: the devkit's)
     lr: float | None = None  # None: the profile's
-
-
-@dataclass(frozen=True)
-class TablesConfig:
-    profile: str = "cpu"
-    epochs: int | None = None  # None: the profile's
-    max_train_samples: int | None = None
-    max_val_samples: int | None = None  # the selection split's share; the test split is scored whole
-    rows: tuple[str, ...] = ()  # () = every row; else these keys
-    seed: int = 0
-    low_data_fraction: float = 0.25
-    split: str | None = None  # None: the version's test split
 
 
 def slug(text: str) -> str:
@@ -323,7 +311,8 @@ def write_tables(recs: list[dict], tables_dir: Path, profile: str) -> dict[str, 
     return written
 
 
-def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig = TablesConfig(), progress: bool = True) -> dict:
+def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig | None = None, progress: bool = True) -> dict:
+    cfg = cfg or TablesConfig()
     runs_dir = Path(runs_dir)
     split = cfg.split or dataset_splits(out).test
     cfg = dataclasses.replace(cfg, split=split)
