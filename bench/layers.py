@@ -49,6 +49,7 @@ def prepare(dataroot: Path, work: Path, version: str) -> dict:
         capsprep("tracks", "--split", split, "--dataroot", str(dataroot), "--version", version, "--out", str(base))
     for split in SPLITS:
         capsprep("states", "--split", split, "--dataroot", str(dataroot), "--version", version, "--out", str(base))
+    known = json.loads((work / "stores.json").read_text()) if (work / "stores.json").is_file() else {}
     stores = {}
     for name, layer_list in SETS.items():
         out = work / slug(name)
@@ -63,6 +64,9 @@ def prepare(dataroot: Path, work: Path, version: str) -> dict:
                             "--version", version, "--out", str(out)).strip().splitlines()[-1]
             cost[split] = line
         seconds = time.perf_counter() - t0
+        if name in known and all("up to date" in line for line in cost.values()):
+            stores[name] = known[name]  # rendered by an earlier run: its cost is that run's
+            continue
         capsprep("baselines", "--split", "val", "--dataroot", str(dataroot), "--version", version, "--out", str(out))
         grp_bytes = sum(f.stat().st_size for f in (out / "render" / "train.zarr").rglob("*") if f.is_file())
         stores[name] = {"out": str(out), "render_s": seconds, "train_bytes": grp_bytes, "lines": cost}
@@ -107,7 +111,17 @@ def table(stores: dict, results: dict, states: list[dict]) -> str:
 @click.option("--milestones", default="3", show_default=True)
 @click.option("--seeds", default="0,1", show_default=True)
 @click.option("--parallel", type=int, default=2, show_default=True)
-def main(dataroot: Path, version: str, work: Path, epochs: int, milestones: str, seeds: str, parallel: int) -> None:
+@click.option("--report-only", is_flag=True, help="Only the table, of the runs finished so far (nothing is run).")
+def main(dataroot: Path, version: str, work: Path, epochs: int, milestones: str, seeds: str, parallel: int,
+         report_only: bool) -> None:
+    if report_only:
+        stores = json.loads((work / "stores.json").read_text())
+        results = {n: [json.loads(p.read_text()) for s in seeds.split(",")
+                       if (p := work / "runs" / f"{slug(n)}-s{s}" / "results.json").is_file()] for n in SETS}
+        states = [json.loads(p.read_text()) for s in seeds.split(",")
+                  if (p := work / "runs" / f"states-s{s}" / "results.json").is_file()]
+        print(table(stores, results, states))
+        return
     stores = prepare(dataroot, work, version)
     (work / "stores.json").write_text(json.dumps(stores, indent=1))
     bin_dir, budget = Path(sys.executable).parent, ("--epochs", str(epochs), "--milestones", milestones)
