@@ -102,7 +102,9 @@ split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
 
 def runner_options(f):
     """--workers / --scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
-    f = click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=10.0,
+    from capsprep.pipeline.store.cluster import TIMEOUT_S
+
+    f = click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=TIMEOUT_S,
                      show_default=True, metavar="SECONDS",
                      help="How long to wait for the --scheduler to answer before giving up.")(f)
     f = click.option("--scheduler", default=None, metavar="ADDRESS|local:N",

@@ -23,6 +23,11 @@ run_option = click.option("--run-dir", type=location.click_type(), default=Path(
                                "(mirrored under CAPSPREP_CACHE, each file put whole).")
 
 
+runs_dir_option = click.option("--runs-dir", type=location.folder_type(), default=Path("runs/tables"),
+                               show_default=True, help="`capstrain tables`' run folders, one per row.")
+tables_dir_option = click.option("--tables-dir", type=location.folder_type(), default=Path("tables"), show_default=True,
+                                 help="Where table1.md / .json, cross_map.*, low_data.*, table1.png and "
+                                      "challenge.* go.")
 allow_changed_option = click.option(
     "--allow-changed-stores", is_flag=True,
     help="Use a checkpoint on stores rendered again since its run read them (refused by default: its weights, "
@@ -191,10 +196,8 @@ def summary(health, run_dir, out, split, **given):
 
 @cli.command()
 @out_option
-@click.option("--runs-dir", type=location.folder_type(), default=Path("runs/tables"), show_default=True,
-              help="One run folder per row.")
-@click.option("--tables-dir", type=location.folder_type(), default=Path("tables"), show_default=True,
-              help="Where table1.md / .json, cross_map.*, low_data.* and table1.png go.")
+@runs_dir_option
+@tables_dir_option
 @options(TablesConfig, "profile", "epochs", "max_train_samples", "max_val_samples", "rows", "split", "seed")
 def tables(out, runs_dir, tables_dir, **given):
     """Table I and the cross-map and low-data tables: every row trained, then scored beside the baselines."""
@@ -212,9 +215,8 @@ def tables(out, runs_dir, tables_dir, **given):
               help="nuScenes dataroot (env CAPSPREP_DATAROOT): the devkit's metrics read its maps and annotations.")
 @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
               help="nuScenes version folder inside the dataroot (env CAPSPREP_VERSION).")
-@click.option("--runs-dir", type=location.folder_type(), default=Path("runs/tables"), show_default=True,
-              help="`capstrain tables`' run folders (each row's predictions_SPLIT.json).")
-@click.option("--tables-dir", type=location.folder_type(), default=Path("tables"), show_default=True)
+@runs_dir_option
+@tables_dir_option
 @click.option("--split", type=click.Choice(SPLITS), required=True, help="The test split the rows were scored on.")
 def challenge_table(dataroot: Path, version: str, runs_dir: Path, tables_dir: Path, split: str) -> None:
     """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""

@@ -136,7 +136,7 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: InputR
 def run_input_representation(dataroot, version: str, out, split: str, cfg: InputRepresentationConfig,
                              workers: int = 1, overwrite: bool = False, limit_shards: int | None = None,
                              progress: bool = True, scheduler: str | None = None,
-                             scheduler_timeout_s: float = 10.0) -> dict:
+                             scheduler_timeout_s: float = cluster.TIMEOUT_S) -> dict:
     """The devkit's raster for every row of render/<split>.zarr. `limit_shards`: stop early (tests resumption).
     `scheduler`: the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks."""
     t0 = time.perf_counter()

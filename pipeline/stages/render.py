@@ -176,7 +176,7 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
 
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
                limit_shards: int | None = None, progress: bool = True, scheduler: str | None = None,
-               scheduler_timeout_s: float = 10.0) -> dict:
+               scheduler_timeout_s: float = cluster.TIMEOUT_S) -> dict:
     """Stage 3 for one split. `limit_shards` stops after that many new shards (to test resumption).
     `scheduler`: run the shard tasks on a Dask cluster (`cluster.py`) instead of `workers` forks, refused
     when none answers within `scheduler_timeout_s`."""

@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterator
 from capsprep.pipeline.config import MAX_WORKERS
 from capsprep.pipeline.errors import CapsprepError
 
+TIMEOUT_S = 10.0  # how long a --scheduler may take to answer
+
 
 def parse(scheduler: str) -> tuple[str, str | int]:
     """("local", N) or ("address", "tcp://host:port")."""
@@ -35,7 +37,7 @@ def parse(scheduler: str) -> tuple[str, str | int]:
 
 
 @contextlib.contextmanager
-def client_for(scheduler: str, timeout_s: float = 10.0, tasks: int | None = None) -> Iterator:
+def client_for(scheduler: str, timeout_s: float = TIMEOUT_S, tasks: int | None = None) -> Iterator:
     """A dask.distributed Client for `scheduler`; a scheduler that does not answer is one line. A local
     cluster starts no more workers than there are `tasks`."""
     from distributed import Client, LocalCluster
