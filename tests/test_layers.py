@@ -101,3 +101,15 @@ def test_a_rerun_with_other_layers_is_refused_without_overwrite_never_mixed(two_
     r = capsprep("render", "--split", "val", "--layers", "lane,agent", "--dataroot", tiny_root, "--out", out)
     assert r.returncode != 0 and "--overwrite" in r.stderr
     assert tuple(readers.open_store(out, "val")[0].attrs["layer_names"]) == layers.PAPER
+
+
+def test_every_known_layer_has_a_colour_and_loads_from_a_devkit_map(synth_root):
+    """The one table is complete: a name it knows draws (line layers as width-wide polygons) and has a colour."""
+    from capsprep.pipeline.devkit import door
+    from capsprep.pipeline.maps.mapindex import build_map_index
+
+    assert set(layers.COLOURS) == set(layers.KNOWN)
+    index = build_map_index(door.open_map(synth_root, "boston-seaport"), layers.map_layers(layers.KNOWN))
+    assert set(index.layers) == set(layers.KNOWN) - {layers.AGENT}
+    for name in ("drivable_area", "lane", "ped_crossing", "stop_line", "lane_centerline"):  # what the map holds
+        assert index.layers[name].rings, name
