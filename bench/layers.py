@@ -31,6 +31,8 @@ SETS = {  # name -> --layers
     "- lane": "road_segment,drivable_area,walkway,agent",
     "- walkway": "road_segment,drivable_area,lane,agent",
     "lane centre lines for lanes": "road_segment,drivable_area,lane_centerline,walkway,agent",
+    # the control of the 7-layer rows: two more channels that hold nothing on the drone set (7 channels, no map)
+    "+ road_block, carpark_area": "road_segment,drivable_area,lane,walkway,road_block,carpark_area,agent",
 }
 SPLITS = ("train", "train_val", "val")
 
