@@ -12,7 +12,6 @@ A field's option is `--field-name` unless its metadata names it (`flag="--rotate
 from __future__ import annotations
 
 import dataclasses
-import functools
 import typing
 
 import click
@@ -94,15 +93,3 @@ def values(cls, given: dict, override: bool = False) -> dict:
     names = {f.name for f in dataclasses.fields(cls)}
     return {k: v for k, v in given.items() if k in names and not (override and v is None)}
 
-
-def refuse_value_errors(fn):
-    """A config's own check (its __post_init__'s ValueError) as one line."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except ValueError as e:
-            from capsprep.pipeline.errors import CapsprepError
-
-            raise CapsprepError(str(e)) from None
-    return wrapper
