@@ -51,6 +51,7 @@ def test_records_round_trip_through_the_devkits_prediction(stores):
     assert np.asarray(single["prediction"]).shape == (1, 12, 2) and single["probabilities"] == [1.0]
 
 
+@pytest.mark.slow  # the devkit's compute_metrics over the split, its off-road masks included: 40 s
 def test_devkit_min_ade_1_and_min_fde_1_equal_our_ade_and_fde_at_6s(baseline_submission, scorer):
     path, pred, true = baseline_submission
     res = scorer.score(path)
