@@ -47,11 +47,6 @@ def check(names) -> tuple[str, ...]:
     return names
 
 
-def parse(text: str) -> tuple[str, ...]:
-    """'road_segment,drivable_area,...' -> the checked tuple."""
-    return check(n.strip() for n in text.split(",") if n.strip())
-
-
 def map_layers(names) -> tuple[str, ...]:
     """The map's layers of a layer list (all but the agent), in its order."""
     return tuple(n for n in names if n != AGENT)
@@ -78,8 +73,3 @@ def composite(img, names):
         out += (layer[..., None] > 0) * np.asarray(COLOURS[name])
     return np.clip(out, 0, 1)
 
-
-def index(names, name: str) -> int | None:
-    """Where a layer sits in a store's layer list (None: not there)."""
-    names = list(names)
-    return names.index(name) if name in names else None

@@ -73,9 +73,8 @@ def key_of(dataroot, name: str, layers: tuple[str, ...], ppm: float, line_width_
 
 
 def cache_key(map_sha: str, layers: tuple[str, ...], ppm: float, line_width_m: float = LINE_WIDTH_M) -> str:
-    what = {"map": map_sha, "layers": list(layers), "ppm": ppm, "cache": CACHE_VERSION, "code": __version__}
-    if any(is_line(n) for n in layers):  # only then is the width drawn (a polygon-only cache keeps its key)
-        what["line_width_m"] = line_width_m
+    what = {"map": map_sha, "layers": list(layers), "ppm": ppm, "cache": CACHE_VERSION, "code": __version__,
+            **_width(layers, line_width_m)}
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -117,6 +116,12 @@ def _check(store: Path, side: Path, key: str) -> tuple[dict | None, str]:
     if _crc32(store) != meta.get("crc32"):
         return None, f"{store.name} does not match its checksum"
     return meta, ""
+
+
+def _width(layers, line_width_m: float) -> dict:
+    """{"line_width_m": w} when a line layer is drawn, else nothing: a polygon-only cache keeps its key and
+    sidecar as they were."""
+    return {"line_width_m": line_width_m} if any(is_line(n) for n in layers) else {}
 
 
 def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool = True,
@@ -249,7 +254,7 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
         meta = build(nmap, tuple(layers), ppm, tmp, progress, line_width_m)
         meta.update({"key": key, "map": name, "map_file": str(src), "map_sha256": file_sha256(src),
                      "layers": list(layers), "px_per_m": ppm, "cache_version": CACHE_VERSION,
-                     **({"line_width_m": line_width_m} if any(is_line(n) for n in layers) else {}),
+                     **_width(layers, line_width_m),
                      "code_version": __version__, "bytes": _bytes(tmp), "crc32": _crc32(tmp),
                      "raw_bytes": int(np.prod(meta["lattice"][3:]) * len(layers)),
                      "seconds": round(time.perf_counter() - t0, 3)})

@@ -49,10 +49,10 @@ def layer_polygons(nmap, layer: str, dropped: dict | None = None, line_width_m: 
     lines buffered `line_width_m` wide (`pipeline/layers.py`). An invalid polygon is left out, as the devkit's
     mask code does, and counted in `dropped[layer]` ([count, area m^2]); one that reaches beyond any real city
     (MAX_MAP_M) is a damaged map file: refused in one line."""
+    if layer != layers.CENTERLINE and not hasattr(nmap, layer):  # the centre lines are the lanes' arcline paths
+        raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
     if layers.is_line(layer):
         return _line_polygons(nmap, layer, line_width_m)
-    if not hasattr(nmap, layer):
-        raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
     records = getattr(nmap, layer)
     tokens = [t for r in records for t in (r["polygon_tokens"] if layer == "drivable_area" else [r["polygon_token"]])]
     out = []
@@ -85,8 +85,6 @@ def _line_polygons(nmap, layer: str, width: float) -> list[Polygon]:
         paths = nmap.discretize_lanes(tokens, layers.CENTERLINE_STEP_M)
         lines = [(t, LineString(np.asarray(paths[t], float)[:, :2])) for t in tokens if len(paths.get(t, [])) >= 2]
     else:
-        if not hasattr(nmap, layer):
-            raise CapsprepError(f"map {nmap.map_name} has no layer {layer!r}")
         lines = [(r["token"], nmap.extract_line(r["line_token"])) for r in getattr(nmap, layer)]
     out = []
     for token, line in lines:
