@@ -113,9 +113,17 @@ def table(stores: dict, results: dict, states: list[dict]) -> str:
 @click.option("--milestones", default="3", show_default=True)
 @click.option("--seeds", default="0,1", show_default=True)
 @click.option("--parallel", type=int, default=2, show_default=True)
+@click.option("--only", default="", help="Comma list of set slugs (e.g. ped-crossing-stop-line) to run beside "
+              "the paper's five (the yardstick); all when empty.")
 @click.option("--report-only", is_flag=True, help="Only the table, of the runs finished so far (nothing is run).")
 def main(dataroot: Path, version: str, work: Path, epochs: int, milestones: str, seeds: str, parallel: int,
-         report_only: bool) -> None:
+         only: str, report_only: bool) -> None:
+    if only:
+        unknown = set(only.split(",")) - {slug(n) for n in SETS}
+        if unknown:
+            raise SystemExit(f"--only: no set {', '.join(sorted(unknown))} (sets: {', '.join(map(slug, SETS))})")
+        for name in [n for n in SETS if slug(n) not in {*only.split(","), slug("paper's five")}]:
+            del SETS[name]
     if report_only:
         stores = json.loads((work / "stores.json").read_text())
         results = {n: [json.loads(p.read_text()) for s in seeds.split(",")
