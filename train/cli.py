@@ -55,6 +55,7 @@ def cli() -> None:
 @options(TrainConfig, "max_train_samples", "max_val_samples", "train_fraction", "lr", "milestones",
          "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", override=True)
 @options(TrainConfig, "seed")
+@options(TrainConfig, "init_from", "init_parts", "keep_standardisation", override=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 @allow_changed_option
 def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **given):
@@ -78,6 +79,10 @@ def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **g
     changes = values(TrainConfig, given, override=True)  # workers and seed too: their defaults are never None
     if changes.get("augment") is None and store_of(model) == "raster":
         changes["augment"] = False  # the profiles' augmentation turns north-up chunks; the raster is heading-up
+    if changes.get("init_from"):  # the file itself, whatever folder the command ran in
+        from capsprep.train.engine.init_from import checkpoint_path
+
+        changes["init_from"] = str(checkpoint_path(changes["init_from"]).resolve())
     cfg = dataclasses.replace(cfg, model=model, **changes)
     world = from_env()
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock (on a bucket,
@@ -165,12 +170,15 @@ def summary(health, run_dir, out, split, **given):
     from capsprep.train.models.registry import get_model, parameter_counts
 
     if run_dir is not None:
-        from capsprep.train.engine.checkpoint import load_model
+        from capsprep.train.engine.checkpoint import load, load_model
+        from capsprep.train.engine.init_from import describe
         from capsprep.train.engine.run_dir import synced
 
         with synced(run_dir, push=False) as rd:
             model, cfg = load_model(rd.local / "best.pt")
+            origin = load(rd.local / "best.pt").get("init_from")
         model_cfg = cfg.model
+        click.echo(describe(origin) if origin else "initialised from nothing (trained from its init)")
     else:
         torch.manual_seed(0)
         model_cfg = ModelConfig(**values(ModelConfig, given))

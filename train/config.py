@@ -146,6 +146,15 @@ class TrainConfig:
     # Stop after the first epoch when the map code is dead (no spread over a batch, or zeroing the
     # map leaves the prediction where it was): training on would only fit a states-only LSTM.
     check_map_path: bool = True
+    # [ours] start from another run's weights (train/engine/init_from.py); "" starts from nothing
+    init_from: str = field(default="", metadata=doc(
+        "[ours] Start from another run's weights: its run dir (its best.pt) or a checkpoint file."))
+    init_parts: str = field(default="all", metadata=doc(
+        "[ours] With --init-from: all (the whole model) or encoder (the map encoder only; the rest at its init).",
+        choices=("all", "encoder")))
+    keep_standardisation: bool = field(default=False, metadata=doc(
+        "[ours] With --init-from: standardise the states with the source's statistics (default: refitted on this "
+        "training split)."))
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict:

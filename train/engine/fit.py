@@ -3,6 +3,7 @@ J = alpha * MAE + beta * MSE, Adam, step-wise learning rate, exact resume."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 import time
@@ -20,7 +21,7 @@ from capsprep.pipeline.store.readers import current_store_id
 from capsprep.train.config import TrainConfig, config_from_dict
 from capsprep.train.data.selection import resolve as resolve_splits
 from capsprep.train.data.stream import ShardStream, SplitData
-from capsprep.train.engine import checkpoint
+from capsprep.train.engine import checkpoint, init_from
 from capsprep.train.engine.checkpoint import check_trained_stores
 from capsprep.train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
 from capsprep.train.engine.epoch import batch_loss, param_groups, train_one_epoch
@@ -124,6 +125,7 @@ class Run:
     out: Path | str = Path(".")
     allow_changed_stores: bool = False
     after_epoch: Callable[[], None] | None = None
+    init_record: dict | None = None  # where the weights came from (--init-from), in every checkpoint
 
     @property
     def writes(self) -> bool:  # under torchrun only rank 0 writes
@@ -133,7 +135,9 @@ class Run:
         return {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "scheduler": self.sched.state_dict(), "epoch": epoch, "config": self.cfg.to_dict(),
                 "rng": _rng_state(), "best_ade6": best,
-                "store_ids": self.store_ids(),
+                "store_ids": self.store_ids(), "init_from": self.init_record,
+                # what the states were standardised with: a run started from this one may keep it
+                "standardisation": {"mean": self.train_stream.mean.tolist(), "std": self.train_stream.std.tolist()},
                 "splits": self.split_record, "world_size": self.world.size}
 
     def store_ids(self) -> dict:
@@ -168,6 +172,10 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
          world: World, allow_changed_stores: bool = False, after_epoch: Callable[[], None] | None = None) -> dict:
     cfg, train_data, val_data, split_record = resolve_splits(out, cfg, store_of(cfg.model))
     local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
+    source = _init_source(cfg)
+    if source is not None and cfg.keep_standardisation:  # the new split's states, standardised the source's way
+        train_data, val_data = (dataclasses.replace(d, stats_mean=source.mean, stats_std=source.std)
+                                for d in (train_data, val_data))
     run_dir.mkdir(parents=True, exist_ok=True)
     _seed(cfg.seed)
     model, train_stream = _model_and_stream(cfg, train_data, val_data, world)
@@ -176,14 +184,20 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
               out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch)
     start, best, rng = _start(run, resume, progress)
+    if start == 0 and source is not None:
+        run.init_record = init_from.apply(source, model, cfg.model, cfg.keep_standardisation)
+        if progress:
+            print(init_from.describe(run.init_record), flush=True)
     _write_record(run)
     step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
     _open_validation(run, resume)
     if start == 0:
         run.health["init"] = _health(model, run.probe, cfg, "at init", progress)
         run.save_health()
-        if starts_at_constant_velocity(cfg.model):
-            best = _constant_velocity_candidate(run, progress)
+        if source is not None:
+            best = _initial_candidate(run, progress, "initialised from " + str(source.path))
+        elif starts_at_constant_velocity(cfg.model):
+            best = _initial_candidate(run, progress, "constant velocity: cv prior, zero decoder")
     if run.writes:
         _metrics_upto(run_dir / "metrics.jsonl", start)
     end = cfg.epochs if stop_after is None else min(cfg.epochs, start + stop_after)
@@ -226,9 +240,23 @@ def _start(run: Run, resume: bool, progress: bool) -> tuple[int, float, dict | N
     return 0, float("inf"), None
 
 
+def _init_source(cfg: TrainConfig) -> init_from.Source | None:
+    if not cfg.init_from:
+        if cfg.init_parts != "all" or cfg.keep_standardisation:
+            raise CapsprepError("--init-parts and --keep-standardisation say what --init-from copies: pass --init-from")
+        return None
+    return init_from.open_source(cfg.init_from, cfg.init_parts, cfg.keep_standardisation)
+
+
 def _write_record(run: Run) -> None:
-    """config.json and splits.json (with the statistics the states were standardised with)."""
-    run.split_record["stats"] = {k: run.train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
+    """config.json and splits.json (with the statistics the states were standardised with: the training
+    store's, or with --keep-standardisation the source run's, written out, since no store of this run holds them)."""
+    if run.cfg.keep_standardisation:
+        kept = run.init_record["trained_on"].get("stats") or {}
+        run.split_record["stats"] = {**kept, "mean": run.train_stream.mean.tolist(),
+                                     "std": run.train_stream.std.tolist(), "kept_from": run.init_record["path"]}
+    else:
+        run.split_record["stats"] = {k: run.train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
     if run.writes:
         write_text(run.dir / "config.json", json.dumps(run.cfg.to_dict(), indent=2))
         write_text(run.dir / "splits.json", json.dumps(run.split_record, indent=2))
@@ -247,15 +275,16 @@ def _open_validation(run: Run, resume: bool) -> None:
     run.health = json.loads(path.read_text()) if resume and path.is_file() else {}
 
 
-def _constant_velocity_candidate(run: Run, progress: bool) -> float:
-    """[ours] The untrained model is constant velocity: it is the first candidate for best.pt, so that a run
-    whose epochs all validate worse (few samples) keeps constant velocity instead. Returns its ADE@6s."""
+def _initial_candidate(run: Run, progress: bool, what: str) -> float:
+    """[ours] Where the run starts is the first candidate for best.pt: constant velocity (an untrained model on
+    the cv prior with a zero decoder) or the weights of --init-from, so that a run whose epochs all validate
+    worse (few samples) keeps it instead. Returns its ADE@6s."""
     ade, fde = run.validate()
     best = float(ade[-1])
     if run.writes:
         checkpoint.save(run.dir / "best.pt", run.checkpoint(0, best))
     if progress:
-        print(f"epoch   0 (constant velocity: cv prior, zero decoder) val ADE@6s {ade[-1]:.2f} FDE@6s "
+        print(f"epoch   0 ({what}) val ADE@6s {ade[-1]:.2f} FDE@6s "
               f"{fde[-1]:.2f}  *best", flush=True)
     return best
 
@@ -320,6 +349,7 @@ def _restore(last: Path, run: Run, progress: bool) -> tuple[int, float, dict]:
                             f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
     check_trained_stores(ck.get("store_ids", {}), run.store_ids(), last, run.allow_changed_stores)
     run.model.load_state_dict(ck["model"])
+    run.init_record = ck.get("init_from")
     run.opt.load_state_dict(ck["optimizer"])
     run.sched.load_state_dict(ck["scheduler"])
     if progress and ck.get("world_size", 1) != run.world.size:

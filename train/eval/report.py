@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -48,17 +49,28 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
 
     model, cfg = load_model(run_dir / checkpoint, out, allow_changed_stores, check=layers_first)
     data = opened["data"]
-    trained_on = record.get("stats")
-    if trained_on and {k: data.attrs["stats"].get(k) for k in trained_on} != trained_on:
-        raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
-                            f"the model with those of {trained_on['computed_on']}: rerun `capsprep states --split "
-                            f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
-    stream = ShardStream(data, buffer=0, shuffle=False, images=reads_images(cfg.model))
+    stream = ShardStream(standardised_as(data, record), buffer=0, shuffle=False, images=reads_images(cfg.model))
     if modes:
         rows, *preds = predict_modes(model, stream, batch_size, min_ade=min_ade)
         return split, data, cfg, rows, tuple(preds)
     rows, pred = predict(model, stream, batch_size)
     return split, data, cfg, rows, pred
+
+
+def standardised_as(data, record: dict):
+    """The split as the run's model reads it: its states standardised with the statistics the run trained with
+    (the store's, which must then be the ones the run's training store had; or, for a run that kept another
+    run's (--keep-standardisation), those written in its splits.json)."""
+    trained_on = record.get("stats")
+    if trained_on and "mean" in trained_on:
+        return dataclasses.replace(data, stats_mean=np.asarray(trained_on["mean"], np.float32),
+                                   stats_std=np.asarray(trained_on["std"], np.float32))
+    split = data.attrs.get("split", "this split")
+    if trained_on and {k: data.attrs["stats"].get(k) for k in trained_on} != trained_on:
+        raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
+                            f"the model with those of {trained_on['computed_on']}: rerun `capsprep states --split "
+                            f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
+    return data
 
 
 def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
@@ -68,7 +80,6 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
     run_dir = Path(run_dir)
     split, data, cfg, rows, pred = run_predictions(out, run_dir, split, checkpoint, batch_size,
                                                    allow_changed_stores=allow_changed_stores)
-    stream = ShardStream(data, buffer=0, shuffle=False)  # the same samples for the compared runs
     true = targets_of(data, rows)
     base = read_baselines(out, split, data.attrs["store_id"])
     preds = {model_key(cfg): pred}
@@ -79,6 +90,8 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
             raise CapsprepError(f"{other} was trained with include_flagged={c.include_flagged}, {run_dir} with "
                                 f"{cfg.include_flagged}: they would be scored on different samples")
         key = model_key(c) if model_key(c) not in preds else Path(other).name
+        # the same samples, standardised as that run trained
+        stream = ShardStream(standardised_as(data, run_record(other)), buffer=0, shuffle=False)
         preds[key] = predict(m, stream, batch_size)[1]
     preds.update({m: p[rows] for m, p in base.items()})
     results = {}
