@@ -55,7 +55,7 @@ def cli() -> None:
 @options(TrainConfig, "max_train_samples", "max_val_samples", "train_fraction", "lr", "milestones",
          "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", override=True)
 @options(TrainConfig, "seed")
-@options(TrainConfig, "init_from", "init_parts", "keep_standardisation", override=True)
+@options(TrainConfig, "init_from", "init_parts", "keep_standardisation", "also_train", override=True)
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 @allow_changed_option
 def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **given):
@@ -176,9 +176,12 @@ def summary(health, run_dir, out, split, **given):
 
         with synced(run_dir, push=False) as rd:
             model, cfg = load_model(rd.local / "best.pt")
-            origin = load(rd.local / "best.pt").get("init_from")
-        model_cfg = cfg.model
-        click.echo(describe(origin) if origin else "initialised from nothing (trained from its init)")
+            ck = load(rd.local / "best.pt")
+        model_cfg, splits = cfg.model, ck.get("splits", {})
+        click.echo(describe(ck["init_from"]) if ck.get("init_from") else "initialised from nothing (its own init)")
+        click.echo(f"trained on {splits.get('train', cfg.train_split)}" + "".join(
+            f", + {x['spec']} ({x['samples']} samples, weight {x['weight']:g})" for x in splits.get("also_train", ()))
+            + f"; selected on {splits.get('val', cfg.val_split)}")
     else:
         torch.manual_seed(0)
         model_cfg = ModelConfig(**values(ModelConfig, given))

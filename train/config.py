@@ -155,6 +155,11 @@ class TrainConfig:
     keep_standardisation: bool = field(default=False, metadata=doc(
         "[ours] With --init-from: standardise the states with the source's statistics (default: refitted on this "
         "training split)."))
+    # [ours] other stores' splits trained on with the run's own (train/data/mixture.py); validation stays on
+    # the run's val split
+    also_train: tuple[str, ...] = field(default=(), metadata=doc(
+        "[ours] Other stores' splits to train on too, OUT:SPLIT[@WEIGHT],... (a weight w gives round(w x n) of a "
+        "store's n samples an epoch; default 1: each once). Validation and the statistics stay the run's own."))
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def to_dict(self) -> dict:
@@ -213,4 +218,5 @@ def config_from_dict(d: dict) -> TrainConfig:
     d["model"] = ModelConfig(**m)  # older checkpoints lack newer fields: their defaults apply
     d["milestones"] = tuple(d["milestones"])
     d["train_maps"] = tuple(d.get("train_maps", ()))
+    d["also_train"] = tuple(d.get("also_train", ()))
     return TrainConfig(**d)

@@ -115,6 +115,7 @@ class ShardStream(IterableDataset):
         if augment and augment not in augment_module.GROUPS:
             raise CapsprepError(f"augmentation group must be one of {sorted(augment_module.GROUPS)}, got {augment!r}")
         self.seed, self.buffer, self.shuffle = seed, buffer, shuffle
+        self.augment_group = augment or False
         self.augment = augment_module.GROUPS[augment] if augment else 0  # elements drawn from 0..augment-1
         self.source = data.source
         if augment and self.source != "render":
@@ -143,6 +144,10 @@ class ShardStream(IterableDataset):
         if self.shuffle:  # the same permutation on every rank and worker: they deal it, never overlap
             np.random.default_rng([self.seed, self.epoch]).shuffle(order)
         return order[me::readers]
+
+    def my_count(self) -> int:
+        """How many samples this reader yields this epoch."""
+        return int(np.isin(self.rows // self.s, self._my_shards()).sum())
 
     def __iter__(self):
         wid = self._reader()[0]

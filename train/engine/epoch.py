@@ -35,6 +35,7 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
     model.train()
     stream.set_epoch(epoch)
     total, n, t0 = 0.0, 0, time.perf_counter()
+    by_store = np.zeros(len(getattr(stream, "streams", ())), np.int64)  # a mixture's samples per store
     dev = world.device
     with tqdm(total=len(stream), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
               disable=not progress or None, leave=False) as bar, join():
@@ -49,12 +50,17 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
             opt.step()
             total += float(loss.detach()) * len(rows)
             n += len(rows)
+            if len(by_store):
+                by_store += np.bincount(stream.source_of(rows.numpy()), minlength=len(by_store))
             bar.update(len(rows) * world.size)  # the others' share is about the same
             bar.set_postfix(loss=f"{total / n:.3f}", sps=f"{world.size * n / (time.perf_counter() - t0):.0f}")
     dt = time.perf_counter() - t0
-    n_all, loss_sum = gather(world, np.array([n]), np.array([total]))
-    return {"train_loss": float(loss_sum.sum() / max(n_all.sum(), 1)), "train_samples": int(n_all.sum()),
-            "train_samples_per_s": float(n_all.sum() / dt)}
+    n_all, loss_sum, stores = gather(world, np.array([n]), np.array([total]), by_store)
+    rec = {"train_loss": float(loss_sum.sum() / max(n_all.sum(), 1)), "train_samples": int(n_all.sum()),
+           "train_samples_per_s": float(n_all.sum() / dt)}
+    if len(by_store):  # every rank's counts, summed per store
+        rec["train_samples_by_store"] = dict(zip(stream.labels, stores.reshape(-1, len(by_store)).sum(0).tolist()))
+    return rec
 
 
 def param_groups(model, cfg: TrainConfig) -> list[dict]:

@@ -19,8 +19,9 @@ from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.readers import current_store_id
 from capsprep.train.config import TrainConfig, config_from_dict
+from capsprep.train.data import mixture
 from capsprep.train.data.selection import resolve as resolve_splits
-from capsprep.train.data.stream import ShardStream, SplitData
+from capsprep.train.data.stream import ShardStream, SplitData, load_split
 from capsprep.train.engine import checkpoint, init_from
 from capsprep.train.engine.checkpoint import check_trained_stores
 from capsprep.train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
@@ -126,6 +127,7 @@ class Run:
     allow_changed_stores: bool = False
     after_epoch: Callable[[], None] | None = None
     init_record: dict | None = None  # where the weights came from (--init-from), in every checkpoint
+    extras: list = field(default_factory=list)  # --also-train: (spec, OUT, split, weight, SplitData) each
 
     @property
     def writes(self) -> bool:  # under torchrun only rank 0 writes
@@ -141,18 +143,23 @@ class Run:
                 "splits": self.split_record, "world_size": self.world.size}
 
     def store_ids(self) -> dict:
-        return {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]}
+        ids = {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]}
+        if self.extras:
+            ids["also_train"] = [data.attrs["store_id"] for *_, data in self.extras]
+        return ids
 
     def check_stores(self, when: str) -> None:
         """Stop when a store this run reads was rendered again since it was opened: its index, rows and statistics
         would no longer describe what the epochs read (a silent mix of two stores)."""
-        for role, data in (("train", self.train_data), ("val", self.val_data)):
+        stores = [("train", self.out, self.train_data), ("val", self.out, self.val_data),
+                  *((f"--also-train {spec}", out, data) for spec, out, _, _, data in self.extras)]
+        for role, out, data in stores:
             split = data.attrs["split"]
             ids = [(data.attrs["store_id"], "render")]
             if data.source == "raster":
                 ids.append((data.attrs["raster_store_id"], "raster"))
             for opened, kind in ids:
-                now = current_store_id(self.out, split, kind)
+                now = current_store_id(out, split, kind)
                 if now != opened:
                     stage = "render" if kind == "render" else "input-representation"
                     raise CapsprepError(
@@ -178,11 +185,13 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
                                 for d in (train_data, val_data))
     run_dir.mkdir(parents=True, exist_ok=True)
     _seed(cfg.seed)
-    model, train_stream = _model_and_stream(cfg, train_data, val_data, world)
+    extras = _also_train(cfg, train_data, val_data)
+    model, train_stream = _model_and_stream(cfg, train_data, val_data, world, extras)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
-              out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch)
+              out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch,
+              extras=extras)
     start, best, rng = _start(run, resume, progress)
     if start == 0 and source is not None:
         run.init_record = init_from.apply(source, model, cfg.model, cfg.keep_standardisation)
@@ -212,20 +221,47 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     return {"history": history, "best_ade6": best, "model": model}
 
 
-def _model_and_stream(cfg: TrainConfig, train_data: SplitData, val_data: SplitData,
-                      world: World) -> tuple[torch.nn.Module, ShardStream]:
-    """The model, checked against both stores and prepared from the training data, and the training stream
-    (whose statistics the model de-standardises with)."""
+def _also_train(cfg: TrainConfig, train_data: SplitData, val_data: SplitData) -> list:
+    """--also-train's stores: (spec, OUT, split, weight, its split standardised with the run's statistics) each,
+    checked to fit the run's own store, and never the run's training or validation split again."""
+    extras, seen = [], {train_data.attrs["store_id"]: "the run's training split",
+                        val_data.attrs["store_id"]: "the run's validation split"}
+    for spec in cfg.also_train:
+        out, split, weight = mixture.parse_spec(spec)
+        data = load_split(location.as_out(out), split, cfg.include_flagged)
+        mixture.check_compatible(train_data, data, spec)
+        if data.attrs["store_id"] in seen:
+            raise CapsprepError(f"--also-train {spec}: it is {seen[data.attrs['store_id']]} (each store once)")
+        seen[data.attrs["store_id"]] = f"--also-train {spec}"
+        extras.append((spec, out, split, weight, mixture.standardised_with(data, train_data.stats_mean,
+                                                                           train_data.stats_std)))
+    return extras
+
+
+def _model_and_stream(cfg: TrainConfig, train_data: SplitData, val_data: SplitData, world: World,
+                      extras: list = ()) -> tuple[torch.nn.Module, ShardStream]:
+    """The model, checked against every store and prepared from the training data, and the training stream
+    (whose statistics the model de-standardises with): one store's, or with --also-train a mixture."""
     model = get_model(cfg.model)
-    for data in (train_data, val_data):
+    for data in (train_data, val_data, *(d for *_, d in extras)):
         check_layers(model, data, cfg.model)
     model.prepare()
-    stream = ShardStream(train_data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
-                         ranks=(world.rank, world.size), images=reads_images(cfg.model),
-                         rows=_subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
+
+    def stream_of(data: SplitData, rows: np.ndarray) -> ShardStream:
+        return ShardStream(data, cfg.seed, cfg.buffer, augment=cfg.augment and cfg.augment_group,
+                           ranks=(world.rank, world.size), images=reads_images(cfg.model), rows=rows)
+
+    stream = stream_of(train_data, _subset(train_data, cfg.max_train_samples, cfg.seed, cfg.train_fraction))
+    raw = [(train_data, stream.rows)]
+    if extras:
+        parts = [stream_of(d, d.rows) for *_, d in extras]
+        stream = mixture.Mixture([stream, *parts], [1.0, *(w for _, _, _, w, _ in extras)],
+                                 [len(train_data.index), *(len(d.index) for *_, d in extras)],
+                                 ["run", *(spec for spec, *_ in extras)])
+        raw += [(d, d.rows) for *_, d in extras]
     if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
         model.set_standardisation(stream.mean, stream.std, centre=stream.centre,
-                                  raw_states=raw_states_of(train_data, stream.rows))
+                                  raw_states=np.concatenate([raw_states_of(d, r) for d, r in raw]))
     return model.to(world.device), stream
 
 
@@ -250,7 +286,14 @@ def _init_source(cfg: TrainConfig) -> init_from.Source | None:
 
 def _write_record(run: Run) -> None:
     """config.json and splits.json (with the statistics the states were standardised with: the training
-    store's, or with --keep-standardisation the source run's, written out, since no store of this run holds them)."""
+    store's, or with --keep-standardisation the source run's, written out, since no store of this run holds them;
+    and with --also-train every other store trained on, with where its rows start among the run's row ids)."""
+    if run.extras:
+        offsets = run.train_stream.offsets
+        run.split_record["also_train"] = [
+            {"spec": spec, "out": str(out), "split": split, "weight": weight, "store_id": data.attrs["store_id"],
+             "samples": int(len(data.rows)), "row_offset": int(offsets[k + 1])}
+            for k, (spec, out, split, weight, data) in enumerate(run.extras)]
     if run.cfg.keep_standardisation:
         kept = run.init_record["trained_on"].get("stats") or {}
         run.split_record["stats"] = {**kept, "mean": run.train_stream.mean.tolist(),

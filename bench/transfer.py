@@ -1,0 +1,172 @@
+"""Learning a new place from little data: pretrain on some places, then learn others from 10 %, 25 % and 100 % of
+their training data, three ways (issue 37's protocol).
+
+The dataroot's locations are split in two groups (default: the two largest places pretrain, the other two are
+new). Each group becomes a dataroot of its own (the tables linked, the challenge's scene list cut to the group's
+scenes) and its own OUT, so that the two are two stores as two datasets would be: each with its own
+standardisation statistics. Then, for the map model and its states-only twin (the chosen quick recipe at the
+ablation's budget, `bench.ablate`'s runner), on the new places' val:
+
+- scratch: trained on the new places' share only;
+- fine-tuned: the same, from the pretrained run's weights (`--init-from`);
+- joint: the new places' share and the pretraining store at once (`--also-train`).
+
+`--pretrain-out` pretrains on an OUT of one's own instead (the embedded data's, say) and the dataroot's locations
+are all new. A finished run is skipped, so a rerun resumes.
+
+    python -m bench.transfer --dataroot $D/interaction-dev --work /tmp/transfer --seeds 0,1
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import click
+
+from bench.ablate import CHOSEN, flags, run_variant
+from bench.layers import SPLITS, capsprep
+
+FRACTIONS = (0.1, 0.25, 1.0)
+ROUTES = ("scratch", "fine-tuned", "joint")
+
+
+def locations(dataroot: Path, version: str) -> dict[str, str]:
+    """scene name -> its log's location, from the tables themselves (no devkit: the whole set loads in seconds)."""
+    tables = dataroot / version
+    logs = {r["token"]: r["location"] for r in json.loads((tables / "log.json").read_text())}
+    return {r["name"]: logs[r["log_token"]] for r in json.loads((tables / "scene.json").read_text())}
+
+
+def group_root(dataroot: Path, version: str, places: tuple[str, ...], dest: Path) -> Path:
+    """A dataroot whose challenge split holds only the scenes of `places`: every table and map linked, the
+    challenge's scene list written anew (the devkit reads the split from it)."""
+    if (dest / "GROUP.json").is_file():
+        return dest
+    where = locations(dataroot, version)
+    dest.mkdir(parents=True, exist_ok=True)
+    for item in dataroot.iterdir():
+        if item.name != "maps":
+            (dest / item.name).symlink_to(item.resolve())
+    (dest / "maps").mkdir(exist_ok=True)
+    for item in (dataroot / "maps").iterdir():
+        if item.name != "prediction":
+            (dest / "maps" / item.name).symlink_to(item.resolve())
+    scenes = json.loads((dataroot / "maps" / "prediction" / "prediction_scenes.json").read_text())
+    kept = {name: toks for name, toks in scenes.items() if where.get(name) in places}
+    (dest / "maps" / "prediction").mkdir(exist_ok=True)
+    (dest / "maps" / "prediction" / "prediction_scenes.json").write_text(json.dumps(kept))
+    (dest / "GROUP.json").write_text(json.dumps({"places": list(places), "scenes": len(kept)}))
+    return dest
+
+
+def preprocess(root: Path, version: str, out: Path) -> Path:
+    for stage in ("tracks", "states", "render"):
+        for split in SPLITS:
+            capsprep(stage, "--split", split, "--dataroot", str(root), "--version", version, "--out", str(out))
+    capsprep("baselines", "--split", "val", "--dataroot", str(root), "--version", version, "--out", str(out))
+    return out
+
+
+def jobs(pre_out: Path, runs: Path, seed: int) -> dict:
+    """(route, fraction, model) -> (run dir, fit flags), for one seed; the pretraining runs under (pretrain, 1, m)."""
+    base = flags(CHOSEN)
+    out = {}
+    for model in ("map", "states"):
+        m = ("--model", "states") if model == "states" else ()
+        pre = runs / f"pretrain-{model}-s{seed}"
+        out["pretrain", 1.0, model] = (pre, (*m, *base))
+        for f in FRACTIONS:
+            share = ("--train-fraction", str(f))
+            out["scratch", f, model] = (runs / f"scratch-{model}-f{f}-s{seed}", (*m, *base, *share))
+            out["fine-tuned", f, model] = (runs / f"finetuned-{model}-f{f}-s{seed}",
+                                           (*m, *base, *share, "--init-from", str(pre)))
+            out["joint", f, model] = (runs / f"joint-{model}-f{f}-s{seed}",
+                                      (*m, *base, *share, "--also-train", f"{pre_out}:train"))
+    return out
+
+
+def table(results: dict, seeds: list[int]) -> str:
+    """One line per route and share: the map model and states only at 1 s and 6 s (mean over seeds), the map's
+    gain, and each route's ADE@6s against scratch's at the same share."""
+    def mean(key, metric, i):
+        vals = [results[s][key][metric][i] for s in seeds if key in results.get(s, {})]
+        return sum(vals) / len(vals) if vals else float("nan")
+
+    lines = ["| share of the new places' train | route | seeds | map ADE/FDE 1 s | map ADE/FDE 6 s | per seed map "
+             "ADE@6s | states ADE/FDE 6 s | map gain FDE@6s | map ADE@6s vs scratch | CV ADE/FDE 6 s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for f in FRACTIONS:
+        for route in ROUTES:
+            mk, sk = (route, f, "map"), (route, f, "states")
+            n = sum(mk in results.get(s, {}) for s in seeds)
+            if not n:
+                continue
+            per = ", ".join(f"{results[s][mk]['ade'][5]:.2f}" for s in seeds if mk in results.get(s, {}))
+            gain = 1 - mean(mk, "fde", 5) / mean(sk, "fde", 5)
+            vs = mean(mk, "ade", 5) / mean(("scratch", f, "map"), "ade", 5) - 1
+            cv = next(results[s]["cv"][f] for s in seeds if f in results.get(s, {}).get("cv", {}))
+            lines.append(f"| {f:.0%} | {route} | {n} | {mean(mk, 'ade', 0):.2f}/{mean(mk, 'fde', 0):.2f} | "
+                         f"{mean(mk, 'ade', 5):.2f}/{mean(mk, 'fde', 5):.2f} | {per} | {mean(sk, 'ade', 5):.2f}/"
+                         f"{mean(sk, 'fde', 5):.2f} | {100 * gain:+.1f} % | {100 * vs:+.1f} % | "
+                         f"{cv['ade'][5]:.2f}/{cv['fde'][5]:.2f} |")
+    return "\n".join(lines)
+
+
+@click.command()
+@click.option("--dataroot", type=click.Path(path_type=Path, exists=True), required=True)
+@click.option("--version", default="v1.0-trainval", show_default=True)
+@click.option("--work", type=click.Path(path_type=Path), required=True, help="A new folder of this bench's own.")
+@click.option("--pretrain-places", default="boston-seaport,singapore-queenstown", show_default=True)
+@click.option("--pretrain-out", type=click.Path(path_type=Path, exists=True), default=None,
+              help="Pretrain on this OUT (e.g. the embedded data's) instead; the dataroot's places are all new.")
+@click.option("--epochs", type=int, default=4, show_default=True)
+@click.option("--milestones", default="3", show_default=True)
+@click.option("--seeds", default="0,1", show_default=True)
+@click.option("--parallel", type=int, default=2, show_default=True)
+def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrain_out: Path | None, epochs: int,
+         milestones: str, seeds: str, parallel: int) -> None:
+    work.mkdir(parents=True, exist_ok=True)
+    places = sorted(set(locations(dataroot, version).values()))
+    pre_places = tuple(p for p in pretrain_places.split(",") if p) if pretrain_out is None else ()
+    new_places = tuple(p for p in places if p not in pre_places)
+    if pretrain_out is None:
+        pre_out = preprocess(group_root(dataroot, version, pre_places, work / "roots" / "pretrain"), version,
+                             work / "out-pretrain")
+    else:
+        pre_out = pretrain_out.resolve()
+    new_out = preprocess(group_root(dataroot, version, new_places, work / "roots" / "new"), version, work / "out-new")
+    bin_dir, budget = Path(sys.executable).parent, ("--epochs", str(epochs), "--milestones", milestones)
+    seed_list = [int(s) for s in seeds.split(",")]
+    results: dict = {}
+    for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
+        todo = jobs(pre_out, work / "runs", seed)
+        with ThreadPoolExecutor(parallel) as pool:
+            pre = {k: pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
+                   for k, (d, fl) in todo.items() if k[0] == "pretrain"}
+            done = {k: f.result() for k, f in pre.items()}
+            rest = {k: pool.submit(run_variant, bin_dir, d, fl, budget, seed, new_out)
+                    for k, (d, fl) in todo.items() if k[0] != "pretrain"}
+            done.update({k: f.result() for k, f in rest.items()})
+        results[seed] = {k: _model_row(r) for k, r in done.items() if r is not None and k[0] != "pretrain"}
+        results[seed]["cv"] = {k[1]: r["const_vel_heading"] for k, r in done.items()
+                               if r is not None and k[0] == "scratch" and k[2] == "map"}
+    where = (f"pretrained on {pretrain_out}" if pretrain_out else f"pretrained on {', '.join(pre_places)}")
+    text = (f"Transfer to {', '.join(new_places)} ({where}); the chosen quick recipe at {epochs} epochs (milestones "
+            f"{milestones}), seeds {seeds}, scored on the new places' val\n\n{table(results, seed_list)}\n")
+    (work / "transfer.md").write_text(text)
+    (work / "transfer.json").write_text(json.dumps(
+        {str(s): {(k if k == "cv" else "|".join(map(str, k))): v for k, v in r.items()} for s, r in results.items()},
+        indent=1, default=str))
+    print(text)
+
+
+def _model_row(r: dict) -> dict:
+    key = next(k for k in r if k not in ("const_vel_heading", "physics_oracle"))
+    return r[key]
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,119 @@
+"""Several stores in one run (`fit --also-train OUT:SPLIT[@WEIGHT],...`): the run's training split and other
+stores' splits streamed as one, each sample tagged with its store.
+
+- A store of weight w gives round(w x n) of its n samples an epoch: floor(w) whole passes and a seeded share of
+  the rest, drawn anew each epoch (the run's own split has weight 1: every sample once).
+- Each pass is a `ShardStream` that deals its store's shards over ranks x DataLoader workers as a single store
+  is dealt, so over all readers every sample of a pass is yielded exactly once.
+- A reader interleaves its passes at random in proportion to what each has left, so that every batch mixes the
+  stores as their sizes and weights say.
+- Rows become global ids: store k's row r is `offsets[k] + r` (`source_of` turns them back), so a run's records
+  (the non-finite batch, the samples per store an epoch) say which store a sample came from.
+- Every store is standardised with the run's statistics (its own training split's): the network reads one
+  scale of states whatever the store.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from torch.utils.data import IterableDataset
+
+from capsprep.pipeline.config import SPLITS
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.data.stream import ShardStream, SplitData
+
+
+def parse_spec(spec: str) -> tuple[str, str, float]:
+    """"OUT:SPLIT[@WEIGHT]" -> (OUT, SPLIT, WEIGHT); OUT may be a URL (its own colons are kept)."""
+    body, _, weight = spec.rpartition("@") if "@" in spec.rsplit(":", 1)[-1] else (spec, "", "")
+    out, sep, split = body.rpartition(":")
+    if not sep or not out or split not in SPLITS:
+        raise CapsprepError(f"--also-train {spec!r}: expected OUT:SPLIT or OUT:SPLIT@WEIGHT with SPLIT one of "
+                            f"{', '.join(SPLITS)} (e.g. data/other:train@0.5)")
+    try:
+        w = float(weight) if weight else 1.0
+    except ValueError:
+        raise CapsprepError(f"--also-train {spec!r}: the weight {weight!r} is not a number") from None
+    if not math.isfinite(w) or w <= 0:
+        raise CapsprepError(f"--also-train {spec!r}: a weight must be a finite number > 0, got {weight}")
+    return out, split, w
+
+
+def check_compatible(primary: SplitData, other: SplitData, spec: str) -> None:
+    """The same layers, chunk geometry and shard kind as the run's own store: one network reads them all."""
+    for key in ("layer_names", "centre_px", "extent_m", "px_per_m", "out_px", "dims"):
+        a, b = primary.attrs.get(key), other.attrs.get(key)
+        if a != b:
+            raise CapsprepError(f"--also-train {spec}: its {key} is {b}, the run's training store's {a}: render it "
+                                f"with the same options")
+    if other.source != "render" or primary.source != "render":
+        raise CapsprepError(f"--also-train {spec}: several stores are mixed for models that read our layers or "
+                            f"none (the devkit's raster is one store a run)")
+
+
+def standardised_with(data: SplitData, mean: np.ndarray, std: np.ndarray) -> SplitData:
+    return dataclasses.replace(data, stats_mean=mean, stats_std=std)
+
+
+def pass_rows(rows: np.ndarray, weight: float, seed: int, epoch: int, store: int) -> list[np.ndarray]:
+    """The rows of each pass of an epoch: floor(weight) whole passes, then a seeded share of the rest (its
+    draw the same on every rank and worker, another each epoch)."""
+    whole, share = int(weight), weight - int(weight)
+    passes = [rows] * whole
+    k = int(round(share * len(rows)))
+    if k > 0:
+        pick = np.random.default_rng([seed, epoch, store, 3]).choice(len(rows), size=k, replace=False)
+        passes.append(np.sort(rows[pick]))
+    return passes
+
+
+class Mixture(IterableDataset):
+    """The run's stream (store 0, weight 1) and other stores' (each with its weight), yielded as one stream of
+    (global id, layers, states, target); a ShardStream to the loop (`loader`, `set_epoch`, `len`)."""
+
+    def __init__(self, streams: list[ShardStream], weights: list[float], sizes: list[int], labels: list[str]):
+        self.streams, self.weights, self.labels = streams, weights, labels
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        first = streams[0]
+        self.mean, self.std, self.centre, self.seed = first.mean, first.std, first.centre, first.seed
+        self.rank, self.world, self.epoch = first.rank, first.world, 0
+        self.shards = np.arange(sum(len(s.shards) for s in streams))  # what the loader caps its workers by
+        self.rows = first.rows  # the run's own rows (what the model's statistics come from)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return sum(sum(len(r) for r in pass_rows(s.rows, w, self.seed, self.epoch, k))
+                   for k, (s, w) in enumerate(zip(self.streams, self.weights)))
+
+    def source_of(self, ids) -> np.ndarray:
+        """The store (0: the run's own) of each global id."""
+        return np.searchsorted(self.offsets, np.asarray(ids), side="right") - 1
+
+    def _passes(self) -> list[tuple[int, ShardStream]]:
+        out = []
+        for k, (s, w) in enumerate(zip(self.streams, self.weights)):
+            for p, rows in enumerate(pass_rows(s.rows, w, self.seed, self.epoch, k)):
+                data = SplitData(s.path, None, rows, s.s, s.mean, s.std, {"centre_px": s.centre}, s.source)
+                one = ShardStream(data, seed=s.seed + 7919 * k, buffer=s.buffer, shuffle=s.shuffle,
+                                  augment=s.augment_group, ranks=(s.rank, s.world), images=s.images,
+                                  prefetch=s.prefetch)
+                one.set_epoch(self.epoch * 64 + p)  # another deal and order for each pass
+                out.append((k, one))
+        return out
+
+    def __iter__(self):
+        passes = self._passes()
+        left = np.array([p.my_count() for _, p in passes], np.int64)
+        iters = [iter(p) for _, p in passes]
+        me = passes[0][1]._reader()[0] if passes else 0
+        rng = np.random.default_rng([self.seed, self.epoch, me, 4])
+        while left.sum() > 0:
+            j = int(rng.choice(len(iters), p=left / left.sum()))
+            row, *rest = next(iters[j])
+            left[j] -= 1
+            yield (int(self.offsets[passes[j][0]] + row), *rest)
