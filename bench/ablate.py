@@ -60,6 +60,9 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "agent frame, default decoder, no aug": flags(CHOSEN, decoder_init="default"),
     "chosen, Capsule_rho (the maps of all 5 steps)": flags(CHOSEN, maps_of="all"),
     "chosen, map dropout 0.5": flags(CHOSEN, map_dropout=0.5),
+    # the early swing of the map runs' validation (issue 37): a floor on the code's batch std, a slower encoder
+    "chosen, z floor 0.01": flags(CHOSEN, z_floor=0.01),
+    "chosen, z floor 0.03": flags(CHOSEN, z_floor=0.03),
 }
 
 

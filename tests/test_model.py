@@ -232,3 +232,16 @@ def test_every_registered_model_answers_the_protocol_as_the_registry_declares_it
     counts = parameter_counts(model)
     assert counts["encoder"] == (sum(p.numel() for p in enc.parameters()) if enc is not None else counts["backbone"])
     assert list(blocks) and counts["total"] == sum(p.numel() for p in model.parameters())
+
+
+def test_a_floor_on_the_codes_batch_std_keeps_a_nearly_constant_code_small():
+    """z_norm batch divides by the batch std: a code that hardly varies (per-feature std 1e-3) comes out at
+    ~0.3 with BatchNorm's own eps, and at ~0.1 with a floor of 0.01; a code that varies is unchanged by it."""
+    torch.manual_seed(0)
+    z = 0.5 + 1e-3 * torch.randn(256, 128)
+    plain = CapsulePredictor(ModelConfig(z_norm="batch")).train()
+    floored = CapsulePredictor(ModelConfig(z_norm="batch", z_floor=0.01)).train()
+    assert 0.25 < plain._normalise(z).std(0).mean() < 0.35
+    assert 0.08 < floored._normalise(z).std(0).mean() < 0.12
+    varied = 0.5 + 0.1 * torch.randn(256, 128)
+    assert torch.allclose(floored._normalise(varied), plain._normalise(varied), rtol=0.01, atol=0.01)

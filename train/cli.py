@@ -48,7 +48,7 @@ def cli() -> None:
                    "quick: a CPU demo (Capsule_1, 14 epochs, lr 1e-3); cpu: the tables' 4-epoch budget.")
 @options(TrainConfig, "epochs", "batch_size", override=True)
 @options(ModelConfig, "maps_of", "name", "routing", "z_norm", "prior", "frame", "modes", "decoder_init", "map_dropout",
-         "epsilon", override=True)
+         "z_floor", "epsilon", override=True)
 @click.option("--trajectory-set", type=location.click_type(), default=None,
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
 @options(TrainConfig, "workers")

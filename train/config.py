@@ -41,6 +41,13 @@ class ModelConfig:
     z_norm: str = field(default="none", metadata=doc(
         "[ours] batch: standardise the map code z over the batch (no parameters); none: the paper's.",
         choices=("none", "batch")))
+    # [ours] with z_norm batch, the smallest per-feature batch std z is divided by (BatchNorm's eps = floor²;
+    # 0: its default eps 1e-5, a floor of 0.0032). A code that hardly varies over the batch (per-feature std
+    # ~1e-3 on the drone recordings) is otherwise blown up to unit scale, and whatever the encoder's last step
+    # changed in it reaches the LSTM at full strength.
+    z_floor: float = field(default=0.0, metadata=doc(
+        "[ours] With --z-norm batch: the smallest per-feature std over the batch the map code is divided by "
+        "(0: BatchNorm's eps, 0.0032).", min=0))
     # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
     # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
     # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.

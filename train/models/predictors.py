@@ -227,7 +227,8 @@ class MapPredictor(StatesPredictor):
     def __init__(self, cfg: ModelConfig, encoder: nn.Module):
         super().__init__(cfg, map_features=cfg.hidden)
         self.encoder = encoder
-        self.z_norm = nn.BatchNorm1d(cfg.hidden, affine=False) if cfg.z_norm == "batch" else nn.Identity()
+        self.z_norm = (nn.BatchNorm1d(cfg.hidden, affine=False, eps=max(1e-5, cfg.z_floor ** 2))
+                       if cfg.z_norm == "batch" else nn.Identity())
 
     def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor:
         """z [B, T, 128]: every step's chunk (Encoder_rho) or the current one repeated (Encoder_1)."""
