@@ -25,10 +25,21 @@ TINY = dataclasses.replace(QUICK, epochs=1, batch_size=8, max_train_samples=24, 
 
 
 @pytest.fixture(scope="module")
-def source(stores, tmp_path_factory):
-    """A trained capsule run (1 epoch on 24 samples): the run others start from."""
+def source(tmp_path_factory):
+    """A run dir whose best.pt holds a capsule model with weights and statistics of its own (every tensor moved
+    off its init): the run others start from. A real fit's is the slow test's below."""
     run = tmp_path_factory.mktemp("init") / "src"
-    fit(stores, run, TINY, progress=False)
+    run.mkdir()
+    torch.manual_seed(5)
+    model = get_model(TINY.model)
+    with torch.no_grad():
+        for t in model.state_dict().values():
+            if t.is_floating_point():
+                t.add_(torch.rand_like(t) + 0.1)
+    mean, std = [0.1, 0.2, 0.3, 0.4, 0.5], [1.5, 1.4, 1.3, 1.2, 1.1]
+    checkpoint.save(run / "best.pt", {"model": model.state_dict(), "epoch": 2, "config": TINY.to_dict(),
+                                      "standardisation": {"mean": mean, "std": std},
+                                      "splits": {"train": "train", "val": "train_val"}})
     return run
 
 
@@ -70,6 +81,7 @@ def test_a_kept_standardisation_copies_the_sources_statistics(source):
     for k in ("state_mean", "state_std", "frame_mean", "frame_std"):
         assert torch.equal(model.state_dict()[k], src["model"][k]), k
     assert s.mean.tolist() == pytest.approx(src["standardisation"]["mean"])
+    assert s.std.tolist() == pytest.approx(src["standardisation"]["std"])
 
 
 def test_sources_that_do_not_fit_are_refused_naming_what_differs(source, tmp_path):
@@ -95,8 +107,10 @@ def test_sources_that_do_not_fit_are_refused_naming_what_differs(source, tmp_pat
 
 
 @pytest.mark.slow  # a fit, a summary and an eval over the split (~15 s); the parts above are the fast proof
-def test_a_fine_tuned_run_records_its_source_and_starts_from_it(stores, source, tmp_path):
+def test_a_fine_tuned_run_records_its_source_and_starts_from_it(stores, tmp_path):
     """Kept statistics: the run's splits.json writes them out and eval standardises with them."""
+    source = tmp_path / "src"
+    fit(stores, source, TINY, progress=False)
     run = tmp_path / "ft"
     r = cli.capstrain("fit", "--profile", "quick", "--out", stores, "--run-dir", run, "--epochs", "1",
                       "--batch-size", "8", "--max-train-samples", "24", "--max-val-samples", "16",
