@@ -126,8 +126,11 @@ def table(results: dict, seeds: list[int]) -> str:
 @click.option("--milestones", default="3", show_default=True)
 @click.option("--seeds", default="0,1", show_default=True)
 @click.option("--parallel", type=int, default=2, show_default=True)
+@click.option("--fractions", default=",".join(map(str, FRACTIONS)), show_default=True,
+              help="The shares of the new places' train to run (the table shows whatever has finished).")
 def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrain_out: Path | None, epochs: int,
-         milestones: str, seeds: str, parallel: int) -> None:
+         milestones: str, seeds: str, parallel: int, fractions: str) -> None:
+    shares = {float(f) for f in fractions.split(",")}
     work.mkdir(parents=True, exist_ok=True)
     places = sorted(set(locations(dataroot, version).values()))
     pre_places = tuple(p for p in pretrain_places.split(",") if p) if pretrain_out is None else ()
@@ -142,7 +145,7 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
     seed_list = [int(s) for s in seeds.split(",")]
     results: dict = {}
     for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
-        todo = jobs(pre_out, work / "runs", seed)
+        todo = {k: v for k, v in jobs(pre_out, work / "runs", seed).items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
             pre = {k: pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
                    for k, (d, fl) in todo.items() if k[0] == "pretrain"}
