@@ -145,17 +145,21 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
     seed_list = [int(s) for s in seeds.split(",")]
     results: dict = {}
     for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
-        todo = {k: v for k, v in jobs(pre_out, work / "runs", seed).items() if k[0] == "pretrain" or k[1] in shares}
+        every = jobs(pre_out, work / "runs", seed)
+        todo = {k: v for k, v in every.items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
-            pre = {k: pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
-                   for k, (d, fl) in todo.items() if k[0] == "pretrain"}
-            done = {k: f.result() for k, f in pre.items()}
-            rest = {k: pool.submit(run_variant, bin_dir, d, fl, budget, seed, new_out)
-                    for k, (d, fl) in todo.items() if k[0] != "pretrain"}
-            done.update({k: f.result() for k, f in rest.items()})
-        results[seed] = {k: _model_row(r) for k, r in done.items() if r is not None and k[0] != "pretrain"}
+            for f in [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
+                      for k, (d, fl) in todo.items() if k[0] == "pretrain"]:
+                f.result()
+            for f in [pool.submit(run_variant, bin_dir, d, fl, budget, seed, new_out)
+                      for k, (d, fl) in todo.items() if k[0] != "pretrain"]:
+                f.result()
+        # every finished run, of this call's shares or an earlier call's
+        done = {k: json.loads((d / "results.json").read_text()) for k, (d, _) in every.items()
+                if k[0] != "pretrain" and (d / "results.json").is_file()}
+        results[seed] = {k: _model_row(r) for k, r in done.items()}
         results[seed]["cv"] = {k[1]: r["const_vel_heading"] for k, r in done.items()
-                               if r is not None and k[0] == "scratch" and k[2] == "map"}
+                               if k[0] == "scratch" and k[2] == "map"}
     where = (f"pretrained on {pretrain_out}" if pretrain_out else f"pretrained on {', '.join(pre_places)}")
     text = (f"Transfer to {', '.join(new_places)} ({where}); the chosen quick recipe at {epochs} epochs (milestones "
             f"{milestones}), seeds {seeds}, scored on the new places' val\n\n{table(results, seed_list)}\n")
