@@ -105,6 +105,7 @@ def test_capsprep_metrics_on_a_bad_submission_is_one_line_and_writes_nothing(syn
     assert not metrics_path(bad).exists()
 
 
+@pytest.mark.slow  # trains and scores the tables' rows (~45 s): make test stays within its 5 minutes
 def test_the_challenge_table_scores_every_row_once_and_cites_its_reference_rows(baseline_submission, synth_root,
                                                                               scorer, tmp_path):
     from capsprep.train.experiments.challenge_table import run_challenge_table
