@@ -29,6 +29,7 @@ def main(runs: tuple[str, ...], start: float | None, title: str, out: Path) -> N
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for spec in runs:
@@ -40,6 +41,7 @@ def main(runs: tuple[str, ...], start: float | None, title: str, out: Path) -> N
         style = "--" if "before" in label else ("-" if "after" in label else ":")
         ax.plot(xs, ys, style, marker="o", label=label)
         print(f"{label}: " + ", ".join(f"{y:.2f}" for y in ys))
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("ADE@6s (m)")
     ax.set_title(title)
