@@ -96,3 +96,13 @@ def test_a_run_on_two_stores_records_them_and_counts_each_stores_samples(stores,
         summary.stdout
     with pytest.raises(CapsprepError, match="it is the run's validation split"):
         fit(stores, tmp_path / "v", dataclasses.replace(cfg, also_train=(f"{stores}:train_val",)), progress=False)
+
+
+def test_a_resumed_run_refuses_an_also_train_store_rendered_again_since():
+    from capsprep.train.engine.checkpoint import check_trained_stores
+
+    trained = {"train": "a", "val": "b", "also_train": ["c", "d"]}
+    check_trained_stores(trained, dict(trained), "last.pt", allow=False)
+    with pytest.raises(CapsprepError, match=r"--also-train store 2 \(d -> e\) were rendered again"):
+        check_trained_stores(trained, {**trained, "also_train": ["c", "e"]}, "last.pt", allow=False)
+    check_trained_stores(trained, {**trained, "also_train": ["c", "e"]}, "last.pt", allow=True)

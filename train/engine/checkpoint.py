@@ -108,6 +108,8 @@ def check_trained_stores(trained: dict, today: dict, path: Path, allow: bool) ->
     its weights, statistics and selection describe the stores it read. `today`: role -> store_id (None: gone)."""
     changed = [f"{role} ({trained[role]} -> {today[role]})" for role in ("train", "val")
                if role in trained and today.get(role) is not None and today[role] != trained[role]]
+    changed += [f"--also-train store {k + 1} ({a} -> {b})"  # the same specs (the configs match): rendered again
+                for k, (a, b) in enumerate(zip(trained.get("also_train", ()), today.get("also_train", ()))) if a != b]
     if changed and not allow:
         raise CapsprepError(f"{path} was trained on other stores than today's: {', '.join(changed)} were rendered "
                             f"again since; retrain, or pass --allow-changed-stores to use it on them anyway")
