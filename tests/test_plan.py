@@ -123,22 +123,30 @@ def test_a_plan_that_needs_more_disk_than_is_free_refuses_in_one_line(synth_root
 @pytest.mark.slow
 def test_the_plan_is_within_a_quarter_of_the_real_run_on_the_embedded_data(planned, synth_root, tmp_path):
     """Every stage as make preprocess runs it, each in its own process: disk and memory within 25 % per split
-    and stage, time within 25 % per stage over the splits (a second-long stage's noise is not the plan's)."""
+    and stage, time within 25 % per stage over the splits (a second-long stage's noise is not the plan's;
+    the faster of two runs)."""
     _, costs = planned
-    out = tmp_path / "out"
-    env = {**os.environ, "CAPSPREP_DATAROOT": str(synth_root), "CAPSPREP_OUT": str(out)}
     real: dict = {}
-    for stage in planner.STAGES:
-        for split in ("train", "train_val", "val"):
-            before = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) if out.exists() else 0
-            t = time.perf_counter()
-            proc = subprocess.Popen([str(BIN / "capsprep"), stage, "--split", split,
-                                     *(["--workers", "2"] if stage == "render" else [])], env=env,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            with PeakRSS(proc.pid) as peak:
-                assert proc.wait() == 0
-            real[split, stage] = {"seconds": time.perf_counter() - t, "peak_rss_bytes": peak.peak,
-                                  "disk_bytes": sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) - before}
+    # the whole run twice, each from an empty OUT, and each stage's faster time kept: a slow moment of the
+    # machine only ever adds time, so the faster of two runs is the nearer to the stage's own cost
+    for run in range(2):
+        out = tmp_path / f"out{run}"
+        env = {**os.environ, "CAPSPREP_DATAROOT": str(synth_root), "CAPSPREP_OUT": str(out)}
+        for stage in planner.STAGES:
+            for split in ("train", "train_val", "val"):
+                before = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) if out.exists() else 0
+                t = time.perf_counter()
+                proc = subprocess.Popen([str(BIN / "capsprep"), stage, "--split", split,
+                                         *(["--workers", "2"] if stage == "render" else [])], env=env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                with PeakRSS(proc.pid) as peak:
+                    assert proc.wait() == 0
+                seconds = time.perf_counter() - t
+                if run:
+                    real[split, stage]["seconds"] = min(real[split, stage]["seconds"], seconds)
+                else:
+                    real[split, stage] = {"seconds": seconds, "peak_rss_bytes": peak.peak, "disk_bytes": sum(
+                        f.stat().st_size for f in out.rglob("*") if f.is_file()) - before}
     for c in costs:
         r = real[c["split"], c["stage"]]
         for key in ("disk_bytes", "peak_rss_bytes"):
