@@ -17,6 +17,7 @@ from capsprep.pipeline.config import (
     MAX_WORKERS,
     SPLITS,
     SYNTH_MARKER,
+    CropsConfig,
     InputRepresentationConfig,
     RenderConfig,
     StatesConfig,
@@ -88,7 +89,7 @@ def locked(reads: str):
                 dataset.check(out, kwargs["dataroot"], None)
             if location.is_remote(out):  # no flock there: a store's manifest is written conditionally instead
                 return f(*args, **kwargs)
-            with output_lock(out, f"{f.__name__}-{kwargs['split']}"):
+            with output_lock(out, f"{f.__name__}-{kwargs.get('split', 'all')}"):
                 return f(*args, **kwargs)
 
         return wrapper
@@ -298,6 +299,31 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sc
     for name, layers in res["dropped"].items():
         click.echo(f"  map {name}: invalid polygons left out (not drawn): " + ", ".join(
             f"{layer} {n} ({area:,.0f} m2)" for layer, (n, area) in layers.items()))
+
+
+@cli.command()
+@common_options
+@options(CropsConfig, "crops", "maps", "seed", "jitter_m", "yaw_jitter_deg")
+@options(RenderConfig, "extent_m", "px_per_m", "layers", "line_width_m")
+@click.option("--overwrite", is_flag=True, help="Replace a crops store made with other maps or configs.")
+@locked(reads="maps")
+def crops(dataroot: Path, version: str, out: Path, overwrite: bool, **given) -> None:
+    """Map crops with no trajectory -> OUT/crops/map_crops.zarr, to pretrain the map encoder on
+    (`capstrain pretrain-map`). Use the render options of the stores the encoder will then read."""
+    from capsprep.pipeline.stages.map_crops import run_crops
+
+    try:
+        cfg, rcfg = CropsConfig(**values(CropsConfig, given)), RenderConfig(**values(RenderConfig, given))
+    except ValueError as e:
+        raise CapsprepError(str(e)) from None
+    res = run_crops(dataroot, out, cfg, rcfg, overwrite=overwrite)
+    if res["written"] is None:
+        click.echo(f"crops: up to date ({res['path']}); --overwrite to redo")
+        return
+    per = ", ".join(f"{k} {v}" for k, v in res["per_map"].items())
+    off = sum(res["left_out"].values())
+    click.echo(f"crops: {res['written']} crops ({per}), {len(res['layers'])} layers, {res['bytes'] / 1e6:.1f} MB"
+               f"{f', {off} lane poses off the maps left out' if off else ''}, {res['elapsed']:.1f} s -> {res['path']}")
 
 
 @cli.command("input-representation")

@@ -205,3 +205,33 @@ class InputRepresentationConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+MAX_CROPS = 200_000  # a crops store in memory when the trainer reads it: 20 kB a crop (5 layers), so ~4 GB
+
+
+@dataclass(frozen=True)
+class CropsConfig:
+    """`capsprep crops`: map crops with no trajectory, to pretrain the map encoder on (issue 37). [ours]
+
+    A crop is a chunk as `render` draws one (its RenderConfig: layers, window, resolution), centred on a pose
+    along a lane's centre line (the devkit's `discretize_lanes`) moved by a seeded jitter, with a car's box as
+    the agent layer. A map's crops need its map alone: a place with few recorded tracks gives as many as one
+    with many.
+    """
+
+    crops: int = field(default=20_000, metadata=doc(
+        "Crops in all, drawn over the maps' lane poses uniformly (so a map gets a share in proportion to its "
+        "lanes' length).", min=1, max=MAX_CROPS))
+    maps: tuple[str, ...] = field(default=(), metadata=doc(
+        "The maps to crop (default: every map of the dataroot's map expansion)."))
+    seed: int = field(default=0, metadata=doc("Seed of the poses' draw and jitter."))
+    jitter_m: float = field(default=1.0, metadata=doc(
+        "Each pose moved by up to this many metres off the centre line, in x and y (uniform).", min=0))
+    yaw_jitter_deg: float = field(default=15.0, metadata=doc(
+        "Each pose turned by up to this many degrees off the lane's direction (uniform).", min=0, max=180))
+    lane_step_m: float = 1.0  # the lanes discretised every metre: the poses the crops are drawn from
+    agent_wl_m: tuple[float, float] = (1.9, 4.6)  # the agent's box, width and length: a typical car's
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

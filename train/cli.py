@@ -13,7 +13,7 @@ from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERS
 from capsprep.pipeline.errors import run_cli
 from capsprep.pipeline.options import options, values
 from capsprep.pipeline.store import location
-from capsprep.train.config import PROFILES, ModelConfig, TablesConfig, TrainConfig
+from capsprep.train.config import PROFILES, ModelConfig, PretrainMapConfig, TablesConfig, TrainConfig
 from capsprep.train.models.registry import store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
@@ -110,6 +110,25 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
     members = load_set(path, model.future_steps)
     return dataclasses.replace(model, trajectory_set=str(path if location.is_remote(path) else path.resolve()),
                                epsilon=epsilon or 0.0, modes=len(members))
+
+
+@cli.command("pretrain-map")
+@click.option("--crops", type=location.folder_type(), required=True,
+              help="A crops store (`capsprep crops`), or the OUT that holds one.")
+@click.option("--run-dir", type=location.folder_type(), required=True,
+              help="Where best.pt (the predictor, its encoder pretrained) and metrics.jsonl go: a new folder, or an "
+                   "earlier pretrain-map's.")
+@options(PretrainMapConfig, "profile", "epochs", "lr", "batch_size", "mask_ratio", "val_crops", "max_crops", "seed")
+def pretrain_map_cmd(crops, run_dir, **given):
+    """Pretrain the map encoder on map crops alone (a masked reconstruction); then
+    `capstrain fit --init-from RUN_DIR --init-parts encoder` starts a run from it."""
+    from capsprep.train.engine.pretrain_map import pretrain_map
+
+    res = pretrain_map(crops, run_dir, PretrainMapConfig(**values(PretrainMapConfig, given)))
+    b = res["best"]
+    click.echo(f"pretrain-map: {res['train_crops']} crops ({res['val_crops']} held out), best epoch {b['epoch']}: "
+               f"held-out BCE {b['val_bce']:.4f} ({b['val_bce_vs_pixel_mean']:.2f}x the per-pixel mean's), "
+               f"{res['elapsed']:.0f} s -> {res['path']}")
 
 
 @cli.command("eval")

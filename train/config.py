@@ -227,3 +227,30 @@ def config_from_dict(d: dict) -> TrainConfig:
     d["train_maps"] = tuple(d.get("train_maps", ()))
     d["also_train"] = tuple(d.get("also_train", ()))
     return TrainConfig(**d)
+
+
+@dataclass(frozen=True)
+class PretrainMapConfig:
+    """`capstrain pretrain-map`: the map encoder learns the map from crops alone, no trajectory (issue 37). [ours]
+
+    A masked reconstruction: a share of each crop's patches is hidden, and the encoder's code must give back the
+    whole crop's map layers through a small decoder (BCE per pixel). The encoder is the profile's (its frame turns
+    the crops heading-up as the predictor does), so that `fit --init-from RUN --init-parts encoder` takes it.
+    """
+
+    profile: str = field(default="quick", metadata=doc(
+        "Whose model is pretrained: the profile's map encoder and its options (frame, z norm).",
+        choices=("paper", "quick", "cpu")))
+    epochs: int = field(default=2, metadata=doc("Passes over the crops.", min=1))
+    lr: float = field(default=1e-3, metadata=doc("Adam's learning rate.", min=0, min_open=True))
+    batch_size: int = field(default=64, metadata=doc("Crops per step.", min=2))
+    mask_ratio: float = field(default=0.5, metadata=doc(
+        "Share of each crop's patches hidden from the encoder (0: a plain autoencoder).", min=0, max=1, max_open=True))
+    patch_px: int = 8  # the hidden patches' side: 64 px crops in an 8 x 8 grid of patches
+    val_crops: int = field(default=512, metadata=doc(
+        "Crops held out (seeded) to score the reconstruction each epoch and pick the best.", min=1))
+    max_crops: int | None = field(default=None, metadata=doc("A seeded subset of the crops to train on.", min=1))
+    seed: int = field(default=0, metadata=doc("Seed of the weights, the held-out crops, the shuffles and masks."))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

@@ -56,6 +56,11 @@ def store_partial(out, kind: str, split: str) -> Path:
     return store(out, kind, split).with_name(f".{split}.zarr.partial")
 
 
+def crops(out) -> Path:
+    """`capsprep crops`: map crops with no trajectory (one store per OUT; its config in its attributes)."""
+    return at(out, "crops", "map_crops.zarr")
+
+
 def trajectory_set(out, epsilon: float) -> Path:
     return at(out, "trajectory_sets", f"epsilon_{epsilon:g}.pkl")
 

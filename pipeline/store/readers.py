@@ -76,11 +76,12 @@ def index_of(out, kind: str, split: str):
     return index
 
 
-def _open_complete(final, schema: str, split: str, redo: str) -> zarr.Group:
-    """A finished store of the schema's version whose arrays are the schema's, or one line saying what to run."""
+def _open_complete(final, schema: str, split: str, redo: str, make: str | None = None) -> zarr.Group:
+    """A finished store of the schema's version whose arrays are the schema's, or one line saying what to run
+    (`make`: the command that writes it, default the split's render or input representation)."""
     stage = "render" if schema == "render_store" else "raster"
     if not _exists(final):
-        raise CapsprepError(f"{final} is missing: run `capsprep {stage} --split {split}` first")
+        raise CapsprepError(f"{final} is missing: run `{make or f'capsprep {stage} --split {split}'}` first")
     try:
         grp = open_group(final)
         attrs = dict(grp.attrs)
@@ -142,6 +143,11 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
         raise CapsprepError(f"{index} does not belong to {final} (a run stopped while swapping them in): rerun "
                             f"`capsprep render --split {split}`, which pairs them again")
     return grp, table.to_pandas()
+
+
+def open_crops(final) -> zarr.Group:
+    """A finished map-crops store (`capsprep crops`), checked against its schema."""
+    return _open_complete(final, "crops_store", "", "rerun `capsprep crops --overwrite`", make="capsprep crops")
 
 
 def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:

@@ -63,12 +63,15 @@ def open_source(given: str | Path, parts: str, keep_standardisation: bool) -> So
     if keep_standardisation and (mean is None or scale is None):
         raise CapsprepError(f"--keep-standardisation: {path} does not record the statistics its states were "
                             f"standardised with (a run from before they were recorded): refit them (drop the flag)")
+    if ck.get("pretrain_map") and parts != "encoder":
+        raise CapsprepError(f"--init-from {path}: it is a pretrain-map run, whose map encoder alone was trained: "
+                            f"--init-parts encoder")
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     record = {"path": str(path.resolve()), "sha256": digest, "epoch": int(ck.get("epoch", -1)),
               "model": model.name, "layer_names": list(model.layer_names), "parts": parts,
               "standardisation": "kept" if keep_standardisation else "refit",
               "trained_on": ck.get("splits", {}), "store_ids": ck.get("store_ids", {}),
-              "source_init_from": ck.get("init_from")}
+              "source_init_from": ck.get("init_from"), "pretrain_map": ck.get("pretrain_map")}
     return Source(path, ck["model"], model, mean, scale, record)
 
 

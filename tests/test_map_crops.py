@@ -1,0 +1,184 @@
+"""Map crops with no trajectory (`capsprep crops`) and the map encoder pretrained on them (`capstrain
+pretrain-map`): the crops sit on lanes as a vehicle's chunks do, the store is reproducible and never replaced by
+surprise, and the pretrained encoder is what `fit --init-from --init-parts encoder` takes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from capsprep.pipeline.layers import AGENT
+from capsprep.train.config import PROFILES, PretrainMapConfig
+from capsprep.train.data.crops import open_crops
+from capsprep.train.engine import checkpoint
+from capsprep.train.engine.init_from import apply, keys_to_copy, open_source
+from capsprep.train.engine.pretrain_map import MapDecoder, as_seen, patch_mask, pretrain_map, reconstruct
+from capsprep.train.models.registry import get_model
+from tests import cli
+from tests.test_faults import one_line
+
+QUICK_MAP = PROFILES["quick"].model
+
+
+@pytest.fixture(scope="module")
+def crops_out(synth_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("crops") / "out"
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "400")
+    assert r.returncode == 0, r.stderr
+    assert "crops: 400 crops (" in r.stdout and "5 layers" in r.stdout
+    return out
+
+
+@pytest.fixture(scope="module")
+def pretrained(crops_out, tmp_path_factory):
+    """A pretraining of 32 steps: enough to beat the per-pixel mean (the slow tests read it)."""
+    run = tmp_path_factory.mktemp("pretrain") / "run"
+    cfg = PretrainMapConfig(epochs=2, batch_size=16, val_crops=64, max_crops=256)
+    return run, pretrain_map(crops_out, run, cfg, progress=False)
+
+
+@pytest.fixture(scope="module")
+def briefly_pretrained(crops_out, tmp_path_factory):
+    """A pretraining of 4 steps: a checkpoint of the form fit reads."""
+    run = tmp_path_factory.mktemp("pretrain") / "brief"
+    cfg = PretrainMapConfig(epochs=1, batch_size=16, val_crops=16, max_crops=64)
+    return run, pretrain_map(crops_out, run, cfg, progress=False)
+
+
+def test_crops_turned_heading_up_have_the_lane_running_ahead_and_the_car_upright(crops_out):
+    crops = open_crops(crops_out)
+    assert crops.layers.shape == (400, 5, 64, 64) and set(crops.maps) == {
+        "boston-seaport", "singapore-hollandvillage", "singapore-onenorth", "singapore-queenstown"}
+    model, centre = get_model(QUICK_MAP), torch.tensor(crops.centre_px)
+    r, c = (int(round(x)) for x in crops.centre_px)
+    lane, agent = crops.layer_names.index("lane"), crops.layer_names.index(AGENT)
+
+    def lane_ahead_and_aside(turn: float) -> tuple[float, float]:  # 7-10 m ahead, and 7-10 m to the right
+        up = as_seen(model, crops.layers, crops.yaw + np.float32(turn), centre).numpy()[:, lane]
+        return up[:, r - 30:r - 20, c - 2:c + 3].mean(), up[:, r - 2:r + 3, c + 20:c + 30].mean()
+
+    up = as_seen(model, crops.layers, crops.yaw, centre).numpy()
+    assert up[:, lane, r - 1:r + 2, c - 1:c + 2].mean() > 0.8  # on a lane: its centre line, moved up to 1 m
+    ahead, aside = lane_ahead_and_aside(0.0)
+    ahead_turned, aside_turned = lane_ahead_and_aside(np.pi / 2)  # as if the car drove across its lane
+    assert ahead > 0.75 and ahead > aside + 0.15  # the lane runs along the heading
+    assert ahead_turned < 0.4 < aside_turned  # and across it a quarter turn off
+    rows, cols = np.nonzero(up[:, agent].mean(0) > 0.5)
+    assert np.ptp(rows) > 1.8 * np.ptp(cols)  # a car's box, 4.6 m long and 1.9 m wide, heading up
+
+
+def test_same_seed_same_crops_another_seed_others_and_a_rerun_is_up_to_date(synth_root, crops_out, tmp_path):
+    other = tmp_path / "other"
+    assert cli.capsprep("crops", "--dataroot", synth_root, "--out", other, "--crops", "400").returncode == 0
+    a, b = (zarr.open_group(o / "crops" / "map_crops.zarr", mode="r") for o in (crops_out, other))
+    assert np.array_equal(a["layers"][:], b["layers"][:]) and np.array_equal(a["origin"][:], b["origin"][:])
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", other, "--crops", "400")
+    assert r.returncode == 0 and "up to date" in r.stdout
+    seeded = tmp_path / "seeded"
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", seeded, "--crops", "400", "--seed", "1")
+    assert r.returncode == 0
+    c = zarr.open_group(seeded / "crops" / "map_crops.zarr", mode="r")
+    assert not np.array_equal(a["origin"][:], c["origin"][:])
+
+
+def test_another_config_replaces_the_store_only_with_overwrite_and_never_a_folder_not_ours(synth_root, tmp_path):
+    out = tmp_path / "out"
+    assert cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "50").returncode == 0
+    store = out / "crops" / "map_crops.zarr"
+    before = zarr.open_group(store, mode="r").attrs["store_id"]
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "60")
+    assert r.returncode != 0 and "--overwrite" in one_line(r)
+    assert zarr.open_group(store, mode="r").attrs["store_id"] == before  # untouched
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "60", "--overwrite")
+    assert r.returncode == 0 and zarr.open_group(store, mode="r").attrs["n"] == 60
+    mine = tmp_path / "mine"
+    (mine / "crops" / "map_crops.zarr").mkdir(parents=True)
+    (mine / "crops" / "map_crops.zarr" / "notes.txt").write_text("a user's")
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", mine, "--crops", "50", "--overwrite")
+    assert r.returncode != 0 and "never replaced" in one_line(r)
+    assert (mine / "crops" / "map_crops.zarr" / "notes.txt").read_text() == "a user's"
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", tmp_path / "x", "--maps", "atlantis")
+    assert r.returncode != 0 and "unknown map 'atlantis'" in one_line(r)
+
+
+def test_patch_masks_hide_the_share_asked_for_in_whole_patches():
+    m = patch_mask(3, 64, 8, 0.5, torch.Generator().manual_seed(0))
+    assert m.shape == (3, 1, 64, 64) and torch.all(m.mean((1, 2, 3)) == 0.5)
+    assert torch.equal(m[:, :, ::8, ::8].repeat_interleave(8, 2).repeat_interleave(8, 3), m)
+    assert torch.all(patch_mask(2, 64, 8, 0.0, torch.Generator()) == 1)
+
+
+def test_the_reconstruction_reads_the_crop_and_trains_every_block_of_the_encoder(crops_out):
+    crops = open_crops(crops_out)
+    torch.manual_seed(0)
+    model, head = get_model(QUICK_MAP), MapDecoder(QUICK_MAP.hidden, 4)
+    x = as_seen(model, crops.layers[:16], crops.yaw[:16], torch.tensor(crops.centre_px))
+    mask = patch_mask(16, 64, 8, 0.5, torch.Generator().manual_seed(0))
+    model.train()
+    logits = reconstruct(model, head, x, mask, 4)
+    torch.nn.functional.binary_cross_entropy_with_logits(logits, x[:, :4]).backward()
+    for name, grads in model.encoder.grad_blocks().items():
+        assert grads and all(g is not None and g.abs().sum() > 0 for g in grads), name
+
+
+@pytest.mark.slow
+def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, crops_out):
+    run, _ = pretrained
+    ck, crops = checkpoint.load(run / "best.pt"), open_crops(crops_out)
+    model, head = get_model(QUICK_MAP), MapDecoder(QUICK_MAP.hidden, 4)
+    model.load_state_dict(ck["model"])
+    head.load_state_dict(ck["head"])
+    model.eval()
+    x = as_seen(model, crops.layers[:16], crops.yaw[:16], torch.tensor(crops.centre_px))
+    mask = torch.ones(16, 1, 64, 64)
+    with torch.no_grad():
+        moved = torch.sigmoid(reconstruct(model, head, x, mask, 4)) - torch.sigmoid(
+            reconstruct(model, head, torch.zeros_like(x), mask, 4))
+    assert moved.abs().mean() > 0.01
+
+
+@pytest.mark.slow
+def test_pretraining_beats_the_per_pixel_mean_and_gains_each_epoch(pretrained):
+    run, res = pretrained
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["epoch"] for x in lines] == [1, 2] and lines[1]["val_bce"] < lines[0]["val_bce"]
+    assert res["best"]["val_bce_vs_pixel_mean"] < 1.0  # the code tells the crop's map apart from the average crop's
+
+
+def test_a_pretraining_records_its_crops_and_its_best_epoch(briefly_pretrained, crops_out):
+    run, res = briefly_pretrained
+    ck = checkpoint.load(run / "best.pt")
+    assert ck["pretrain_map"]["store_id"] == open_crops(crops_out).store_id and ck["epoch"] == res["best"]["epoch"] == 1
+    assert json.loads((run / "pretrain.json").read_text())["store_id"] == ck["pretrain_map"]["store_id"]
+    assert "64 map crops of boston-seaport" in ck["splits"]["train"]
+
+
+def test_fit_init_from_a_pretraining_takes_its_encoder_alone_and_refuses_the_whole_model(briefly_pretrained):
+    run, _ = briefly_pretrained
+    ck = checkpoint.load(run / "best.pt")
+    torch.manual_seed(3)
+    model = get_model(QUICK_MAP)
+    init = {k: v.clone() for k, v in model.state_dict().items()}
+    source = open_source(run, "encoder", False)
+    apply(source, model, QUICK_MAP, False)
+    copied = set(keys_to_copy(model, "encoder", False))
+    assert copied and all(k.startswith("encoder.") for k in copied)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, ck["model"][k] if k in copied else init[k]), k
+    with pytest.raises(Exception, match="--init-parts encoder"):
+        open_source(run, "all", False)
+
+
+def test_pretrain_map_refuses_a_run_dir_of_another_kind_in_one_line(crops_out, tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "best.pt").write_text("a fit's")
+    r = cli.capstrain("pretrain-map", "--crops", crops_out, "--run-dir", tmp_path / "run")
+    assert r.returncode != 0 and "another kind" in one_line(r)
+    assert (tmp_path / "run" / "best.pt").read_text() == "a fit's"
+    r = cli.capstrain("pretrain-map", "--crops", tmp_path / "nothing", "--run-dir", tmp_path / "new")
+    assert r.returncode != 0 and "capsprep crops" in one_line(r)
+
