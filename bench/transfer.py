@@ -9,7 +9,10 @@ ablation's budget, `bench.ablate`'s runner), on the new places' val:
 
 - scratch: trained on the new places' share only;
 - fine-tuned: the same, from the pretrained run's weights (`--init-from`);
-- joint: the new places' share and the pretraining store at once (`--also-train`).
+- joint: the new places' share and the pretraining store at once (`--also-train`);
+- encoder from crops (`--crops N`, the map model only): the same as scratch, its map encoder first pretrained on
+  N map crops of every place's map, with no trajectory (`capsprep crops`, `capstrain pretrain-map`, one
+  pretraining per seed), then `--init-from` it with `--init-parts encoder`. Its states-only twin is scratch's.
 
 `--pretrain-out` pretrains on an OUT of one's own instead (the embedded data's, say) and the dataroot's locations
 are all new. A finished run is skipped, so a rerun resumes.
@@ -20,6 +23,8 @@ are all new. A finished run is skipped, so a rerun resumes.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -30,7 +35,7 @@ from bench.ablate import CHOSEN, flags, run_variant
 from bench.layers import SPLITS, capsprep
 
 FRACTIONS = (0.1, 0.25, 1.0)
-ROUTES = ("scratch", "fine-tuned", "joint")
+ROUTES = ("scratch", "fine-tuned", "joint", "encoder from crops")
 
 
 def locations(dataroot: Path, version: str) -> dict[str, str]:
@@ -70,8 +75,9 @@ def preprocess(root: Path, version: str, out: Path) -> Path:
     return out
 
 
-def jobs(pre_out: Path, runs: Path, seed: int) -> dict:
-    """(route, fraction, model) -> (run dir, fit flags), for one seed; the pretraining runs under (pretrain, 1, m)."""
+def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False) -> dict:
+    """(route, fraction, model) -> (run dir, fit flags), for one seed; the pretraining runs under (pretrain, 1, m).
+    With `crops`, the map model's route from the encoder pretrained on map crops (`crops_run`) too."""
     base = flags(CHOSEN)
     out = {}
     for model in ("map", "states"):
@@ -85,7 +91,29 @@ def jobs(pre_out: Path, runs: Path, seed: int) -> dict:
                                            (*m, *base, *share, "--init-from", str(pre)))
             out["joint", f, model] = (runs / f"joint-{model}-f{f}-s{seed}",
                                       (*m, *base, *share, "--also-train", f"{pre_out}:train"))
+            if crops and model == "map":
+                out["encoder from crops", f, model] = (runs / f"crops-{model}-f{f}-s{seed}", (
+                    *base, *share, "--init-from", str(crops_run(runs, seed)), "--init-parts", "encoder"))
     return out
+
+
+def crops_run(runs: Path, seed: int) -> Path:
+    return runs / f"pretrain-crops-s{seed}"
+
+
+def pretrain_on_crops(root: Path, version: str, out: Path, runs: Path, n: int, epochs: int, seed: int) -> None:
+    """The map encoder of `seed`, pretrained on `n` crops of every map of `root` (skipped once it has its best.pt;
+    the crops are the same for every seed)."""
+    run = crops_run(runs, seed)
+    if (run / "best.pt").is_file():
+        return
+    capsprep("crops", "--dataroot", str(root), "--version", version, "--out", str(out), "--crops", str(n))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run.parent.mkdir(parents=True, exist_ok=True)
+    with open(run.parent / f"{run.name}.log", "a") as f:
+        subprocess.run([str(Path(sys.executable).parent / "capstrain"), "pretrain-map", "--crops", str(out),
+                        "--run-dir", str(run), "--epochs", str(epochs), "--batch-size", "32", "--seed", str(seed)],
+                       stdout=f, stderr=subprocess.STDOUT, env=env, check=True)
 
 
 def table(results: dict, seeds: list[int]) -> str:
@@ -105,6 +133,8 @@ def table(results: dict, seeds: list[int]) -> str:
             if not n:
                 continue
             per = ", ".join(f"{results[s][mk]['ade'][5]:.2f}" for s in seeds if mk in results.get(s, {}))
+            if not any(sk in results.get(s, {}) for s in seeds):
+                sk = ("scratch", f, "states")  # a route for the map encoder alone: states only is scratch's
             gain = 1 - mean(mk, "fde", 5) / mean(sk, "fde", 5)
             vs = mean(mk, "ade", 5) / mean(("scratch", f, "map"), "ade", 5) - 1
             cv = next(results[s]["cv"][f] for s in seeds if f in results.get(s, {}).get("cv", {}))
@@ -128,8 +158,11 @@ def table(results: dict, seeds: list[int]) -> str:
 @click.option("--parallel", type=int, default=2, show_default=True)
 @click.option("--fractions", default=",".join(map(str, FRACTIONS)), show_default=True,
               help="The shares of the new places' train to run (the table shows whatever has finished).")
+@click.option("--crops", type=int, default=0, show_default=True,
+              help="Also the route from a map encoder pretrained on this many crops of every place's map (0: not).")
+@click.option("--crops-epochs", type=int, default=3, show_default=True)
 def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrain_out: Path | None, epochs: int,
-         milestones: str, seeds: str, parallel: int, fractions: str) -> None:
+         milestones: str, seeds: str, parallel: int, fractions: str, crops: int, crops_epochs: int) -> None:
     shares = {float(f) for f in fractions.split(",")}
     work.mkdir(parents=True, exist_ok=True)
     places = sorted(set(locations(dataroot, version).values()))
@@ -145,11 +178,15 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
     seed_list = [int(s) for s in seeds.split(",")]
     results: dict = {}
     for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
-        every = jobs(pre_out, work / "runs", seed)
+        every = jobs(pre_out, work / "runs", seed, crops=crops > 0)
         todo = {k: v for k, v in every.items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
-            for f in [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
-                      for k, (d, fl) in todo.items() if k[0] == "pretrain"]:
+            pre = [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
+                   for k, (d, fl) in todo.items() if k[0] == "pretrain"]
+            if crops:  # every place's map: the dataroot's own maps folder
+                pre.append(pool.submit(pretrain_on_crops, dataroot, version, work / "out-crops", work / "runs",
+                                       crops, crops_epochs, seed))
+            for f in pre:
                 f.result()
             for f in [pool.submit(run_variant, bin_dir, d, fl, budget, seed, new_out)
                       for k, (d, fl) in todo.items() if k[0] != "pretrain"]:
