@@ -12,7 +12,10 @@ ablation's budget, `bench.ablate`'s runner), on the new places' val:
 - joint: the new places' share and the pretraining store at once (`--also-train`);
 - encoder from crops (`--crops N`, the map model only): the same as scratch, its map encoder first pretrained on
   N map crops of every place's map, with no trajectory (`capsprep crops`, `capstrain pretrain-map`, one
-  pretraining per seed), then `--init-from` it with `--init-parts encoder`. Its states-only twin is scratch's.
+  pretraining per seed), then `--init-from` it with `--init-parts encoder`. Its states-only twin is scratch's;
+- fine-tuned, lr LR (`--finetune-lr LR`): fine-tuned at another learning rate, both models;
+- scratch, map dropout D (`--dropouts D,...`, the map model only): scratch with another map dropout than the
+  recipe's 0.5. Its states-only twin is scratch's.
 
 `--pretrain-out` pretrains on an OUT of one's own instead (the embedded data's, say) and the dataroot's locations
 are all new. A finished run is skipped, so a rerun resumes.
@@ -35,7 +38,7 @@ from bench.ablate import CHOSEN, flags, run_variant
 from bench.layers import SPLITS, capsprep
 
 FRACTIONS = (0.1, 0.25, 1.0)
-ROUTES = ("scratch", "fine-tuned", "joint", "encoder from crops")
+ROUTES = ("scratch", "fine-tuned", "joint", "encoder from crops")  # then the optional routes, as asked for
 
 
 def locations(dataroot: Path, version: str) -> dict[str, str]:
@@ -75,9 +78,11 @@ def preprocess(root: Path, version: str, out: Path) -> Path:
     return out
 
 
-def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False) -> dict:
+def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False, finetune_lr: str = "",
+         dropouts: tuple[str, ...] = ()) -> dict:
     """(route, fraction, model) -> (run dir, fit flags), for one seed; the pretraining runs under (pretrain, 1, m).
-    With `crops`, the map model's route from the encoder pretrained on map crops (`crops_run`) too."""
+    With `crops`, the map model's route from the encoder pretrained on map crops (`crops_run`) too; with
+    `finetune_lr`, fine-tuning at that lr; with `dropouts`, the map model from scratch at each map dropout."""
     base = flags(CHOSEN)
     out = {}
     for model in ("map", "states"):
@@ -94,6 +99,13 @@ def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False) -> dict:
             if crops and model == "map":
                 out["encoder from crops", f, model] = (runs / f"crops-{model}-f{f}-s{seed}", (
                     *base, *share, "--init-from", str(crops_run(runs, seed)), "--init-parts", "encoder"))
+            if finetune_lr:
+                out[f"fine-tuned, lr {finetune_lr}", f, model] = (
+                    runs / f"finetuned-lr{finetune_lr}-{model}-f{f}-s{seed}",
+                    (*m, *base, *share, "--init-from", str(pre), "--lr", finetune_lr))
+            for d in dropouts if model == "map" else ():
+                out[f"scratch, map dropout {d}", f, model] = (runs / f"scratch-dropout{d}-{model}-f{f}-s{seed}",
+                                                               (*base, *share, "--map-dropout", d))
     return out
 
 
@@ -126,8 +138,10 @@ def table(results: dict, seeds: list[int]) -> str:
     lines = ["| share of the new places' train | route | seeds | map ADE/FDE 1 s | map ADE/FDE 6 s | per seed map "
              "ADE@6s | states ADE/FDE 6 s | map gain FDE@6s | map ADE@6s vs scratch | CV ADE/FDE 6 s |",
              "|---|---|---|---|---|---|---|---|---|---|"]
+    routes = [*ROUTES, *dict.fromkeys(k[0] for r in results.values() for k in r
+                                       if isinstance(k, tuple) and k[0] not in ROUTES)]
     for f in FRACTIONS:
-        for route in ROUTES:
+        for route in routes:
             mk, sk = (route, f, "map"), (route, f, "states")
             n = sum(mk in results.get(s, {}) for s in seeds)
             if not n:
@@ -161,8 +175,11 @@ def table(results: dict, seeds: list[int]) -> str:
 @click.option("--crops", type=int, default=0, show_default=True,
               help="Also the route from a map encoder pretrained on this many crops of every place's map (0: not).")
 @click.option("--crops-epochs", type=int, default=3, show_default=True)
+@click.option("--finetune-lr", default="", help="Also fine-tune at this learning rate (e.g. 1e-4), both models.")
+@click.option("--dropouts", default="", help="Also the map model from scratch at these map dropouts (e.g. 0.25,0.75).")
 def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrain_out: Path | None, epochs: int,
-         milestones: str, seeds: str, parallel: int, fractions: str, crops: int, crops_epochs: int) -> None:
+         milestones: str, seeds: str, parallel: int, fractions: str, crops: int, crops_epochs: int, finetune_lr: str,
+         dropouts: str) -> None:
     shares = {float(f) for f in fractions.split(",")}
     work.mkdir(parents=True, exist_ok=True)
     places = sorted(set(locations(dataroot, version).values()))
@@ -178,7 +195,8 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
     seed_list = [int(s) for s in seeds.split(",")]
     results: dict = {}
     for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
-        every = jobs(pre_out, work / "runs", seed, crops=crops > 0)
+        every = jobs(pre_out, work / "runs", seed, crops=crops > 0, finetune_lr=finetune_lr,
+                     dropouts=tuple(d for d in dropouts.split(",") if d))
         todo = {k: v for k, v in every.items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
             pre = [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)

@@ -20,3 +20,23 @@ def test_a_group_dataroot_holds_only_its_places_scenes_and_the_devkit_reads_its_
     tokens = get_prediction_challenge_split("train", str(root))
     assert tokens and set(tokens) <= {t for s in scenes.values() for t in s}
     assert (root / "v1.0-trainval").resolve() == (synth_root / "v1.0-trainval").resolve()  # linked, not copied
+
+
+def test_each_route_has_its_flags_and_a_map_only_route_is_compared_with_scratchs_states_run(tmp_path):
+    from bench.transfer import crops_run, jobs, table
+
+    runs = tmp_path / "runs"
+    every = jobs(tmp_path / "pre", runs, 0, crops=True, finetune_lr="1e-4", dropouts=("0.75",))
+    _, crops = every["encoder from crops", 0.1, "map"]
+    assert crops[-4:] == ("--init-from", str(crops_run(runs, 0)), "--init-parts", "encoder")
+    assert ("encoder from crops", 0.1, "states") not in every and ("scratch, map dropout 0.75", 1.0, "states") not in every
+    assert every["fine-tuned, lr 1e-4", 0.25, "states"][1][-2:] == ("--lr", "1e-4")
+    assert every["scratch, map dropout 0.75", 0.25, "map"][1][-2:] == ("--map-dropout", "0.75")
+
+    def row(ade):
+        return {"ade": [ade] * 6, "fde": [2 * ade] * 6}
+
+    results = {0: {("scratch", 0.1, "map"): row(3.0), ("scratch", 0.1, "states"): row(3.2),
+                   ("scratch, map dropout 0.75", 0.1, "map"): row(2.9), "cv": {0.1: row(5.0)}}}
+    line, = [x for x in table(results, [0]).splitlines() if "dropout 0.75" in x]
+    assert "| 2.90/5.80 |" in line and "| 3.20/6.40 |" in line and "+9.4 %" in line and "-3.3 %" in line
