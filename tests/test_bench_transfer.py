@@ -29,7 +29,8 @@ def test_each_route_has_its_flags_and_a_map_only_route_is_compared_with_scratchs
     every = jobs(tmp_path / "pre", runs, 0, crops=True, finetune_lr="1e-4", dropouts=("0.75",))
     _, crops = every["encoder from crops", 0.1, "map"]
     assert crops[-4:] == ("--init-from", str(crops_run(runs, 0)), "--init-parts", "encoder")
-    assert ("encoder from crops", 0.1, "states") not in every and ("scratch, map dropout 0.75", 1.0, "states") not in every
+    assert ("encoder from crops", 0.1, "states") not in every  # the map encoder's routes: the map model only
+    assert ("scratch, map dropout 0.75", 1.0, "states") not in every
     assert every["fine-tuned, lr 1e-4", 0.25, "states"][1][-2:] == ("--lr", "1e-4")
     assert every["scratch, map dropout 0.75", 0.25, "map"][1][-2:] == ("--map-dropout", "0.75")
 
