@@ -155,6 +155,8 @@ def test_a_pretraining_records_its_crops_and_its_best_epoch(briefly_pretrained, 
     assert ck["pretrain_map"]["store_id"] == open_crops(crops_out).store_id and ck["epoch"] == res["best"]["epoch"] == 1
     assert json.loads((run / "pretrain.json").read_text())["store_id"] == ck["pretrain_map"]["store_id"]
     assert "64 map crops of boston-seaport" in ck["splits"]["train"]
+    r = cli.capstrain("summary", "--run-dir", run)
+    assert r.returncode == 0 and "map encoder pretrained on 64 map crops of boston-seaport" in r.stdout
 
 
 def test_fit_init_from_a_pretraining_takes_its_encoder_alone_and_refuses_the_whole_model(briefly_pretrained):

@@ -189,18 +189,24 @@ def summary(health, run_dir, out, split, **given):
     from capsprep.train.models.registry import get_model, parameter_counts
 
     if run_dir is not None:
-        from capsprep.train.engine.checkpoint import load, load_model
+        from capsprep.train.engine.checkpoint import model_of, read
         from capsprep.train.engine.init_from import describe
         from capsprep.train.engine.run_dir import synced
 
         with synced(run_dir, push=False) as rd:
-            model, cfg = load_model(rd.local / "best.pt")
-            ck = load(rd.local / "best.pt")
+            ck = read(rd.local / "best.pt")  # read once: the model and what its run records
+            model, cfg = model_of(ck, rd.local / "best.pt")
         model_cfg, splits = cfg.model, ck.get("splits", {})
         click.echo(describe(ck["init_from"]) if ck.get("init_from") else "initialised from nothing (its own init)")
-        click.echo(f"trained on {splits.get('train', cfg.train_split)}" + "".join(
-            f", + {x['spec']} ({x['samples']} samples, weight {x['weight']:g})" for x in splits.get("also_train", ()))
-            + f"; selected on {splits.get('val', cfg.val_split)}")
+        if ck.get("pretrain_map"):
+            pm = ck["pretrain_map"]
+            click.echo(f"map encoder pretrained on {splits.get('train')} (capstrain pretrain-map, epoch {ck['epoch']}: "
+                       f"held-out BCE {pm['val_bce']:.4f}, {pm['val_bce_vs_pixel_mean']:.2f}x the per-pixel mean's); "
+                       f"the rest at its init")
+        else:
+            click.echo(f"trained on {splits.get('train', cfg.train_split)}" + "".join(
+                f", + {x['spec']} ({x['samples']} samples, weight {x['weight']:g})"
+                for x in splits.get("also_train", ())) + f"; selected on {splits.get('val', cfg.val_split)}")
     else:
         torch.manual_seed(0)
         model_cfg = ModelConfig(**values(ModelConfig, given))

@@ -115,17 +115,20 @@ def check_trained_stores(trained: dict, today: dict, path: Path, allow: bool) ->
                             f"again since; retrain, or pass --allow-changed-stores to use it on them anyway")
 
 
-def load_model(path: Path, out=None, allow_changed_stores: bool = False, check=None):
-    """(model, config) of a checkpoint; with `out`, refused when the stores its run read were rendered again.
-    `check(model, config)` runs before that: what no flag can allow (a store of other layers) is said first."""
+def read(path: Path) -> dict:
+    """The checkpoint at `path`, or one line saying what to do when it is missing or damaged."""
     path = Path(path)
     if not path.is_file():
         raise CapsprepError(f"checkpoint {path} is missing: run `capstrain fit` first")
     try:
-        ck = load(path)
+        return load(path)
     except DamagedCheckpoint as e:
         raise DamagedCheckpoint(f"{e}: restore it from a copy, or train the run again (`capstrain fit "
                                            f"--resume` continues from a sound last.pt)") from None
+
+
+def model_of(ck: dict, path: Path):
+    """(model, config) of a read checkpoint: its config's model with its weights."""
     cfg = config_from_dict(ck["config"])
     model = get_model(cfg.model)
     try:
@@ -134,6 +137,14 @@ def load_model(path: Path, out=None, allow_changed_stores: bool = False, check=N
         msg = (f"{path} holds weights of another model than its config's {cfg.model.name!r} "
                f"(maps of {cfg.model.maps_of}): it was copied or edited; retrain with `capstrain fit`")
         raise CapsprepError(msg) from None
+    return model, cfg
+
+
+def load_model(path: Path, out=None, allow_changed_stores: bool = False, check=None):
+    """(model, config) of a checkpoint; with `out`, refused when the stores its run read were rendered again.
+    `check(model, config)` runs before that: what no flag can allow (a store of other layers) is said first."""
+    ck = read(path)
+    model, cfg = model_of(ck, path)
     if check is not None:
         check(model, cfg)
     if out is not None:
