@@ -13,6 +13,8 @@ ablation's budget, `bench.ablate`'s runner), on the new places' val:
 - encoder from crops (`--crops N`, the map model only): the same as scratch, its map encoder first pretrained on
   N map crops of every place's map, with no trajectory (`capsprep crops`, `capstrain pretrain-map`, one
   pretraining per seed), then `--init-from` it with `--init-parts encoder`. Its states-only twin is scratch's;
+- fine-tuned, encoder only (`--encoder-only`, the map model only): scratch, its map encoder from the pretrained
+  run's (`--init-parts encoder`): what the crops' encoder is measured against. Its states-only twin is scratch's;
 - fine-tuned, lr LR (`--finetune-lr LR`): fine-tuned at another learning rate, both models;
 - scratch, map dropout D (`--dropouts D,...`, the map model only): scratch with another map dropout than the
   recipe's 0.5. Its states-only twin is scratch's.
@@ -79,7 +81,7 @@ def preprocess(root: Path, version: str, out: Path) -> Path:
 
 
 def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False, finetune_lr: str = "",
-         dropouts: tuple[str, ...] = ()) -> dict:
+         dropouts: tuple[str, ...] = (), encoder_only: bool = False) -> dict:
     """(route, fraction, model) -> (run dir, fit flags), for one seed; the pretraining runs under (pretrain, 1, m).
     With `crops`, the map model's route from the encoder pretrained on map crops (`crops_run`) too; with
     `finetune_lr`, fine-tuning at that lr; with `dropouts`, the map model from scratch at each map dropout."""
@@ -99,6 +101,9 @@ def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False, finetune_lr:
             if crops and model == "map":
                 out["encoder from crops", f, model] = (runs / f"crops-{model}-f{f}-s{seed}", (
                     *base, *share, "--init-from", str(crops_run(runs, seed)), "--init-parts", "encoder"))
+            if encoder_only and model == "map":
+                out["fine-tuned, encoder only", f, model] = (runs / f"finetuned-encoder-{model}-f{f}-s{seed}", (
+                    *base, *share, "--init-from", str(pre), "--init-parts", "encoder"))
             if finetune_lr:
                 out[f"fine-tuned, lr {finetune_lr}", f, model] = (
                     runs / f"finetuned-lr{finetune_lr}-{model}-f{f}-s{seed}",
@@ -177,9 +182,10 @@ def table(results: dict, seeds: list[int]) -> str:
 @click.option("--crops-epochs", type=int, default=3, show_default=True)
 @click.option("--finetune-lr", default="", help="Also fine-tune at this learning rate (e.g. 1e-4), both models.")
 @click.option("--dropouts", default="", help="Also the map model from scratch at these map dropouts (e.g. 0.25,0.75).")
+@click.option("--encoder-only", is_flag=True, help="Also the map model with only its encoder from the pretrained run.")
 def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrain_out: Path | None, epochs: int,
          milestones: str, seeds: str, parallel: int, fractions: str, crops: int, crops_epochs: int, finetune_lr: str,
-         dropouts: str) -> None:
+         dropouts: str, encoder_only: bool) -> None:
     shares = {float(f) for f in fractions.split(",")}
     work.mkdir(parents=True, exist_ok=True)
     places = sorted(set(locations(dataroot, version).values()))
@@ -196,7 +202,7 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
     results: dict = {}
     for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
         every = jobs(pre_out, work / "runs", seed, crops=crops > 0, finetune_lr=finetune_lr,
-                     dropouts=tuple(d for d in dropouts.split(",") if d))
+                     dropouts=tuple(d for d in dropouts.split(",") if d), encoder_only=encoder_only)
         todo = {k: v for k, v in every.items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
             pre = [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)

@@ -26,12 +26,14 @@ def test_each_route_has_its_flags_and_a_map_only_route_is_compared_with_scratchs
     from bench.transfer import crops_run, jobs, table
 
     runs = tmp_path / "runs"
-    every = jobs(tmp_path / "pre", runs, 0, crops=True, finetune_lr="1e-4", dropouts=("0.75",))
+    every = jobs(tmp_path / "pre", runs, 0, crops=True, finetune_lr="1e-4", dropouts=("0.75",), encoder_only=True)
     _, crops = every["encoder from crops", 0.1, "map"]
     assert crops[-4:] == ("--init-from", str(crops_run(runs, 0)), "--init-parts", "encoder")
     assert ("encoder from crops", 0.1, "states") not in every  # the map encoder's routes: the map model only
     assert ("scratch, map dropout 0.75", 1.0, "states") not in every
     assert every["fine-tuned, lr 1e-4", 0.25, "states"][1][-2:] == ("--lr", "1e-4")
+    assert every["fine-tuned, encoder only", 0.1, "map"][1][-3:] == (str(runs / "pretrain-map-s0"), "--init-parts",
+                                                                   "encoder")
     assert every["scratch, map dropout 0.75", 0.25, "map"][1][-2:] == ("--map-dropout", "0.75")
 
     def row(ade):
