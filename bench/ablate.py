@@ -71,7 +71,8 @@ def slug(name: str) -> str:
 
 
 def run_variant(bin_dir: Path, run_dir: Path, fit_flags: tuple[str, ...], budget: tuple[str, ...], seed: int,
-                out: Path | None) -> dict | None:
+                out: Path | None, evaluate: bool = True) -> dict | None:
+    """Fit (resumed where it stopped), then evaluate unless `evaluate` is False: the run's results, or None."""
     results = run_dir / "results.json"
     if not results.exists():
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -84,6 +85,8 @@ def run_variant(bin_dir: Path, run_dir: Path, fit_flags: tuple[str, ...], budget
             rc = subprocess.call([str(bin_dir / "capstrain"), "fit", "--profile", "quick", "--run-dir", str(run_dir),
                                   "--seed", str(seed), *budget, *fit_flags, *resume],
                                  stdout=f, stderr=subprocess.STDOUT, env=env)
+            if rc == 0 and not evaluate:
+                return None
             if rc == 0:
                 rc = subprocess.call([str(bin_dir / "capstrain"), "eval", "--run-dir", str(run_dir)],
                                      stdout=f, stderr=subprocess.STDOUT, env=env)

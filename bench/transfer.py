@@ -205,7 +205,8 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
                      dropouts=tuple(d for d in dropouts.split(",") if d), encoder_only=encoder_only)
         todo = {k: v for k, v in every.items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
-            pre = [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out)
+            # the pretrained runs are only started from: never scored (a --pretrain-out may have no baselines)
+            pre = [pool.submit(run_variant, bin_dir, d, fl, budget, seed, pre_out, evaluate=False)
                    for k, (d, fl) in todo.items() if k[0] == "pretrain"]
             if crops:  # every place's map: the dataroot's own maps folder
                 pre.append(pool.submit(pretrain_on_crops, dataroot, version, work / "out-crops", work / "runs",
