@@ -17,7 +17,11 @@ ablation's budget, `bench.ablate`'s runner), on the new places' val:
   run's (`--init-parts encoder`): what the crops' encoder is measured against. Its states-only twin is scratch's;
 - fine-tuned, lr LR (`--finetune-lr LR`): fine-tuned at another learning rate, both models;
 - scratch, map dropout D (`--dropouts D,...`, the map model only): scratch with another map dropout than the
-  recipe's 0.5. Its states-only twin is scratch's.
+  recipe's 0.5. Its states-only twin is scratch's;
+- fine-tuned, kept standardisation (`--keep-standardisation`): fine-tuned with the pretrained run's statistics
+  instead of the new share's, both models;
+- fine-tuned, z floor F (`--z-floor F`, the map model only): pretrained and fine-tuned with `--z-floor F`. Its
+  states-only twin is fine-tuned's.
 
 `--pretrain-out` pretrains on an OUT of one's own instead (the embedded data's, say) and the dataroot's locations
 are all new. A finished run is skipped, so a rerun resumes.
@@ -81,7 +85,8 @@ def preprocess(root: Path, version: str, out: Path) -> Path:
 
 
 def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False, finetune_lr: str = "",
-         dropouts: tuple[str, ...] = (), encoder_only: bool = False) -> dict:
+         dropouts: tuple[str, ...] = (), encoder_only: bool = False, keep_standardisation: bool = False,
+         z_floor: str = "") -> dict:
     """(route, fraction, model) -> (run dir, fit flags), for one seed; the pretraining runs under (pretrain, 1, m).
     With `crops`, the map model's route from the encoder pretrained on map crops (`crops_run`) too; with
     `finetune_lr`, fine-tuning at that lr; with `dropouts`, the map model from scratch at each map dropout."""
@@ -91,6 +96,10 @@ def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False, finetune_lr:
         m = ("--model", "states") if model == "states" else ()
         pre = runs / f"pretrain-{model}-s{seed}"
         out["pretrain", 1.0, model] = (pre, (*m, *base))
+        floor = ("--z-floor", z_floor)
+        pre_floor = runs / f"pretrain-zfloor{z_floor}-{model}-s{seed}"
+        if z_floor and model == "map":
+            out["pretrain", 1.0, f"{model}, z floor"] = (pre_floor, (*base, *floor))
         for f in FRACTIONS:
             share = ("--train-fraction", str(f))
             out["scratch", f, model] = (runs / f"scratch-{model}-f{f}-s{seed}", (*m, *base, *share))
@@ -108,6 +117,14 @@ def jobs(pre_out: Path, runs: Path, seed: int, crops: bool = False, finetune_lr:
                 out[f"fine-tuned, lr {finetune_lr}", f, model] = (
                     runs / f"finetuned-lr{finetune_lr}-{model}-f{f}-s{seed}",
                     (*m, *base, *share, "--init-from", str(pre), "--lr", finetune_lr))
+            if keep_standardisation:
+                out["fine-tuned, kept standardisation", f, model] = (
+                    runs / f"finetuned-kept-{model}-f{f}-s{seed}",
+                    (*m, *base, *share, "--init-from", str(pre), "--keep-standardisation"))
+            if z_floor and model == "map":
+                out[f"fine-tuned, z floor {z_floor}", f, model] = (
+                    runs / f"finetuned-zfloor{z_floor}-{model}-f{f}-s{seed}",
+                    (*base, *share, *floor, "--init-from", str(pre_floor)))
             for d in dropouts if model == "map" else ():
                 out[f"scratch, map dropout {d}", f, model] = (runs / f"scratch-dropout{d}-{model}-f{f}-s{seed}",
                                                                (*base, *share, "--map-dropout", d))
@@ -133,6 +150,12 @@ def pretrain_on_crops(root: Path, version: str, out: Path, runs: Path, n: int, e
                        stdout=f, stderr=subprocess.STDOUT, env=env, check=True)
 
 
+def twin(route: str) -> str:
+    """The route whose states-only run a map-only route is compared with: what it changes in the map model alone
+    (its z's floor) leaves fine-tuning's states run as it is; the rest start the map model as scratch does."""
+    return "fine-tuned" if route.startswith("fine-tuned, z floor") else "scratch"
+
+
 def table(results: dict, seeds: list[int]) -> str:
     """One line per route and share: the map model and states only at 1 s and 6 s (mean over seeds), the map's
     gain, and each route's ADE@6s against scratch's at the same share."""
@@ -152,8 +175,8 @@ def table(results: dict, seeds: list[int]) -> str:
             if not n:
                 continue
             per = ", ".join(f"{results[s][mk]['ade'][5]:.2f}" for s in seeds if mk in results.get(s, {}))
-            if not any(sk in results.get(s, {}) for s in seeds):
-                sk = ("scratch", f, "states")  # a route for the map encoder alone: states only is scratch's
+            if not any(sk in results.get(s, {}) for s in seeds):  # a route of the map model's alone
+                sk = (twin(route), f, "states")
             gain = 1 - mean(mk, "fde", 5) / mean(sk, "fde", 5)
             vs = mean(mk, "ade", 5) / mean(("scratch", f, "map"), "ade", 5) - 1
             cv = next(results[s]["cv"][f] for s in seeds if f in results.get(s, {}).get("cv", {}))
@@ -183,9 +206,11 @@ def table(results: dict, seeds: list[int]) -> str:
 @click.option("--finetune-lr", default="", help="Also fine-tune at this learning rate (e.g. 1e-4), both models.")
 @click.option("--dropouts", default="", help="Also the map model from scratch at these map dropouts (e.g. 0.25,0.75).")
 @click.option("--encoder-only", is_flag=True, help="Also the map model with only its encoder from the pretrained run.")
+@click.option("--keep-standardisation", is_flag=True, help="Also fine-tune with the pretrained run's statistics.")
+@click.option("--z-floor", default="", help="Also pretrain and fine-tune the map model at this --z-floor (e.g. 0.01).")
 def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrain_out: Path | None, epochs: int,
          milestones: str, seeds: str, parallel: int, fractions: str, crops: int, crops_epochs: int, finetune_lr: str,
-         dropouts: str, encoder_only: bool) -> None:
+         dropouts: str, encoder_only: bool, keep_standardisation: bool, z_floor: str) -> None:
     shares = {float(f) for f in fractions.split(",")}
     work.mkdir(parents=True, exist_ok=True)
     places = sorted(set(locations(dataroot, version).values()))
@@ -202,7 +227,8 @@ def main(dataroot: Path, version: str, work: Path, pretrain_places: str, pretrai
     results: dict = {}
     for seed in seed_list:  # the pretraining runs first: the fine-tuned ones start from them
         every = jobs(pre_out, work / "runs", seed, crops=crops > 0, finetune_lr=finetune_lr,
-                     dropouts=tuple(d for d in dropouts.split(",") if d), encoder_only=encoder_only)
+                     dropouts=tuple(d for d in dropouts.split(",") if d), encoder_only=encoder_only,
+                     keep_standardisation=keep_standardisation, z_floor=z_floor)
         todo = {k: v for k, v in every.items() if k[0] == "pretrain" or k[1] in shares}
         with ThreadPoolExecutor(parallel) as pool:
             # the pretrained runs are only started from: never scored (a --pretrain-out may have no baselines)
