@@ -105,6 +105,17 @@ def test_another_config_replaces_the_store_only_with_overwrite_and_never_a_folde
     assert r.returncode != 0 and "unknown map 'atlantis'" in one_line(r)
 
 
+def test_iou_is_per_layer_and_says_nothing_of_a_layer_no_crop_holds():
+    from capsprep.train.engine.pretrain_map import iou
+
+    target = torch.zeros(2, 2, 4, 4)
+    target[:, 0, :2] = 1.0  # layer 0: the top half; layer 1: empty everywhere
+    logits = torch.full((2, 2, 4, 4), -1.0)
+    logits[:, 0, :1] = 1.0  # a quarter predicted, inside the half
+    logits[:, 1, 0, 0] = 1.0
+    assert iou(logits, target) == [0.5, None]
+
+
 def test_patch_masks_hide_the_share_asked_for_in_whole_patches():
     m = patch_mask(3, 64, 8, 0.5, torch.Generator().manual_seed(0))
     assert m.shape == (3, 1, 64, 64) and torch.all(m.mean((1, 2, 3)) == 0.5)

@@ -74,12 +74,13 @@ def reconstruct(model, head: nn.Module, x: torch.Tensor, mask: torch.Tensor, age
     return head(model._normalise(model.encoder(seen)))
 
 
-def iou(logits: torch.Tensor, target: torch.Tensor) -> list[float]:
-    """Each layer's intersection over union at p = 0.5 (1 where a layer is empty in both)."""
+def iou(logits: torch.Tensor, target: torch.Tensor) -> list[float | None]:
+    """Each layer's intersection over union at p = 0.5; None for a layer no crop holds (a map without walkways)."""
     pred, true = logits > 0, target > 0.5
     inter = (pred & true).sum((0, 2, 3)).float()
     union = (pred | true).sum((0, 2, 3)).float()
-    return [round(float(i / u), 4) if u else 1.0 for i, u in zip(inter, union)]
+    held = true.sum((0, 2, 3))
+    return [round(float(i / u), 4) if h else None for i, u, h in zip(inter, union, held)]
 
 
 def _check_run_dir(run_dir: Path) -> None:
@@ -165,7 +166,8 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
             checkpoint.save(run_dir / "best.pt", ck)
         if progress:
             print(f"pretrain-map epoch {epoch}: held-out BCE {val_bce:.4f} ({val_bce / prior_bce:.2f}x the per-pixel "
-                  f"mean's), IoU " + ", ".join(f"{k} {v:.2f}" for k, v in line["val_iou"].items()), flush=True)
+                  f"mean's), IoU " + ", ".join(f"{k} {'(empty)' if v is None else f'{v:.2f}'}"
+                                        for k, v in line["val_iou"].items()), flush=True)
     return {"best": best, "history": history, "prior_bce": prior_bce, "train_crops": len(train_rows),
             "val_crops": len(val_rows), "path": run_dir / "best.pt", "elapsed": time.perf_counter() - t0}
 
