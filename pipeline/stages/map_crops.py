@@ -121,7 +121,7 @@ def run_crops(dataroot, out, cfg: CropsConfig, rcfg: RenderConfig, overwrite: bo
     pools, left_out = [], {}
     for name in names:
         poses = lane_poses(door.open_map(Path(dataroot), name), cfg.lane_step_m)
-        kept = usable(poses, render._map(name).inside_extent)
+        kept = usable(poses, render.loaded_map(name).inside_extent)
         pools.append(kept)
         left_out[name] = len(poses) - len(kept)
     if not sum(len(p) for p in pools):
@@ -147,7 +147,7 @@ def run_crops(dataroot, out, cfg: CropsConfig, rcfg: RenderConfig, overwrite: bo
                 hi = min(n, lo + CHUNK)
                 block = np.zeros((hi - lo, nl, p, p), np.uint8)
                 for k in range(lo, hi):
-                    m = render._map(names[which[k]])
+                    m = render.loaded_map(names[which[k]])
                     drawn = render.render_sample(m, poses[k:k + 1, :2], poses[k:k + 1, 2], size_wlh, rcfg)
                     block[k - lo] = drawn[0, keep]
                 layers[lo:hi] = block

@@ -68,7 +68,8 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
         print(f" {time.perf_counter() - t0:.1f} s", flush=True)
 
 
-def _map(name: str):
+def loaded_map(name: str):
+    """A map `load_maps` loaded in this process (its MapRaster or MapIndex)."""
     return _MAPS[name][1]
 
 
@@ -122,7 +123,7 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
     issue = np.zeros(n, np.int8)
     names, keep = drawn_names(cfg), stored(cfg)
     for k in range(n):
-        mi = _map(data["map_name"][k])
+        mi = loaded_map(data["map_name"][k])
         xy, yaw = data["past_xy"][k], data["past_yaw"][k]
         full = render_sample(mi, xy, yaw, data["size_wlh"][k], cfg)
         layers[k] = full[:, keep]
@@ -245,7 +246,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
 
 def dropped_polygons(names: list[str]) -> dict[str, dict[str, list]]:
     """map -> layer -> [count, area m^2] of the invalid polygons each loaded map left out (none: not listed)."""
-    return {name: dict(_map(name).dropped) for name in names if _map(name).dropped}
+    return {name: dict(loaded_map(name).dropped) for name in names if loaded_map(name).dropped}
 
 
 def _store_attrs(cfg: RenderConfig, split: str, n: int, df_meta: dict, inputs_hash: str) -> dict:
