@@ -184,6 +184,8 @@ def test_fit_init_from_a_pretraining_takes_its_encoder_alone_and_refuses_the_who
         assert torch.equal(v, ck["model"][k] if k in copied else init[k]), k
     with pytest.raises(Exception, match="--init-parts encoder"):
         open_source(run, "all", False)
+    with pytest.raises(Exception, match="without --keep-standardisation"):  # it holds the init's mean 0, std 1
+        open_source(run, "encoder", True)
 
 
 def test_pretrain_map_refuses_a_run_dir_of_another_kind_in_one_line(crops_out, tmp_path):

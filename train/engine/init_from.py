@@ -57,15 +57,16 @@ def open_source(given: str | Path, parts: str, keep_standardisation: bool) -> So
     path = checkpoint_path(given)
     ck = checkpoint.load(path)
     model = config_from_dict(ck["config"]).model
+    if ck.get("pretrain_map") and (parts != "encoder" or keep_standardisation):
+        # its statistics buffers are the init's (mean 0, std 1): it never saw a state, so there is none to keep
+        raise CapsprepError(f"--init-from {path}: it is a pretrain-map run, whose map encoder alone was trained on "
+                            f"no states: --init-parts encoder, without --keep-standardisation")
     std = ck.get("standardisation") or {}
     mean = np.asarray(std["mean"], np.float32) if "mean" in std else _buffer(ck["model"], "state_mean")
     scale = np.asarray(std["std"], np.float32) if "std" in std else _buffer(ck["model"], "state_std")
     if keep_standardisation and (mean is None or scale is None):
         raise CapsprepError(f"--keep-standardisation: {path} does not record the statistics its states were "
                             f"standardised with (a run from before they were recorded): refit them (drop the flag)")
-    if ck.get("pretrain_map") and parts != "encoder":
-        raise CapsprepError(f"--init-from {path}: it is a pretrain-map run, whose map encoder alone was trained: "
-                            f"--init-parts encoder")
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     record = {"path": str(path.resolve()), "sha256": digest, "epoch": int(ck.get("epoch", -1)),
               "model": model.name, "layer_names": list(model.layer_names), "parts": parts,
