@@ -27,7 +27,8 @@ def test_bench_scale_at_two_small_sizes_writes_the_table_the_slopes_and_the_plan
     for stage in ("tracks", "states", "render", "render w1", "render w2", "verify", "baselines"):
         assert f"| 3 | {stage} |" in text and f"| 6 | {stage} |" in text
     slopes = [line for line in text.splitlines() if line.startswith("| tracks | train | ")]
-    # a number, not a placeholder (0.00 is one: at 3 and 6 scenes tracks is all the devkit's fixed load)
-    assert len(slopes) == 1 and float(slopes[0].split("|")[3]) >= 0
+    # a number, not a placeholder: at 3 and 6 scenes tracks is all the devkit's fixed load, so its slope is noise
+    # about 0 (0.00 and -0.01 seen on CI)
+    assert len(slopes) == 1 and math.isfinite(float(slopes[0].split("|")[3]))
     assert "| 6 | " in text.split("plan's own time")[1]
     assert "identical to the uninterrupted one: True" in text
