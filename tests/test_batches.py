@@ -96,23 +96,15 @@ def test_the_readme_uses_only_the_public_api_and_every_public_name_is_documented
         assert name == "__version__" or getattr(capsprep, name).__doc__, f"capsprep.{name} has no docstring"
 
 
-def test_store_dataset_deals_every_sample_once_over_ranks_and_dataloader_workers(stores):
+def test_batches_is_a_dataloader_of_store_dataset(stores):
     from torch.utils.data import DataLoader
 
-    want = sorted(load_split(stores, "val").rows.tolist())
-    seen = []
-    for rank in range(2):
-        ds = StoreDataset(stores, "val", fields=("target",), seed=3, ranks=(rank, 2))
-        ds.set_epoch(1)
-        for b in DataLoader(ds, batch_size=16, num_workers=2, collate_fn=StoreDataset.collate):
-            assert b.layers is None and b.target.shape[1:] == (12, 2)
-            seen += b.rows.tolist()
-    assert sorted(seen) == want  # exactly once over 2 ranks x 2 workers
     a = [b.rows for b in batches(stores, "val", fields=("target",), seed=3, epoch=1)]
     ds = StoreDataset(stores, "val", fields=("target",), seed=3)
     ds.set_epoch(1)
     b = [x.rows for x in DataLoader(ds, batch_size=32, collate_fn=StoreDataset.collate)]
-    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))  # batches() is that DataLoader
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert sorted(torch.cat(a).tolist()) == load_split(stores, "val").rows.tolist()  # one process: each once
 
 
 def test_a_shuffled_sample_owns_its_pixels_so_memory_is_the_buffer_not_the_split(stores):

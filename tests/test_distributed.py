@@ -68,7 +68,12 @@ def _deal(rank: int, world: int, out: str, path: str) -> None:
     teardown()
 
 
-def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stores):
+def _padded_once(rows: np.ndarray, want: np.ndarray, world: int) -> None:
+    """Every sample of `want` at least once; the padding (DistributedSampler's) repeats fewer than `world`."""
+    assert np.array_equal(np.unique(rows), want) and len(rows) - len(want) < world
+
+
+def test_every_rank_gets_the_same_samples_and_together_every_sample(stores):
     # The deal is a pure function of (rank, world size, DataLoader worker, epoch): each rank's stream
     # is built here as its process builds it (the gloo version below runs the two processes).
     data = load_split(stores, "val")
@@ -79,25 +84,27 @@ def test_every_sample_is_seen_exactly_once_per_epoch_over_ranks_and_workers(stor
             stream = ShardStream(data, seed=5, buffer=64, ranks=(rank, 2))
             stream.set_epoch(epoch)
             seen.append([int(r) for b, *_ in loader(stream, 16, workers=2) for r in b])
-        assert not set(seen[0]) & set(seen[1]) and seen[0] and seen[1]  # the ranks share no sample
+            assert len(seen[-1]) == len(stream) == -(-len(data.rows) // 2)
         epochs.append(np.concatenate(seen))
     for rows in epochs:
-        assert len(rows) == len(data.rows) and np.array_equal(np.sort(rows), data.rows)
+        _padded_once(rows, data.rows, 2)
     assert not np.array_equal(epochs[0], epochs[1])  # a new deal (and shuffle) each epoch
 
 
-def test_a_rank_dealt_no_shard_predicts_nothing_and_its_share_still_concatenates(stores):
+def test_ranks_share_a_single_shard_and_their_gathered_predictions_are_one_processs(stores):
     from capsprep.train.engine.inference import predict, predict_modes
 
     data = load_split(stores, "val")
-    one = data.rows[data.rows < data.shard_samples]  # the first shard only: 2 ranks, one of them idle
+    one = data.rows[data.rows < data.shard_samples][:-1]  # the first shard only, an odd number of rows
     model = _model(data, ShardStream(data, shuffle=False, rows=one)).eval()
     parts = [predict(model, ShardStream(data, shuffle=False, buffer=0, rows=one, ranks=(r, 2)), 16) for r in (0, 1)]
-    assert len(parts[0][0]) == len(one) and len(parts[1][0]) == 0
-    assert parts[1][1].shape == (0, 12, 2)
+    assert len(parts[0][0]) == len(parts[1][0]) == -(-len(one) // 2)  # each reads its part of the shard
     rows, pred = (np.concatenate(x) for x in zip(*parts))  # what gather does with the ranks' shares
-    assert np.array_equal(rows, one) and pred.shape == (len(one), 12, 2)
-    *_, best = predict_modes(model, ShardStream(data, shuffle=False, rows=one, ranks=(1, 2)), 16, min_ade=True)
+    rows, first = np.unique(rows, return_index=True)  # what validation does with the padding
+    alone = predict(model, ShardStream(data, shuffle=False, buffer=0, rows=one), 16)
+    assert np.array_equal(rows, one) and np.allclose(pred[first], alone[1], atol=1e-5)
+    none = ShardStream(data, shuffle=False, rows=one[:1], ranks=(1, 2), drop_last=True)  # 1 row over 2: dropped
+    *_, best = predict_modes(model, none, 16, min_ade=True)
     assert best.shape == (0,)
 
 
@@ -129,7 +136,7 @@ def test_the_same_deal_gathered_over_two_gloo_processes(stores, tmp_path):
     rows = np.load(path)
     want = load_split(stores, "val").rows
     for epoch_rows in rows:
-        assert len(epoch_rows) == len(want) and np.array_equal(np.sort(epoch_rows), want)
+        _padded_once(epoch_rows, want, 2)
     assert not np.array_equal(rows[0], rows[1])  # a new deal (and shuffle) each epoch
 
 
@@ -154,16 +161,15 @@ def _one_step(rank: int, world: int, out: str, path: str) -> None:
     data, stream, items = _batch(Path(out))
     model = _model(data, stream)
     opt = torch.optim.SGD(model.parameters(), lr=0.1)  # see below
-    step, join = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, CFG), w)
+    step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, CFG), w)
     n = local_batch(len(items), w)
     _, x, s, y = collate(items[w.rank * n:(w.rank + 1) * n])  # this rank's half of the global batch
     model.train()
-    with join():
-        loss = step(x.float() / 255.0, s, y)
-        opt.zero_grad()
-        loss.backward()
-        grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
-        opt.step()
+    loss = step(x.float() / 255.0, s, y)
+    opt.zero_grad()
+    loss.backward()
+    grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+    opt.step()
     if w.main:
         torch.save({"weights": model.state_dict(), "grads": grads}, path)
     teardown()
@@ -178,7 +184,7 @@ def test_one_step_on_two_processes_equals_one_step_on_one(stores, tmp_path):
     # SGD: a step is lr x the gradient, so equal gradients mean equal weights. (Adam's first step is
     # lr x g / |g|: a component with g ~ 1e-8 turns a rounding difference into a different step.)
     opt = torch.optim.SGD(model.parameters(), lr=0.1)
-    step, _ = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, CFG), World())
+    step = wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, CFG), World())
     _, x, s, y = collate(items)
     model.train()
     before = {k: v.clone() for k, v in model.state_dict().items()}

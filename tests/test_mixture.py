@@ -1,5 +1,5 @@
 """Several stores in one run (`fit --also-train`): each store's samples an epoch as its weight says, every one
-exactly once over ranks x workers at weight 1, tagged with its store, and the run's records name its sources."""
+exactly once at weight 1 (over ranks, each rank as many), tagged with its store, and the run's records name its sources."""
 
 from __future__ import annotations
 
@@ -45,18 +45,23 @@ def _mixture(stores, rank: int = 0, world: int = 1, weights=(1.0,)) -> Mixture:
     return Mixture(streams, [1.0, *weights], [len(own.index), len(other.index)], ["run", "other"])
 
 
-def test_every_sample_of_every_store_is_seen_once_an_epoch_over_2_ranks_x_2_workers(stores):
+def test_every_sample_of_every_store_is_seen_an_epoch_and_every_rank_gets_as_many(stores):
     own, other = load_split(stores, "train"), load_split(stores, "train_val")
     for epoch in (0, 1):
         seen: Counter = Counter()
         for rank in (0, 1):
             m = _mixture(stores, rank, world=2)
             m.set_epoch(epoch)
-            ids = [int(i) for rows, *_ in loader(m, 16, workers=2) for i in rows]
-            seen.update(ids)
+            batches = loader(m, 16, workers=2)
+            ids = [[int(i) for i in rows] for rows, *_ in batches]
+            assert len(ids) == len(batches) and sum(map(len, ids)) == len(m)  # each rank the same
+            seen.update(i for b in ids for i in b)
         offset = len(own.index)
         want = Counter([*own.rows.tolist(), *(offset + other.rows).tolist()])
-        assert seen == want and max(seen.values()) == 1
+        assert set(seen) == set(want) and seen.total() - want.total() < 2  # DistributedSampler's padding
+        one = _mixture(stores)  # one process: exactly once
+        one.set_epoch(epoch)
+        assert Counter(int(i) for rows, *_ in loader(one, 16, workers=2) for i in rows) == want
         ids = np.array(sorted(seen))
         assert (m.source_of(ids) == (ids >= offset)).all()  # the store of each row, from its id
 

@@ -13,7 +13,7 @@ from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERS
 from capsprep.pipeline.errors import run_cli
 from capsprep.pipeline.options import options, values
 from capsprep.pipeline.store import location
-from capsprep.train.config import PROFILES, ModelConfig, PretrainMapConfig, TablesConfig, TrainConfig
+from capsprep.train.config import PROFILES, ModelConfig, PretrainMapConfig, RuntimeConfig, TablesConfig, TrainConfig
 from capsprep.train.models.registry import store_of, uses_trajectory_set
 
 out_option = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
@@ -56,6 +56,7 @@ def cli() -> None:
          "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", override=True)
 @options(TrainConfig, "seed")
 @options(TrainConfig, "init_from", "init_parts", "keep_standardisation", "also_train", override=True)
+@options(RuntimeConfig, "device", "precision")
 @click.option("--resume", is_flag=True, help="Continue the run in --run-dir exactly where it stopped.")
 @allow_changed_option
 def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **given):
@@ -84,12 +85,13 @@ def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **g
 
         changes["init_from"] = str(checkpoint_path(changes["init_from"]).resolve())
     cfg = dataclasses.replace(cfg, model=model, **changes)
-    world = from_env()
+    runtime = RuntimeConfig(**values(RuntimeConfig, given))
+    world = from_env(runtime.device)  # an unusable --device is refused here, before the run dir is touched
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock (on a bucket,
     # of its mirror: two hosts' fits into one URL are not kept apart, docs/object-storage.md).
     with synced(run_dir) as rd, output_lock(rd.local, "fit") if world.main else contextlib.nullcontext():
         res = run_fit(out, rd.local, cfg, resume=resume, allow_changed_stores=allow_changed_stores,
-                      after_epoch=rd.push)
+                      after_epoch=rd.push, runtime=runtime)
     if world.main:
         click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
 
@@ -119,12 +121,14 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
               help="Where best.pt (the predictor, its encoder pretrained) and metrics.jsonl go: a new folder, or an "
                    "earlier pretrain-map's.")
 @options(PretrainMapConfig, "profile", "epochs", "lr", "batch_size", "mask_ratio", "val_crops", "max_crops", "seed")
+@options(RuntimeConfig, "device", "precision")
 def pretrain_map_cmd(crops, run_dir, **given):
     """Pretrain the map encoder on map crops alone (a masked reconstruction); then
     `capstrain fit --init-from RUN_DIR --init-parts encoder` starts a run from it."""
     from capsprep.train.engine.pretrain_map import pretrain_map
 
-    res = pretrain_map(crops, run_dir, PretrainMapConfig(**values(PretrainMapConfig, given)))
+    res = pretrain_map(crops, run_dir, PretrainMapConfig(**values(PretrainMapConfig, given)),
+                       runtime=RuntimeConfig(**values(RuntimeConfig, given)))
     b = res["best"]
     click.echo(f"pretrain-map: {res['train_crops']} crops ({res['val_crops']} held out), best epoch {b['epoch']}: "
                f"held-out BCE {b['val_bce']:.4f} ({b['val_bce_vs_pixel_mean']:.2f}x the per-pixel mean's), "
@@ -139,7 +143,8 @@ def pretrain_map_cmd(crops, run_dir, **given):
 @click.option("--compare", "compare", multiple=True, type=location.click_type(),
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
 @allow_changed_option
-def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
+@options(RuntimeConfig, "device")
+def eval_cmd(out, run_dir, split, compare, allow_changed_stores, device):
     """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
     from capsprep.train.engine.run_dir import synced
     from capsprep.train.eval.report import evaluate
@@ -147,7 +152,7 @@ def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
     with contextlib.ExitStack() as stack:
         rd = stack.enter_context(synced(run_dir))
         others = [stack.enter_context(synced(c, push=False)).local for c in compare]
-        res = evaluate(out, rd.local, split, compare=others, allow_changed_stores=allow_changed_stores)
+        res = evaluate(out, rd.local, split, compare=others, allow_changed_stores=allow_changed_stores, device=device)
     click.echo(res["table"])
     click.echo(f"wrote {run_dir}/results.json, results.md, ade_fde.png, trajectories.png")
 
@@ -158,13 +163,14 @@ def eval_cmd(out, run_dir, split, compare, allow_changed_stores):
 @click.option("--split", type=click.Choice(SPLITS), default=None,
               help="Split to predict (default: the version's test split).")
 @allow_changed_option
-def predict_cmd(out, run_dir, split, allow_changed_stores):
+@options(RuntimeConfig, "device")
+def predict_cmd(out, run_dir, split, allow_changed_stores, device):
     """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
     from capsprep.train.engine.run_dir import synced
     from capsprep.train.eval.submission import run_predict
 
     with synced(run_dir) as rd:
-        res = run_predict(out, rd.local, split, allow_changed_stores=allow_changed_stores)
+        res = run_predict(out, rd.local, split, allow_changed_stores=allow_changed_stores, device=device)
     for name, path in res["paths"].items():
         click.echo(f"predict {res['split']}: {res['n']} samples, {name} -> {path}")
     click.echo(f"score one with `capsprep metrics --submission {res['paths'][next(iter(res['paths']))]} "
@@ -181,7 +187,8 @@ def predict_cmd(out, run_dir, split, allow_changed_stores):
 @out_option
 @click.option("--split", default="train_val", show_default=True,
               help="With --health: the split to take the batch from.")
-def summary(health, run_dir, out, split, **given):
+@options(RuntimeConfig, "device")
+def summary(health, run_dir, out, split, device, **given):
     """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
     import torch
 
@@ -222,7 +229,11 @@ def summary(health, run_dir, out, split, **given):
         from capsprep.train.data.stream import load_split
         from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure
 
-        rec = measure(model, *health_batch(load_split(out, split)))
+        from capsprep.train.engine.device import describe, resolve
+
+        dev = resolve(device)
+        click.echo(f"health measured on {describe(dev)}")
+        rec = measure(model.to(dev), *(t.to(dev) for t in health_batch(load_split(out, split))))
         state = "trained (" + str(run_dir) + ")" if run_dir else f"at init (routing {model_cfg.routing})"
         click.echo(f"health {state}, {rec['batch']} samples of {split}:\n" + format_health(rec))
         reason = dead_reason(rec)
@@ -235,12 +246,13 @@ def summary(health, run_dir, out, split, **given):
 @runs_dir_option
 @tables_dir_option
 @options(TablesConfig, "profile", "epochs", "max_train_samples", "max_val_samples", "rows", "split", "seed")
+@options(RuntimeConfig, "device", "precision")
 def tables(out, runs_dir, tables_dir, **given):
     """Table I and the cross-map and low-data tables: every row trained, then scored beside the baselines."""
     from capsprep.train.experiments.tables import run_tables
 
     cfg = TablesConfig(**values(TablesConfig, given))
-    res = run_tables(out, runs_dir, tables_dir, cfg)
+    res = run_tables(out, runs_dir, tables_dir, cfg, runtime=RuntimeConfig(**values(RuntimeConfig, given)))
     for path in res["written"].values():
         click.echo(path.read_text())
     click.echo("wrote " + ", ".join(str(p) for p in res["written"].values()))

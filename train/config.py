@@ -15,6 +15,8 @@ from capsprep.pipeline.options import doc
 ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
 # The models of the registry (models/registry.py): configs are checked against it before the classes exist.
 MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
+# The arithmetic a training step may run in (train/engine/device.py: autocast, fp16's gradient scaler).
+PRECISIONS = ("32", "bf16", "fp16")
 
 
 @dataclass(frozen=True)
@@ -130,8 +132,10 @@ class TrainConfig:
         "Split that selects the checkpoint (default: train_val for trainval; 'holdout' = whole scenes held out of "
         "the training split, the default for mini).", choices=(*SPLITS, "holdout")))
     holdout_frac: float = 0.2
-    workers: int = field(default=0, metadata=doc("DataLoader workers (never more than the split has shards).",
-                                                 min=0, max=MAX_WORKERS))
+    # None: the device's (train/engine/device.py: none on the CPU, a few on a GPU), resolved by fit and recorded
+    workers: int | None = field(default=None, metadata=doc(
+        "DataLoader workers (default: none on the CPU, 4 on a GPU; never more than the split has shards).",
+        min=0, max=MAX_WORKERS))
     buffer: int = 512
     max_train_samples: int | None = field(default=None, metadata=doc("A seeded subset of the training split.", min=1))
     # A seeded subset of the validation split (None: all of it), so that a short run's validation is as
@@ -168,6 +172,29 @@ class TrainConfig:
         "[ours] Other stores' splits to train on too, OUT:SPLIT[@WEIGHT],... (a weight w gives round(w x n) of a "
         "store's n samples an epoch; default 1: each once). Validation and the statistics stay the run's own."))
     model: ModelConfig = field(default_factory=ModelConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def recipe(self) -> dict:
+        """What the run learns from and how: every field but how its data is read (the DataLoader workers, which
+        follow the device), so that a run resumes, or a table row is reused, on another machine."""
+        d = self.to_dict()
+        d.pop("workers")
+        return d
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Where and how a command runs its model (`--device`, `--precision`). Not part of a run's recipe: a run
+    resumes on another device or precision. Recorded beside it: config.json's "runtime", results.json's "device"."""
+
+    device: str = field(default="auto", metadata=doc(
+        "auto: the GPU when there is one (under torchrun each process's LOCAL_RANK's), else the CPU; or cpu, cuda, "
+        "cuda:N."))
+    precision: str = field(default="32", metadata=doc(
+        "Training arithmetic: 32, bf16 (autocast) or fp16 (autocast with a gradient scaler; a GPU's alone).",
+        choices=PRECISIONS))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

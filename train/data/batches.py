@@ -11,13 +11,13 @@
 `fields` chooses what is read: without "layers" no pixel is read (they are ~99 % of a shard's bytes).
 source="raster" reads the devkit's input representation (`capsprep input-representation`) instead: `b.raster` uint8
 [B, 3, H, W] and `b.states` [velocity, acceleration, heading change rate, yaw]. Every unflagged sample
-comes once per epoch, shuffled by (seed, epoch) and dealt over workers shard by shard, as the trainer
+comes once per epoch, shuffled by (seed, epoch) and dealt over workers in runs of whole batches, as the trainer
 reads them (`ShardStream`).
 
 `StoreDataset` is the same stream as a PyTorch `IterableDataset`, for a loop that makes its own DataLoader
 (Lightning, Accelerate): `DataLoader(ds, batch_size=32, collate_fn=StoreDataset.collate)` gives the same
-`Batch`es; `ds.set_epoch(e)` reshuffles; under torch.distributed each rank reads its own deal of the shards.
-`batches()` is exactly that DataLoader.
+`Batch`es; `ds.set_epoch(e)` reshuffles; under torch.distributed every rank yields the same number of samples
+(DistributedSampler's contract). `batches()` is exactly that DataLoader.
 """
 
 from __future__ import annotations
@@ -43,9 +43,17 @@ class Batch:
     layers: torch.Tensor | None = None
     raster: torch.Tensor | None = None
 
-    def to(self, device) -> Batch:
-        return Batch(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+    def _map(self, fn) -> Batch:
+        return Batch(**{f.name: None if getattr(self, f.name) is None else fn(getattr(self, f.name))
                         for f in dataclass_fields(self)})
+
+    def to(self, device, non_blocking: bool = False) -> Batch:
+        """Every field on `device`; `non_blocking` overlaps the copy with the GPU's work when pinned."""
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> Batch:
+        """Every field in page-locked memory: what `DataLoader(pin_memory=True)` calls on a batch of this type."""
+        return self._map(lambda t: t.pin_memory())
 
 
 def _pixels_of(source: str, chosen: tuple[str, ...]) -> str:
@@ -71,8 +79,17 @@ def _ranks() -> tuple[int, int]:
 
 class StoreDataset(torch.utils.data.IterableDataset):
     """One split of capsprep's stores as a PyTorch IterableDataset of samples with named fields (dicts of the
-    chosen fields and "rows"). Whole shards are read, dealt over ranks x DataLoader workers after a seeded
-    per-epoch permutation: every unflagged sample exactly once per epoch, whatever the worker count.
+    chosen fields and "rows"), under `DistributedSampler`'s contract:
+
+    - each epoch the split's shards are permuted by (seed, epoch) and dealt over ranks, then DataLoader workers;
+      every rank yields `len(ds)` samples (the same on every rank, so a DDP loop never waits at an all-reduce that
+      another rank does not join). The remainder is padded by repeating samples (at most world - 1 of them), or
+      dropped with `drop_last`. In one process every unflagged sample comes exactly once an epoch;
+    - ranks read parts of shards, never a whole extra pass;
+    - workers are dealt whole batches of `batch_size` (pass the DataLoader's), so that `len(DataLoader)` is what
+      each rank yields even with several workers;
+    - `set_epoch(e)` deals epoch e's order, and reaches persistent workers; iterating again without it is the
+      next epoch (a loop that never calls it, as Lightning's for an IterableDataset, still reshuffles).
 
     :param fields: what is read, of FIELDS; without "layers" (or "raster") no pixel is read.
     :param ranks: (rank, world size); default: torch.distributed's group when one is initialised.
@@ -80,18 +97,21 @@ class StoreDataset(torch.utils.data.IterableDataset):
 
     def __init__(self, out, split: str, fields=("layers", "states", "target"), shuffle: bool = True,
                  seed: int = 0, source: str = "render", include_flagged: bool = False,
-                 ranks: tuple[int, int] | None = None):
+                 ranks: tuple[int, int] | None = None, batch_size: int = 1, drop_last: bool = False):
         self.fields = tuple(fields)
         self.pixels = _pixels_of(source, self.fields)
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise CapsprepError(f"batch_size must be an integer >= 1, got {batch_size!r}")
         self.stream = ShardStream(load_split(out, split, include_flagged, source), seed=seed, shuffle=shuffle,
                                   buffer=512 if shuffle else 0, images=self.pixels in self.fields,
-                                  ranks=ranks or _ranks())
+                                  ranks=ranks or _ranks(), batch_size=batch_size, drop_last=drop_last)
 
     def set_epoch(self, epoch: int) -> None:
         """The epoch whose permutation the next iteration deals (call it before each epoch, as with a sampler)."""
         self.stream.set_epoch(epoch)
 
-    def __len__(self) -> int:  # samples of the whole split, over every rank
+    def __len__(self) -> int:
+        """Samples this rank yields an epoch (every rank the same)."""
         return len(self.stream)
 
     def __iter__(self):
@@ -108,10 +128,10 @@ class StoreDataset(torch.utils.data.IterableDataset):
 
 def batches(out, split: str, fields=("layers", "states", "target"), batch_size: int = 32, shuffle: bool = True,
             seed: int = 0, epoch: int = 0, workers: int = 0, source: str = "render",
-            include_flagged: bool = False) -> torch.utils.data.DataLoader:
+            include_flagged: bool = False, pin_memory: bool = False) -> torch.utils.data.DataLoader:
     """A DataLoader of `Batch`es over one split of the stores in `out` (what `make preprocess` wrote): the
-    `StoreDataset` of the split at `epoch`, batched."""
-    ds = StoreDataset(out, split, fields, shuffle, seed, source, include_flagged)
+    `StoreDataset` of the split at `epoch`, batched (`pin_memory`: for `b.to("cuda", non_blocking=True)`)."""
+    ds = StoreDataset(out, split, fields, shuffle, seed, source, include_flagged, batch_size=batch_size)
     ds.set_epoch(epoch)
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers,
-                                       collate_fn=StoreDataset.collate)
+                                       collate_fn=StoreDataset.collate, pin_memory=pin_memory)

@@ -3,8 +3,9 @@ stores' splits streamed as one, each sample tagged with its store.
 
 - A store of weight w gives round(w x n) of its n samples an epoch: floor(w) whole passes and a seeded share of
   the rest, drawn anew each epoch (the run's own split has weight 1: every sample once).
-- Each pass is a `ShardStream` that deals its store's shards over ranks x DataLoader workers as a single store
-  is dealt, so over all readers every sample of a pass is yielded exactly once.
+- The epoch's sequence is every pass's shards in its own seeded permutation, one pass after another; it is dealt
+  over ranks and DataLoader workers as a single store's is (`stream.deal`): every rank yields the same number of
+  samples, every sample of a pass at least once over the ranks (exactly once in one process).
 - A reader interleaves its passes at random in proportion to what each has left, so that every batch mixes the
   stores as their sizes and weights say.
 - Rows become global ids: store k's row r is `offsets[k] + r` (`source_of` turns them back), so a run's records
@@ -23,7 +24,7 @@ from torch.utils.data import IterableDataset
 
 from capsprep.pipeline.config import SPLITS
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.train.data.stream import ShardStream, SplitData
+from capsprep.train.data.stream import Epochs, ShardStream, SplitData, deal, epoch_sequence, per_rank, reader_index
 
 
 def parse_spec(spec: str) -> tuple[str, str, float]:
@@ -79,41 +80,55 @@ class Mixture(IterableDataset):
         self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         first = streams[0]
         self.mean, self.std, self.centre, self.seed = first.mean, first.std, first.centre, first.seed
-        self.rank, self.world, self.epoch = first.rank, first.world, 0
+        self.rank, self.world, self.drop_last, self.batch_size = first.rank, first.world, first.drop_last, 1
         self.shards = np.arange(sum(len(s.shards) for s in streams))  # what the loader caps its workers by
         self.rows = first.rows  # the run's own rows (what the model's statistics come from)
+        self.epochs = Epochs()
 
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
+        self.epochs.set(epoch)
+
+    @property
+    def epoch(self) -> int:
+        return self.epochs.current
+
+    def _total(self, epoch: int) -> int:
+        return sum(sum(len(r) for r in pass_rows(s.rows, w, self.seed, epoch, k))
+                   for k, (s, w) in enumerate(zip(self.streams, self.weights)))
 
     def __len__(self) -> int:
-        return sum(sum(len(r) for r in pass_rows(s.rows, w, self.seed, self.epoch, k))
-                   for k, (s, w) in enumerate(zip(self.streams, self.weights)))
+        """Samples this rank yields this epoch (every rank the same)."""
+        return per_rank(self._total(self.epoch), self.world, self.drop_last)
 
     def source_of(self, ids) -> np.ndarray:
         """The store (0: the run's own) of each global id."""
         return np.searchsorted(self.offsets, np.asarray(ids), side="right") - 1
 
-    def _passes(self) -> list[tuple[int, ShardStream]]:
-        out = []
+    def _sequence(self, epoch: int) -> tuple[list[tuple[int, int, int]], np.ndarray, np.ndarray]:
+        """(each pass's (store, seed, epoch key), the epoch's sequence as pass numbers and rows): every pass's
+        shards in their own permutation (another deal and order for each pass), one pass after another."""
+        keys, tags, seq = [], [], []
         for k, (s, w) in enumerate(zip(self.streams, self.weights)):
-            for p, rows in enumerate(pass_rows(s.rows, w, self.seed, self.epoch, k)):
-                data = SplitData(s.path, None, rows, s.s, s.mean, s.std, {"centre_px": s.centre}, s.source)
-                one = ShardStream(data, seed=s.seed + 7919 * k, buffer=s.buffer, shuffle=s.shuffle,
-                                  augment=s.augment_group, ranks=(s.rank, s.world), images=s.images,
-                                  prefetch=s.prefetch)
-                one.set_epoch(self.epoch * 64 + p)  # another deal and order for each pass
-                out.append((k, one))
-        return out
+            for p, rows in enumerate(pass_rows(s.rows, w, self.seed, epoch, k)):
+                key = (k, s.seed + 7919 * k, epoch * 64 + p)
+                seq.append(epoch_sequence(rows, s.s, key[1], key[2], s.shuffle))
+                tags.append(np.full(len(rows), len(keys), np.int64))
+                keys.append(key)
+        cat = (lambda a: np.concatenate(a)) if seq else (lambda a: np.zeros(0, np.int64))
+        return keys, cat(tags), cat(seq)
 
     def __iter__(self):
-        passes = self._passes()
-        left = np.array([p.my_count() for _, p in passes], np.int64)
-        iters = [iter(p) for _, p in passes]
-        me = passes[0][1]._reader()[0] if passes else 0
-        rng = np.random.default_rng([self.seed, self.epoch, me, 4])
+        epoch = self.epochs.begin()
+        keys, tags, seq = self._sequence(epoch)
+        worker, workers = reader_index()
+        mine = deal(len(seq), self.rank, self.world, worker, workers, self.batch_size, self.drop_last)
+        tags, seq = tags[mine], seq[mine]
+        left = np.bincount(tags, minlength=len(keys)).astype(np.int64)
+        me = self.rank * workers + worker
+        iters = [self.streams[k].samples(seq[tags == j], (seed, e, me)) for j, (k, seed, e) in enumerate(keys)]
+        rng = np.random.default_rng([self.seed, epoch, me, 4])
         while left.sum() > 0:
             j = int(rng.choice(len(iters), p=left / left.sum()))
             row, *rest = next(iters[j])
             left[j] -= 1
-            yield (int(self.offsets[passes[j][0]] + row), *rest)
+            yield (int(self.offsets[keys[j][0]] + row), *rest)

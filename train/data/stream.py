@@ -1,9 +1,10 @@
-"""Streaming the rendered shards into training: whole shards per worker, a bounded shuffle buffer.
+"""Streaming the rendered shards into training: an epoch's shards dealt over ranks and workers, a bounded
+shuffle buffer.
 
 Reads only capsprep's stores (`render/<split>.zarr` + its Parquet index, and for MTP / CoverNet the
 devkit's raster in `raster/<split>.zarr`, row for row the same samples) and the statistics in
 their attributes. Every unflagged sample is yielded exactly once per epoch whatever the worker
-count: shards are dealt round-robin to workers after a seeded per-epoch permutation.
+count in one process; over ranks, every rank the same number (`deal`: DistributedSampler's rule).
 """
 
 from __future__ import annotations
@@ -86,24 +87,108 @@ def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tupl
 PREFETCH_REMOTE = 3  # shards read ahead per reader from an object store (docs/object-storage.md)
 
 
+def per_rank(n: int, world: int, drop_last: bool = False) -> int:
+    """Samples each rank yields an epoch, `DistributedSampler`'s rule: the n samples split evenly, the remainder
+    padded by repeating the epoch's first samples (at most world - 1 of them), or with `drop_last` dropped."""
+    return n // world if drop_last else -(-n // world)
+
+
+def deal(n: int, rank: int, world: int, worker: int = 0, workers: int = 1, batch_size: int = 1,
+         drop_last: bool = False) -> np.ndarray:
+    """The positions in an epoch's sequence of n samples that one reader yields (wrapping round for the padding).
+
+    Rank r takes the r-th of `world` equal contiguous blocks, so every rank yields the same number of samples and
+    reads at most two shards in part. Within its block the DataLoader's workers take contiguous runs of whole
+    batches: only the last worker can end on a short batch, so a DataLoader of `batch_size` yields exactly
+    ceil(block / batch_size) batches (what its len() says), the same on every rank."""
+    m = per_rank(n, world, drop_last)
+    nb = -(-m // batch_size)
+    b0, b1 = worker * nb // workers, (worker + 1) * nb // workers
+    lo, hi = rank * m + min(b0 * batch_size, m), rank * m + min(b1 * batch_size, m)
+    return np.arange(lo, hi, dtype=np.int64) % max(n, 1)
+
+
+def epoch_sequence(rows: np.ndarray, shard_samples: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
+    """The epoch's rows in order: whole shards, permuted by (seed, epoch) when shuffling (the same permutation on
+    every rank and worker: they deal it, never overlap), each shard's rows ascending."""
+    shard = rows // shard_samples
+    order = np.unique(shard)
+    if shuffle:
+        np.random.default_rng([seed, epoch]).shuffle(order)
+    place = np.empty(int(order.max()) + 1 if len(order) else 0, np.int64)
+    place[order] = np.arange(len(order))
+    return rows[np.argsort(place[shard], kind="stable")]
+
+
+def runs(rows: np.ndarray, shard_samples: int) -> list[np.ndarray]:
+    """`rows` cut where the shard changes or the order goes back (the padding's wrap): each run is one read."""
+    if len(rows) == 0:
+        return []
+    cut = np.flatnonzero((np.diff(rows // shard_samples) != 0) | (np.diff(rows) <= 0)) + 1
+    return np.split(rows, cut)
+
+
+def reader_index() -> tuple[int, int]:
+    """(this DataLoader worker's index, workers in all); (0, 1) in the main process."""
+    info = get_worker_info()
+    return (0, 1) if info is None else (info.id, info.num_workers)
+
+
+class Epochs:
+    """The epoch an iteration of a stream deals: `set_epoch`'s, then one more at each further iteration by the
+    same reader, so that a loop that never calls set_epoch (Lightning's, for an IterableDataset) still gets a
+    new order every epoch, the same on every rank.
+
+    Kept in shared memory, one counter per reader (the main process and each DataLoader worker): set_epoch
+    reaches persistent workers, and a worker forked anew each epoch still knows how many iterations it began."""
+
+    def __init__(self):
+        from capsprep.pipeline.config import MAX_WORKERS
+
+        self.t = torch.zeros(2 + MAX_WORKERS, dtype=torch.int64).share_memory_()  # [epoch, main, worker 0, ...]
+
+    def set(self, epoch: int) -> None:
+        self.t[1:] = 0
+        self.t[0] = int(epoch)
+
+    @property
+    def current(self) -> int:
+        """The epoch set last (what the main process's next iteration deals)."""
+        return int(self.t[0] + self.t[1])
+
+    def begin(self) -> int:
+        """The epoch of the iteration that this reader begins now."""
+        info = get_worker_info()
+        slot = 1 if info is None else 2 + info.id % (len(self.t) - 2)
+        epoch = int(self.t[0] + self.t[slot])
+        self.t[slot] += 1
+        return epoch
+
+
 class ShardStream(IterableDataset):
     """Yields (row, layers uint8 [T,L,64,64], standardised states [T,5], target [F,2]) tuples (from a raster
     split: (row, image uint8 [3,H,W], [v, a, heading rate, yaw], target [F,2]), the state fed raw).
+
+    Each epoch's sequence is the split's shards in a seeded permutation (`epoch_sequence`), dealt over ranks and
+    then DataLoader workers (`deal`): every rank yields `len()` samples, every sample at least once over the ranks
+    and exactly once in one process; the padding repeats at most world - 1 samples (none with `drop_last`, which
+    drops them instead).
 
     :param buffer: shuffle-buffer size in samples (memory is bounded by it plus one shard);
         0 keeps the shard order within a worker.
     :param augment: [ours] transform each sample by a random rotation / mirror (`augment.py`),
         drawn from the seeded per-epoch generator, before standardising its states; a group name
         of `augment.GROUPS` ("d4", "rotations"), True for "d4", False for none.
-    :param ranks: (rank, world size) of a distributed run: shards are dealt over rank x DataLoader
-        worker, so every sample is yielded exactly once per epoch over all of them.
+    :param ranks: (rank, world size) of a distributed run.
     :param images: False reads no layers / images (each sample's is an empty [0] tensor): for a model
         that reads none, such as states only.
+    :param batch_size: the DataLoader's batch size: workers are dealt whole batches (`loader` sets it).
     """
 
     def __init__(self, data: SplitData, seed: int = 0, buffer: int = 512, shuffle: bool = True,
                  rows: np.ndarray | None = None, augment: bool | str = False,
-                 ranks: tuple[int, int] = (0, 1), images: bool = True, prefetch: int | None = None):
+                 ranks: tuple[int, int] = (0, 1), images: bool = True, prefetch: int | None = None,
+                 batch_size: int = 1, drop_last: bool = False):
         self.path, self.s = data.path, data.shard_samples
         # shards read ahead per reader, in a thread, so that a bucket's latency overlaps the compute: a few on
         # an object store, none from a local disk (the page cache reads ahead already)
@@ -121,48 +206,51 @@ class ShardStream(IterableDataset):
         if augment and self.source != "render":
             raise CapsprepError("augmentation turns north-up chunks and global-axes states; the devkit's raster "
                                 "is heading-up: train MTP / CoverNet with --no-augment")
-        self.epoch, self.images = 0, images
+        self.images = images
         self.centre = tuple(data.attrs["centre_px"]) if self.source == "render" else None
         self.shards = np.unique(self.rows // self.s)
         self.rank, self.world = ranks
+        self.batch_size, self.drop_last = batch_size, drop_last
+        self.epochs = Epochs()
 
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
+        self.epochs.set(epoch)
+
+    @property
+    def epoch(self) -> int:
+        return self.epochs.current
 
     def __len__(self) -> int:
-        return len(self.rows)
+        """Samples this rank yields an epoch (every rank the same)."""
+        return per_rank(len(self.rows), self.world, self.drop_last)
 
-    def _reader(self) -> tuple[int, int]:
-        """(this reader's index, readers in all): rank-major over (rank, DataLoader worker)."""
-        info = get_worker_info()
-        wid, nw = (0, 1) if info is None else (info.id, info.num_workers)
-        return self.rank * nw + wid, self.world * nw
+    def my_rows(self, epoch: int) -> np.ndarray:
+        """The rows this reader yields at `epoch`, in the order it reads them (before the shuffle buffer)."""
+        seq = epoch_sequence(self.rows, self.s, self.seed, epoch, self.shuffle)
+        worker, workers = reader_index()
+        return seq[deal(len(seq), self.rank, self.world, worker, workers, self.batch_size, self.drop_last)]
 
-    def _my_shards(self) -> np.ndarray:
-        me, readers = self._reader()
-        order = self.shards.copy()
-        if self.shuffle:  # the same permutation on every rank and worker: they deal it, never overlap
-            np.random.default_rng([self.seed, self.epoch]).shuffle(order)
-        return order[me::readers]
-
-    def my_count(self) -> int:
-        """How many samples this reader yields this epoch."""
-        return int(np.isin(self.rows // self.s, self._my_shards()).sum())
+    def reader(self) -> int:
+        """This reader's index over every rank's DataLoader workers (rank-major): what its generators are seeded by."""
+        worker, workers = reader_index()
+        return self.rank * workers + worker
 
     def __iter__(self):
-        wid = self._reader()[0]
+        epoch = self.epochs.begin()
+        yield from self.samples(self.my_rows(epoch), (self.seed, epoch, self.reader()))
+
+    def samples(self, rows: np.ndarray, key: tuple):
+        """The samples of `rows` (read run by run, each run in one read), augmented and shuffled by generators
+        seeded with `key` + a purpose."""
         grp = readers.open_at(self.path)  # opened per worker: handles do not cross forks
-        n = int(grp.attrs["n"])
-        rng = np.random.default_rng([self.seed, self.epoch, wid, 1])
-        aug_rng = np.random.default_rng([self.seed, self.epoch, wid, 2])
-        keep = np.zeros(n, bool)
-        keep[self.rows] = True
+        rng = np.random.default_rng([*key, 1])
+        aug_rng = np.random.default_rng([*key, 2])
+        parts = runs(rows, self.s)
+        spans = [(int(r[0]), int(r[-1]) + 1) for r in parts]
         buf: list = []
-        spans = [(int(sh) * self.s, min(int(sh + 1) * self.s, n)) for sh in self._my_shards()]
-        spans = [(lo, hi) for lo, hi in spans if keep[lo:hi].any()]
-        for (lo, hi), (L, S, Y) in zip(spans, _read_ahead(grp, self.source, spans, self.images, self.prefetch)):
-            sel = np.flatnonzero(keep[lo:hi])
-            for k in sel:
+        for run, (lo, _), (L, S, Y) in zip(parts, spans, _read_ahead(grp, self.source, spans, self.images,
+                                                                      self.prefetch)):
+            for k in run - lo:
                 lk, sk, yk = L[k], S[k], Y[k]
                 if self.augment:  # the same draws with or without images: a states-only run is the same run
                     g = int(aug_rng.integers(self.augment))
@@ -212,8 +300,10 @@ def collate(batch):
     return torch.tensor(rows), torch.stack(layers), torch.stack(states), torch.stack(target)
 
 
-def loader(stream: ShardStream, batch_size: int, workers: int = 0):
-    """Batches of the stream; no more DataLoader workers than this rank has shards (a worker without one idles)."""
+def loader(stream: ShardStream, batch_size: int, workers: int = 0, pin_memory: bool = False):
+    """Batches of the stream, its workers dealt whole batches; no more DataLoader workers than this rank has shards
+    (a worker without one idles). `pin_memory`: batches in page-locked memory, for non-blocking copies to a GPU."""
     workers = min(workers, max(1, -(-len(stream.shards) // stream.world))) if workers else 0
+    stream.batch_size = batch_size
     return torch.utils.data.DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate,
-                                       persistent_workers=False)
+                                       persistent_workers=False, pin_memory=pin_memory)

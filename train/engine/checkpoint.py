@@ -53,8 +53,12 @@ def save(path: Path, obj: dict) -> None:
     write_bytes(path, MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
 
 
-def load(path: Path, map_location=None) -> dict:
-    """The checkpoint at `path`; DamagedCheckpoint (one line: the file and what is wrong) when it is not whole."""
+def load(path: Path) -> dict:
+    """The checkpoint at `path`; DamagedCheckpoint (one line: the file and what is wrong) when it is not whole.
+
+    Its tensors land on the CPU whatever device wrote them (a GPU's run loads on a machine without one, and the
+    generators' states must be CPU tensors): `load_state_dict` then copies them onto the model's and the
+    optimiser's device."""
     path = Path(path)
     data = path.read_bytes()
     if data.startswith(MAGIC):
@@ -65,7 +69,7 @@ def load(path: Path, map_location=None) -> dict:
     else:  # written before checkpoints carried a checksum
         payload = memoryview(data)
     try:
-        obj = torch.load(io.BytesIO(payload), weights_only=True, map_location=map_location)
+        obj = torch.load(io.BytesIO(payload), weights_only=True, map_location="cpu")
     except pickle.UnpicklingError as e:  # the weights-only unpickler met a global it does not build
         m = re.search(r"GLOBAL (\S+)", str(e))
         what = f" (it names {m.group(1)})" if m else ""
@@ -91,10 +95,10 @@ def sound(path: Path) -> dict | None:
         return None
 
 
-def resume_from(last: Path, device) -> dict:
+def resume_from(last: Path) -> dict:
     """last.pt, or one line saying what to do when it is damaged (best.pt, when sound, is a way back)."""
     try:
-        return load(last, map_location=device)
+        return load(last)
     except DamagedCheckpoint as e:
         best = sound(last.with_name("best.pt"))
         way = (f"{last.with_name('best.pt')} is sound (epoch {best['epoch']}): copy it over last.pt to resume from "

@@ -26,6 +26,7 @@ import torch
 import torch.distributed as dist
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.engine import device as devices
 
 
 @dataclass(frozen=True)
@@ -43,29 +44,36 @@ class World:
     def on(self) -> bool:
         return self.size > 1
 
+    @property
+    def cuda(self) -> bool:
+        return self.device.startswith("cuda")
 
-def from_env() -> World:
-    """The launcher's world (torchrun's variables), or one process."""
+
+def from_env(device: str = "auto") -> World:
+    """The launcher's world (torchrun's variables), or one process; on `device` (`device.resolve`: "auto" is the
+    GPU when there is one, under torchrun the LOCAL_RANK's)."""
     if "WORLD_SIZE" not in os.environ:
-        return World()
+        return World(device=str(devices.resolve(device)))
     try:
         rank, size = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
         local = int(os.environ.get("LOCAL_RANK", rank))
     except (KeyError, ValueError) as e:
         raise CapsprepError(f"a torchrun environment without a usable {e}: launch with torchrun") from None
-    device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    return World(rank, size, local, device)
+    if not (0 <= rank < size and 0 <= local <= rank):
+        raise CapsprepError(f"a torchrun environment with RANK {rank}, WORLD_SIZE {size}, LOCAL_RANK {local}: "
+                            f"launch with torchrun")
+    return World(rank, size, local, str(devices.resolve(device, local_rank=local)))
 
 
-def setup() -> World:
+def setup(device: str = "auto") -> World:
     """Join the process group the launcher describes (NCCL on GPUs, gloo on CPUs)."""
-    w = from_env()
+    w = from_env(device)
+    devices.prepare(w.device)
     if w.on and not dist.is_initialized():
-        if w.device.startswith("cuda"):
+        if w.cuda:
             torch.cuda.set_device(w.local_rank)
         try:
-            dist.init_process_group("nccl" if w.device.startswith("cuda") else "gloo",
-                                    timeout=datetime.timedelta(minutes=30))
+            dist.init_process_group("nccl" if w.cuda else "gloo", timeout=datetime.timedelta(minutes=30))
         except (RuntimeError, ValueError) as e:
             raise CapsprepError(f"rank {w.rank} of {w.size} could not join the process group: "
                                 f"{str(e).splitlines()[0]}") from None
@@ -105,18 +113,14 @@ class LossOf(torch.nn.Module):
         return self.loss(self.model, layers, states, target)
 
 
-def wrap(model: torch.nn.Module, loss, w: World):
-    """(a module whose forward is the loss, a context for uneven inputs). DDP when distributed."""
-    import contextlib
-
+def wrap(model: torch.nn.Module, loss, w: World) -> torch.nn.Module:
+    """A module whose forward is the loss: DDP when distributed. Every rank is dealt the same number of
+    batches (`stream.deal`), so every all-reduce has all ranks at it: no uneven-inputs join is needed."""
     mod = LossOf(model, loss)
     if not w.on:
-        return mod, contextlib.nullcontext
+        return mod
     from torch.nn.parallel import DistributedDataParallel as DDP
 
-    if w.device.startswith("cuda"):  # batch statistics (z_norm "batch", ResNet-50) over the global batch
+    if w.cuda:  # batch statistics (z_norm "batch", ResNet-50) over the global batch
         mod = torch.nn.SyncBatchNorm.convert_sync_batchnorm(mod)
-
-    ddp = DDP(mod, device_ids=[w.local_rank] if w.device.startswith("cuda") else None)
-    # Ranks hold different numbers of shards: the ones that run out early shadow the others' all-reduces.
-    return ddp, ddp.join
+    return DDP(mod, device_ids=[w.local_rank] if w.cuda else None)

@@ -14,6 +14,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.train.config import TrainConfig
 from capsprep.train.data.stream import ShardStream, loader
+from capsprep.train.engine import device as devices
 from capsprep.train.engine.distributed import World, gather, local_batch, wrap
 
 
@@ -25,37 +26,47 @@ def batch_loss(model, layers: torch.Tensor, states: torch.Tensor, target: torch.
 
 
 def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: int, run_dir: Path,
-                    progress: bool = True, world: World | None = None, step=None) -> dict:
-    """One pass over this process's shards. `step`: (the loss as a module, its uneven-inputs context)
-    from `distributed.wrap` (made here for one process)."""
+                    progress: bool = True, world: World | None = None, step=None, precision: str = "32",
+                    scaler: torch.amp.GradScaler | None = None) -> dict:
+    """One pass over this process's deal of the epoch. `step`: the loss as a module from `distributed.wrap`
+    (made here for one process); `precision` and `scaler`: the step's arithmetic (`device.autocast`, fp16's
+    scaler). On a GPU the batches come pinned and are copied without blocking."""
     from tqdm import tqdm
 
     world = world or World()
-    loss_of, join = step or wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
+    loss_of = step or wrap(model, lambda m, x, s, y: batch_loss(m, x, s, y, cfg), world)
+    dev = torch.device(world.device)
+    scaler = scaler or devices.grad_scaler(dev, precision)
     model.train()
     stream.set_epoch(epoch)
-    total, n, t0 = 0.0, 0, time.perf_counter()
+    total, n, t0 = torch.zeros((), dtype=torch.float64, device=dev), 0, time.perf_counter()
     by_store = np.zeros(len(getattr(stream, "streams", ())), np.int64)  # a mixture's samples per store
-    dev = world.device
-    with tqdm(total=len(stream), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
-              disable=not progress or None, leave=False) as bar, join():
-        for rows, layers, states, target in loader(stream, local_batch(cfg.batch_size, world), cfg.workers):
-            loss = loss_of(layers.to(dev).float() / 255.0, states.to(dev), target.to(dev))
+    workers = devices.default_workers(dev) if cfg.workers is None else cfg.workers
+    batches = loader(stream, local_batch(cfg.batch_size, world), workers, pin_memory=world.cuda)
+    with tqdm(total=len(stream) * world.size, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
+              disable=not progress or None, leave=False) as bar:
+        for rows, layers, states, target in batches:
+            layers, states, target = (t.to(dev, non_blocking=True) for t in (layers, states, target))
+            with devices.autocast(dev, precision):
+                loss = loss_of(layers.float() / 255.0, states, target)
             if not torch.isfinite(loss):  # this rank stops; torchrun then stops the others
                 bad = run_dir / (f"nonfinite_batch.rank{world.rank}.json" if world.on else "nonfinite_batch.json")
                 write_text(bad, json.dumps({"epoch": epoch, "rows": rows.tolist()}))
                 raise CapsprepError(f"non-finite loss at epoch {epoch + 1}: batch rows saved to {bad}")
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(rows)
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+            total += loss.detach().double() * len(rows)
             n += len(rows)
             if len(by_store):
                 by_store += np.bincount(stream.source_of(rows.numpy()), minlength=len(by_store))
-            bar.update(len(rows) * world.size)  # the others' share is about the same
-            bar.set_postfix(loss=f"{total / n:.3f}", sps=f"{world.size * n / (time.perf_counter() - t0):.0f}")
+            bar.update(len(rows) * world.size)  # every rank's share is the same
+            if progress:
+                bar.set_postfix(loss=f"{float(total) / n:.3f}",
+                                sps=f"{world.size * n / (time.perf_counter() - t0):.0f}", refresh=False)
     dt = time.perf_counter() - t0
-    n_all, loss_sum, stores = gather(world, np.array([n]), np.array([total]), by_store)
+    n_all, loss_sum, stores = gather(world, np.array([n]), np.array([float(total)]), by_store)
     rec = {"train_loss": float(loss_sum.sum() / max(n_all.sum(), 1)), "train_samples": int(n_all.sum()),
            "train_samples_per_s": float(n_all.sum() / dt)}
     if len(by_store):  # every rank's counts, summed per store

@@ -18,11 +18,12 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.readers import current_store_id
-from capsprep.train.config import TrainConfig, config_from_dict
+from capsprep.train.config import RuntimeConfig, TrainConfig, config_from_dict
 from capsprep.train.data import mixture
 from capsprep.train.data.selection import resolve as resolve_splits
 from capsprep.train.data.stream import ShardStream, SplitData, load_split
 from capsprep.train.engine import checkpoint, init_from
+from capsprep.train.engine import device as devices
 from capsprep.train.engine.checkpoint import check_trained_stores
 from capsprep.train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
 from capsprep.train.engine.epoch import batch_loss, param_groups, train_one_epoch
@@ -41,10 +42,17 @@ def _subset(data: SplitData, n: int | None, seed: int, fraction: float = 1.0) ->
 
 
 def _validate(model, stream: ShardStream, true: np.ndarray, cfg: TrainConfig, world: World):
-    """ADE / FDE at 1-6 s of the model on the selection split; every rank scores all of it."""
-    rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), cfg.workers)
+    """ADE / FDE at 1-6 s of the model on the selection split, each row once: the ranks' shares are gathered and
+    the padding that evens them out (`stream.deal`) is dropped."""
+    rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), _workers(cfg, world))
     rows, pred = gather(world, rows, pred)
-    return ade_fde(pred[np.argsort(rows)], true)
+    rows, first = np.unique(rows, return_index=True)  # ascending, each row once
+    return ade_fde(pred[first], true)
+
+
+def _workers(cfg: TrainConfig, world: World) -> int:
+    """The DataLoader workers of the run: the config's, or the device's default (`device.default_workers`)."""
+    return devices.default_workers(world.device) if cfg.workers is None else cfg.workers
 
 
 def _health(model, probe, cfg: TrainConfig, when: str, progress: bool) -> dict:
@@ -87,7 +95,7 @@ def _set_rng(state: dict) -> None:
 
 def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = True,
         stop_after: int | None = None, allow_changed_stores: bool = False,
-        after_epoch: Callable[[], None] | None = None) -> dict:
+        after_epoch: Callable[[], None] | None = None, runtime: RuntimeConfig = RuntimeConfig()) -> dict:
     """Train on cfg.train_split, validate each epoch on cfg.val_split, keep the best checkpoint by ADE@6s.
 
     `stop_after` ends the run after that many epochs of this call (the checkpoint allows resuming).
@@ -95,12 +103,14 @@ def fit(out, run_dir, cfg: TrainConfig, resume: bool = False, progress: bool = T
     `allow_changed_stores` lets --resume continue on stores other than those its checkpoint was trained on.
     `after_epoch` runs once an epoch's files are written (the run dir's push to a bucket: `run_dir.py`).
     Under torchrun every process runs this (`distributed.py`): each trains on its deal of the shards,
-    validation is gathered from all, and only rank 0 writes.
+    validation is gathered from all, and only rank 0 writes. `runtime`: the device and precision (the GPU when
+    there is one, fp32 by default).
     """
-    world = setup()
+    world = setup(runtime.device)
     try:
+        precision = devices.check_precision(runtime.precision, world.device)
         return _fit(out, Path(run_dir), cfg, resume, progress and world.main, stop_after, world,
-                    allow_changed_stores, after_epoch)
+                    allow_changed_stores, after_epoch, precision)
     finally:
         teardown()
 
@@ -128,6 +138,8 @@ class Run:
     after_epoch: Callable[[], None] | None = None
     init_record: dict | None = None  # where the weights came from (--init-from), in every checkpoint
     extras: list = field(default_factory=list)  # --also-train: (spec, OUT, split, weight, SplitData) each
+    precision: str = "32"
+    scaler: torch.amp.GradScaler | None = None  # fp16's loss scaler (a pass-through otherwise)
 
     @property
     def writes(self) -> bool:  # under torchrun only rank 0 writes
@@ -140,7 +152,13 @@ class Run:
                 "store_ids": self.store_ids(), "init_from": self.init_record,
                 # what the states were standardised with: a run started from this one may keep it
                 "standardisation": {"mean": self.train_stream.mean.tolist(), "std": self.train_stream.std.tolist()},
-                "splits": self.split_record, "world_size": self.world.size}
+                "splits": self.split_record, "world_size": self.world.size,
+                "scaler": self.scaler.state_dict() if self.scaler is not None and self.scaler.is_enabled() else None}
+
+    def runtime_record(self) -> dict:
+        """Where and how the run computes (config.json's "runtime"; not part of the recipe a resume compares)."""
+        return {"device": self.world.device, "device_name": devices.describe(self.world.device),
+                "precision": self.precision, "workers": _workers(self.cfg, self.world), "world_size": self.world.size}
 
     def store_ids(self) -> dict:
         ids = {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]}
@@ -176,7 +194,8 @@ class Run:
 
 
 def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, stop_after: int | None,
-         world: World, allow_changed_stores: bool = False, after_epoch: Callable[[], None] | None = None) -> dict:
+         world: World, allow_changed_stores: bool = False, after_epoch: Callable[[], None] | None = None,
+         precision: str = "32") -> dict:
     cfg, train_data, val_data, split_record = resolve_splits(out, cfg, store_of(cfg.model))
     local_batch(cfg.batch_size, world)  # fails here, before any work, when it does not split
     source = _init_source(cfg)
@@ -191,8 +210,12 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
               out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch,
-              extras=extras)
+              extras=extras, precision=precision, scaler=devices.grad_scaler(world.device, precision))
     start, best, rng = _start(run, resume, progress)
+    if progress:
+        rt = run.runtime_record()
+        print(f"fit on {rt['device_name']}" + (f" x {world.size} processes" if world.on else "")
+              + f", precision {precision}, {rt['workers']} DataLoader workers", flush=True)
     if start == 0 and source is not None:
         run.init_record = init_from.apply(source, model, cfg.model, cfg.keep_standardisation)
         if progress:
@@ -301,7 +324,8 @@ def _write_record(run: Run) -> None:
     else:
         run.split_record["stats"] = {k: run.train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
     if run.writes:
-        write_text(run.dir / "config.json", json.dumps(run.cfg.to_dict(), indent=2))
+        write_text(run.dir / "config.json", json.dumps({**run.cfg.to_dict(), "runtime": run.runtime_record()},
+                                                       indent=2))
         write_text(run.dir / "splits.json", json.dumps(run.split_record, indent=2))
 
 
@@ -340,7 +364,8 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
     run.check_stores(f"before epoch {epoch + 1}")
     rec = {"epoch": epoch + 1, "lr": run.opt.param_groups[0]["lr"]}
     try:
-        rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step))
+        rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step,
+                                   run.precision, run.scaler))
         run.sched.step()
         ade, fde = run.validate()
     except Exception:
@@ -386,8 +411,8 @@ def _restore(last: Path, run: Run, progress: bool) -> tuple[int, float, dict]:
     states, to be set just before the next epoch: anything drawn in between would shift map dropout's draws)."""
     if not last.is_file():
         raise CapsprepError(f"--resume: no checkpoint {last}")
-    ck = checkpoint.resume_from(last, run.world.device)
-    if config_from_dict(ck["config"]).to_dict() != run.cfg.to_dict():  # fields added since: their defaults
+    ck = checkpoint.resume_from(last)
+    if config_from_dict(ck["config"]).recipe() != run.cfg.recipe():  # fields added since: their defaults
         raise CapsprepError(f"--resume: {last} was trained with another config (profile "
                             f"{ck['config'].get('profile')}); use a new --run-dir or the same options")
     check_trained_stores(ck.get("store_ids", {}), run.store_ids(), last, run.allow_changed_stores)
@@ -395,6 +420,8 @@ def _restore(last: Path, run: Run, progress: bool) -> tuple[int, float, dict]:
     run.init_record = ck.get("init_from")
     run.opt.load_state_dict(ck["optimizer"])
     run.sched.load_state_dict(ck["scheduler"])
+    if ck.get("scaler") and run.scaler.is_enabled():
+        run.scaler.load_state_dict(ck["scaler"])
     if progress and ck.get("world_size", 1) != run.world.size:
         print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {run.world.size}: the same global batch, "
               f"the shards dealt anew", flush=True)

@@ -32,8 +32,9 @@ def predict_modes(model, stream: ShardStream, batch_size: int, workers: int = 0,
     model.eval()
     dev = next(model.parameters()).device
     rows, trajs, probs, best = [], [], [], []
-    for r, layers, states, target in loader(stream, batch_size, workers):
-        t, logits = model.forward_modes(layers.to(dev).float() / 255.0, states.to(dev))
+    for r, layers, states, target in loader(stream, batch_size, workers, pin_memory=dev.type == "cuda"):
+        layers, states = layers.to(dev, non_blocking=True), states.to(dev, non_blocking=True)
+        t, logits = model.forward_modes(layers.float() / 255.0, states)
         t = t.cpu()
         p = torch.ones(len(r), 1) if logits is None else torch.softmax(logits.cpu(), 1)
         if min_ade:

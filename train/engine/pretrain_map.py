@@ -26,9 +26,10 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.layers import AGENT
 from capsprep.pipeline.progress import bar
 from capsprep.pipeline.store.atomic import write_text
-from capsprep.train.config import PROFILES, PretrainMapConfig
+from capsprep.train.config import PROFILES, PretrainMapConfig, RuntimeConfig
 from capsprep.train.data.crops import Crops, open_crops
 from capsprep.train.engine import checkpoint
+from capsprep.train.engine import device as devices
 from capsprep.train.models.frame import heading_up
 from capsprep.train.models.registry import get_model
 
@@ -59,10 +60,12 @@ def patch_mask(b: int, px: int, patch: int, ratio: float, gen: torch.Generator) 
 
 
 def as_seen(model, layers: np.ndarray, yaw: np.ndarray, centre: torch.Tensor) -> torch.Tensor:
-    """Crops [B, L, P, P] uint8 -> [B, L, P, P] in [0, 1], turned heading-up when the model's frame is the agent's."""
-    x = torch.from_numpy(layers).float() / 255.0
+    """Crops [B, L, P, P] uint8 -> [B, L, P, P] in [0, 1] on `centre`'s device, turned heading-up when the model's
+    frame is the agent's."""
+    dev = centre.device
+    x = torch.from_numpy(layers).to(dev).float() / 255.0
     if model.cfg.frame == "agent":
-        x = heading_up(x[:, None], torch.from_numpy(yaw), centre)[:, 0].clamp(0.0, 1.0)  # bilinear's rounding
+        x = heading_up(x[:, None], torch.from_numpy(yaw).to(dev), centre)[:, 0].clamp(0.0, 1.0)  # bilinear's rounding
     return x
 
 
@@ -99,9 +102,14 @@ def split_crops(n: int, val: int, max_train: int | None, seed: int) -> tuple[np.
     return np.sort(train), np.sort(perm[:k])
 
 
-def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = True) -> dict:
-    """Pretrain the profile's map encoder on the crops; write the run dir. Returns the summary."""
+def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = True,
+                 runtime: RuntimeConfig = RuntimeConfig()) -> dict:
+    """Pretrain the profile's map encoder on the crops, on `runtime`'s device and precision; write the run dir.
+    Returns the summary."""
     t0 = time.perf_counter()
+    dev = devices.resolve(runtime.device)
+    precision = devices.check_precision(runtime.precision, dev)
+    devices.prepare(dev)
     run_dir = Path(run_dir)
     _check_run_dir(run_dir)
     crops = open_crops(crops_path)
@@ -112,8 +120,10 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
         raise CapsprepError(f"--profile {cfg.profile}: its model {mcfg.name!r} has no map encoder to pretrain")
     agent = crops.layer_names.index(AGENT) if AGENT in crops.layer_names else None
     scored = [i for i, n in enumerate(crops.layer_names) if n != AGENT]
-    head = MapDecoder(mcfg.hidden, len(scored))
-    centre = torch.tensor(crops.centre_px, dtype=torch.float32)
+    model.to(dev)
+    head = MapDecoder(mcfg.hidden, len(scored)).to(dev)
+    centre = torch.tensor(crops.centre_px, dtype=torch.float32).to(dev)
+    scaler = devices.grad_scaler(dev, precision)
     train_rows, val_rows = split_crops(len(crops.layers), cfg.val_crops, cfg.max_crops, cfg.seed)
     params = [*model.map_encoder().parameters(), *head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -122,12 +132,15 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
     # that knows nothing of the crop it is given
     val_x = as_seen(model, crops.layers[val_rows], crops.yaw[val_rows], centre)
     val_mask = patch_mask(len(val_rows), val_x.shape[-1], cfg.patch_px, cfg.mask_ratio,
-                          torch.Generator().manual_seed(cfg.seed + 1))
+                          torch.Generator().manual_seed(cfg.seed + 1)).to(dev)
     prior = _pixel_mean(model, crops, train_rows, centre, scored).clamp(1e-4, 1 - 1e-4)
     prior_bce = float(F.binary_cross_entropy(prior.expand_as(val_x[:, scored]), val_x[:, scored]))
     run_dir.mkdir(parents=True, exist_ok=True)
+    runtime_record = {"device": str(dev), "device_name": devices.describe(dev), "precision": precision}
+    if progress:
+        print(f"pretrain-map on {runtime_record['device_name']}, precision {precision}", flush=True)
     write_text(run_dir / MARKER, json.dumps({"crops": str(crops.path), "store_id": crops.store_id,
-                                             "config": cfg.to_dict()}, indent=1))
+                                             "config": cfg.to_dict(), "runtime": runtime_record}, indent=1))
     (run_dir / "metrics.jsonl").write_text("")
     rng, best, history = np.random.default_rng(cfg.seed), None, []
     steps = -(-len(train_rows) // cfg.batch_size)
@@ -141,11 +154,14 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
                 if len(rows) < 2:  # a batch norm needs two
                     continue
                 x = as_seen(model, crops.layers[rows], crops.yaw[rows], centre)
-                mask = patch_mask(len(rows), x.shape[-1], cfg.patch_px, cfg.mask_ratio, gen)
-                loss = F.binary_cross_entropy_with_logits(reconstruct(model, head, x, mask, agent), x[:, scored])
+                mask = patch_mask(len(rows), x.shape[-1], cfg.patch_px, cfg.mask_ratio, gen).to(dev)
+                with devices.autocast(dev, precision):
+                    loss = F.binary_cross_entropy_with_logits(reconstruct(model, head, x, mask, agent).float(),
+                                                              x[:, scored])
                 opt.zero_grad()
-                loss.backward()
-                opt.step()
+                scaler.scale(loss).backward()
+                scaler.step(opt)
+                scaler.update()
                 total += float(loss) * len(rows)
                 pb.update(1)
         model.eval()

@@ -16,6 +16,7 @@ from capsprep.pipeline.store.location import save_figure
 from capsprep.pipeline.store.readers import read_baselines
 from capsprep.train.data.selection import check_report_split, dataset_splits, run_record
 from capsprep.train.data.stream import ShardStream, load_split
+from capsprep.train.engine import device as devices
 from capsprep.train.engine.checkpoint import load_model
 from capsprep.train.engine.inference import predict, predict_modes, targets_of
 from capsprep.train.metrics import HORIZONS_S, ade_fde
@@ -31,13 +32,16 @@ def model_key(cfg) -> str:
 
 
 def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-                    modes: bool = False, min_ade: bool = False, allow_changed_stores: bool = False):
+                    modes: bool = False, min_ade: bool = False, allow_changed_stores: bool = False,
+                    device: str = "auto"):
     """(split, data, cfg, rows, predictions) of a run's model on `split` (default: the version's test
     split), after checking that the run may report on it and was standardised like it. Predictions
     are [N, tau, 2] (the most likely mode), or with `modes` (trajectories [N, K, tau, 2], probabilities [N, K]),
     and with `min_ade` too each row's ADE@6s of its closest mode over all modes: (trajectories, probabilities, best).
-    A run whose training or selection store was rendered again since is refused unless `allow_changed_stores`."""
+    A run whose training or selection store was rendered again since is refused unless `allow_changed_stores`.
+    The model runs on `device` (`device.resolve`: the GPU when there is one)."""
     run_dir = Path(run_dir)
+    dev = devices.resolve(device)
     split = split or dataset_splits(out).test
     record = run_record(run_dir)
     check_report_split(split, record)
@@ -48,12 +52,14 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
         check_layers(model, opened["data"], cfg.model)
 
     model, cfg = load_model(run_dir / checkpoint, out, allow_changed_stores, check=layers_first)
+    model.to(dev)
     data = opened["data"]
     stream = ShardStream(standardised_as(data, record), buffer=0, shuffle=False, images=reads_images(cfg.model))
+    workers = devices.default_workers(dev)
     if modes:
-        rows, *preds = predict_modes(model, stream, batch_size, min_ade=min_ade)
+        rows, *preds = predict_modes(model, stream, batch_size, workers, min_ade=min_ade)
         return split, data, cfg, rows, tuple(preds)
-    rows, pred = predict(model, stream, batch_size)
+    rows, pred = predict(model, stream, batch_size, workers)
     return split, data, cfg, rows, pred
 
 
@@ -74,12 +80,14 @@ def standardised_as(data, record: dict):
 
 
 def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-             compare: tuple = (), allow_changed_stores: bool = False) -> dict:
+             compare: tuple = (), allow_changed_stores: bool = False, device: str = "auto") -> dict:
     """The run's model on `split` (default: the version's test split), beside other runs (`compare`,
-    e.g. the states-only one) and the devkit's physics baselines, all on exactly the same samples."""
+    e.g. the states-only one) and the devkit's physics baselines, all on exactly the same samples. Each
+    network's entry in results.json names the device it ran on."""
     run_dir = Path(run_dir)
+    dev = devices.resolve(device)
     split, data, cfg, rows, pred = run_predictions(out, run_dir, split, checkpoint, batch_size,
-                                                   allow_changed_stores=allow_changed_stores)
+                                                   allow_changed_stores=allow_changed_stores, device=str(dev))
     true = targets_of(data, rows)
     base = read_baselines(out, split, data.attrs["store_id"])
     preds = {model_key(cfg): pred}
@@ -92,13 +100,14 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
         key = model_key(c) if model_key(c) not in preds else Path(other).name
         # the same samples, standardised as that run trained
         stream = ShardStream(standardised_as(data, run_record(other)), buffer=0, shuffle=False)
-        preds[key] = predict(m, stream, batch_size)[1]
+        preds[key] = predict(m.to(dev), stream, batch_size, devices.default_workers(dev))[1]
+    networks = set(preds)
     preds.update({m: p[rows] for m, p in base.items()})
     results = {}
     for name, p in preds.items():
         ade, fde = ade_fde(p, true)
         results[name] = {"ade": [round(float(x), 4) for x in ade], "fde": [round(float(x), 4) for x in fde],
-                         "n": int(len(rows)), "split": split}
+                         "n": int(len(rows)), "split": split, **({"device": str(dev)} if name in networks else {})}
     write_text(run_dir / "results.json", json.dumps(results, indent=2))
     table = results_table(results, split, cfg)
     states_key = next((k for k in preds if k != model_key(cfg) and k.startswith("states")), None)

@@ -35,9 +35,9 @@ def submission_path(run_dir: Path, split: str, model: str | None = None) -> Path
 
 
 def run_predict(out, run_dir, split: str | None = None, checkpoint: str = "best.pt", batch_size: int = 64,
-                allow_changed_stores: bool = False) -> dict:
+                allow_changed_stores: bool = False, device: str = "auto") -> dict:
     split, data, cfg, rows, (trajs, probs) = run_predictions(out, run_dir, split, checkpoint, batch_size, modes=True,
-                                                             allow_changed_stores=allow_changed_stores)
+                                                             allow_changed_stores=allow_changed_stores, device=device)
     written = {cfg.model.name: submission_path(run_dir, split)}
     write_text(written[cfg.model.name], json.dumps(records(data.index, rows, trajs, probs)))
     for name, p in read_baselines(out, split, data.attrs["store_id"]).items():

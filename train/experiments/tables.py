@@ -29,7 +29,7 @@ from capsprep.pipeline.store import layout
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.lock import output_lock
 from capsprep.pipeline.store.readers import load_set, read_baselines
-from capsprep.train.config import PROFILES, TablesConfig, config_from_dict
+from capsprep.train.config import PROFILES, RuntimeConfig, TablesConfig, TrainConfig, config_from_dict
 from capsprep.train.data.selection import dataset_splits
 from capsprep.train.data.stream import load_split
 from capsprep.train.engine.fit import fit
@@ -143,26 +143,27 @@ def score(pred: np.ndarray, true: np.ndarray) -> dict:
     return {"ade": [round(float(x), 4) for x in ade], "fde": [round(float(x), 4) for x in fde]}
 
 
-def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = True) -> dict:
+def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = True,
+            runtime: RuntimeConfig = RuntimeConfig()) -> dict:
     """Train (or resume) the row's run, score it on the test split; returns and writes its row.json."""
     run_dir = runs_dir / row.key
     train_cfg = row_config(row, cfg, out)
     done = run_dir / "row.json"
     if done.is_file():
         rec = json.loads(done.read_text())
-        if _as_json(config_from_dict(rec["config"])) == _as_json(train_cfg):  # newer fields take their defaults
+        if _recipe(config_from_dict(rec["config"])) == _recipe(train_cfg):  # newer fields take their defaults
             if row.table in CHALLENGE_TABLES:
-                write_submissions(out, runs_dir, row, rec["split"])
+                write_submissions(out, runs_dir, row, rec["split"], device=runtime.device)
             return rec
         raise CapsprepError(f"{run_dir} holds a row trained with another config: remove it, or use "
                             "another --runs-dir")
     resume = (run_dir / "last.pt").is_file()  # a finished run resumes into no epochs at all
     if progress:
         print(f"row {row.key}: {row.label}" + (" (resuming)" if resume else ""), flush=True)
-    fit(out, run_dir, train_cfg, resume=resume, progress=progress)
+    fit(out, run_dir, train_cfg, resume=resume, progress=progress, runtime=runtime)
     # One pass over the test split gives the scores, the all-modes minADE and the submission.
     split, data, trained, test_rows, (trajs, probs, best) = run_predictions(out, run_dir, cfg.split, modes=True,
-                                                                            min_ade=True)
+                                                                            min_ade=True, device=runtime.device)
     rows, pred = test_rows, most_likely(trajs, probs)
     if row.test_maps:
         keep = np.isin(data.index.map_name.to_numpy()[rows], list(row.test_maps))
@@ -191,7 +192,8 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
 CHALLENGE_TABLES = ("table1", "table2", "challenge")  # the rows `capstrain challenge-table` scores
 
 
-def write_submissions(out, runs_dir: Path, row: Row, split: str, predictions: tuple | None = None) -> None:
+def write_submissions(out, runs_dir: Path, row: Row, split: str, predictions: tuple | None = None,
+                      device: str = "auto") -> None:
     """The row's challenge submission (RUN/predictions_<split>.json, up to 25 modes), and the physics
     baselines' once (RUNS/baselines/), unless already written. `predictions`: (data, rows, trajectories,
     probabilities) of the row's model on the split, when the caller has them (else they are made)."""
@@ -200,7 +202,7 @@ def write_submissions(out, runs_dir: Path, row: Row, split: str, predictions: tu
     if path.is_file() and all(submission_path(base_dir, split, m).is_file() for m in BASELINES):
         return
     if predictions is None:
-        _, data, _, rows, (trajs, probs) = run_predictions(out, runs_dir / row.key, split, modes=True)
+        _, data, _, rows, (trajs, probs) = run_predictions(out, runs_dir / row.key, split, modes=True, device=device)
     else:
         data, rows, trajs, probs = predictions
     write_text(path, json.dumps(records(data.index, rows, trajs, probs)))
@@ -211,6 +213,10 @@ def write_submissions(out, runs_dir: Path, row: Row, split: str, predictions: tu
 
 def _as_json(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _recipe(cfg: TrainConfig) -> dict:
+    return json.loads(json.dumps(cfg.recipe()))
 
 
 def _cells(r: dict) -> str:
@@ -311,7 +317,8 @@ def write_tables(recs: list[dict], tables_dir: Path, profile: str) -> dict[str, 
     return written
 
 
-def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig | None = None, progress: bool = True) -> dict:
+def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig | None = None, progress: bool = True,
+               runtime: RuntimeConfig = RuntimeConfig()) -> dict:
     cfg = cfg or TablesConfig()
     runs_dir = Path(runs_dir)
     split = cfg.split or dataset_splits(out).test
@@ -326,6 +333,6 @@ def run_tables(out, runs_dir, tables_dir, cfg: TablesConfig | None = None, progr
             raise CapsprepError(f"unknown row(s) {', '.join(unknown)}; rows: {', '.join(r.key for r in rows)}")
         rows = [r for r in rows if r.key in cfg.rows]
     with output_lock(runs_dir, "tables"):  # two runs would train the same rows into the same folders
-        recs = [run_row(out, runs_dir, r, cfg, progress) for r in rows]
+        recs = [run_row(out, runs_dir, r, cfg, progress, runtime) for r in rows]
     written = write_tables(recs, tables_dir, cfg.profile)
     return {"rows": recs, "written": written}
