@@ -1,5 +1,6 @@
 """Several stores in one run (`fit --also-train`): each store's samples an epoch as its weight says, every one
-exactly once at weight 1 (over ranks, each rank as many), tagged with its store, and the run's records name its sources."""
+exactly once at weight 1 (over ranks, each rank as many), tagged with its store, and the run's records name its
+sources."""
 
 from __future__ import annotations
 

@@ -227,9 +227,8 @@ def summary(health, run_dir, out, split, device, **given):
                f"whole model {c['total']:,}")
     if health:
         from capsprep.train.data.stream import load_split
-        from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure
-
         from capsprep.train.engine.device import describe, resolve
+        from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure
 
         dev = resolve(device)
         click.echo(f"health measured on {describe(dev)}")

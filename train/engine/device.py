@@ -18,6 +18,7 @@ import torch
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.config import PRECISIONS
+
 GPU_WORKERS = 4  # DataLoader workers by default on a GPU (never more than the machine has cores to spare)
 
 

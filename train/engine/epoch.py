@@ -39,7 +39,7 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
     scaler = scaler or devices.grad_scaler(dev, precision)
     model.train()
     stream.set_epoch(epoch)
-    total, n, t0 = torch.zeros((), dtype=torch.float64, device=dev), 0, time.perf_counter()
+    total, n, t0 = torch.zeros((), dtype=torch.float64).to(dev), 0, time.perf_counter()
     by_store = np.zeros(len(getattr(stream, "streams", ())), np.int64)  # a mixture's samples per store
     workers = devices.default_workers(dev) if cfg.workers is None else cfg.workers
     batches = loader(stream, local_batch(cfg.batch_size, world), workers, pin_memory=world.cuda)

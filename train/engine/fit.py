@@ -44,7 +44,7 @@ def _subset(data: SplitData, n: int | None, seed: int, fraction: float = 1.0) ->
 def _validate(model, stream: ShardStream, true: np.ndarray, cfg: TrainConfig, world: World):
     """ADE / FDE at 1-6 s of the model on the selection split, each row once: the ranks' shares are gathered and
     the padding that evens them out (`stream.deal`) is dropped."""
-    rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), _workers(cfg, world))
+    rows, pred = predict(model, stream, 2 * local_batch(cfg.batch_size, world), _workers(cfg, world), world.device)
     rows, pred = gather(world, rows, pred)
     rows, first = np.unique(rows, return_index=True)  # ascending, each row once
     return ade_fde(pred[first], true)

@@ -11,9 +11,10 @@ from capsprep.train.data.stream import ShardStream, SplitData, loader
 
 
 @torch.no_grad()
-def predict(model, stream: ShardStream, batch_size: int, workers: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def predict(model, stream: ShardStream, batch_size: int, workers: int = 0,
+            device=None) -> tuple[np.ndarray, np.ndarray]:
     """Predictions [N, tau, 2] for the stream's rows (the most likely mode), in ascending row order."""
-    rows, trajs, probs = predict_modes(model, stream, batch_size, workers)
+    rows, trajs, probs = predict_modes(model, stream, batch_size, workers, device=device)
     return rows, most_likely(trajs, probs)
 
 
@@ -24,13 +25,14 @@ def most_likely(trajs: np.ndarray, probs: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def predict_modes(model, stream: ShardStream, batch_size: int, workers: int = 0, top: int = 25,
-                  min_ade: bool = False):
+                  min_ade: bool = False, device=None):
     """(rows, trajectories [N, K, tau, 2], probabilities [N, K]) in ascending row order (K = 1: probability 1).
 
     At most the `top` most likely modes are kept, most likely first (the challenge takes 25; CoverNet has
-    hundreds). `min_ade` adds a 4th item: each row's ADE of its closest mode over *all* modes."""
+    hundreds). `min_ade` adds a 4th item: each row's ADE of its closest mode over *all* modes. The batches go to
+    `device` (default: where the model's parameters are)."""
     model.eval()
-    dev = next(model.parameters()).device
+    dev = torch.device(device) if device is not None else next(model.parameters()).device
     rows, trajs, probs, best = [], [], [], []
     for r, layers, states, target in loader(stream, batch_size, workers, pin_memory=dev.type == "cuda"):
         layers, states = layers.to(dev, non_blocking=True), states.to(dev, non_blocking=True)

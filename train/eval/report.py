@@ -57,9 +57,9 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
     stream = ShardStream(standardised_as(data, record), buffer=0, shuffle=False, images=reads_images(cfg.model))
     workers = devices.default_workers(dev)
     if modes:
-        rows, *preds = predict_modes(model, stream, batch_size, workers, min_ade=min_ade)
+        rows, *preds = predict_modes(model, stream, batch_size, workers, min_ade=min_ade, device=dev)
         return split, data, cfg, rows, tuple(preds)
-    rows, pred = predict(model, stream, batch_size, workers)
+    rows, pred = predict(model, stream, batch_size, workers, dev)
     return split, data, cfg, rows, pred
 
 
@@ -100,7 +100,7 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
         key = model_key(c) if model_key(c) not in preds else Path(other).name
         # the same samples, standardised as that run trained
         stream = ShardStream(standardised_as(data, run_record(other)), buffer=0, shuffle=False)
-        preds[key] = predict(m.to(dev), stream, batch_size, devices.default_workers(dev))[1]
+        preds[key] = predict(m.to(dev), stream, batch_size, devices.default_workers(dev), dev)[1]
     networks = set(preds)
     preds.update({m: p[rows] for m, p in base.items()})
     results = {}
