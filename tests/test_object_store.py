@@ -421,3 +421,21 @@ def test_a_fit_killed_on_one_host_resumes_from_the_bucket_on_another_and_ends_as
         assert r.returncode == 0, r.stderr
     assert json.loads(location.read_text(f"{runs}/results.json")) == json.loads((folder / "results.json").read_text())
     assert location.read_bytes(f"{runs}/ade_fde.png")[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o077], ids=["022", "077"])
+def test_a_bucket_runs_mirror_is_as_readable_as_the_umask_allows(bucket, tmp_path, monkeypatch, mask):
+    from capsprep.train.engine.run_dir import synced
+    from tests.test_permissions import wrong_modes
+
+    monkeypatch.setenv("CAPSPREP_CACHE", str(tmp_path / "cache"))
+    fs, path = location.filesystem(f"{bucket}/runs/r1")
+    for name in ("config.json", "metrics.jsonl", "sub/best.pt"):
+        fs.pipe_file(f"{path}/{name}", b"{}")
+    old = os.umask(mask)
+    try:
+        with synced(f"{bucket}/runs/r1", push=False) as rd:
+            assert (rd.local / "sub" / "best.pt").is_file()
+            assert wrong_modes(tmp_path / "cache", mask) == []
+    finally:
+        os.umask(old)

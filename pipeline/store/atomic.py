@@ -2,6 +2,9 @@
 
 Temporary names are made by `tempfile` (O_EXCL, a random suffix), never a predictable name that may
 already be a symlink to somewhere else: what is written lands in a file or folder this process created.
+`tempfile` makes them private (0600 / 0700) whatever the umask; since they are renamed into place, each
+gets the mode `open()` / `mkdir()` would have given it (0666 / 0777 less the umask) as soon as it is made, so
+that a team's shared output folder is as readable as its umask allows (`new_file`, `new_dir`).
 """
 
 from __future__ import annotations
@@ -16,16 +19,46 @@ from pathlib import Path
 from capsprep.pipeline.errors import located
 
 
+def umask() -> int:
+    """The process's umask, read without changing it where Linux says it (another thread may be creating a file
+    meanwhile); elsewhere set and restored at once."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+def new_file(folder: Path, prefix: str) -> tuple[int, Path]:
+    """(an open descriptor, the name) of a new, empty file in `folder`, created by this call (O_EXCL), with the
+    mode open() would give it: it is to be renamed onto a name that others read."""
+    fd, name = tempfile.mkstemp(dir=folder, prefix=prefix)
+    os.fchmod(fd, 0o666 & ~umask())
+    return fd, Path(name)
+
+
+def new_dir(folder: Path, prefix: str) -> Path:
+    """A new, empty folder in `folder`, created by this call, with the mode mkdir() would give it."""
+    path = Path(tempfile.mkdtemp(dir=folder, prefix=prefix))
+    os.chmod(path, 0o777 & ~umask())
+    return path
+
+
 def tmp_file(path: Path) -> Path:
     """A new, empty file beside `path`, created by this call (O_EXCL), to be renamed onto it."""
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp-")
+    fd, name = new_file(path.parent, f".{path.name}.tmp-")
     os.close(fd)
-    return Path(name)
+    return name
 
 
 def tmp_dir(path: Path, what: str = "tmp") -> Path:
     """A new, empty folder beside `path`, created by this call."""
-    return Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.{what}-"))
+    return new_dir(path.parent, f".{path.name}.{what}-")
 
 
 @contextlib.contextmanager

@@ -32,7 +32,7 @@ from pathlib import Path
 import zarr
 
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import location, shards
+from capsprep.pipeline.store import atomic, location, shards
 
 MANIFEST = "manifest.json"
 # Schemes whose manifest write is conditional here (If-Match / If-None-Match, tested against an S3 endpoint).
@@ -91,7 +91,7 @@ class LocalPartial(Partial):
 
     def mark(self, shard: int, rows: int) -> None:
         # created by rename: a marker is there whole or not at all
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=f"{shards.TMP_PREFIX}marker-")
+        fd, tmp = atomic.new_file(self.root, f"{shards.TMP_PREFIX}marker-")
         with os.fdopen(fd, "w") as f:
             f.write(str(rows))
         os.replace(tmp, self.root / shards.COMMITTED / str(shard))
@@ -312,7 +312,7 @@ def commit_shard(partial: Partial, shard: int, lo: int, arrays: dict, order) -> 
     array's shard is written into a private temporary copy, its file put at its final name, then the marker."""
     from capsprep.pipeline.errors import located
 
-    tmp = Path(tempfile.mkdtemp(dir=partial.scratch(), prefix=f"{shards.TMP_PREFIX}{shard}-"))  # new, ours alone
+    tmp = atomic.new_dir(partial.scratch(), f"{shards.TMP_PREFIX}{shard}-")  # new, ours alone
     order = list(order)
     try:
         keys = {}

@@ -26,7 +26,7 @@ def _open_lock(path: Path) -> int:
     if path.parent.is_symlink():
         raise CapsprepError(f"{path.parent} is a symbolic link, not a folder of ours: remove it")
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
     except OSError as e:
         if e.errno == errno.ELOOP:
             raise CapsprepError(f"lock {path} is a symbolic link: remove it (a stage writes through none)") from None

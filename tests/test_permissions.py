@@ -1,0 +1,57 @@
+"""Outputs a group can read: every file a stage or the trainer writes ends at 0666 less the umask, every folder at
+0777 less it, as `open()` and `mkdir()` give them, although each is made under a private temporary name first."""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+import pytest
+
+from tests import cli
+
+
+def wrong_modes(root: Path, umask: int) -> list[str]:
+    """Every file and folder under `root` whose mode is not what open() / mkdir() give under `umask`."""
+    bad = []
+    for path in [root, *root.rglob("*")]:
+        if path.is_symlink():
+            continue
+        mode = stat.S_IMODE(path.stat().st_mode)
+        want = (0o777 if path.is_dir() else 0o666) & ~umask
+        if path.is_file() and mode & 0o111:  # an executable bit is never ours to drop
+            want |= mode & 0o111 & ~umask
+        if mode != want:
+            bad.append(f"{path.relative_to(root)} {oct(mode)} (want {oct(want)})")
+    return bad
+
+
+@pytest.fixture
+def umask(request):
+    old = os.umask(request.param)
+    yield request.param
+    os.umask(old)
+
+
+# 077 gives private files either way (the bug's own modes): make test-slow checks that nothing is more open
+@pytest.mark.parametrize("umask", [0o022, pytest.param(0o077, marks=pytest.mark.slow)], indirect=True,
+                         ids=["022", "077"])
+def test_every_stage_the_map_cache_and_a_run_dir_write_as_the_umask_allows(tiny_root, tmp_path, umask):
+    out, run = tmp_path / "out", tmp_path / "run"
+    steps = [*(("tracks", "--split", s) for s in ("train", "train_val", "val")),
+             *(("states", "--split", s) for s in ("train", "train_val", "val")),
+             *(("render", "--split", s) for s in ("train", "train_val", "val")),
+             ("baselines", "--split", "val"), ("input-representation", "--split", "val", "--resolution", "1"),
+             ("trajectory-sets", "--split", "train_val", "--epsilon", "8"), ("crops", "--crops", "40"),
+             ("show", "--split", "val", "--index", "0"), ("verify", "--split", "val")]
+    for args in steps:
+        r = cli.capsprep(*args, "--dataroot", tiny_root, "--out", out)
+        assert r.returncode == 0, (args, r.stderr)
+    fit = ("fit", "--out", out, "--run-dir", run, "--train-split", "train_val", "--val-split", "train", "--epochs",
+           "1", "--max-train-samples", "32", "--device", "cpu")
+    for args in (fit, ("eval", "--out", out, "--run-dir", run), ("predict", "--out", out, "--run-dir", run)):
+        r = cli.capstrain(*args)
+        assert r.returncode == 0, (args, r.stderr)
+    assert any((out / "map_cache").iterdir())  # the map cache is among what is checked
+    assert wrong_modes(out, umask) == [] and wrong_modes(run, umask) == []
