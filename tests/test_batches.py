@@ -85,6 +85,21 @@ def test_the_readme_examples_train_a_users_model_as_written_beside_their_own_tra
         [str(len(load_split(stores, "train").rows))] * 2
 
 
+@pytest.mark.slow  # Lightning's DDP on 2 CPU processes: ~20 s
+def test_the_readme_lightning_example_trains_on_two_ddp_ranks_with_equal_steps(stores, tmp_path):
+    pytest.importorskip("lightning")
+    loader = _readme_block("loader-example").split("for epoch")[0]  # its imports, out, maps and head
+    (tmp_path / "use.py").write_text(loader + "from torch.utils.data import DataLoader\nfrom capsprep import "
+                                     "StoreDataset\n" + _readme_block("lightning-example"))
+    env = {**os.environ, "CAPSPREP_OUT": str(stores), "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "use.py"], cwd=tmp_path, capture_output=True, text=True, env=env,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    steps = dict(re.findall(r"rank (\d): (\d+) steps", res.stdout))
+    per_rank = -(-len(load_split(stores, "train").rows) // 2)
+    assert steps == {"0": str(2 * -(-per_rank // 32)), "1": str(2 * -(-per_rank // 32))}, res.stdout[-1000:]
+
+
 def test_the_readme_uses_only_the_public_api_and_every_public_name_is_documented():
     import capsprep
 
