@@ -133,3 +133,15 @@ def test_a_batch_pins_and_moves_every_field():
     moved = b.to("cpu", non_blocking=True)
     assert moved.target is None and torch.equal(moved.states, b.states)
     assert hasattr(Batch, "pin_memory")  # DataLoader(pin_memory=True) calls it on a batch of this type
+
+
+@pytest.mark.slow
+def test_the_gpu_bench_runs_its_rows_and_says_which_bound_holds(stores, capsys):
+    from bench import gpu
+
+    assert gpu.run(stores, "auto") == [] and "skipped: no GPU" in capsys.readouterr().out  # none here
+    rows = gpu.run(stores, "cpu", samples=32, steps=1, precisions=("32",))  # on the CPU: the bench itself works
+    assert [r["model"] for r in rows] == [m for m, _ in gpu.MODELS]
+    assert all(r["fit"] > 0 and r["compute"] > 0 and r["loader"] > 0 for r in rows)
+    said = [line for line in capsys.readouterr().out.splitlines() if "fit/compute" in line]
+    assert len(said) == 2 and all(("waits on the loader" in x) != ("the GPU bounds it" in x) for x in said)
