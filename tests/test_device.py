@@ -54,15 +54,26 @@ def fake_cuda(monkeypatch):
     return asked
 
 
-def _fit(stores, run, *extra):
-    return cli.capstrain("fit", "--out", stores, "--run-dir", run, "--epochs", "1", "--batch-size", "16",
-                         "--max-train-samples", "32", "--max-val-samples", "16", *extra)
+@pytest.fixture(scope="module")
+def small(tiny_root, tmp_path_factory):
+    """The 3-scene dataroot's stores: train_val (82 samples) to train on, train (2) to select on, val (80) to
+    score: the whole fit / eval / predict path in seconds."""
+    out = tmp_path_factory.mktemp("device-out")
+    for stage in ("tracks", "states", "render"):
+        for split in ("train", "train_val", "val"):
+            assert cli.capsprep(stage, "--split", split, "--dataroot", tiny_root, "--out", out).returncode == 0
+    assert cli.capsprep("baselines", "--split", "val", "--dataroot", tiny_root, "--out", out).returncode == 0
+    return out
 
 
-def test_fit_eval_and_predict_ask_every_tensor_and_module_onto_the_gpu_when_there_is_one(stores, tmp_path,
-                                                                                          fake_cuda):
+def _fit(out, run, *extra):
+    return cli.capstrain("fit", "--out", out, "--run-dir", run, "--epochs", "1", "--batch-size", "16",
+                         "--max-train-samples", "32", "--train-split", "train_val", "--val-split", "train", *extra)
+
+
+def test_fit_eval_and_predict_ask_every_tensor_and_module_onto_the_gpu_when_there_is_one(small, tmp_path, fake_cuda):
     run = tmp_path / "run"
-    r = _fit(stores, run)
+    r = _fit(small, run)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines()[0].startswith("fit on cuda:0 (Test GPU)")  # the first line names the device
     assert json.loads((run / "config.json").read_text())["runtime"]["device"] == "cuda:0"
@@ -72,45 +83,45 @@ def test_fit_eval_and_predict_ask_every_tensor_and_module_onto_the_gpu_when_ther
     assert torch.backends.cudnn.benchmark
     fake_cuda.clear()
     for cmd in ("eval", "predict"):
-        r = cli.capstrain(cmd, "--out", stores, "--run-dir", run)
+        r = cli.capstrain(cmd, "--out", small, "--run-dir", run)
         assert r.returncode == 0, r.stderr
     assert {d for _, d in fake_cuda} == {"cuda:0"} and ("module", "cuda:0") in fake_cuda
     results = json.loads((run / "results.json").read_text())
     assert results["capsule"]["device"] == "cuda:0" and "device" not in results["physics_oracle"]
 
 
-def test_device_cpu_overrides_the_gpu_and_cuda_n_chooses_one(stores, tmp_path, fake_cuda):
+def test_device_cpu_overrides_the_gpu_and_cuda_n_chooses_one(small, tmp_path, fake_cuda):
     run = tmp_path / "run"
-    assert _fit(stores, run, "--device", "cpu").returncode == 0
+    assert _fit(small, run, "--device", "cpu").returncode == 0
     assert fake_cuda and {d for _, d in fake_cuda} == {"cpu"}
     assert json.loads((run / "config.json").read_text())["runtime"]["device"] == "cpu"
     fake_cuda.clear()
-    r = cli.capstrain("eval", "--out", stores, "--run-dir", run, "--device", "cuda:1")
+    r = cli.capstrain("eval", "--out", small, "--run-dir", run, "--device", "cuda:1")
     assert r.returncode == 0, r.stderr
     assert {d for _, d in fake_cuda} == {"cuda:1"}
 
 
 @pytest.mark.parametrize("choice, says", [("cuda:7", "GPU 7 does not exist here (2 visible"),
                                           ("tpu", "expected auto, cpu, cuda or cuda:N")])
-def test_a_device_that_is_not_there_is_one_line_before_any_file(stores, tmp_path, fake_cuda, choice, says):
-    r = _fit(stores, tmp_path / "run", "--device", choice)
+def test_a_device_that_is_not_there_is_one_line_before_any_file(small, tmp_path, fake_cuda, choice, says):
+    r = _fit(small, tmp_path / "run", "--device", choice)
     assert r.returncode != 0 and says in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "run").exists()
 
 
-def test_cuda_without_a_gpu_is_refused_in_one_line_and_auto_is_the_cpu(stores, tmp_path, monkeypatch):
+def test_cuda_without_a_gpu_is_refused_in_one_line_and_auto_is_the_cpu(small, tmp_path, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    r = _fit(stores, tmp_path / "run", "--device", "cuda")
+    r = _fit(small, tmp_path / "run", "--device", "cuda")
     assert r.returncode != 0 and "no CUDA GPU is usable here" in r.stderr and len(r.stderr.splitlines()) == 1
     assert str(devices.resolve("auto")) == "cpu" and devices.default_workers(torch.device("cpu")) == 0
-    r = _fit(stores, tmp_path / "run", "--precision", "fp16")
+    r = _fit(small, tmp_path / "run", "--precision", "fp16")
     assert r.returncode != 0 and "fp16 needs a GPU" in r.stderr
 
 
 @pytest.mark.slow  # CPU autocast to bf16 is slow: 10 s for one tiny epoch
-def test_bf16_autocasts_the_step_and_still_trains(stores, tmp_path):
+def test_bf16_autocasts_the_step_and_still_trains(small, tmp_path):
     run = tmp_path / "run"
-    r = _fit(stores, run, "--device", "cpu", "--precision", "bf16")
+    r = _fit(small, run, "--device", "cpu", "--precision", "bf16")
     assert r.returncode == 0, r.stderr
     line = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
     assert line["train_loss"] > 0 and json.loads((run / "config.json").read_text())["runtime"]["precision"] == "bf16"
