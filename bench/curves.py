@@ -12,6 +12,8 @@ from pathlib import Path
 
 import click
 
+from capsprep.pipeline.options import finite_float
+
 
 def curve(run_dir: Path) -> list[float]:
     """ADE@6s on the selection split after each epoch."""
@@ -21,7 +23,7 @@ def curve(run_dir: Path) -> list[float]:
 
 @click.command()
 @click.option("--run", "runs", multiple=True, required=True, help="LABEL=RUN_DIR (repeatable).")
-@click.option("--start", type=float, default=None, help="ADE@6s at epoch 0 (where every run starts).")
+@click.option("--start", type=finite_float(), default=None, help="ADE@6s at epoch 0 (where every run starts).")
 @click.option("--title", default="validation ADE@6s per epoch")
 @click.option("--out", type=click.Path(path_type=Path), required=True)
 def main(runs: tuple[str, ...], start: float | None, title: str, out: Path) -> None:

@@ -25,7 +25,7 @@ from capsprep.pipeline.config import (
     TracksConfig,
 )
 from capsprep.pipeline.errors import CapsprepError, run_cli
-from capsprep.pipeline.options import options, values
+from capsprep.pipeline.options import finite_float, options, values
 from capsprep.pipeline.store import location
 
 
@@ -105,7 +105,7 @@ def runner_options(f):
     """--workers / --scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
     from capsprep.pipeline.store.cluster import TIMEOUT_S
 
-    f = click.option("--scheduler-timeout", type=click.FloatRange(min=0, min_open=True), default=TIMEOUT_S,
+    f = click.option("--scheduler-timeout", type=finite_float(min=0, min_open=True), default=TIMEOUT_S,
                      show_default=True, metavar="SECONDS",
                      help="How long to wait for the --scheduler to answer before giving up.")(f)
     f = click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
@@ -361,7 +361,7 @@ cli.add_command(input_representation, "raster")
 @common_options
 @click.option("--split", type=click.Choice(SPLITS), default="train", show_default=True,
               help="Split whose (unflagged) futures the sets cover.")
-@click.option("--epsilon", "epsilons", type=click.FloatRange(min=0, min_open=True), multiple=True,
+@click.option("--epsilon", "epsilons", type=finite_float(min=0, min_open=True), multiple=True,
               help="Coverage radius in m (repeatable; default 8, 4 and 2, the CoverNet paper's).")
 @click.option("--overwrite", is_flag=True, help="Rebuild even when a set is up to date.")
 @locked(reads="out")

@@ -12,6 +12,7 @@ A field's option is `--field-name` unless its metadata names it (`flag="--rotate
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 
 import click
@@ -49,6 +50,24 @@ class _Tuple(click.ParamType):
             self.fail(f"expected comma-separated {self.element.__name__}s, got {value!r}", param, ctx)
 
 
+class FiniteFloat(click.FloatRange):
+    """A float option that is a finite number within its range: click's FloatRange lets NaN through every bound
+    (no comparison with NaN is true) and ±inf through an open side. Every float option is one of these."""
+
+    name = "finite float"
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
+def finite_float(**bounds) -> FiniteFloat:
+    """The click type of a float option: finite, within `bounds` (min=, max=, min_open=, max_open=)."""
+    return FiniteFloat(**bounds)
+
+
 def _click_type(hint, meta: dict):
     if meta.get("choices"):
         return click.Choice(list(meta["choices"]))
@@ -59,7 +78,7 @@ def _click_type(hint, meta: dict):
     if base is int:
         return click.IntRange(**rng) if rng else int
     if base is float:
-        return click.FloatRange(**rng) if rng else float
+        return finite_float(**rng)
     return str
 
 

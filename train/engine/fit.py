@@ -185,8 +185,15 @@ class Run:
                         f"opened as {opened}, now {now or 'missing'} (`capsprep {stage}` ran again); this epoch is "
                         f"not saved: start a new --run-dir, or --resume --allow-changed-stores to go on with it")
 
-    def validate(self) -> tuple[np.ndarray, np.ndarray]:
-        return _validate(self.model, self.val_stream, self.val_true, self.cfg, self.world)
+    def validate(self, when: str) -> tuple[np.ndarray, np.ndarray]:
+        """ADE / FDE at 1-6 s on the selection split; a score that is not finite stops the run, `when` saying
+        where, before anything of it is written (the last good checkpoint stays)."""
+        ade, fde = _validate(self.model, self.val_stream, self.val_true, self.cfg, self.world)
+        if not (np.isfinite(ade).all() and np.isfinite(fde).all()):
+            raise CapsprepError(f"non-finite validation score {when} (ADE@6s {ade[-1]}): the weights diverged; "
+                                f"nothing of it is saved, the checkpoints in {self.dir} are the last good ones "
+                                f"(try a lower --lr)")
+        return ade, fde
 
     def save_health(self) -> None:
         if self.writes:
@@ -346,7 +353,7 @@ def _initial_candidate(run: Run, progress: bool, what: str) -> float:
     """[ours] Where the run starts is the first candidate for best.pt: constant velocity (an untrained model on
     the cv prior with a zero decoder) or the weights of --init-from, so that a run whose epochs all validate
     worse (few samples) keeps it instead. Returns its ADE@6s."""
-    ade, fde = run.validate()
+    ade, fde = run.validate(f"at the start ({what})")
     best = float(ade[-1])
     if run.writes:
         checkpoint.save(run.dir / "best.pt", run.checkpoint(0, best))
@@ -367,7 +374,7 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
         rec.update(train_one_epoch(model, run.opt, run.train_stream, cfg, epoch, run.dir, progress, run.world, step,
                                    run.precision, run.scaler))
         run.sched.step()
-        ade, fde = run.validate()
+        ade, fde = run.validate(f"after epoch {epoch + 1}")
     except Exception:
         # A store swapped in mid-read can hand a reader the new shard under the old metadata: it fails to
         # decode. Say the cause (the store changed), not the symptom (a "damaged" shard), when that is it.

@@ -1,0 +1,64 @@
+"""Every number a command takes or reads is finite and in range before it is used: one click type for every float
+option (walked over every command of both CLIs), and the values read from files checked before anything is
+allocated or trained from them."""
+
+from __future__ import annotations
+
+import click
+import pytest
+
+from capsprep.pipeline.cli import cli as capsprep_cli
+from capsprep.pipeline.options import FiniteFloat
+from capsprep.train.cli import cli as capstrain_cli
+from tests import cli
+
+
+def _float_options():
+    for name, group, main in (("capsprep", capsprep_cli, cli.capsprep), ("capstrain", capstrain_cli, cli.capstrain)):
+        for cmd_name, cmd in group.commands.items():
+            for p in cmd.params:
+                if isinstance(p, click.Option) and isinstance(p.type, click.types.FloatParamType):
+                    yield pytest.param(main, cmd_name, p, id=f"{name}-{cmd_name}-{p.opts[0]}")
+
+
+FLOAT_OPTIONS = list(_float_options())
+
+
+def test_there_are_float_options_to_walk():
+    assert len(FLOAT_OPTIONS) > 10
+
+
+@pytest.mark.parametrize("main, command, option", FLOAT_OPTIONS)
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_every_float_option_of_every_command_refuses_nan_and_inf_in_one_line(main, command, option, value, tmp_path):
+    assert isinstance(option.type, FiniteFloat), f"{command} {option.opts[0]}: not an options.finite_float"
+    r = main(command, f"{option.opts[0]}={value}", "--out" if command != "pretrain-map" else "--crops", tmp_path)
+    said = "is not a finite number" in r.stderr or "is not in the range" in r.stderr
+    assert r.returncode == 2 and said and len(r.stderr.splitlines()) == 1, r.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_non_finite_validation_score_stops_the_run_in_one_line_and_keeps_the_last_good_checkpoint(
+        stores, tmp_path, monkeypatch):
+    import json
+
+    import numpy as np
+
+    from capsprep.train.engine import checkpoint, fit
+
+    run = tmp_path / "run"
+    args = ("fit", "--out", stores, "--run-dir", run, "--epochs", "2", "--max-train-samples", "32",
+            "--max-val-samples", "16", "--device", "cpu")
+    calls, predict = [], fit.predict
+
+    def diverged(*a, **k):  # the second epoch's validation scores NaN, as weights that blew up would
+        rows, pred = predict(*a, **k)
+        calls.append(1)
+        return rows, pred * np.nan if len(calls) > 2 else pred
+
+    monkeypatch.setattr(fit, "predict", diverged)
+    r = cli.capstrain(*args)
+    assert r.returncode != 0 and "non-finite validation score after epoch 2" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert checkpoint.load(run / "last.pt")["epoch"] == 1  # epoch 2 saved nothing
+    assert [json.loads(x)["epoch"] for x in (run / "metrics.jsonl").read_text().splitlines()] == [1]
