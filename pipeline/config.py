@@ -11,6 +11,7 @@ from typing import ClassVar
 import numpy as np
 
 from capsprep.pipeline import layers as maplayers
+from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.options import doc
 
 # Defaults are relative to the working folder (the repository's root for `make`, which passes absolute paths),
@@ -103,6 +104,23 @@ class StatesConfig:
         """What each feature is divided by: its std, or 1 where the std is below the floor."""
         std = np.asarray(std, np.float64)
         return np.where(std < self.std_floor, 1.0, std)
+
+    def checked(self, mean, scale, where: str) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, scale) as float32 vectors once they are fit to standardise with: one finite value per feature,
+        every divisor at or above the floor (a std of 0 from a file would make every state inf). Else one line
+        naming `where` they came from."""
+        try:
+            m, s = (np.asarray(v, np.float64).reshape(-1) for v in (mean, scale))
+        except (TypeError, ValueError):
+            raise CapsprepError(f"{where}: its standardisation statistics are not numbers") from None
+        n = len(self.features)
+        if m.shape != (n,) or s.shape != (n,):
+            raise CapsprepError(f"{where}: its standardisation statistics have {m.size} and {s.size} values, the "
+                                f"states {n} ({', '.join(self.features)})")
+        if not (np.isfinite(m).all() and np.isfinite(s).all()) or (s < self.std_floor).any():
+            raise CapsprepError(f"{where}: its standardisation statistics are not finite or divide by less than "
+                                f"{self.std_floor:g} (mean {m.tolist()}, scale {s.tolist()})")
+        return m.astype(np.float32), s.astype(np.float32)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -62,3 +62,21 @@ def test_a_non_finite_validation_score_stops_the_run_in_one_line_and_keeps_the_l
     assert len(r.stderr.strip().splitlines()) == 1
     assert checkpoint.load(run / "last.pt")["epoch"] == 1  # epoch 2 saved nothing
     assert [json.loads(x)["epoch"] for x in (run / "metrics.jsonl").read_text().splitlines()] == [1]
+
+
+@pytest.mark.parametrize("std, says", [([1.0, 0.0, 1.0, 1.0, 1.0], "divide by less than"),
+                                       ([1.0, float("nan"), 1.0, 1.0, 1.0], "not finite"),
+                                       ([1.0, 1.0, 1.0], "have 5 and 3 values, the states 5")])
+def test_kept_statistics_that_cannot_standardise_are_refused_in_one_line(tmp_path, std, says):
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.engine import checkpoint
+    from capsprep.train.engine.init_from import open_source
+    from capsprep.train.models.registry import get_model
+    from tests.test_init_from import TINY
+
+    path = tmp_path / "best.pt"
+    checkpoint.save(path, {"model": get_model(TINY.model).state_dict(), "epoch": 1, "config": TINY.to_dict(),
+                           "standardisation": {"mean": [0.0] * 5, "std": std}})
+    with pytest.raises(CapsprepError, match=says):
+        open_source(path, "all", keep_standardisation=True)
+    assert open_source(path, "all", keep_standardisation=False).path == path  # refit: its statistics unused

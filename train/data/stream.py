@@ -50,9 +50,11 @@ def load_split(out, split: str, include_flagged: bool = False, source: str = "re
     rows = np.flatnonzero(ok)
     if len(rows) == 0:
         raise CapsprepError(f"split {split} has no samples left after the broken-map filter")
-    scale = stats.get("scale", StatesConfig().scale(stats["std"]))  # stores written before the scale was recorded
+    states = StatesConfig()
+    scale = stats.get("scale", states.scale(stats["std"]))  # stores written before the scale was recorded
+    mean, scale = states.checked(stats["mean"], scale, f"the {split} store")
     return SplitData(readers.version_of(out, "render", split), index, rows, int(grp.attrs["shard_samples"]),
-                     np.asarray(stats["mean"], np.float32), np.asarray(scale, np.float32), dict(grp.attrs))
+                     mean, scale, dict(grp.attrs))
 
 
 def _raster_split(out, split: str, include_flagged: bool) -> SplitData:

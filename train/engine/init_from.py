@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.config import ModelConfig, config_from_dict
 from capsprep.train.engine import checkpoint
@@ -67,6 +68,8 @@ def open_source(given: str | Path, parts: str, keep_standardisation: bool) -> So
     if keep_standardisation and (mean is None or scale is None):
         raise CapsprepError(f"--keep-standardisation: {path} does not record the statistics its states were "
                             f"standardised with (a run from before they were recorded): refit them (drop the flag)")
+    if keep_standardisation:
+        mean, scale = StatesConfig().checked(mean, scale, f"--keep-standardisation: {path}")
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     record = {"path": str(path.resolve()), "sha256": digest, "epoch": int(ck.get("epoch", -1)),
               "model": model.name, "layer_names": list(model.layer_names), "parts": parts,

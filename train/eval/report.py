@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import to_agent
 from capsprep.pipeline.layers import composite
@@ -69,8 +70,8 @@ def standardised_as(data, record: dict):
     run's (--keep-standardisation), those written in its splits.json)."""
     trained_on = record.get("stats")
     if trained_on and "mean" in trained_on:
-        return dataclasses.replace(data, stats_mean=np.asarray(trained_on["mean"], np.float32),
-                                   stats_std=np.asarray(trained_on["std"], np.float32))
+        mean, std = StatesConfig().checked(trained_on["mean"], trained_on.get("std"), "the run's splits.json")
+        return dataclasses.replace(data, stats_mean=mean, stats_std=std)
     split = data.attrs.get("split", "this split")
     if trained_on and {k: data.attrs["stats"].get(k) for k in trained_on} != trained_on:
         raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
