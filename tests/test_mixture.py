@@ -24,10 +24,19 @@ def test_a_spec_is_out_split_and_an_optional_weight():
     assert parse_spec("s3://bucket/out:train_val@0.25") == ("s3://bucket/out", "train_val", 0.25)
     assert parse_spec("/a@b/out:val@2") == ("/a@b/out", "val", 2.0)
     for bad, why in (("data/other", "expected OUT:SPLIT"), ("s3://bucket/out", "expected OUT:SPLIT"),
-                     ("o:train@x", "is not a number"), ("o:train@0", "finite number > 0"),
-                     ("o:train@nan", "finite number > 0"), ("o:tran", "SPLIT one of")):
+                     ("o:train@x", "is not a number"), ("o:train@0", "finite number in"),
+                     ("o:train@nan", "finite number in"), ("o:train@1e15", r"finite number in \(0, 100\]"),
+                     ("o:tran", "SPLIT one of")):
         with pytest.raises(CapsprepError, match=why):
             parse_spec(bad)
+
+
+def test_a_weight_that_gives_no_sample_an_epoch_is_refused():
+    from capsprep.train.data.mixture import samples_of
+
+    assert samples_of(40, 2.5, "o:train@2.5") == 100 == sum(len(p) for p in pass_rows(np.arange(40), 2.5, 0, 0, 1))
+    with pytest.raises(CapsprepError, match="gives none an epoch: use a weight of at least 0.025"):
+        samples_of(40, 0.01, "o:train@0.01")
 
 
 def test_a_weight_gives_whole_passes_and_a_seeded_share_drawn_anew_each_epoch():

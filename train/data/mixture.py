@@ -26,6 +26,8 @@ from capsprep.pipeline.config import SPLITS
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.data.stream import Epochs, ShardStream, SplitData, deal, epoch_sequence, per_rank, reader_index
 
+MAX_WEIGHT = 100.0  # passes of one store an epoch: more is a typo, and its epoch would hold the rows that many times
+
 
 def parse_spec(spec: str) -> tuple[str, str, float]:
     """"OUT:SPLIT[@WEIGHT]" -> (OUT, SPLIT, WEIGHT); OUT may be a URL (its own colons are kept)."""
@@ -38,9 +40,19 @@ def parse_spec(spec: str) -> tuple[str, str, float]:
         w = float(weight) if weight else 1.0
     except ValueError:
         raise CapsprepError(f"--also-train {spec!r}: the weight {weight!r} is not a number") from None
-    if not math.isfinite(w) or w <= 0:
-        raise CapsprepError(f"--also-train {spec!r}: a weight must be a finite number > 0, got {weight}")
+    if not math.isfinite(w) or not 0 < w <= MAX_WEIGHT:
+        raise CapsprepError(f"--also-train {spec!r}: a weight must be a finite number in (0, {MAX_WEIGHT:g}], "
+                            f"got {weight}")
     return out, split, w
+
+
+def samples_of(n: int, weight: float, spec: str) -> int:
+    """Samples an epoch of a store of n samples at `weight`: round(weight x n), refused when that is none."""
+    k = int(weight) * n + int(round((weight - int(weight)) * n))
+    if k == 0:
+        raise CapsprepError(f"--also-train {spec}: weight {weight:g} of its {n} samples gives none an epoch: "
+                            f"use a weight of at least {1 / n:.3g}")
+    return k
 
 
 def check_compatible(primary: SplitData, other: SplitData, spec: str) -> None:

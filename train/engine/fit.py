@@ -260,6 +260,7 @@ def _also_train(cfg: TrainConfig, train_data: SplitData, val_data: SplitData) ->
         out, split, weight = mixture.parse_spec(spec)
         data = load_split(location.as_out(out), split, cfg.include_flagged)
         mixture.check_compatible(train_data, data, spec)
+        mixture.samples_of(len(data.rows), weight, spec)  # a share that gives no sample is refused
         if data.attrs["store_id"] in seen:
             raise CapsprepError(f"--also-train {spec}: it is {seen[data.attrs['store_id']]} (each store once)")
         seen[data.attrs["store_id"]] = f"--also-train {spec}"
@@ -322,7 +323,8 @@ def _write_record(run: Run) -> None:
         offsets = run.train_stream.offsets
         run.split_record["also_train"] = [
             {"spec": spec, "out": str(out), "split": split, "weight": weight, "store_id": data.attrs["store_id"],
-             "samples": int(len(data.rows)), "row_offset": int(offsets[k + 1])}
+             "samples": int(len(data.rows)), "samples_per_epoch": mixture.samples_of(len(data.rows), weight, spec),
+             "row_offset": int(offsets[k + 1])}
             for k, (spec, out, split, weight, data) in enumerate(run.extras)]
     if run.cfg.keep_standardisation:
         kept = run.init_record["trained_on"].get("stats") or {}
