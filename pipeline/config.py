@@ -10,6 +10,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from capsprep import schemas
 from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.options import doc
@@ -225,7 +226,9 @@ class InputRepresentationConfig:
         return dataclasses.asdict(self)
 
 
-MAX_CROPS = 200_000  # a crops store in memory when the trainer reads it: 20 kB a crop (5 layers), so ~4 GB
+# a crops store in memory when the trainer reads it: 20 kB a crop (5 layers), so ~4 GB; the schema's limit, which
+# every reader checks
+MAX_CROPS = schemas.load_doc("crops_store")["limits"]["N"]
 
 
 @dataclass(frozen=True)

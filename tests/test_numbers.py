@@ -80,3 +80,18 @@ def test_kept_statistics_that_cannot_standardise_are_refused_in_one_line(tmp_pat
     with pytest.raises(CapsprepError, match=says):
         open_source(path, "all", keep_standardisation=True)
     assert open_source(path, "all", keep_standardisation=False).path == path  # refit: its statistics unused
+
+
+def test_a_store_whose_metadata_claims_absurd_sizes_is_refused_before_anything_is_allocated(tiny_root, tmp_path):
+    import zarr
+
+    out = tmp_path / "out"
+    assert cli.capsprep("crops", "--crops", "40", "--dataroot", tiny_root, "--out", out).returncode == 0
+    store = out / "crops" / "map_crops.zarr"
+    grp = zarr.open_group(store, mode="r+")
+    for name in ("layers", "origin", "map"):  # 40 kB of metadata that says 10^8 crops: 1.86 TiB of layers
+        grp[name].resize((10 ** 8, *grp[name].shape[1:]))
+    grp.attrs["n"] = 10 ** 8
+    r = cli.capstrain("pretrain-map", "--crops", out, "--run-dir", tmp_path / "run", "--device", "cpu")
+    assert r.returncode != 0 and "size N = 100000000 is outside the schema crops_store's limit" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()

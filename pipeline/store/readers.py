@@ -111,8 +111,11 @@ def array_problems(grp: zarr.Group, schema: str) -> list[str]:
             sizes["L"] = len(attrs["layer_names"])
     except (KeyError, TypeError, ValueError):
         return [f"{grp.store_path} has no row count (attrs.n) or sizes (attrs.dims)"]
-    problems = []
-    for spec in schemas.load_doc(schema)["arrays"]:
+    doc = schemas.load_doc(schema)
+    problems = size_problems(grp.store_path, sizes, doc)
+    if problems:  # checked before any array is opened, let alone read: nothing is allocated from them
+        return problems
+    for spec in doc["arrays"]:
         name = spec["name"]
         try:
             arr = grp[name]
@@ -128,7 +131,15 @@ def array_problems(grp: zarr.Group, schema: str) -> list[str]:
         if list(arr.shape) != want:
             problems.append(f"{grp.store_path}: array {name} has shape {list(arr.shape)}, the schema {schema} says "
                             f"{spec['shape']} = {want}")
-    return problems
+    return problems or size_problems(grp.store_path, sizes, doc)  # sizes only the arrays give (the raster's H, W)
+
+
+def size_problems(where, sizes: dict, doc: dict) -> list[str]:
+    """Each size of a store (N, T, ...) as its attributes or arrays give it, within the schema's `limits`: a store
+    whose metadata says 10^8 crops in 40 kB would otherwise be allocated whole by its reader."""
+    limits = doc.get("limits", {})
+    return [f"{where}: size {k} = {v} is outside the schema {doc['name']}'s limit 0..{limits[k]}"
+            for k, v in sizes.items() if k in limits and not 0 <= v <= limits[k]]
 
 
 def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
