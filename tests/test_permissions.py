@@ -55,3 +55,25 @@ def test_every_stage_the_map_cache_and_a_run_dir_write_as_the_umask_allows(tiny_
         assert r.returncode == 0, (args, r.stderr)
     assert any((out / "map_cache").iterdir())  # the map cache is among what is checked
     assert wrong_modes(out, umask) == [] and wrong_modes(run, umask) == []
+
+
+@pytest.mark.parametrize("command", ["fit", "pretrain-map"])
+@pytest.mark.parametrize("dangling", [True, False], ids=["dangling", "to-a-file"])
+def test_a_link_planted_at_metrics_jsonl_is_never_written_through(tiny_root, tmp_path, command, dangling):
+    out, run = tmp_path / "out", tmp_path / "run"
+    steps = [("tracks", "--split", "train_val"), ("tracks", "--split", "train"), ("states", "--split", "train"),
+             ("states", "--split", "train_val"), ("render", "--split", "train_val"), ("render", "--split", "train")]
+    for args in steps if command == "fit" else [("crops", "--crops", "40")]:
+        assert cli.capsprep(*args, "--dataroot", tiny_root, "--out", out).returncode == 0
+    victim = tmp_path / "victim.txt"
+    if not dangling:
+        victim.write_text("the user's own file\n")
+    run.mkdir()
+    if command == "pretrain-map":
+        (run / "pretrain.json").write_text("{}")  # an earlier pretrain-map's folder, which it may reuse
+    (run / "metrics.jsonl").symlink_to(victim)
+    args = (("fit", "--out", out, "--train-split", "train_val", "--val-split", "train", "--max-train-samples", "16")
+            if command == "fit" else ("pretrain-map", "--crops", out)) + ("--run-dir", run, "--epochs", "1",
+                                                                         "--device", "cpu")
+    cli.capstrain(*args)
+    assert (victim.read_text() == "the user's own file\n") if not dangling else not victim.exists()

@@ -10,13 +10,15 @@ that a team's shared output folder is as readable as its umask allows (`new_file
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from capsprep.pipeline.errors import located
+from capsprep.pipeline.errors import CapsprepError, located
 
 
 def umask() -> int:
@@ -118,3 +120,21 @@ def write_bytes(path: Path, data: bytes) -> None:
 def write_text(path: Path, text: str) -> None:
     write_bytes(path, text.encode())
 
+
+def append_text(path: Path, text: str) -> None:
+    """Append `text` to the regular file `path` (made when missing, with open()'s mode), through no link: a
+    symbolic link planted at `path` is refused, never followed, and so is anything but a regular file."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o666)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise CapsprepError(f"{path} is a symbolic link: remove it (capsprep writes through none)") from None
+        raise located(e, path) from e
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise CapsprepError(f"{path} is not a regular file: remove it")
+        os.write(fd, text.encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -16,7 +16,7 @@ import torch
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import location
-from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store.atomic import append_text, write_text
 from capsprep.pipeline.store.readers import current_store_id
 from capsprep.train.config import RuntimeConfig, TrainConfig, config_from_dict
 from capsprep.train.data import mixture
@@ -399,8 +399,7 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
     # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
     # and the resumed run redoes that epoch (deterministically) and rewrites the others.
     if run.writes:
-        with open(run.dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(rec) + "\n")
+        append_text(run.dir / "metrics.jsonl", json.dumps(rec) + "\n")
         if improved:
             checkpoint.save(run.dir / "best.pt", ck)
         checkpoint.save(run.dir / "last.pt", ck)

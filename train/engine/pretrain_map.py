@@ -25,7 +25,9 @@ from torch.nn import functional as F
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.layers import AGENT
 from capsprep.pipeline.progress import bar
-from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store import layout
+from capsprep.pipeline.store.atomic import append_text, write_text
+from capsprep.pipeline.store.lock import output_lock
 from capsprep.train.config import PROFILES, PretrainMapConfig, RuntimeConfig
 from capsprep.train.data.crops import Crops, open_crops
 from capsprep.train.engine import checkpoint
@@ -87,7 +89,8 @@ def iou(logits: torch.Tensor, target: torch.Tensor) -> list[float | None]:
 
 
 def _check_run_dir(run_dir: Path) -> None:
-    if run_dir.exists() and any(run_dir.iterdir()) and not (run_dir / MARKER).is_file():
+    theirs = [p for p in run_dir.iterdir() if p != layout.locks(run_dir)] if run_dir.is_dir() else []
+    if theirs and not (run_dir / MARKER).is_file():
         raise CapsprepError(f"--run-dir {run_dir} holds files of another kind: give pretrain-map a new folder "
                             f"(it replaces only an earlier pretrain-map's)")
 
@@ -112,7 +115,14 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
     devices.prepare(dev)
     run_dir = Path(run_dir)
     _check_run_dir(run_dir)
-    crops = open_crops(crops_path)
+    crops = open_crops(crops_path)  # checked before the run dir is touched
+    with output_lock(run_dir, "pretrain-map"):  # as fit's: two runs into one folder would interleave its files
+        _check_run_dir(run_dir)  # again under the lock: another pretrain-map may have written it meanwhile
+        return _pretrain(crops, run_dir, cfg, progress, dev, precision, t0)
+
+
+def _pretrain(crops: Crops, run_dir: Path, cfg: PretrainMapConfig, progress: bool, dev: torch.device,
+              precision: str, t0: float) -> dict:
     mcfg = dataclasses.replace(PROFILES[cfg.profile].model, layer_names=crops.layer_names)
     torch.manual_seed(cfg.seed)
     model = get_model(mcfg)
@@ -141,7 +151,7 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
         print(f"pretrain-map on {runtime_record['device_name']}, precision {precision}", flush=True)
     write_text(run_dir / MARKER, json.dumps({"crops": str(crops.path), "store_id": crops.store_id,
                                              "config": cfg.to_dict(), "runtime": runtime_record}, indent=1))
-    (run_dir / "metrics.jsonl").write_text("")
+    write_text(run_dir / "metrics.jsonl", "")
     rng, best, history = np.random.default_rng(cfg.seed), None, []
     steps = -(-len(train_rows) // cfg.batch_size)
     for epoch in range(1, cfg.epochs + 1):
@@ -174,8 +184,7 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
                 "val_bce_vs_pixel_mean": val_bce / prior_bce,
                 "val_iou": dict(zip([crops.layer_names[i] for i in scored], iou(logits, val_x[:, scored])))}
         history.append(line)
-        with open(run_dir / "metrics.jsonl", "a") as f:
-            f.write(json.dumps(line) + "\n")
+        append_text(run_dir / "metrics.jsonl", json.dumps(line) + "\n")
         if best is None or val_bce < best["val_bce"]:
             best = line
             ck = _checkpoint(model, head, mcfg, cfg, crops, epoch, line, len(train_rows))
