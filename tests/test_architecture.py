@@ -16,7 +16,7 @@ LAYERS = {
     "capsprep.pipeline": [
         {"capsprep.pipeline", "capsprep.pipeline.config", "capsprep.pipeline.errors", "capsprep.pipeline.splits",
          "capsprep.pipeline.geometry", "capsprep.pipeline.progress", "capsprep.pipeline.layers",
-         "capsprep.pipeline.options"},  # shared
+         "capsprep.pipeline.options", "capsprep.pipeline.paths"},  # shared
         {"capsprep.pipeline.store"},
         {"capsprep.pipeline.devkit"},
         {"capsprep.pipeline.maps"},

@@ -439,3 +439,42 @@ def test_a_bucket_runs_mirror_is_as_readable_as_the_umask_allows(bucket, tmp_pat
             assert wrong_modes(tmp_path / "cache", mask) == []
     finally:
         os.umask(old)
+
+
+def test_an_objects_key_that_climbs_out_of_the_run_is_refused_and_nothing_is_written_outside(bucket, tmp_path,
+                                                                                               monkeypatch):
+    monkeypatch.setenv("CAPSPREP_CACHE", str(tmp_path / "cache"))
+    fs, path = location.filesystem(f"{bucket}/runs/r1")
+    fs.pipe_file(f"{path}/config.json", b"{}")
+    fs.pipe_file(f"{path}/../../../../../x/ESCAPED.txt", b"planted")  # anyone who can write to the bucket
+    if not any(".." in k for k in fs.find(path)):
+        pytest.skip("this S3 client normalises '..' in keys itself")
+    r = capstrain("summary", "--run-dir", f"{bucket}/runs/r1")
+    assert r.returncode != 0 and "is not a plain relative name: refused" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not list(tmp_path.rglob("ESCAPED.txt"))
+
+
+def test_a_reader_never_deletes_a_running_fits_mirror_and_a_second_fit_stops_at_its_lock(bucket, tmp_path,
+                                                                                          monkeypatch):
+    from capsprep.pipeline.store.lock import output_lock
+    from capsprep.train.engine.run_dir import mirror
+
+    monkeypatch.setenv("CAPSPREP_CACHE", str(tmp_path / "cache"))
+    url = f"{bucket}/runs/r2"
+    location.filesystem(url)[0].pipe_file(f"{location.filesystem(url)[1]}/config.json", b"{}")
+    local = mirror(url)
+    with output_lock(local, "fit"):  # a fit running on this host, its epoch not pushed yet
+        (local / "last.pt").write_bytes(b"unpushed epoch")
+        capstrain("summary", "--run-dir", url)  # a reader on the same URL
+        assert (local / "last.pt").read_bytes() == b"unpushed epoch"
+        r = capstrain("fit", "--out", tmp_path, "--run-dir", url, "--resume")
+        assert r.returncode != 0 and "already running" in r.stderr, r.stderr
+        assert (local / "last.pt").read_bytes() == b"unpushed epoch"
+
+
+def test_a_rank_from_the_environment_must_be_an_integer(monkeypatch):
+    from capsprep.train.engine.run_dir import mirror
+
+    monkeypatch.setenv("RANK", "../../x")
+    with pytest.raises(CapsprepError, match=r"RANK='../../x' is not an integer"):
+        mirror("s3://bucket/runs/r1")

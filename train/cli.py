@@ -66,9 +66,6 @@ def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **g
     (NCCL on GPUs, gloo on CPUs), the global batch and lr unchanged.
 
     The options change the profile's values (train/config.py, where each option is defined once)."""
-    import contextlib
-
-    from capsprep.pipeline.store.lock import output_lock
     from capsprep.train.engine.distributed import from_env
     from capsprep.train.engine.fit import fit as run_fit
     from capsprep.train.engine.run_dir import synced
@@ -89,7 +86,7 @@ def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **g
     world = from_env(runtime.device)  # an unusable --device is refused here, before the run dir is touched
     # Two fits into one run dir would interleave checkpoints; under torchrun rank 0 holds the lock (on a bucket,
     # of its mirror: two hosts' fits into one URL are not kept apart, docs/object-storage.md).
-    with synced(run_dir) as rd, output_lock(rd.local, "fit") if world.main else contextlib.nullcontext():
+    with synced(run_dir, lock="fit" if world.main else None) as rd:  # the lock before a bucket's pull
         res = run_fit(out, rd.local, cfg, resume=resume, allow_changed_stores=allow_changed_stores,
                       after_epoch=rd.push, runtime=runtime)
     if world.main:

@@ -26,6 +26,7 @@ import torch
 import torch.distributed as dist
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.paths import env_int
 from capsprep.train.engine import device as devices
 
 
@@ -54,11 +55,10 @@ def from_env(device: str = "auto") -> World:
     GPU when there is one, under torchrun the LOCAL_RANK's)."""
     if "WORLD_SIZE" not in os.environ:
         return World(device=str(devices.resolve(device)))
-    try:
-        rank, size = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
-        local = int(os.environ.get("LOCAL_RANK", rank))
-    except (KeyError, ValueError) as e:
-        raise CapsprepError(f"a torchrun environment without a usable {e}: launch with torchrun") from None
+    if "RANK" not in os.environ:
+        raise CapsprepError("a torchrun environment without RANK: launch with torchrun")
+    size, rank = env_int("WORLD_SIZE", 1, lo=1), env_int("RANK", 0)
+    local = env_int("LOCAL_RANK", rank)
     if not (0 <= rank < size and 0 <= local <= rank):
         raise CapsprepError(f"a torchrun environment with RANK {rank}, WORLD_SIZE {size}, LOCAL_RANK {local}: "
                             f"launch with torchrun")

@@ -8,19 +8,27 @@ checkpoints last and last.pt the very last, in the order the engine writes them.
 two puts leaves last.pt one epoch behind on the bucket, which --resume redoes, as it does in a folder.
 
 A plain folder passes through untouched: `local` is the folder itself and push does nothing.
+
+A command that writes the run (`fit`) takes the run's lock on the mirror before it pulls, so a second one on
+the same URL stops at the lock, and the pull clears everything of the mirror but the lock. A command that only
+reads it, or adds a file beside a running fit (`eval`, `summary`), pulls into a folder of its own, so that it
+never deletes a running fit's mirror with its unpushed epoch. Every object's key is joined under the mirror
+by `paths.join_under`: a key with '..' in it is refused before anything is fetched.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.paths import env_int, join_under
 from capsprep.pipeline.store import layout, location
+from capsprep.pipeline.store.atomic import new_dir
+from capsprep.pipeline.store.lock import output_lock
 
 LAST = ("best.pt", "last.pt")  # put after everything else, in this order (last.pt is what --resume reads)
 
@@ -36,20 +44,23 @@ class RunDir:
         return location.is_remote(self.where)
 
     def pull(self) -> None:
-        """The mirror made the bucket's copy of the run (empty when the run is new)."""
+        """The mirror made the bucket's copy of the run (empty when the run is new); its lock folder stays."""
         if not self.remote:
             return
         location.check_reachable(str(self.where))
-        if self.local.exists():  # ours: made under the cache by an earlier pull
-            shutil.rmtree(self.local)
-        self.local.mkdir(parents=True)
         fs, path = location.filesystem(str(self.where))
         try:
             keys = fs.find(path, detail=False)
         except FileNotFoundError:
             keys = []
-        for key in keys:
-            dst = self.local / key[len(path):].lstrip("/")
+        # every destination checked before anything is deleted or fetched
+        dsts = [(key, join_under(self.local, key[len(path):].lstrip("/"), f"object {key} of {self.where}"))
+                for key in keys if key[len(path):].strip("/")]
+        self.local.mkdir(parents=True, exist_ok=True)
+        for child in self.local.iterdir():  # ours: made under the cache by an earlier pull
+            if child != layout.locks(self.local):
+                shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+        for key, dst in dsts:
             dst.parent.mkdir(parents=True, exist_ok=True)
             fs.get_file(key, str(dst))
         self._seen = self._state()
@@ -83,8 +94,8 @@ def _order(name: str) -> tuple[int, str]:
 def mirror(where) -> Path:
     """Where a bucket's run is mirrored on this host (one per URL and, under torchrun, per rank: ranks on one host
     must not pull over each other)."""
-    rank = os.environ.get("RANK", "0")
-    return layout.local_cache(where, f"run-rank{rank}" if rank != "0" else "run")
+    rank = env_int("RANK", 0)
+    return layout.local_cache(where, f"run-rank{rank}" if rank else "run")
 
 
 def run_dir(where) -> RunDir:
@@ -92,21 +103,29 @@ def run_dir(where) -> RunDir:
 
 
 @contextlib.contextmanager
-def synced(where, push: bool = True) -> Iterator[RunDir]:
+def synced(where, push: bool = True, lock: str | None = None) -> Iterator[RunDir]:
     """The run dir, pulled first; what was written is pushed at the end, whether the command ended well or not
-    (a failed fit's nonfinite_batch.json is worth having)."""
+    (a failed fit's nonfinite_batch.json is worth having). `lock`: the run's lock taken first (a writer's: on
+    the mirror, before its pull); without one, a bucket's run is pulled into a folder of this command's own."""
     rd = run_dir(where)
-    rd.pull()
-    try:
-        yield rd
-    except BaseException:
-        if push:
-            with contextlib.suppress(Exception):  # the first error is the one to tell
-                rd.push()
-        raise
-    if push:
+    with contextlib.ExitStack() as stack:
+        if lock is not None:
+            stack.enter_context(output_lock(rd.local, lock))
+        elif rd.remote:
+            rd.local.parent.mkdir(parents=True, exist_ok=True)
+            rd.local = new_dir(rd.local.parent, f".{rd.local.name}.read-")
+            stack.callback(shutil.rmtree, rd.local, True)
+        rd.pull()
         try:
-            rd.push()
-        except Exception as e:  # the bucket went away at the end
-            raise CapsprepError(f"{where}: the run's files could not be put there ({location.describe(e)}); "
-                                f"they are in {rd.local}") from None
+            yield rd
+        except BaseException:
+            if push:
+                with contextlib.suppress(Exception):  # the first error is the one to tell
+                    rd.push()
+            raise
+        if push:
+            try:
+                rd.push()
+            except Exception as e:  # the bucket went away at the end
+                raise CapsprepError(f"{where}: the run's files could not be put there ({location.describe(e)}); "
+                                    f"they are in {rd.local}") from None
