@@ -197,3 +197,13 @@ def test_pretrain_map_refuses_a_run_dir_of_another_kind_in_one_line(crops_out, t
     r = cli.capstrain("pretrain-map", "--crops", tmp_path / "nothing", "--run-dir", tmp_path / "new")
     assert r.returncode != 0 and "capsprep crops" in one_line(r)
 
+
+
+def test_a_pretrain_map_run_is_refused_by_every_command_that_wants_a_trained_predictor(briefly_pretrained, stores,
+                                                                                       tmp_path):
+    run, _ = briefly_pretrained
+    before = sorted(p.name for p in run.iterdir())
+    for args in (("eval",), ("predict",), ("fit", "--epochs", "1"), ("fit", "--resume")):
+        r = cli.capstrain(*args, "--out", stores, "--run-dir", run, "--device", "cpu")
+        assert r.returncode != 0 and "pretrain-map run" in one_line(r), (args, r.stderr)
+    assert sorted(p.name for p in run.iterdir() if p.name != ".locks") == [n for n in before if n != ".locks"]

@@ -145,9 +145,14 @@ def model_of(ck: dict, path: Path):
 
 
 def load_model(path: Path, out=None, allow_changed_stores: bool = False, check=None):
-    """(model, config) of a checkpoint; with `out`, refused when the stores its run read were rendered again.
-    `check(model, config)` runs before that: what no flag can allow (a store of other layers) is said first."""
+    """(model, config) of a trained predictor's checkpoint; with `out`, refused when the stores its run read were
+    rendered again. `check(model, config)` runs before that: what no flag can allow (a store of other layers) is
+    said first. A pretrain-map run's checkpoint (a map encoder, the rest at its init) is refused in one line."""
     ck = read(path)
+    if ck.get("pretrain_map"):
+        raise CapsprepError(f"{path} is a pretrain-map run's (its map encoder pretrained, the predictor at its init): "
+                            f"it predicts nothing yet; train one from it with `capstrain fit --init-from "
+                            f"{Path(path).parent} --init-parts encoder`")
     model, cfg = model_of(ck, path)
     if check is not None:
         check(model, cfg)

@@ -29,6 +29,7 @@ from capsprep.train.engine.distributed import World, gather, local_batch, setup,
 from capsprep.train.engine.epoch import batch_loss, param_groups, train_one_epoch
 from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure, no_gradient
 from capsprep.train.engine.inference import predict, raw_states_of, targets_of
+from capsprep.train.engine.pretrain_map import MARKER as PRETRAIN_MARKER
 from capsprep.train.metrics import ade_fde
 from capsprep.train.models.registry import check_layers, get_model, reads_images, starts_at_constant_velocity, store_of
 
@@ -300,6 +301,9 @@ def _start(run: Run, resume: bool, progress: bool) -> tuple[int, float, dict | N
     """(epochs done, best val ADE@6s, the generators' states or None): last.pt's on --resume, else a fresh
     start in a folder that holds no run."""
     last = run.dir / "last.pt"
+    if (run.dir / PRETRAIN_MARKER).is_file():  # fit would mix its files into another kind of run
+        raise CapsprepError(f"{run.dir} is a pretrain-map run dir: fit into another --run-dir (and start from this "
+                            f"one with --init-from {run.dir} --init-parts encoder)")
     if resume:
         return _restore(last, run, progress)
     if last.is_file():
