@@ -29,3 +29,24 @@ def test_an_environment_number_is_an_integer_in_range(monkeypatch):
         monkeypatch.setenv("CAPSPREP_TEST_N", bad)
         with pytest.raises(CapsprepError, match=says):
             env_int("CAPSPREP_TEST_N", 3)
+
+
+def _url_options():
+    import click
+
+    from capsprep.pipeline.cli import cli as capsprep_cli
+    from capsprep.train.cli import cli as capstrain_cli
+    from tests import cli
+
+    for group, main in ((capsprep_cli, cli.capsprep), (capstrain_cli, cli.capstrain)):
+        for name, cmd in group.commands.items():
+            for p in cmd.params:
+                if isinstance(p, click.Option) and p.type.name == "PATH|URL":
+                    yield pytest.param(main, name, p.opts[0], id=f"{name}-{p.opts[0]}")
+
+
+@pytest.mark.parametrize("main, command, option", list(_url_options()))
+def test_every_option_that_takes_a_url_refuses_a_web_server_in_one_line(main, command, option):
+    r = main(command, option, "https://example.org/data")
+    assert r.returncode == 2 and "not a store capsprep can list and write" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

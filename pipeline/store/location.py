@@ -143,10 +143,18 @@ def save_figure(fig, path, dpi: int = 90) -> None:
     put_bytes(path, buf.getvalue())
 
 
+# Web servers hold files, not a store: nothing can be listed, locked or written there, and a run dir or an OUT
+# always is. Refused in one line wherever a path or a URL is taken, rather than failing deep in fsspec.
+NOT_STORES = ("http", "https", "ftp")
+
+
 def as_out(value):
     """A command line's OUT: a Path for a folder (file:// included), the URL itself for an object store."""
     if value is None or isinstance(value, Path):
         return value
+    if scheme(value) in NOT_STORES:
+        raise CapsprepError(f"{value}: a {scheme(value)}:// URL is a web server's file, not a store capsprep can "
+                            f"list and write: copy it to a folder, or use an object store (s3://)")
     return str(value).rstrip("/") if is_remote(value) else local_path(value)
 
 
@@ -158,7 +166,10 @@ def click_type():
         name = "PATH|URL"
 
         def convert(self, value, param, ctx):
-            return as_out(value)
+            try:
+                return as_out(value)
+            except CapsprepError as e:
+                self.fail(str(e), param, ctx)
 
     return Out()
 
