@@ -11,18 +11,23 @@ from pathlib import Path, PurePosixPath
 from capsprep.pipeline.errors import CapsprepError
 
 
-def join_under(root: Path, name: str, what: str) -> Path:
-    """`root / name` for a relative `name` of plain parts ('/'-separated), or one line naming `what` it is: an
-    absolute name, a '..' or '.' part, an empty one, or a NUL would place it elsewhere than under `root`."""
+def plain_name(name: str, what: str, root) -> tuple[str, ...]:
+    """The parts of a relative `name` of plain parts ('/'-separated), or one line naming `what` it is: an absolute
+    name, a '..' or '.' part, an empty one, a backslash or a NUL would place it elsewhere than under `root`."""
     text = str(name)
     parts = PurePosixPath(text).parts
     if (not text or "\0" in text or "\\" in text or text.startswith("/") or not parts
             or any(p in ("", ".", "..") for p in text.split("/"))):
         raise CapsprepError(f"{what} {text!r} is not a plain relative name: refused (it would be written outside "
                             f"{root})")
-    path = Path(root).joinpath(*parts)
+    return parts
+
+
+def join_under(root: Path, name: str, what: str) -> Path:
+    """`root / name` for a plain relative `name` (`plain_name`), or one line naming `what` it is."""
+    path = Path(root).joinpath(*plain_name(name, what, root))
     if os.path.commonpath([os.path.abspath(root), os.path.abspath(path)]) != os.path.abspath(root):
-        raise CapsprepError(f"{what} {text!r} leads outside {root}: refused")
+        raise CapsprepError(f"{what} {str(name)!r} leads outside {root}: refused")
     return path
 
 

@@ -50,3 +50,11 @@ def test_every_option_that_takes_a_url_refuses_a_web_server_in_one_line(main, co
     r = main(command, option, "https://example.org/data")
     assert r.returncode == 2 and "not a store capsprep can list and write" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_name_read_from_a_bucket_is_joined_under_its_prefix_or_refused():
+    from capsprep.pipeline.store import location
+
+    assert location.join_read("s3://b/p/render/val.zarr", "v/abc", "prefix") == "s3://b/p/render/val.zarr/v/abc"
+    with pytest.raises(CapsprepError, match="not a plain relative name"):
+        location.join_read("s3://b/p/render/val.zarr", "../../../other/v/abc", "the version prefix in its manifest")

@@ -236,7 +236,8 @@ class ObjectCommit(StoreCommit):
         fs, path = self._fs()
         pending, _ = self._read(PENDING)
         if pending and pending.get("inputs_hash") == inputs_hash and not overwrite:
-            return ObjectPartial(location.join(self.store, pending["prefix"]))  # resume the killed run's version
+            prefix = location.join_read(self.store, pending["prefix"], f"the pending prefix of {self.store}")
+            return ObjectPartial(prefix)  # resume the killed run's version
         prefix = f"v/{uuid.uuid4().hex}"
         part = ObjectPartial(location.join(self.store, prefix))
         with tempfile.TemporaryDirectory(prefix="capsprep-meta-") as tmp:

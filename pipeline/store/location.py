@@ -38,6 +38,14 @@ def join(out, *parts: str) -> str:
     return "/".join([str(out).rstrip("/"), *(p.strip("/") for p in parts)])
 
 
+def join_read(out, name: str, what: str) -> str:
+    """A key under a remote OUT for a `name` read from the bucket itself (a manifest's version prefix, an index's
+    name): a plain relative name, or one line (`paths.plain_name`)."""
+    from capsprep.pipeline.paths import plain_name
+
+    return join(out, *plain_name(name, what, out))
+
+
 @functools.cache
 def _filesystem(proto: str):
     import fsspec

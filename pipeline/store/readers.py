@@ -38,7 +38,7 @@ def _published(final):
     manifest = commit.read_manifest(str(final))
     if manifest is None:
         raise FileNotFoundError(final)
-    return location.join(final, manifest["prefix"])
+    return location.join_read(final, manifest["prefix"], f"the version prefix in {final}'s manifest")
 
 
 def open_at(where) -> zarr.Group:
@@ -72,7 +72,8 @@ def index_of(out, kind: str, split: str):
     index = layout.store_index(out, kind, split)
     if location.is_remote(out):
         manifest = commit.read_manifest(str(layout.store(out, kind, split))) or {}
-        return location.join(index, manifest.get("index", "missing.parquet"))
+        return location.join_read(index, manifest.get("index", "missing.parquet"), f"the index its manifest names "
+                                                                                   f"({kind} {split})")
     return index
 
 
