@@ -136,6 +136,7 @@ def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_a
     versions = {v.rsplit("/", 1)[-1] for v in fs.ls(f"{path}/v", detail=False, refresh=True)}
     assert versions == {commit.read_manifest(f"{out}/render/val.zarr")["prefix"][2:], old["prefix"][2:]}
     assert not fs.exists(location.filesystem(killed)[1]) and not fs.exists(f"{path}/{commit.PENDING}")
+    assert not fs.exists(f"{path}/{commit.MARKERS}") or not fs.ls(f"{path}/{commit.MARKERS}", refresh=True)
 
     # a run killed where nothing was published yet: the rerun resumes its version, shard by shard
     for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
@@ -478,3 +479,28 @@ def test_a_rank_from_the_environment_must_be_an_integer(monkeypatch):
     monkeypatch.setenv("RANK", "../../x")
     with pytest.raises(CapsprepError, match=r"RANK='../../x' is not an integer"):
         mirror("s3://bucket/runs/r1")
+
+
+@pytest.mark.parametrize("point", ["published", "listed", "markers"])
+def test_a_writer_that_starts_while_another_collects_keeps_its_version_and_commits(bucket, point):
+    """B starts building at each step of A's commit after A's manifest write (the old protocol read the single
+    pending marker, then listed the versions: a B between the two lost its version to A's collection)."""
+    store, index = f"{bucket}/o/render/val.zarr", f"{bucket}/o/render/val.index"
+    a, b = commit.ObjectCommit(store, index), commit.ObjectCommit(store, index)
+    write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
+    assert not a.up_to_date("h", False)
+    pa = a.open("h", True, lambda p: _tiny_store(p, "aaa"))
+    opened = {}
+
+    def b_starts(at: str) -> None:
+        if at == point:
+            assert not b.up_to_date("h2", True)  # B reads the manifest A has just written
+            opened["pb"] = b.open("h2", True, lambda p: _tiny_store(p, "bbb"))
+
+    a._step = b_starts
+    a.publish(pa, write)
+    pb = opened["pb"]
+    assert zarr.open_group(pb.url, mode="r").attrs["store_id"] == "bbb"  # B's version survived A's collection
+    b.publish(pb, write)
+    assert commit.read_manifest(store)["store_id"] == "bbb"
+    assert zarr.open_group(readers.version_of(f"{bucket}/o", "render", "val"), mode="r")["x"].shape == (4,)

@@ -39,7 +39,10 @@ MANIFEST = "manifest.json"
 # GCS's equivalent is a generation match, which gcsfs's writes do not take (only "create if absent"): a store
 # published there could overwrite another writer's commit unseen, so publishing is refused instead.
 CONDITIONAL = ("s3", "s3a")
-PENDING = "pending.json"  # the version a run is building: a killed run's successor resumes it
+PENDING = "pending.json"  # before markers were per run: one killed run's version, still read (and collected)
+# One marker per run that is building a version, `pending/<its version>.json`, written before the version's first
+# object: a killed run's successor resumes it, and a publishing run's collection keeps every version one names.
+MARKERS = "pending"
 
 
 class Partial(ABC):
@@ -204,6 +207,7 @@ class ObjectCommit(StoreCommit):
     store: str  # e.g. s3://bucket/out/render/train.zarr
     index_dir: str  # e.g. s3://bucket/out/render/train.index: one index object per version
     _etag: str | None = None  # the manifest's, as this run found it
+    _marker: str | None = None  # this run's pending marker (a key under the store)
 
     def _fs(self):
         return location.filesystem(self.store)
@@ -232,20 +236,43 @@ class ObjectCommit(StoreCommit):
                                 f"(schema v{manifest.get('schema_version')}); pass --overwrite to replace it")
         return True
 
+    def _markers(self) -> list[tuple[str, dict]]:
+        """(key, {"prefix", "inputs_hash"}) of every run's pending marker, the old single one's included."""
+        fs, path = self._fs()
+        try:
+            keys = [k.rsplit("/", 1)[-1] for k in fs.ls(f"{path}/{MARKERS}", detail=False, refresh=True)]
+        except FileNotFoundError:
+            keys = []
+        found = []
+        for key in [f"{MARKERS}/{k}" for k in sorted(keys) if k.endswith(".json")] + [PENDING]:
+            rec, _ = self._read(key)
+            if rec is not None:
+                location.join_read(self.store, str(rec.get("prefix", "")), f"the pending prefix in {self.store}/{key}")
+                found.append((key, rec))
+        return found
+
+    def _step(self, point: str) -> None:
+        """Where the collection's order matters (tests interleave a second writer here); nothing by default."""
+
     def open(self, inputs_hash: str, overwrite: bool, create: Callable[[Path], None]) -> Partial:
         fs, path = self._fs()
-        pending, _ = self._read(PENDING)
-        if pending and pending.get("inputs_hash") == inputs_hash and not overwrite:
-            prefix = location.join_read(self.store, pending["prefix"], f"the pending prefix of {self.store}")
-            return ObjectPartial(prefix)  # resume the killed run's version
+        markers = self._markers()
+        for key, rec in markers:
+            if rec.get("inputs_hash") == inputs_hash and not overwrite:
+                self._marker = key
+                return ObjectPartial(location.join(self.store, rec["prefix"]))  # resume the killed run's version
+        for key, _ in markers:  # a killed run's (a live one's commit is refused: the manifest it read will change)
+            fs.rm_file(f"{path}/{key}")
         prefix = f"v/{uuid.uuid4().hex}"
         part = ObjectPartial(location.join(self.store, prefix))
+        # the marker before the version's first object: a collection that lists the version lists the marker too
+        self._marker = f"{MARKERS}/{prefix[2:]}.json"
+        fs.pipe_file(f"{path}/{self._marker}", json.dumps({"prefix": prefix, "inputs_hash": inputs_hash}).encode())
         with tempfile.TemporaryDirectory(prefix="capsprep-meta-") as tmp:
             create(Path(tmp) / "store")
             local = Path(tmp) / "store"
             for f in sorted(p for p in local.rglob("*") if p.is_file()):  # the metadata: zarr.json files only
                 fs.put_file(str(f), f"{path}/{prefix}/{f.relative_to(local).as_posix()}")
-        fs.pipe_file(f"{path}/{PENDING}", json.dumps({"prefix": prefix, "inputs_hash": inputs_hash}).encode())
         return part
 
     def publish(self, partial: Partial, write_index: Callable[[Path | str], None]) -> str:
@@ -267,25 +294,33 @@ class ObjectCommit(StoreCommit):
             if "pre-condition" in str(e) or isinstance(e, FileExistsError):
                 raise self._refused() from None
             raise
-        pending, _ = self._read(PENDING)
-        building = (pending or {}).get("prefix")  # another writer's version in progress, if not ours: kept
-        self._gc(keep={prefix, (previous or {}).get("prefix"), building},
+        self._step("published")
+        # The versions first, then the markers: a version listed now had its marker written before it, so a run
+        # that started building meanwhile is named by a marker read after; one that starts later is not listed.
+        versions = self._versions()
+        self._step("listed")
+        building = {rec["prefix"] for key, rec in self._markers() if key != self._marker}
+        self._step("markers")
+        self._gc(versions, keep={prefix, (previous or {}).get("prefix"), *building},
                  keep_index={manifest["index"], (previous or {}).get("index")})
-        if building == prefix:
-            fs.rm_file(f"{path}/{PENDING}")
+        if self._marker is not None and fs.exists(f"{path}/{self._marker}"):
+            fs.rm_file(f"{path}/{self._marker}")
         return self.store
 
     def _refused(self) -> CapsprepError:
         return CapsprepError(f"{self.store} was committed by another writer while this run built it: nothing of "
                              f"this run was published; rerun to build on theirs")
 
-    def _gc(self, keep: set, keep_index: set) -> None:
-        """Versions no manifest names: an older run's, or one killed before its manifest."""
+    def _versions(self) -> list[str]:
         fs, path = self._fs()
         try:
-            versions = fs.ls(f"{path}/v", detail=False, refresh=True)
+            return fs.ls(f"{path}/v", detail=False, refresh=True)
         except FileNotFoundError:
-            versions = []
+            return []
+
+    def _gc(self, versions: list[str], keep: set, keep_index: set) -> None:
+        """Of `versions`, those neither manifest nor a building run names: an older run's, or a killed run's."""
+        fs, path = self._fs()
         for v in versions:
             if f"v/{v.rsplit('/', 1)[-1]}" not in keep:
                 fs.rm(v, recursive=True)
