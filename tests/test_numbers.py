@@ -38,6 +38,7 @@ def test_every_float_option_of_every_command_refuses_nan_and_inf_in_one_line(mai
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.slow  # a 2-epoch fit
 def test_a_non_finite_validation_score_stops_the_run_in_one_line_and_keeps_the_last_good_checkpoint(
         stores, tmp_path, monkeypatch):
     import json
@@ -82,6 +83,7 @@ def test_kept_statistics_that_cannot_standardise_are_refused_in_one_line(tmp_pat
     assert open_source(path, "all", keep_standardisation=False).path == path  # refit: its statistics unused
 
 
+@pytest.mark.slow  # a crops store made and broken; the limits' check itself is below
 def test_a_store_whose_metadata_claims_absurd_sizes_is_refused_before_anything_is_allocated(tiny_root, tmp_path):
     import zarr
 
@@ -95,3 +97,14 @@ def test_a_store_whose_metadata_claims_absurd_sizes_is_refused_before_anything_i
     r = cli.capstrain("pretrain-map", "--crops", out, "--run-dir", tmp_path / "run", "--device", "cpu")
     assert r.returncode != 0 and "size N = 100000000 is outside the schema crops_store's limit" in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
+def test_sizes_outside_a_schemas_limits_are_named_before_any_array_is_opened():
+    from capsprep import schemas
+    from capsprep.pipeline.store.readers import size_problems
+
+    doc = schemas.load_doc("crops_store")
+    assert size_problems("s", {"N": 40, "L": 5, "P": 64}, doc) == []
+    assert size_problems("s", {"N": 10 ** 8, "L": 5, "P": 64}, doc) == [
+        "s: size N = 100000000 is outside the schema crops_store's limit 0..200000"]
+    assert size_problems("s", {"N": -1, "P": 64}, doc) and size_problems("s", {"P": 10 ** 6}, doc)

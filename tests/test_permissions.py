@@ -34,9 +34,8 @@ def umask(request):
     os.umask(old)
 
 
-# 077 gives private files either way (the bug's own modes): make test-slow checks that nothing is more open
-@pytest.mark.parametrize("umask", [0o022, pytest.param(0o077, marks=pytest.mark.slow)], indirect=True,
-                         ids=["022", "077"])
+@pytest.mark.slow  # every stage twice; make test checks the helpers themselves (below)
+@pytest.mark.parametrize("umask", [0o022, 0o077], indirect=True, ids=["022", "077"])
 def test_every_stage_the_map_cache_and_a_run_dir_write_as_the_umask_allows(tiny_root, tmp_path, umask):
     out, run = tmp_path / "out", tmp_path / "run"
     steps = [*(("tracks", "--split", s) for s in ("train", "train_val", "val")),
@@ -57,8 +56,9 @@ def test_every_stage_the_map_cache_and_a_run_dir_write_as_the_umask_allows(tiny_
     assert wrong_modes(out, umask) == [] and wrong_modes(run, umask) == []
 
 
-@pytest.mark.parametrize("command", ["fit", "pretrain-map"])
-@pytest.mark.parametrize("dangling", [True, False], ids=["dangling", "to-a-file"])
+@pytest.mark.parametrize("command, dangling", [("fit", True), ("pretrain-map", False),
+                                               pytest.param("fit", False, marks=pytest.mark.slow),
+                                               pytest.param("pretrain-map", True, marks=pytest.mark.slow)])
 def test_a_link_planted_at_metrics_jsonl_is_never_written_through(tiny_root, tmp_path, command, dangling):
     out, run = tmp_path / "out", tmp_path / "run"
     steps = [("tracks", "--split", "train_val"), ("tracks", "--split", "train"), ("states", "--split", "train"),
@@ -77,3 +77,18 @@ def test_a_link_planted_at_metrics_jsonl_is_never_written_through(tiny_root, tmp
                                                                          "--device", "cpu")
     cli.capstrain(*args)
     assert (victim.read_text() == "the user's own file\n") if not dangling else not victim.exists()
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077], indirect=True, ids=["022", "002", "077"])
+def test_every_atomic_write_and_temporary_name_ends_at_the_umasks_mode(tmp_path, umask):
+    from capsprep.pipeline.store import atomic
+
+    atomic.write_text(tmp_path / "a.json", "{}")
+    atomic.append_text(tmp_path / "m.jsonl", "{}\n")
+    with atomic.atomic_dir(tmp_path / "store") as d:
+        (d / "x").write_text("1")
+    fd, name = atomic.new_file(tmp_path, ".marker-")
+    os.close(fd)
+    atomic.new_dir(tmp_path, ".scratch-")
+    made = [b for b in wrong_modes(tmp_path, umask) if not b.startswith(". ")]  # the folder itself is pytest's
+    assert made == [] and len(list(tmp_path.iterdir())) == 5
