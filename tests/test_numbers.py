@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import click
 import pytest
+import torch
 
 from capsprep.pipeline.cli import cli as capsprep_cli
 from capsprep.pipeline.options import FiniteFloat
@@ -78,9 +79,26 @@ def test_kept_statistics_that_cannot_standardise_are_refused_in_one_line(tmp_pat
     path = tmp_path / "best.pt"
     checkpoint.save(path, {"model": get_model(TINY.model).state_dict(), "epoch": 1, "config": TINY.to_dict(),
                            "standardisation": {"mean": [0.0] * 5, "std": std}})
-    with pytest.raises(CapsprepError, match=says):
-        open_source(path, "all", keep_standardisation=True)
-    assert open_source(path, "all", keep_standardisation=False).path == path  # refit: its statistics unused
+    for keep in (True, False):  # checked when the checkpoint is read, whatever is taken from it
+        with pytest.raises(CapsprepError, match=says):
+            open_source(path, "all", keep_standardisation=keep)
+
+
+@pytest.mark.parametrize("change, says", [(lambda ck: ck["model"].update(x=torch.tensor([float("nan")])),
+                                           "holds non-finite weights \\(x\\)"),
+                                          (lambda ck: ck.update(model=[]), "holds no weights"),
+                                          (lambda ck: ck.update(epoch=-3), "has no usable epoch")])
+def test_a_checkpoint_is_checked_against_its_schema_before_any_of_it_is_used(tmp_path, change, says):
+    from capsprep.train.engine import checkpoint
+    from capsprep.train.models.registry import get_model
+    from tests.test_init_from import TINY
+
+    ck = {"model": get_model(TINY.model).state_dict(), "epoch": 1, "config": TINY.to_dict()}
+    change(ck)
+    checkpoint.save(tmp_path / "best.pt", ck)
+    with pytest.raises(checkpoint.UnusableCheckpoint, match=says) as e:
+        checkpoint.read(tmp_path / "best.pt")
+    assert "\n" not in str(e.value)
 
 
 @pytest.mark.slow  # a crops store made and broken; the limits' check itself is below

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import torch
 
+from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import HOLDOUT
 from capsprep.pipeline.store.atomic import write_bytes
@@ -84,7 +85,38 @@ def load(path: Path) -> dict:
             obj["config"] = json.loads(obj["config"])
         except json.JSONDecodeError:
             raise DamagedCheckpoint(f"checkpoint {path} is damaged (its config is not JSON)") from None
+    problem = fields_problem(obj)
+    if problem:
+        raise UnusableCheckpoint(f"checkpoint {path} {problem}: refused (retrain it)")
     return obj
+
+
+class UnusableCheckpoint(CapsprepError):
+    """The file is whole and safe but what it holds cannot be used: a field missing or of the wrong kind,
+    weights or statistics that are not finite."""
+
+
+def fields_problem(ck: dict) -> str | None:
+    """What makes a loaded checkpoint unusable, checked before any of it is used (its schema: `model` a dict of
+    finite tensors, `config` a dict, `epoch` an integer >= 0, a recorded standardisation that can standardise),
+    or None."""
+    model, epoch = ck.get("model"), ck.get("epoch", 0)
+    if not isinstance(model, dict) or not model or not all(isinstance(t, torch.Tensor) for t in model.values()):
+        return "holds no weights (its 'model' is not a dict of tensors)"
+    if not isinstance(ck.get("config"), dict):
+        return "holds no config"
+    if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
+        return f"has no usable epoch ({epoch!r})"
+    bad = [k for k, t in model.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:  # a run that diverged: its weights would predict NaN everywhere
+        return f"holds non-finite weights ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})"
+    std = ck.get("standardisation")
+    if std is not None:
+        try:
+            StatesConfig().checked(std.get("mean"), std.get("std"), "it")
+        except (CapsprepError, AttributeError) as e:
+            return f"records statistics it cannot standardise with ({str(e).removeprefix('it: ')})"
+    return None
 
 
 def sound(path: Path) -> dict | None:
