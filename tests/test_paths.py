@@ -58,3 +58,61 @@ def test_a_name_read_from_a_bucket_is_joined_under_its_prefix_or_refused():
     assert location.join_read("s3://b/p/render/val.zarr", "v/abc", "prefix") == "s3://b/p/render/val.zarr/v/abc"
     with pytest.raises(CapsprepError, match="not a plain relative name"):
         location.join_read("s3://b/p/render/val.zarr", "../../../other/v/abc", "the version prefix in its manifest")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+PATHISH = ("dir", "root", "out", "path", "tmp", "local", "folder", "final", "store", "Path(", "cache")
+# Joins whose name is not taken from data or the environment, each with why (the rest go through join_under)
+FROM_CODE = {
+    ("pipeline/store/commit.py", "tmp / name / keys[name]"): "zarr's own shard key of an array this run wrote",
+    ("pipeline/synth/dataroot.py", "out / rec['filename']"): "the records synth itself is writing",
+    ("pipeline/store/layout.py", "root / hashlib.sha256(str(out).rstrip('/').encode()).hexdigest()[:16]"):
+        "16 hex digits of a hash",
+}
+# Environment variables read outside paths.env_int: roots the user names, and one that is no path
+ENV_ROOTS = {("pipeline/config.py", "CAPSPREP_DATAROOT"), ("pipeline/config.py", "CAPSPREP_OUT"),
+             ("pipeline/config.py", "CAPSPREP_VERSION"), ("pipeline/store/layout.py", "CAPSPREP_CACHE"),
+             ("pipeline/progress.py", "TERM")}
+
+
+def _sources():
+    import ast
+
+    for folder in ("pipeline", "train"):
+        for f in sorted((ROOT / folder).rglob("*.py")):
+            yield f.relative_to(ROOT).as_posix(), ast.parse(f.read_text())
+
+
+def test_every_join_of_a_name_read_from_data_goes_through_join_under():
+    import ast
+
+    found = []
+    for rel, tree in _sources():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Div):
+                left, right = ast.unparse(node.left), node.right
+                data = isinstance(right, ast.Subscript) or (
+                    isinstance(right, ast.Call) and isinstance(right.func, ast.Attribute)
+                    and right.func.attr in ("get", "strip", "lstrip", "rstrip", "pop"))
+                if data and any(w in left for w in PATHISH) and (rel, ast.unparse(node)) not in FROM_CODE:
+                    found.append(f"{rel}:{node.lineno}: {ast.unparse(node)}")
+    assert found == [], "join these with paths.join_under (or say in FROM_CODE why the name is code's): " + \
+        "; ".join(found)
+
+
+def test_the_environment_is_read_through_env_int_or_names_a_root():
+    import ast
+
+    found = []
+    for rel, tree in _sources():
+        if rel == "pipeline/paths.py":
+            continue
+        for node in ast.walk(tree):
+            name = None
+            if isinstance(node, ast.Call) and ast.unparse(node.func) in ("os.environ.get", "os.getenv"):
+                name = ast.literal_eval(node.args[0]) if isinstance(node.args[0], ast.Constant) else "?"
+            elif isinstance(node, ast.Subscript) and ast.unparse(node.value) == "os.environ":
+                name = ast.literal_eval(node.slice) if isinstance(node.slice, ast.Constant) else "?"
+            if name is not None and (rel, name) not in ENV_ROOTS:
+                found.append(f"{rel}:{node.lineno}: {name}")
+    assert found == [], "read these with paths.env_int (or name the root in ENV_ROOTS): " + "; ".join(found)

@@ -92,3 +92,36 @@ def test_every_atomic_write_and_temporary_name_ends_at_the_umasks_mode(tmp_path,
     atomic.new_dir(tmp_path, ".scratch-")
     made = [b for b in wrong_modes(tmp_path, umask) if not b.startswith(". ")]  # the folder itself is pytest's
     assert made == [] and len(list(tmp_path.iterdir())) == 5
+
+
+def _pipeline(root: Path, out: Path, run: Path) -> list:
+    """The tiny dataroot through every stage and a fit, eval and predict: each command's result."""
+    steps = [*(("tracks", "--split", s) for s in ("train", "train_val", "val")),
+             *(("states", "--split", s) for s in ("train", "train_val", "val")),
+             *(("render", "--split", s) for s in ("train", "train_val", "val")),
+             ("baselines", "--split", "val"), ("input-representation", "--split", "val", "--resolution", "1"),
+             ("trajectory-sets", "--split", "train_val", "--epsilon", "8"), ("crops", "--crops", "40"),
+             ("show", "--split", "val", "--index", "0")]
+    done = [cli.capsprep(*a, "--dataroot", root, "--out", out) for a in steps]
+    fit = ("fit", "--out", out, "--run-dir", run, "--train-split", "train_val", "--val-split", "train", "--epochs",
+           "1", "--max-train-samples", "32", "--device", "cpu")
+    for args in (fit, ("eval", "--out", out, "--run-dir", run), ("predict", "--out", out, "--run-dir", run)):
+        done.append(cli.capstrain(*args))
+    return done
+
+
+@pytest.mark.slow  # the whole tiny pipeline twice
+def test_a_link_planted_at_every_name_a_command_writes_is_never_written_through(tiny_root, tmp_path):
+    first = tmp_path / "first"
+    assert all(r.returncode == 0 for r in _pipeline(tiny_root, first / "out", first / "run"))
+    names = [p.relative_to(first) for p in first.rglob("*") if p.is_file() and ".locks" not in p.parts]
+    victim = tmp_path / "victim.txt"
+    victim.write_text("the user's own file\n")
+    again = tmp_path / "again"
+    for rel in names:  # every file name of the first run, a link to the user's file in the second
+        (again / rel).parent.mkdir(parents=True, exist_ok=True)
+        (again / rel).symlink_to(victim)
+    for r in _pipeline(tiny_root, again / "out", again / "run"):
+        assert "Traceback" not in r.stderr and (r.returncode == 0 or len(r.stderr.strip().splitlines()) == 1)
+    assert victim.read_text() == "the user's own file\n" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "again", "first", "victim.txt"]
