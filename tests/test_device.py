@@ -90,6 +90,14 @@ def test_fit_eval_and_predict_ask_every_tensor_and_module_onto_the_gpu_when_ther
     assert results["capsule"]["device"] == "cuda:0" and "device" not in results["physics_oracle"]
 
 
+def test_device_cpu_overrides_the_gpu_and_cuda_n_is_that_gpu(fake_cuda):
+    from capsprep.train.engine.distributed import from_env
+
+    assert from_env("cpu").device == "cpu" and from_env("auto").device == "cuda:0"
+    assert from_env("cuda:1").device == "cuda:1" and from_env("cuda").device == "cuda:0"
+
+
+@pytest.mark.slow  # a fit and an eval through the CLI; the choice itself is tested just above
 def test_device_cpu_overrides_the_gpu_and_cuda_n_chooses_one(small, tmp_path, fake_cuda):
     run = tmp_path / "run"
     assert _fit(small, run, "--device", "cpu").returncode == 0

@@ -57,7 +57,7 @@ def _per_rank(ds_of, world: int, batch: int, workers: int = 2):
     return out
 
 
-@pytest.mark.parametrize("world", [2, 3, 4])
+@pytest.mark.parametrize("world", [2, pytest.param(3, marks=pytest.mark.slow), 4])
 def test_every_rank_yields_as_many_batches_as_its_dataloader_says(stores, world):
     # val: 490 samples in 8 shards of 64. Dealt by whole shards, world 4 left a rank with none.
     want = load_split(stores, "val").rows

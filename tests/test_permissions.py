@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from capsprep.pipeline.errors import CapsprepError
 from tests import cli
 
 
@@ -56,9 +57,9 @@ def test_every_stage_the_map_cache_and_a_run_dir_write_as_the_umask_allows(tiny_
     assert wrong_modes(out, umask) == [] and wrong_modes(run, umask) == []
 
 
-@pytest.mark.parametrize("command, dangling", [("fit", True), ("pretrain-map", False),
-                                               pytest.param("fit", False, marks=pytest.mark.slow),
-                                               pytest.param("pretrain-map", True, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("command, dangling", [
+    ("pretrain-map", False), *(pytest.param(c, d, marks=pytest.mark.slow)
+                               for c, d in (("fit", True), ("fit", False), ("pretrain-map", True)))])
 def test_a_link_planted_at_metrics_jsonl_is_never_written_through(tiny_root, tmp_path, command, dangling):
     out, run = tmp_path / "out", tmp_path / "run"
     steps = [("tracks", "--split", "train_val"), ("tracks", "--split", "train"), ("states", "--split", "train"),
@@ -85,6 +86,11 @@ def test_every_atomic_write_and_temporary_name_ends_at_the_umasks_mode(tmp_path,
 
     atomic.write_text(tmp_path / "a.json", "{}")
     atomic.append_text(tmp_path / "m.jsonl", "{}\n")
+    (tmp_path / "planted").symlink_to(tmp_path / "nowhere")  # append_text refuses a link, dangling or not
+    with pytest.raises(CapsprepError, match="is a symbolic link"):
+        atomic.append_text(tmp_path / "planted", "{}\n")
+    assert not (tmp_path / "nowhere").exists()
+    (tmp_path / "planted").unlink()
     with atomic.atomic_dir(tmp_path / "store") as d:
         (d / "x").write_text("1")
     fd, name = atomic.new_file(tmp_path, ".marker-")
