@@ -14,6 +14,8 @@ from capsprep.pipeline.config import (
     DEFAULT_OUT,
     DEFAULT_VERSION,
     EMBEDDED_DATAROOT,
+    MAX_ROWS,
+    MAX_SEED,
     MAX_WORKERS,
     SPLITS,
     SYNTH_MARKER,
@@ -105,7 +107,7 @@ def runner_options(f):
     """--workers / --scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
     from capsprep.pipeline.store.cluster import TIMEOUT_S
 
-    f = click.option("--scheduler-timeout", type=finite_float(min=0, min_open=True), default=TIMEOUT_S,
+    f = click.option("--scheduler-timeout", type=finite_float(min=0, min_open=True, max=3600), default=TIMEOUT_S,
                      show_default=True, metavar="SECONDS",
                      help="How long to wait for the --scheduler to answer before giving up.")(f)
     f = click.option("--scheduler", default=None, metavar="ADDRESS|local:N",
@@ -133,7 +135,7 @@ def cli() -> None:
 
 @cli.command()
 @click.argument("out", type=location.folder_type(), default=EMBEDDED_DATAROOT)
-@click.option("--seed", type=click.IntRange(min=0), default=SynthConfig.seed, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0, max=MAX_SEED), default=SynthConfig.seed, show_default=True)
 @click.option("--scenes", type=click.IntRange(min=3, max=SynthConfig.FULL_SCENES), default=None,
               help=f"Number of 20 s scenes (>= 3 so that every split gets one)  [default: {SynthConfig.scenes}; "
                    f"{SynthConfig.FULL_SCENES} with --full]")
@@ -361,7 +363,7 @@ cli.add_command(input_representation, "raster")
 @common_options
 @click.option("--split", type=click.Choice(SPLITS), default="train", show_default=True,
               help="Split whose (unflagged) futures the sets cover.")
-@click.option("--epsilon", "epsilons", type=finite_float(min=0, min_open=True), multiple=True,
+@click.option("--epsilon", "epsilons", type=finite_float(min=0, min_open=True, max=1000), multiple=True,
               help="Coverage radius in m (repeatable; default 8, 4 and 2, the CoverNet paper's).")
 @click.option("--overwrite", is_flag=True, help="Rebuild even when a set is up to date.")
 @locked(reads="out")
@@ -394,7 +396,8 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 @cli.command()
 @common_options
 @split_option
-@click.option("--index", "row", type=click.IntRange(min=0), default=None, help="Row of the sample in the store.")
+@click.option("--index", "row", type=click.IntRange(min=0, max=MAX_ROWS), default=None,
+              help="Row of the sample in the store.")
 @click.option("--token", default=None, help="Entry '<instance>_<sample>' (or a sample token).")
 @click.option("--png", type=location.folder_type(), default=None, help="Output PNG (default OUT/show/...).")
 def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,

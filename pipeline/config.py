@@ -71,8 +71,8 @@ class TracksConfig:
     """Stage 1. [ours] 2 s of history at 2 Hz = current + 4 past annotations; 6 s of future."""
 
     history_s: float = field(default=2.0, metadata=doc(
-        "Observed history in seconds (current + history_s * 2 Hz past annotations).", min=0.5))
-    future_s: float = field(default=6.0, metadata=doc("Future to predict, in seconds.", min=0.5))
+        "Observed history in seconds (current + history_s * 2 Hz past annotations).", min=0.5, max=60))
+    future_s: float = field(default=6.0, metadata=doc("Future to predict, in seconds.", min=0.5, max=60))
     hz: float = 2.0
     max_gap_s: float = 1.5  # consecutive annotations further apart than this break a track
     # [ours] Plausibility: an entry whose window moves faster than this between two annotations (250 km/h), or
@@ -132,6 +132,7 @@ MAX_EXTENT_M = 200.0  # half side of a chunk: ten times the paper's lambda
 MAX_SHARD_SAMPLES = 4096  # a render shard in memory: ~100 kB a sample, so ~400 MB
 MAX_RASTER_SHARD = 512  # an input-representation shard in memory: 750 kB a 500 x 500 sample, so ~400 MB
 MAX_WORKERS = 256  # worker processes on one machine (capped again at the number of tasks)
+MAX_SEED = 2 ** 32 - 1  # what every generator takes (numpy's and torch's alike)
 
 
 @dataclass(frozen=True)
@@ -144,13 +145,14 @@ class RenderConfig:
         f"The layers the store holds, in this order: any of {', '.join(maplayers.KNOWN)} (line layers drawn "
         f"--line-width-m wide; the paper's five by default)."))
     line_width_m: float = field(default=maplayers.LINE_WIDTH_M, metadata=doc(
-        "Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.", min=0, min_open=True))
+        "Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.", min=0, min_open=True,
+        max=MAX_EXTENT_M))
     extent_m: float = field(default=10.0, metadata=doc(  # λ
         "Half side of the chunk in metres (paper: lambda = 10, a 20 m x 20 m window).", min=0, max=MAX_EXTENT_M,
         min_open=True))
     px_per_m: float = field(default=3.0, metadata=doc(
         "Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).", min=0,
-        min_open=True))
+        min_open=True, max=100))
     out_px: int = 64
     rotate_to_heading: bool = field(default=False, metadata=doc(  # [ours] rotation kept for the ablation
         "Rotate chunks to the agent's heading (ablation; paper: global).", flag="--rotate"))
@@ -229,6 +231,7 @@ class InputRepresentationConfig:
 # a crops store in memory when the trainer reads it: 20 kB a crop (5 layers), so ~4 GB; the schema's limit, which
 # every reader checks
 MAX_CROPS = schemas.load_doc("crops_store")["limits"]["N"]
+MAX_ROWS = schemas.load_doc("render_store")["limits"]["N"]  # a split's samples, as every reader bounds them
 
 
 @dataclass(frozen=True)
@@ -246,9 +249,9 @@ class CropsConfig:
         "lanes' length).", min=1, max=MAX_CROPS))
     maps: tuple[str, ...] = field(default=(), metadata=doc(
         "The maps to crop (default: every map of the dataroot's map expansion)."))
-    seed: int = field(default=0, metadata=doc("Seed of the poses' draw and jitter."))
+    seed: int = field(default=0, metadata=doc("Seed of the poses' draw and jitter.", min=0, max=MAX_SEED))
     jitter_m: float = field(default=1.0, metadata=doc(
-        "Each pose moved by up to this many metres off the centre line, in x and y (uniform).", min=0))
+        "Each pose moved by up to this many metres off the centre line, in x and y (uniform).", min=0, max=100))
     yaw_jitter_deg: float = field(default=15.0, metadata=doc(
         "Each pose turned by up to this many degrees off the lane's direction (uniform).", min=0, max=180))
     lane_step_m: float = 1.0  # the lanes discretised every metre: the poses the crops are drawn from

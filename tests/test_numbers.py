@@ -25,6 +25,21 @@ def _float_options():
 FLOAT_OPTIONS = list(_float_options())
 
 
+def _numeric_options():
+    for name, group in (("capsprep", capsprep_cli), ("capstrain", capstrain_cli)):
+        for cmd_name, cmd in group.commands.items():
+            for p in cmd.params:
+                if isinstance(p, click.Option) and isinstance(p.type, (click.types.FloatParamType,
+                                                                       click.types.IntParamType)):
+                    yield f"{name} {cmd_name} {p.opts[0]}", p.type
+
+
+def test_every_numeric_option_of_every_command_has_an_upper_bound():
+    """A huge value (1e300, 2^70) is refused by the option's range, never met deep in a stage as an overflow."""
+    unbounded = [name for name, t in _numeric_options() if getattr(t, "max", None) is None]
+    assert unbounded == []
+
+
 def test_there_are_float_options_to_walk():
     assert len(FLOAT_OPTIONS) > 10
 

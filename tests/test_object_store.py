@@ -435,7 +435,7 @@ def test_a_bucket_runs_mirror_is_as_readable_as_the_umask_allows(bucket, tmp_pat
         fs.pipe_file(f"{path}/{name}", b"{}")
     old = os.umask(mask)
     try:
-        with synced(f"{bucket}/runs/r1", push=False) as rd:
+        with synced(f"{bucket}/runs/r1", push=False, lock="fit") as rd:  # the shared mirror, a writer's
             assert (rd.local / "sub" / "best.pt").is_file()
             assert wrong_modes(tmp_path / "cache", mask) == []
     finally:

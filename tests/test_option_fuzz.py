@@ -21,7 +21,10 @@ from capsprep.train.cli import cli as capstrain_cli
 from tests import cli
 
 NUMBERS = ["nan", "inf", "-inf", "0", "-1", "1e300", str(2 ** 70)]
-TEXTS = ["../../escaped", "", "/", "..", "a,,b", "nan"]
+# Paths that climb out of the working folder stay inside the test's own (it is three folders down); "/" is not
+# drawn: a stage told --out / writes there, as the user said, and a test must not write into the machine's root.
+TEXTS = ["../../escaped", "", "..", "a,,b", "nan", "./."]
+LOCATIONS = {"--out", "--run-dir", "--runs-dir", "--tables-dir", "--crops"}  # options that name where outputs go
 SLOW_COMMANDS = {"plan"}  # it measures every stage on a sample: seconds a run (make test-slow only)
 
 
@@ -68,15 +71,16 @@ def _run(main, cmd: click.Command, option: click.Option, value: str, tmp: Path, 
     assert "Traceback" not in r.stderr, (line, r.stderr)
     assert r.returncode == 0 or len(r.stderr.strip().splitlines()) == 1, (line, r.stderr)
     assert _snapshot(root, Path(__file__).parents[1] / "schemas") == before  # the dataroot and the code untouched
-    outside = [p.name for p in tmp.iterdir() if p.name not in ("out", "run", "runs", "tables", "cache")]
-    assert outside == [], (line, outside)
+    if option.opts[0] not in LOCATIONS:  # an output option's value is where the user asks for outputs
+        outside = [p.name for p in tmp.iterdir() if p.name not in ("out", "run", "runs", "tables", "cache")]
+        assert outside == [], (line, outside)
 
 
 @pytest.fixture
 def sandbox(tmp_path, monkeypatch):
     """A working folder of its own (relative defaults land in it) and a cache inside it."""
-    work = tmp_path / "w"
-    work.mkdir()
+    work = tmp_path / "a" / "b" / "w"
+    work.mkdir(parents=True)
     monkeypatch.chdir(work)
     monkeypatch.setenv("CAPSPREP_CACHE", str(work / "cache"))
     for var in ("RANK", "WORLD_SIZE", "LOCAL_RANK"):
@@ -107,8 +111,8 @@ def test_one_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd
 def test_every_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd, option, tmp_path, tiny_root,
                                                                 monkeypatch):
     for k, value in enumerate(_values(option)):
-        work = tmp_path / str(k)
-        work.mkdir()
+        work = tmp_path / str(k) / "a" / "b" / "w"
+        work.mkdir(parents=True)
         monkeypatch.chdir(work)
         monkeypatch.setenv("CAPSPREP_CACHE", str(work / "cache"))
         _run(main, cmd, option, value, work, tiny_root)

@@ -95,7 +95,9 @@ def test_every_atomic_write_and_temporary_name_ends_at_the_umasks_mode(tmp_path,
         (d / "x").write_text("1")
     fd, name = atomic.new_file(tmp_path, ".marker-")
     os.close(fd)
-    atomic.new_dir(tmp_path, ".scratch-")
+    scratch = atomic.private_dir(tmp_path, ".scratch-")
+    assert stat.S_IMODE(scratch.stat().st_mode) == 0o700  # ours alone while it is filled
+    atomic.rename_into_place(scratch, tmp_path / "filled")
     made = [b for b in wrong_modes(tmp_path, umask) if not b.startswith(". ")]  # the folder itself is pytest's
     assert made == [] and len(list(tmp_path.iterdir())) == 5
 

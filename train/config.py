@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from capsprep.pipeline.config import MAX_WORKERS, SPLITS
+from capsprep.pipeline.config import MAX_CROPS, MAX_ROWS, MAX_SEED, MAX_WORKERS, SPLITS
 from capsprep.pipeline.layers import PAPER as PAPER_LAYERS
 from capsprep.pipeline.options import doc
 
@@ -15,6 +15,10 @@ from capsprep.pipeline.options import doc
 ROUTINGS = ("scaled", "outputs", "maxmin", "inputs")
 # The models of the registry (models/registry.py): configs are checked against it before the classes exist.
 MODEL_NAMES = ("capsule", "resnet50", "states", "mtp", "covernet")
+# Bounds of the run's numbers (options.finite_float / click.IntRange refuse beyond them in one line)
+MAX_EPOCHS = 100_000
+MAX_BATCH = 65_536
+MAX_SAMPLES = MAX_ROWS  # the store schemas' limit on N
 # The arithmetic a training step may run in (train/engine/device.py: autocast, fp16's gradient scaler).
 PRECISIONS = ("32", "bf16", "fp16")
 
@@ -49,7 +53,7 @@ class ModelConfig:
     # changed in it reaches the LSTM at full strength.
     z_floor: float = field(default=0.0, metadata=doc(
         "[ours] With --z-norm batch: the smallest per-feature std over the batch the map code is divided by "
-        "(0: BatchNorm's eps, 0.0032).", min=0))
+        "(0: BatchNorm's eps, 0.0032).", min=0, max=10))
     # [ours] the decoder's outputs are read in units of `output_scale` metres. Futures reach tens
     # of metres while a fresh Linear outputs ~1, and Adam moves weights by ~lr per step, so unit
     # outputs would take thousands of steps just to reach the right scale. A constant, not a parameter.
@@ -89,7 +93,7 @@ class ModelConfig:
     trajectory_set: str = ""
     epsilon: float = field(default=0.0, metadata=doc(
         "covernet: the trajectory set built at this epsilon (m) by `capsprep trajectory-sets` "
-        "(OUT/trajectory_sets/epsilon_E.pkl).", min=0, min_open=True))
+        "(OUT/trajectory_sets/epsilon_E.pkl).", min=0, min_open=True, max=1000))
 
     @property
     def layers(self) -> int:
@@ -114,17 +118,20 @@ class TrainConfig:
     """Defaults: the paper's profile (Adam 5e-4, x0.1 at epochs 5 and 20, 70 epochs, MAE + MSE)."""
 
     profile: str = "paper"
-    epochs: int = field(default=70, metadata=doc("Epochs (default: the profile's).", min=1))
-    lr: float = field(default=5e-4, metadata=doc("Learning rate (default: the profile's).", min=0, min_open=True))
+    epochs: int = field(default=70, metadata=doc("Epochs (default: the profile's).", min=1, max=MAX_EPOCHS))
+    lr: float = field(default=5e-4, metadata=doc("Learning rate (default: the profile's).",
+        min=0, min_open=True, max=10))
     encoder_lr_scale: float = field(default=1.0, metadata=doc(
-        "[ours] The map encoder's learning rate relative to the rest (default 1).", min=0, min_open=True))
+        "[ours] The map encoder's learning rate relative to the rest (default 1).", min=0, min_open=True, max=1000))
     milestones: tuple[int, ...] = field(default=(5, 20), metadata=doc(
         "Epochs at which the lr is multiplied by 0.1, e.g. 16,24 (default: the profile's)."))
     gamma: float = 0.1
-    batch_size: int = field(default=64, metadata=doc("Batch size (default: the profile's).", min=1))  # not in the paper
+    batch_size: int = field(default=64, metadata=doc("Batch size (default: the profile's).",
+        min=1, max=MAX_BATCH))  # not in the paper
     alpha: float = 1.0
     beta: float = 1.0
-    seed: int = field(default=0, metadata=doc("Seed of the weights, the shuffles and the subsets."))
+    seed: int = field(default=0, metadata=doc("Seed of the weights, the shuffles and the subsets.",
+        min=0, max=MAX_SEED))
     # None: the version's roles (train / train_val for trainval; mini_train / "holdout" for mini)
     train_split: str | None = field(default=None, metadata=doc(
         "Split to train on (default: the version's: train for trainval, mini_train for mini).", choices=SPLITS))
@@ -137,11 +144,13 @@ class TrainConfig:
         "DataLoader workers (default: none on the CPU, 4 on a GPU; never more than the split has shards).",
         min=0, max=MAX_WORKERS))
     buffer: int = 512
-    max_train_samples: int | None = field(default=None, metadata=doc("A seeded subset of the training split.", min=1))
+    max_train_samples: int | None = field(default=None, metadata=doc("A seeded subset of the training split.",
+        min=1, max=MAX_SAMPLES))
     # A seeded subset of the validation split (None: all of it), so that a short run's validation is as
     # small as its training. Selection only: the test split is always scored whole.
     max_val_samples: int | None = field(default=None, metadata=doc(
-        "A seeded subset of the validation split (default: all of it); the test split is scored whole.", min=1))
+        "A seeded subset of the validation split (default: all of it); the test split is scored whole.",
+            min=1, max=MAX_SAMPLES))
     train_fraction: float = field(default=1.0, metadata=doc(
         "[ours] Train on a seeded random share of the training rows (the low-data table).", min=0, max=1,
         min_open=True))
@@ -207,13 +216,13 @@ class TablesConfig:
     profile: str = field(default="cpu", metadata=doc(
         "The budget every row trains under: cpu (4 epochs; all 36 rows in ~2.7 h on 2 cores), paper (70 epochs, "
         "for a GPU).", choices=("cpu", "quick", "paper")))
-    epochs: int | None = field(default=None, metadata=doc("Override the profile's epochs.", min=1))
+    epochs: int | None = field(default=None, metadata=doc("Override the profile's epochs.", min=1, max=MAX_EPOCHS))
     max_train_samples: int | None = field(default=None, metadata=doc("A seeded subset of each row's training "
-                                                                     "split.", min=1))
+                                                                     "split.", min=1, max=MAX_SAMPLES))
     max_val_samples: int | None = field(default=None, metadata=doc(
-        "A seeded subset of each row's selection split (the test split is scored whole).", min=1))
+        "A seeded subset of each row's selection split (the test split is scored whole).", min=1, max=MAX_SAMPLES))
     rows: tuple[str, ...] = field(default=(), metadata=doc("Only these rows (default: all; see the README)."))
-    seed: int = field(default=0, metadata=doc("Seed of every row's run."))
+    seed: int = field(default=0, metadata=doc("Seed of every row's run.", min=0, max=MAX_SEED))
     low_data_fraction: float = 0.25
     split: str | None = field(default=None, metadata=doc("Test split (default: the version's).", choices=SPLITS))
 
@@ -268,16 +277,18 @@ class PretrainMapConfig:
     profile: str = field(default="quick", metadata=doc(
         "Whose model is pretrained: the profile's map encoder and its options (frame, z norm).",
         choices=("paper", "quick", "cpu")))
-    epochs: int = field(default=2, metadata=doc("Passes over the crops.", min=1))
-    lr: float = field(default=1e-3, metadata=doc("Adam's learning rate.", min=0, min_open=True))
-    batch_size: int = field(default=64, metadata=doc("Crops per step.", min=2))
+    epochs: int = field(default=2, metadata=doc("Passes over the crops.", min=1, max=MAX_EPOCHS))
+    lr: float = field(default=1e-3, metadata=doc("Adam's learning rate.", min=0, min_open=True, max=10))
+    batch_size: int = field(default=64, metadata=doc("Crops per step.", min=2, max=MAX_BATCH))
     mask_ratio: float = field(default=0.5, metadata=doc(
         "Share of each crop's patches hidden from the encoder (0: a plain autoencoder).", min=0, max=1, max_open=True))
     patch_px: int = 8  # the hidden patches' side: 64 px crops in an 8 x 8 grid of patches
     val_crops: int = field(default=512, metadata=doc(
-        "Crops held out (seeded) to score the reconstruction each epoch and pick the best.", min=1))
-    max_crops: int | None = field(default=None, metadata=doc("A seeded subset of the crops to train on.", min=1))
-    seed: int = field(default=0, metadata=doc("Seed of the weights, the held-out crops, the shuffles and masks."))
+        "Crops held out (seeded) to score the reconstruction each epoch and pick the best.", min=1, max=MAX_CROPS))
+    max_crops: int | None = field(default=None, metadata=doc("A seeded subset of the crops to train on.",
+        min=1, max=MAX_CROPS))
+    seed: int = field(default=0, metadata=doc("Seed of the weights, the held-out crops, the shuffles and masks.",
+        min=0, max=MAX_SEED))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

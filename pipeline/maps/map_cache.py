@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import sys
 import time
@@ -33,7 +32,7 @@ from capsprep.pipeline.maps import tiles
 from capsprep.pipeline.maps.mapindex import layer_polygons, map_canvas, polygon_rings
 from capsprep.pipeline.maps.raster import Lattice, rasterise_tile
 from capsprep.pipeline.store import layout, location
-from capsprep.pipeline.store.atomic import tmp_dir, write_text
+from capsprep.pipeline.store.atomic import rename_into_place, tmp_dir, write_text
 
 # Bumped whenever the raster convention or the build changes: old caches then miss and are rebuilt.
 CACHE_VERSION = 2  # 2: compressed tiles (1: a raw memory-mapped .store, ~300x the size)
@@ -210,7 +209,7 @@ def _fetch(out, cache: Path, name: str, key: str) -> tuple[dict | None, str]:
     try:
         fs.get(f"{root}/{store.name}/", str(tmp), recursive=True)
         shutil.rmtree(store, ignore_errors=True)
-        os.replace(tmp, store)
+        rename_into_place(tmp, store)
         write_text(side, fs.cat_file(f"{root}/{side.name}").decode())  # last, as in a build
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -259,7 +258,7 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
                      "raw_bytes": int(np.prod(meta["lattice"][3:]) * len(layers)),
                      "seconds": round(time.perf_counter() - t0, 3)})
         shutil.rmtree(store, ignore_errors=True)  # a damaged store under this key
-        os.replace(tmp, store)
+        rename_into_place(tmp, store)
         write_text(side, json.dumps(meta, indent=1))  # the sidecar, last, is what makes the cache exist
     except OSError as e:
         raise located(e, store) from e

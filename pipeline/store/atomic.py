@@ -2,9 +2,11 @@
 
 Temporary names are made by `tempfile` (O_EXCL, a random suffix), never a predictable name that may
 already be a symlink to somewhere else: what is written lands in a file or folder this process created.
-`tempfile` makes them private (0600 / 0700) whatever the umask; since they are renamed into place, each
-gets the mode `open()` / `mkdir()` would have given it (0666 / 0777 less the umask) as soon as it is made, so
-that a team's shared output folder is as readable as its umask allows (`new_file`, `new_dir`).
+`tempfile` makes them private (0600 / 0700) whatever the umask. What is renamed into place gets the mode
+`open()` / `mkdir()` would have given it (0666 / 0777 less the umask), so that a team's shared output folder is
+as readable as its umask allows: a file as soon as it is made (`new_file`: nothing can be planted inside a
+file), a folder only once it is filled, just before its rename (`rename_into_place`: while it is filled it is
+ours alone, so nobody, not even a group member under umask 002, can plant a link inside it).
 """
 
 from __future__ import annotations
@@ -44,11 +46,15 @@ def new_file(folder: Path, prefix: str) -> tuple[int, Path]:
     return fd, Path(name)
 
 
-def new_dir(folder: Path, prefix: str) -> Path:
-    """A new, empty folder in `folder`, created by this call, with the mode mkdir() would give it."""
-    path = Path(tempfile.mkdtemp(dir=folder, prefix=prefix))
-    os.chmod(path, 0o777 & ~umask())
-    return path
+def private_dir(folder: Path, prefix: str) -> Path:
+    """A new, empty folder in `folder`, created by this call, ours alone (0700) until `rename_into_place`."""
+    return Path(tempfile.mkdtemp(dir=folder, prefix=prefix))
+
+
+def rename_into_place(tmp: Path, path: Path) -> None:
+    """Rename a filled private temporary folder onto `path`, first giving it the mode mkdir() would have."""
+    os.chmod(tmp, 0o777 & ~umask())
+    os.replace(tmp, path)
 
 
 def tmp_file(path: Path) -> Path:
@@ -60,7 +66,7 @@ def tmp_file(path: Path) -> Path:
 
 def tmp_dir(path: Path, what: str = "tmp") -> Path:
     """A new, empty folder beside `path`, created by this call."""
-    return new_dir(path.parent, f".{path.name}.{what}-")
+    return private_dir(path.parent, f".{path.name}.{what}-")
 
 
 @contextlib.contextmanager
@@ -87,7 +93,7 @@ def atomic_dir(path: Path, overwrite: bool = False) -> Iterator[Path]:
             raise FileExistsError(path)
         old = tmp_dir(path, "old")  # empty: a folder renames onto it
         os.replace(path, old)
-    os.replace(tmp, path)
+    rename_into_place(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 

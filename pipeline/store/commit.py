@@ -348,7 +348,7 @@ def commit_shard(partial: Partial, shard: int, lo: int, arrays: dict, order) -> 
     array's shard is written into a private temporary copy, its file put at its final name, then the marker."""
     from capsprep.pipeline.errors import located
 
-    tmp = atomic.new_dir(partial.scratch(), f"{shards.TMP_PREFIX}{shard}-")  # new, ours alone
+    tmp = atomic.private_dir(partial.scratch(), f"{shards.TMP_PREFIX}{shard}-")  # new, ours alone
     order = list(order)
     try:
         keys = {}

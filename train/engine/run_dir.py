@@ -27,7 +27,7 @@ from pathlib import Path
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.paths import env_int, join_under
 from capsprep.pipeline.store import layout, location
-from capsprep.pipeline.store.atomic import new_dir
+from capsprep.pipeline.store.atomic import private_dir
 from capsprep.pipeline.store.lock import output_lock
 
 LAST = ("best.pt", "last.pt")  # put after everything else, in this order (last.pt is what --resume reads)
@@ -113,7 +113,7 @@ def synced(where, push: bool = True, lock: str | None = None) -> Iterator[RunDir
             stack.enter_context(output_lock(rd.local, lock))
         elif rd.remote:
             rd.local.parent.mkdir(parents=True, exist_ok=True)
-            rd.local = new_dir(rd.local.parent, f".{rd.local.name}.read-")
+            rd.local = private_dir(rd.local.parent, f".{rd.local.name}.read-")
             stack.callback(shutil.rmtree, rd.local, True)
         rd.pull()
         try:
