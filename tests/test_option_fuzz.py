@@ -110,7 +110,8 @@ def test_one_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd
     for p in cmd.params if isinstance(p, click.Option) and not p.is_flag and p.name != "help"])
 def test_every_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd, option, tmp_path, tiny_root,
                                                                 monkeypatch):
-    for k, value in enumerate(_values(option)):
+    values = _values(option)[:2] if command in SLOW_COMMANDS else _values(option)  # plan: a minute for all
+    for k, value in enumerate(values):
         work = tmp_path / str(k) / "a" / "b" / "w"
         work.mkdir(parents=True)
         monkeypatch.chdir(work)

@@ -180,6 +180,18 @@ def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
     return grp, table.to_pandas(), rgrp
 
 
+def read_json(path, redo: str, kind=dict):
+    """The JSON object in a file we wrote (a run's splits.json, health.json, row.json, a cached score), or one line
+    naming the file and `redo` when it is not JSON of that kind (cut, edited, or a link planted there)."""
+    try:
+        obj = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise CapsprepError(f"{path} is not readable JSON ({type(e).__name__}): {redo}") from None
+    if not isinstance(obj, kind):
+        raise CapsprepError(f"{path} holds a {type(obj).__name__}, not a {kind.__name__}: {redo}")
+    return obj
+
+
 def current_store_id(out, split: str, kind: str = "render") -> str | None:
     """The store_id of a split's store as it is on disk now (None when it is missing or unreadable): what a long
     reader compares with the id it opened, to see that the store was not rendered again under it."""

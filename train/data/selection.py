@@ -16,7 +16,7 @@ import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import HOLDOUT, TRAINVAL, splits_of
-from capsprep.pipeline.store import layout, location
+from capsprep.pipeline.store import layout, location, readers
 from capsprep.train.data.stream import SplitData, load_split
 
 
@@ -105,4 +105,6 @@ def check_report_split(split: str, record: dict) -> None:
 
 def run_record(run_dir) -> dict:
     path = Path(run_dir) / "splits.json"
-    return json.loads(path.read_text()) if path.is_file() else {"train": "train", "val": "train_val"}
+    if not path.is_file():
+        return {"train": "train", "val": "train_val"}
+    return readers.read_json(path, "retrain the run with `capstrain fit` (its splits.json says what it read)")

@@ -17,7 +17,7 @@ import torch
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import append_text, write_text
-from capsprep.pipeline.store.readers import current_store_id
+from capsprep.pipeline.store.readers import current_store_id, read_json
 from capsprep.train.config import RuntimeConfig, TrainConfig, config_from_dict
 from capsprep.train.data import mixture
 from capsprep.train.data.selection import resolve as resolve_splits
@@ -352,7 +352,7 @@ def _open_validation(run: Run, resume: bool) -> None:
     run.val_true = targets_of(run.val_data, rows)
     run.probe = tuple(t.to(world.device) for t in health_batch(run.val_data, 64, rows))
     path = run.dir / "health.json"
-    run.health = json.loads(path.read_text()) if resume and path.is_file() else {}
+    run.health = read_json(path, "remove it to measure the health anew") if resume and path.is_file() else {}
 
 
 def _initial_candidate(run: Run, progress: bool, what: str) -> float:

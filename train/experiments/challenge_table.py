@@ -17,6 +17,7 @@ from pathlib import Path
 from capsprep.pipeline.devkit.challenge import Scorer, metrics_path, metrics_table
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store.atomic import write_text
+from capsprep.pipeline.store.readers import read_json
 from capsprep.train.experiments.tables import BASELINES, CHALLENGE_TABLES, PAPER_6S
 
 COLUMNS = ("MinADE_1", "MinADE_5", "MinADE_10", "MinFDE_1", "MinFDE_5", "MinFDE_10", "MissRate_2_5",
@@ -53,7 +54,7 @@ def submissions(runs_dir: Path, split: str) -> list[dict]:
     runs_dir = Path(runs_dir)
     rows = []
     for rec_path in sorted(runs_dir.glob("*/row.json")):
-        rec = json.loads(rec_path.read_text())
+        rec = read_json(rec_path, f"remove {rec_path.parent} to train the row again")
         if rec.get("table") not in CHALLENGE_TABLES or rec.get("split") != split:
             continue
         sub = rec_path.parent / f"predictions_{split}.json"
@@ -74,7 +75,7 @@ def submissions(runs_dir: Path, split: str) -> list[dict]:
 def _cached(sub: Path) -> dict | None:
     m = metrics_path(sub)
     if m.is_file() and m.stat().st_mtime >= sub.stat().st_mtime:
-        return json.loads(m.read_text())
+        return read_json(m, f"remove {m} to score the submission again")
     return None
 
 

@@ -28,7 +28,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import layout
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.lock import output_lock
-from capsprep.pipeline.store.readers import load_set, read_baselines
+from capsprep.pipeline.store.readers import load_set, read_baselines, read_json
 from capsprep.train.config import PROFILES, RuntimeConfig, TablesConfig, TrainConfig, config_from_dict
 from capsprep.train.data.selection import dataset_splits
 from capsprep.train.data.stream import load_split
@@ -150,7 +150,7 @@ def run_row(out, runs_dir: Path, row: Row, cfg: TablesConfig, progress: bool = T
     train_cfg = row_config(row, cfg, out)
     done = run_dir / "row.json"
     if done.is_file():
-        rec = json.loads(done.read_text())
+        rec = read_json(done, f"remove {run_dir} to train the row again")
         if _recipe(config_from_dict(rec["config"])) == _recipe(train_cfg):  # newer fields take their defaults
             if row.table in CHALLENGE_TABLES:
                 write_submissions(out, runs_dir, row, rec["split"], device=runtime.device)
