@@ -254,3 +254,21 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if not DATAROOTS & set(getattr(item, "fixturenames", ())) and not item.get_closest_marker("dataset"):
             item.add_marker(pytest.mark.fast)
+
+
+# A Dask Nanny started in this process (a LocalCluster: `render --scheduler local:N`) sets these in os.environ
+# before spawning its workers and never unsets them, so every later subprocess of the suite (a torchrun, a
+# killed fit's host) would run on 1 thread while this process runs on all: a run compared across the two then
+# differs in the last bits. Each test leaves them as it found them.
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")
+
+
+@pytest.fixture(autouse=True)
+def _restore_thread_limits():
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    yield
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
