@@ -152,7 +152,7 @@ class RenderConfig:
         min_open=True))
     px_per_m: float = field(default=3.0, metadata=doc(
         "Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).", min=0,
-        min_open=True, max=100))
+        min_open=True, max=MAX_RAW_PX))  # a chunk of any extent is bounded again by MAX_RAW_PX
     out_px: int = 64
     rotate_to_heading: bool = field(default=False, metadata=doc(  # [ours] rotation kept for the ablation
         "Rotate chunks to the agent's heading (ablation; paper: global).", flag="--rotate"))

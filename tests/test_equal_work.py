@@ -88,7 +88,7 @@ def _orders(stores, persistent: bool, set_epoch: bool) -> list[list[int]]:
     return orders
 
 
-@pytest.mark.parametrize("persistent", [True, False])
+@pytest.mark.parametrize("persistent", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_each_epoch_is_a_new_order_with_or_without_set_epoch_and_the_same_on_a_rerun(stores, persistent):
     want = sorted(load_split(stores, "val").rows.tolist())
     told = _orders(stores, persistent, set_epoch=True)

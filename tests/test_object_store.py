@@ -424,7 +424,7 @@ def test_a_fit_killed_on_one_host_resumes_from_the_bucket_on_another_and_ends_as
     assert location.read_bytes(f"{runs}/ade_fde.png")[:4] == b"\x89PNG"
 
 
-@pytest.mark.parametrize("mask", [0o022, 0o077], ids=["022", "077"])
+@pytest.mark.parametrize("mask", [0o022, pytest.param(0o077, marks=pytest.mark.slow)], ids=["022", "077"])
 def test_a_bucket_runs_mirror_is_as_readable_as_the_umask_allows(bucket, tmp_path, monkeypatch, mask):
     from capsprep.train.engine.run_dir import synced
     from tests.test_permissions import wrong_modes
@@ -481,7 +481,8 @@ def test_a_rank_from_the_environment_must_be_an_integer(monkeypatch):
         mirror("s3://bucket/runs/r1")
 
 
-@pytest.mark.parametrize("point", ["published", "listed", "markers"])
+@pytest.mark.parametrize("point", [pytest.param("published", marks=pytest.mark.slow),
+                                   pytest.param("listed", marks=pytest.mark.slow), "markers"])
 def test_a_writer_that_starts_while_another_collects_keeps_its_version_and_commits(bucket, point):
     """B starts building at each step of A's commit after A's manifest write (the old protocol read the single
     pending marker, then listed the versions: a B between the two lost its version to A's collection)."""

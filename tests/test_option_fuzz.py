@@ -2,7 +2,7 @@
 paths that climb out, empty strings), on the tiny dataroot and an empty OUT: each run exits 0 or says one line
 with no traceback, and nothing outside OUT, the run dir and the cache changes.
 
-`make test` tries a fixed sixth of the options with one value of its kind's list each (drawn by hypothesis,
+`make test` tries a fixed tenth of the options with one value of its kind's list each (drawn by hypothesis,
 derandomised); `make test-slow` tries every option with every value of the list, the commands that measure
 (`plan`) included."""
 
@@ -95,7 +95,7 @@ def test_every_command_has_options_to_try():
     assert len(OPTIONS) > 150 and {c for _, c, _, _ in (p.values for p in OPTIONS)} >= {"fit", "render", "tracks"}
 
 
-@pytest.mark.parametrize("main, command, cmd, option", list(_options(every=6)))
+@pytest.mark.parametrize("main, command, cmd, option", list(_options(every=10)))
 @settings(max_examples=1, deadline=None, suppress_health_check=list(HealthCheck))
 @given(data=st.data())
 def test_one_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd, option, sandbox, tiny_root, data):

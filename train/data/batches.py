@@ -93,6 +93,8 @@ class StoreDataset(torch.utils.data.IterableDataset):
 
     :param fields: what is read, of FIELDS; without "layers" (or "raster") no pixel is read.
     :param ranks: (rank, world size); default: torch.distributed's group when one is initialised.
+    :param batch_size: the DataLoader's batch size (its workers are dealt whole batches); 1 by default.
+    :param drop_last: drop the samples that do not split evenly over the ranks instead of repeating others.
     """
 
     def __init__(self, out, split: str, fields=("layers", "states", "target"), shuffle: bool = True,
