@@ -106,18 +106,18 @@ class StatesConfig:
         std = np.asarray(std, np.float64)
         return np.where(std < self.std_floor, 1.0, std)
 
-    def checked(self, mean, scale, where: str) -> tuple[np.ndarray, np.ndarray]:
-        """(mean, scale) as float32 vectors once they are fit to standardise with: one finite value per feature,
-        every divisor at or above the floor (a std of 0 from a file would make every state inf). Else one line
-        naming `where` they came from."""
+    def checked(self, mean, scale, where: str, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(mean, scale) as float32 vectors once they are fit to standardise with: one finite value per feature
+        (`n` of them, by default the states'), every divisor at or above the floor (a std of 0 from a file would
+        make every state inf). Else one line naming `where` they came from."""
         try:
             m, s = (np.asarray(v, np.float64).reshape(-1) for v in (mean, scale))
         except (TypeError, ValueError):
             raise CapsprepError(f"{where}: its standardisation statistics are not numbers") from None
-        n = len(self.features)
-        if m.shape != (n,) or s.shape != (n,):
-            raise CapsprepError(f"{where}: its standardisation statistics have {m.size} and {s.size} values, the "
-                                f"states {n} ({', '.join(self.features)})")
+        want = len(self.features) if n is None else n
+        if m.shape != (want,) or s.shape != (want,):
+            what = f"the states {want} ({', '.join(self.features)})" if n is None else f"the inputs {want}"
+            raise CapsprepError(f"{where}: its standardisation statistics have {m.size} and {s.size} values, {what}")
         if not (np.isfinite(m).all() and np.isfinite(s).all()) or (s < self.std_floor).any():
             raise CapsprepError(f"{where}: its standardisation statistics are not finite or divide by less than "
                                 f"{self.std_floor:g} (mean {m.tolist()}, scale {s.tolist()})")

@@ -83,7 +83,7 @@ def test_a_non_finite_validation_score_stops_the_run_in_one_line_and_keeps_the_l
 
 @pytest.mark.parametrize("std, says", [([1.0, 0.0, 1.0, 1.0, 1.0], "divide by less than"),
                                        ([1.0, float("nan"), 1.0, 1.0, 1.0], "not finite"),
-                                       ([1.0, 1.0, 1.0], "have 5 and 3 values, the states 5")])
+                                       ([1.0, 1.0, 1.0], "have 5 and 3 values, the inputs 5")])
 def test_kept_statistics_that_cannot_standardise_are_refused_in_one_line(tmp_path, std, says):
     from capsprep.pipeline.errors import CapsprepError
     from capsprep.train.engine import checkpoint
@@ -141,3 +141,14 @@ def test_sizes_outside_a_schemas_limits_are_named_before_any_array_is_opened():
     assert size_problems("s", {"N": 10 ** 8, "L": 5, "P": 64}, doc) == [
         "s: size N = 100000000 is outside the schema crops_store's limit 0..200000"]
     assert size_problems("s", {"N": -1, "P": 64}, doc) and size_problems("s", {"P": 10 ** 6}, doc)
+
+
+def test_a_checkpoint_of_a_model_on_the_devkits_raster_keeps_its_four_raw_inputs(tmp_path):
+    from capsprep.train.engine import checkpoint
+    from capsprep.train.models.registry import get_model
+    from tests.test_init_from import TINY
+
+    ck = {"model": get_model(TINY.model).state_dict(), "epoch": 1, "config": TINY.to_dict(),
+          "standardisation": {"mean": [0.0] * 4, "std": [1.0] * 4}}  # MTP / CoverNet: fed raw
+    checkpoint.save(tmp_path / "best.pt", ck)
+    assert checkpoint.read(tmp_path / "best.pt")["standardisation"]["std"] == [1.0] * 4

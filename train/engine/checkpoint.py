@@ -113,8 +113,9 @@ def fields_problem(ck: dict) -> str | None:
     std = ck.get("standardisation")
     if std is not None:
         try:
-            StatesConfig().checked(std.get("mean"), std.get("std"), "it")
-        except (CapsprepError, AttributeError) as e:
+            # as many as it recorded: a model on the devkit's raster feeds its 4-value state vector raw (mean 0, std 1)
+            StatesConfig().checked(std.get("mean"), std.get("std"), "it", n=len(std.get("mean") or ()))
+        except (CapsprepError, AttributeError, TypeError) as e:
             return f"records statistics it cannot standardise with ({str(e).removeprefix('it: ')})"
     return None
 
