@@ -195,20 +195,50 @@ def test_map_dropout_zeroes_the_map_code_of_some_training_samples_and_never_at_e
     plain.load_state_dict(model.state_dict())
     layers, states = torch.rand(32, 5, 5, 64, 64), torch.randn(32, 5, 5)
     model.train(), plain.train()
+    encoded = []
+    model.encoder.register_forward_hook(lambda m, args, out: encoded.append(args[0].shape[0]))
     with torch.no_grad():
-        out, ref = model(layers, states), plain(layers, states)
-        z = plain.map_code(layers, 5)
-        plain.map_code = lambda layers, t: torch.zeros_like(z)  # the same network with every map code zeroed
-        blind = plain(layers, states)
-    same, dropped = (out - ref).abs().amax((1, 2)) < 1e-6, (out - blind).abs().amax((1, 2)) < 1e-6
-    assert (same ^ dropped).all() and 8 <= int(dropped.sum()) <= 24  # each sample one or the other, ~half
-    del plain.map_code
-    plain.load_state_dict(model.state_dict())  # the same batch-norm statistics (plain saw more batches)
+        out = model(layers, states)
+        blind_model = get_model(dataclasses.replace(cfg, map_dropout=0.0))
+        blind_model.load_state_dict(model.state_dict())
+        blind_model.train()
+        blind_model.map_code = lambda layers, t: torch.zeros(layers.shape[0], t, cfg.hidden)  # every code zeroed
+        blind = blind_model(layers, states)
+        dropped = (out - blind).abs().amax((1, 2)) < 1e-6
+        kept = ~dropped
+        ref = plain(layers[kept], states[kept])  # the kept samples alone: their own batch statistics
+    assert 8 <= int(dropped.sum()) <= 24  # about half
+    assert encoded == [int(kept.sum())]  # the encoder ran on the kept samples only, once
+    torch.testing.assert_close(out[kept], ref)
+    plain.load_state_dict(model.state_dict())  # the same batch-norm statistics (plain saw other batches)
     model.eval(), plain.eval()
     with torch.no_grad():
         torch.testing.assert_close(model(layers, states), plain(layers, states))
     with pytest.raises(ValueError, match="map_dropout"):
         get_model(dataclasses.replace(cfg, map_dropout=1.0))
+
+
+def test_map_dropout_that_keeps_no_sample_still_runs_the_encoder_so_that_every_parameter_has_a_gradient():
+    import dataclasses
+
+    cfg = ModelConfig(maps_of="all", z_norm="batch", map_dropout=0.5, name="capsule")
+    model = get_model(cfg).train()
+    layers, states = torch.rand(3, 5, 5, 64, 64), torch.randn(3, 5, 5)
+    with torch.no_grad():
+        blind_model = get_model(dataclasses.replace(cfg, map_dropout=0.0)).train()
+        blind_model.load_state_dict(model.state_dict())
+        blind_model.map_code = lambda layers, t: torch.zeros(layers.shape[0], t, cfg.hidden)
+        blind = blind_model(layers, states)
+    for seed in range(200):  # a draw that drops all 3 (1 in 8)
+        torch.manual_seed(seed)
+        if not (torch.rand(3) >= 0.5).any():
+            break
+    torch.manual_seed(seed)
+    model.zero_grad()
+    out = model(layers, states)
+    out.sum().backward()
+    torch.testing.assert_close(out, blind)  # every map code zero
+    assert all(p.grad is not None for p in model.parameters())
 
 
 @pytest.mark.parametrize("name", ["capsule", "resnet50", "states", "mtp", "covernet"])

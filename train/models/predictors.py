@@ -35,9 +35,13 @@ class PrimaryCapsules(nn.Module):
         self.base = nn.Sequential(nn.Conv2d(1, 64, 9, stride=2), nn.ELU())
         self.lower1 = nn.Conv2d(64, self.STACKS * self.MID, 9, stride=2)
         self.lower2 = nn.Conv2d(self.STACKS * self.MID, self.STACKS * self.OUT, 2, stride=2, groups=self.STACKS)
+        # Channels-last weights make oneDNN's 9x9 convolutions ~1.2x faster forward and backward on a CPU
+        # (`make bench`); the values and the state dict's keys are the same.
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # x: [B, 1, 64, 64]
-        h = self.lower2(self.lower1(self.base(x)))  # [B, 4*16, 5, 5]: stack-major channels
+        h = self.lower2(self.lower1(self.base(x.contiguous(memory_format=torch.channels_last))))
+        h = h.contiguous()  # [B, 4*16, 5, 5]: stack-major channels
         caps = h.reshape(h.shape[0], self.STACKS, -1).transpose(1, 2)  # [B, 400, 4]
         return squash(caps)
 
@@ -179,25 +183,48 @@ class StatesPredictor(Predictor):
     def map_code(self, layers: torch.Tensor, t: int) -> torch.Tensor | None:
         return None
 
-    def inputs(self, layers: torch.Tensor | None, states: torch.Tensor):
-        """(layers, states, agent-frame raw states or None, psi or None) as the network sees them."""
+    def inputs(self, layers: torch.Tensor | None, states: torch.Tensor, keep: torch.Tensor | None = None):
+        """(layers, states, agent-frame raw states or None, psi or None) as the network sees them.
+
+        The layers are only the steps that the encoder reads (the current one for maps_of="last") of the
+        samples in `keep` (all without it), so that no chunk is turned heading-up only to be thrown away."""
+        if layers is not None and self.reads_layers:
+            layers = layers if self.cfg.maps_of == "all" else layers[:, -1:]
+            layers = layers if keep is None else layers[keep]
         if self.cfg.frame != "agent":
             return layers, states, None, None
         feats, psi = agent_states(states * self.state_std + self.state_mean)
         if layers is not None and self.reads_layers:
-            layers = heading_up(layers, psi, self.chunk_centre)
+            layers = heading_up(layers, psi if keep is None else psi[keep], self.chunk_centre)
         return layers, (feats - self.frame_mean) / self.frame_std, feats, psi
+
+    def map_kept(self, b: int, device) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Map dropout's draw for a training batch of b: (the samples whose map code is kept, the samples the
+        encoder runs on), or None when every sample keeps its map.
+
+        A dropped sample's code would be zeroed, so the encoder skips it: its only effect was on the batch
+        statistics of z, which the kept samples give alone (with dropout 0.5 this halves the encoder's work,
+        forward and backward). When none is kept the encoder still runs on the first sample, zeroed, so
+        that every parameter stays in the graph (DDP's reducer expects each one's gradient)."""
+        if not (self.reads_layers and self.training and self.cfg.map_dropout > 0):
+            return None
+        keep = torch.rand(b, device=device) >= self.cfg.map_dropout
+        run = keep.clone()
+        if not run.any():
+            run[0] = True
+        return keep, run
 
     def forward_modes(self, layers: torch.Tensor | None, states: torch.Tensor):
         """(trajectories [B, K, tau, 2], mode logits [B, K], or None when K = 1)."""
         b, k, f = states.shape[0], self.cfg.modes, self.cfg.future_steps
-        layers, x_states, feats, psi = self.inputs(layers, states)
+        kept = self.map_kept(b, states.device)
+        layers, x_states, feats, psi = self.inputs(layers, states, None if kept is None else kept[1])
         x = self.state_encoder(x_states)
         z = self.map_code(layers, states.shape[1])
         if z is not None:
-            if self.training and self.cfg.map_dropout > 0:
-                keep = torch.rand(b, device=z.device) >= self.cfg.map_dropout
-                z = z * keep[:, None, None].to(z.dtype)
+            if kept is not None:  # the encoded samples' codes in place, the dropped ones' zero
+                keep, run = kept
+                z = z.new_zeros(b, *z.shape[1:]).index_put((run,), z * keep[run, None, None].to(z.dtype))
             x = torch.cat([z, x], dim=-1)
         h, _ = self.lstm(x)
         raw = self.decoder(h[:, -1])
