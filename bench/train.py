@@ -6,6 +6,7 @@ reading the same arrays from memory.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -14,6 +15,7 @@ import zarr
 
 from capsprep.train.config import ModelConfig
 from capsprep.train.data.stream import ShardStream, collate, load_split, loader
+from capsprep.train.models.capsules import squash
 from capsprep.train.models.modes import loss_fn
 from capsprep.train.models.predictors import PrimaryCapsules, UnfusedPrimaryCapsules
 from capsprep.train.models.registry import get_model
@@ -105,9 +107,74 @@ def run(out) -> None:
             ref = _model_rates(maps_of, unfused=True)[0]
             line += f" | 4 separate stacks {ref:6.1f}/s: fused x{tr / ref:.2f}"
         print(line)
+    for label, maps_of in (("quick profile (Capsule_1)", "last"), ("Capsule_rho, same options", "all")):
+        skip, every = _dropout_rates(maps_of)
+        print(f"map dropout   {label}, dropout 0.5, train | encoder on the kept samples {skip:6.1f} samples/s | "
+              f"on every sample (the code before) {every:6.1f}/s | x{skip / every:.2f}")
+    cl, plain = _layout_rates()
+    print(f"conv layout   primary capsules fwd+bwd, 160 images | channels-last {cl:6.0f} images/s | contiguous "
+          f"(the code before) {plain:6.0f}/s | x{cl / plain:.2f}")
     conv, peak = _conv_rate(), _matmul_rate()
     print(f"convolutions  primary capsules fwd+bwd {conv:6.1f} GFLOP/s | fp32 matmul 2048^2 {peak:6.1f} GFLOP/s "
           f"(the machine's practical peak) | ratio {conv / peak:.0%}")
+
+
+def _alternate(steps: dict, rounds: int = 4) -> dict:
+    """Best time of each step, the steps run in turns (A, B, A, B, ...) so that both see the same machine."""
+    best = {k: float("inf") for k in steps}
+    for _ in range(rounds):
+        for k, f in steps.items():
+            t0 = time.perf_counter()
+            f()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    return best
+
+
+def _dropout_rates(maps_of: str, batch: int = 32) -> tuple[float, float]:
+    """Training samples/s of the quick profile's model with map dropout 0.5: the encoder on the kept samples only
+    (today) against the encoder on every sample and the dropped codes zeroed afterwards (the code before)."""
+    from capsprep.train.config import PROFILES
+
+    torch.manual_seed(0)
+    model = get_model(dataclasses.replace(PROFILES["quick"].model, maps_of=maps_of)).train()
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    x, s, y = torch.rand(batch, 5, 5, 64, 64), torch.randn(batch, 5, 5), torch.randn(batch, 12, 2)
+    skip = model.map_kept
+
+    def every(b, device):  # the same draw, the encoder on every sample
+        keep, _ = skip(b, device)
+        return keep, torch.ones_like(keep)
+
+    def step(kept):
+        def go():
+            model.map_kept = kept
+            loss = loss_fn(model(x, s), y, 1.0, 1.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return go
+
+    step(skip)()  # warm-up
+    best = _alternate({"skip": step(skip), "every": step(every)})
+    return batch / best["skip"], batch / best["every"]
+
+
+def _layout_rates(batch: int = 160) -> tuple[float, float]:
+    """Images/s of the primary capsules' fwd + bwd with channels-last weights (today) and contiguous ones."""
+    torch.manual_seed(0)
+    cl = PrimaryCapsules()
+    plain = PrimaryCapsules().to(memory_format=torch.contiguous_format)
+    plain.load_state_dict(cl.state_dict())
+    x = torch.rand(batch, 1, 64, 64)
+
+    def plain_forward(x):  # the code before: no layout change
+        return squash(plain.lower2(plain.lower1(plain.base(x))).reshape(batch, 4, -1).transpose(1, 2))
+
+    steps = {"cl": lambda: cl(x).sum().backward(), "plain": lambda: plain_forward(x).sum().backward()}
+    for f in steps.values():
+        f()
+    best = _alternate(steps)
+    return batch / best["cl"], batch / best["plain"]
 
 
 def _conv_flops(module: torch.nn.Module, x: torch.Tensor) -> float:

@@ -3,6 +3,8 @@ sweeps and an ego pose each, placeholder files the devkit reads, and four maps t
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from nuscenes import NuScenes
@@ -81,3 +83,29 @@ def test_stages_load_the_devkit_without_the_sensor_tables(tiny_root, full):
     assert lean.sample_data == [] and lean.ego_pose == []
     assert len(lean.sample_annotation) == len(full.sample_annotation) and lean.sample[0]["anns"]
     assert door.open_nuscenes(tiny_root, "v1.0-trainval") is lean  # once per process
+
+
+def test_the_tables_are_parsed_largest_first_and_are_the_tables_the_devkit_parses(tiny_root, full, monkeypatch):
+    """json.load holds a table's text beside its records: the largest table's text must not come on top of
+    every other table (it was every stage's memory peak beyond the tables)."""
+    import json
+
+    import nuscenes.nuscenes
+
+    parsed, load = [], json.load
+
+    def spy(f, *args, **kwargs):
+        parsed.append(Path(f.name).stem)
+        return load(f, *args, **kwargs)
+
+    monkeypatch.setattr(nuscenes.nuscenes.json, "load", spy)
+    door._OPENED.clear()
+    lean = door.open_nuscenes(tiny_root, "v1.0-trainval")
+    sizes = [(tiny_root / "v1.0-trainval" / f"{t}.json").stat().st_size for t in parsed]
+    assert sizes == sorted(sizes, reverse=True) and parsed[0] == "sample_annotation"
+    assert not set(parsed) & set(door.SENSOR_TABLES)
+    for table in ("sample_annotation", "instance", "scene", "log", "category"):
+        assert getattr(lean, table) == getattr(full, table), table
+    drop_data = [{k: v for k, v in s.items() if k != "data"} for s in full.sample]  # the sensors' index of each
+    assert [{k: v for k, v in s.items() if k != "data"} for s in lean.sample] == drop_data
+    assert lean.get("sample", lean.sample[0]["token"]) == lean.sample[0]  # the devkit's own index built on them

@@ -43,19 +43,31 @@ def _table_stamp(vdir: Path) -> tuple:
     return tuple((t, st.st_mtime_ns, st.st_size) for t in TABLES for st in [(vdir / f"{t}.json").stat()])
 
 
-def _without_sensors():
+def _devkit_class(sensors: bool):
     from nuscenes import NuScenes
 
-    class NuScenesWithoutSensors(NuScenes):
-        """The devkit's NuScenes, its own loading and indexing, with the sensor tables left empty: the
-        devkit has no option for it, so its table loader is overridden for those four names only."""
+    class LargestFirst(NuScenes):
+        """The devkit's NuScenes, its own loading and indexing, with its tables parsed largest first, and without
+        the sensor tables unless `sensors`: the devkit has no option for either, so its table loader is
+        overridden.
+
+        json.load holds a table's whole text beside the records it parses. In the devkit's order the largest
+        table, sample_annotation, comes when nearly every other table is loaded already, so its text (~140 MB at
+        850 scenes, ~0.6 GB for nuScenes trainval) was every stage's peak beyond the tables. Largest first, each
+        text sits beside only the tables larger than itself."""
 
         def __load_table__(self, table_name):
-            if table_name in SENSOR_TABLES:
+            if not sensors and table_name in SENSOR_TABLES:
                 return []
-            return super().__load_table__(table_name)
+            ahead = self.__dict__.setdefault("_ahead", None)
+            if ahead is None:
+                root = Path(self.table_root)
+                names = [t for t in TABLES if (sensors or t not in SENSOR_TABLES) and (root / f"{t}.json").is_file()]
+                names.sort(key=lambda t: -(root / f"{t}.json").stat().st_size)
+                self._ahead = ahead = {t: NuScenes.__load_table__(self, t) for t in names}
+            return ahead.pop(table_name) if table_name in ahead else NuScenes.__load_table__(self, table_name)
 
-    return NuScenesWithoutSensors
+    return LargestFirst
 
 
 def open_nuscenes(dataroot: Path, version: str, sensors: bool = False):
@@ -67,9 +79,7 @@ def open_nuscenes(dataroot: Path, version: str, sensors: bool = False):
     key = (str(Path(dataroot).resolve()), version, sensors, _table_stamp(Path(dataroot) / version))
     if key in _OPENED:
         return _OPENED[key]
-    from nuscenes import NuScenes
-
-    cls = NuScenes if sensors else _without_sensors()
+    cls = _devkit_class(sensors)
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             nusc = cls(version=version, dataroot=str(dataroot), verbose=False)
