@@ -3,6 +3,7 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+DEV_STAMP := $(VENV)/.installed-dev
 # Where outputs go is chosen on the command line (`make demo DATAROOT=... OUT=...`), never by the
 # environment: OUT, RUN, DATAROOT and VERSION are generic names that shells and schedulers already set,
 # and `make clean` deletes what OUT names. An environment value of these is dropped here.
@@ -37,11 +38,15 @@ export CAPSPREP_OUT := $(if $(findstring ://,$(OUT)),$(OUT),$(abspath $(OUT)))
 
 .PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench bench-scale bench-peers ablate lint clean
 
+# The runtime (what `make demo` needs) and, for the tests, benches and lint, the dev extra on top of it.
 install: $(STAMP)
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
+	$(BIN)/pip install -q --disable-pip-version-check -e .
 	touch $(STAMP)
+$(DEV_STAMP): $(STAMP)
+	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
+	touch $(DEV_STAMP)
 
 ifeq ($(IS_EMBEDDED),1)
 # The embedded nuScenes-format dataset (skipped when it is there and its generator has not changed since;
@@ -103,23 +108,23 @@ demo: install synth preprocess train
 # Three loops (README, Development): test-fast while editing (the pure maths, no dataset: < 1 min),
 # test before a commit (everything but `slow`: < 5 min on 2 cores), test-slow for the heavy proofs
 # (whole-split devkit comparisons, kills, overfits, make demo; CI runs both).
-test-fast: $(STAMP)
+test-fast: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -m "fast and not slow" --durations=10
 
-test: $(STAMP)
+test: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -m "not slow" --durations=25
 
-test-slow: $(STAMP)
+test-slow: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -m slow --durations=25; rc=$$?; [ $$rc -eq 5 ] && exit 0 || exit $$rc
 
-bench: preprocess
+bench: preprocess $(DEV_STAMP)
 	$(BIN)/python -m bench.run
 
 # How each stage's time, memory and disk grow with the data (bench/growth.py): synth --full at each size,
 # every stage in its own process, the plan checked against the run. Not part of `make test`; ~45 min on 2 cores.
 SCALE_SIZES ?= 60,240,850
 SCALE_WORK ?= data/bench-scale
-bench-scale: $(STAMP)
+bench-scale: $(DEV_STAMP)
 	$(BIN)/python -m bench.growth --sizes $(SCALE_SIZES) --work $(SCALE_WORK)
 
 # capsprep beside trajdata 1.4.0 (bench/peers.py), which lives in its own venv with its own pins
@@ -141,7 +146,7 @@ ablate: preprocess
 	$(BIN)/capsprep baselines --split $(TEST_SPLIT)
 	$(BIN)/python -m bench.ablate --runs-dir $(dir $(RUN))ablate $(ABLATE_ARGS)
 
-lint: $(STAMP)
+lint: $(DEV_STAMP)
 	$(BIN)/ruff check capsprep pipeline train schemas tests bench
 
 # Removes this dataset's outputs, and the dataroot when it is the embedded one: each only when it holds

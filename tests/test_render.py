@@ -234,3 +234,27 @@ def test_render_killed_with_sigkill_resumes_to_a_clean_runs_arrays(processed, sy
     a, b = zarr.open_group(clean / "render" / "val.zarr"), zarr.open_group(killed / "render" / "val.zarr")
     for name in ("layers", "states", "target", "history_len", "origin", "issue"):
         np.testing.assert_array_equal(a[name][:], b[name][:])
+
+
+def test_the_chunk_memo_gives_the_bytes_of_a_crop_made_afresh_and_saves_the_repeated_ones(processed, synth_root,
+                                                                                          monkeypatch):
+    """A track's consecutive entries share three of their five observed steps: a shard crops each pose once."""
+    from capsprep.pipeline.maps import raster
+    from capsprep.pipeline.stages import render
+    from capsprep.pipeline.store import parquet
+
+    cfg = RenderConfig()
+    table, _ = parquet.read_table(layout.table(processed, "states", "mini_val"), "states", "")
+    data = {k: parquet.column_array(table, k)[:64] for k in ("past_xy", "past_yaw", "size_wlh", "history_len",
+                                                             "states", "target_xy")}
+    data["map_name"] = table.column("map_name").to_numpy()[:64]
+    render.load_maps(synth_root, sorted(set(data["map_name"])), cfg, processed, progress=False)
+    crops = []
+    monkeypatch.setattr(render, "crop_chunk", lambda *a, **k: crops.append(1) or raster.crop_chunk(*a, **k))
+    memoised = render._render_rows(data, cfg)["layers"]
+    with_memo, crops[:] = len(crops), []
+    for k in range(64):  # each sample alone, every chunk made afresh
+        full = render.render_sample(render.loaded_map(data["map_name"][k]), data["past_xy"][k], data["past_yaw"][k],
+                                    data["size_wlh"][k], cfg)
+        assert np.array_equal(memoised[k], full[:, render.stored(cfg)])
+    assert with_memo < 0.8 * len(crops)  # the memo saved a fifth of the crops or more

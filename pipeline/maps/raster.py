@@ -100,12 +100,13 @@ def agent_boxes(centres: np.ndarray, yaws: np.ndarray, agent_lw: tuple[float, fl
 
 
 def to_out_px(layers: np.ndarray, out_px: int) -> np.ndarray:
-    """[L, raw, raw] -> [L, out_px, out_px] by nearest neighbour, which keeps the layers binary (the
+    """[..., raw, raw] -> [..., out_px, out_px] by nearest neighbour, which keeps the layers binary (the
     paper's sparse images); cv2's INTER_NEAREST source index floor(i * raw / out_px)."""
     raw = layers.shape[-1]
     if raw == out_px:
         return layers
-    return layers[:, _nearest(raw, out_px)][:, :, _nearest(raw, out_px)]
+    idx = _nearest(raw, out_px)
+    return layers[..., idx[:, None], idx]  # one gather over the last two axes, whatever leads them
 
 
 def _nearest(raw: int, out_px: int) -> np.ndarray:

@@ -84,24 +84,62 @@ def stored(cfg: RenderConfig) -> list[int]:
     return [names.index(n) for n in cfg.layers]
 
 
-def render_sample(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig):
+class ChunkMemo:
+    """The map chunks of the poses seen last, by (map, centre, angle): a chunk is a pure function of them.
+
+    A track's consecutive entries share most of their observed steps (the entries are 1 s apart, the steps
+    0.5 s: three of five), and a short history repeats its oldest pose, so about a third to a half of a
+    shard's crops are ones it has just made (1.5x / 1.9x fewer on the real recordings / synth). Bounded in
+    bytes; one per shard, so that the store is the same however the shards are dealt."""
+
+    def __init__(self, max_bytes: int = 16 << 20):
+        from collections import OrderedDict
+
+        self.chunks: OrderedDict = OrderedDict()
+        self.max_bytes, self.bytes = max_bytes, 0
+
+    def crop(self, m, centre: tuple[float, float], extent: float, angle: float) -> np.ndarray:
+        key = (id(m), centre, angle)
+        chunk = self.chunks.get(key)
+        if chunk is not None:
+            self.chunks.move_to_end(key)
+            return chunk
+        chunk = crop_chunk(m.pixels, m.lattice, centre, extent, angle)
+        self.chunks[key] = chunk
+        self.bytes += chunk.nbytes
+        while self.bytes > self.max_bytes and len(self.chunks) > 1:
+            self.bytes -= self.chunks.popitem(last=False)[1].nbytes
+        return chunk
+
+
+def render_sample(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig,
+                  memo: ChunkMemo | None = None):
     """[T, D + 1, P, P] layers of one sample (`drawn_names`: the D drawn from the map, then the agent): a chunk
     per observed step, centred on that step's position.
 
     :param m: the map as a `MapRaster` (chunks are crops of it) or a `MapIndex` (polygons are filled).
+    :param memo: the chunks made for the samples before (a shard's); None makes each one afresh.
     """
     if not hasattr(m, "lattice"):
         return _render_polygons(m, past_xy, past_yaw, size_wlh, cfg)
+    out = raw_chunks(m, past_xy, past_yaw, size_wlh, cfg, memo or ChunkMemo(0))
+    return to_out_px(out, cfg.out_px)
+
+
+def raw_chunks(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig,
+               memo: ChunkMemo, out: np.ndarray | None = None) -> np.ndarray:
+    """`render_sample`'s [T, D + 1, raw, raw] chunks from a `MapRaster`, before the resize to P (into `out`, zeros,
+    when given)."""
     nl, raw, t_n = len(cfg.drawn), cfg.raw_px, len(past_xy)
-    out = np.zeros((t_n, nl + 1, raw, raw), np.uint8)
+    out = np.zeros((t_n, nl + 1, raw, raw), np.uint8) if out is None else out
     ok = np.isfinite(past_xy).all(axis=1) & np.isfinite(past_yaw)
     for t in np.flatnonzero(ok):
         centre = (float(past_xy[t, 0]), float(past_xy[t, 1]))
         angle = (float(past_yaw[t]) - np.pi / 2) if cfg.rotate_to_heading else 0.0  # as render_chunk turns it
-        out[t, :nl] = crop_chunk(m.pixels, m.lattice, centre, cfg.extent_m, angle).transpose(2, 0, 1)
+        out[t, :nl] = memo.crop(m, centre, cfg.extent_m, angle).transpose(2, 0, 1)
     out[:, nl] = agent_boxes(past_xy, past_yaw, (float(size_wlh[1]), float(size_wlh[0])), cfg.extent_m,
                              cfg.px_per_m, cfg.rotate_to_heading)
-    return to_out_px(out.reshape(-1, raw, raw), cfg.out_px).reshape(t_n, nl + 1, cfg.out_px, cfg.out_px)
+    return out
 
 
 def _render_polygons(mi, past_xy, past_yaw, size_wlh, cfg: RenderConfig):
@@ -117,22 +155,34 @@ def _render_polygons(mi, past_xy, past_yaw, size_wlh, cfg: RenderConfig):
     return out
 
 
+BLOCK = 32  # samples drawn and resized together: numpy's per-call cost paid once, a few MB in flight
+
+
 def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
-    n = len(data["map_name"])
-    layers = np.zeros((n, data["past_xy"].shape[1], len(cfg.layers), cfg.out_px, cfg.out_px), np.uint8)
-    issue = np.zeros(n, np.int8)
+    n, t_n = len(data["map_name"]), data["past_xy"].shape[1]
     names, keep = drawn_names(cfg), stored(cfg)
-    for k in range(n):
-        mi = loaded_map(data["map_name"][k])
-        xy, yaw = data["past_xy"][k], data["past_yaw"][k]
-        full = render_sample(mi, xy, yaw, data["size_wlh"][k], cfg)
-        layers[k] = full[:, keep]
-        code = map_issue(full, names, xy, yaw, mi.inside_extent(xy), int(data["history_len"][k]),
-                         cfg.min_drivable_frac)
-        issue[k] = MAP_ISSUES.index(code)
+    maps = [loaded_map(name) for name in data["map_name"]]
+    if all(hasattr(m, "lattice") for m in maps):  # raster maps: BLOCK samples' chunks at a time, resized at once
+        memo, raw = ChunkMemo(), cfg.raw_px
+        full = np.empty((n, t_n, len(names), cfg.out_px, cfg.out_px), np.uint8)
+        for lo in range(0, n, BLOCK):
+            block = np.zeros((min(BLOCK, n - lo), t_n, len(names), raw, raw), np.uint8)
+            for k in range(lo, lo + len(block)):
+                raw_chunks(maps[k], data["past_xy"][k], data["past_yaw"][k], data["size_wlh"][k], cfg, memo,
+                           block[k - lo])
+            full[lo:lo + len(block)] = to_out_px(block, cfg.out_px)
+    else:
+        full = np.stack([render_sample(m, data["past_xy"][k], data["past_yaw"][k], data["size_wlh"][k], cfg)
+                         for k, m in enumerate(maps)])
+    issue = np.array([MAP_ISSUES.index(map_issue(full[k], names, data["past_xy"][k], data["past_yaw"][k],
+                                                 maps[k].inside_extent(data["past_xy"][k]),
+                                                 int(data["history_len"][k]), cfg.min_drivable_frac))
+                      for k in range(n)], np.int8).reshape(n)
     origin = np.concatenate([data["past_xy"][:, -1], data["past_yaw"][:, -1:]], axis=1)
-    return {"layers": layers, "issue": issue, "origin": origin, "states": data["states"].astype(np.float32),
-            "target": data["target_xy"].astype(np.float32), "history_len": data["history_len"].astype(np.int8)}
+    layers = full if keep == list(range(len(names))) else np.ascontiguousarray(full[:, :, keep])
+    return {"layers": layers, "issue": issue, "origin": origin,
+            "states": data["states"].astype(np.float32), "target": data["target_xy"].astype(np.float32),
+            "history_len": data["history_len"].astype(np.int8)}
 
 
 @dataclass(frozen=True)
