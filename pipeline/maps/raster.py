@@ -73,17 +73,19 @@ def render_chunk(layer_rings: list[list[list[np.ndarray]]], centre: tuple[float,
     return to_out_px(out, out_px)
 
 
-def agent_boxes(centres: np.ndarray, yaws: np.ndarray, agent_lw: tuple[float, float], extent: float, ppm: float,
+def agent_boxes(centres: np.ndarray, yaws: np.ndarray, agent_lw: tuple, extent: float, ppm: float,
                 rotate: bool = False) -> np.ndarray:
     """[T, raw, raw] uint8: the agent's box in each of T chunks centred on it (all-zero where the pose
-    is not finite), its corners computed for all T at once.
+    is not finite), its corners computed for all T at once. `agent_lw`: (length, width), floats or [T] arrays.
 
     fillPoly paints boundary pixels (as the devkit's masks do), which grows a shape by half a
     pixel all round; the box is inset by that much so that its area is length x width.
     """
     raw = int(round(2 * extent * ppm))
-    hl, hw = max(agent_lw[0] - 1.0 / ppm, 0.0) / 2, max(agent_lw[1] - 1.0 / ppm, 0.0) / 2
     yaws = np.asarray(yaws, float)
+    # one (length, width) for every chunk, or one per chunk
+    hl = np.broadcast_to(np.maximum(np.asarray(agent_lw[0], float) - 1.0 / ppm, 0.0) / 2, yaws.shape)[:, None]
+    hw = np.broadcast_to(np.maximum(np.asarray(agent_lw[1], float) - 1.0 / ppm, 0.0) / 2, yaws.shape)[:, None]
     c, s = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
     f, lf = np.array([1.0, -1.0, -1.0, 1.0]) * hl, np.array([1.0, 1.0, -1.0, -1.0]) * hw
     dx, dy = f * c - lf * s, f * s + lf * c  # corners about the centre: +-forward +-left
@@ -106,7 +108,7 @@ def to_out_px(layers: np.ndarray, out_px: int) -> np.ndarray:
     if raw == out_px:
         return layers
     idx = _nearest(raw, out_px)
-    return layers[..., idx[:, None], idx]  # one gather over the last two axes, whatever leads them
+    return np.take(np.take(layers, idx, axis=-2), idx, axis=-1)  # whatever leads them (1.3x advanced indexing)
 
 
 def _nearest(raw: int, out_px: int) -> np.ndarray:

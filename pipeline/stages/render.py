@@ -99,12 +99,13 @@ class ChunkMemo:
         self.max_bytes, self.bytes = max_bytes, 0
 
     def crop(self, m, centre: tuple[float, float], extent: float, angle: float) -> np.ndarray:
+        """`crop_chunk`'s chunk, layers first: [D, raw, raw]."""
         key = (id(m), centre, angle)
         chunk = self.chunks.get(key)
         if chunk is not None:
             self.chunks.move_to_end(key)
             return chunk
-        chunk = crop_chunk(m.pixels, m.lattice, centre, extent, angle)
+        chunk = np.ascontiguousarray(crop_chunk(m.pixels, m.lattice, centre, extent, angle).transpose(2, 0, 1))
         self.chunks[key] = chunk
         self.bytes += chunk.nbytes
         while self.bytes > self.max_bytes and len(self.chunks) > 1:
@@ -127,18 +128,19 @@ def render_sample(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.nda
 
 
 def raw_chunks(m, past_xy: np.ndarray, past_yaw: np.ndarray, size_wlh: np.ndarray, cfg: RenderConfig,
-               memo: ChunkMemo, out: np.ndarray | None = None) -> np.ndarray:
+               memo: ChunkMemo, out: np.ndarray | None = None, agent: bool = True) -> np.ndarray:
     """`render_sample`'s [T, D + 1, raw, raw] chunks from a `MapRaster`, before the resize to P (into `out`, zeros,
-    when given)."""
+    when given; without the agent's box when not `agent`)."""
     nl, raw, t_n = len(cfg.drawn), cfg.raw_px, len(past_xy)
     out = np.zeros((t_n, nl + 1, raw, raw), np.uint8) if out is None else out
     ok = np.isfinite(past_xy).all(axis=1) & np.isfinite(past_yaw)
     for t in np.flatnonzero(ok):
         centre = (float(past_xy[t, 0]), float(past_xy[t, 1]))
         angle = (float(past_yaw[t]) - np.pi / 2) if cfg.rotate_to_heading else 0.0  # as render_chunk turns it
-        out[t, :nl] = memo.crop(m, centre, cfg.extent_m, angle).transpose(2, 0, 1)
-    out[:, nl] = agent_boxes(past_xy, past_yaw, (float(size_wlh[1]), float(size_wlh[0])), cfg.extent_m,
-                             cfg.px_per_m, cfg.rotate_to_heading)
+        out[t, :nl] = memo.crop(m, centre, cfg.extent_m, angle)
+    if agent:
+        out[:, nl] = agent_boxes(past_xy, past_yaw, (float(size_wlh[1]), float(size_wlh[0])), cfg.extent_m,
+                                 cfg.px_per_m, cfg.rotate_to_heading)
     return out
 
 
@@ -166,10 +168,15 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
         memo, raw = ChunkMemo(), cfg.raw_px
         full = np.empty((n, t_n, len(names), cfg.out_px, cfg.out_px), np.uint8)
         for lo in range(0, n, BLOCK):
-            block = np.zeros((min(BLOCK, n - lo), t_n, len(names), raw, raw), np.uint8)
-            for k in range(lo, lo + len(block)):
+            b, rows = min(BLOCK, n - lo), slice(lo, min(n, lo + BLOCK))
+            block = np.zeros((b, t_n, len(names), raw, raw), np.uint8)
+            for k in range(lo, lo + b):
                 raw_chunks(maps[k], data["past_xy"][k], data["past_yaw"][k], data["size_wlh"][k], cfg, memo,
-                           block[k - lo])
+                           block[k - lo], agent=False)
+            size = np.repeat(data["size_wlh"][rows].astype(float), t_n, axis=0)  # each step its sample's box
+            block[:, :, -1] = agent_boxes(data["past_xy"][rows].reshape(-1, 2), data["past_yaw"][rows].reshape(-1),
+                                          (size[:, 1], size[:, 0]), cfg.extent_m, cfg.px_per_m,
+                                          cfg.rotate_to_heading).reshape(b, t_n, raw, raw)
             full[lo:lo + len(block)] = to_out_px(block, cfg.out_px)
     else:
         full = np.stack([render_sample(m, data["past_xy"][k], data["past_yaw"][k], data["size_wlh"][k], cfg)
