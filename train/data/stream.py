@@ -298,8 +298,13 @@ def _read_ahead(grp, source: str, spans: list, images: bool, depth: int):
 
 
 def collate(batch):
+    """(rows, layers, states, target) tensors of a list of samples. numpy stacks them: 2.2x torch.stack on uint8
+    layers (0.35 against 0.79 ms for 32 samples). Stacking into shared memory in a DataLoader worker, as torch's
+    default_collate does, was slower here (a new segment per batch: 2.6-2.7k against 2.9-3.2k samples/s on 2
+    workers)."""
     rows, layers, states, target = zip(*batch)
-    return torch.tensor(rows), torch.stack(layers), torch.stack(states), torch.stack(target)
+    return (torch.tensor(rows), *(torch.from_numpy(np.stack([t.numpy() for t in part]))
+                                  for part in (layers, states, target)))
 
 
 def loader(stream: ShardStream, batch_size: int, workers: int = 0, pin_memory: bool = False):
