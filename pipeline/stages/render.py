@@ -177,7 +177,7 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
             block[:, :, -1] = agent_boxes(data["past_xy"][rows].reshape(-1, 2), data["past_yaw"][rows].reshape(-1),
                                           (size[:, 1], size[:, 0]), cfg.extent_m, cfg.px_per_m,
                                           cfg.rotate_to_heading).reshape(b, t_n, raw, raw)
-            full[lo:lo + len(block)] = to_out_px(block, cfg.out_px)
+            full[rows] = to_out_px(block, cfg.out_px)
     else:
         full = np.stack([render_sample(m, data["past_xy"][k], data["past_yaw"][k], data["size_wlh"][k], cfg)
                          for k, m in enumerate(maps)])
