@@ -48,7 +48,7 @@ def run(dataroot, version: str = "v1.0-trainval", repeats: int = 3) -> dict:
     entries = [e for split in SPLITS for e in door.challenge_entries(split, dataroot)]
     cfg = TracksConfig()
     with tempfile.TemporaryDirectory() as tmp:
-        cache = Path(tmp) / "annotations.npz"
+        cache = Path(tmp) / "annotations"
         annindex.build(nusc).save(cache)
         t_cold = min(_time(lambda: ours(nusc, entries, cfg)) for _ in range(repeats))
         t_warm = min(_time(lambda: ours(nusc, entries, cfg, cache)) for _ in range(repeats))

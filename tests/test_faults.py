@@ -87,8 +87,8 @@ def test_a_write_that_fails_mid_stage_gives_one_line_and_keeps_every_earlier_out
 
 
 def test_a_first_run_whose_cache_write_fails_gives_one_line_and_no_finaliser_traceback(tiny_root, tmp_path):
-    """The annotation cache (an .npz) is tracks' first write: np.savez left its ZipFile open on a
-    failed write, and the ZipFile's finaliser printed 'ValueError: seek of closed file' at exit."""
+    """The annotation cache (a folder of .npy) is tracks' first write (np.savez once left its ZipFile open on a
+    failed write, and its finaliser printed "ValueError: seek of closed file" at exit)."""
     r = capsprep("tracks", "--split", "val", root=tiny_root, out=tmp_path / "o", fsize=4096)
     assert r.returncode == 1 and "EFBIG" in one_line(r) and "annotations-" in r.stderr
     assert not leftovers(tmp_path)

@@ -259,9 +259,29 @@ def test_annotation_index_is_built_once_then_loaded_from_the_cache(nusc, tmp_pat
     again, now_cached = annindex.cached(nusc, tmp_path, "abc")
     assert (was_cached, now_cached) == (False, True)
     np.testing.assert_array_equal(first.xy, again.xy)
-    (tmp_path / f"annotations-v{annindex.INDEX_VERSION}-abc.npz").write_bytes(b"not an npz")  # rebuilt
+    (tmp_path / f"annotations-v{annindex.INDEX_VERSION}-abc" / "xy.npy").write_bytes(b"not an npy")  # rebuilt
     rebuilt, flag = annindex.cached(nusc, tmp_path, "abc")
     assert flag is False and np.array_equal(rebuilt.t_us, first.t_us)
+
+
+def test_a_splits_index_holds_its_instances_rows_only_and_finds_what_the_whole_index_finds(nusc, tmp_path):
+    from capsprep.pipeline.devkit import annindex
+
+    whole = annindex.cached(nusc, tmp_path, "abc")[0]
+    mapped = annindex.cached(nusc, tmp_path, "abc")[0]  # read from the files, run by run
+    anns = nusc.sample_annotation[::7]
+    inst, smp = [a["instance_token"] for a in anns], [a["sample_token"] for a in anns]
+    for full in (whole, mapped):
+        part = full.of_instances(inst + ["0" * 32])
+        assert len(part.t_us) == sum(1 for a in nusc.sample_annotation if a["instance_token"] in set(inst))
+        got, want = part.rows_of(inst, smp), full.rows_of(inst, smp)
+        for k in ("t_us", "xy", "yaw", "size", "inst", "sample"):
+            np.testing.assert_array_equal(getattr(part, k)[got], getattr(full, k)[want])
+        # an instance's rows stay together and in time order: the windows walk them by offset
+        for i in np.unique(part.inst):
+            lo, n = part.first_row[i], part.n_rows[i]
+            assert (part.inst[lo:lo + n] == i).all() and n == (part.inst == i).sum()
+            assert (np.diff(part.t_us[lo:lo + n]) > 0).all()
 
 
 def test_rows_of_finds_every_annotation_and_misses_unknown_pairs(nusc):

@@ -143,17 +143,19 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     skipped: dict[str, str] = {}
     with door.reading_tables(dataroot, version):  # a token that names no record: one line
         nusc = door.open_nuscenes(dataroot, version)
-        idx, _ = annindex.cached(nusc, layout.local_cache(out, "cache"), tables_hash)
-        lookups = ({i["token"]: nusc.get("category", i["category_token"])["name"] for i in nusc.instance},
-                   *_scene_lookups(nusc))
-        # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
-        inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in entries)))
-        rows = idx.rows_of(inst_tok, sample_tok)  # once: each call indexes all the tables' annotations
-        # entries a row group at a time: beyond the tables and their index the stage holds one group, not its split
+        # the split's instances' annotations, read out of the cached index: the stage holds its split, not the
+        # dataset (an entry's past and future are its instance's)
+        idx = annindex.cached(nusc, layout.local_cache(out, "cache"), tables_hash)[0].of_instances(
+            e.split("_", 1)[0] for e in entries)
+        scenes = _scene_lookups(nusc)
+        # entries a row group at a time: beyond the tables and the split's index the stage holds one group
         with parquet.table_writer(path, "tracks", dims, meta) as table:
             for lo in range(0, len(entries), parquet.ROW_GROUP):
-                part = slice(lo, lo + parquet.ROW_GROUP)
-                columns, skip = _track_rows(entries[part], inst_tok[part], sample_tok[part], rows[part], idx, cfg,
+                part = entries[lo:lo + parquet.ROW_GROUP]
+                # an entry is "<instance>_<sample>": one without the separator names no annotation (unknown_token)
+                inst_tok, sample_tok = (list(x) for x in zip(*((e.split("_", 1) + [""])[:2] for e in part)))
+                lookups = (_categories(nusc, inst_tok), *scenes, _sample_scenes(nusc, sample_tok))
+                columns, skip = _track_rows(part, inst_tok, sample_tok, idx.rows_of(inst_tok, sample_tok), idx, cfg,
                                             lookups, split)
                 skipped.update(skip)
                 table.write(columns)
@@ -201,8 +203,30 @@ def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig,
                                                                **({"only": only} if only is not None else {})})
 
 
-def _scene_lookups(nusc) -> tuple[dict, dict, dict]:
-    """(scene token -> scene name, scene token -> map location, sample token -> scene token)."""
+def _categories(nusc, inst_tok: list[str]) -> dict:
+    """instance token -> category name, for these instances (a token the tables lack is left out)."""
+    out = {}
+    for tok in set(inst_tok):
+        try:
+            inst = nusc.get("instance", tok)
+        except KeyError:
+            continue  # the entry names no annotation: skipped as unknown_token
+        out[tok] = nusc.get("category", inst["category_token"])["name"]  # a dangling category: the tables' error
+    return out
+
+
+def _scene_lookups(nusc) -> tuple[dict, dict]:
+    """(scene token -> scene name, scene token -> map location)."""
     scene_name = {sc["token"]: sc["name"] for sc in nusc.scene}
-    map_of = {sc["token"]: nusc.get("log", sc["log_token"])["location"] for sc in nusc.scene}
-    return scene_name, map_of, {s["token"]: s["scene_token"] for s in nusc.sample}
+    return scene_name, {sc["token"]: nusc.get("log", sc["log_token"])["location"] for sc in nusc.scene}
+
+
+def _sample_scenes(nusc, sample_tok: list[str]) -> dict:
+    """sample token -> scene token, for these samples (a token the tables lack is left out)."""
+    out = {}
+    for tok in set(sample_tok):
+        try:
+            out[tok] = nusc.get("sample", tok)["scene_token"]
+        except KeyError:
+            pass
+    return out
