@@ -70,8 +70,12 @@ t = time.perf_counter()
 nusc = door.open_nuscenes(Path(sys.argv[1]), "v1.0-trainval")
 seconds, tables = time.perf_counter() - t, psutil.Process().memory_info().rss - before
 from nuscenes.prediction import PredictHelper
-PredictHelper(nusc)  # the baselines stage's: the devkit's own indexes over the tables
-helper = psutil.Process().memory_info().rss - before - tables
+import tracemalloc
+tracemalloc.start()
+helper_object = PredictHelper(nusc)  # the baselines stage's: the devkit's own index over every annotation
+# traced, not RSS: right after the load the helper reuses the memory that parsing the JSON freed, so RSS
+# showed 3-5 MB where the helper holds 29 MB at 850 scenes, and baselines' growth looked like ours
+helper = tracemalloc.get_traced_memory()[0]
 print(json.dumps({"seconds": seconds, "rss": tables, "helper_rss": helper}))
 """
 
