@@ -222,3 +222,25 @@ def test_decoded_tiles_share_one_budget_per_process_over_every_map(tmp_path, mon
             for c in (0, tiles.TILE):
                 np.testing.assert_array_equal(raster[r:r + 7, c:c + 9], want[r:r + 7, c:c + 9])
                 assert len(tiles._CACHE) <= 3
+
+
+def test_with_workers_to_spare_the_missing_caches_are_built_in_parallel_and_equal_the_sequential_ones(
+        synth_root, cached, tmp_path, capsys, monkeypatch):
+    from capsprep.pipeline.stages import render
+
+    names = ["boston-seaport", "singapore-onenorth"]
+    monkeypatch.setattr(render, "_MAPS", {})
+    render.load_maps(synth_root, names, RenderConfig(), tmp_path, progress=True, workers=2)
+    out = capsys.readouterr().out
+    assert "map caches: 2 built on 2 workers" in out and "map raster" not in out  # none was built again after
+    sequential, _ = cached
+    for name in names:
+        a = sorted((sequential / "map_cache").glob(f"{name}-*.zarr"))
+        b = sorted((tmp_path / "map_cache").glob(f"{name}-*.zarr"))
+        assert [p.name for p in a] == [p.name for p in b]
+        files = sorted(p.relative_to(a[0]) for p in a[0].rglob("*") if p.is_file())
+        assert files and all((a[0] / f).read_bytes() == (b[0] / f).read_bytes() for f in files)
+    # built already: nothing is forked again
+    monkeypatch.setattr(render, "_MAPS", {})
+    render.load_maps(synth_root, names, RenderConfig(), tmp_path, progress=True, workers=2)
+    assert "map caches:" not in capsys.readouterr().out

@@ -34,6 +34,7 @@ def _cal(**over) -> dict:
     stages["tracks"].update(load_s=3.0, index_s=5.0, index_bytes=1000)
     # render's memory: sample A in one process, B over 2 forked workers
     stages["render"].update(map_build_s=4.0, map_import_s=0.5, map_cache_bytes=2000, build_rss=3e8,
+                            rss_before_draw=0.5e8, rss_draw=1e8,
                             rss={"fixed": 2e8, "per": 0.0}, rss_single=1e8, rss_forked=2e8)
     return {"n": [100, 300], "n_render": [50, 150], "kept": 150, "map": "m1", "workers": 2, "shard_samples": 100,
             "stages": stages, **over}
@@ -66,13 +67,20 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     assert by["train", "tracks"].disk_bytes == 100 + 10 * 1000 + 1000
     # later stages run on the entries tracks keeps (150 of 300 in the calibration)
     assert by["val", "states"].seconds == pytest.approx(2 + 1 + 0.01 * 250)
-    # render: train draws m1 and m2 (3x the calibrated map's file), val only m3; train_val none; a split that
-    # draws a map imports the devkit's map API first, once
-    assert by["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 3 + 0.5)
+    # render: train draws m1 and m2 (1x and 2x the calibrated map's file), val only m3; train_val none; a split
+    # that draws a map imports the devkit's map API first, once. On 2 workers m1 and m2 are drawn at once: the
+    # longer one's time; memory: a builder per map, each with its map's drawing (the calibrated one's 0.5e8
+    # scaled by the map's file), or the render after them, whichever is more
+    assert by["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 2 + 0.5)
     assert by["train_val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 200)
     assert by["val", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 250 + 4.0 * 0.5 + 0.5)
-    assert by["train", "render"].peak_rss_bytes == pytest.approx(2e8 + 1e8 * 2)  # m2's drawing, the biggest
+    assert by["train", "render"].peak_rss_bytes == pytest.approx(max(2e8, 0.5e8 * 2 + 0.5e8 * (2 + 1)))
     assert by["train_val", "render"].peak_rss_bytes == pytest.approx(2e8)
+    # on one worker they are drawn one after the other
+    one_worker = {(c.split, c.stage): c for c in planner.estimate(_cal(workers=1), entries, maps_of,
+                                                                  {"m1": 10, "m2": 20, "m3": 5}, {})}
+    assert one_worker["train", "render"].seconds == pytest.approx(2 + 1 + 0.01 * 500 + 4.0 * 3 + 0.5)
+    assert one_worker["train", "render"].peak_rss_bytes == pytest.approx(1e8 + (3e8 - 1e8) * 2)  # m2's, the biggest
     # a split of one shard renders in the process itself: no worker is forked
     costs = planner.estimate(_cal(maps_cached=["m1"]), {"val": 150}, {"val": ["m1"]}, {"m1": 10}, {})
     one, = [c for c in costs if c.stage == "render"]

@@ -161,6 +161,13 @@ def build(nmap, layers: tuple[str, ...], ppm: float, store: Path, progress: bool
             "dropped": dropped}
 
 
+def is_built(dataroot, out, name: str, layers: tuple[str, ...], ppm: float,
+             line_width_m: float = LINE_WIDTH_M) -> bool:
+    """Whether a folder OUT's cache of this map is whole and current (what `open_map_raster` would not rebuild)."""
+    key = cache_key(file_sha256(map_file(dataroot, name)), tuple(layers), ppm, line_width_m)
+    return _check(*_paths(layout.map_cache(out), name, key), key)[0] is not None
+
+
 def open_map_raster(dataroot, out, name: str, layers: tuple[str, ...], ppm: float, progress: bool = True,
                     open_map=None, build: bool = True, key: str | None = None,
                     line_width_m: float = LINE_WIDTH_M) -> MapRaster:

@@ -26,7 +26,7 @@ from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_chunk, render_chunk, to_out_px
-from capsprep.pipeline.store import cluster, dataset, layout, location, parquet, readers, shard_stage
+from capsprep.pipeline.store import cluster, dataset, layout, location, parquet, readers, shard_stage, shards
 from capsprep.pipeline.store.commit import Partial, commit_shard
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
@@ -36,9 +36,10 @@ _MAPS: dict = {}
 
 
 def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress: bool = True,
-              build: bool = True, keys: dict[str, str] | None = None) -> None:
+              build: bool = True, keys: dict[str, str] | None = None, workers: int = 1) -> None:
     """Load each map at most once per process (forked workers inherit them): its cached raster
     (`map_cache.py`, built on first use) or, with map_source "polygons", its STRtree-indexed polygons.
+    With `workers` > 1, the caches that a folder OUT lacks are built first, one map per forked worker.
 
     Real map-expansion files are 50-150 MB and take the devkit seconds each, so say which and how long.
     """
@@ -55,6 +56,8 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
     if not todo:
         return
     t0 = time.perf_counter()
+    if cfg.map_source == "raster" and build and workers > 1 and not location.is_remote(out):
+        _build_caches(dataroot, out, todo, cfg, workers, progress)
     if progress:
         print(f"loading maps ({cfg.map_source}): {', '.join(todo)} ...", end="", flush=True)
     for name in todo:
@@ -66,6 +69,28 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
         _MAPS[name] = (stamp(name), m)
     if progress:
         print(f" {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def _build_caches(dataroot, out, names: list[str], cfg: RenderConfig, workers: int, progress: bool) -> None:
+    """The map caches that OUT lacks, built at once over forked workers: each is one city map drawn whole
+    (seconds to minutes on nuScenes' maps), independent of the others. Each worker writes its own cache the way a
+    lone build does (a private folder, then one rename), so a build that dies leaves nothing half made."""
+    missing = [n for n in names if not map_cache.is_built(dataroot, out, n, cfg.drawn, cfg.px_per_m, cfg.line_width_m)]
+    if len(missing) < 2:
+        return
+    t0 = time.perf_counter()
+    jobs = [(dataroot, out, n, cfg) for n in missing]
+    shards.run_tasks(_build_cache, jobs, workers, "map caches", progress, len(jobs), lambda _: 1, unit="map")
+    if progress:
+        print(f"map caches: {len(jobs)} built on {min(workers, len(jobs))} workers in {time.perf_counter() - t0:.1f} s",
+              flush=True)
+
+
+def _build_cache(job: tuple) -> str:
+    dataroot, out, name, cfg = job
+    map_cache.open_map_raster(dataroot, out, name, cfg.drawn, cfg.px_per_m, progress=False,
+                              line_width_m=cfg.line_width_m)
+    return name
 
 
 def loaded_map(name: str):
@@ -258,7 +283,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     n = len(meta_cols)
     if n == 0:
         raise CapsprepError(f"split {split} has no samples to render")
-    load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg, out, progress)
+    load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg, out, progress, workers=workers)
 
     s = cfg.shard_samples
     attrs = _store_attrs(cfg, split, n, df_meta, inputs_hash)

@@ -90,13 +90,14 @@ def _quiet_worker() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool, total: int, size: Callable) -> list:
-    """fn over tasks (forked workers when > 1, never more than tasks), with one progress bar of `total` samples
+def run_tasks(fn: Callable, tasks: list, workers: int, desc: str, progress: bool, total: int, size: Callable,
+              unit: str = "sample") -> list:
+    """fn over tasks (forked workers when > 1, never more than tasks), with one progress bar of `total` units
     (`size` of a result)."""
     from capsprep.pipeline.progress import bar as progress_bar
 
     results = []
-    with progress_bar(total, desc, "sample", progress) as bar:
+    with progress_bar(total, desc, unit, progress) as bar:
         if workers > 1 and len(tasks) > 1:
             with mp.get_context("fork").Pool(min(workers, len(tasks)), initializer=_quiet_worker) as pool:
                 for res in pool.imap_unordered(fn, tasks):

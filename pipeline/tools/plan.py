@@ -92,6 +92,14 @@ def _render_rss(c: dict, cal: dict, n: int) -> float:
     return single + k * (per if shards > k else max(0.0, per - max(0.0, again - single)))
 
 
+def makespan(jobs: list[float], workers: int) -> float:
+    """How long jobs of these lengths take on `workers` (each to the least loaded worker, longest first)."""
+    load = [0.0] * max(1, workers)
+    for j in sorted(jobs, reverse=True):
+        load[load.index(min(load))] += j
+    return max(load)
+
+
 def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], map_bytes: dict[str, int],
              done: dict[tuple[str, str], bool]) -> list[Cost]:
     """The costs of every split in `entries`, in the order make preprocess runs them (pure: `cal` is the
@@ -118,14 +126,24 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
                 new = [x for x in maps_of.get(split, []) if x not in built]
                 built.update(new)
                 size = map_bytes.get(cal["map"], 1) or 1
-                seconds += c["map_build_s"] * sum(map_bytes.get(x, 0) for x in new) / size
+                share = sorted((map_bytes.get(x, 0) / size for x in new), reverse=True)
+                # two or more maps to draw, with workers: one map per forked worker at once (render.load_maps)
+                par = min(cal["workers"], len(share)) if cal["workers"] > 1 and len(share) > 1 else 1
+                seconds += c["map_build_s"] * makespan(share, par)
                 seconds += c.get("map_import_s", 0.0) if new else 0.0
-                disk += c["map_cache_bytes"] * sum(map_bytes.get(x, 0) for x in new) / size
-                # drawing a map's raster parses its JSON into the devkit's records; maps are drawn one after
-                # another, each reusing what the one before freed, and the workers forked after inherit what
-                # the parent kept: the calibrated cold run of the first split with its biggest map's drawing
-                if new:
-                    rss += max(0.0, c["build_rss"] - rss) * max(map_bytes.get(x, 0) for x in new) / size
+                disk += c["map_cache_bytes"] * sum(share)
+                # drawing a map's raster parses its JSON into the devkit's records. Drawn in the process one
+                # after another, each reuses what the one before freed, and the workers forked after inherit what
+                # the parent kept: the calibrated cold run of the first split with its biggest map's drawing.
+                # Drawn in parallel, each map in a forked worker, the parent keeps none of it: the peak is that
+                # of the builders at once, or of the render after them. A builder weighs what the calibration's
+                # process did to draw its map (it and the map API; the parent, which has not imported that API,
+                # adds little: 716 MB planned, 705 MB measured, for two maps on the embedded data)
+                if new and par == 1:
+                    rss += max(0.0, c["build_rss"] - rss) * share[0]
+                elif new:
+                    base = c["rss_before_draw"]
+                    rss = max(rss, base * par + max(0.0, c["rss_draw"] - base) * sum(share[:par]))
             is_done = done.get((split, stage), False)
             costs.append(Cost(split, stage, e, 0 if is_done else round(disk), round(rss),
                               0.0 if is_done else round(seconds, 1), is_done))
@@ -189,6 +207,13 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
                 shutil.copytree(b / cache, a / cache, dirs_exist_ok=True)
             with PeakRSS(os.getpid()) as peak:
                 t = time.perf_counter()
+                if name == "cold_b":  # the map drawn alone first, weighed: what a forked map builder adds
+                    from capsprep.pipeline.stages import render
+
+                    res["rss_before_draw"] = psutil.Process().memory_info().rss
+                    with PeakRSS(os.getpid()) as draw:
+                        render.load_maps(dataroot, [args["map"]], RenderConfig(), out, progress=False)
+                    res["rss_draw"] = draw.peak
                 run(out)
                 res[f"t_{name}"] = time.perf_counter() - t
             res[f"rss_{name}"] = peak.peak
@@ -233,8 +258,10 @@ def _startup_s() -> float:
     return time.perf_counter() - t
 
 
-def calibrate(dataroot: Path, version: str, split: str, sample: list[str], workers: int, shard_samples: int) -> dict:
-    """Runs tracks, states and render on two samples of `split` (prefixes of `sample`) in a temporary folder."""
+def calibrate(dataroot: Path, version: str, split: str, sample: list[str], workers: int, shard_samples: int,
+              map_name: str) -> dict:
+    """Runs tracks, states and render on two samples of `split` (prefixes of `sample`, all on the map
+    `map_name`) in a temporary folder."""
     from capsprep.pipeline.store import layout
 
     n1, n2 = sample_sizes(len(sample), workers, shard_samples)
@@ -243,7 +270,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
     with tempfile.TemporaryDirectory(prefix="capsprep-plan-") as tmp:
         a, b = Path(tmp) / "a", Path(tmp) / "b"
         args = {"dataroot": str(dataroot), "version": version, "split": split, "a": str(a), "b": str(b),
-                "sample_a": sample[:n1], "sample_b": sample[:n2], "workers": workers}
+                "sample_a": sample[:n1], "sample_b": sample[:n2], "workers": workers, "map": map_name}
         stages: dict[str, dict] = {}
         rss: dict[str, tuple[int, int]] = {}
         for stage in STAGES:
@@ -253,6 +280,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 # inherit what drawing the map left in the parent)
                 cold = _run_child(stage, ("cold_b",), args)
                 map_import_s = cold["map_import_s"]
+                draw = {"rss_before_draw": cold["rss_before_draw"], "rss_draw": cold["rss_draw"]}
                 # B in a process of its own, as a split's run forks its workers from a process that rendered
                 # nothing yet (they inherit what it holds); A, then A again, in another
                 r = {**_run_child(stage, ("a", "a2"), args), "rss_cold": cold["rss_cold_b"]}
@@ -291,6 +319,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
         stages["tracks"]["index_bytes"] = _bytes_under(a / "cache")
         stages["render"]["map_build_s"] = stages["render"]["once_s"]
         stages["render"]["map_import_s"] = map_import_s
+        stages["render"].update(draw)
         stages["render"]["map_cache_bytes"] = _bytes_under(a / "map_cache")
         # render streams: its memory is the shards in flight with these workers, whatever the split's size;
         # drawing a map's raster takes more, once, in the split that draws it
@@ -356,7 +385,7 @@ def plan(dataroot: Path, version: str, out: Path, splits: list[str], workers: in
     for name, es in scenes[big].items():
         by_map.setdefault(scene_map.get(name, ""), []).extend(es)
     cal_map = max(by_map, key=lambda m: len(by_map[m]))
-    cal = calibrate(dataroot, version, big, by_map[cal_map], workers, shard_samples)
+    cal = calibrate(dataroot, version, big, by_map[cal_map], workers, shard_samples, cal_map)
     cal["map"] = cal_map
     cache = layout.map_cache(out)  # a map already drawn there (any key: close enough for a plan) is not built again
     cal["maps_cached"] = sorted({p.name.rsplit("-", 1)[0] for p in cache.glob("*.json")}) if cache.is_dir() else []
