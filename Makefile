@@ -59,15 +59,10 @@ synth: | $(STAMP)
 	@echo "dataroot $(DATAROOT) ($(VERSION)): no synth; outputs in $(OUT), runs in $(RUN)"
 endif
 
-# The plan first (`capsprep plan`: each stage's entries, disk, memory and time, measured on a sample), which
-# refuses to start when OUT's disk has less free than the run needs (an object store's OUT has no disk to plan).
+# `capsprep preprocess`: the plan first (each stage's entries, disk, memory and time, measured on a sample; it
+# refuses to start when OUT's disk has less free than the run needs), then every stage of the version's splits.
 preprocess: synth
-	@$(BIN)/capsprep splits --version $(VERSION) > /dev/null
-	@case "$(OUT)" in *://*) echo "plan: skipped ($(OUT) is an object store: the plan measures a folder)";; \
-	  *) $(BIN)/capsprep plan --workers 2 --require-disk;; esac
-	@for s in $(SPLITS); do $(BIN)/capsprep tracks --split $$s || exit 1; done
-	@for s in $(SPLITS); do $(BIN)/capsprep states --split $$s || exit 1; done
-	@for s in $(SPLITS); do $(BIN)/capsprep render --split $$s --workers 2 || exit 1; done
+	@$(BIN)/capsprep preprocess --workers 2
 	$(BIN)/capsprep show --split $(TEST_SPLIT) --index 0
 
 PROFILE ?= quick

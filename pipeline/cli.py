@@ -27,7 +27,7 @@ from capsprep.pipeline.config import (
     TracksConfig,
 )
 from capsprep.pipeline.errors import CapsprepError, run_cli
-from capsprep.pipeline.options import finite_float, options, values
+from capsprep.pipeline.options import finite_float, one_split, options, values
 from capsprep.pipeline.store import location
 
 
@@ -99,8 +99,7 @@ def locked(reads: str):
     return wrap
 
 
-split_option = click.option("--split", type=click.Choice(SPLITS), required=True,
-                            help="Prediction-challenge split.")
+split_option = one_split("Prediction-challenge split.", required=True)
 
 
 def runner_options(f):
@@ -123,7 +122,20 @@ def one_runner(workers: int, scheduler: str | None) -> None:
         raise click.UsageError("--workers forks local processes, --scheduler uses a Dask cluster's: pass one")
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class PipelineOrder(click.Group):
+    """`--help` lists the commands in the order they are defined here, which is the pipeline's, and an alias
+    (a command added under a second name) once, under its own name."""
+
+    def list_commands(self, ctx) -> list[str]:
+        seen, names = set(), []
+        for name, cmd in self.commands.items():
+            if id(cmd) not in seen and cmd.name == name:
+                seen.add(id(cmd))
+                names.append(name)
+        return names
+
+
+@click.group(cls=PipelineOrder, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, "-V", "--version", "--version-info", prog_name="capsprep")
 def cli() -> None:
     """Preprocess nuScenes for map-aware motion prediction (Dulian & Murray, Capsule Networks).
@@ -305,6 +317,91 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sc
 
 @cli.command()
 @common_options
+@click.option("--split", "split_names", type=click.Choice(SPLITS), multiple=True,
+              help="A split to process (repeatable; default: every split of the version).")
+@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=2, show_default=True,
+              help="Render's worker processes (and the plan's).")
+@options(TracksConfig, "history_s", "future_s")
+@options(RenderConfig, "shard_samples", "rotate_to_heading", "extent_m", "px_per_m", "map_source", "layers",
+         "line_width_m")
+@click.option("--plan/--no-plan", "with_plan", default=True, show_default=True,
+              help="Measure the run's cost first and refuse to start when OUT's disk cannot hold it.")
+@click.option("--overwrite", is_flag=True, help="Recompute every stage even when its output is up to date.")
+@click.pass_context
+def preprocess(ctx, dataroot: Path, version: str, out: Path, split_names: tuple[str, ...], workers: int,
+               with_plan: bool, overwrite: bool, **given) -> None:
+    """The whole pipeline: the plan, then tracks, states and render of every split (what `make preprocess` runs).
+
+    Each stage runs as its own command would, with these options; a stage already up to date is skipped, so a
+    rerun after a failure resumes where it stopped. The version's training split's tracks are made too when it
+    is not among the splits: its statistics standardise every split's states."""
+    from capsprep.pipeline.splits import check_split, splits_of
+
+    names = list(dict.fromkeys(split_names)) or list(splits_of(version).own)
+    for name in names:
+        check_split(version, name)
+    tracks_given = {k: given[k] for k in ("history_s", "future_s")}
+    render_given = {k: v for k, v in given.items() if k not in tracks_given}
+    try:  # a config the stages would refuse is refused here, before any work
+        TracksConfig(**values(TracksConfig, tracks_given))
+        RenderConfig(**values(RenderConfig, render_given))
+    except ValueError as e:
+        raise CapsprepError(str(e)) from None
+    t0 = time.perf_counter()
+    common = {"dataroot": dataroot, "version": version, "out": out}
+    if with_plan and location.is_remote(out):
+        click.echo(f"plan: skipped ({out} is an object store: the plan measures a folder)")
+    elif with_plan:
+        ctx.invoke(plan, **common, split_names=tuple(names), workers=workers, as_json=False, require_disk=True)
+    stats = splits_of(version).train  # every split's states are standardised with its statistics: its tracks too
+    given_here = {k for k in given if ctx.get_parameter_source(k) == click.core.ParameterSource.COMMANDLINE}
+    for name in names + ([stats] if stats not in names else []):
+        _stage_process(tracks, **common, split=name, overwrite=overwrite,
+                       **{k: v for k, v in tracks_given.items() if k in given_here})
+    for name in names:
+        _stage_process(states, **common, split=name, overwrite=overwrite)
+    for name in names:
+        _stage_process(render, **common, split=name, workers=workers, overwrite=overwrite,
+                       **{k: v for k, v in render_given.items() if k in given_here})
+    click.echo(f"preprocess: {len(names)} splits ({', '.join(names)}), tracks, states and render, "
+               f"{time.perf_counter() - t0:.1f} s -> {out}")
+
+
+def _stage_process(command: click.Command, **values) -> None:
+    """`command` with these values in a process of its own, as `capsprep COMMAND ...` on the command line: each
+    stage's memory is its own (render's forked workers never inherit the devkit's tables that tracks loaded),
+    and its one-line error is its own. A stage that fails stops the pipeline with its exit status."""
+    import subprocess
+    import sys
+
+    args = [command.name]
+    for p in command.params:
+        if p.name not in values or values[p.name] is None:
+            continue
+        v = values[p.name]
+        if getattr(p, "is_flag", False):
+            args += [p.opts[0]] if v else []
+        else:
+            args += [p.opts[0], ",".join(map(str, v)) if isinstance(v, tuple) else repr(v) if isinstance(v, float)
+                     else str(v)]
+    def stream(f):  # the caller's own streams, live; captured and passed on where they are not files (tests)
+        try:
+            f.fileno()
+            return None
+        except (AttributeError, OSError, ValueError):
+            return subprocess.PIPE
+
+    proc = subprocess.run([sys.executable, "-c", "from capsprep.pipeline.cli import main; main()", *args],
+                          stdout=stream(sys.stdout), stderr=stream(sys.stderr), text=True)
+    for text, f in ((proc.stdout, sys.stdout), (proc.stderr, sys.stderr)):
+        if text:
+            f.write(text)
+    if proc.returncode != 0:
+        raise SystemExit(proc.returncode)  # the stage said why, in its one line
+
+
+@cli.command()
+@common_options
 @options(CropsConfig, "crops", "maps", "seed", "jitter_m", "yaw_jitter_deg")
 @options(RenderConfig, "extent_m", "px_per_m", "layers", "line_width_m")
 @click.option("--overwrite", is_flag=True, help="Replace a crops store made with other maps or configs.")
@@ -361,8 +458,7 @@ cli.add_command(input_representation, "raster")
 
 @cli.command("trajectory-sets")
 @common_options
-@click.option("--split", type=click.Choice(SPLITS), default="train", show_default=True,
-              help="Split whose (unflagged) futures the sets cover.")
+@one_split("Split whose (unflagged) futures the sets cover.", default="train")
 @click.option("--epsilon", "epsilons", type=finite_float(min=0, min_open=True, max=1000), multiple=True,
               help="Coverage radius in m (repeatable; default 8, 4 and 2, the CoverNet paper's).")
 @click.option("--overwrite", is_flag=True, help="Rebuild even when a set is up to date.")

@@ -112,3 +112,19 @@ def values(cls, given: dict, override: bool = False) -> dict:
     names = {f.name for f in dataclasses.fields(cls)}
     return {k: v for k, v in given.items() if k in names and not (override and v is None)}
 
+
+
+def one_split(help: str, required: bool = False, default: str | None = None, choices=None):
+    """`--split` that takes one split. Click keeps the last of a repeated option silently (`--split train
+    --split val` ran val alone); this option is given once, or refused in one line that says what runs several.
+    The same for every command that takes one split."""
+    from capsprep.pipeline.config import SPLITS
+
+    def once(ctx, param, value: tuple):
+        if len(value) > 1:
+            raise click.BadParameter(f"given {len(value)} times ({', '.join(value)}): this command takes one "
+                                     f"split; `capsprep preprocess --split A --split B` runs several", ctx, param)
+        return value[0] if value else default
+
+    return click.option("--split", type=click.Choice(choices or SPLITS), multiple=True, required=required,
+                        callback=once, help=help + (f"  [default: {default}]" if default else ""))

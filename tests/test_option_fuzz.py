@@ -26,6 +26,7 @@ NUMBERS = ["nan", "inf", "-inf", "0", "-1", "1e300", str(2 ** 70)]
 TEXTS = ["../../escaped", "", "..", "a,,b", "nan", "./."]
 LOCATIONS = {"--out", "--run-dir", "--runs-dir", "--tables-dir", "--crops"}  # options that name where outputs go
 SLOW_COMMANDS = {"plan"}  # it measures every stage on a sample: seconds a run (make test-slow only)
+WHOLE_PIPELINE = {"preprocess"}  # a value it takes runs every stage (~25 s): two values of each list, as plan
 
 
 def _values(p: click.Option) -> list[str]:
@@ -66,6 +67,8 @@ def _run(main, cmd: click.Command, option: click.Option, value: str, tmp: Path, 
     line = [cmd.name, *(x for k, v in args.items() for x in (k, *v))]
     if cmd.name == "synth":
         line.append(str(tmp / "out" / "synth"))
+    if cmd.name == "preprocess":  # the plan measures every stage: `plan` itself is tried in make test-slow
+        line.append("--no-plan")
     before = _snapshot(root, Path(__file__).parents[1] / "schemas")
     r = main(*line)
     assert "Traceback" not in r.stderr, (line, r.stderr)
@@ -110,7 +113,7 @@ def test_one_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd
     for p in cmd.params if isinstance(p, click.Option) and not p.is_flag and p.name != "help"])
 def test_every_absurd_value_of_every_option_is_one_line_or_done(main, command, cmd, option, tmp_path, tiny_root,
                                                                 monkeypatch):
-    values = _values(option)[:2] if command in SLOW_COMMANDS else _values(option)  # plan: a minute for all
+    values = _values(option)[:2] if command in SLOW_COMMANDS | WHOLE_PIPELINE else _values(option)  # plan: a minute
     for k, value in enumerate(values):
         work = tmp_path / str(k) / "a" / "b" / "w"
         work.mkdir(parents=True)

@@ -9,9 +9,9 @@ from pathlib import Path
 import click
 
 from capsprep import __version__
-from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION, SPLITS
+from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION
 from capsprep.pipeline.errors import run_cli
-from capsprep.pipeline.options import options, values
+from capsprep.pipeline.options import one_split, options, values
 from capsprep.pipeline.store import location
 from capsprep.train.config import PROFILES, ModelConfig, PretrainMapConfig, RuntimeConfig, TablesConfig, TrainConfig
 from capsprep.train.models.registry import store_of, uses_trajectory_set
@@ -135,8 +135,7 @@ def pretrain_map_cmd(crops, run_dir, **given):
 @cli.command("eval")
 @out_option
 @run_option
-@click.option("--split", type=click.Choice(SPLITS), default=None,
-              help="Split to report on (any rendered one; default: the version's test split, val or mini_val).")
+@one_split("Split to report on (any rendered one; default: the version's test split, val or mini_val).")
 @click.option("--compare", "compare", multiple=True, type=location.click_type(),
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
 @allow_changed_option
@@ -157,8 +156,7 @@ def eval_cmd(out, run_dir, split, compare, allow_changed_stores, device):
 @cli.command("predict")
 @out_option
 @run_option
-@click.option("--split", type=click.Choice(SPLITS), default=None,
-              help="Split to predict (default: the version's test split).")
+@one_split("Split to predict (default: the version's test split).")
 @allow_changed_option
 @options(RuntimeConfig, "device")
 def predict_cmd(out, run_dir, split, allow_changed_stores, device):
@@ -182,8 +180,7 @@ def predict_cmd(out, run_dir, split, allow_changed_stores, device):
 @click.option("--run-dir", type=location.click_type(), default=None,
               help="With --health: measure this run's best.pt instead of a freshly initialised model.")
 @out_option
-@click.option("--split", default="train_val", show_default=True,
-              help="With --health: the split to take the batch from.")
+@one_split("With --health: the split to take the batch from.", default="train_val")
 @options(RuntimeConfig, "device")
 def summary(health, run_dir, out, split, device, **given):
     """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
@@ -261,7 +258,7 @@ def tables(out, runs_dir, tables_dir, **given):
               help="nuScenes version folder inside the dataroot (env CAPSPREP_VERSION).")
 @runs_dir_option
 @tables_dir_option
-@click.option("--split", type=click.Choice(SPLITS), required=True, help="The test split the rows were scored on.")
+@one_split("The test split the rows were scored on.", required=True)
 def challenge_table(dataroot: Path, version: str, runs_dir: Path, tables_dir: Path, split: str) -> None:
     """Every table row and baseline scored by the challenge's metrics -> TABLES/challenge.md / .json."""
     from capsprep.train.experiments.challenge_table import run_challenge_table
