@@ -213,8 +213,8 @@ def splits_cmd(version: str, role: str) -> None:
 @common_options
 @click.option("--split", "split_names", type=click.Choice(SPLITS), multiple=True,
               help="A split to plan (repeatable; default: the ones make preprocess processes).")
-@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=2, show_default=True,
-              help="Render workers, as the run will use them (make preprocess: 2).")
+@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
+              help="Render workers, as the run will use them: render's default, 1 (capsprep preprocess: 2).")
 @click.option("--json", "as_json", is_flag=True, help="One object per split and stage: split, stage, entries, "
                                                       "disk_bytes, peak_rss_bytes, seconds, done.")
 @click.option("--require-disk", is_flag=True, help="Exit non-zero when the disk free at OUT is below the plan's need.")

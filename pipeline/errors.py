@@ -94,7 +94,11 @@ def run_cli(group, prog: str, args: list[str] | None = None) -> None:
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)
     except click.ClickException as e:
-        click.echo(f"{prog}: error: {e.format_message()}", err=True)
+        message = e.format_message()
+        if isinstance(e, click.BadOptionUsage) and e.option_name == "--version":  # a stage's, not the tool's
+            message += (f" (a command's --version names the nuScenes version folder, e.g. v1.0-trainval; the "
+                        f"tool's own version is `{prog} --version`)")
+        click.echo(f"{prog}: error: {message}", err=True)
         sys.exit(e.exit_code)
     except (click.exceptions.Abort, KeyboardInterrupt) as e:
         # zarr's reads run on an asyncio loop in a background thread: tasks and coroutines cut off

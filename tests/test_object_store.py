@@ -120,7 +120,7 @@ def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_a
     old = commit.read_manifest(f"{out}/render/val.zarr")
     n = len(readers.open_store(out, "val")[1])
     cfg = RenderConfig(shard_samples=32)  # another config: a new version, replacing the published one
-    with pytest.raises(CapsprepError, match="different config"):
+    with pytest.raises(CapsprepError, match="other options or inputs"):
         run_render(tiny_root, out, "val", cfg, progress=False)
     res = run_render(tiny_root, out, "val", cfg, overwrite=True, progress=False, limit_shards=1)  # killed
     assert res["complete"] is False and res["written"] == 32

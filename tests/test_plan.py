@@ -102,7 +102,8 @@ def test_a_run_that_does_not_fit_the_disk_is_refused_in_one_line_with_the_number
 @pytest.fixture(scope="module")
 def planned(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("plan-out")
-    res = CliRunner().invoke(cli, ["plan", "--dataroot", str(synth_root), "--out", str(out), "--json"])
+    res = CliRunner().invoke(cli, ["plan", "--dataroot", str(synth_root), "--out", str(out), "--json",
+                                   "--workers", "2"])  # as the real run below renders
     assert res.exit_code == 0, res.output
     return out, json.loads(res.output)
 

@@ -132,6 +132,22 @@ def test_a_kill_between_the_two_renames_of_swap_in_is_repaired_by_the_rerun(tiny
     open_store(out, "val")
 
 
+def test_a_store_made_with_other_options_is_refused_naming_each_option_and_left_as_it_is(tiny_root, tiny_out):
+    store = tiny_out / "render" / "val.zarr"
+    before = {p: p.read_bytes() for p in store.rglob("*") if p.is_file()}
+    r = capsprep_here("render", "--split", "val", "--extent-m", "12", "--line-width-m", "2", root=tiny_root,
+                      out=tiny_out)
+    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
+    assert "--extent-m 10.0 in the store, 12.0 now" in r.stderr and "--line-width-m" in r.stderr
+    assert "--overwrite" in r.stderr and "--layers" not in r.stderr  # only what differs
+    assert {p: p.read_bytes() for p in store.rglob("*") if p.is_file()} == before
+
+
+def test_a_commands_version_option_missing_its_value_says_which_version_it_is():
+    r = cli.capsprep("tracks", "--split", "val", "--version")
+    assert r.returncode == 2 and "nuScenes version folder" in r.stderr and "`capsprep --version`" in r.stderr
+
+
 # --- 2. never run code from a file ---------------------------------------------------------------------
 
 class _Plant:

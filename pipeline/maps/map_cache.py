@@ -272,8 +272,8 @@ def _rebuild(dataroot, cache: Path, name: str, key: str, layers, ppm: float, src
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     _prune(cache, name, key, list(layers), ppm, meta.get("line_width_m"))
-    if progress:  # on its own line, after the stage's "loading maps ..."
-        print(f"\nmap raster {name}: {meta['lattice'][3]}x{meta['lattice'][4]} px x {len(layers)} layers, "
+    if progress:  # a line of its own: the stage's "loaded maps" line follows
+        print(f"map raster {name}: {meta['lattice'][3]}x{meta['lattice'][4]} px x {len(layers)} layers, "
               f"{meta['bytes'] / 1e6:.2f} MB ({meta['raw_bytes'] / 1e6:.0f} MB raw), {meta['seconds']:.1f} s "
               f"-> {store}", flush=True)
     return meta

@@ -58,9 +58,7 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
     t0 = time.perf_counter()
     if cfg.map_source == "raster" and build and workers > 1 and not location.is_remote(out):
         _build_caches(dataroot, out, todo, cfg, workers, progress)
-    if progress:
-        print(f"loading maps ({cfg.map_source}): {', '.join(todo)} ...", end="", flush=True)
-    for name in todo:
+    for name in todo:  # a cache built here says so on a line of its own; the summary line comes after them
         if cfg.map_source == "raster":
             m = map_cache.open_map_raster(dataroot, out, name, cfg.drawn, cfg.px_per_m, progress, build=build,
                                           key=(keys or {}).get(name), line_width_m=cfg.line_width_m)
@@ -68,7 +66,7 @@ def load_maps(dataroot, names: list[str], cfg: RenderConfig, out=None, progress:
             m = build_map_index(door.open_map(Path(dataroot), name), cfg.drawn, cfg.line_width_m)
         _MAPS[name] = (stamp(name), m)
     if progress:
-        print(f" {time.perf_counter() - t0:.1f} s", flush=True)
+        print(f"loaded maps ({cfg.map_source}): {', '.join(todo)} in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
 def _build_caches(dataroot, out, names: list[str], cfg: RenderConfig, workers: int, progress: bool) -> None:
@@ -273,7 +271,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
     inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
-    stage = ShardStage("render", out, split, inputs_hash)
+    stage = ShardStage("render", out, split, inputs_hash, cfg.to_dict())
     if stage.up_to_date(overwrite):
         return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
 

@@ -169,9 +169,9 @@ class StoreCommit(ABC):
     """The lifecycle of one sharded store: up to date? -> open (or resume) a partial -> publish."""
 
     @abstractmethod
-    def up_to_date(self, inputs_hash: str, overwrite: bool) -> bool:
+    def up_to_date(self, inputs_hash: str, overwrite: bool, config: dict | None = None) -> bool:
         """True when the published store is complete and made from these inputs; raises when it is another
-        config's."""
+        config's (naming the options of `config` that differ, where the store records its own)."""
 
     @abstractmethod
     def open(self, inputs_hash: str, overwrite: bool, create: Callable[[Path], None]) -> Partial: ...
@@ -189,8 +189,8 @@ class LocalCommit(StoreCommit):
     index: Path
     pending_index: Path
 
-    def up_to_date(self, inputs_hash: str, overwrite: bool) -> bool:
-        return shards.check_final(self.final, self.index, self.pending_index, inputs_hash, overwrite)
+    def up_to_date(self, inputs_hash: str, overwrite: bool, config: dict | None = None) -> bool:
+        return shards.check_final(self.final, self.index, self.pending_index, inputs_hash, overwrite, config)
 
     def open(self, inputs_hash: str, overwrite: bool, create: Callable[[Path], None]) -> Partial:
         shards.open_partial(self.partial, inputs_hash, overwrite, create)
@@ -222,7 +222,7 @@ class ObjectCommit(StoreCommit):
         except ValueError:
             raise CapsprepError(f"{self.store}/{name} is not valid JSON: not ours to replace; remove it") from None
 
-    def up_to_date(self, inputs_hash: str, overwrite: bool) -> bool:
+    def up_to_date(self, inputs_hash: str, overwrite: bool, config: dict | None = None) -> bool:
         scheme = location.scheme(self.store)
         if scheme not in CONDITIONAL:
             raise CapsprepError(f"{self.store}: a sharded store is published on {scheme}:// only with a conditional "
@@ -232,8 +232,7 @@ class ObjectCommit(StoreCommit):
         if manifest is None or overwrite:
             return False
         if manifest.get("inputs_hash") != inputs_hash:
-            raise CapsprepError(f"{self.store} was written with a different config, schema or input "
-                                f"(schema v{manifest.get('schema_version')}); pass --overwrite to replace it")
+            raise shards.other_inputs(self.store, manifest, None)  # the manifest records no options
         return True
 
     def _markers(self) -> list[tuple[str, dict]]:

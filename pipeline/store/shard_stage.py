@@ -25,6 +25,7 @@ class ShardStage:
     out: Path | str  # a folder, or an object store's URL
     split: str
     inputs_hash: str
+    config: dict | None = None  # the stage's options, named when a store made with others is refused
     commit: StoreCommit = field(init=False)  # how the store becomes visible there (`commit.py`)
 
     def __post_init__(self):
@@ -51,7 +52,7 @@ class ShardStage:
 
     def up_to_date(self, overwrite: bool) -> bool:
         """True when the final store is complete and made from these inputs; raises when it is another's."""
-        return self.commit.up_to_date(self.inputs_hash, overwrite)
+        return self.commit.up_to_date(self.inputs_hash, overwrite, self.config)
 
 
 @dataclass

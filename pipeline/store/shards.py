@@ -13,6 +13,7 @@ The protocol:
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import shutil
@@ -56,7 +57,30 @@ def open_partial(partial: Path, inputs_hash: str, overwrite: bool, create: Calla
         remove_leftovers(partial)
 
 
-def check_final(final: Path, index: Path, pending: Path, inputs_hash: str, overwrite: bool) -> bool:
+def other_inputs(final, stored: dict, config: dict | None) -> CapsprepError:
+    """Why a store is not this run's, in one line: the options whose values differ from the store's (as
+    --option-name: the store's -> this run's), else its schema, else its input table."""
+    was = stored.get("config") or {}
+    config = None if config is None else json.loads(json.dumps(config, default=str))  # tuples as the store's lists
+    changed = [k for k in sorted(set(was) | set(config or {})) if config is not None and was.get(k) != config.get(k)]
+    if changed:
+        what = ", ".join(f"--{k.replace('_', '-')} {_shown(was.get(k))} in the store, {_shown(config.get(k))} now"
+                         for k in changed)
+    elif config is None:  # nothing to compare the options with
+        what = f"its options, its schema (v{stored.get('schema_version')}) or its input differ from this run's"
+    else:
+        what = (f"the same options; schema v{stored.get('schema_version')}, or its input table changed since (the "
+                f"stage before was rerun)")
+    return CapsprepError(f"{final} was written with other options or inputs ({what}); pass --overwrite to "
+                         f"replace it")
+
+
+def _shown(v) -> str:
+    return ",".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)
+
+
+def check_final(final: Path, index: Path, pending: Path, inputs_hash: str, overwrite: bool,
+                config: dict | None = None) -> bool:
     """True when `final` is complete, made from these inputs and paired with its index (nothing to do); raises
     when it is another config's. A run killed between swap-in's two renames leaves the new store beside the old
     index: the store_ids tell, and the pending index, when it is the store's, finishes the swap. An index that
@@ -65,8 +89,7 @@ def check_final(final: Path, index: Path, pending: Path, inputs_hash: str, overw
         return False
     attrs = attrs_of(final)
     if attrs.get("inputs_hash") != inputs_hash:
-        raise CapsprepError(f"{final} was written with a different config, schema or input "
-                            f"(schema v{attrs.get('schema_version')}); pass --overwrite to replace it")
+        raise other_inputs(final, attrs, config)
     store_id = attrs.get("store_id")
     if store_id is not None and _store_id_of(index) == store_id:
         return True
