@@ -199,6 +199,14 @@ def test_pretrain_map_refuses_a_run_dir_of_another_kind_in_one_line(crops_out, t
 
 
 
+def test_pretrain_map_takes_out_as_every_command_does_and_says_when_it_holds_out_fewer_crops(crops_out, tmp_path):
+    r = cli.capstrain("pretrain-map", "--out", crops_out, "--run-dir", tmp_path / "run", "--val-crops", "300",
+                      "--max-crops", "8", "--epochs", "1", "--batch-size", "8")
+    assert r.returncode == 0, r.stderr
+    assert "--val-crops 300 of 400 crops: 200 held out (at most half the crops)" in r.stdout
+    assert "(200 held out)" in r.stdout
+
+
 def test_a_pretrain_map_run_is_refused_by_every_command_that_wants_a_trained_predictor(briefly_pretrained, stores,
                                                                                        tmp_path):
     run, _ = briefly_pretrained

@@ -1,5 +1,6 @@
-"""`capsprep preprocess`: the whole pipeline in one command, outside the checkout too; one split per `--split`
-for every other command; `--help` in pipeline order."""
+"""A newcomer's commands: `capsprep preprocess`, the whole pipeline in one command, outside the checkout too; one
+split per `--split` for every other command; `--help` in pipeline order; `capstrain summary` of the profile that
+`fit` trains."""
 
 from __future__ import annotations
 
@@ -75,3 +76,10 @@ def test_help_lists_the_commands_in_pipeline_order_and_an_alias_once():
     assert "raster" not in names and "input-representation" in names  # the alias is input-representation's
     assert "preprocess" in names and "preprocess" in capsprep("--help").stdout
     assert capstrain_cli.list_commands(click.Context(capstrain_cli))  # the trainer's group is left as it is
+
+
+def test_summary_describes_the_profile_fit_trains_by_default_and_another_on_request():
+    quick, paper = capstrain("summary"), capstrain("summary", "--profile", "paper")
+    assert quick.returncode == paper.returncode == 0
+    assert "(profile quick, maps_of last)" in quick.stdout and "(profile paper, maps_of all)" in paper.stdout
+    assert "maps_of all" in capstrain("summary", "--maps-of", "all").stdout  # an option still overrides it

@@ -112,8 +112,9 @@ def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path
 
 
 @cli.command("pretrain-map")
-@click.option("--crops", type=location.folder_type(), required=True,
-              help="A crops store (`capsprep crops`), or the OUT that holds one.")
+@click.option("--out", "--crops", "crops", type=location.folder_type(), default=DEFAULT_OUT, show_default=True,
+              help="The OUT that holds the crops store (`capsprep crops`), or the store itself (env CAPSPREP_OUT; "
+                   "--crops is the same option's older name).")
 @click.option("--run-dir", type=location.folder_type(), required=True,
               help="Where best.pt (the predictor, its encoder pretrained) and metrics.jsonl go: a new folder, or an "
                    "earlier pretrain-map's.")
@@ -173,7 +174,9 @@ def predict_cmd(out, run_dir, split, allow_changed_stores, device):
 
 
 @cli.command()
-@options(ModelConfig, "name", "maps_of", "routing")
+@click.option("--profile", type=click.Choice(list(PROFILES)), default="quick", show_default=True,
+              help="The profile whose model to describe, as `capstrain fit --profile` trains it.")
+@options(ModelConfig, "name", "maps_of", "routing", override=True)
 @click.option("--health", is_flag=True,
               help="Also measure the map path on a real batch: capsule lengths, |z| and its spread, gradient "
                    "norm per block, and how far the prediction moves when the map is zeroed.")
@@ -182,7 +185,7 @@ def predict_cmd(out, run_dir, split, allow_changed_stores, device):
 @out_option
 @one_split("With --health: the split to take the batch from.", default="train_val")
 @options(RuntimeConfig, "device")
-def summary(health, run_dir, out, split, device, **given):
+def summary(profile, health, run_dir, out, split, device, **given):
     """The model's layers and parameter counts (encoder and whole model); --health for the map path's figures."""
     import torch
 
@@ -210,7 +213,7 @@ def summary(health, run_dir, out, split, device, **given):
                 for x in splits.get("also_train", ())) + f"; selected on {splits.get('val', cfg.val_split)}")
     else:
         torch.manual_seed(0)
-        model_cfg = ModelConfig(**values(ModelConfig, given))
+        model_cfg = dataclasses.replace(PROFILES[profile].model, **values(ModelConfig, given, override=True))
         model = get_model(model_cfg)
     for name, mod in model.named_children():
         click.echo(f"{name:<14} {sum(p.numel() for p in mod.parameters()):>10,}  {mod.__class__.__name__}")
@@ -218,7 +221,8 @@ def summary(health, run_dir, out, split, device, **given):
         click.echo(f"  encoder.{name:<10} {sum(p.numel() for p in mod.parameters()):>8,}")
     c = parameter_counts(model)
     click.echo(f"{model_cfg.name}: backbone {c['backbone']:,} parameters, map encoder {c['encoder']:,}; "
-               f"whole model {c['total']:,}")
+               f"whole model {c['total']:,}" + ("" if run_dir is not None else
+                                                f" (profile {profile}, maps_of {model_cfg.maps_of})"))
     if health:
         from capsprep.train.data.stream import load_split
         from capsprep.train.engine.device import describe, resolve

@@ -135,6 +135,9 @@ def _pretrain(crops: Crops, run_dir: Path, cfg: PretrainMapConfig, progress: boo
     centre = torch.tensor(crops.centre_px, dtype=torch.float32).to(dev)
     scaler = devices.grad_scaler(dev, precision)
     train_rows, val_rows = split_crops(len(crops.layers), cfg.val_crops, cfg.max_crops, cfg.seed)
+    if progress and len(val_rows) < cfg.val_crops:
+        print(f"pretrain-map: --val-crops {cfg.val_crops} of {len(crops.layers)} crops: {len(val_rows)} held out "
+              f"(at most half the crops), {len(train_rows)} to train on", flush=True)
     params = [*model.map_encoder().parameters(), *head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
