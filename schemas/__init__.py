@@ -82,3 +82,14 @@ def load(name: str) -> Schema:
 def load_doc(name: str) -> dict:
     """The raw JSON description (for stores whose entries are arrays, not columns)."""
     return json.loads((HERE / f"{name}.json").read_text())
+
+
+def array_meta(store: str, array: str) -> dict:
+    """What a store's writer gives zarr's `create_array` for one array, from its schema: `dimension_names` and
+    the array's own attributes (description, units, frame), so that the store describes itself to zarr and
+    xarray without this package."""
+    for a in load_doc(store)["arrays"]:
+        if a["name"] == array:
+            return {"dimension_names": tuple(a["dimension_names"]),
+                    "attributes": {k: a[k] for k in ("description", "units", "frame")}}
+    raise KeyError(f"{store} has no array {array!r}")

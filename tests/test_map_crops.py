@@ -199,6 +199,15 @@ def test_pretrain_map_refuses_a_run_dir_of_another_kind_in_one_line(crops_out, t
 
 
 
+def test_the_crops_arrays_name_their_dimensions_as_their_schema_does(crops_out):
+    from capsprep import schemas
+
+    grp = zarr.open_group(crops_out / "crops" / "map_crops.zarr", mode="r")
+    for a in schemas.load_doc("crops_store")["arrays"]:
+        assert grp[a["name"]].metadata.dimension_names == tuple(a["dimension_names"])
+        assert grp[a["name"]].attrs["units"] == a["units"]
+
+
 def test_pretrain_map_takes_out_as_every_command_does_and_says_when_it_holds_out_fewer_crops(crops_out, tmp_path):
     r = cli.capstrain("pretrain-map", "--out", crops_out, "--run-dir", tmp_path / "run", "--val-crops", "300",
                       "--max-crops", "8", "--epochs", "1", "--batch-size", "8")

@@ -140,6 +140,20 @@ def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):
     assert set(np.unique(grp["layers"][:8])) <= {0, 255}
 
 
+def test_every_array_names_its_dimensions_and_says_its_units_and_frame_as_its_schema_does(rendered):
+    from capsprep import schemas
+
+    grp = zarr.open_group(rendered / "render" / "mini_val.zarr", mode="r")  # plain zarr: no capsprep reader
+    doc = schemas.load_doc("render_store")
+    assert sorted(a["name"] for a in doc["arrays"]) == sorted(name for name, _ in grp.arrays())
+    for a in doc["arrays"]:
+        arr = grp[a["name"]]
+        assert arr.metadata.dimension_names == tuple(a["dimension_names"]) and len(a["dimension_names"]) == arr.ndim
+        assert {k: arr.attrs[k] for k in ("description", "units", "frame")} == {
+            k: a[k] for k in ("description", "units", "frame")}
+    assert grp["layers"].metadata.dimension_names == ("sample", "step", "layer", "row", "col")
+
+
 def test_flagged_samples_stay_in_the_store_with_a_reason(processed, synth_root, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(processed / "states", out / "states")

@@ -127,10 +127,11 @@ def _create_store(path: Path, n: int, size: tuple[int, int], f: int, cfg: InputR
     group = zarr.open_group(path, mode="w", attributes=attrs)
     comp = [ZstdCodec(level=cfg.codec_level), Crc32cCodec()]
     group.create_array("raster", shape=(n, 3, *size), dtype="uint8", chunks=(1, 3, *size), shards=(s, 3, *size),
-                       compressors=comp, fill_value=0)
+                       compressors=comp, fill_value=0, **schemas.array_meta("raster_store", "raster"))
     for name, shape, dtype in (("agent_state", (3,), "float32"), ("target", (f, 2), "float32"),
                                ("origin", (3,), "float64"), ("issue", (), "int8")):
-        group.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(s, *shape), compressors=comp, fill_value=0)
+        group.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(s, *shape), compressors=comp, fill_value=0,
+                           **schemas.array_meta("raster_store", name))
 
 
 def run_input_representation(dataroot, version: str, out, split: str, cfg: InputRepresentationConfig,

@@ -139,9 +139,11 @@ def run_crops(dataroot, out, cfg: CropsConfig, rcfg: RenderConfig, overwrite: bo
         grp = zarr.open_group(tmp, mode="w", attributes=attrs)
         comp = [ZstdCodec(level=rcfg.codec_level), Crc32cCodec()]
         layers = grp.create_array("layers", shape=(n, nl, p, p), dtype="uint8", chunks=(CHUNK, nl, p, p),
-                                  compressors=comp, fill_value=0)
-        grp.create_array("origin", shape=(n, 3), dtype="float64", chunks=(n, 3), compressors=comp)[:] = poses
-        grp.create_array("map", shape=(n,), dtype="int8", chunks=(n,), compressors=comp)[:] = which
+                                  compressors=comp, fill_value=0, **schemas.array_meta("crops_store", "layers"))
+        grp.create_array("origin", shape=(n, 3), dtype="float64", chunks=(n, 3), compressors=comp,
+                         **schemas.array_meta("crops_store", "origin"))[:] = poses
+        grp.create_array("map", shape=(n,), dtype="int8", chunks=(n,), compressors=comp,
+                         **schemas.array_meta("crops_store", "map"))[:] = which
         with bar(n, "crops", "crop", progress) as pb:
             for lo in range(0, n, CHUNK):
                 hi = min(n, lo + CHUNK)

@@ -249,10 +249,12 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
     group = zarr.open_group(path, mode="w", attributes=attrs)
     comp = [ZstdCodec(level=cfg.codec_level), Crc32cCodec()]  # a checksum on every chunk (and shard index)
     group.create_array("layers", shape=(n, t, nl, p, p), dtype="uint8", chunks=(min(cfg.chunk_samples, s), t, nl, p, p),
-                       shards=(s, t, nl, p, p), compressors=comp, fill_value=0)
+                       shards=(s, t, nl, p, p), compressors=comp, fill_value=0,
+                       **schemas.array_meta("render_store", "layers"))
     for name, shape, dtype in (("states", (t, 5), "float32"), ("target", (f, 2), "float32"),
                                ("history_len", (), "int8"), ("origin", (3,), "float64"), ("issue", (), "int8")):
-        group.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(s, *shape), compressors=comp, fill_value=0)
+        group.create_array(name, shape=(n, *shape), dtype=dtype, chunks=(s, *shape), compressors=comp, fill_value=0,
+                           **schemas.array_meta("render_store", name))
 
 
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
