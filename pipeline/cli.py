@@ -270,13 +270,14 @@ def tracks(dataroot: Path, version: str, out: Path, split: str, overwrite: bool,
 def states(dataroot: Path, version: str, out: Path, split: str, stats_split: str | None, overwrite: bool) -> None:
     """Stage 2: state rows [v_x, v_y, a_x, a_y, yaw] and targets -> OUT/states/SPLIT.parquet.
 
-    Every split is standardised with one named split's statistics (states/stats-<split>.json).
+    The rows are stored raw; one named split's statistics (states/stats-<split>.json, also in the render store's
+    attrs) are what the trainer's loader standardises every split with.
     """
     from capsprep.pipeline.stages.states import run_states
 
     res = run_states(out, split, overwrite=overwrite, stats_split=stats_split)
     _print_stage("states", res)
-    click.echo(f"  standardised with the statistics of {res['stats_split']} "
+    click.echo(f"  raw values stored; the loader standardises them with the statistics of {res['stats_split']} "
                f"({out}/states/stats-{res['stats_split']}.json)")
     if res["unscaled"]:
         click.echo(f"  {', '.join(res['unscaled'])}: no spread on {res['stats_split']} (std below "

@@ -100,6 +100,13 @@ def test_the_readme_lightning_example_trains_on_two_ddp_ranks_with_equal_steps(s
     assert steps == {"0": str(2 * -(-per_rank // 32)), "1": str(2 * -(-per_rank // 32))}, res.stdout[-1000:]
 
 
+def test_the_readme_store_example_opens_a_store_and_its_baselines_as_written(stores, monkeypatch, capsys):
+    monkeypatch.setenv("CAPSPREP_OUT", str(stores))
+    exec(compile(_readme_block("store-example"), "README store-example", "exec"), {})
+    printed = capsys.readouterr().out
+    assert "('sample', 'step', 'layer', 'row', 'col')" in printed and "physics_oracle" in printed
+
+
 def test_the_readme_uses_only_the_public_api_and_every_public_name_is_documented():
     import capsprep
 

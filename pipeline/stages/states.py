@@ -127,8 +127,8 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
 
 
 def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: str | None = None) -> dict:
-    """Stage 2 for `split`, standardised with the statistics of `stats_split` (default: the training
-    split of the version the tracks came from: train for trainval, mini_train for mini)."""
+    """Stage 2 for `split`: raw state rows, and the statistics of `stats_split` (default: the training split of
+    the version the tracks came from: train for trainval, mini_train for mini) that the loader standardises with."""
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
     src = layout.table(out, "tracks", split)

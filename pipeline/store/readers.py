@@ -10,6 +10,7 @@ import io
 import json
 import pickle
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -143,7 +144,20 @@ def size_problems(where, sizes: dict, doc: dict) -> list[str]:
             for k, v in sizes.items() if k in limits and not 0 <= v <= limits[k]]
 
 
-def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
+class RenderStore(NamedTuple):
+    """A split's render store: `group` (its arrays and attributes), `index` (one row per sample, pandas), and
+    `store_id`, which every file made from this store records (baselines, a run's checkpoint). A tuple, so
+    `group, index = open_store(out, split)` reads as before."""
+
+    group: zarr.Group
+    index: pd.DataFrame
+
+    @property
+    def store_id(self) -> str:
+        return self.group.attrs["store_id"]
+
+
+def open_store(out, split: str) -> RenderStore:
     """The render store of a split and its index, with schema / completeness / pairing checks."""
     final, index = layout.store(out, "render", split), index_of(out, "render", split)
     grp = _open_complete(final, "render_store", split, f"rerun `capsprep render --split {split} --overwrite`")
@@ -154,7 +168,7 @@ def open_store(out, split: str) -> tuple[zarr.Group, pd.DataFrame]:
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{index} does not belong to {final} (a run stopped while swapping them in): rerun "
                             f"`capsprep render --split {split}`, which pairs them again")
-    return grp, table.to_pandas()
+    return RenderStore(grp, table.to_pandas())
 
 
 def open_crops(final) -> zarr.Group:
@@ -205,7 +219,8 @@ def current_store_id(out, split: str, kind: str = "render") -> str | None:
 
 
 def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
-    """Baseline predictions [N, F, 2] by model, checked to belong to the given store."""
+    """Baseline predictions [N, F, 2] by model, checked to belong to the given store
+    (`open_store(out, split).store_id`)."""
     path = layout.table(out, "baselines", split)
     table, meta = parquet.read_table(path, "baselines", f"capsprep baselines --split {split}")
     if meta.get("store_id") != store_id:
