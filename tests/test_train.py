@@ -310,3 +310,41 @@ def test_every_ablation_variant_is_a_valid_fit_command_and_has_its_states_twin_w
                                                 "cv")
     twins = [n for n in VARIANTS if not n.startswith("states:") and "states: " + n in VARIANTS]
     assert len(twins) >= 3  # the map's gain is measured for the chosen recipe, plain and the one before
+
+
+def test_a_store_of_other_windows_trains_predicts_its_own_future_and_reports_its_own_horizons(tiny_root, tmp_path):
+    """tracks --history-s 3 --future-s 4: 7 observed steps, 8 future points. The model takes its future from the
+    store, the metrics and the report their horizons from it (1-4 s), and a validation store of other windows is
+    refused in one line before any run file is written."""
+    from capsprep.pipeline.config import RenderConfig, TracksConfig
+    from capsprep.pipeline.stages.baselines import run_baselines
+    from capsprep.pipeline.stages.render import run_render
+    from capsprep.pipeline.stages.states import run_states
+    from capsprep.pipeline.stages.tracks import run_tracks
+    from tests.cli import capstrain
+
+    out = tmp_path / "out"
+    for split in ("train", "train_val", "val"):
+        run_tracks(tiny_root, "v1.0-trainval", out, split, TracksConfig(history_s=3.0, future_s=4.0))
+    for split in ("train", "train_val", "val"):
+        run_states(out, split)
+        run_render(tiny_root, out, split, RenderConfig(), progress=False)
+    run_baselines(tiny_root, "v1.0-trainval", out, "val")
+    assert zarr.open_group(out / "render" / "val.zarr", mode="r").attrs["dims"] == {"T": 7, "F": 8}
+    run = tmp_path / "run"
+    r = capstrain("fit", "--out", out, "--run-dir", run, "--epochs", "1", "--max-train-samples", "16",
+                  "--max-val-samples", "8", "--batch-size", "8")
+    assert r.returncode == 0, r.stderr
+    assert "val ADE@4s" in r.stdout and "fit: best val ADE@4s" in r.stdout
+    r = capstrain("eval", "--out", out, "--run-dir", run)
+    assert r.returncode == 0, r.stderr
+    results = json.loads((run / "results.json").read_text())
+    assert all(len(v["ade"]) == len(v["fde"]) == 4 for v in results.values())
+    assert "| model | 1 s | 2 s | 3 s | 4 s |" in (run / "results.md").read_text()
+    # a validation split of the default windows beside a training split of these: one line, no run dir
+    run_tracks(tiny_root, "v1.0-trainval", out, "train_val", TracksConfig(), overwrite=True)
+    run_states(out, "train_val", overwrite=True)
+    run_render(tiny_root, out, "train_val", RenderConfig(), overwrite=True, progress=False)
+    r = capstrain("fit", "--out", out, "--run-dir", tmp_path / "other", "--epochs", "1", "--batch-size", "8")
+    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "--future-s" in r.stderr
+    assert not [p.name for p in (tmp_path / "other").iterdir() if p.name != ".locks"]  # no run file, only its lock

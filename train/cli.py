@@ -90,7 +90,7 @@ def fit(out, run_dir, profile, trajectory_set, resume, allow_changed_stores, **g
         res = run_fit(out, rd.local, cfg, resume=resume, allow_changed_stores=allow_changed_stores,
                       after_epoch=rd.push, runtime=runtime)
     if world.main:
-        click.echo(f"fit: best val ADE@6s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
+        click.echo(f"fit: best val ADE@{res.get('horizon_s', 6)}s {res['best_ade6']:.3f} m -> {run_dir}/best.pt")
 
 
 def devkit_options(out: Path, model, epsilon: float | None, trajectory_set: Path | None):

@@ -53,6 +53,23 @@ def check_same_stats(a: SplitData, b: SplitData, what: str) -> None:
             f"--overwrite` and `capsprep render --split {b.attrs['split']} --overwrite`")
 
 
+def store_dims(data: SplitData) -> dict:
+    """The store's observed and future steps ({"T": .., "F": ..}; the raster store has its F only)."""
+    dims = dict(data.attrs.get("dims") or {})
+    if "F" not in dims and data.attrs.get("future_steps"):
+        dims["F"] = int(data.attrs["future_steps"])
+    return dims
+
+
+def check_same_dims(a: SplitData, b: SplitData, what: str) -> None:
+    """One line when two splits' windows differ (tracks run with other --history-s / --future-s)."""
+    da, db = store_dims(a), store_dims(b)
+    if da and db and da != db:
+        raise CapsprepError(f"{a.attrs['split']} has {da} observed / future steps, {what} {b.attrs['split']} "
+                            f"{db}: rerun `capsprep tracks` with the same --history-s and --future-s for both, then "
+                            f"`capsprep states` and `capsprep render --overwrite`")
+
+
 def resolve(out, cfg, source: str = "render"):
     """(cfg with concrete split names, train data, val data, record for config.json); `source`: the store the
     model reads (the registry's `store_of`)."""
@@ -66,6 +83,13 @@ def resolve(out, cfg, source: str = "render"):
     if source == "render":  # a map encoder's input channels are the training store's layers, by name
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
                                                                  layer_names=tuple(train.attrs["layer_names"])))
+    future = store_dims(train).get("F")
+    if future is not None:  # the model predicts the future the store holds (tracks --future-s), not 6 s
+        if int(future / cfg.model.hz) < 1:
+            raise CapsprepError(f"{train_split}'s future is {future} points ({future / cfg.model.hz:g} s): a "
+                                f"prediction needs at least one whole second to be scored (capsprep tracks "
+                                f"--future-s 1 or more)")
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, future_steps=int(future)))
     record = {"train": train_split, "val": val_split}
     if val_split == HOLDOUT:
         scenes = train.index.scene_name.to_numpy()
@@ -78,6 +102,7 @@ def resolve(out, cfg, source: str = "render"):
     else:
         val = load_split(out, val_split, cfg.include_flagged, source)
         check_same_stats(train, val, "the validation split")
+        check_same_dims(train, val, "the validation split")
     if cfg.train_maps:
         train, val = (on_maps(d, cfg.train_maps) for d in (train, val))
         record["train_maps"] = list(cfg.train_maps)

@@ -191,9 +191,9 @@ class Run:
         where, before anything of it is written (the last good checkpoint stays)."""
         ade, fde = _validate(self.model, self.val_stream, self.val_true, self.cfg, self.world)
         if not (np.isfinite(ade).all() and np.isfinite(fde).all()):
-            raise CapsprepError(f"non-finite validation score {when} (ADE@6s {ade[-1]}): the weights diverged; "
-                                f"nothing of it is saved, the checkpoints in {self.dir} are the last good ones "
-                                f"(try a lower --lr)")
+            raise CapsprepError(f"non-finite validation score {when} (ADE@{len(ade)}s {ade[-1]}): the weights "
+                                f"diverged; nothing of it is saved, the checkpoints in {self.dir} are the last good "
+                                f"ones (try a lower --lr)")
         return ade, fde
 
     def save_health(self) -> None:
@@ -249,7 +249,8 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         history.append(rec)
         if progress:
             print(_epoch_line(rec, cfg.epochs, improved), flush=True)
-    return {"history": history, "best_ade6": best, "model": model}
+    return {"history": history, "best_ade6": best, "model": model,
+            "horizon_s": int(cfg.model.future_steps / cfg.model.hz)}
 
 
 def _also_train(cfg: TrainConfig, train_data: SplitData, val_data: SplitData) -> list:
@@ -364,7 +365,7 @@ def _initial_candidate(run: Run, progress: bool, what: str) -> float:
     if run.writes:
         checkpoint.save(run.dir / "best.pt", run.checkpoint(0, best))
     if progress:
-        print(f"epoch   0 ({what}) val ADE@6s {ade[-1]:.2f} FDE@6s "
+        print(f"epoch   0 ({what}) val ADE@{len(ade)}s {ade[-1]:.2f} FDE@{len(fde)}s "
               f"{fde[-1]:.2f}  *best", flush=True)
     return best
 
@@ -454,7 +455,8 @@ def _refuse_dead(health: dict, cfg: TrainConfig, health_path: Path) -> None:
 def _epoch_line(rec: dict, epochs: int, improved: bool) -> str:
     h = rec.get("health", {})
     return (f"epoch {rec['epoch']:>3}/{epochs} loss {rec['train_loss']:.3f} ({rec['train_samples_per_s']:.0f} "
-            f"samples/s) val ADE@6s {rec['val_ade'][-1]:.2f} FDE@6s {rec['val_fde'][-1]:.2f}"
+            f"samples/s) val ADE@{len(rec['val_ade'])}s {rec['val_ade'][-1]:.2f} FDE@{len(rec['val_fde'])}s "
+            f"{rec['val_fde'][-1]:.2f}"
             + (f" | z spread {h['z_spread']:.3g}, map moves it {h['map_effect_m']:.3g} m" if "z_spread" in h else "")
             + ("  *best" if improved else ""))
 

@@ -20,7 +20,7 @@ from capsprep.train.data.stream import ShardStream, load_split
 from capsprep.train.engine import device as devices
 from capsprep.train.engine.checkpoint import load_model
 from capsprep.train.engine.inference import predict, predict_modes, targets_of
-from capsprep.train.metrics import HORIZONS_S, ade_fde
+from capsprep.train.metrics import ade_fde
 from capsprep.train.models.registry import check_layers, reads_images, store_of
 
 NAMES = {"capsule": "Capsule (ours)", "states": "States only (no map)", "resnet50": "ResNet-50 encoder",
@@ -119,11 +119,17 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
     return {"results": results, "table": table, "rows": rows}
 
 
+def _horizons(results: dict) -> tuple[int, ...]:
+    """The whole seconds scored: as many as the results hold (1..6 s for the challenge's 6 s future)."""
+    return tuple(range(1, len(next(iter(results.values()))["ade"]) + 1))
+
+
 def results_table(results: dict, split: str, cfg) -> str:
-    head = "| model | " + " | ".join(f"{t} s" for t in HORIZONS_S) + " |"
+    hs = _horizons(results)
+    head = "| model | " + " | ".join(f"{t} s" for t in hs) + " |"
     lines = [f"ADE/FDE (m) on {split}, {next(iter(results.values()))['n']} samples "
              f"(profile {cfg.profile}, maps of {cfg.model.maps_of} steps)", "", head,
-             "|---|" + "---|" * len(HORIZONS_S)]
+             "|---|" + "---|" * len(hs)]
     for name, r in results.items():
         cells = " | ".join(f"{a:.2f}/{f:.2f}" for a, f in zip(r["ade"], r["fde"]))
         lines.append(f"| {NAMES.get(name, name)} | {cells} |")
@@ -145,12 +151,12 @@ def yardstick(results: dict, model: str, states: str | None = None) -> dict:
 
 
 def yardstick_line(results: dict, model: str, states: str | None = None) -> str:
-    y = yardstick(results, model, states)
-    line = (f"{NAMES.get(model, model)} at 6 s: ADE {y['ade6_cv']:.2f} / FDE {y['fde6_cv']:.2f} of constant velocity, "
-            f"ADE {y['ade6_oracle']:.2f} / FDE {y['fde6_oracle']:.2f} of the physics oracle; "
-            f"worst ADE ratio to constant velocity over 1-6 s {y['worst_ade_cv']:.2f}")
+    y, h = yardstick(results, model, states), _horizons(results)[-1]  # the keys say 6 s: the challenge's future
+    line = (f"{NAMES.get(model, model)} at {h} s: ADE {y['ade6_cv']:.2f} / FDE {y['fde6_cv']:.2f} of constant "
+            f"velocity, ADE {y['ade6_oracle']:.2f} / FDE {y['fde6_oracle']:.2f} of the physics oracle; "
+            f"worst ADE ratio to constant velocity over 1-{h} s {y['worst_ade_cv']:.2f}")
     if "map_gain_fde6" in y:
-        line += f"; the map's gain over {NAMES.get(states, states)}, FDE@6s: {100 * y['map_gain_fde6']:+.1f} %"
+        line += f"; the map's gain over {NAMES.get(states, states)}, FDE@{h}s: {100 * y['map_gain_fde6']:+.1f} %"
     return line
 
 
@@ -163,7 +169,7 @@ def plot_horizons(results: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
     for name, r in results.items():
         for ax, key in zip(axes, ("ade", "fde")):
-            ax.plot(HORIZONS_S, r[key], "o-", label=NAMES.get(name, name))
+            ax.plot(_horizons(results), r[key], "o-", label=NAMES.get(name, name))
     for ax, key in zip(axes, ("ADE", "FDE")):
         ax.set_xlabel("horizon (s)"), ax.set_ylabel(f"{key} (m)"), ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
