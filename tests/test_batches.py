@@ -18,6 +18,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.data.stream import ShardStream, load_split
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+TRAINING = README.parent / "docs" / "training.md"  # the Lightning example, beside the trainer's docs
 
 
 def test_a_batch_has_the_named_fields_with_their_documented_shapes(stores):
@@ -64,8 +65,8 @@ def test_a_wrong_choice_is_one_clear_error(stores, kwargs, message):
         batches(stores, "val", **kwargs)
 
 
-def _readme_block(marker: str) -> str:
-    return re.search(rf"<!-- {marker}[^>]*-->\n```python\n(.*?)```", README.read_text(), re.S).group(1)
+def _readme_block(marker: str, page: Path = README) -> str:
+    return re.search(rf"<!-- {marker}[^>]*-->\n```python\n(.*?)```", page.read_text(), re.S).group(1)
 
 
 def test_the_readme_examples_train_a_users_model_as_written_beside_their_own_train_and_pipeline(stores, tmp_path):
@@ -90,7 +91,7 @@ def test_the_readme_lightning_example_trains_on_two_ddp_ranks_with_equal_steps(s
     pytest.importorskip("lightning")
     loader = _readme_block("loader-example").split("for epoch")[0]  # its imports, out, maps and head
     (tmp_path / "use.py").write_text(loader + "from torch.utils.data import DataLoader\nfrom capsprep import "
-                                     "StoreDataset\n" + _readme_block("lightning-example"))
+                                     "StoreDataset\n" + _readme_block("lightning-example", TRAINING))
     env = {**os.environ, "CAPSPREP_OUT": str(stores), "OMP_NUM_THREADS": "1"}
     res = subprocess.run([sys.executable, "use.py"], cwd=tmp_path, capture_output=True, text=True, env=env,
                          timeout=600)
