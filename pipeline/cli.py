@@ -39,7 +39,7 @@ def common_options(f):
     @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
                   help="nuScenes version folder inside the dataroot, e.g. v1.0-trainval.")
     @click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
-                  help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix, gs://...; "
+                  help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix; "
                        "credentials from the environment) (env CAPSPREP_OUT).")
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
