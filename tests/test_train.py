@@ -336,8 +336,10 @@ def test_a_store_of_other_windows_trains_predicts_its_own_future_and_reports_its
                   "--max-val-samples", "8", "--batch-size", "8")
     assert r.returncode == 0, r.stderr
     assert "val ADE@4s" in r.stdout and "fit: best val ADE@4s" in r.stdout
-    r = capstrain("eval", "--out", out, "--run-dir", run)
+    r = capstrain("eval", "--run-dir", run)  # the run records its stores: --out is not asked for again
     assert r.returncode == 0, r.stderr
+    r = capstrain("eval", "--out", tmp_path / "elsewhere", "--run-dir", run)
+    assert r.returncode != 0 and "this run trained on" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     results = json.loads((run / "results.json").read_text())
     assert all(len(v["ade"]) == len(v["fde"]) == 4 for v in results.values())
     assert "| model | 1 s | 2 s | 3 s | 4 s |" in (run / "results.md").read_text()

@@ -133,6 +133,30 @@ def pretrain_map_cmd(crops, run_dir, **given):
                f"{res['elapsed']:.0f} s -> {res['path']}")
 
 
+def _run_out(ctx: click.Context, out, local_run: Path):
+    """The OUT a run trained on, which its splits.json records, where --out was not given on the command line; an
+    --out given there that names other stores is refused in one line. A run made before the record: --out."""
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.pipeline.store.readers import read_json
+
+    path = Path(local_run) / "splits.json"
+    recorded = read_json(path, "rerun `capstrain fit`").get("out") if path.is_file() else None
+    if recorded is None:
+        return out
+    if not isinstance(recorded, str) or not recorded:
+        raise CapsprepError(f"{path}: its out is {recorded!r}, not a folder or URL: rerun `capstrain fit`")
+    if ctx.get_parameter_source("out") != click.core.ParameterSource.COMMANDLINE:
+        return recorded
+
+    def where(x):
+        return str(x).rstrip("/") if location.is_remote(x) else str(Path(x).resolve())
+
+    if where(out) != where(recorded):
+        raise CapsprepError(f"--out {out}: this run trained on {recorded} (its splits.json); drop --out, or evaluate "
+                            f"a run trained on {out}")
+    return out
+
+
 @cli.command("eval")
 @out_option
 @run_option
@@ -141,13 +165,16 @@ def pretrain_map_cmd(crops, run_dir, **given):
               help="Another run to score on the same samples (repeatable), e.g. the states-only run.")
 @allow_changed_option
 @options(RuntimeConfig, "device")
-def eval_cmd(out, run_dir, split, compare, allow_changed_stores, device):
-    """ADE/FDE at 1-6 s on SPLIT beside other runs and the devkit's physics baselines; results.json + plots."""
+@click.pass_context
+def eval_cmd(ctx, out, run_dir, split, compare, allow_changed_stores, device):
+    """ADE/FDE at each second of the future (1-6 s) on SPLIT beside other runs and the devkit's physics baselines;
+    results.json + plots. The stores are the run's own (its splits.json), unless --out names them."""
     from capsprep.train.engine.run_dir import synced
     from capsprep.train.eval.report import evaluate
 
     with contextlib.ExitStack() as stack:
         rd = stack.enter_context(synced(run_dir))
+        out = _run_out(ctx, out, rd.local)
         others = [stack.enter_context(synced(c, push=False)).local for c in compare]
         res = evaluate(out, rd.local, split, compare=others, allow_changed_stores=allow_changed_stores, device=device)
     click.echo(res["table"])
@@ -160,12 +187,15 @@ def eval_cmd(out, run_dir, split, compare, allow_changed_stores, device):
 @one_split("Split to predict (default: the version's test split).")
 @allow_changed_option
 @options(RuntimeConfig, "device")
-def predict_cmd(out, run_dir, split, allow_changed_stores, device):
-    """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline."""
+@click.pass_context
+def predict_cmd(ctx, out, run_dir, split, allow_changed_stores, device):
+    """Challenge submissions for SPLIT: RUN/predictions_SPLIT.json, and one per physics baseline. The stores are
+    the run's own (its splits.json), unless --out names them."""
     from capsprep.train.engine.run_dir import synced
     from capsprep.train.eval.submission import run_predict
 
     with synced(run_dir) as rd:
+        out = _run_out(ctx, out, rd.local)
         res = run_predict(out, rd.local, split, allow_changed_stores=allow_changed_stores, device=device)
     for name, path in res["paths"].items():
         click.echo(f"predict {res['split']}: {res['n']} samples, {name} -> {path}")

@@ -337,6 +337,8 @@ def _write_record(run: Run) -> None:
                                      "std": run.train_stream.std.tolist(), "kept_from": run.init_record["path"]}
     else:
         run.split_record["stats"] = {k: run.train_data.attrs["stats"].get(k) for k in ("computed_on", "tracks_hash")}
+    # the stores it trained on: eval and predict read them from here without being told --out again
+    run.split_record["out"] = str(run.out) if location.is_remote(run.out) else str(Path(run.out).resolve())
     if run.writes:
         write_text(run.dir / "config.json", json.dumps({**run.cfg.to_dict(), "runtime": run.runtime_record()},
                                                        indent=2))
