@@ -48,6 +48,41 @@ def common_options(f):
     return wrapper
 
 
+def out_options(f):
+    """--out for a command that reads only OUT (show, verify). --dataroot and --version are still accepted, so that
+    a script may pass every command the same three, but hidden: --help lists what the command uses."""
+
+    @click.option("--dataroot", type=location.folder_type(), default=DEFAULT_DATAROOT, hidden=True)
+    @click.option("--version", "version", default=DEFAULT_VERSION, hidden=True)
+    @click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
+                  help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix) (env "
+                       "CAPSPREP_OUT).")
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        return f(*args, **kwargs)
+
+    return wrapper
+
+
+def dataset_of_out(f):
+    """--dataroot and --version, where neither the command line nor the environment gives them, from what OUT's
+    dataset.json records (the first stage wrote it): a command that reads the tables again (baselines) is not told
+    the dataroot twice. Given ones are checked against the record as every stage checks them."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        from capsprep.pipeline.store import dataset
+
+        ctx = click.get_current_context()
+        recorded = dataset.recorded(kwargs["out"])
+        for name in ("dataroot", "version"):
+            if recorded.get(name) and ctx.get_parameter_source(name) in (click.core.ParameterSource.DEFAULT, None):
+                kwargs[name] = Path(recorded[name]) if name == "dataroot" else recorded[name]
+        return f(*args, **kwargs)
+
+    return wrapper
+
+
 def folder_out(f):
     """A command that measures a local folder (the plan: its free disk, its calibration's writes): --out as a
     URL is one line, before any work."""
@@ -478,6 +513,7 @@ def trajectory_sets(dataroot: Path, version: str, out: Path, split: str, epsilon
 @common_options
 @split_option
 @click.option("--overwrite", is_flag=True, help="Recompute even when the predictions are up to date.")
+@dataset_of_out
 @locked(reads="tables")
 def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bool) -> None:
     """The devkit's ConstantVelocityHeading and PhysicsOracle on every rendered sample -> OUT/baselines/."""
@@ -491,7 +527,7 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 
 
 @cli.command()
-@common_options
+@out_options
 @split_option
 @click.option("--index", "row", type=click.IntRange(min=0, max=MAX_ROWS), default=None,
               help="Row of the sample in the store.")
@@ -507,7 +543,7 @@ def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, t
 
 
 @cli.command()
-@common_options
+@out_options
 @split_option
 def verify(dataroot: Path, version: str, out: Path, split: str) -> None:
     """Check a split's outputs end to end: every shard decodes, checksums hold, the index matches the store."""

@@ -143,6 +143,16 @@ def test_a_store_made_with_other_options_is_refused_naming_each_option_and_left_
     assert {p: p.read_bytes() for p in store.rglob("*") if p.is_file()} == before
 
 
+def test_what_out_records_is_not_asked_for_again_and_help_lists_only_what_a_command_uses(tiny_out, monkeypatch):
+    monkeypatch.delenv("CAPSPREP_DATAROOT", raising=False)
+    monkeypatch.delenv("CAPSPREP_VERSION", raising=False)
+    r = cli.capsprep("baselines", "--split", "val", "--overwrite", "--out", tiny_out)  # the dataroot from dataset.json
+    assert r.returncode == 0, r.stderr
+    for command in ("verify", "show"):
+        text = cli.capsprep(command, "--help").stdout
+        assert "--out" in text and "--dataroot" not in text and "--version" not in text, command
+
+
 def test_a_commands_version_option_missing_its_value_says_which_version_it_is():
     r = cli.capsprep("tracks", "--split", "val", "--version")
     assert r.returncode == 2 and "nuScenes version folder" in r.stderr and "`capsprep --version`" in r.stderr

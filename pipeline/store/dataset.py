@@ -41,6 +41,18 @@ def check(out, dataroot, version: str | None) -> bool:
     return True
 
 
+def recorded(out) -> dict:
+    """What OUT's dataset.json records ({"dataroot": ..., "version": ...}), or {} where there is none yet."""
+    path = layout.dataset_marker(out)
+    if not location.is_file(path):
+        return {}
+    try:
+        have = json.loads(location.read_text(path))
+    except ValueError:
+        return {}
+    return {k: have[k] for k in ("dataroot", "version") if isinstance(have, dict) and isinstance(have.get(k), str)}
+
+
 def claim(out, dataroot, version: str) -> None:
     """Record (dataroot, version) as OUT's dataset, or refuse if OUT already belongs to another one."""
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version}
