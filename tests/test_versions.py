@@ -71,6 +71,27 @@ def test_outputs_of_another_dataroot_are_refused_and_left_as_they_were(mini_root
     assert (out / "tracks" / "mini_val.parquet").read_bytes() == before
 
 
+def test_an_outputs_dataset_is_its_tables_content_recorded_with_the_first_output(tiny_root, tmp_path):
+    """A copy or a move of a dataroot is the same dataset; a run that fails before its first output claims
+    nothing, so the dataroot, once fixed, is still welcome."""
+    root, out = tmp_path / "root", tmp_path / "out"
+    shutil.copytree(tiny_root, root)
+    table = root / "v1.0-trainval" / "sample_annotation.json"
+    good = table.read_bytes()
+    table.write_text("[{")  # damaged: the devkit cannot load it
+    with pytest.raises(CapsprepError):
+        run_tracks(root, "v1.0-trainval", out, "val", TracksConfig())
+    assert not (out / "dataset.json").exists()
+    table.write_bytes(good)
+    run_tracks(root, "v1.0-trainval", out, "val", TracksConfig())
+    record = json.loads((out / "dataset.json").read_text())
+    assert record["dataroot"] == str(root.resolve()) and len(record["tables_sha"]) == 16
+    moved = tmp_path / "moved"
+    root.rename(moved)
+    run_tracks(moved, "v1.0-trainval", out, "val", TracksConfig(), overwrite=True)  # the same tables: accepted
+    run_tracks(tiny_root, "v1.0-trainval", out, "train", TracksConfig())  # the original, byte for byte: too
+
+
 def test_a_refused_stage_leaves_every_file_of_out_as_it_was(mini_root, synth_root, tmp_path):
     """The lock file is written only after the checks that refuse (issue 25: it was rewritten first)."""
     from tests import cli

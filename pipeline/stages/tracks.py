@@ -129,10 +129,11 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
     if only is not None:
         wanted = set(only)
         entries = [e for e in entries if e in wanted]
-    dataset.claim(out, dataroot, version)
+    dataset.check(out, dataroot, version)  # recorded (claimed) once the first output is written, below
     path = layout.table(out, "tracks", split)
     tables_hash, inputs_hash = _input_hashes(dataroot, version, split, cfg, only)
     if not overwrite and parquet.up_to_date(path, inputs_hash):
+        dataset.claim(out, dataroot, version)
         return {"split": split, "written": None, "path": path, "elapsed": time.perf_counter() - t0}
     if not entries:
         raise CapsprepError(f"split {split!r} has no challenge entries in {dataroot}")
@@ -161,6 +162,7 @@ def run_tracks(dataroot, version: str, out, split: str, cfg: TracksConfig, overw
                 table.write(columns)
             reasons = {r: int(sum(1 for v in skipped.values() if v == r)) for r in SKIP_REASONS}
             table.meta.update({"skip_counts": reasons, "skipped": sorted(skipped.items())})
+    dataset.claim(out, dataroot, version)  # with the first output, not before it: a failed run claims nothing
     written = table.rows
     return {"split": split, "written": written, "skipped": reasons, "path": path,
             "elapsed": time.perf_counter() - t0}
@@ -194,10 +196,8 @@ def _input_hashes(dataroot: Path, version: str, split: str, cfg: TracksConfig,
                   only: list[str] | None = None) -> tuple[str, str]:
     """(the annotation tables' digest, which keys the annotation index cache; the stage's inputs digest,
     which also covers the prediction split, the split and the config)."""
-    vdir = dataroot / version
-    tables = [vdir / f"{t}.json" for t in ("sample", "sample_annotation", "instance", "scene", "log", "category")]
     split_file = dataroot / "maps" / "prediction" / "prediction_scenes.json"
-    tables_hash = parquet.file_digest(*tables)  # read once: trainval's tables are hundreds of MB
+    tables_hash = dataset.tables_digest(dataroot, version)  # the dataset's identity too: hashed once per process
     return tables_hash, parquet.file_digest(split_file, extra={"tables": tables_hash, "split": split,
                                                                "version": version, "config": cfg.to_dict(),
                                                                **({"only": only} if only is not None else {})})
