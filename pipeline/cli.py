@@ -31,37 +31,26 @@ from capsprep.pipeline.options import finite_float, one_split, options, values
 from capsprep.pipeline.store import location
 
 
+def _where_options(f, dataset_hidden: bool):
+    f = click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
+                     help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix; "
+                          "credentials from the environment) (env CAPSPREP_OUT).")(f)
+    f = click.option("--version", "version", default=DEFAULT_VERSION, show_default=True, hidden=dataset_hidden,
+                     help="nuScenes version folder inside the dataroot, e.g. v1.0-trainval.")(f)
+    return click.option("--dataroot", type=location.folder_type(), default=DEFAULT_DATAROOT, show_default=True,
+                        hidden=dataset_hidden,
+                        help="nuScenes dataroot (env CAPSPREP_DATAROOT); default: the embedded synthetic one.")(f)
+
+
 def common_options(f):
     """--dataroot / --version / --out, shared by every stage so that stages chain without glue."""
-
-    @click.option("--dataroot", type=location.folder_type(), default=DEFAULT_DATAROOT, show_default=True,
-                  help="nuScenes dataroot (env CAPSPREP_DATAROOT); default: the embedded synthetic one.")
-    @click.option("--version", "version", default=DEFAULT_VERSION, show_default=True,
-                  help="nuScenes version folder inside the dataroot, e.g. v1.0-trainval.")
-    @click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
-                  help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix; "
-                       "credentials from the environment) (env CAPSPREP_OUT).")
-    @functools.wraps(f)
-    def wrapper(*args, **kwargs):
-        return f(*args, **kwargs)
-
-    return wrapper
+    return _where_options(f, dataset_hidden=False)
 
 
 def out_options(f):
     """--out for a command that reads only OUT (show, verify). --dataroot and --version are still accepted, so that
     a script may pass every command the same three, but hidden: --help lists what the command uses."""
-
-    @click.option("--dataroot", type=location.folder_type(), default=DEFAULT_DATAROOT, hidden=True)
-    @click.option("--version", "version", default=DEFAULT_VERSION, hidden=True)
-    @click.option("--out", type=location.click_type(), default=DEFAULT_OUT, show_default=True,
-                  help="Directory of processed outputs, or an object store's URL (s3://bucket/prefix) (env "
-                       "CAPSPREP_OUT).")
-    @functools.wraps(f)
-    def wrapper(*args, **kwargs):
-        return f(*args, **kwargs)
-
-    return wrapper
+    return _where_options(f, dataset_hidden=True)
 
 
 def dataset_of_out(f):
@@ -137,6 +126,16 @@ def locked(reads: str):
 split_option = one_split("Prediction-challenge split.", required=True)
 
 
+def many_splits(help: str):
+    """--split of a command that takes several (repeatable)."""
+    return click.option("--split", "split_names", type=click.Choice(SPLITS), multiple=True, help=help)
+
+
+def workers_option(default: int, help: str):
+    return click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=default, show_default=True,
+                        help=help)
+
+
 def runner_options(f):
     """--workers / --scheduler / --scheduler-timeout of the stages that write shards (render, input-representation)."""
     from capsprep.pipeline.store.cluster import TIMEOUT_S
@@ -148,8 +147,7 @@ def runner_options(f):
                      help="Run the shard tasks on a Dask cluster: a scheduler's address (tcp://host:8786; the "
                           "workers must see OUT at the same path, or OUT is a bucket) or local:N for a "
                           "LocalCluster of N workers here.")(f)
-    return click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
-                        help="Worker processes; each writes whole shards (never more than there are shards).")(f)
+    return workers_option(1, "Worker processes; each writes whole shards (never more than there are shards).")(f)
 
 
 def one_runner(workers: int, scheduler: str | None) -> None:
@@ -246,10 +244,8 @@ def splits_cmd(version: str, role: str) -> None:
 
 @cli.command()
 @common_options
-@click.option("--split", "split_names", type=click.Choice(SPLITS), multiple=True,
-              help="A split to plan (repeatable; default: the ones make preprocess processes).")
-@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=1, show_default=True,
-              help="Render workers, as the run will use them: render's default, 1 (capsprep preprocess: 2).")
+@many_splits("A split to plan (repeatable; default: the ones make preprocess processes).")
+@workers_option(1, "Render workers, as the run will use them: render's default, 1 (capsprep preprocess: 2).")
 @click.option("--json", "as_json", is_flag=True, help="One object per split and stage: split, stage, entries, "
                                                       "disk_bytes, peak_rss_bytes, seconds, done.")
 @click.option("--require-disk", is_flag=True, help="Exit non-zero when the disk free at OUT is below the plan's need.")
@@ -353,10 +349,8 @@ def render(dataroot: Path, version: str, out: Path, split: str, workers: int, sc
 
 @cli.command()
 @common_options
-@click.option("--split", "split_names", type=click.Choice(SPLITS), multiple=True,
-              help="A split to process (repeatable; default: every split of the version).")
-@click.option("--workers", type=click.IntRange(min=1, max=MAX_WORKERS), default=2, show_default=True,
-              help="Render's worker processes (and the plan's).")
+@many_splits("A split to process (repeatable; default: every split of the version).")
+@workers_option(2, "Render's worker processes (and the plan's).")
 @options(TracksConfig, "history_s", "future_s")
 @options(RenderConfig, "shard_samples", "rotate_to_heading", "extent_m", "px_per_m", "map_source", "layers",
          "line_width_m")
