@@ -14,6 +14,7 @@ from capsprep import schemas
 from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.options import doc
+from capsprep.pipeline.splits import ALL_SPLITS
 
 # Defaults are relative to the working folder (the repository's root for `make`, which passes absolute paths),
 # never to where the package is installed: an installed wheel has no repository around it.
@@ -28,7 +29,7 @@ DEFAULT_VERSION = os.environ.get("CAPSPREP_VERSION", "v1.0-trainval")
 _OUT = os.environ.get("CAPSPREP_OUT", str(Path("data") / "processed"))
 DEFAULT_OUT = _OUT.rstrip("/") if "://" in _OUT and not _OUT.startswith("file://") else Path(_OUT.removeprefix("file://"))
 
-SPLITS = ("train", "train_val", "val", "mini_train", "mini_val")
+SPLITS = ALL_SPLITS  # every prediction-challenge split (pipeline/splits.py: which version has which)
 
 
 @dataclass(frozen=True)

@@ -118,7 +118,7 @@ def one_split(help: str, required: bool = False, default: str | None = None, cho
     """`--split` that takes one split. Click keeps the last of a repeated option silently (`--split train
     --split val` ran val alone); this option is given once, or refused in one line that says what runs several.
     The same for every command that takes one split."""
-    from capsprep.pipeline.config import SPLITS
+    from capsprep.pipeline.splits import ALL_SPLITS
 
     def once(ctx, param, value: tuple):
         if len(value) > 1:
@@ -126,5 +126,5 @@ def one_split(help: str, required: bool = False, default: str | None = None, cho
                                      f"split; `capsprep preprocess --split A --split B` runs several", ctx, param)
         return value[0] if value else default
 
-    return click.option("--split", type=click.Choice(choices or SPLITS), multiple=True, required=required,
+    return click.option("--split", type=click.Choice(choices or ALL_SPLITS), multiple=True, required=required,
                         callback=once, help=help + (f"  [default: {default}]" if default else ""))

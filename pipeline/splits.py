@@ -29,6 +29,9 @@ TRAINVAL = VersionSplits("train", "train_val", "val", ("train", "train_val", "va
 MINI = VersionSplits("mini_train", HOLDOUT, "mini_val", ("mini_train", "mini_val"), ("mini_train", "mini_val"))
 
 
+ALL_SPLITS = TRAINVAL.allowed  # every split a stage accepts under some version (mini's are trainval's too)
+
+
 def splits_of(version: str) -> VersionSplits:
     """The splits of nuScenes `version` (e.g. v1.0-trainval, v1.0-mini); an unknown kind is an error."""
     if version.endswith("trainval"):
