@@ -81,10 +81,16 @@ def test_seven_layers_train_evaluate_and_draw_and_a_checkpoint_refuses_a_store_o
     r = capsprep("show", "--split", "val", "--index", "0", "--dataroot", tiny_root, "--out", seven, "--png",
                  tmp_path / "seven.png")
     assert r.returncode == 0 and (tmp_path / "seven.png").stat().st_size > 0, r.stderr
-    # the same checkpoint on the paper's layers: one line naming both lists
+    # the same checkpoint on the paper's layers: refused, naming both lists
+    from capsprep.pipeline.errors import CapsprepError
+    from capsprep.train.eval.report import evaluate
+
+    with pytest.raises(CapsprepError) as refused:
+        evaluate(other, run, "train")
+    assert ",".join(SEVEN) in str(refused.value) and ",".join(layers.PAPER) in str(refused.value)
+    # from the command line an --out other than the run's own stores is one line before that
     r = capstrain("eval", "--out", other, "--run-dir", run, "--split", "train")
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
-    assert ",".join(SEVEN) in r.stderr and ",".join(layers.PAPER) in r.stderr
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "this run trained on" in r.stderr
 
 
 @pytest.mark.parametrize("given, says", [("road_segment,crosswalk,agent", "unknown layer(s) crosswalk"),
