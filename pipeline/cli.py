@@ -60,12 +60,17 @@ def dataset_of_out(f):
 
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
+        import os
+
         from capsprep.pipeline.store import dataset
 
         ctx = click.get_current_context()
         recorded = dataset.recorded(kwargs["out"])
-        for name in ("dataroot", "version"):
-            if recorded.get(name) and ctx.get_parameter_source(name) in (click.core.ParameterSource.DEFAULT, None):
+        for name, env in (("dataroot", "CAPSPREP_DATAROOT"), ("version", "CAPSPREP_VERSION")):
+            # the defaults are read from the environment at import: a set variable is a given value too
+            source = ctx.get_parameter_source(name)
+            given = source not in (click.core.ParameterSource.DEFAULT, None) or env in os.environ
+            if recorded.get(name) and not given:
                 kwargs[name] = Path(recorded[name]) if name == "dataroot" else recorded[name]
         return f(*args, **kwargs)
 
