@@ -25,12 +25,22 @@ def slug(dataroot, version: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", f"{Path(dataroot).resolve().name}-{version}")
 
 
+def _files(dataroot, version: str) -> list[Path]:
+    return [Path(dataroot) / version / f"{t}.json" for t in TABLES]
+
+
+def tables_stamp(dataroot, version: str) -> list:
+    """Each table's (size, mtime_ns): where the record's path and stamp are this dataroot's, the tables are the
+    ones hashed then, and no stage pays for hashing hundreds of MB again."""
+    return [[f.stat().st_size, f.stat().st_mtime_ns] if f.is_file() else None for f in _files(dataroot, version)]
+
+
 def tables_digest(dataroot, version: str) -> str:
     """A digest of the content of the version's tables that the stages read: the dataset's identity (a copy or a
     moved dataroot has the same one). Hashed once per process for the same files on disk."""
     from capsprep.pipeline.store.parquet import file_digest
 
-    files = [Path(dataroot) / version / f"{t}.json" for t in TABLES]
+    files = _files(dataroot, version)
     key = tuple((str(f.resolve()), *((f.stat().st_mtime_ns, f.stat().st_size) if f.is_file() else ())) for f in files)
     if key not in _DIGESTS:
         _DIGESTS[key] = file_digest(*files)  # trainval's tables are hundreds of MB: read once
@@ -65,7 +75,9 @@ def check(out, dataroot, version: str | None) -> bool:
     here = str(Path(dataroot).resolve())
     if "tables_sha" in have:
         try:
-            same = version == have.get("version") and tables_digest(dataroot, version) == have["tables_sha"]
+            unchanged = have.get("dataroot") == here and have.get("tables_stamp") == tables_stamp(dataroot, version)
+            same = version == have.get("version") and (
+                unchanged or tables_digest(dataroot, version) == have["tables_sha"])
         except OSError:  # a table missing here: not the recorded dataset (the stage says what is missing)
             same = False
     else:
@@ -84,5 +96,5 @@ def claim(out, dataroot, version: str) -> None:
     if check(out, dataroot, version):
         return
     want = {"dataroot": str(Path(dataroot).resolve()), "version": version,
-            "tables_sha": tables_digest(dataroot, version)}
+            "tables_sha": tables_digest(dataroot, version), "tables_stamp": tables_stamp(dataroot, version)}
     location.put_bytes(layout.dataset_marker(out), (json.dumps(want, indent=2) + "\n").encode())
