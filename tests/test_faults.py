@@ -7,6 +7,8 @@ one, a tiny tmpfs that really fills up (ENOSPC) and a read-only one (EROFS).
 
 from __future__ import annotations
 
+import contextlib
+
 import errno
 import hashlib
 import os
@@ -397,13 +399,36 @@ def readme_snippet(out: Path) -> str:
     return block.replace("data/processed", str(out)).replace("/val.", "/mini_val.")
 
 
+@contextlib.contextmanager
+def both_cores_busy():
+    """Two processes that spin for as long as the block runs: the load under which an Arrow pool thread runs
+    late enough to outlive the interpreter."""
+    spin = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        yield
+    finally:
+        for p in spin:
+            p.kill()
+            p.wait()
+
+
+def exits_of(code: str, times: int) -> list[tuple[int, str]]:
+    """(exit status, stderr) of `code` in `times` fresh interpreters, one after another."""
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+            for _ in range(times)]
+    return [(r.returncode, r.stderr[-300:]) for r in runs]
+
+
 @pytest.mark.slow
-def test_the_readmes_pandas_snippet_exits_cleanly_in_20_fresh_processes(rendered):
-    # pandas passes pyarrow a Python file handle for a local path, and a read through one can end the
-    # process at exit with "terminate called without an active exception" (apache/arrow#34314, #50482:
-    # an Arrow pool thread outlives the interpreter). The README reads by path, which does not.
-    code = readme_snippet(rendered) + "\nassert len(idx) > 0 and g['layers'].shape[0] == len(idx)\n"
-    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-             for _ in range(20)]
-    results = [(p.wait(timeout=120), p.stderr.read().decode()) for p in procs]
-    assert [rc for rc, _ in results] == [0] * 20, [err for rc, err in results if rc][:1]
+def test_the_readmes_pandas_read_and_our_reader_never_abort_at_exit_under_load(rendered):
+    # A read through a Python file handle (pandas' default for a local path) can abort the process at exit:
+    # an Arrow pool thread frees the last buffer of Python bytes during interpreter shutdown (apache/arrow#34314;
+    # docs/pipeline.md#parquet-from-pandas). Measured with both cores busy, 30 plain reads aborted 9 times. The
+    # README reads through Arrow's file system, and so does our reader; neither may abort.
+    index = rendered / "render" / "mini_val.index.parquet"
+    readme = readme_snippet(rendered) + "\nassert len(idx) > 0 and g['layers'].shape[0] == len(idx)\n"
+    ours = (f"from capsprep.pipeline.store import parquet\n"
+            f"assert parquet.read_table({str(index)!r}, 'render_index', 'x')[0].num_rows > 0\n")
+    with both_cores_busy():
+        results = exits_of(readme, 50) + exits_of(ours, 20)
+    assert [rc for rc, _ in results] == [0] * 70, [err for rc, err in results if rc][:1]

@@ -110,6 +110,7 @@ def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_
         np.testing.assert_array_equal(ga[name][:], gb[name][:], err_msg=name)
 
 
+@pytest.mark.slow  # 10-12 s each: the fast suite keeps every stage to a bucket
 def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_and_the_rerun_resumes(
         tiny_root, tiny_out, bucket):
     from capsprep.pipeline.config import RenderConfig
@@ -315,6 +316,7 @@ def test_torchrun_two_ranks_train_an_epoch_from_the_bucket_into_a_run_dir_there(
     assert rec["world_size"] == 2 and rec["train_samples"] == 48 and np.isfinite(rec["train_loss"])
 
 
+@pytest.mark.slow  # 10-12 s each: the fast suite keeps every stage to a bucket
 def test_the_later_stages_and_the_tools_on_a_bucket_give_what_they_give_in_a_folder(tiny_root, tiny_out, bucket,
                                                                                     tmp_path):
     import shutil

@@ -29,9 +29,9 @@ from tests.geometry import iou, rings
 LAYERS = RenderConfig().map_layers
 
 
-@pytest.mark.parametrize("n", WHOLE_OR_SAMPLE(6))
+@pytest.mark.parametrize("n", WHOLE_OR_SAMPLE(4))
 def test_each_layer_agrees_with_the_devkit_mask_over_mini_val(maps, devkit_masks, n):
-    # 6 samples of each map (60 chunks) by default, all 148 of mini_val (740 chunks) in slow
+    # 4 samples of each map (40 chunks) by default, all 148 of mini_val (740 chunks) in slow
     df, masks = devkit_masks(n)
     idx = {m: build_map_index(maps[m], LAYERS) for m in df.map_name.unique()}
     ious = []

@@ -199,8 +199,10 @@ def predict_cmd(ctx, out, run_dir, split, allow_changed_stores, device):
         res = run_predict(out, rd.local, split, allow_changed_stores=allow_changed_stores, device=device)
     for name, path in res["paths"].items():
         click.echo(f"predict {res['split']}: {res['n']} samples, {name} -> {path}")
-    click.echo(f"score one with `capsprep metrics --submission {res['paths'][next(iter(res['paths']))]} "
-               f"--split {res['split']}`")
+    from capsprep.pipeline.store import advice
+
+    first = res["paths"][next(iter(res["paths"]))]
+    click.echo(f"score one with `{advice.capsprep('metrics', submission=first, split=res['split'], out=out)}`")
 
 
 @cli.command()

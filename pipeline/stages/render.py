@@ -26,7 +26,7 @@ from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_chunk, render_chunk, to_out_px
-from capsprep.pipeline.store import cluster, dataset, layout, location, parquet, readers, shard_stage, shards
+from capsprep.pipeline.store import advice, cluster, dataset, layout, location, parquet, readers, shard_stage, shards
 from capsprep.pipeline.store.commit import Partial, commit_shard
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
 
@@ -268,7 +268,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     if scheduler is not None:
         cluster.parse(scheduler)  # a malformed address fails before any work
     src = layout.table(out, "states", split)
-    table, smeta = parquet.read_table(src, "states", f"capsprep states --split {split}")
+    table, smeta = parquet.read_table(src, "states", advice.capsprep("states", split=split, out=out))
     tracks_meta = smeta.get("tracks_meta", {})
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}

@@ -16,7 +16,7 @@ from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import unwrap_yaw
 from capsprep.pipeline.splits import splits_of
-from capsprep.pipeline.store import layout, location, parquet
+from capsprep.pipeline.store import advice, layout, location, parquet
 
 
 def _backfill(x: np.ndarray) -> np.ndarray:
@@ -71,7 +71,8 @@ def standardise(states: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.n
 def read_stats(out, stats_split: str = "train") -> dict:
     p = layout.stats(out, stats_split)
     if not location.is_file(p):
-        raise CapsprepError(f"standardisation statistics {p} are missing: run `capsprep states --split {stats_split}`")
+        raise CapsprepError(f"standardisation statistics {p} are missing: run "
+                            f"`{advice.capsprep('states', split=stats_split, out=out)}`")
     return json.loads(location.read_text(p))
 
 
@@ -97,7 +98,7 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     src = layout.table(out, "tracks", stats_split)
     if not location.is_file(src):
         raise CapsprepError(f"statistics split {stats_split!r} has no tracks ({src}): run "
-                            f"`capsprep tracks --split {stats_split}` first")
+                            f"`{advice.capsprep('tracks', split=stats_split, out=out)}` first")
     tracks_hash = parquet.file_digest(src)
     path = layout.stats(out, stats_split)
     if location.is_file(path):
@@ -109,8 +110,8 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
             pass  # a damaged statistics file is recomputed
     import pyarrow as pa
 
-    _, parts = parquet.read_groups(src, "tracks", f"capsprep tracks --split {stats_split}", parquet.ROW_GROUP,
-                                   list(STATE_INPUTS))  # only what a state row is made of
+    _, parts = parquet.read_groups(src, "tracks", advice.capsprep("tracks", split=stats_split, out=out),
+                                   parquet.ROW_GROUP, list(STATE_INPUTS))  # only what a state row is made of
     cols, raw = _raw_states(pa.concat_tables(list(parts)), parquet, STATE_INPUTS)
     if len(raw) == 0:
         raise CapsprepError(f"statistics split {stats_split!r} has no entries: cannot standardise with it")
@@ -132,7 +133,8 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
     src = layout.table(out, "tracks", split)
-    tmeta, parts = parquet.read_groups(src, "tracks", f"capsprep tracks --split {split}", parquet.ROW_GROUP)
+    tmeta, parts = parquet.read_groups(src, "tracks", advice.capsprep("tracks", split=split, out=out),
+                                       parquet.ROW_GROUP)
     stats_split = stats_split or splits_of(tmeta["version"]).train
     stats_src = parquet.read_meta(layout.table(out, "tracks", stats_split))
     if stats_src and (stats_src.get("dataroot"), stats_src.get("version")) != (tmeta["dataroot"], tmeta["version"]):

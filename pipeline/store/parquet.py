@@ -128,11 +128,14 @@ def _atomic_str(path):
 
 
 def _open(path):
-    """A binary file object of a local path or a URL."""
+    """A binary file object of a local path or a URL. A local file is Arrow's own (`OSFile`), never a Python
+    handle: pyarrow wraps what a Python handle reads in buffers that hold the GIL's objects, an Arrow pool
+    thread can free the last of them while the interpreter exits, and that thread then aborts the process
+    (status 134, apache/arrow#34314; README, "Reading the outputs")."""
     if location.is_remote(path):
         fs, key = location.filesystem(str(path))
         return fs.open(key, "rb")
-    return open(path, "rb")
+    return pa.OSFile(str(path), "r")
 
 
 def read_meta(path: Path) -> dict | None:

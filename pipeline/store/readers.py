@@ -18,7 +18,7 @@ import zarr
 
 from capsprep import schemas
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import commit, layout, location, parquet, shards
+from capsprep.pipeline.store import advice, commit, layout, location, parquet, shards
 
 BASELINE_MODELS = ("const_vel_heading", "physics_oracle")
 
@@ -26,9 +26,18 @@ BASELINE_MODELS = ("const_vel_heading", "physics_oracle")
 def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
     """Rows lo:hi of one array of a render or raster store (checksummed: damage raises, naming the shard and
     the command that rewrites it)."""
-    stage = "raster" if "render_store_id" in grp.attrs else "render"
-    split = grp.attrs.get("split", "SPLIT")
-    return shards.read_rows(grp, name, lo, hi, f"capsprep {stage} --split {split} --overwrite")
+    def redo():  # built only when damage is found: a batch's read asks nothing of OUT or the command line
+        stage = "raster" if "render_store_id" in grp.attrs else "render"
+        return advice.capsprep(stage, split=grp.attrs.get("split", "SPLIT"), out=out_of(grp), overwrite=True)
+
+    return shards.read_rows(grp, name, lo, hi, redo)
+
+
+def out_of(grp: zarr.Group):
+    """The OUT folder that holds a store opened from a folder (OUT/<kind>/<split>.zarr); None for one on an
+    object store, whose advice then names the OUT of the command that runs."""
+    root = getattr(grp.store, "root", None)
+    return None if root is None else Path(root).parent.parent
 
 
 def _published(final):
@@ -59,7 +68,7 @@ def version_of(out, kind: str, split: str):
     try:
         return _published(final)
     except FileNotFoundError:
-        raise CapsprepError(f"{final} is missing: run `capsprep {kind} --split {split}` first") from None
+        raise CapsprepError(f"{final} is missing: run `{advice.capsprep(kind, split=split, out=out)}` first") from None
 
 
 def _exists(final) -> bool:
@@ -78,12 +87,11 @@ def index_of(out, kind: str, split: str):
     return index
 
 
-def _open_complete(final, schema: str, split: str, redo: str, make: str | None = None) -> zarr.Group:
+def _open_complete(final, schema: str, redo: str, make: str) -> zarr.Group:
     """A finished store of the schema's version whose arrays are the schema's, or one line saying what to run
-    (`make`: the command that writes it, default the split's render or input representation)."""
-    stage = "render" if schema == "render_store" else "raster"
+    (`make`: the command that writes it; `redo`: what rewrites it)."""
     if not _exists(final):
-        raise CapsprepError(f"{final} is missing: run `{make or f'capsprep {stage} --split {split}'}` first")
+        raise CapsprepError(f"{final} is missing: run `{make}` first")
     try:
         grp = open_group(final)
         attrs = dict(grp.attrs)
@@ -144,6 +152,17 @@ def size_problems(where, sizes: dict, doc: dict) -> list[str]:
             for k, v in sizes.items() if k in limits and not 0 <= v <= limits[k]]
 
 
+def check_split_name(out, split: str) -> None:
+    """A reader called from Python (not the CLI, whose --split is a choice) is told of a split name that no
+    version has, and of an OUT folder that does not exist, before it suggests any command."""
+    from capsprep.pipeline.splits import ALL_SPLITS
+
+    if split not in ALL_SPLITS:
+        raise CapsprepError(f"{split!r} is not a prediction-challenge split (one of: {', '.join(ALL_SPLITS)})")
+    if not location.is_remote(out) and not Path(out).is_dir():
+        raise CapsprepError(f"OUT {out} is not a folder: pass the --out that the stages wrote into")
+
+
 class RenderStore(NamedTuple):
     """A split's render store: `group` (its arrays and attributes), `index` (one row per sample, pandas), and
     `store_id`, which every file made from this store records (baselines, a run's checkpoint). A tuple, so
@@ -159,38 +178,43 @@ class RenderStore(NamedTuple):
 
 def open_store(out, split: str) -> RenderStore:
     """The render store of a split and its index, with schema / completeness / pairing checks."""
+    check_split_name(out, split)
     final, index = layout.store(out, "render", split), index_of(out, "render", split)
-    grp = _open_complete(final, "render_store", split, f"rerun `capsprep render --split {split} --overwrite`")
-    table, meta = parquet.read_table(index, "render_index", f"capsprep render --split {split}")
+    make = advice.capsprep("render", split=split, out=out)
+    redo = f"rerun `{advice.capsprep('render', split=split, out=out, overwrite=True)}`"
+    grp = _open_complete(final, "render_store", redo, make)
+    table, meta = parquet.read_table(index, "render_index", make)
     if table.num_rows != int(grp.attrs["n"]):
-        raise CapsprepError(f"{index} has {table.num_rows} rows, {final} {grp.attrs['n']}: rerun "
-                            f"`capsprep render --split {split} --overwrite`")
+        raise CapsprepError(f"{index} has {table.num_rows} rows, {final} {grp.attrs['n']}: {redo}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{index} does not belong to {final} (a run stopped while swapping them in): rerun "
-                            f"`capsprep render --split {split}`, which pairs them again")
+                            f"`{make}`, which pairs them again")
     return RenderStore(grp, table.to_pandas())
 
 
 def open_crops(final) -> zarr.Group:
     """A finished map-crops store (`capsprep crops`), checked against its schema."""
-    return _open_complete(final, "crops_store", "", "rerun `capsprep crops --overwrite`", make="capsprep crops")
+    out = Path(final).parent.parent if not location.is_remote(final) else None
+    return _open_complete(final, "crops_store", f"rerun `{advice.capsprep('crops', out=out, overwrite=True)}`",
+                          advice.capsprep("crops", out=out))
 
 
 def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
     """(raster store, index, render store), checked complete and row for row the render store's."""
     final, idx_path = layout.store(out, "raster", split), index_of(out, "raster", split)
-    redo = f"rerun `capsprep input-representation --split {split} --overwrite`"
-    grp = _open_complete(final, "raster_store", split, redo)
+    make = advice.capsprep("input-representation", split=split, out=out)
+    redo = f"rerun `{advice.capsprep('input-representation', split=split, out=out, overwrite=True)}`"
+    grp = _open_complete(final, "raster_store", redo, make)
     rgrp, index = open_store(out, split)
     if grp.attrs.get("render_store_id") != rgrp.attrs.get("store_id") or int(grp.attrs["n"]) != len(index):
         raise CapsprepError(f"{final} was made from another render of {split} ({grp.attrs['n']} rows, the render "
                             f"store {len(index)}): its rows do not match: {redo}")
-    table, meta = parquet.read_table(idx_path, "render_index", f"capsprep input-representation --split {split}")
+    table, meta = parquet.read_table(idx_path, "render_index", make)
     if table.num_rows != int(grp.attrs["n"]):
         raise CapsprepError(f"{idx_path} has {table.num_rows} rows, {final} {grp.attrs['n']}: {redo}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{idx_path} does not belong to {final} (a run stopped while swapping them in): rerun "
-                            f"`capsprep input-representation --split {split}`, which pairs them again")
+                            f"`{make}`, which pairs them again")
     return grp, table.to_pandas(), rgrp
 
 
@@ -222,10 +246,11 @@ def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
     """Baseline predictions [N, F, 2] by model, checked to belong to the given store
     (`open_store(out, split).store_id`)."""
     path = layout.table(out, "baselines", split)
-    table, meta = parquet.read_table(path, "baselines", f"capsprep baselines --split {split}")
+    check_split_name(out, split)
+    table, meta = parquet.read_table(path, "baselines", advice.capsprep("baselines", split=split, out=out))
     if meta.get("store_id") != store_id:
         raise CapsprepError(f"{path} was made for another render of {split}: rerun "
-                            f"`capsprep baselines --split {split} --overwrite`")
+                            f"`{advice.capsprep('baselines', split=split, out=out, overwrite=True)}`")
     return {m: parquet.column_array(table, m) for m in BASELINE_MODELS}
 
 

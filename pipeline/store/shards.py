@@ -170,9 +170,10 @@ def du(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
-def read_rows(grp: zarr.Group, name: str, lo: int, hi: int, redo: str) -> np.ndarray:
+def read_rows(grp: zarr.Group, name: str, lo: int, hi: int, redo) -> np.ndarray:
     """Rows lo:hi of one array of a sharded store. Every chunk carries a CRC32C (and so does every
-    shard index): damaged bytes raise here, named by array, shard and rows, never read as data."""
+    shard index): damaged bytes raise here, named by array, shard and rows, never read as data.
+    `redo`: the command that rewrites the store, or a function that builds it (only when damage is found)."""
     try:
         return grp[name][lo:hi]
     except Exception as e:
@@ -186,4 +187,4 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int, redo: str) -> np.nda
                 break
         raise CapsprepError(f"{grp.store_path} is damaged: array {name}, shard {bad} (rows {bad * s}-"
                             f"{min((bad + 1) * s, grp[name].shape[0]) - 1}): {str(e).splitlines()[0][:80]}; "
-                            f"rerun `{redo}`") from None
+                            f"rerun `{redo() if callable(redo) else redo}`") from None

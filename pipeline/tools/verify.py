@@ -13,7 +13,7 @@ import numpy as np
 from capsprep import schemas
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import layout, location, parquet, readers, shards
+from capsprep.pipeline.store import advice, layout, location, parquet, readers, shards
 from capsprep.pipeline.store.readers import open_store, read_baselines, read_rows
 
 ABSURD_Z = 1e3  # a standardised state this far out is no outlier: the statistics do not fit the split
@@ -33,7 +33,7 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     """tracks / states: schema, page checksums, finite values."""
     found, problems = {}, []
     for stage, path in (("tracks", layout.table(out, "tracks", split)), ("states", layout.table(out, "states", split))):
-        got, errs = _table(path, stage, f"capsprep {stage} --split {split}")
+        got, errs = _table(path, stage, advice.capsprep(stage, split=split, out=out))
         problems += errs
         if got is None:
             continue
@@ -44,7 +44,7 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
                 vals = parquet.column_array(table, col)
                 if not np.isfinite(vals).all():
                     problems.append(f"{path}: column {col} has non-finite values: rerun "
-                                    f"`capsprep states --split {split} --overwrite`")
+                                    f"`{advice.capsprep('states', split=split, out=out, overwrite=True)}`")
     return found, problems
 
 
@@ -56,7 +56,7 @@ def _names(root) -> list[str]:
     return [n.rstrip("/").rsplit("/", 1)[-1] for n in fs.ls(path, detail=False, refresh=True)]
 
 
-def check_store(grp, index, split: str, root) -> list[str]:
+def check_store(out, grp, index, split: str, root) -> list[str]:
     """Every shard of every array decodes with its checksums; the index describes the store (its folder or
     its published version's prefix `root`), which holds nothing but its arrays. `grp` and `index` come from
     open_store, which checked them against the schema (dtypes, shapes, the index's length)."""
@@ -76,7 +76,7 @@ def check_store(grp, index, split: str, root) -> list[str]:
                 parts.append(rows)
         if parts is not None and name != "layers":
             arrays[name] = np.concatenate(parts)
-    redo = f"rerun `capsprep render --split {split} --overwrite`"
+    redo = f"rerun `{advice.capsprep('render', split=split, out=out, overwrite=True)}`"
     stray = sorted(name for name in _names(root) if name not in ("zarr.json", *ARRAYS, *KEPT))
     if stray:
         problems.append(f"{root} holds files that are not the store's: {', '.join(stray)} (a dead worker's "
@@ -95,15 +95,17 @@ def check_store(grp, index, split: str, root) -> list[str]:
     stats = grp.attrs.get("stats") or {}
     mean, std = np.asarray(stats.get("mean", [np.nan]), float), np.asarray(stats.get("std", [np.nan]), float)
     if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std >= 0).all()):
-        problems.append(f"the standardisation statistics are not finite: rerun `capsprep states --split train` "
-                        f"and {redo.removeprefix('rerun ')}")
+        states = advice.capsprep("states", split=stats.get("computed_on", "train"), out=out, overwrite=True)
+        problems.append(f"the standardisation statistics are not finite: rerun `{states}` and "
+                        f"{redo.removeprefix('rerun ')}")
     elif "states" in arrays and ok.any():
         z = np.abs((arrays["states"][ok] - mean) / np.asarray(stats.get("scale", StatesConfig().scale(std))))
         if z.max() > ABSURD_Z:
             f = int(np.argmax(z.reshape(-1, z.shape[-1]).max(axis=0)))
             problems.append(f"standardised states reach {z.max():.3g} (feature {stats.get('features', ['?'] * 5)[f]}, "
                             f"std {std[f]:.3g} on {stats.get('computed_on')}): the statistics do not describe this "
-                            f"split; rerun `capsprep states` on a statistics split with spread, then {redo}")
+                            f"split; rerun `{advice.capsprep('states', split=split, out=out, overwrite=True)}` "
+                            f"with --stats-split naming a split with spread, then {redo}")
     return problems
 
 
@@ -117,18 +119,17 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
         grp, index = open_store(out, split)
     except CapsprepError as e:
         return summary, problems + [str(e)]
-    store_problems = check_store(grp, index, split, readers.version_of(out, "render", split))
+    store_problems = check_store(out, grp, index, split, readers.version_of(out, "render", split))
     problems += store_problems
     n_shards = -(-int(grp.attrs["n"]) // int(grp.attrs["shard_samples"]))
     if not store_problems:
         summary.append(f"{'render':<10} {len(index):>7} samples in {n_shards} shards, every chunk's checksum ok, "
                        f"index matches, statistics finite")
+    redo = f"rerun `{advice.capsprep('render', split=split, out=out, overwrite=True)}`"
     if "states" in tables and tables["states"].num_rows != len(index):
-        problems.append(f"states has {tables['states'].num_rows} rows, the render store {len(index)}: rerun "
-                        f"`capsprep render --split {split} --overwrite`")
+        problems.append(f"states has {tables['states'].num_rows} rows, the render store {len(index)}: {redo}")
     elif "states" in tables and tables["states"].column("entry").to_pylist() != index.entry.tolist():
-        problems.append(f"the render store's entries are not the states' entries: rerun "
-                        f"`capsprep render --split {split} --overwrite`")
+        problems.append(f"the render store's entries are not the states' entries: {redo}")
     if location.is_file(layout.table(out, "baselines", split)):
         try:
             preds = read_baselines(out, split, grp.attrs["store_id"])

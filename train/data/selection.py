@@ -16,7 +16,7 @@ import numpy as np
 
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import HOLDOUT, TRAINVAL, splits_of
-from capsprep.pipeline.store import layout, location, readers
+from capsprep.pipeline.store import advice, layout, location, readers
 from capsprep.train.data.stream import SplitData, load_split
 
 
@@ -49,8 +49,9 @@ def check_same_stats(a: SplitData, b: SplitData, what: str) -> None:
         sa, sb = stats_id(a)[0], stats_id(b)[0]
         raise CapsprepError(
             f"{a.attrs['split']} is standardised with the statistics of {sa}, {what} {b.attrs['split']} with "
-            f"those of {sb or 'another run'}: rerun `capsprep states --split {b.attrs['split']} --stats-split {sa} "
-            f"--overwrite` and `capsprep render --split {b.attrs['split']} --overwrite`")
+            f"those of {sb or 'another run'}: rerun "
+            f"`{advice.capsprep('states', split=b.attrs['split'], stats_split=sa, out=b.out, overwrite=True)}` and "
+            f"`{advice.capsprep('render', split=b.attrs['split'], out=b.out, overwrite=True)}`")
 
 
 def store_dims(data: SplitData) -> dict:
@@ -66,8 +67,10 @@ def check_same_dims(a: SplitData, b: SplitData, what: str) -> None:
     da, db = store_dims(a), store_dims(b)
     if da and db and da != db:
         raise CapsprepError(f"{a.attrs['split']} has {da} observed / future steps, {what} {b.attrs['split']} "
-                            f"{db}: rerun `capsprep tracks` with the same --history-s and --future-s for both, then "
-                            f"`capsprep states` and `capsprep render --overwrite`")
+                            f"{db}: rerun "
+                            f"`{advice.capsprep('tracks', split=b.attrs['split'], out=b.out, overwrite=True)}` with "
+                            f"{a.attrs['split']}'s --history-s and --future-s, then its states and render with "
+                            f"--overwrite")
 
 
 def resolve(out, cfg, source: str = "render"):

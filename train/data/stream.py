@@ -19,7 +19,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import location, readers
+from capsprep.pipeline.store import advice, location, readers
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.train.data import augment as augment_module
 
@@ -36,6 +36,7 @@ class SplitData:
     stats_std: np.ndarray  # what the states are divided by: the statistics' scale (std, or 1 where it has none)
     attrs: dict
     source: str = "render"  # "render": our layers and states; "raster": the devkit's images and state vector
+    out: object = None  # the OUT it was read from: what a message's suggested command names
 
 
 def load_split(out, split: str, include_flagged: bool = False, source: str = "render") -> SplitData:
@@ -44,8 +45,9 @@ def load_split(out, split: str, include_flagged: bool = False, source: str = "re
     grp, index = open_store(out, split)
     stats = grp.attrs.get("stats")
     if not stats or "mean" not in stats:
-        raise CapsprepError(f"{split} store has no standardisation statistics: rerun `capsprep states --split train`"
-                            f" and `capsprep render --split {split} --overwrite`")
+        raise CapsprepError(f"{split} store has no standardisation statistics: rerun "
+                            f"`{advice.capsprep('states', split=split, out=out, overwrite=True)}` and "
+                            f"`{advice.capsprep('render', split=split, out=out, overwrite=True)}`")
     ok = np.ones(len(index), bool) if include_flagged else index.map_ok.to_numpy()
     rows = np.flatnonzero(ok)
     if len(rows) == 0:
@@ -54,7 +56,7 @@ def load_split(out, split: str, include_flagged: bool = False, source: str = "re
     scale = stats.get("scale", states.scale(stats["std"]))  # stores written before the scale was recorded
     mean, scale = states.checked(stats["mean"], scale, f"the {split} store")
     return SplitData(readers.version_of(out, "render", split), index, rows, int(grp.attrs["shard_samples"]),
-                     mean, scale, dict(grp.attrs))
+                     mean, scale, dict(grp.attrs), out=out)
 
 
 def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
@@ -66,7 +68,7 @@ def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
     attrs = {**dict(grp.attrs), "raster_store_id": grp.attrs["store_id"], "store_id": render.attrs["store_id"]}
     return SplitData(readers.version_of(out, "raster", split), index, np.flatnonzero(ok),
                      int(grp.attrs["shard_samples"]), np.zeros(4, np.float32), np.ones(4, np.float32),
-                     attrs, source="raster")
+                     attrs, source="raster", out=out)
 
 
 def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
