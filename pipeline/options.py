@@ -123,7 +123,7 @@ def one_split(help: str, required: bool = False, default: str | None = None, cho
     def once(ctx, param, value: tuple):
         if len(value) > 1:
             raise click.BadParameter(f"given {len(value)} times ({', '.join(value)}): this command takes one "
-                                     f"split; `capsprep preprocess --split A --split B` runs several", ctx, param)
+                                     f"split; `capsprep preprocess` takes several (--split A --split B)", ctx, param)
         return value[0] if value else default
 
     return click.option("--split", type=click.Choice(choices or ALL_SPLITS), multiple=True, required=required,

@@ -8,7 +8,6 @@ one, a tiny tmpfs that really fills up (ENOSPC) and a read-only one (EROFS).
 from __future__ import annotations
 
 import contextlib
-
 import errno
 import hashlib
 import os
@@ -249,7 +248,7 @@ def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_
     r = capsprep_here("show", "--split", "val", "--index", "0", root=tiny_root, out=out)
     line = one_line(r)
     assert r.returncode == 2 and "is damaged: array layers, shard 0" in line
-    assert "capsprep render --split val --overwrite" in line
+    assert "capsprep render --split val" in line and f"--out {out} --overwrite" in line  # pasteable: this OUT
     from capsprep.pipeline.errors import CapsprepError
     from capsprep.train.data.stream import ShardStream, load_split
 

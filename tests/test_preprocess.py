@@ -66,7 +66,7 @@ def test_preprocess_stops_at_a_stage_that_fails(tiny_root, tmp_path):
 def test_a_command_of_one_split_refuses_a_repeated_split_in_one_line_that_says_what_runs_several(main, line, tmp_path):
     r = main(*line, "--out", tmp_path / "out")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
-    assert "given 2 times" in r.stderr and "capsprep preprocess --split A --split B" in r.stderr
+    assert "given 2 times" in r.stderr and "`capsprep preprocess` takes several (--split A --split B)" in r.stderr
     assert not (tmp_path / "out").exists()
 
 

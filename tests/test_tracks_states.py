@@ -240,9 +240,9 @@ def test_missing_dataroot_is_a_clear_error(tmp_path):
 
 def test_statistics_split_without_tracks_says_what_to_run_first(tiny_root, tmp_path):
     run_tracks(tiny_root, "v1.0-trainval", tmp_path, "mini_val", TracksConfig())
-    with pytest.raises(CapsprepError, match="capsprep tracks --split train` first"):
+    with pytest.raises(CapsprepError, match=r"capsprep tracks --split train --dataroot \S+ --out \S+` first"):
         run_states(tmp_path, "mini_val")
-    with pytest.raises(CapsprepError, match="capsprep tracks --split mini_train` first"):
+    with pytest.raises(CapsprepError, match=r"capsprep tracks --split mini_train --dataroot \S+ --out \S+` first"):
         run_states(tmp_path, "mini_val", stats_split="mini_train")
     assert not (tmp_path / "states" / "mini_val.parquet").exists()
 

@@ -277,7 +277,8 @@ def load_set(path, steps: int = 12) -> np.ndarray:
     unpickler that runs no code (a set from elsewhere is data, never a program)."""
     path = path if location.is_remote(path) else Path(path)
     if not location.is_file(path):
-        raise CapsprepError(f"trajectory set {path} is missing: run `capsprep trajectory-sets` "
+        out = None if location.is_remote(path) else path.parent.parent  # OUT/trajectory_sets/epsilon_*.pkl
+        raise CapsprepError(f"trajectory set {path} is missing: run `{advice.capsprep('trajectory-sets', out=out)}` "
                             "(or pass a published epsilon_*.pkl)")
     try:
         obj = _PlainData(io.BytesIO(location.read_bytes(path))).load()

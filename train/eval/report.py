@@ -12,6 +12,7 @@ from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.geometry import to_agent
 from capsprep.pipeline.layers import composite
+from capsprep.pipeline.store import advice
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.location import save_figure
 from capsprep.pipeline.store.readers import read_baselines
@@ -74,9 +75,10 @@ def standardised_as(data, record: dict):
         return dataclasses.replace(data, stats_mean=mean, stats_std=std)
     split = data.attrs.get("split", "this split")
     if trained_on and {k: data.attrs["stats"].get(k) for k in trained_on} != trained_on:
+        redo = advice.capsprep("states", split=split, stats_split=trained_on["computed_on"], out=data.out,
+                               overwrite=True)
         raise CapsprepError(f"{split} is standardised with the statistics of {data.attrs['stats'].get('computed_on')}, "
-                            f"the model with those of {trained_on['computed_on']}: rerun `capsprep states --split "
-                            f"{split} --stats-split {trained_on['computed_on']} --overwrite` and render it again")
+                            f"the model with those of {trained_on['computed_on']}: rerun `{redo}` and render it again")
     return data
 
 
