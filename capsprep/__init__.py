@@ -22,6 +22,7 @@ _API = {
     "StoreDataset": ("capsprep.train.data.batches", "StoreDataset"),
     "open_store": ("capsprep.pipeline.store.readers", "open_store"),
     "read_baselines": ("capsprep.pipeline.store.readers", "read_baselines"),
+    "column_array": ("capsprep.pipeline.store.parquet", "column_array"),
     "CapsprepError": ("capsprep.pipeline.errors", "CapsprepError"),
 }
 __all__ = ["__version__", *_API]

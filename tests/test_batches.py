@@ -106,6 +106,7 @@ def test_the_readme_store_example_opens_a_store_and_its_baselines_as_written(sto
     exec(compile(_readme_block("store-example"), "README store-example", "exec"), {})
     printed = capsys.readouterr().out
     assert "('sample', 'step', 'layer', 'row', 'col')" in printed and "physics_oracle" in printed
+    assert re.search(r"\(\d+, 5, 5\)", printed)  # column_array: the states' list column as [N, T, 5]
 
 
 def test_the_readme_uses_only_the_public_api_and_every_public_name_is_documented():
@@ -114,6 +115,8 @@ def test_the_readme_uses_only_the_public_api_and_every_public_name_is_documented
     code = "\n".join(re.findall(r"```python\n(.*?)```", README.read_text(), re.S))
     imported = {n.strip() for names in re.findall(r"from capsprep import ([\w, ]+)", code) for n in names.split(",")}
     assert imported and imported <= set(capsprep.__all__), imported - set(capsprep.__all__)
+    unused = [n for n in capsprep.__all__ if n != "__version__" and len(re.findall(rf"\b{n}\b", code)) < 2]
+    assert unused == [], "each public name is imported and used in a README example"
     assert not re.search(r"(from|import) capsprep\.(pipeline|train)", code)  # internals stay internal
     for name in capsprep.__all__:
         assert name == "__version__" or getattr(capsprep, name).__doc__, f"capsprep.{name} has no docstring"

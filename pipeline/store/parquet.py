@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401 - pa.compute
 import pyarrow.parquet as pq
 
 from capsprep import schemas
@@ -60,18 +61,25 @@ def _arrow_column(values: np.ndarray | list, typ: pa.DataType) -> pa.Array:
     return flat
 
 
-def column_array(table: pa.Table, name: str) -> np.ndarray:
-    """A fixed-size list column back to an (N, d1, d2, ...) ndarray (zero-copy where possible)."""
-    col = table.column(name).combine_chunks()
-    typ, sizes = col.type, []
-    while pa.types.is_fixed_size_list(typ):
-        sizes.append(typ.list_size)
-        typ = typ.value_type
-    if not sizes:
-        return col.to_numpy(zero_copy_only=False)
-    flat = col
-    for _ in sizes:
-        flat = flat.flatten()
+def column_array(table, name: str) -> np.ndarray:
+    """A column of one of our tables as an (N, d1, d2, ...) numeric ndarray: a fixed-size list column (past_xy
+    [T, 2], states [T, 5], ...) comes back in its shape. `table`: a pyarrow Table (zero-copy where possible) or
+    the DataFrame that `pd.read_parquet` made of the file, where such a column is an object column of arrays
+    of arrays."""
+    if not isinstance(table, pa.Table):  # pandas: back to Arrow, whose lists are then as in the file
+        col = pa.array(table[name].tolist()) if table[name].dtype == object else pa.array(table[name])
+    else:
+        col = table.column(name).combine_chunks()
+    typ, sizes, flat = col.type, [], col
+    while pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ):
+        if pa.types.is_fixed_size_list(typ):
+            sizes.append(typ.list_size)
+        else:  # what pandas gave back: lists, which must all be as long as the file's fixed size was
+            lengths = np.unique(pa.compute.list_value_length(flat).to_numpy(zero_copy_only=False))
+            if len(lengths) > 1:
+                raise ValueError(f"column {name!r} holds lists of different lengths: not an array of one shape")
+            sizes.append(int(lengths[0]) if len(lengths) else 0)
+        typ, flat = typ.value_type, flat.flatten()
     return flat.to_numpy(zero_copy_only=False).reshape(len(col), *sizes)
 
 
