@@ -29,3 +29,51 @@ def test_no_page_names_an_internal_issue_or_a_folder_outside_the_repository():
         text = page.read_text()
         assert not re.search(r"\bissues? #?\d+", text, re.I), page.name
         assert "../shared" not in text, page.name
+
+
+# The README's results table, row by row: the eval record (`capstrain eval --compare`'s results.json) it is read
+# from, kept in results/ (results/README.md: the command and commit of each).
+RESULT_ROWS = {"real drone recordings": "real-quick.json", "embedded": "embedded-quick.json"}
+
+
+def _expected_cells(record: dict) -> list[str]:
+    """What eval's record says the row's cells are: ADE / FDE at 6 s of the capsule, states-only, constant
+    velocity and oracle rows, the capsule's ADE over constant velocity's and the oracle's, and the map's gain."""
+    six = {k: (v["ade"][-1], v["fde"][-1]) for k, v in record.items()}
+    cells = [f"{six[k][0]:.2f} / {six[k][1]:.2f}" for k in ("capsule", "states", "const_vel_heading", "physics_oracle")]
+    cap, cv, oracle, states = six["capsule"], six["const_vel_heading"], six["physics_oracle"], six["states"]
+    gain = 100 * (states[1] - cap[1]) / states[1]
+    return [*cells, f"{cap[0] / cv[0]:.2f}", f"{cap[0] / oracle[0]:.2f}", f"{gain:+.1f} %".replace("-", "−")]
+
+
+def test_the_readmes_results_table_is_what_eval_recorded():
+    import json
+
+    rows = {}
+    for line in (ROOT / "README.md").read_text().splitlines():
+        cells = [c.strip().replace("*", "") for c in line.strip().strip("|").split("|")]
+        for start, name in RESULT_ROWS.items():
+            if line.startswith("| " + start):
+                rows[name] = cells[1:8]
+    assert set(rows) == set(RESULT_ROWS.values()), "a results row of the README is missing"
+    for name, cells in rows.items():
+        record = json.loads((ROOT / "results" / name).read_text())
+        assert cells == _expected_cells(record), name
+
+
+def test_the_embedded_table_of_results_md_is_what_eval_recorded():
+    import json
+
+    record = json.loads((ROOT / "results" / "embedded-quick.json").read_text())
+    rows = {"| Capsule_1 (quick": "capsule", "| States only (no map), same profile": "states",
+            "| Const. vel. & heading": "const_vel_heading", "| Physics oracle": "physics_oracle"}
+    table = (ROOT / "docs" / "results.md").read_text().split("## `make train`", 1)[1].split("\n\n", 2)[1]
+    seen = set()
+    for line in table.splitlines():
+        for start, model in rows.items():
+            if line.startswith(start):
+                cells = [c.strip() for c in line.strip().strip("|").split("|")][1:7]
+                want = [f"{a:.2f}/{f:.2f}" for a, f in zip(record[model]["ade"], record[model]["fde"], strict=True)]
+                assert cells == want, model
+                seen.add(model)
+    assert seen == set(rows.values())

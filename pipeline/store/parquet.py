@@ -137,9 +137,9 @@ def _atomic_str(path):
 
 def _open(path):
     """A binary file object of a local path or a URL. A local file is Arrow's own (`OSFile`), never a Python
-    handle: pyarrow wraps what a Python handle reads in buffers that hold the GIL's objects, an Arrow pool
-    thread can free the last of them while the interpreter exits, and that thread then aborts the process
-    (status 134, apache/arrow#34314; README, "Reading the outputs")."""
+    handle: what pyarrow reads through a Python handle stays in buffers that wrap Python bytes, an Arrow pool
+    thread may free the last of them (taking the GIL) while the interpreter exits, and that thread then aborts
+    the process (status 134, apache/arrow#34314; docs/pipeline.md, "Parquet from pandas")."""
     if location.is_remote(path):
         fs, key = location.filesystem(str(path))
         return fs.open(key, "rb")
