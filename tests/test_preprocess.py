@@ -4,6 +4,9 @@ split per `--split` for every other command; `--help` in pipeline order; `capstr
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import click
 import pytest
 import zarr
@@ -83,3 +86,8 @@ def test_summary_describes_the_profile_fit_trains_by_default_and_another_on_requ
     assert quick.returncode == paper.returncode == 0
     assert "(profile quick, maps_of last)" in quick.stdout and "(profile paper, maps_of all)" in paper.stdout
     assert "maps_of all" in capstrain("summary", "--maps-of", "all").stdout  # an option still overrides it
+    readme = next(line for line in (Path(__file__).parents[1] / "README.md").read_text().splitlines()
+                  if line.startswith("capstrain summary "))  # its comment gives the counts: they are these
+    encoder, whole = re.search(r"encoder ([\d,]+), whole model ([\d,]+)", readme).groups()
+    assert f"map encoder {encoder}; whole model {whole} " in quick.stdout
+
