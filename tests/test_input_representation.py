@@ -86,8 +86,8 @@ def test_a_raster_store_of_another_render_is_refused(raster, tmp_path):
     out = tmp_path / "out"
     shutil.copytree(raster, out)
     zarr.open_group(layout.store(out, "raster", "mini_val"), mode="r+").attrs["render_store_id"] = "someone-else"
-    with pytest.raises(CapsprepError,
-                       match="rows do not match.*capsprep input-representation --split mini_val --overwrite"):
+    redo = f"capsprep input-representation --split mini_val .*--out {out} --overwrite"
+    with pytest.raises(CapsprepError, match=f"rows do not match.*{redo}"):
         open_raster(out, "mini_val")
 
 

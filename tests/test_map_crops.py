@@ -71,6 +71,7 @@ def test_crops_turned_heading_up_have_the_lane_running_ahead_and_the_car_upright
     assert np.ptp(rows) > 1.8 * np.ptp(cols)  # a car's box, 4.6 m long and 1.9 m wide, heading up
 
 
+@pytest.mark.slow  # 5 s: three crop runs
 def test_same_seed_same_crops_another_seed_others_and_a_rerun_is_up_to_date(synth_root, crops_out, tmp_path):
     other = tmp_path / "other"
     assert cli.capsprep("crops", "--dataroot", synth_root, "--out", other, "--crops", "400").returncode == 0

@@ -56,8 +56,10 @@ def test_the_plain_softmax_over_inputs_is_caught_as_dead(batch):
     assert "does not vary" in dead_reason(h)
 
 
-# ResNet-50 over every step is the costly one: behind slow (its last-step twin checks the same blocks in make test)
-MAP_MODELS = [("capsule", "all"), ("capsule", "last"), pytest.param("resnet50", "all", marks=pytest.mark.slow),
+# Every step through the encoder (maps_of all) is the costly one: behind slow (the last-step twins check the same
+# blocks in make test)
+MAP_MODELS = [pytest.param("capsule", "all", marks=pytest.mark.slow), ("capsule", "last"),
+              pytest.param("resnet50", "all", marks=pytest.mark.slow),
               ("resnet50", "last")]
 
 

@@ -97,6 +97,7 @@ def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(t
     assert commit.read_manifest(f"{out}/render/val.zarr") == manifest
 
 
+@pytest.mark.slow  # 5 s: forks; the fast suite keeps every stage to a bucket
 def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_out, bucket):
     """Each forked worker makes its own connection (fsspec's asynchronous filesystems are not fork-safe)."""
     out = f"{bucket}/out"
@@ -342,6 +343,7 @@ def test_the_later_stages_and_the_tools_on_a_bucket_give_what_they_give_in_a_fol
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and png == layout.picture(folder, "val", 0).read_bytes()
 
 
+@pytest.mark.slow  # 5 s; verify on a folder stays fast
 def test_verify_finds_a_damaged_shard_on_the_bucket_in_the_published_version(tiny_root, bucket):
     out = f"{bucket}/out"
     _stages(tiny_root, out)

@@ -126,6 +126,7 @@ def test_holdout_takes_whole_scenes_deterministically_and_never_all():
         holdout_scenes(np.array(["only", "only"]), 0.2, seed=0)
 
 
+@pytest.mark.slow  # 5 s: a fit on mini
 def test_mini_trains_on_mini_train_selects_on_held_out_scenes_and_reports_on_mini_val(mini_stores, tmp_path):
     from capsprep.train.eval.report import evaluate
 
