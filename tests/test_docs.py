@@ -55,6 +55,9 @@ def test_the_readmes_results_table_is_what_eval_recorded():
         for start, name in RESULT_ROWS.items():
             if line.startswith("| " + start):
                 rows[name] = cells[1:8]
+                samples = int(re.search(r"\(val, ([\d,]+)", cells[0]).group(1).replace(",", ""))
+                record = json.loads((ROOT / "results" / name).read_text())
+                assert {v["n"] for v in record.values()} == {samples}, f"{name}: the row's sample count"
     assert set(rows) == set(RESULT_ROWS.values()), "a results row of the README is missing"
     for name, cells in rows.items():
         record = json.loads((ROOT / "results" / name).read_text())
