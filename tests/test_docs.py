@@ -33,7 +33,7 @@ def test_no_page_names_an_internal_issue_or_a_folder_outside_the_repository():
 
 # The README's results table, row by row: the eval record (`capstrain eval --compare`'s results.json) it is read
 # from, kept in results/ (results/README.md: the command and commit of each).
-RESULT_ROWS = {"real drone recordings": "real-quick.json", "embedded": "embedded-quick.json"}
+RESULT_ROWS = {"real drone recordings": "real-default-s0.json", "embedded": "embedded-default-s0.json"}
 
 
 def _expected_cells(record: dict) -> list[str]:
@@ -67,7 +67,7 @@ def test_the_readmes_results_table_is_what_eval_recorded():
 def test_the_embedded_table_of_results_md_is_what_eval_recorded():
     import json
 
-    record = json.loads((ROOT / "results" / "embedded-quick.json").read_text())
+    record = json.loads((ROOT / "results" / "embedded-default-s0.json").read_text())
     rows = {"| Capsule_1 (quick": "capsule", "| States only (no map), same profile": "states",
             "| Const. vel. & heading": "const_vel_heading", "| Physics oracle": "physics_oracle"}
     table = (ROOT / "docs" / "results.md").read_text().split("## `make train`", 1)[1].split("\n\n", 2)[1]
@@ -80,3 +80,35 @@ def test_the_embedded_table_of_results_md_is_what_eval_recorded():
                 assert cells == want, model
                 seen.add(model)
     assert seen == set(rows.values())
+
+
+def _record(name: str) -> dict:
+    import json
+
+    return json.loads((ROOT / "results" / name).read_text())
+
+
+def _horizon_cells(record: dict, model: str) -> list[str]:
+    return [f"{a:.2f}/{f:.2f}" for a, f in zip(record[model]["ade"], record[model]["fde"], strict=True)]
+
+
+def test_the_recipes_tables_are_what_eval_recorded():
+    import numpy as np
+
+    page = (ROOT / "docs" / "real-data.md").read_text()
+    record = _record("real-default-s0.json")
+    rows = {"| **Capsule_1 (quick: the default)**": "capsule", "| States only, same profile": "states",
+            "| Const. vel. & heading": "const_vel_heading", "| Physics oracle": "physics_oracle"}
+    for start, model in rows.items():
+        line = next(line for line in page.splitlines() if line.startswith(start))
+        assert [c.strip().replace("*", "") for c in line.strip("|").split("|")][1:7] == _horizon_cells(record, model)
+    leads = [(line, re.match(r"\| (real|embedded), (default|leads) \|", line))
+             for line in page.split("## Next: the leads", 1)[1].splitlines()]
+    leads = [(line, m) for line, m in leads if m]
+    assert len(leads) == 4
+    for line, m in leads:
+        runs = [_record(f"{m[1]}-{m[2]}-s{seed}.json")["capsule"] for seed in (0, 1)]
+        ade, fde = np.array([r["ade"][-1] for r in runs]), np.array([r["fde"][-1] for r in runs])
+        want = [*(f"{a:.2f} / {f:.2f}" for a, f in zip(ade, fde, strict=True)), f"{ade.mean():.2f} / {fde.mean():.2f}",
+                f"{np.ptp(ade):.2f} / {np.ptp(fde):.2f}"]
+        assert [c.strip() for c in line.strip().strip("|").split("|")][1:] == want, line
