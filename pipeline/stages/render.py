@@ -268,7 +268,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     if scheduler is not None:
         cluster.parse(scheduler)  # a malformed address fails before any work
     src = layout.table(out, "states", split)
-    table, smeta = parquet.read_table(src, "states", advice.capsprep("states", split=split, out=out))
+    table, smeta = parquet.read_table(src, "states", advice.later("states", split=split, out=out))
     tracks_meta = smeta.get("tracks_meta", {})
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}

@@ -110,7 +110,7 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
             pass  # a damaged statistics file is recomputed
     import pyarrow as pa
 
-    _, parts = parquet.read_groups(src, "tracks", advice.capsprep("tracks", split=stats_split, out=out),
+    _, parts = parquet.read_groups(src, "tracks", advice.later("tracks", split=stats_split, out=out),
                                    parquet.ROW_GROUP, list(STATE_INPUTS))  # only what a state row is made of
     cols, raw = _raw_states(pa.concat_tables(list(parts)), parquet, STATE_INPUTS)
     if len(raw) == 0:
@@ -133,7 +133,7 @@ def run_states(out, split: str, cfg=None, overwrite: bool = False, stats_split: 
     cfg = cfg or StatesConfig()
     t0 = time.perf_counter()
     src = layout.table(out, "tracks", split)
-    tmeta, parts = parquet.read_groups(src, "tracks", advice.capsprep("tracks", split=split, out=out),
+    tmeta, parts = parquet.read_groups(src, "tracks", advice.later("tracks", split=split, out=out),
                                        parquet.ROW_GROUP)
     stats_split = stats_split or splits_of(tmeta["version"]).train
     stats_src = parquet.read_meta(layout.table(out, "tracks", stats_split))

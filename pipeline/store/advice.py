@@ -8,6 +8,7 @@ names the dataroot that OUT was made from too. Every capsprep command takes all 
 
 from __future__ import annotations
 
+import functools
 import shlex
 from pathlib import Path
 
@@ -69,3 +70,9 @@ def capsprep(command: str, *, out=None, overwrite: bool = False, **options) -> s
     if overwrite:
         words.append("--overwrite")
     return shlex.join(words)
+
+
+def later(command: str, **options):
+    """`capsprep(command, **options)` as a function of its `overwrite`, called only when a message needs it: what
+    a reader is given, so that a read that succeeds looks up nothing (OUT's dataset.json may be on a bucket)."""
+    return functools.partial(capsprep, command, **options)

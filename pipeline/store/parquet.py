@@ -166,26 +166,33 @@ def _has_footer(path: Path) -> bool:
         return f.read(4) == b"PAR1"
 
 
-def _checked_meta(path, schema_name: str, missing_hint: str) -> tuple[object, dict]:
+def _hint(missing_hint) -> str:
+    """The command a message names: `missing_hint` itself, or what a function given instead builds (readers pass
+    one, so that the options in force are looked up only when something is wrong)."""
+    return missing_hint() if callable(missing_hint) else missing_hint
+
+
+def _checked_meta(path, schema_name: str, missing_hint) -> tuple[object, dict]:
     """(path, its capsprep metadata) once the file is there, ours, of this schema and its version."""
     path = path if location.is_remote(path) else Path(path)
     if not location.is_file(path):
-        raise CapsprepError(f"{path} is missing: run `{missing_hint}` first")
+        raise CapsprepError(f"{path} is missing: run `{_hint(missing_hint)}` first")
     meta = read_meta(path)
     sch = schemas.load(schema_name)
     if meta is None and not _has_footer(path):
-        raise CapsprepError(f"{path} is damaged (truncated: no Parquet footer): rerun `{missing_hint} --overwrite`")
+        raise CapsprepError(f"{path} is damaged (truncated: no Parquet footer): "
+                            f"rerun `{_hint(missing_hint)} --overwrite`")
     if meta is None or meta.get("schema") != sch.name:
-        raise CapsprepError(f"{path} is not a capsprep {schema_name} file: rerun `{missing_hint}`")
+        raise CapsprepError(f"{path} is not a capsprep {schema_name} file: rerun `{_hint(missing_hint)}`")
     if meta.get("schema_version") != sch.version:
         raise CapsprepError(f"{path} has {schema_name} schema v{meta.get('schema_version')}, this code reads "
-                            f"v{sch.version}: rerun `{missing_hint} --overwrite`")
+                            f"v{sch.version}: rerun `{_hint(missing_hint)} --overwrite`")
     return path, meta
 
 
-def _damaged(path, missing_hint: str, e: BaseException) -> CapsprepError:
+def _damaged(path, missing_hint, e: BaseException) -> CapsprepError:
     first = str(e).splitlines()[0]
-    return CapsprepError(f"{path} is damaged ({first}): rerun `{missing_hint} --overwrite`")
+    return CapsprepError(f"{path} is damaged ({first}): rerun `{_hint(missing_hint)} --overwrite`")
 
 
 def _check_schema(schema_name: str, arrow_schema: pa.Schema, meta: dict, path) -> None:
@@ -195,8 +202,9 @@ def _check_schema(schema_name: str, arrow_schema: pa.Schema, meta: dict, path) -
         raise CapsprepError(str(e)) from None
 
 
-def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Table, dict]:
-    """Read a stage output, checking schema name, version and columns. `missing_hint`: what to run."""
+def read_table(path: Path, schema_name: str, missing_hint) -> tuple[pa.Table, dict]:
+    """Read a stage output, checking schema name, version and columns. `missing_hint`: what to run (or a function
+    that builds it)."""
     path, meta = _checked_meta(path, schema_name, missing_hint)
     try:
         with _open(path) as f:
@@ -207,7 +215,7 @@ def read_table(path: Path, schema_name: str, missing_hint: str) -> tuple[pa.Tabl
     return table, meta
 
 
-def read_groups(path: Path, schema_name: str, missing_hint: str, rows: int, columns: list[str] | None = None):
+def read_groups(path: Path, schema_name: str, missing_hint, rows: int, columns: list[str] | None = None):
     """(metadata, an iterator of tables of at most `rows` rows): a stage output read a part at a time, with the
     checks of `read_table` (the schema before the first part, each page's checksum as it is read)."""
     path, meta = _checked_meta(path, schema_name, missing_hint)

@@ -87,24 +87,28 @@ def index_of(out, kind: str, split: str):
     return index
 
 
-def _open_complete(final, schema: str, redo: str, make: str) -> zarr.Group:
+def _rerun(command) -> str:
+    return f"rerun `{command(overwrite=True)}`"
+
+
+def _open_complete(final, schema: str, command) -> zarr.Group:
     """A finished store of the schema's version whose arrays are the schema's, or one line saying what to run
-    (`make`: the command that writes it; `redo`: what rewrites it)."""
+    (`command(overwrite=...)`: builds the command that writes it, called only when something is wrong)."""
     if not _exists(final):
-        raise CapsprepError(f"{final} is missing: run `{make}` first")
+        raise CapsprepError(f"{final} is missing: run `{command()}` first")
     try:
         grp = open_group(final)
         attrs = dict(grp.attrs)
     except Exception as e:  # zarr says a cut or missing zarr.json in many ways (JSONDecodeError, GroupNotFound...)
         why = (str(e).splitlines() or [""])[0][:80]
-        raise CapsprepError(f"{final} is unreadable ({type(e).__name__}: {why}): {redo}") from None
+        raise CapsprepError(f"{final} is unreadable ({type(e).__name__}: {why}): {_rerun(command)}") from None
     want = schemas.load_doc(schema)["version"]
     if attrs.get("schema_version") != want or not attrs.get("complete"):
         raise CapsprepError(f"{final} has schema v{attrs.get('schema_version')} (want v{want}) or is "
-                            f"incomplete: {redo}")
+                            f"incomplete: {_rerun(command)}")
     problems = array_problems(grp, schema)
     if problems:
-        raise CapsprepError(f"{problems[0]}: {redo}")
+        raise CapsprepError(f"{problems[0]}: {_rerun(command)}")
     return grp
 
 
@@ -180,41 +184,38 @@ def open_store(out, split: str) -> RenderStore:
     """The render store of a split and its index, with schema / completeness / pairing checks."""
     check_split_name(out, split)
     final, index = layout.store(out, "render", split), index_of(out, "render", split)
-    make = advice.capsprep("render", split=split, out=out)
-    redo = f"rerun `{advice.capsprep('render', split=split, out=out, overwrite=True)}`"
-    grp = _open_complete(final, "render_store", redo, make)
-    table, meta = parquet.read_table(index, "render_index", make)
+    command = advice.later("render", split=split, out=out)
+    grp = _open_complete(final, "render_store", command)
+    table, meta = parquet.read_table(index, "render_index", command)
     if table.num_rows != int(grp.attrs["n"]):
-        raise CapsprepError(f"{index} has {table.num_rows} rows, {final} {grp.attrs['n']}: {redo}")
+        raise CapsprepError(f"{index} has {table.num_rows} rows, {final} {grp.attrs['n']}: {_rerun(command)}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{index} does not belong to {final} (a run stopped while swapping them in): rerun "
-                            f"`{make}`, which pairs them again")
+                            f"`{command()}`, which pairs them again")
     return RenderStore(grp, table.to_pandas())
 
 
 def open_crops(final) -> zarr.Group:
     """A finished map-crops store (`capsprep crops`), checked against its schema."""
     out = Path(final).parent.parent if not location.is_remote(final) else None
-    return _open_complete(final, "crops_store", f"rerun `{advice.capsprep('crops', out=out, overwrite=True)}`",
-                          advice.capsprep("crops", out=out))
+    return _open_complete(final, "crops_store", advice.later("crops", out=out))
 
 
 def open_raster(out, split: str) -> tuple[zarr.Group, pd.DataFrame, zarr.Group]:
     """(raster store, index, render store), checked complete and row for row the render store's."""
     final, idx_path = layout.store(out, "raster", split), index_of(out, "raster", split)
-    make = advice.capsprep("input-representation", split=split, out=out)
-    redo = f"rerun `{advice.capsprep('input-representation', split=split, out=out, overwrite=True)}`"
-    grp = _open_complete(final, "raster_store", redo, make)
+    command = advice.later("input-representation", split=split, out=out)
+    grp = _open_complete(final, "raster_store", command)
     rgrp, index = open_store(out, split)
     if grp.attrs.get("render_store_id") != rgrp.attrs.get("store_id") or int(grp.attrs["n"]) != len(index):
         raise CapsprepError(f"{final} was made from another render of {split} ({grp.attrs['n']} rows, the render "
-                            f"store {len(index)}): its rows do not match: {redo}")
-    table, meta = parquet.read_table(idx_path, "render_index", make)
+                            f"store {len(index)}): its rows do not match: {_rerun(command)}")
+    table, meta = parquet.read_table(idx_path, "render_index", command)
     if table.num_rows != int(grp.attrs["n"]):
-        raise CapsprepError(f"{idx_path} has {table.num_rows} rows, {final} {grp.attrs['n']}: {redo}")
+        raise CapsprepError(f"{idx_path} has {table.num_rows} rows, {final} {grp.attrs['n']}: {_rerun(command)}")
     if meta.get("store_id") != grp.attrs.get("store_id"):
         raise CapsprepError(f"{idx_path} does not belong to {final} (a run stopped while swapping them in): rerun "
-                            f"`{make}`, which pairs them again")
+                            f"`{command()}`, which pairs them again")
     return grp, table.to_pandas(), rgrp
 
 
@@ -247,10 +248,10 @@ def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
     (`open_store(out, split).store_id`)."""
     path = layout.table(out, "baselines", split)
     check_split_name(out, split)
-    table, meta = parquet.read_table(path, "baselines", advice.capsprep("baselines", split=split, out=out))
+    command = advice.later("baselines", split=split, out=out)
+    table, meta = parquet.read_table(path, "baselines", command)
     if meta.get("store_id") != store_id:
-        raise CapsprepError(f"{path} was made for another render of {split}: rerun "
-                            f"`{advice.capsprep('baselines', split=split, out=out, overwrite=True)}`")
+        raise CapsprepError(f"{path} was made for another render of {split}: {_rerun(command)}")
     return {m: parquet.column_array(table, m) for m in BASELINE_MODELS}
 
 

@@ -21,7 +21,7 @@ ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
 KEPT = (shards.COMMITTED,)  # a version on an object store keeps its shards' markers: nothing renames them away
 
 
-def _table(path: Path, schema: str, hint: str) -> tuple[object, list[str]]:
+def _table(path: Path, schema: str, hint) -> tuple[object, list[str]]:
     try:
         table, meta = parquet.read_table(path, schema, hint)
     except CapsprepError as e:
@@ -33,7 +33,7 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     """tracks / states: schema, page checksums, finite values."""
     found, problems = {}, []
     for stage, path in (("tracks", layout.table(out, "tracks", split)), ("states", layout.table(out, "states", split))):
-        got, errs = _table(path, stage, advice.capsprep(stage, split=split, out=out))
+        got, errs = _table(path, stage, advice.later(stage, split=split, out=out))
         problems += errs
         if got is None:
             continue
