@@ -293,3 +293,22 @@ def test_rows_of_finds_every_annotation_and_misses_unknown_pairs(nusc):
                        [a["sample_token"] for a in anns] + [anns[0]["sample_token"]])
     assert rows[-1] == -1
     np.testing.assert_array_equal(idx.xy[rows[:-1]], [a["translation"][:2] for a in anns])
+
+
+def test_column_array_gives_a_list_column_its_shape_from_pandas_as_from_pyarrow():
+    import pandas as pd
+    import pyarrow as pa
+
+    from capsprep import column_array
+    from capsprep.pipeline.store.parquet import _arrow_column
+
+    xy = np.arange(4 * 3 * 2, dtype=np.float64).reshape(4, 3, 2)
+    table = pa.table({"past_xy": _arrow_column(xy, pa.list_(pa.list_(pa.float64(), 2), 3)), "n": [1, 2, 3, 4]})
+    frame = table.to_pandas()  # what pd.read_parquet gives: an object column of arrays of arrays
+    assert frame.past_xy.dtype == object
+    for source in (table, frame):
+        got = column_array(source, "past_xy")
+        assert got.dtype == np.float64 and got.shape == (4, 3, 2) and np.array_equal(got, xy)
+        assert np.array_equal(column_array(source, "n"), [1, 2, 3, 4])
+    with pytest.raises(ValueError, match="lists of different lengths"):
+        column_array(pd.DataFrame({"past_xy": [[1.0, 2.0], [3.0]]}), "past_xy")
