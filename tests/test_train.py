@@ -350,3 +350,21 @@ def test_a_store_of_other_windows_trains_predicts_its_own_future_and_reports_its
     r = capstrain("fit", "--out", out, "--run-dir", tmp_path / "other", "--epochs", "1", "--batch-size", "8")
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "--future-s" in r.stderr
     assert not [p.name for p in (tmp_path / "other").iterdir() if p.name != ".locks"]  # no run file, only its lock
+
+
+def test_a_warm_up_raises_the_lr_linearly_to_the_profiles_then_leaves_the_schedule_alone(stores, tmp_path):
+    from capsprep.train.engine.checkpoint import load as load_checkpoint
+    from capsprep.train.engine.epoch import warmup_factor
+    from tests.cli import capstrain
+
+    assert [warmup_factor(s, 4) for s in range(6)] == [0.25, 0.5, 0.75, 1.0, 1.0, 1.0]
+    assert warmup_factor(0, 0) == 1.0
+    lrs = {}
+    for steps in (0, 100):  # 16 samples in batches of 8: two steps an epoch, both inside a warm-up of 100
+        run = tmp_path / f"warm{steps}"
+        r = capstrain("fit", "--out", stores, "--run-dir", run, "--epochs", "1", "--max-train-samples", "16",
+                      "--max-val-samples", "8", "--batch-size", "8", "--lr", "0.001", "--warmup-steps", str(steps),
+                      "--model", "states")  # two steps at 1e-5 leave a map path too still for the dead-map check
+        assert r.returncode == 0, r.stderr
+        lrs[steps] = load_checkpoint(run / "last.pt")["optimizer"]["param_groups"][0]["lr"]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[100] == pytest.approx(1e-3 * 2 / 100)

@@ -126,6 +126,11 @@ class TrainConfig:
     milestones: tuple[int, ...] = field(default=(5, 20), metadata=doc(
         "Epochs at which the lr is multiplied by 0.1, e.g. 16,24 (default: the profile's)."))
     gamma: float = 0.1
+    # [ours] a linear warm-up over the first optimiser steps: the lr rises from lr/N to lr, then the schedule
+    # above takes over (the jumps of the first epochs at lr 1e-3, real-data-history.md)
+    warmup_steps: int = field(default=0, metadata=doc(
+        "[ours] Optimiser steps over which the lr rises linearly to --lr at the start (0: none).", min=0,
+        max=1_000_000))
     batch_size: int = field(default=64, metadata=doc("Batch size (default: the profile's).",
         min=1, max=MAX_BATCH))  # not in the paper
     alpha: float = 1.0

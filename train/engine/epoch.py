@@ -25,6 +25,20 @@ def batch_loss(model, layers: torch.Tensor, states: torch.Tensor, target: torch.
     return model.training_loss(layers, states, target, *((1.0, 1.0) if cfg is None else (cfg.alpha, cfg.beta)))
 
 
+def warmup_factor(step: int, warmup_steps: int) -> float:
+    """The lr's share at optimiser step `step` (0-based) of a linear warm-up over `warmup_steps` steps: 1/N at the
+    first, 1 from step N - 1 on; always 1 without a warm-up."""
+    return 1.0 if warmup_steps <= 0 else min(1.0, (step + 1) / warmup_steps)
+
+
+def _warm_up(opt, step: int, warmup_steps: int) -> None:
+    """Set each group's lr for this step of the warm-up, from the lr the schedule started it at (`initial_lr`, which
+    torch's schedulers set; an optimiser without one keeps its lr there at the first step)."""
+    if step < warmup_steps:
+        for g in opt.param_groups:
+            g["lr"] = g.setdefault("initial_lr", g["lr"]) * warmup_factor(step, warmup_steps)
+
+
 def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: int, run_dir: Path,
                     progress: bool = True, world: World | None = None, step=None, precision: str = "32",
                     scaler: torch.amp.GradScaler | None = None) -> dict:
@@ -43,9 +57,11 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
     by_store = np.zeros(len(getattr(stream, "streams", ())), np.int64)  # a mixture's samples per store
     workers = devices.default_workers(dev) if cfg.workers is None else cfg.workers
     batches = loader(stream, local_batch(cfg.batch_size, world), workers, pin_memory=world.cuda)
+    first_step = epoch * -(-len(stream) // local_batch(cfg.batch_size, world))  # this epoch's first optimiser step
     with tqdm(total=len(stream) * world.size, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
               disable=not progress or None, leave=False) as bar:
-        for rows, layers, states, target in batches:
+        for i, (rows, layers, states, target) in enumerate(batches):
+            _warm_up(opt, first_step + i, cfg.warmup_steps)
             layers, states, target = (t.to(dev, non_blocking=True) for t in (layers, states, target))
             with devices.autocast(dev, precision):
                 loss = loss_of(layers.float() / 255.0, states, target)
