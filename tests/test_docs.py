@@ -112,3 +112,23 @@ def test_the_recipes_tables_are_what_eval_recorded():
         want = [*(f"{a:.2f} / {f:.2f}" for a, f in zip(ade, fde, strict=True)), f"{ade.mean():.2f} / {fde.mean():.2f}",
                 f"{np.ptp(ade):.2f} / {np.ptp(fde):.2f}"]
         assert [c.strip() for c in line.strip().strip("|").split("|")][1:] == want, line
+
+
+def test_the_recipes_small_data_rows_are_what_fit_and_eval_recorded():
+    import json
+
+    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at today's default", 1)[1]
+    rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
+    assert len(rows) == 2
+    for line in rows:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        share = {"10": "0.1", "25": "0.25"}[cells[0].split()[0]]
+        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-default-frac{share}-s0.metrics.jsonl")
+                  .read_text().splitlines()]
+        best = min(epochs, key=lambda e: e["val_ade"][-1])
+        caps, oracle = (_record(f"real-default-frac{share}-s0.json")[k] for k in ("capsule", "physics_oracle"))
+        assert cells[0] == f"{cells[0].split()[0]} % ({epochs[-1]['train_samples']:,})"
+        assert cells[1:] == [str(best["epoch"]), f"{epochs[0]['train_loss']:.1f} → {epochs[-1]['train_loss']:.1f}",
+                             f"{epochs[0]['val_ade'][-1]:.2f} → {best['val_ade'][-1]:.2f}",
+                             f"{caps['ade'][-1]:.2f} / {caps['fde'][-1]:.2f}",
+                             f"{caps['ade'][-1] / oracle['ade'][-1]:.2f}"]
