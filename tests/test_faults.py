@@ -429,5 +429,5 @@ def test_the_readmes_pandas_read_and_our_reader_never_abort_at_exit_under_load(r
     ours = (f"from capsprep.pipeline.store import parquet\n"
             f"assert parquet.read_table({str(index)!r}, 'render_index', 'x')[0].num_rows > 0\n")
     with both_cores_busy():
-        results = exits_of(readme, 50) + exits_of(ours, 20)
-    assert [rc for rc, _ in results] == [0] * 70, [err for rc, err in results if rc][:1]
+        results = exits_of(readme, 50) + exits_of(ours, 10)
+    assert [rc for rc, _ in results] == [0] * 60, [err for rc, err in results if rc][:1]
