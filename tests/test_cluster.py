@@ -77,6 +77,7 @@ def test_a_worker_killed_mid_run_changes_nothing_in_the_store(stores, synth_root
     pd.testing.assert_frame_equal(ia, ib)
 
 
+@pytest.mark.slow  # 4 s: a render, then a timeout
 def test_a_scheduler_that_does_not_answer_is_one_line_and_the_store_stays(stores, synth_root, tmp_path):
     out = _out(stores, tmp_path / "out")
     run_render(synth_root, out, "val", CFG, progress=False)

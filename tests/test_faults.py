@@ -195,8 +195,8 @@ def test_a_lock_left_by_a_killed_run_does_not_block(tiny_root, tiny_out):
     assert r.returncode == 0, r.stderr
 
 
-@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143),
-                                         pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow)])
+@pytest.mark.slow  # 7 s: a render in a subprocess, signalled; test_render's kill -9 and resume stays fast
+@pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, status, stores, synth_root,
                                                                             tmp_path):
     out = tmp_path / "out"
@@ -347,6 +347,7 @@ def test_two_renders_at_once_one_refuses_and_the_store_equals_a_clean_run(stores
         np.testing.assert_array_equal(a[name][:], b[name][:])
 
 
+@pytest.mark.slow  # 6 s: a fit; the stages' failed writes stay fast
 def test_a_checkpoint_write_that_fails_gives_one_line_and_leaves_no_checkpoint(stores, tmp_path):
     run = tmp_path / "run"
     # the states-only network: its checkpoint (~4 MB with Adam's moments) does not fit either, and it

@@ -82,6 +82,7 @@ def test_the_wheel_installs_one_namespace_and_runs_every_stage_from_another_fold
     assert "ADE" in r.stdout and "samples, batch" in r.stdout
 
 
+@pytest.mark.slow  # 5 s: imports every module; the wheel test is slow too
 def test_this_environment_has_no_top_level_pipeline_train_or_schemas(tmp_path):
     # the editable install maps capsprep.pipeline -> pipeline/ (and so on): the folders are not packages of their own
     probe = ("import importlib.util; import capsprep.pipeline.cli, capsprep.train.cli; "

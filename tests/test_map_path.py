@@ -72,6 +72,7 @@ def test_gradients_reach_every_block(name, maps_of, few):
     assert not dead
 
 
+@pytest.mark.slow  # 5 s; the health figures are read in fast tests
 def test_measuring_health_leaves_batch_norm_statistics_untouched(few):
     torch.manual_seed(0)
     model = get_model(ModelConfig(name="resnet50", z_norm="batch")).train()
