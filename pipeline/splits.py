@@ -47,3 +47,10 @@ def check_split(version: str, split: str) -> None:
     vs = splits_of(version)
     if split not in vs.allowed:
         raise CapsprepError(f"{version} has no split {split!r}: its splits are {', '.join(vs.allowed)}")
+
+
+def check_split_name(split: str) -> None:
+    """One clear line when no version has a split of that name (a reader called from Python, whose split is not a
+    command-line choice)."""
+    if split not in ALL_SPLITS:
+        raise CapsprepError(f"{split!r} is not a prediction-challenge split (one of: {', '.join(ALL_SPLITS)})")

@@ -156,13 +156,12 @@ def size_problems(where, sizes: dict, doc: dict) -> list[str]:
             for k, v in sizes.items() if k in limits and not 0 <= v <= limits[k]]
 
 
-def check_split_name(out, split: str) -> None:
+def check_where(out, split: str) -> None:
     """A reader called from Python (not the CLI, whose --split is a choice) is told of a split name that no
     version has, and of an OUT folder that does not exist, before it suggests any command."""
-    from capsprep.pipeline.splits import ALL_SPLITS
+    from capsprep.pipeline import splits
 
-    if split not in ALL_SPLITS:
-        raise CapsprepError(f"{split!r} is not a prediction-challenge split (one of: {', '.join(ALL_SPLITS)})")
+    splits.check_split_name(split)
     if not location.is_remote(out) and not Path(out).is_dir():
         raise CapsprepError(f"OUT {out} is not a folder: pass the --out that the stages wrote into")
 
@@ -182,7 +181,7 @@ class RenderStore(NamedTuple):
 
 def open_store(out, split: str) -> RenderStore:
     """The render store of a split and its index, with schema / completeness / pairing checks."""
-    check_split_name(out, split)
+    check_where(out, split)
     final, index = layout.store(out, "render", split), index_of(out, "render", split)
     command = advice.later("render", split=split, out=out)
     grp = _open_complete(final, "render_store", command)
@@ -247,7 +246,7 @@ def read_baselines(out, split: str, store_id: str) -> dict[str, np.ndarray]:
     """Baseline predictions [N, F, 2] by model, checked to belong to the given store
     (`open_store(out, split).store_id`)."""
     path = layout.table(out, "baselines", split)
-    check_split_name(out, split)
+    check_where(out, split)
     command = advice.later("baselines", split=split, out=out)
     table, meta = parquet.read_table(path, "baselines", command)
     if meta.get("store_id") != store_id:
