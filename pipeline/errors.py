@@ -123,3 +123,8 @@ def run_cli(group, prog: str, args: list[str] | None = None) -> None:
         click.echo(f"{prog}: error: {describe_os_error(ose)}; earlier outputs are unchanged", err=True)
         sys.exit(1)
 
+
+def spelled(command) -> str:
+    """A command that a message suggests, as text: `command` itself, or what a function given instead builds
+    (`store.advice.later`: the options in force are looked up only when a message needs them)."""
+    return command() if callable(command) else command

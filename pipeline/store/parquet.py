@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 from capsprep import schemas
 from capsprep.pipeline import __version__
-from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError, spelled
 from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import atomic_file
 
@@ -166,33 +166,27 @@ def _has_footer(path: Path) -> bool:
         return f.read(4) == b"PAR1"
 
 
-def _hint(missing_hint) -> str:
-    """The command a message names: `missing_hint` itself, or what a function given instead builds (readers pass
-    one, so that the options in force are looked up only when something is wrong)."""
-    return missing_hint() if callable(missing_hint) else missing_hint
-
-
 def _checked_meta(path, schema_name: str, missing_hint) -> tuple[object, dict]:
     """(path, its capsprep metadata) once the file is there, ours, of this schema and its version."""
     path = path if location.is_remote(path) else Path(path)
     if not location.is_file(path):
-        raise CapsprepError(f"{path} is missing: run `{_hint(missing_hint)}` first")
+        raise CapsprepError(f"{path} is missing: run `{spelled(missing_hint)}` first")
     meta = read_meta(path)
     sch = schemas.load(schema_name)
     if meta is None and not _has_footer(path):
         raise CapsprepError(f"{path} is damaged (truncated: no Parquet footer): "
-                            f"rerun `{_hint(missing_hint)} --overwrite`")
+                            f"rerun `{spelled(missing_hint)} --overwrite`")
     if meta is None or meta.get("schema") != sch.name:
-        raise CapsprepError(f"{path} is not a capsprep {schema_name} file: rerun `{_hint(missing_hint)}`")
+        raise CapsprepError(f"{path} is not a capsprep {schema_name} file: rerun `{spelled(missing_hint)}`")
     if meta.get("schema_version") != sch.version:
         raise CapsprepError(f"{path} has {schema_name} schema v{meta.get('schema_version')}, this code reads "
-                            f"v{sch.version}: rerun `{_hint(missing_hint)} --overwrite`")
+                            f"v{sch.version}: rerun `{spelled(missing_hint)} --overwrite`")
     return path, meta
 
 
 def _damaged(path, missing_hint, e: BaseException) -> CapsprepError:
     first = str(e).splitlines()[0]
-    return CapsprepError(f"{path} is damaged ({first}): rerun `{_hint(missing_hint)} --overwrite`")
+    return CapsprepError(f"{path} is damaged ({first}): rerun `{spelled(missing_hint)} --overwrite`")
 
 
 def _check_schema(schema_name: str, arrow_schema: pa.Schema, meta: dict, path) -> None:

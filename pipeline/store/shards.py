@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.errors import CapsprepError, spelled
 from capsprep.pipeline.store import parquet
 from capsprep.pipeline.store.atomic import tmp_dir
 
@@ -187,4 +187,4 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int, redo) -> np.ndarray:
                 break
         raise CapsprepError(f"{grp.store_path} is damaged: array {name}, shard {bad} (rows {bad * s}-"
                             f"{min((bad + 1) * s, grp[name].shape[0]) - 1}): {str(e).splitlines()[0][:80]}; "
-                            f"rerun `{redo() if callable(redo) else redo}`") from None
+                            f"rerun `{spelled(redo)}`") from None
