@@ -102,12 +102,13 @@ def test_the_recipes_tables_are_what_eval_recorded():
     for start, model in rows.items():
         line = next(line for line in page.splitlines() if line.startswith(start))
         assert [c.strip().replace("*", "") for c in line.strip("|").split("|")][1:7] == _horizon_cells(record, model)
-    leads = [(line, re.match(r"\| (real|embedded), (default|leads) \|", line))
+    recipes = {"default": "default", "leads": "leads", "z floor alone": "zfloor"}
+    leads = [(line, re.match(rf"\| (real|embedded), ({'|'.join(recipes)}) \|", line))
              for line in page.split("## Next: the leads", 1)[1].splitlines()]
     leads = [(line, m) for line, m in leads if m]
-    assert len(leads) == 4
+    assert len(leads) >= 4
     for line, m in leads:
-        runs = [_record(f"{m[1]}-{m[2]}-s{seed}.json")["capsule"] for seed in (0, 1)]
+        runs = [_record(f"{m[1]}-{recipes[m[2]]}-s{seed}.json")["capsule"] for seed in (0, 1)]
         ade, fde = np.array([r["ade"][-1] for r in runs]), np.array([r["fde"][-1] for r in runs])
         want = [*(f"{a:.2f} / {f:.2f}" for a, f in zip(ade, fde, strict=True)), f"{ade.mean():.2f} / {fde.mean():.2f}",
                 f"{np.ptp(ade):.2f} / {np.ptp(fde):.2f}"]
