@@ -102,7 +102,7 @@ def test_the_recipes_tables_are_what_eval_recorded():
     for start, model in rows.items():
         line = next(line for line in page.splitlines() if line.startswith(start))
         assert [c.strip().replace("*", "") for c in line.strip("|").split("|")][1:7] == _horizon_cells(record, model)
-    recipes = {"default": "default", "leads": "leads", "z floor alone": "zfloor"}
+    recipes = {"default": "default", "leads": "leads", "z floor alone": "zfloor", "layers alone": "layers"}
     leads = [(line, re.match(rf"\| (real|embedded), ({'|'.join(recipes)}) \|", line))
              for line in page.split("## Next: the leads", 1)[1].splitlines()]
     leads = [(line, m) for line, m in leads if m]
