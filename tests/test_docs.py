@@ -1,5 +1,5 @@
 """The docs a newcomer reads: a README of one screenful's depth, links that stay in the repository and resolve,
-no internal issue numbers."""
+no internal issue numbers, and result tables whose every cell is the eval record in results/ it is read from."""
 
 from __future__ import annotations
 
