@@ -21,6 +21,12 @@ TABLES = ("tracks", "states", "baselines")  # one Parquet file per split
 STORES = ("render", "raster")  # a Zarr store + its Parquet index per split (raster: the devkit input representation)
 
 
+def out_of(path):
+    """The OUT folder that holds an output two levels inside it (OUT/<stage>/<file or store>): every output's
+    place above; None on an object store, whose advice then names the OUT of the command that runs."""
+    return None if path is None or location.is_remote(path) else location.local_path(path).parent.parent
+
+
 def dataset_marker(out) -> Path:
     return at(out, "dataset.json")
 

@@ -34,10 +34,8 @@ def read_rows(grp: zarr.Group, name: str, lo: int, hi: int) -> np.ndarray:
 
 
 def out_of(grp: zarr.Group):
-    """The OUT folder that holds a store opened from a folder (OUT/<kind>/<split>.zarr); None for one on an
-    object store, whose advice then names the OUT of the command that runs."""
-    root = getattr(grp.store, "root", None)
-    return None if root is None else Path(root).parent.parent
+    """The OUT folder that holds a store opened from a folder; None for one on an object store."""
+    return layout.out_of(getattr(grp.store, "root", None))
 
 
 def _published(final):
@@ -196,7 +194,7 @@ def open_store(out, split: str) -> RenderStore:
 
 def open_crops(final) -> zarr.Group:
     """A finished map-crops store (`capsprep crops`), checked against its schema."""
-    out = Path(final).parent.parent if not location.is_remote(final) else None
+    out = layout.out_of(final)
     return _open_complete(final, "crops_store", advice.later("crops", out=out))
 
 
@@ -277,7 +275,7 @@ def load_set(path, steps: int = 12) -> np.ndarray:
     unpickler that runs no code (a set from elsewhere is data, never a program)."""
     path = path if location.is_remote(path) else Path(path)
     if not location.is_file(path):
-        out = None if location.is_remote(path) else path.parent.parent  # OUT/trajectory_sets/epsilon_*.pkl
+        out = layout.out_of(path)  # OUT/trajectory_sets/epsilon_*.pkl
         raise CapsprepError(f"trajectory set {path} is missing: run `{advice.capsprep('trajectory-sets', out=out)}` "
                             "(or pass a published epsilon_*.pkl)")
     try:

@@ -56,8 +56,9 @@ def train_one_epoch(model, opt, stream: ShardStream, cfg: TrainConfig, epoch: in
     total, n, t0 = torch.zeros((), dtype=torch.float64).to(dev), 0, time.perf_counter()
     by_store = np.zeros(len(getattr(stream, "streams", ())), np.int64)  # a mixture's samples per store
     workers = devices.default_workers(dev) if cfg.workers is None else cfg.workers
-    batches = loader(stream, local_batch(cfg.batch_size, world), workers, pin_memory=world.cuda)
-    first_step = epoch * -(-len(stream) // local_batch(cfg.batch_size, world))  # this epoch's first optimiser step
+    batch = local_batch(cfg.batch_size, world)
+    batches = loader(stream, batch, workers, pin_memory=world.cuda)
+    first_step = epoch * -(-len(stream) // batch)  # this epoch's first optimiser step
     with tqdm(total=len(stream) * world.size, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="sample",
               disable=not progress or None, leave=False) as bar:
         for i, (rows, layers, states, target) in enumerate(batches):
