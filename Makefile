@@ -112,6 +112,7 @@ test: $(DEV_STAMP)
 test-slow: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q -m slow --durations=25; rc=$$?; [ $$rc -eq 5 ] && exit 0 || exit $$rc
 
+# Every ratio against its reference in the same run: results/bench/make-bench.json, docs/benchmarks.md's block.
 bench: preprocess $(DEV_STAMP)
 	$(BIN)/python -m bench.run
 
@@ -120,7 +121,7 @@ bench: preprocess $(DEV_STAMP)
 SCALE_SIZES ?= 60,240,850
 SCALE_WORK ?= data/bench-scale
 bench-scale: $(DEV_STAMP)
-	$(BIN)/python -m bench.growth --sizes $(SCALE_SIZES) --work $(SCALE_WORK)
+	$(BIN)/python -m bench.growth --sizes $(SCALE_SIZES) --work $(SCALE_WORK) --record bench-scale
 
 # capsprep beside trajdata 1.4.0 (bench/peers.py), which lives in its own venv with its own pins
 # (numpy < 2, zarr 2): never in the project's. Not part of `make test`.
@@ -132,7 +133,7 @@ $(PEERS)/.installed:
 	  "(see $(PEERS)/install.log)" >&2; exit 1; }
 	@touch $@
 bench-peers: synth $(PEERS)/.installed
-	$(BIN)/python -m bench.peers --dataroot $(DATAROOT) --version $(VERSION) --peers-python $(PEERS)/bin/python
+	$(BIN)/python -m bench.peers --dataroot $(DATAROOT) --version $(VERSION) --peers-python $(PEERS)/bin/python --record bench-peers
 
 # Every [ours] default of the quick profile switched on and off (bench/ablate.py) on this dataset,
 # scored on the test split beside the physics baselines: runs/DATASET/ablate/ablation.md. Resumes.

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import click
 
+from .record import emit
+
 BIN = Path(sys.executable).parent
 
 
@@ -106,11 +108,10 @@ def run(dataroot: Path, out: Path, split: str = "train", latencies=(0.0, 0.02, 0
             rows.append(("bucket", latency, depth, epoch_rate(url, split, depth)))
     server.terminate()
     server.wait()
-    print(f"| {split}: one epoch of the trainer's stream | samples/s | against the folder |")
-    print("|---|---|---|")
     for where, latency, depth, rate in rows:
         what = "folder" if where == "folder" else f"bucket, +{latency * 1000:.0f} ms a request, {depth} shards ahead"
-        print(f"| {what} | {rate:,.0f} | {rate / disk:.2f}x |")
+        emit(f"bucket epoch  {split}, the trainer's stream, {what:<38} {rate:7,.0f} samples/s | "
+                    f"against the folder {rate / disk:.2f}x")
     return rows
 
 

@@ -27,6 +27,8 @@ from capsprep.train.engine.epoch import train_one_epoch
 from capsprep.train.engine.inference import raw_states_of
 from capsprep.train.models.registry import get_model
 
+from .record import emit
+
 MODELS = (("Capsule_1", "last"), ("Capsule_rho", "all"))
 
 
@@ -95,17 +97,17 @@ def run(out, device: str = "auto", samples: int = 4096, steps: int = 10, precisi
     try:
         dev = devices.resolve(device)
     except CapsprepError as e:  # the bench says why and goes on
-        print(f"gpu           skipped: {e}")
+        emit(f"gpu           skipped: {e}")
         return []
     if dev.type != "cuda" and device == "auto":
-        print("gpu           skipped: no GPU is usable here (torch.cuda.is_available() is False)")
+        emit("gpu           skipped: no GPU is usable here (torch.cuda.is_available() is False)")
         return []
     devices.prepare(dev)
     workers = devices.default_workers(dev)
     data = load_split(out, "train")
     stream = ShardStream(data, 0, 512, rows=data.rows[:samples])
     feed = loader_rate(stream, PROFILES["quick"].batch_size, workers, dev)
-    print(f"gpu           {devices.describe(dev)}: loader onto the device {feed:7.0f} samples/s ({workers} workers"
+    emit(f"gpu           {devices.describe(dev)}: loader onto the device {feed:7.0f} samples/s ({workers} workers"
           f"{', pinned' if dev.type == 'cuda' else ''}) on {min(samples, len(data.rows))} samples of train")
     rows = []
     for name, maps_of in MODELS:
@@ -114,7 +116,7 @@ def run(out, device: str = "auto", samples: int = 4096, steps: int = 10, precisi
             gpu_sps = compute_rate(model, batch, dev, precision, steps)
             bound = "the GPU waits on the loader" if feed < gpu_sps else "the GPU bounds it"
             rows.append({"model": name, "precision": precision, "fit": fit_sps, "compute": gpu_sps, "loader": feed})
-            print(f"gpu           {name:<12} {precision:>4}: fit {fit_sps:7.0f} samples/s | compute alone "
+            emit(f"gpu           {name:<12} {precision:>4}: fit {fit_sps:7.0f} samples/s | compute alone "
                   f"{gpu_sps:7.0f}/s | loader {feed:7.0f}/s | fit/compute {fit_sps / gpu_sps:4.0%}: {bound}")
     return rows
 

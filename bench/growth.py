@@ -265,13 +265,14 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
 @click.option("--kill/--no-kill", default=True, help="Kill and resume a render at the largest size measured.")
 @click.option("--maps", type=click.Choice(["city", "embedded"]), default="city", show_default=True,
               help="city: synth --full's four city-sized maps; embedded: the default's two small ones (tests).")
+@click.option("--record", default=None, help="Also save the measurements as results/bench/NAME.json and rewrite "
+                                            "docs/benchmarks.md's block of it (make bench-scale: bench-scale).")
 @click.option("--merge", is_flag=True, help="Keep the other sizes already measured in WORK/growth.json (and its "
                                             "kill record) and measure only these again.")
-def main(sizes: str, work: Path, epoch: bool, kill: bool, maps: str, merge: bool) -> None:
-    import platform
+def main(sizes: str, work: Path, epoch: bool, kill: bool, maps: str, record: str | None, merge: bool) -> None:
+    from . import record as records
 
-    import psutil
-
+    at = records.commit()
     work.mkdir(parents=True, exist_ok=True)
     saved = json.loads((work / "growth.json").read_text()) if merge and (work / "growth.json").is_file() else []
     wanted = [int(s) for s in sizes.split(",")]
@@ -284,11 +285,12 @@ def main(sizes: str, work: Path, epoch: bool, kill: bool, maps: str, merge: bool
         if kill:
             (work / "kill.json").write_text(json.dumps(kill_and_resume(recs[-1]["scenes"], work, log)))
     k = json.loads((work / "kill.json").read_text()) if (work / "kill.json").is_file() else None
-    machine = (f"{platform.processor() or platform.machine()}, {psutil.cpu_count()} cores, "
-               f"{psutil.virtual_memory().total / 2**30:.0f} GiB, Python {platform.python_version()}")
-    text = report(recs, k, machine)
+    text = report(recs, k, records.machine())
     (work / "growth.md").write_text(text + "\n")
     print(text)
+    if record:
+        records.save(record, "python -m bench.growth " + " ".join(sys.argv[1:]), {"sizes": recs, "kill": k}, at)
+        print("docs/benchmarks.md: rewrote " + (", ".join(records.rewrite()) or "nothing"))
 
 
 if __name__ == "__main__":

@@ -137,15 +137,20 @@ def table(theirs: dict, ours: dict) -> str:
 @click.option("--peers-python", type=click.Path(path_type=Path), default=Path(".venv-peers/bin/python"),
               show_default=True)
 @click.option("--batches", default=30, show_default=True, help="Batches timed per loader setting.")
+@click.option("--record", default=None, help="Also save the measurements as results/bench/NAME.json and rewrite "
+                                            "docs/benchmarks.md's block of it (make bench-peers: bench-peers).")
 @click.option("--ours", "ours_only", type=click.Choice(["full", "traj"]), default=None, hidden=True)
 @click.option("--out", type=click.Path(path_type=Path), default=None, hidden=True)
-def main(dataroot, version, peers_python, batches, ours_only, out):
+def main(dataroot, version, peers_python, batches, record, ours_only, out):
     from capsprep.pipeline.config import DEFAULT_DATAROOT
 
     dataroot = Path(dataroot or os.environ.get("CAPSPREP_DATAROOT", DEFAULT_DATAROOT))
     if ours_only:  # the fresh process of one of our builds
         print(json.dumps(ours_build(str(dataroot), version, str(out), maps=ours_only == "full")))
         return
+    from . import record as records
+
+    at = records.commit()
     if not Path(peers_python).is_file():
         raise click.ClickException(f"no trajdata venv at {peers_python}: `make bench-peers` installs it")
     with tempfile.TemporaryDirectory(prefix="capsprep-peers-") as tmp:
@@ -166,6 +171,10 @@ def main(dataroot, version, peers_python, batches, ours_only, out):
         ours["loader"] = {f"maps_w{w}": loader_rate(tmp / "ours", maps, w, batches) for w in (0, 2)}
         ours["loader"].update({f"no_maps_w{w}": loader_rate(tmp / "ours", bare, w, batches) for w in (0, 2)})
     click.echo(table(theirs, ours))
+    if record:
+        command = "python -m bench.peers " + " ".join(sys.argv[1:])
+        records.save(record, command, {"trajdata": theirs, "capsprep": ours}, at)
+        click.echo("docs/benchmarks.md: rewrote " + (", ".join(records.rewrite()) or "nothing"))
     click.echo(f"\n{theirs['samples']} trajdata samples (vehicles, train + val); raster {theirs['raster']}; "
                f"trajdata's phases {json.dumps(theirs['first_time_phases'])}; ours "
                f"{json.dumps({k: round(v, 2) for k, v in ours['full'].items()})}")

@@ -25,6 +25,8 @@ from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import crop_chunk, render_chunk
 
+from .record import emit
+
 LAYERS = RenderConfig().map_layers
 
 
@@ -62,12 +64,12 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
         union += (dk | got).sum(axis=(1, 2))
     iou = inter / np.maximum(union, 1)
     n_lanes = len(nmap.lane) + len(nmap.lane_connector)
-    print(f"map layers    {label:<26} {n_lanes:>5} lanes | cached raster {ours * 1e3:5.3f} ms/chunk | polygons "
+    emit(f"map layers    {label:<26} {n_lanes:>5} lanes | cached raster {ours * 1e3:5.3f} ms/chunk | polygons "
           f"{poly * 1e3:5.2f} ms ({poly / ours:4.1f}x) | get_map_mask {ref * 1e3:7.2f} ms ({ref / ours:6.0f}x; "
           f"target >= 1000x on the city map) | IoU vs get_map_mask "
           + " ".join(f"{layer.split('_')[0]} {v:.3f}" for layer, v in zip(LAYERS, iou)))
     stored = sum(p.stat().st_size for p in mr.pixels.array.store.root.rglob("*") if p.is_file())
-    print(f"map cache     {label:<26} {mr.lattice.height}x{mr.lattice.width} px x {len(LAYERS)} layers, "
+    emit(f"map cache     {label:<26} {mr.lattice.height}x{mr.lattice.width} px x {len(LAYERS)} layers, "
           f"{stored / 1e6:.2f} MB in tiles against {raw.nbytes / 1e6:.0f} MB raw ({raw.nbytes / stored:.0f}x "
           f"smaller) | crop from tiles {ours * 1e3:5.3f} ms (first pass {cold * 1e3:5.3f}) against the raw "
           f"array {ref_raw * 1e3:5.3f} ms: {ours / ref_raw:4.2f}x (target <= 1.2) | built in {build:.1f} s")
@@ -109,7 +111,7 @@ def run(dataroot: Path, out: Path) -> None:
         big = _map_layers(city, cache_out, "boston-seaport", rng.uniform(100, 1750, size=(1000, 2)),
                           "city-sized boston-seaport")
         small = np.mean([p["ms"] for p in per])
-        print(f"map size      city / embedded per chunk {big['ms'] / small:.2f}x (target <= 1.2x)")
+        emit(f"map size      city / embedded per chunk {big['ms'] / small:.2f}x (target <= 1.2x)")
 
         # The stage, both paths with their maps ready: the polygons indexed in this process (forks
         # inherit them), the raster cache built above (its build time is printed there).
@@ -121,7 +123,7 @@ def run(dataroot: Path, out: Path) -> None:
             for workers in (1, 2):
                 times[source, workers], n = _stage(dataroot, out, source, workers,
                                                    cache_out / "map_cache" if source == "raster" else None)
-        print(f"render stage  train {n} samples | polygons 1 worker {n / times['polygons', 1]:6.0f} samples/s, "
+        emit(f"render stage  train {n} samples | polygons 1 worker {n / times['polygons', 1]:6.0f} samples/s, "
               f"2 workers {n / times['polygons', 2]:6.0f} | raster 1 worker {n / times['raster', 1]:6.0f}, "
               f"2 workers {n / times['raster', 2]:6.0f} | raster / polygons on 2 workers "
               f"{times['polygons', 2] / times['raster', 2]:.1f}x (target >= 5x)")
@@ -145,5 +147,5 @@ def _input_representation(dataroot: Path, df, ours_per_s: float) -> None:
     for r in rows.itertuples():
         rep.make_input_representation(r.instance_token, r.sample_token)
     ref = (time.perf_counter() - t0) / len(rows)
-    print(f"per sample    InputRepresentation {ref * 1e3:.0f} ms/sample | ours (T=5 chunks, whole stage) "
+    emit(f"per sample    InputRepresentation {ref * 1e3:.0f} ms/sample | ours (T=5 chunks, whole stage) "
           f"{1e3 / ours_per_s:.1f} ms/sample | ratio {ref * ours_per_s:.0f}x")

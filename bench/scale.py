@@ -19,6 +19,8 @@ from pathlib import Path
 from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.stages.render import run_render
 
+from .record import emit
+
 
 def _render(dataroot: Path, out: Path, **how) -> tuple[float, int]:
     tmp = Path(tempfile.mkdtemp(prefix="capsprep-scale-"))
@@ -63,8 +65,8 @@ def run(dataroot: Path, out: Path) -> None:
                       silence_logs=logging.ERROR) as cluster, Client(cluster):
         start = time.perf_counter() - t0
         t_dask, _ = _render(dataroot, out, scheduler=cluster.scheduler_address)
-    print(f"dask render   train {n} samples | LocalCluster 2 workers {n / t_dask:6.0f} samples/s (+{start:.1f} s to "
+    emit(f"dask render   train {n} samples | LocalCluster 2 workers {n / t_dask:6.0f} samples/s (+{start:.1f} s to "
           f"start it) | --workers 2 {n / t_local:6.0f} samples/s | ratio {t_local / t_dask:.2f}x")
     one, two = _fit(out, 1, 512), _fit(out, 2, 512)
-    print(f"ddp training  quick profile, 512 samples, 1 epoch | torchrun 2 processes (gloo) {two:5.1f} samples/s | "
+    emit(f"ddp training  quick profile, 512 samples, 1 epoch | torchrun 2 processes (gloo) {two:5.1f} samples/s | "
           f"1 process {one:5.1f} samples/s | ratio {two / one:.2f}x (2 CPU cores: the same cores either way)")

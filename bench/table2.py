@@ -12,6 +12,8 @@ import numpy as np
 
 from capsprep.pipeline.config import InputRepresentationConfig
 
+from .record import emit
+
 SHARDS = 2  # of 64 samples: the stage's rate is steady after one shard per worker
 
 
@@ -60,7 +62,7 @@ def raster_stage(dataroot: Path, out: Path, split: str = "train_val") -> None:
         cfg = InputRepresentationConfig(resolution=res)
         ref = _devkit_loop(dataroot, cfg, index.iloc[:64])
         rates = {w: (lambda n_t: n_t[0] / n_t[1])(_stage(dataroot, out, split, cfg, w)) for w in (1, 2)}
-        print(f"raster stage  {res} m/px ({int(50 / res)} px) | devkit make_input_representation loop {ref:5.1f} "
+        emit(f"raster stage  {res} m/px ({int(50 / res)} px) | devkit make_input_representation loop {ref:5.1f} "
               f"samples/s | stage 1 worker {rates[1]:5.1f} ({rates[1] / ref:.2f}x) | 2 workers {rates[2]:5.1f} "
               f"samples/s ({rates[2] / ref:.2f}x)")
 
@@ -97,7 +99,7 @@ def trajectory_sets() -> None:
     t0 = time.perf_counter()
     k = len(greedy_cover(small, 2.0))
     ours = time.perf_counter() - t0
-    print(f"set cover     3k futures, eps 2 | eager full-matrix greedy {ref:.1f} s ({k_ref}) | ours {ours:.2f} s "
+    emit(f"set cover     3k futures, eps 2 | eager full-matrix greedy {ref:.1f} s ({k_ref}) | ours {ours:.2f} s "
           f"({k}) | ratio {ref / ours:.0f}x")
     futures = kinematic_futures(32_000)
     for eps in (8.0, 4.0, 2.0):
@@ -105,7 +107,7 @@ def trajectory_sets() -> None:
         members = greedy_cover(futures, eps)
         dt = time.perf_counter() - t0
         worst = coverage(futures[::16], futures[members]).max()
-        print(f"set cover     32k futures, eps {eps:g} | {len(members):>5} trajectories in {dt:5.1f} s | "
+        emit(f"set cover     32k futures, eps {eps:g} | {len(members):>5} trajectories in {dt:5.1f} s | "
               f"farthest future {worst:.2f} m (<= eps) (target: minutes, not hours)")
 
 

@@ -17,6 +17,8 @@ from capsprep.pipeline.devkit import annindex, door
 from capsprep.pipeline.stages.states import state_rows, targets
 from capsprep.pipeline.stages.tracks import windows
 
+from .record import emit
+
 
 def ours(nusc, entries: list[str], cfg: TracksConfig, cache: Path | None = None) -> np.ndarray:
     """Cold (cache=None): build the annotation index from the tables; warm: load it from `cache`."""
@@ -54,7 +56,7 @@ def run(dataroot, version: str = "v1.0-trainval", repeats: int = 3) -> dict:
         t_warm = min(_time(lambda: ours(nusc, entries, cfg, cache)) for _ in range(repeats))
     t_ref = min(_time(lambda: reference(helper, entries)) for _ in range(repeats))
     n = len(entries)
-    print(f"tracks+states  {n} entries | PredictHelper loop {n / t_ref:,.0f}/s | ours, index built "
+    emit(f"tracks+states  {n} entries | PredictHelper loop {n / t_ref:,.0f}/s | ours, index built "
           f"{n / t_cold:,.0f}/s = {t_ref / t_cold:.1f}x | ours, cached index (every split after the first) "
           f"{n / t_warm:,.0f}/s = {t_ref / t_warm:.1f}x (target >= 20x)")
     return {"entries": n, "ratio_cold": t_ref / t_cold, "ratio_warm": t_ref / t_warm}

@@ -20,6 +20,8 @@ from capsprep.train.models.modes import loss_fn
 from capsprep.train.models.predictors import PrimaryCapsules, UnfusedPrimaryCapsules
 from capsprep.train.models.registry import get_model
 
+from .record import emit
+
 
 def _loader_rate(stream, workers: int, batch: int = 64) -> float:
     t0 = time.perf_counter()
@@ -89,11 +91,11 @@ def run(out) -> None:
     stream = ShardStream(data, seed=0, buffer=512)
     mem = _memory_rate(data, stream)
     rates = {w: _loader_rate(stream, w) for w in (0, 2)}
-    print(f"loader        train {len(stream)} samples, shuffled epoch | 0 workers {rates[0]:6.0f}/s | 2 workers "
+    emit(f"loader        train {len(stream)} samples, shuffled epoch | 0 workers {rates[0]:6.0f}/s | 2 workers "
           f"{rates[2]:6.0f}/s | in-memory copy {mem:6.0f}/s | ratio {rates[0] / mem:.0%} / {rates[2] / mem:.0%} "
           f"(target >= 50%)")
     zarr_rate, decode = _read_floor(data, stream)
-    print(f"loader bound  zarr shard reads alone {zarr_rate:6.0f}/s | zstd decode alone {decode:6.0f}/s | loader "
+    emit(f"loader bound  zarr shard reads alone {zarr_rate:6.0f}/s | zstd decode alone {decode:6.0f}/s | loader "
           f"<= 1 / (1/memory + 1/zarr) = {1 / (1 / mem + 1 / zarr_rate):6.0f}/s "
           f"({1 / (1 / mem + 1 / zarr_rate) / mem:.0%} of memory) on one core")
     for maps_of, name, model in (("all", "Capsule_rho", "capsule"), ("last", "Capsule_1", "capsule"),
@@ -106,16 +108,16 @@ def run(out) -> None:
         if model == "capsule":
             ref = _model_rates(maps_of, unfused=True)[0]
             line += f" | 4 separate stacks {ref:6.1f}/s: fused x{tr / ref:.2f}"
-        print(line)
+        emit(line)
     for label, maps_of in (("quick profile (Capsule_1)", "last"), ("Capsule_rho, same options", "all")):
         skip, every = _dropout_rates(maps_of)
-        print(f"map dropout   {label}, dropout 0.5, train | encoder on the kept samples {skip:6.1f} samples/s | "
+        emit(f"map dropout   {label}, dropout 0.5, train | encoder on the kept samples {skip:6.1f} samples/s | "
               f"on every sample (the code before) {every:6.1f}/s | x{skip / every:.2f}")
     cl, plain = _layout_rates()
-    print(f"conv layout   primary capsules fwd+bwd, 160 images | channels-last {cl:6.0f} images/s | contiguous "
+    emit(f"conv layout   primary capsules fwd+bwd, 160 images | channels-last {cl:6.0f} images/s | contiguous "
           f"(the code before) {plain:6.0f}/s | x{cl / plain:.2f}")
     conv, peak = _conv_rate(), _matmul_rate()
-    print(f"convolutions  primary capsules fwd+bwd {conv:6.1f} GFLOP/s | fp32 matmul 2048^2 {peak:6.1f} GFLOP/s "
+    emit(f"convolutions  primary capsules fwd+bwd {conv:6.1f} GFLOP/s | fp32 matmul 2048^2 {peak:6.1f} GFLOP/s "
           f"(the machine's practical peak) | ratio {conv / peak:.0%}")
 
 
