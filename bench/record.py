@@ -19,6 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RECORDS = ROOT / "results" / "bench"
 DOC = ROOT / "docs" / "benchmarks.md"
+CODE = ("capsprep", "pipeline", "train", "schemas", "bench", "pyproject.toml", "Makefile")  # what a bench runs
 
 # The lines of the run in this process (make bench's modules print through `emit`).
 LINES: list[str] = []
@@ -37,11 +38,12 @@ def machine() -> str:
 
 
 def commit() -> str:
-    """The checkout's commit, +changes when a tracked file differs from it: taken when a bench starts."""
+    """The checkout's commit, +changes when a tracked file of the code a bench runs differs from it (docs and
+    records do not count): taken when a bench starts."""
     try:
         sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                              text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no", "--", *CODE],
                                capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -86,7 +88,7 @@ def _peers(rec: dict) -> str:
 
 
 RENDER = {"make-bench": _lines, "bench-scale": _growth, "bench-peers": _peers}  # by the name's first two words
-BLOCK = re.compile(r"<!-- record: (?P<name>[\w-]+) -->\n.*?\n<!-- end of record -->", re.S)
+BLOCK = re.compile(r"<!-- record: (?P<name>[\w-]+) -->\n(?:.*?\n)??<!-- end of record -->", re.S)
 
 
 def render(name: str) -> str:

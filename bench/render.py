@@ -76,6 +76,28 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
     return {"ms": ours * 1e3, "iou": iou}
 
 
+def _track_centres(dataroot: Path, name: str, n: int) -> np.ndarray:
+    """Chunk centres as render meets them: the annotated positions on `name`'s scenes, scene by scene and
+    track by track (render draws a shard's samples scene by scene, so its crops stay near each other)."""
+    nusc = door.open_nuscenes(dataroot, "v1.0-trainval")
+    scenes = {s["token"] for s in nusc.scene if nusc.get("log", s["log_token"])["location"] == name}
+    sample = {s["token"]: (s["scene_token"], s["timestamp"]) for s in nusc.sample if s["scene_token"] in scenes}
+    anns = sorted((sample[a["sample_token"]][0], a["instance_token"], sample[a["sample_token"]][1],
+                   *a["translation"][:2]) for a in nusc.sample_annotation if a["sample_token"] in sample)
+    return np.array([a[3:] for a in anns[:n]])
+
+
+def _random_crops(dataroot: Path, out: Path, name: str, centres: np.ndarray, label: str) -> None:
+    """Crops at centres all over the map: each lands on tiles the bounded cache has dropped (its worst case,
+    which `capsprep render` does not meet)."""
+    mr = map_cache.open_map_raster(dataroot, out, name, LAYERS, 3.0, progress=False)
+    ours = _time(lambda c: crop_chunk(mr.pixels, mr.lattice, c, 10.0), centres)
+    raw = np.asarray(mr.pixels)
+    ref_raw = _time(lambda c: crop_chunk(raw, mr.lattice, c, 10.0), centres)
+    emit(f"map cache     {label:<26} random centres all over the map (the tile cache's worst case) | crop from "
+         f"tiles {ours * 1e3:5.3f} ms against the raw array {ref_raw * 1e3:5.3f} ms: {ours / ref_raw:5.2f}x")
+
+
 def _stage(dataroot: Path, out: Path, source: str, workers: int, cache: Path | None) -> tuple[float, int]:
     """Seconds for `capsprep render --split train` (map loading included; the raster cache warm)."""
     from capsprep.pipeline.stages.render import run_render
@@ -107,9 +129,10 @@ def run(dataroot: Path, out: Path) -> None:
             centres = np.concatenate([np.stack(x) for x in sub.past_xy.iloc[:200]])
             per.append(_map_layers(dataroot, cache_out, name, centres, f"embedded {name}"))
         write_dataroot(city, SynthConfig(scenes=3, city=True))
-        rng = np.random.default_rng(0)
-        big = _map_layers(city, cache_out, "boston-seaport", rng.uniform(100, 1750, size=(1000, 2)),
+        big = _map_layers(city, cache_out, "boston-seaport", _track_centres(city, "boston-seaport", 1000),
                           "city-sized boston-seaport")
+        _random_crops(city, cache_out, "boston-seaport", np.random.default_rng(0).uniform(100, 1750, (1000, 2)),
+                      "city-sized boston-seaport")
         small = np.mean([p["ms"] for p in per])
         emit(f"map size      city / embedded per chunk {big['ms'] / small:.2f}x (target <= 1.2x)")
 
