@@ -59,6 +59,13 @@ def test_the_readmes_results_table_is_what_eval_recorded():
                 record = json.loads((ROOT / "results" / name).read_text())
                 assert {v["n"] for v in record.values()} == {samples}, f"{name}: the row's sample count"
     assert set(rows) == set(RESULT_ROWS.values()), "a results row of the README is missing"
+    paper = next(line for line in (ROOT / "README.md").read_text().splitlines() if line.startswith("| paper, real"))
+    from capsprep.train.experiments.tables import PAPER_6S
+
+    cap, cv, oracle = PAPER_6S["Capsule_rho"], PAPER_6S["const_vel_heading"], PAPER_6S["physics_oracle"]
+    assert [c.strip() for c in paper.strip().strip("|").split("|")][1:] == [
+        f"{cap[0]:.2f} / {cap[1]:.2f}", "–", f"{cv[0]:.2f} / {cv[1]:.2f}", f"{oracle[0]:.2f} / {oracle[1]:.2f}",
+        f"{cap[0] / cv[0]:.2f}", f"{cap[0] / oracle[0]:.2f}", "–"], "the paper's row: its Table I"
     for name, cells in rows.items():
         record = json.loads((ROOT / "results" / name).read_text())
         assert cells == _expected_cells(record), name
@@ -102,6 +109,26 @@ def test_the_recipes_tables_are_what_eval_recorded():
     for start, model in rows.items():
         line = next(line for line in page.splitlines() if line.startswith(start))
         assert [c.strip().replace("*", "") for c in line.strip("|").split("|")][1:7] == _horizon_cells(record, model)
+    from capsprep.train.eval.report import yardstick, yardstick_line
+
+    assert f"```\n{yardstick_line(record, 'capsule', 'states')}\n```" in page, "the yardstick line is eval's"
+    y = yardstick(record, "capsule", "states")
+    cap, cv, oracle, states = (record[k] for k in ("capsule", "const_vel_heading", "physics_oracle", "states"))
+    targets = {"constant velocity": (f"{cap['ade'][-1]:.3f} / {cv['ade'][-1]:.3f}", y["ade6_cv"]),
+               "the physics oracle": (f"{cap['ade'][-1]:.3f} / {oracle['ade'][-1]:.3f}", y["ade6_oracle"])}
+    for line in page.splitlines():
+        if m := re.match(r"\| capsule ADE@6s ≤ ([\d.]+) × (constant velocity|the physics oracle) \| (.+?) = "
+                         r"\*\*([\d.]+)\*\*.*\| (met|not met) \|$", line):
+            quotient, ratio = targets.pop(m[2])
+            assert (m[3], m[4], m[5]) == (quotient, f"{ratio:.3f}", "met" if ratio <= float(m[1]) else "not met"), line
+        if m := re.match(r"\| the map beats states only by ≥ (\d+) % .*\| \((.+?)\) / (.+?) = \*\*(.+?) %\*\* "
+                         r"\| (met|not met) \|$", line):
+            gain = 100 * y["map_gain_fde6"]
+            assert (m[2], m[3], m[4], m[5]) == (f"{states['fde'][-1]:.3f} − {cap['fde'][-1]:.3f}",
+                                                f"{states['fde'][-1]:.3f}", f"{gain:+.1f}",
+                                                "met" if gain >= float(m[1]) else "not met"), line
+            targets["gain"] = None
+    assert targets == {"gain": None}, "a target row of real-data.md is missing"
     recipes = {"default": "default", "leads": "leads", "z floor alone": "zfloor", "layers alone": "layers"}
     leads = [(line, re.match(rf"\| (real|embedded), ({'|'.join(recipes)}) \|", line))
              for line in page.split("## Next: the leads", 1)[1].splitlines()]
@@ -133,3 +160,90 @@ def test_the_recipes_small_data_rows_are_what_fit_and_eval_recorded():
                              f"{epochs[0]['val_ade'][-1]:.2f} → {best['val_ade'][-1]:.2f}",
                              f"{caps['ade'][-1]:.2f} / {caps['fde'][-1]:.2f}",
                              f"{caps['ade'][-1] / oracle['ade'][-1]:.2f}"]
+
+
+# A measured number: an error or a ratio with two or more decimals, a ratio (×, x), a percentage, a rate, a
+# duration in ms or min, a size. Versions (2.14.1) and the design's constants (2 Hz, 20 m, 0.5 m/px) are not.
+MEASURED = re.compile(r"(?<![\w.])(?:\d[\d,]*\.\d{2,}(?![\d.])|\d[\d,]*(?:\.\d+)?(?=\s?(?:[×x](?!\s?\d)\b|%|ms\b|min\b"
+                      r"|MB\b|GB\b|GiB\b|samples/s|images/s|crops/s|GFLOP)))")
+SOURCES = re.compile(r"<!-- numbers from: (.+?) -->")
+DATED = re.compile(r"\b20\d\d-\d\d-\d\d\b")  # a line that says on which day it was measured
+HISTORY = {"real-data-history.md", "benchmarks-history.md", "results-history.md", "decisions-history.md"}  # dated logs
+
+
+def _numbers_of(path: Path) -> set[str]:
+    """The numbers a source file holds, as a page may write them: a table's cells as they are, a JSON
+    record's every number at 0 to 3 decimals (with and without thousands' commas)."""
+    import json
+
+    text = path.read_text()
+    if path.suffix != ".json":  # a number, and the same rounded to fewer decimals (2.379: 2.38, 2.4)
+        return {f"{float(m):.{d}f}" if d < len(m.split(".")[1]) else m
+                for m in (m.replace(",", "") for m in re.findall(r"\d[\d,]*\.\d+", text)) for d in range(4)} | \
+            {m.replace(",", "") for m in re.findall(r"\d[\d,]*(?:\.\d+)?", text)}
+    found: set[str] = set()
+
+    def walk(v):
+        if isinstance(v, dict):
+            for x in v.values():
+                walk(x)
+        elif isinstance(v, list):
+            for x in v:
+                walk(x)
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            found.update(f"{v:.{d}f}" for d in range(4))
+
+    data = json.loads(text)
+    walk(data)
+    if path.parent.name == "results" and {"capsule", "states", "const_vel_heading", "physics_oracle"} <= set(data):
+        from capsprep.train.eval.report import yardstick  # the ratios and the gain eval prints from the record
+
+        for key, v in yardstick(data, "capsule", "states").items():
+            walk(100 * v if key == "map_gain_fde6" else v)
+    return found
+
+
+# The table rows that a test above computes from their records, cell by cell (means, spreads, ratios and gains
+# included), so the scan below need not find each of their numbers in a file.
+CHECKED_ROWS = {"README.md": r"\| (real drone recordings|embedded \(val|paper, real nuScenes)",
+                "docs/real-data.md": r"\| (\*\*Capsule_1 \(quick: the default\)\*\*|States only, same profile|"
+                                     r"Const\. vel\. & heading|Physics oracle|real, |embedded, |\d+ % \(|"
+                                     r"capsule ADE@6s ≤|the map beats states)"}
+
+
+def test_every_measured_number_of_a_current_page_comes_from_a_file_it_names():
+    """A page's section (up to its next heading) names its sources in a `<!-- numbers from: FILE … -->` line;
+    each measured number in it must be one its sources hold, or its line must give the day it was measured.
+    A bench's record block is its record's rendering (the test below). Dated history pages keep what was
+    measured on the day, and are not checked."""
+    from bench import record
+
+    bad = []
+    for page in PAGES:
+        if page.name in HISTORY:
+            continue
+        # A fenced block is a command and what it printed; an inline code span is an option's value.
+        text = re.sub(r"\n```.*?\n```", "", record.BLOCK.sub("", page.read_text()), flags=re.S)
+        text = re.sub(r"`[^`\n]*`", "", text)
+        for section in re.split(r"\n(?=#+ )", text):
+            known: set[str] = set()
+            for names in SOURCES.findall(section):
+                for name in names.split():
+                    known |= _numbers_of(ROOT / name)
+            checked = CHECKED_ROWS.get(str(page.relative_to(ROOT)))
+            for line in section.splitlines():
+                if DATED.search(line) or (checked and re.match(checked, line)):
+                    continue
+                for n in MEASURED.findall(line):
+                    if n.replace(",", "") not in known:
+                        bad.append(f"{page.relative_to(ROOT)}: {n} in {line.strip()[:90]!r}")
+    assert not bad, f"{len(bad)} numbers with no source:\n" + "\n".join(bad)
+
+
+def test_every_block_of_benchmarks_md_is_its_records_rendering():
+    from bench import record
+
+    blocks = list(record.BLOCK.finditer(record.DOC.read_text()))
+    assert {m["name"] for m in blocks} == {p.stem for p in record.RECORDS.glob("*.json")}
+    for m in blocks:
+        assert m[0] == record.render(m["name"]), f"{m['name']}: `python -m bench.record` rewrites it"
