@@ -111,7 +111,7 @@ def run(dataroot: Path, out: Path, split: str = "train", latencies=(0.0, 0.02, 0
     for where, latency, depth, rate in rows:
         what = "folder" if where == "folder" else f"bucket, +{latency * 1000:.0f} ms a request, {depth} shards ahead"
         emit(f"bucket epoch  {split}, the trainer's stream, {what:<38} {rate:7,.0f} samples/s | "
-                    f"against the folder {rate / disk:.2f}x")
+             f"against the folder {rate / disk:.2f}x")
     return rows
 
 

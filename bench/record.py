@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
 import platform
 import re
 import subprocess
 from pathlib import Path
+
+from capsprep.pipeline.store import atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDS = ROOT / "results" / "bench"
@@ -57,9 +58,7 @@ def save(name: str, command: str, data, at: str) -> Path:
     rec = {"command": command, "commit": at, "date": _dt.date.today().isoformat(), "machine": machine(),
            "data": data}
     path = RECORDS / f"{name}.json"
-    tmp = path.with_suffix(f".json.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(rec, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic.write_text(path, json.dumps(rec, indent=1) + "\n")  # whole or not at all, no link followed
     return path
 
 
@@ -108,7 +107,7 @@ def rewrite(doc: Path = DOC) -> list[str]:
 
     new = BLOCK.sub(sub, text)
     if new != text:
-        doc.write_text(new)
+        atomic.write_text(doc, new)
     return done
 
 
