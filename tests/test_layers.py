@@ -119,3 +119,35 @@ def test_every_known_layer_has_a_colour_and_loads_from_a_devkit_map(synth_root):
     assert set(index.layers) == set(layers.KNOWN) - {layers.AGENT}
     for name in ("drivable_area", "lane", "ped_crossing", "stop_line", "lane_centerline"):  # what the map holds
         assert index.layers[name].rings, name
+
+
+def test_a_run_reads_the_layers_it_names_from_a_store_that_holds_more_and_any_store_that_holds_them(
+        two_renders, tiny_root, tmp_path):
+    """`fit --layers`: the model's channels are those layers, by name and in that order, whatever else the store
+    holds; the checkpoint then scores on another store that holds them (here the paper's five), and a layer the
+    store lacks is one line before any run file is written."""
+    from capsprep.train.data.stream import ShardStream, load_split, with_layers
+
+    paper, seven = two_renders
+    four = ("agent", "lane", "road_segment", "walkway")  # a subset of both stores, in an order of neither
+    data = with_layers(load_split(seven, "val"), four)
+    _, got, _, _ = next(iter(ShardStream(data, shuffle=False, buffer=0)))
+    g, _ = readers.open_store(seven, "val")
+    np.testing.assert_array_equal(got.numpy(), g["layers"][int(data.rows[0])][:, [SEVEN.index(n) for n in four]])
+    run = tmp_path / "run"
+    r = capstrain("fit", "--model", "capsule", "--out", seven, "--run-dir", run, "--epochs", "1", "--batch-size", "8",
+                  "--max-train-samples", "16", "--max-val-samples", "8", "--train-split", "train_val",
+                  "--val-split", "val", "--layers", ",".join(four))
+    assert r.returncode == 0, r.stderr
+    assert tuple(json.loads((run / "config.json").read_text())["model"]["layer_names"]) == four
+    other = shutil.copytree(paper, tmp_path / "paper")
+    assert capsprep("baselines", "--split", "train", "--dataroot", tiny_root, "--out", other).returncode == 0
+    from capsprep.train.eval.report import evaluate
+
+    results = evaluate(other, run, "train", allow_changed_stores=True)["results"]  # the paper's holds all four
+    assert np.isfinite(results["capsule"]["ade"]).all()
+    r = capstrain("fit", "--model", "capsule", "--out", seven, "--run-dir", tmp_path / "no", "--epochs", "1",
+                  "--train-split", "train_val", "--val-split", "val", "--layers", "drivable_area,agent")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "not drivable_area" in r.stderr
+    assert not [p.name for p in (tmp_path / "no").glob("*") if not p.name.startswith(".")], "a run file was written"

@@ -217,16 +217,22 @@ def test_a_checkpoint_whose_weights_are_another_models_is_refused(runs, tmp_path
         load_model(tmp_path / "best.pt")
 
 
-def test_a_map_model_validated_on_a_store_of_other_layers_is_refused_naming_both(stores, tmp_path):
-    """The model's channels are the training store's layers, by name and order: a validation store whose
-    layers differ (here the same five in another order) would feed one channel for another."""
+def test_a_validation_store_is_read_as_the_models_layers_by_name_and_one_without_them_is_refused(stores, tmp_path):
+    """The model's channels are the training store's layers, by name and order: a validation store that holds
+    them in another order is read in the model's order, and one that lacks one is refused, naming both."""
+    from capsprep.train.data.stream import with_layers
+
     out = tmp_path / "out"
     shutil.copytree(stores / "render", out / "render")
     grp = zarr.open_group(out / "render" / "train_val.zarr", mode="r+")
-    grp.attrs["layer_names"] = list(reversed(grp.attrs["layer_names"]))
-    with pytest.raises(CapsprepError, match="built for the layers road_segment,drivable_area,lane,walkway,agent; "
-                                            ".* holds agent,walkway,lane,drivable_area,road_segment"):
-        fit(out, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
+    names = list(grp.attrs["layer_names"])
+    grp.attrs["layer_names"] = list(reversed(names))
+    assert with_layers(load_split(out, "train_val"), names).layer_index == (4, 3, 2, 1, 0)
+    fit(out, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
+    grp.attrs["layer_names"] = [n if n != "walkway" else "stop_line" for n in names]
+    with pytest.raises(CapsprepError, match="holds the layers road_segment,drivable_area,lane,stop_line,agent, not "
+                                            "walkway: render it with --layers road_segment,drivable_area,lane,walkway"):
+        fit(out, tmp_path / "r2", dataclasses.replace(TINY, epochs=1), progress=False)
     # states only reads no layers: it trains on the same stores
     fit(out, tmp_path / "s", dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states")), progress=False)
 

@@ -133,6 +133,11 @@ class TrainConfig:
         max=1_000_000))
     batch_size: int = field(default=64, metadata=doc("Batch size (default: the profile's).",
         min=1, max=MAX_BATCH))  # not in the paper
+    # the map encoder's input channels, chosen by name from the training store's layers (which a store may hold
+    # more of): the same model whatever else was rendered
+    layers: tuple[str, ...] = field(default=(), metadata=doc(
+        "The store's layers the map encoder reads, by name and in this order, e.g. "
+        "road_segment,drivable_area,lane,walkway,agent (default: every layer of the training store)."))
     alpha: float = 1.0
     beta: float = 1.0
     seed: int = field(default=0, metadata=doc("Seed of the weights, the shuffles and the subsets.",
@@ -267,6 +272,7 @@ def config_from_dict(d: dict) -> TrainConfig:
     d["milestones"] = tuple(d["milestones"])
     d["train_maps"] = tuple(d.get("train_maps", ()))
     d["also_train"] = tuple(d.get("also_train", ()))
+    d["layers"] = tuple(d.get("layers", ()))
     return TrainConfig(**d)
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import HOLDOUT, TRAINVAL, splits_of
 from capsprep.pipeline.store import advice, layout, location, readers
-from capsprep.train.data.stream import SplitData, load_split
+from capsprep.train.data.stream import SplitData, load_split, with_layers
 
 
 def dataset_splits(out):
@@ -83,9 +83,10 @@ def resolve(out, cfg, source: str = "render"):
         raise CapsprepError(f"--val-split {val_split} is the training split: pass another split or 'holdout'")
     cfg = dataclasses.replace(cfg, train_split=train_split, val_split=val_split)
     train = load_split(out, train_split, cfg.include_flagged, source)
-    if source == "render":  # a map encoder's input channels are the training store's layers, by name
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
-                                                                 layer_names=tuple(train.attrs["layer_names"])))
+    if source == "render":  # a map encoder's input channels: --layers of the training store's, by name, or all
+        names = tuple(cfg.layers) or tuple(train.attrs["layer_names"])
+        train = with_layers(train, names)
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, layer_names=names))
     future = store_dims(train).get("F")
     if future is not None:  # the model predicts the future the store holds (tracks --future-s), not 6 s
         if int(future / cfg.model.hz) < 1:
@@ -103,7 +104,7 @@ def resolve(out, cfg, source: str = "render"):
         record["holdout_scenes"] = held
         record["train_scenes"] = sorted(set(scenes[train.rows].tolist()))
     else:
-        val = load_split(out, val_split, cfg.include_flagged, source)
+        val = load_split(out, val_split, cfg.include_flagged, source)  # read as the model's layers: fit's check
         check_same_stats(train, val, "the validation split")
         check_same_dims(train, val, "the validation split")
     if cfg.train_maps:

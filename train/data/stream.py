@@ -9,6 +9,7 @@ count in one process; over ranks, every rank the same number (`deal`: Distribute
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +38,23 @@ class SplitData:
     attrs: dict
     source: str = "render"  # "render": our layers and states; "raster": the devkit's images and state vector
     out: object = None  # the OUT it was read from: what a message's suggested command names
+    # the store's layers a model reads, by position in its layer axis (`with_layers`); None: all, in its order
+    layer_index: tuple[int, ...] | None = None
+
+
+def with_layers(data: SplitData, names) -> SplitData:
+    """`data` read as the layers `names`, by name and in that order (a subset of the store's, or all of them in
+    another order); refused in one line when the store lacks one. The model's input channels are then the same
+    whatever else the store holds."""
+    names = tuple(names)
+    have = tuple(data.attrs.get("layer_names", ()))
+    if data.source != "render" or not names or names == have:
+        return dataclasses.replace(data, layer_index=None)
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise CapsprepError(f"{data.path} holds the layers {','.join(have) or 'none'}, not {','.join(missing)}: render "
+                            f"it with --layers {','.join(names)} (or more), or train on the layers it has")
+    return dataclasses.replace(data, layer_index=tuple(have.index(n) for n in names))
 
 
 def load_split(out, split: str, include_flagged: bool = False, source: str = "render") -> SplitData:
@@ -211,6 +229,7 @@ class ShardStream(IterableDataset):
             raise CapsprepError("augmentation turns north-up chunks and global-axes states; the devkit's raster "
                                 "is heading-up: train MTP / CoverNet with --no-augment")
         self.images = images
+        self.layer_index = list(data.layer_index) if data.layer_index is not None else None
         self.centre = tuple(data.attrs["centre_px"]) if self.source == "render" else None
         self.shards = np.unique(self.rows // self.s)
         self.rank, self.world = ranks
@@ -254,6 +273,8 @@ class ShardStream(IterableDataset):
         buf: list = []
         for run, (lo, _), (L, S, Y) in zip(parts, spans, _read_ahead(grp, self.source, spans, self.images,
                                                                       self.prefetch)):
+            if self.layer_index is not None and self.images:
+                L = L[:, :, self.layer_index]  # the model's layers, in its order
             for k in run - lo:
                 lk, sk, yk = L[k], S[k], Y[k]
                 if self.augment:  # the same draws with or without images: a states-only run is the same run

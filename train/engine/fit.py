@@ -213,7 +213,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     run_dir.mkdir(parents=True, exist_ok=True)
     _seed(cfg.seed)
     extras = _also_train(cfg, train_data, val_data)
-    model, train_stream = _model_and_stream(cfg, train_data, val_data, world, extras)
+    model, train_stream, val_data = _model_and_stream(cfg, train_data, val_data, world, extras)
     opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
@@ -272,12 +272,14 @@ def _also_train(cfg: TrainConfig, train_data: SplitData, val_data: SplitData) ->
 
 
 def _model_and_stream(cfg: TrainConfig, train_data: SplitData, val_data: SplitData, world: World,
-                      extras: list = ()) -> tuple[torch.nn.Module, ShardStream]:
-    """The model, checked against every store and prepared from the training data, and the training stream
-    (whose statistics the model de-standardises with): one store's, or with --also-train a mixture."""
+                      extras: list = ()) -> tuple[torch.nn.Module, ShardStream, SplitData]:
+    """The model, checked against every store and prepared from the training data, the training stream
+    (whose statistics the model de-standardises with: one store's, or with --also-train a mixture), and the
+    validation split read as the model's layers."""
     model = get_model(cfg.model)
-    for data in (train_data, val_data, *(d for *_, d in extras)):
-        check_layers(model, data, cfg.model)
+    # every store read as the model's layers (refused in one line when one lacks them)
+    train_data, val_data = (check_layers(model, d, cfg.model) for d in (train_data, val_data))
+    extras = [(*e[:-1], check_layers(model, e[-1], cfg.model)) for e in extras]
     model.prepare()
 
     def stream_of(data: SplitData, rows: np.ndarray) -> ShardStream:
@@ -295,7 +297,7 @@ def _model_and_stream(cfg: TrainConfig, train_data: SplitData, val_data: SplitDa
     if train_data.source == "render":  # what the states arrive standardised with (and the agent frame's own)
         model.set_standardisation(stream.mean, stream.std, centre=stream.centre,
                                   raw_states=np.concatenate([raw_states_of(d, r) for d, r in raw]))
-    return model.to(world.device), stream
+    return model.to(world.device), stream, val_data
 
 
 def _start(run: Run, resume: bool, progress: bool) -> tuple[int, float, dict | None]:

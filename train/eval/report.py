@@ -50,8 +50,8 @@ def run_predictions(out, run_dir, split: str | None = None, checkpoint: str = "b
     opened = {}
 
     def layers_first(model, cfg) -> None:  # a store of other layers cannot be used at all, allowed or not
-        opened["data"] = load_split(out, split, cfg.include_flagged, store_of(cfg.model))
-        check_layers(model, opened["data"], cfg.model)
+        opened["data"] = check_layers(model, load_split(out, split, cfg.include_flagged, store_of(cfg.model)),
+                                      cfg.model)
 
     model, cfg = load_model(run_dir / checkpoint, out, allow_changed_stores, check=layers_first)
     model.to(dev)
@@ -101,8 +101,9 @@ def evaluate(out, run_dir, split: str | None = None, checkpoint: str = "best.pt"
             raise CapsprepError(f"{other} was trained with include_flagged={c.include_flagged}, {run_dir} with "
                                 f"{cfg.include_flagged}: they would be scored on different samples")
         key = model_key(c) if model_key(c) not in preds else Path(other).name
-        # the same samples, standardised as that run trained
-        stream = ShardStream(standardised_as(data, run_record(other)), buffer=0, shuffle=False)
+        # the same samples, standardised as that run trained, read as its layers
+        stream = ShardStream(standardised_as(check_layers(m, data, c.model), run_record(other)), buffer=0,
+                             shuffle=False)
         preds[key] = predict(m.to(dev), stream, batch_size, devices.default_workers(dev), dev)[1]
     networks = set(preds)
     preds.update({m: p[rows] for m, p in base.items()})

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from torch import nn
 
-from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.config import MODEL_NAMES, ModelConfig
 from capsprep.train.models.devkit_models import CoverNetPredictor, MTPPredictor
 from capsprep.train.models.predictors import CapsulePredictor, ResNetPredictor, StatesPredictor
@@ -53,11 +52,10 @@ def parameter_counts(model: nn.Module) -> dict[str, int]:
     return {"backbone": backbone, "encoder": n(enc) if enc is not None else backbone, "total": n(model)}
 
 
-def check_layers(model, data, cfg: ModelConfig) -> None:
-    """A map model needs the store's layers to be the ones it was built for (its input channels), by name and
-    in order: a store with other layers, or the same in another order, would feed one channel for another."""
-    have = tuple(data.attrs.get("layer_names", ()))
-    if model.reads_layers and have != tuple(cfg.layer_names):
-        raise CapsprepError(f"--model {cfg.name} was built for the layers {','.join(cfg.layer_names)}; {data.path} "
-                            f"holds {','.join(have) or 'none'}: render it with --layers {','.join(cfg.layer_names)} "
-                            f"or train on it")
+def check_layers(model, data, cfg: ModelConfig):
+    """`data` read as the layers the model was built for (its input channels), by name and in order: a store
+    that holds them (among others, or in another order) feeds each channel its own layer; one without them is
+    refused in one line. Returns the SplitData to read."""
+    from capsprep.train.data.stream import with_layers
+
+    return with_layers(data, cfg.layer_names) if model.reads_layers else data
