@@ -107,6 +107,21 @@ def test_a_symlink_at_an_old_temporary_name_is_never_written_through(tmp_path):
     assert victim.read_text() == "precious" and (tmp_path / "a.json").read_text() == "new"
 
 
+def test_a_file_written_new_refuses_a_link_or_a_file_already_at_its_name(tmp_path):
+    from capsprep.pipeline.store.atomic import write_new
+
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    (tmp_path / "zarr.json").symlink_to(victim)
+    with pytest.raises(OSError):
+        write_new(tmp_path / "zarr.json", b"planted")
+    with pytest.raises(FileExistsError):
+        write_new(victim, b"over")
+    assert victim.read_text() == "precious"
+    write_new(tmp_path / "fresh.json", b"{}")
+    assert (tmp_path / "fresh.json").read_bytes() == b"{}"
+
+
 def test_a_kill_between_the_two_renames_of_swap_in_is_repaired_by_the_rerun(tiny_root, tiny_out, tmp_path):
     from capsprep.pipeline.store import layout
     from capsprep.pipeline.store.readers import open_store

@@ -46,6 +46,14 @@ def new_file(folder: Path, prefix: str) -> tuple[int, Path]:
     return fd, Path(name)
 
 
+def write_new(path: Path, data: bytes) -> None:
+    """Write `data` to a file that this call creates at `path` (O_EXCL | O_NOFOLLOW: never through a link, never
+    over another file), with the mode open() would give it: for a fixed name inside a private folder."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o666)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
 def private_dir(folder: Path, prefix: str) -> Path:
     """A new, empty folder in `folder`, created by this call, ours alone (0700) until `rename_into_place`."""
     return Path(tempfile.mkdtemp(dir=folder, prefix=prefix))

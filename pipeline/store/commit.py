@@ -353,7 +353,7 @@ def commit_shard(partial: Partial, shard: int, lo: int, arrays: dict, order) -> 
         keys = {}
         for name in order:
             (tmp / name).mkdir(parents=True)
-            (tmp / name / "zarr.json").write_bytes(partial.array_meta(name))
+            atomic.write_new(tmp / name / "zarr.json", partial.array_meta(name))
             # Every chunk is written, none compared with the fill value first: that comparison (zarr
             # makes it per inner chunk unless told not to, and open_array's config= does not tell it)
             # cost more than compressing (measured: 270 vs 43 us per render sample).
