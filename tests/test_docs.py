@@ -39,11 +39,13 @@ RESULT_ROWS = {"real drone recordings": "real-default-s0.json", "embedded": "emb
 def _expected_cells(record: dict) -> list[str]:
     """What eval's record says the row's cells are: ADE / FDE at 6 s of the capsule, states-only, constant
     velocity and oracle rows, the capsule's ADE over constant velocity's and the oracle's, and the map's gain."""
+    from capsprep.train.eval.report import yardstick  # the ratios and the gain as eval prints them
+
     six = {k: (v["ade"][-1], v["fde"][-1]) for k, v in record.items()}
     cells = [f"{six[k][0]:.2f} / {six[k][1]:.2f}" for k in ("capsule", "states", "const_vel_heading", "physics_oracle")]
-    cap, cv, oracle, states = six["capsule"], six["const_vel_heading"], six["physics_oracle"], six["states"]
-    gain = 100 * (states[1] - cap[1]) / states[1]
-    return [*cells, f"{cap[0] / cv[0]:.2f}", f"{cap[0] / oracle[0]:.2f}", f"{gain:+.1f} %".replace("-", "−")]
+    y = yardstick(record, "capsule", "states")
+    return [*cells, f"{y['ade6_cv']:.2f}", f"{y['ade6_oracle']:.2f}",
+            f"{100 * y['map_gain_fde6']:+.1f} %".replace("-", "−")]
 
 
 def test_the_readmes_results_table_is_what_eval_recorded():
