@@ -4,7 +4,8 @@ For every split and stage of `make preprocess` (tracks, states, render): the ent
 adds to OUT, the peak memory of its process tree and its time. The entries come from the split file;
 the rest from a calibration: the three stages run for real, in a temporary folder, on two samples of
 one split (n1 and n2 entries, n1 < n2, each a few render shards per worker), in a fresh process per
-stage as `make preprocess` runs them. Two sizes separate what a run pays once (imports, the devkit's
+stage as `make preprocess` runs them (states, whose run is mostly a process's start-up, also as the
+command itself). Two sizes separate what a run pays once (imports, the devkit's
 tables, building a map's raster) from what it pays per sample; the real run is then
 
     seconds = imports + once + per_sample * samples        bytes = fixed + per_sample * samples
@@ -258,6 +259,27 @@ def _startup_s() -> float:
     return time.perf_counter() - t
 
 
+def _states_process_s(dataroot: Path, version: str, split: str, out: Path) -> float:
+    """`capsprep states` on the tracks in `out`, run as make preprocess runs it: in a process of its own,
+    start-up, imports and exit included (they are nearly all of its time at this size). Twice, the faster
+    kept: a busy moment of the machine only ever adds time."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-c", "import sys; from capsprep.pipeline.cli import main; sys.exit(main())",
+           "states", "--dataroot", str(dataroot), "--version", version, "--out", str(out), "--split", split,
+           "--stats-split", split, "--overwrite"]
+    times = []
+    for _ in range(2):
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        times.append(time.perf_counter() - t)
+        if proc.returncode:
+            lines = proc.stderr.decode(errors="replace").strip().splitlines()
+            raise CapsprepError(f"states calibration failed: {lines[-1] if lines else f'exit {proc.returncode}'}")
+    return min(times)
+
+
 def calibrate(dataroot: Path, version: str, split: str, sample: list[str], workers: int, shard_samples: int,
               map_name: str) -> dict:
     """Runs tracks, states and render on two samples of `split` (prefixes of `sample`, all on the map
@@ -313,8 +335,12 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 "bytes": dataclasses.asdict(Line.through(xa, size_a, xb, size_b)),
                 "rss": dataclasses.asdict(Line.through(xa, r["rss_a"], xb, r["rss_b"])),
                 "once_s": max(0.0, r["t_cold"] - r["t_a"])}
-        # states' first run in a process pays what it imports lazily, nothing cached: every process's cost
-        stages["states"]["import_s"] += stages["states"]["once_s"]
+        # states: the cost per entry from its runs timed inside one process; what a process pays beyond them
+        # (start-up, imports, the first run's lazy ones, exit) from the command run whole on sample A
+        per = stages["states"]["seconds"]["per"]
+        whole = _states_process_s(dataroot, version, split, a)
+        stages["states"]["seconds"] = {"fixed": 0.0, "per": per}
+        stages["states"]["import_s"] = max(0.0, whole - per * na)
         stages["tracks"]["index_s"] = stages["tracks"]["once_s"]
         stages["tracks"]["index_bytes"] = _bytes_under(a / "cache")
         stages["render"]["map_build_s"] = stages["render"]["once_s"]
