@@ -105,25 +105,29 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _ddp_loop(rank: int, world: int, port: int, out: str, split: str, result: str) -> None:
-    """A plain-torch DDP loop as a user writes it: StoreDataset, a DataLoader with 2 workers, one all-reduce a step."""
+def _ddp_loop(rank: int, world: int, port: int, out: str, splits: list[str], result: str) -> None:
+    """A plain-torch DDP loop as a user writes it: StoreDataset, a DataLoader with 2 workers, one all-reduce a
+    step; two epochs of each split in turn, in one process group (one start-up for both)."""
     import torch.distributed as dist
 
     os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(1)
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=__import__("datetime").timedelta(seconds=60))
-    ds = StoreDataset(Path(out), split, fields=("target",), batch_size=16)  # ranks from the process group
-    dl = DataLoader(ds, batch_size=16, num_workers=2, collate_fn=StoreDataset.collate)
-    steps = []
-    for epoch in range(2):
-        ds.set_epoch(epoch)
-        n = 0
-        for b in dl:
-            t = b.target.sum().reshape(1)
-            dist.all_reduce(t)  # a rank with no batch left would leave the others waiting here
-            n += 1
-        steps.append(n)
-    torch.save({"steps": steps, "len": len(dl)}, f"{result}.{rank}")
+    record = {}
+    for split in splits:
+        ds = StoreDataset(Path(out), split, fields=("target",), batch_size=16)  # ranks from the process group
+        dl = DataLoader(ds, batch_size=16, num_workers=2, collate_fn=StoreDataset.collate)
+        steps = []
+        for epoch in range(2):
+            ds.set_epoch(epoch)
+            n = 0
+            for b in dl:
+                t = b.target.sum().reshape(1)
+                dist.all_reduce(t)  # a rank with no batch left would leave the others waiting here
+                n += 1
+            steps.append(n)
+        record[split] = {"steps": steps, "len": len(dl)}
+    torch.save(record, f"{result}.{rank}")
     dist.barrier()
     dist.destroy_process_group()
 
@@ -149,14 +153,15 @@ def test_a_real_ddp_loop_over_one_shard_and_over_uneven_shards_finishes_with_equ
     import subprocess
     import sys
 
-    for split in ("train_val", "val"):
-        result = tmp_path / f"{split}.pt"
-        code = (f"import torch.multiprocessing as mp, tests.test_equal_work as t\n"
-                f"mp.spawn(t._ddp_loop, args=({world}, {_free_port()}, {str(uneven)!r}, {split!r}, {str(result)!r}), "
-                f"nprocs={world}, join=True)\n")
-        r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
-                           text=True, timeout=240)  # a hang would be a timeout, not a pass
-        assert r.returncode == 0, r.stderr[-2000:]
-        recs = [torch.load(f"{result}.{k}", weights_only=True) for k in range(world)]
-        assert len({tuple(rec["steps"]) for rec in recs}) == 1  # equal steps on every rank, every epoch
-        assert recs[0]["steps"] == [recs[0]["len"]] * 2 and recs[0]["len"] > 0
+    splits = ["train_val", "val"]
+    result = tmp_path / "steps.pt"
+    code = (f"import torch.multiprocessing as mp, tests.test_equal_work as t\n"
+            f"mp.spawn(t._ddp_loop, args=({world}, {_free_port()}, {str(uneven)!r}, {splits!r}, {str(result)!r}), "
+            f"nprocs={world}, join=True)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
+                       text=True, timeout=240)  # a hang would be a timeout, not a pass
+    assert r.returncode == 0, r.stderr[-2000:]
+    recs = [torch.load(f"{result}.{k}", weights_only=True) for k in range(world)]
+    for split in splits:
+        assert len({tuple(rec[split]["steps"]) for rec in recs}) == 1  # equal steps on every rank, every epoch
+        assert recs[0][split]["steps"] == [recs[0][split]["len"]] * 2 and recs[0][split]["len"] > 0, split

@@ -423,12 +423,13 @@ def exits_of(code: str, times: int) -> list[tuple[int, str]]:
 def test_the_readmes_pandas_read_and_our_reader_never_abort_at_exit_under_load(rendered):
     # A read through a Python file handle (pandas' default for a local path) can abort the process at exit:
     # an Arrow pool thread frees the last buffer of Python bytes during interpreter shutdown (apache/arrow#34314;
-    # docs/pipeline.md#parquet-from-pandas). Measured with both cores busy, 30 plain reads aborted 9 times. The
-    # README reads through Arrow's file system, and so does our reader; neither may abort.
+    # docs/pipeline.md#parquet-from-pandas). Measured with both cores busy, 30 plain reads aborted 9 times, so 25
+    # reads with that fault all pass by chance once in 7,000 (0.7 ** 25). The README reads through Arrow's file
+    # system, and so does our reader; neither may abort.
     index = rendered / "render" / "mini_val.index.parquet"
     readme = readme_snippet(rendered) + "\nassert len(idx) > 0 and g['layers'].shape[0] == len(idx)\n"
     ours = (f"from capsprep.pipeline.store import parquet\n"
             f"assert parquet.read_table({str(index)!r}, 'render_index', 'x')[0].num_rows > 0\n")
     with both_cores_busy():
-        results = exits_of(readme, 50) + exits_of(ours, 10)
-    assert [rc for rc, _ in results] == [0] * 60, [err for rc, err in results if rc][:1]
+        results = exits_of(readme, 25) + exits_of(ours, 5)
+    assert [rc for rc, _ in results] == [0] * 30, [err for rc, err in results if rc][:1]

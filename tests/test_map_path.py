@@ -109,10 +109,10 @@ def test_fit_refuses_a_dead_map_path_after_the_first_epoch(stores, tmp_path):
 
 @pytest.mark.slow
 def test_after_overfitting_zeroing_the_map_moves_the_prediction(overfit_16):
-    run = overfit_16("capsule", 300)  # 300 Adam steps on 16 samples (shared with test_train's overfit check)
+    run = overfit_16("capsule", 100)  # 100 Adam steps on 16 samples (shared with test_train's overfit check)
     layers, states, _ = run.batch
     before, after = map_effect(run.untrained, layers, states), map_effect(run.model, layers, states)
-    # 0.1 m is a third of a pixel at 3 px/m and ~20x the untrained network's effect (a few mm):
+    # 0.1 m is a third of a pixel at 3 px/m and ~20x the untrained network's effect (a few mm; 4.5 m measured):
     # a network that fits these 16 futures partly through its map code moves them by more than that
     # when the map goes; one whose map path carries nothing moves them by exactly 0.
     assert after > 0.1, (before, after)

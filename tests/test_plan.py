@@ -108,6 +108,7 @@ def planned(synth_root, tmp_path_factory):
     return out, json.loads(res.output)
 
 
+@pytest.mark.slow  # 18 s: the calibration (the arithmetic's fast siblings: the tests above; the CLI's: below)
 def test_plan_json_is_one_object_per_split_and_stage_and_builds_nothing(planned, synth_root):
     out, costs = planned
     assert [(c["split"], c["stage"]) for c in costs] == [(s, st) for st in planner.STAGES

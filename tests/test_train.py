@@ -248,7 +248,8 @@ def test_a_fraction_of_the_training_split_is_a_seeded_subset(stores):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, steps", [("capsule", 300), ("resnet50", 150), ("states", 300)])
+# steps enough to reach a tenth with room (measured: capsule 0.003 of the first loss at 100, resnet50 0.04 at 100)
+@pytest.mark.parametrize("name, steps", [("capsule", 100), ("resnet50", 100), ("states", 300)])
 def test_every_model_overfits_a_batch_of_16_real_samples(overfit_16, name, steps):
     run = overfit_16(name, steps)  # the capsule run is shared with test_map_path's map-effect check
     # the loss of the last step taken, as measured before it: <= a tenth of the first
