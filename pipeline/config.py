@@ -141,10 +141,10 @@ class RenderConfig:
     """Stage 3. Paper: λ = 10 m offset, 3 px/m → 60×60 px over 20 m × 20 m, resized to 64×64."""
 
     # What the store holds, in its order (pipeline/layers.py: any map layer the devkit knows, and the agent);
-    # the paper's five by default.
-    layers: tuple[str, ...] = field(default=maplayers.PAPER, metadata=doc(
+    # the paper's five and the dividers by default (layers.DEFAULT: why).
+    layers: tuple[str, ...] = field(default=maplayers.DEFAULT, metadata=doc(
         f"The layers the store holds, in this order: any of {', '.join(maplayers.KNOWN)} (line layers drawn "
-        f"--line-width-m wide; the paper's five by default)."))
+        f"--line-width-m wide; default: {','.join(maplayers.DEFAULT)}, the paper's five and the dividers)."))
     line_width_m: float = field(default=maplayers.LINE_WIDTH_M, metadata=doc(
         "Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.", min=0, min_open=True,
         max=MAX_EXTENT_M))

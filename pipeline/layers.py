@@ -20,6 +20,11 @@ CENTERLINE = "lane_centerline"  # not a table of the map file: the lanes' arclin
 AGENT = "agent"
 KNOWN = POLYGON + LINE + (AGENT,)
 PAPER = ("road_segment", "drivable_area", "lane", "walkway", AGENT)  # Dulian & Murray's five, in their order
+# What render stores by default: the paper's map layers, the painted dividers, then the agent. With the quick
+# profile's z floor they beat the paper's five beyond the seed spread on real recordings (ADE/FDE@6s 2.26/5.78
+# against 2.30/5.91, two seeds) and lost nothing on the embedded data (docs/real-data.md). The paper profile
+# reads the paper's five of them (`capstrain fit --layers`).
+DEFAULT = ("road_segment", "drivable_area", "lane", "walkway", "lane_divider", "road_divider", AGENT)
 DRIVABLE = "drivable_area"  # what the broken-map check reads: drawn for it, and not stored, when not chosen
 CENTERLINE_STEP_M = 0.5  # the devkit's discretisation of an arcline path, finer than a 3 px/m pixel
 LINE_WIDTH_M = 0.5  # a line layer's width when drawn (a painted divider is 0.1-0.3 m: at 3 px/m that would vanish)

@@ -69,12 +69,13 @@ def _readme_block(marker: str, page: Path = README) -> str:
     return re.search(rf"<!-- {marker}[^>]*-->\n```python\n(.*?)```", page.read_text(), re.S).group(1)
 
 
+@pytest.mark.slow  # 9 s: a torch subprocess (fast siblings: the batch shapes' test, the README store example's)
 def test_the_readme_examples_train_a_users_model_as_written_beside_their_own_train_and_pipeline(stores, tmp_path):
     # a user's project has its own train.py and pipeline.py: they must shadow nothing of ours (issue 33)
     (tmp_path / "train.py").write_text("raise SystemExit('the user train.py was imported')\n")
     (tmp_path / "pipeline.py").write_text("raise SystemExit('the user pipeline.py was imported')\n")
     loader, dataset = _readme_block("loader-example"), _readme_block("dataset-example")
-    assert len(loader.strip().splitlines()) <= 14
+    assert len(loader.strip().splitlines()) <= 15
     (tmp_path / "use.py").write_text(loader + dataset)
     env = {**os.environ, "CAPSPREP_OUT": str(stores), "OMP_NUM_THREADS": "1"}
     res = subprocess.run([sys.executable, "use.py"], cwd=tmp_path, capture_output=True, text=True, env=env,

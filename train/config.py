@@ -137,7 +137,8 @@ class TrainConfig:
     # more of): the same model whatever else was rendered
     layers: tuple[str, ...] = field(default=(), metadata=doc(
         "The store's layers the map encoder reads, by name and in this order, e.g. "
-        "road_segment,drivable_area,lane,walkway,agent (default: every layer of the training store)."))
+        "road_segment,drivable_area,lane,walkway,agent (default: the profile's: the paper's five for paper and cpu, "
+        "every layer of the training store for quick)."))
     alpha: float = 1.0
     beta: float = 1.0
     seed: int = field(default=0, metadata=doc("Seed of the weights, the shuffles and the subsets.",
@@ -238,7 +239,7 @@ class TablesConfig:
 
 
 PROFILES = {
-    "paper": TrainConfig(),
+    "paper": TrainConfig(layers=PAPER_LAYERS),  # the paper's five of the store's layers
     # CPU demo (the embedded dataset: 48 min on one shared core, less alone): Capsule_1 (the map of the current step)
     # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs, and 14
     # epochs beat 10. The [ours] options were chosen on real recordings (docs/real-data.md: drone
@@ -250,16 +251,19 @@ PROFILES = {
     # - z standardised over the batch: the paper's z loses the map's spread (docs/decisions.md);
     # - map dropout 0.5 (half the training samples see no map code): with 10 % / 25 % of the training
     #   samples 3.18 -> 3.00 / 2.88 -> 2.72 (the map model memorised its few streets), at the full
-    #   budget 2.32 / 5.87 -> 2.31 / 5.90 (14 epochs): the same within a seed's noise.
+    #   budget 2.32 / 5.87 -> 2.31 / 5.90 (14 epochs): the same within a seed's noise;
+    # - every layer of the store (by default the paper's five and the dividers) with the map code's std floored
+    #   at 0.01: 2.30 / 5.91 -> 2.26 / 5.78 at the full budget (two seeds, each ahead; either alone is within
+    #   its seed spread), and nothing lost on the embedded data (docs/real-data.md).
     "quick": TrainConfig(profile="quick", epochs=14, lr=1e-3, milestones=(8, 12), batch_size=32, augment=False,
                          model=ModelConfig(maps_of="last", z_norm="batch", prior="cv", frame="agent",
-                                           decoder_init="zero", map_dropout=0.5)),
+                                           decoder_init="zero", map_dropout=0.5, z_floor=0.01)),
     # `capstrain tables` on 2 cores: the quick profile's optimiser and its earlier [ours] options (D4
     # augmentation; each row sets its frame and decoder init), under which the tables were measured, the same
     # few epochs for every row, so that ResNet-50_rho (~10 samples/s, 18 min) fits with the other rows:
     # 36 rows in ~2.7 h (Table II's ResNet-50 rows ~9 min each). The rows set the model; a GPU takes `--profile paper`.
     "cpu": TrainConfig(profile="cpu", epochs=4, lr=1e-3, milestones=(3,), batch_size=32, augment=True,
-                       model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
+                       layers=PAPER_LAYERS, model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
 }
 
 
