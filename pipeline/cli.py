@@ -534,7 +534,7 @@ def baselines(dataroot: Path, version: str, out: Path, split: str, overwrite: bo
 @click.option("--png", type=location.folder_type(), default=None, help="Output PNG (default OUT/show/...).")
 def show(dataroot: Path, version: str, out: Path, split: str, row: int | None, token: str | None,
          png: Path | None) -> None:
-    """Picture of one sample: 5 layers x T steps, with past and future path over the last chunk."""
+    """Picture of one sample: its layers x T steps, with past and future path over the last chunk."""
     from capsprep.pipeline.tools.show import show_sample
 
     path = show_sample(out, split, row=row, token=token, png=png)

@@ -15,6 +15,7 @@ import torch
 
 from capsprep import StoreDataset, batches
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.layers import DEFAULT
 from capsprep.train.data.stream import ShardStream, load_split
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -23,7 +24,7 @@ TRAINING = README.parent / "docs" / "training.md"  # the Lightning example, besi
 
 def test_a_batch_has_the_named_fields_with_their_documented_shapes(stores):
     b = next(iter(batches(stores, "train", batch_size=8)))
-    assert b.layers.shape == (8, 5, 5, 64, 64) and b.layers.dtype == torch.uint8
+    assert b.layers.shape == (8, 5, len(DEFAULT), 64, 64) and b.layers.dtype == torch.uint8  # the default layers
     assert b.states.shape == (8, 5, 5) and b.states.dtype == torch.float32
     assert b.target.shape == (8, 12, 2) and b.rows.shape == (8,)
     assert b.raster is None

@@ -11,7 +11,7 @@ import pytest
 import torch
 import zarr
 
-from capsprep.pipeline.layers import AGENT
+from capsprep.pipeline.layers import AGENT, DEFAULT
 from capsprep.train.config import PROFILES, PretrainMapConfig
 from capsprep.train.data.crops import open_crops
 from capsprep.train.engine import checkpoint
@@ -29,7 +29,7 @@ def crops_out(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("crops") / "out"
     r = cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "400")
     assert r.returncode == 0, r.stderr
-    assert "crops: 400 crops (" in r.stdout and "5 layers" in r.stdout
+    assert "crops: 400 crops (" in r.stdout and f"{len(DEFAULT)} layers" in r.stdout
     return out
 
 
@@ -51,7 +51,7 @@ def briefly_pretrained(crops_out, tmp_path_factory):
 
 def test_crops_turned_heading_up_have_the_lane_running_ahead_and_the_car_upright(crops_out):
     crops = open_crops(crops_out)
-    assert crops.layers.shape == (400, 5, 64, 64) and set(crops.maps) == {
+    assert crops.layers.shape == (400, len(DEFAULT), 64, 64) and set(crops.maps) == {
         "boston-seaport", "singapore-hollandvillage", "singapore-onenorth", "singapore-queenstown"}
     model, centre = get_model(QUICK_MAP), torch.tensor(crops.centre_px)
     r, c = (int(round(x)) for x in crops.centre_px)

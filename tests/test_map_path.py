@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.layers import AGENT
 from capsprep.train.config import PROFILES, ModelConfig
 from capsprep.train.data.stream import load_split
 from capsprep.train.engine.fit import fit
@@ -88,8 +89,9 @@ def test_each_input_moves_the_prediction(name, few):
     model = get_model(ModelConfig(name=name, maps_of="all")).eval()
     with torch.no_grad():
         p = model(layers, states)
-        for name, (l2, s2) in {"map layers": (layers * torch.tensor([0, 0, 0, 0, 1.0])[:, None, None], states),
-                               "agent layer": (layers * torch.tensor([1, 1, 1, 1, 0.0])[:, None, None], states),
+        agent = torch.tensor([float(n == AGENT) for n in model.cfg.layer_names])[:, None, None]
+        for name, (l2, s2) in {"map layers": (layers * agent, states),
+                               "agent layer": (layers * (1 - agent), states),
                                "past chunks": (torch.cat([torch.zeros_like(layers[:, :-1]), layers[:, -1:]], 1),
                                                states),
                                "states": (layers, torch.zeros_like(states))}.items():

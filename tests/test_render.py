@@ -16,7 +16,7 @@ from shapely.geometry import box
 from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.devkit import door
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.layers import PAPER
+from capsprep.pipeline.layers import DEFAULT
 from capsprep.pipeline.maps.mapcheck import map_issue
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import render_chunk
@@ -116,22 +116,24 @@ def test_translating_map_and_agent_together_leaves_layers_unchanged(dx, dy, yaw)
 
 def test_empty_map_regions_give_empty_layers_and_no_drivable_issue():
     layers = render_chunk([[] for _ in LAYERS], (0.0, 0.0), 0.0, (4.5, 1.9), 10.0, 3.0, 64)
-    assert not layers[:4].any() and layers[4].any()
+    assert not layers[:len(LAYERS)].any() and layers[len(LAYERS)].any()  # the map's are empty, the agent's box not
     t = np.repeat(layers[None], 5, axis=0)
     xy = np.zeros((5, 2))
-    assert map_issue(t, PAPER, xy, np.zeros(5), np.ones(5, bool), 5) == "no_drivable_area"
-    assert map_issue(t, PAPER, xy, np.zeros(5), np.array([1, 1, 1, 1, 0], bool), 5) == "off_map_extent"
-    assert map_issue(t, PAPER, xy * np.nan, np.zeros(5), np.ones(5, bool), 5) == "nonfinite_pose"
+    assert map_issue(t, DEFAULT, xy, np.zeros(5), np.ones(5, bool), 5) == "no_drivable_area"
+    assert map_issue(t, DEFAULT, xy, np.zeros(5), np.array([1, 1, 1, 1, 0], bool), 5) == "off_map_extent"
+    assert map_issue(t, DEFAULT, xy * np.nan, np.zeros(5), np.ones(5, bool), 5) == "nonfinite_pose"
 
 
 def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):
     grp, index = open_store(rendered, "mini_val")
     n = len(index)
-    assert grp["layers"].shape == (n, 5, 5, 64, 64) and grp["layers"].dtype == np.uint8
-    assert grp["layers"].chunks == (8, 5, 5, 64, 64) and grp["layers"].shards == (32, 5, 5, 64, 64)
+    L = len(DEFAULT)
+    assert grp["layers"].shape == (n, 5, L, 64, 64) and grp["layers"].dtype == np.uint8
+    assert grp["layers"].chunks == (8, 5, L, 64, 64) and grp["layers"].shards == (32, 5, L, 64, 64)
     assert grp.attrs["chunk_samples"] == 8 and grp.attrs["map_source"] == "raster"
     assert grp["states"].shape == (n, 5, 5) and grp["target"].shape == (n, 12, 2)
-    assert grp.attrs["layer_names"] == ["road_segment", "drivable_area", "lane", "walkway", "agent"]
+    assert grp.attrs["layer_names"] == ["road_segment", "drivable_area", "lane", "walkway", "lane_divider",
+                                        "road_divider", "agent"]
     assert grp.attrs["stats"]["computed_on"] == "train"
     df = pq.read_table(rendered / "render" / "mini_val.index.parquet").to_pandas()
     assert list(df.columns) == ["entry", "instance_token", "sample_token", "scene_name", "map_name", "split",

@@ -227,11 +227,12 @@ def test_a_validation_store_is_read_as_the_models_layers_by_name_and_one_without
     grp = zarr.open_group(out / "render" / "train_val.zarr", mode="r+")
     names = list(grp.attrs["layer_names"])
     grp.attrs["layer_names"] = list(reversed(names))
-    assert with_layers(load_split(out, "train_val"), names).layer_index == (4, 3, 2, 1, 0)
+    assert with_layers(load_split(out, "train_val"), names).layer_index == tuple(reversed(range(len(names))))
     fit(out, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
     grp.attrs["layer_names"] = [n if n != "walkway" else "stop_line" for n in names]
-    with pytest.raises(CapsprepError, match="holds the layers road_segment,drivable_area,lane,stop_line,agent, not "
-                                            "walkway: render it with --layers road_segment,drivable_area,lane,walkway"):
+    held = ",".join(n if n != "walkway" else "stop_line" for n in names)
+    with pytest.raises(CapsprepError, match=f"holds the layers {held}, not walkway: render it with --layers "
+                                            f"{','.join(names)}"):
         fit(out, tmp_path / "r2", dataclasses.replace(TINY, epochs=1), progress=False)
     # states only reads no layers: it trains on the same stores
     fit(out, tmp_path / "s", dataclasses.replace(TINY, epochs=1, model=ModelConfig(name="states")), progress=False)

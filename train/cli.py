@@ -245,7 +245,9 @@ def summary(profile, health, run_dir, out, split, device, **given):
                 for x in splits.get("also_train", ())) + f"; selected on {splits.get('val', cfg.val_split)}")
     else:
         torch.manual_seed(0)
-        model_cfg = dataclasses.replace(PROFILES[profile].model, **values(ModelConfig, given, override=True))
+        prof = PROFILES[profile]  # the layers the profile reads of a default store (the paper's five for paper)
+        model_cfg = dataclasses.replace(prof.model, layer_names=prof.layers or prof.model.layer_names,
+                                        **values(ModelConfig, given, override=True))
         model = get_model(model_cfg)
     for name, mod in model.named_children():
         click.echo(f"{name:<14} {sum(p.numel() for p in mod.parameters()):>10,}  {mod.__class__.__name__}")

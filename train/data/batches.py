@@ -3,7 +3,7 @@
     from capsprep.train.data.batches import batches
 
     for b in batches("data/processed", "train", fields=("layers", "states", "target")):
-        b.layers   # uint8 [B, T, L, 64, 64]: the store's layer_names (the paper's five by default); T = 5 steps
+        b.layers   # uint8 [B, T, L, 64, 64]: the store's layer_names (7 by default: layers.DEFAULT); T = 5 steps
         b.states   # float32 [B, T, 5]: vx, vy, ax, ay, yaw, standardised with the train split's statistics
         b.target   # float32 [B, 12, 2]: the future positions at 0.5 ... 6 s, metres from the current one
         b.rows     # int64 [B]: row in the split's store and its Parquet index (render/<split>.index.parquet)

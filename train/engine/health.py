@@ -14,9 +14,11 @@ from torch import nn
 from capsprep.train.data.stream import ShardStream, SplitData, loader
 
 # Dead means no signal at all, not a weak one: the broken routing gives |z| spread ~1e-17 and a
-# map effect of exactly 0 m, a live network at init ~1e-2 and a few mm. Thresholds sit far from both.
+# map effect of exactly 0 m, a live network at init ~1e-2 and a few mm. Thresholds sit far from both. The
+# quick profile's decoder starts at zero and its z floor (0.01) damps a code that hardly varies over a batch,
+# so after a 16-sample epoch (two steps) its map moves the prediction by ~1e-4 m, alive and still growing.
 DEAD_Z_SPREAD = 1e-6
-DEAD_MAP_EFFECT_M = 1e-4
+DEAD_MAP_EFFECT_M = 1e-5
 
 
 def _norm(grads: list[torch.Tensor | None]) -> float:
