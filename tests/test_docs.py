@@ -131,9 +131,9 @@ def test_the_recipes_tables_are_what_eval_recorded():
                                                 "met" if gain >= float(m[1]) else "not met"), line
             targets["gain"] = None
     assert targets == {"gain": None}, "a target row of real-data.md is missing"
-    recipes = {"default": "default", "leads": "leads", "z floor alone": "zfloor", "layers alone": "layers"}
+    recipes = {"default": "default", "the paper's five": "five", "z floor alone": "zfloor", "layers alone": "layers"}
     leads = [(line, re.match(rf"\| (real|embedded), ({'|'.join(recipes)}) \|", line))
-             for line in page.split("## Next: the leads", 1)[1].splitlines()]
+             for line in page.split("## The leads, decided", 1)[1].splitlines()]
     leads = [(line, m) for line, m in leads if m]
     assert len(leads) >= 4
     for line, m in leads:
@@ -147,16 +147,16 @@ def test_the_recipes_tables_are_what_eval_recorded():
 def test_the_recipes_small_data_rows_are_what_fit_and_eval_recorded():
     import json
 
-    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at today's default", 1)[1]
+    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at the paper's five", 1)[1]
     rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
     assert len(rows) == 2
     for line in rows:
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         share = {"10": "0.1", "25": "0.25"}[cells[0].split()[0]]
-        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-default-frac{share}-s0.metrics.jsonl")
+        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-five-frac{share}-s0.metrics.jsonl")
                   .read_text().splitlines()]
         best = min(epochs, key=lambda e: e["val_ade"][-1])
-        caps, oracle = (_record(f"real-default-frac{share}-s0.json")[k] for k in ("capsule", "physics_oracle"))
+        caps, oracle = (_record(f"real-five-frac{share}-s0.json")[k] for k in ("capsule", "physics_oracle"))
         assert cells[0] == f"{cells[0].split()[0]} % ({epochs[-1]['train_samples']:,})"
         assert cells[1:] == [str(best["epoch"]), f"{epochs[0]['train_loss']:.1f} → {epochs[-1]['train_loss']:.1f}",
                              f"{epochs[0]['val_ade'][-1]:.2f} → {best['val_ade'][-1]:.2f}",
