@@ -216,7 +216,7 @@ def overfit_16(stores):
     import torch
 
     from capsprep.train.config import ModelConfig
-    from capsprep.train.data.stream import load_split
+    from capsprep.train.data.stream import load_split, with_layers
     from capsprep.train.engine.health import health_batch
     from capsprep.train.models.modes import loss_fn
     from capsprep.train.models.registry import get_model
@@ -225,7 +225,9 @@ def overfit_16(stores):
 
     def get(name: str, steps: int):
         if (name, steps) not in cache:
-            layers, states, target = health_batch(load_split(stores, "train"), 16)
+            # the store read as the model's layers (the paper's five), as fit reads it
+            data = with_layers(load_split(stores, "train"), ModelConfig().layer_names)
+            layers, states, target = health_batch(data, 16)
             torch.manual_seed(0)
             model = get_model(ModelConfig(name=name, maps_of="last"))
             untrained = copy.deepcopy(model)

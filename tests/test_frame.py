@@ -93,10 +93,11 @@ def test_with_a_silent_decoder_the_agent_frame_model_is_exactly_constant_velocit
 
 
 def test_every_input_and_block_of_the_agent_frame_model_matters(stores):
-    from capsprep.train.data.stream import load_split
+    from capsprep.train.data.stream import load_split, with_layers
     from capsprep.train.engine.health import blocks, health_batch, map_effect, measure
 
-    layers, states, target = health_batch(load_split(stores, "train"), 16)
+    data = with_layers(load_split(stores, "train"), ModelConfig().layer_names)  # as fit reads it for the model
+    layers, states, target = health_batch(data, 16)
     model = _agent_model("capsule").train()
     h = measure(model, layers, states, target)
     assert set(h["grad_norm"]) == set(blocks(model)) and all(v > 1e-6 for v in h["grad_norm"].values())

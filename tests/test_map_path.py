@@ -14,7 +14,7 @@ import torch
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.layers import AGENT
 from capsprep.train.config import PROFILES, ModelConfig
-from capsprep.train.data.stream import load_split
+from capsprep.train.data.stream import load_split, with_layers
 from capsprep.train.engine.fit import fit
 from capsprep.train.engine.health import blocks, dead_reason, health_batch, map_effect, measure, no_gradient
 from capsprep.train.models.predictors import CapsulePredictor
@@ -24,7 +24,7 @@ from capsprep.train.models.registry import get_model
 @pytest.fixture(scope="module")
 def batch(stores):
     """The fit's own health probe size: the spread of z over a batch is measured on it."""
-    return health_batch(load_split(stores, "train"), 64)
+    return health_batch(with_layers(load_split(stores, "train"), ModelConfig().layer_names), 64)  # as fit reads it
 
 
 @pytest.fixture(scope="module")

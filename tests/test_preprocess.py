@@ -88,6 +88,10 @@ def test_summary_describes_the_profile_fit_trains_by_default_and_another_on_requ
     assert "maps_of all" in capstrain("summary", "--maps-of", "all").stdout  # an option still overrides it
     readme = next(line for line in (Path(__file__).parents[1] / "README.md").read_text().splitlines()
                   if line.startswith("capstrain summary "))  # its comment gives the counts: they are these
+    assert readme.split("#")[0].split()[1:] == ["summary", "--profile", "paper"]
     encoder, whole = re.search(r"encoder ([\d,]+), whole model ([\d,]+)", readme).groups()
-    assert f"map encoder {encoder}; whole model {whole} " in quick.stdout
+    assert f"map encoder {encoder}; whole model {whole} " in paper.stdout
+    # quick reads all seven layers of a default store, the paper profile five: two more input channels
+    counts = [int(re.search(r"map encoder ([\d,]+)", r.stdout).group(1).replace(",", "")) for r in (quick, paper)]
+    assert counts[0] > counts[1]
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from capsprep import __version__
+from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.config import DEFAULT_DATAROOT, DEFAULT_OUT, DEFAULT_VERSION
 from capsprep.pipeline.errors import run_cli
 from capsprep.pipeline.options import one_split, options, values
@@ -245,8 +246,8 @@ def summary(profile, health, run_dir, out, split, device, **given):
                 for x in splits.get("also_train", ())) + f"; selected on {splits.get('val', cfg.val_split)}")
     else:
         torch.manual_seed(0)
-        prof = PROFILES[profile]  # the layers the profile reads of a default store (the paper's five for paper)
-        model_cfg = dataclasses.replace(prof.model, layer_names=prof.layers or prof.model.layer_names,
+        prof = PROFILES[profile]  # the layers fit reads of a default store: the profile's, or all of them
+        model_cfg = dataclasses.replace(prof.model, layer_names=prof.layers or maplayers.DEFAULT,
                                         **values(ModelConfig, given, override=True))
         model = get_model(model_cfg)
     for name, mod in model.named_children():

@@ -8,7 +8,6 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from capsprep.pipeline.config import MAX_CROPS, MAX_ROWS, MAX_SEED, MAX_WORKERS, SPLITS
-from capsprep.pipeline.layers import DEFAULT as DEFAULT_LAYERS
 from capsprep.pipeline.layers import PAPER as PAPER_LAYERS
 from capsprep.pipeline.options import doc
 
@@ -31,8 +30,8 @@ class ModelConfig:
         "encoder; mtp, covernet: the devkit's (Table II), on the devkit's raster (`capsprep input-representation`).",
         flag="--model", choices=MODEL_NAMES))
     # the store's layers (its attrs.layer_names, set from the training store by fit): the map encoder's input
-    # channels; a default store's until a store (or the profile's TrainConfig.layers) says otherwise
-    layer_names: tuple[str, ...] = DEFAULT_LAYERS
+    # channels; the paper's five (its network) until a store or the profile's TrainConfig.layers says otherwise
+    layer_names: tuple[str, ...] = PAPER_LAYERS
     future_steps: int = 12  # tau: 6 s at 2 Hz
     maps_of: str = field(default="all", metadata=doc(
         "all: Capsule-Encoder_rho (every observed step); last: Capsule-Encoder_1.", choices=("all", "last")))
