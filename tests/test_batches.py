@@ -84,7 +84,7 @@ def test_the_readme_examples_train_a_users_model_as_written_beside_their_own_tra
     assert res.returncode == 0, res.stderr[-2000:] + res.stdout[-500:]
     ades = [float(v) for v in re.findall(r"ADE ([0-9.]+) m", res.stdout)]
     assert len(ades) == 2 and all(np.isfinite(ades))
-    assert re.findall(r"epoch \d: (\d+) samples, batch \(\d+, 5, 5, 64, 64\)", res.stdout) == \
+    assert re.findall(rf"epoch \d: (\d+) samples, batch \(\d+, 5, {len(DEFAULT)}, 64, 64\)", res.stdout) == \
         [str(len(load_split(stores, "train").rows))] * 2
 
 

@@ -156,6 +156,7 @@ def test_a_run_reads_the_layers_it_names_from_a_store_that_holds_more_and_any_st
     assert not [p.name for p in (tmp_path / "no").glob("*") if not p.name.startswith(".")], "a run file was written"
 
 
+@pytest.mark.slow  # 10 s: two fits (fast sibling: test_preprocess's summary, quick's seven channels against five)
 def test_the_paper_profile_reads_the_papers_five_of_the_default_store_and_quick_reads_all_with_a_z_floor(
         two_renders, tmp_path):
     default, _ = two_renders

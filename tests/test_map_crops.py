@@ -11,7 +11,7 @@ import pytest
 import torch
 import zarr
 
-from capsprep.pipeline.layers import AGENT, DEFAULT
+from capsprep.pipeline.layers import AGENT, DEFAULT, PAPER
 from capsprep.train.config import PROFILES, PretrainMapConfig
 from capsprep.train.data.crops import open_crops
 from capsprep.train.engine import checkpoint
@@ -34,11 +34,21 @@ def crops_out(synth_root, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def pretrained(crops_out, tmp_path_factory):
+def paper_crops(synth_root, tmp_path_factory):
+    """Crops of the paper's five layers. The default's dividers are empty on the embedded maps (they have none),
+    and an empty layer is one the per-pixel mean predicts exactly: 32 steps do not beat it there (1.21x)."""
+    out = tmp_path_factory.mktemp("paper-crops") / "out"
+    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "400", "--layers", ",".join(PAPER))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def pretrained(paper_crops, tmp_path_factory):
     """A pretraining of 32 steps: enough to beat the per-pixel mean (the slow tests read it)."""
     run = tmp_path_factory.mktemp("pretrain") / "run"
     cfg = PretrainMapConfig(epochs=2, batch_size=16, val_crops=64, max_crops=256)
-    return run, pretrain_map(crops_out, run, cfg, progress=False)
+    return run, pretrain_map(paper_crops, run, cfg, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -138,10 +148,10 @@ def test_the_reconstruction_reads_the_crop_and_trains_every_block_of_the_encoder
 
 
 @pytest.mark.slow
-def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, crops_out):
+def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, paper_crops):
     run, _ = pretrained
-    ck, crops = checkpoint.load(run / "best.pt"), open_crops(crops_out)
-    model, head = get_model(QUICK_MAP), MapDecoder(QUICK_MAP.hidden, 4)
+    ck, crops = checkpoint.load(run / "best.pt"), open_crops(paper_crops)
+    model, head = get_model(QUICK_MAP), MapDecoder(QUICK_MAP.hidden, 4)  # the paper's five: 4 map layers
     model.load_state_dict(ck["model"])
     head.load_state_dict(ck["head"])
     model.eval()
