@@ -4,6 +4,7 @@ surprise, and the pretrained encoder is what `fit --init-from --init-parts encod
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -181,14 +182,16 @@ def test_a_pretraining_records_its_crops_and_its_best_epoch(briefly_pretrained, 
     assert r.returncode == 0 and "map encoder pretrained on 64 map crops of boston-seaport" in r.stdout
 
 
-def test_fit_init_from_a_pretraining_takes_its_encoder_alone_and_refuses_the_whole_model(briefly_pretrained):
+def test_fit_init_from_a_pretraining_takes_its_encoder_alone_and_refuses_the_whole_model(briefly_pretrained,
+                                                                                        crops_out):
     run, _ = briefly_pretrained
     ck = checkpoint.load(run / "best.pt")
     torch.manual_seed(3)
-    model = get_model(QUICK_MAP)
+    cfg = dataclasses.replace(QUICK_MAP, layer_names=open_crops(crops_out).layer_names)  # as fit sets them
+    model = get_model(cfg)
     init = {k: v.clone() for k, v in model.state_dict().items()}
     source = open_source(run, "encoder", False)
-    apply(source, model, QUICK_MAP, False)
+    apply(source, model, cfg, False)
     copied = set(keys_to_copy(model, "encoder", False))
     assert copied and all(k.startswith("encoder.") for k in copied)
     for k, v in model.state_dict().items():
