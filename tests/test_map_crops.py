@@ -12,7 +12,7 @@ import pytest
 import torch
 import zarr
 
-from capsprep.pipeline.layers import AGENT, DEFAULT, PAPER
+from capsprep.pipeline.layers import AGENT, DEFAULT
 from capsprep.train.config import PROFILES, PretrainMapConfig
 from capsprep.train.data.crops import open_crops
 from capsprep.train.engine import checkpoint
@@ -35,21 +35,11 @@ def crops_out(synth_root, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def paper_crops(synth_root, tmp_path_factory):
-    """Crops of the paper's five layers. The default's dividers are empty on the embedded maps (they have none),
-    and an empty layer is one the per-pixel mean predicts exactly: 32 steps do not beat it there (1.21x)."""
-    out = tmp_path_factory.mktemp("paper-crops") / "out"
-    r = cli.capsprep("crops", "--dataroot", synth_root, "--out", out, "--crops", "400", "--layers", ",".join(PAPER))
-    assert r.returncode == 0, r.stderr
-    return out
-
-
-@pytest.fixture(scope="module")
-def pretrained(paper_crops, tmp_path_factory):
+def pretrained(crops_out, tmp_path_factory):
     """A pretraining of 32 steps: enough to beat the per-pixel mean (the slow tests read it)."""
     run = tmp_path_factory.mktemp("pretrain") / "run"
     cfg = PretrainMapConfig(epochs=2, batch_size=16, val_crops=64, max_crops=256)
-    return run, pretrain_map(paper_crops, run, cfg, progress=False)
+    return run, pretrain_map(crops_out, run, cfg, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -138,29 +128,37 @@ def test_patch_masks_hide_the_share_asked_for_in_whole_patches():
 def test_the_reconstruction_reads_the_crop_and_trains_every_block_of_the_encoder(crops_out):
     crops = open_crops(crops_out)
     torch.manual_seed(0)
-    model, head = get_model(QUICK_MAP), MapDecoder(QUICK_MAP.hidden, 4)
+    cfg = dataclasses.replace(QUICK_MAP, layer_names=crops.layer_names)  # as pretrain-map sets them
+    agent = crops.layer_names.index(AGENT)
+    maps = [i for i in range(len(crops.layer_names)) if i != agent]
+    model, head = get_model(cfg), MapDecoder(cfg.hidden, len(maps))
     x = as_seen(model, crops.layers[:16], crops.yaw[:16], torch.tensor(crops.centre_px))
     mask = patch_mask(16, 64, 8, 0.5, torch.Generator().manual_seed(0))
     model.train()
-    logits = reconstruct(model, head, x, mask, 4)
-    torch.nn.functional.binary_cross_entropy_with_logits(logits, x[:, :4]).backward()
+    logits = reconstruct(model, head, x, mask, agent)
+    torch.nn.functional.binary_cross_entropy_with_logits(logits, x[:, maps]).backward()
     for name, grads in model.encoder.grad_blocks().items():
         assert grads and all(g is not None and g.abs().sum() > 0 for g in grads), name
 
 
 @pytest.mark.slow
-def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, paper_crops):
+def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, crops_out):
+    from capsprep.train.engine.pretrain_map import scored_layers
+
     run, _ = pretrained
-    ck, crops = checkpoint.load(run / "best.pt"), open_crops(paper_crops)
-    model, head = get_model(QUICK_MAP), MapDecoder(QUICK_MAP.hidden, 4)  # the paper's five: 4 map layers
+    ck, crops = checkpoint.load(run / "best.pt"), open_crops(crops_out)
+    cfg = dataclasses.replace(QUICK_MAP, layer_names=crops.layer_names)  # as pretrain-map sets them
+    scored, _ = scored_layers(crops, np.arange(len(crops.layers)))
+    model, head = get_model(cfg), MapDecoder(cfg.hidden, len(scored))
     model.load_state_dict(ck["model"])
     head.load_state_dict(ck["head"])
     model.eval()
     x = as_seen(model, crops.layers[:16], crops.yaw[:16], torch.tensor(crops.centre_px))
     mask = torch.ones(16, 1, 64, 64)
     with torch.no_grad():
-        moved = torch.sigmoid(reconstruct(model, head, x, mask, 4)) - torch.sigmoid(
-            reconstruct(model, head, torch.zeros_like(x), mask, 4))
+        agent = crops.layer_names.index(AGENT)
+        moved = torch.sigmoid(reconstruct(model, head, x, mask, agent)) - torch.sigmoid(
+            reconstruct(model, head, torch.zeros_like(x), mask, agent))
     assert moved.abs().mean() > 0.01
 
 
@@ -170,6 +168,22 @@ def test_pretraining_beats_the_per_pixel_mean_and_gains_each_epoch(pretrained):
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["epoch"] for x in lines] == [1, 2] and lines[1]["val_bce"] < lines[0]["val_bce"]
     assert res["best"]["val_bce_vs_pixel_mean"] < 1.0  # the code tells the crop's map apart from the average crop's
+
+
+def test_a_layer_with_no_pixel_in_the_training_crops_is_read_but_neither_reconstructed_nor_scored(
+        briefly_pretrained, crops_out):
+    from capsprep.train.engine.pretrain_map import scored_layers
+
+    _, res = briefly_pretrained
+    crops = open_crops(crops_out)
+    empty = [n for i, n in enumerate(crops.layer_names) if not crops.layers[:, i].any()]
+    assert {"lane_divider", "road_divider"} <= set(empty)  # the embedded maps have no dividers
+    scored, left_out = scored_layers(crops, np.arange(len(crops.layers)))
+    assert left_out == empty and [crops.layer_names[i] for i in scored] == [
+        n for n in crops.layer_names if n not in empty and n != AGENT]
+    assert set(res["best"]["val_iou"]) == {crops.layer_names[i] for i in scored}
+    ck = checkpoint.load(res["path"])
+    assert ck["model"]["encoder.final.W"].shape[0] == len(crops.layer_names)  # the encoder still reads all seven
 
 
 def test_a_pretraining_records_its_crops_and_its_best_epoch(briefly_pretrained, crops_out):

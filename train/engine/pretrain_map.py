@@ -129,12 +129,15 @@ def _pretrain(crops: Crops, run_dir: Path, cfg: PretrainMapConfig, progress: boo
     if model.map_encoder() is None:
         raise CapsprepError(f"--profile {cfg.profile}: its model {mcfg.name!r} has no map encoder to pretrain")
     agent = crops.layer_names.index(AGENT) if AGENT in crops.layer_names else None
-    scored = [i for i, n in enumerate(crops.layer_names) if n != AGENT]
+    train_rows, val_rows = split_crops(len(crops.layers), cfg.val_crops, cfg.max_crops, cfg.seed)
+    scored, empty = scored_layers(crops, train_rows)
+    if progress and empty:
+        print(f"pretrain-map: {', '.join(empty)}: no pixel in any training crop (the maps have none): read by "
+              f"the encoder, not reconstructed or scored", flush=True)
     model.to(dev)
     head = MapDecoder(mcfg.hidden, len(scored)).to(dev)
     centre = torch.tensor(crops.centre_px, dtype=torch.float32).to(dev)
     scaler = devices.grad_scaler(dev, precision)
-    train_rows, val_rows = split_crops(len(crops.layers), cfg.val_crops, cfg.max_crops, cfg.seed)
     if progress and len(val_rows) < cfg.val_crops:
         print(f"pretrain-map: --val-crops {cfg.val_crops} of {len(crops.layers)} crops: {len(val_rows)} held out "
               f"(at most half the crops), {len(train_rows)} to train on", flush=True)
@@ -198,6 +201,21 @@ def _pretrain(crops: Crops, run_dir: Path, cfg: PretrainMapConfig, progress: boo
                                         for k, v in line["val_iou"].items()), flush=True)
     return {"best": best, "history": history, "prior_bce": prior_bce, "train_crops": len(train_rows),
             "val_crops": len(val_rows), "path": run_dir / "best.pt", "elapsed": time.perf_counter() - t0}
+
+
+def scored_layers(crops: Crops, rows: np.ndarray) -> tuple[list[int], list[str]]:
+    """The map layers to reconstruct (their indices) and the names of those left out: the agent's box, and a layer
+    with no pixel in any of the training crops `rows` (the embedded maps have no dividers), which the per-pixel mean
+    predicts exactly and the decoder could only learn to say nothing of. A crop set with no map pixel at all is
+    refused."""
+    present = np.zeros(len(crops.layer_names), bool)
+    for i in range(0, len(rows), 4096):  # a block at a time: the crops may be gigabytes
+        present |= crops.layers[np.sort(rows[i:i + 4096])].any(axis=(0, 2, 3))
+    maps = [i for i, n in enumerate(crops.layer_names) if n != AGENT]
+    scored = [i for i in maps if present[i]]
+    if not scored:
+        raise CapsprepError(f"{crops.path}: no map layer has a pixel in the training crops; nothing to reconstruct")
+    return scored, [crops.layer_names[i] for i in maps if not present[i]]
 
 
 def _pixel_mean(model, crops: Crops, rows: np.ndarray, centre: torch.Tensor, scored: list[int]) -> torch.Tensor:
