@@ -143,13 +143,10 @@ def test_the_reconstruction_reads_the_crop_and_trains_every_block_of_the_encoder
 
 @pytest.mark.slow
 def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, crops_out):
-    from capsprep.train.engine.pretrain_map import scored_layers
-
     run, _ = pretrained
     ck, crops = checkpoint.load(run / "best.pt"), open_crops(crops_out)
     cfg = dataclasses.replace(QUICK_MAP, layer_names=crops.layer_names)  # as pretrain-map sets them
-    scored, _ = scored_layers(crops, np.arange(len(crops.layers)))
-    model, head = get_model(cfg), MapDecoder(cfg.hidden, len(scored))
+    model, head = get_model(cfg), MapDecoder(cfg.hidden, len(ck["pretrain_map"]["head_layers"]))
     model.load_state_dict(ck["model"])
     head.load_state_dict(ck["head"])
     model.eval()
@@ -183,6 +180,7 @@ def test_a_layer_with_no_pixel_in_the_training_crops_is_read_but_neither_reconst
         n for n in crops.layer_names if n not in empty and n != AGENT]
     assert set(res["best"]["val_iou"]) == {crops.layer_names[i] for i in scored}
     ck = checkpoint.load(res["path"])
+    assert ck["pretrain_map"]["head_layers"] == [crops.layer_names[i] for i in scored]  # the head's outputs
     assert ck["model"]["encoder.final.W"].shape[0] == len(crops.layer_names)  # the encoder still reads all seven
 
 

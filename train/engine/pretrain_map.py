@@ -233,4 +233,5 @@ def _checkpoint(model, head, mcfg, cfg: PretrainMapConfig, crops: Crops, epoch: 
     return {"config": run_cfg.to_dict(), "model": model.state_dict(), "head": head.state_dict(), "epoch": epoch,
             "splits": {"train": f"{n} map crops of {', '.join(crops.maps)}"}, "store_ids": {"crops": crops.store_id},
             "pretrain_map": {"crops": str(crops.path), "store_id": crops.store_id, "config": cfg.to_dict(),
-                             "val_bce": line["val_bce"], "val_bce_vs_pixel_mean": line["val_bce_vs_pixel_mean"]}}
+                             "val_bce": line["val_bce"], "val_bce_vs_pixel_mean": line["val_bce_vs_pixel_mean"],
+                             "head_layers": list(line["val_iou"])}}  # what the head reconstructs, in its order
