@@ -4,7 +4,6 @@ surprise, and the pretrained encoder is what `fit --init-from --init-parts encod
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
@@ -17,7 +16,7 @@ from capsprep.train.config import PROFILES, PretrainMapConfig
 from capsprep.train.data.crops import open_crops
 from capsprep.train.engine import checkpoint
 from capsprep.train.engine.init_from import apply, keys_to_copy, open_source
-from capsprep.train.engine.pretrain_map import MapDecoder, as_seen, patch_mask, pretrain_map, reconstruct
+from capsprep.train.engine.pretrain_map import MapDecoder, as_seen, model_config, patch_mask, pretrain_map, reconstruct
 from capsprep.train.models.registry import get_model
 from tests import cli
 from tests.test_faults import one_line
@@ -128,7 +127,7 @@ def test_patch_masks_hide_the_share_asked_for_in_whole_patches():
 def test_the_reconstruction_reads_the_crop_and_trains_every_block_of_the_encoder(crops_out):
     crops = open_crops(crops_out)
     torch.manual_seed(0)
-    cfg = dataclasses.replace(QUICK_MAP, layer_names=crops.layer_names)  # as pretrain-map sets them
+    cfg = model_config("quick", crops)  # as pretrain-map builds it
     agent = crops.layer_names.index(AGENT)
     maps = [i for i in range(len(crops.layer_names)) if i != agent]
     model, head = get_model(cfg), MapDecoder(cfg.hidden, len(maps))
@@ -145,7 +144,7 @@ def test_the_reconstruction_reads_the_crop_and_trains_every_block_of_the_encoder
 def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained, crops_out):
     run, _ = pretrained
     ck, crops = checkpoint.load(run / "best.pt"), open_crops(crops_out)
-    cfg = dataclasses.replace(QUICK_MAP, layer_names=crops.layer_names)  # as pretrain-map sets them
+    cfg = model_config("quick", crops)  # as pretrain-map builds it
     model, head = get_model(cfg), MapDecoder(cfg.hidden, len(ck["pretrain_map"]["head_layers"]))
     model.load_state_dict(ck["model"])
     head.load_state_dict(ck["head"])
@@ -199,7 +198,7 @@ def test_fit_init_from_a_pretraining_takes_its_encoder_alone_and_refuses_the_who
     run, _ = briefly_pretrained
     ck = checkpoint.load(run / "best.pt")
     torch.manual_seed(3)
-    cfg = dataclasses.replace(QUICK_MAP, layer_names=open_crops(crops_out).layer_names)  # as fit sets them
+    cfg = model_config("quick", open_crops(crops_out))  # the model the pretraining saved
     model = get_model(cfg)
     init = {k: v.clone() for k, v in model.state_dict().items()}
     source = open_source(run, "encoder", False)

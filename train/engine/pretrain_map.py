@@ -28,7 +28,7 @@ from capsprep.pipeline.progress import bar
 from capsprep.pipeline.store import layout
 from capsprep.pipeline.store.atomic import append_text, write_text
 from capsprep.pipeline.store.lock import output_lock
-from capsprep.train.config import PROFILES, PretrainMapConfig, RuntimeConfig
+from capsprep.train.config import PROFILES, ModelConfig, PretrainMapConfig, RuntimeConfig
 from capsprep.train.data.crops import Crops, open_crops
 from capsprep.train.engine import checkpoint
 from capsprep.train.engine import device as devices
@@ -123,7 +123,7 @@ def pretrain_map(crops_path, run_dir, cfg: PretrainMapConfig, progress: bool = T
 
 def _pretrain(crops: Crops, run_dir: Path, cfg: PretrainMapConfig, progress: bool, dev: torch.device,
               precision: str, t0: float) -> dict:
-    mcfg = dataclasses.replace(PROFILES[cfg.profile].model, layer_names=crops.layer_names)
+    mcfg = model_config(cfg.profile, crops)
     torch.manual_seed(cfg.seed)
     model = get_model(mcfg)
     if model.map_encoder() is None:
@@ -201,6 +201,11 @@ def _pretrain(crops: Crops, run_dir: Path, cfg: PretrainMapConfig, progress: boo
                                         for k, v in line["val_iou"].items()), flush=True)
     return {"best": best, "history": history, "prior_bce": prior_bce, "train_crops": len(train_rows),
             "val_crops": len(val_rows), "path": run_dir / "best.pt", "elapsed": time.perf_counter() - t0}
+
+
+def model_config(profile: str, crops: Crops) -> ModelConfig:
+    """The profile's model, reading the crops' layers: what pretrain-map trains and `fit --init-from` takes."""
+    return dataclasses.replace(PROFILES[profile].model, layer_names=crops.layer_names)
 
 
 def scored_layers(crops: Crops, rows: np.ndarray) -> tuple[list[int], list[str]]:
