@@ -224,6 +224,34 @@ def test_decoded_tiles_share_one_budget_per_process_over_every_map(tmp_path, mon
                 assert len(tiles._CACHE) <= 3
 
 
+def test_a_crop_warps_only_the_layers_its_tiles_draw_and_gives_the_same_bytes(tmp_path, monkeypatch):
+    """A layer with no pixel in the tiles under a crop (the embedded maps draw no dividers) is not warped: its
+    chunk is zeros, as the warp would give. Six layers then cost one warp of four, not two."""
+    from capsprep.pipeline.maps import tiles
+
+    t = tiles.TILE
+    arr = tiles.create(tmp_path / "m.zarr", 2 * t, 2 * t, 6)
+    raw = np.zeros((2 * t, 2 * t, 6), np.uint8)
+    raw[:, :, 0] = 255  # everywhere
+    raw[100:300, 100:300, 1] = 200  # the first tile only
+    raw[t + 50:t + 90, :, 4] = 255  # the second row of tiles only
+    arr[:] = raw
+    pixels = tiles.TiledLayers(tmp_path / "m.zarr")
+    assert pixels.live(slice(0, 60), slice(0, 60)) == 0b000011
+    assert pixels.live(slice(t - 10, t + 10), slice(0, 60)) == 0b010011  # across two tiles: both tiles' layers
+    assert pixels.live(slice(t, t + 60), slice(t, t + 60)) == 0b010001
+    warps = []
+    real_warp = cv2.warpAffine
+    monkeypatch.setattr(cv2, "warpAffine", lambda src, *a, **k: warps.append(src.shape[2]) or real_warp(src, *a, **k))
+    lat = Lattice(3.0, 0, 2 * t, 2 * t, 2 * t)
+    for centre in ((40.0, 2 * t / 3 - 60), (t / 3 + 20, t / 3 - 20), (90.0, 250.0)):
+        for angle in (0.3, -1.2):
+            warps.clear()
+            np.testing.assert_array_equal(crop_chunk(pixels, lat, centre, 10.0, angle),
+                                          crop_chunk(raw, lat, centre, 10.0, angle))
+            assert sum(warps[:len(warps) // 2]) < 6 and sum(warps[len(warps) // 2:]) == 6  # tiled, then raw
+
+
 def test_with_workers_to_spare_the_missing_caches_are_built_in_parallel_and_equal_the_sequential_ones(
         synth_root, cached, tmp_path, capsys, monkeypatch):
     from capsprep.pipeline.stages import render

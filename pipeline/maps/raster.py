@@ -187,14 +187,32 @@ def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], ex
     x1 = min(math.ceil(tx + max(0.0, a * raw) + max(0.0, b * raw)) + 2, lat.width)
     y1 = min(math.ceil(ty + max(0.0, c * raw) + max(0.0, d * raw)) + 2, lat.height)
     n = raster.shape[2]
-    if x1 <= x0 or y1 <= y0:
+    live = _live_layers(raster, slice(y0, y1), slice(x0, x1)) if x0 < x1 and y0 < y1 else 0
+    if not live:
         return np.zeros((raw, raw, n), np.uint8)
     m = np.array([[a, b, tx - x0], [c, d, ty - y0]])
     win = raster[y0:y1, x0:x1]
+    some = live != (1 << n) - 1
+    if some:  # an empty layer warps to zeros: only the others are warped (the same bytes, fewer warps)
+        idx = [k for k in range(n) if live >> k & 1]
+        win = win[:, :, idx]
+    k_n = win.shape[2]
     parts = [cv2.warpAffine(win[:, :, k:k + 4], m, (raw, raw), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(raw, raw, -1)
-             for k in range(0, n, 4)]  # cv2 warps up to 4 channels at once
-    return _binary(parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2), n)
+             for k in range(0, k_n, 4)]  # cv2 warps up to 4 channels at once
+    chunk = _binary(parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2), k_n)
+    if not some:
+        return chunk
+    out = np.zeros((raw, raw, n), np.uint8)
+    out[:, :, idx] = chunk
+    return out
+
+
+def _live_layers(raster, rows: slice, cols: slice) -> int:
+    """A bit mask (bit k: layer k) with 0 only for layers with no pixel in the window: the tiles' own record when
+    the raster is tiled (`tiles.TiledLayers.live`), else every layer."""
+    live = getattr(raster, "live", None)
+    return live(rows, cols) if live is not None else (1 << raster.shape[2]) - 1
 
 
 def _binary(coverage: np.ndarray, n: int) -> np.ndarray:

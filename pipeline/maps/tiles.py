@@ -24,6 +24,10 @@ SHARD = 2048  # tiles are grouped in shard files of this side: one file per 64 t
 # times what one shard's scenes drive over (render reads a shard's samples scene by scene).
 CACHE_TILES = 32
 _CACHE: OrderedDict[tuple[int, int, int], np.ndarray] = OrderedDict()  # least recently used first
+# Which layers have a pixel in each tile, as a bit mask (bit k: layer k), kept for every tile seen (an int
+# each): a crop skips the layers its tiles lack. Most maps draw each layer only in places; the embedded maps
+# draw no dividers at all.
+_LIVE: dict[tuple[int, int, int], int] = {}
 _OPENED = itertools.count()  # each opening's own key: a cache rebuilt at the same path is read anew
 
 
@@ -53,18 +57,39 @@ class TiledLayers:
             _CACHE[key] = t
             while len(_CACHE) > CACHE_TILES:
                 _CACHE.popitem(last=False)
+            if key not in _LIVE:  # layers-first copy: any() along a row is 8x faster than down a column
+                has = np.ascontiguousarray(t.reshape(-1, t.shape[2]).T).any(axis=1)
+                _LIVE[key] = sum(1 << k for k in np.flatnonzero(has).tolist())
         else:
             _CACHE.move_to_end(key)
         return t
+
+    def _spans(self, rows: slice, cols: slice) -> tuple[int, int, int, int]:
+        r0, r1, _ = rows.indices(self.shape[0])
+        c0, c1, _ = cols.indices(self.shape[1])
+        return r0, max(r0, r1), c0, max(c0, c1)
+
+    def live(self, rows: slice, cols: slice) -> int:
+        """A bit mask (bit k: layer k) of the layers with a pixel somewhere in the tiles under this window: a
+        superset of those with one in the window, so a layer whose bit is 0 is all zeros there."""
+        r0, r1, c0, c1 = self._spans(rows, cols)
+        mask = 0
+        if r1 == r0 or c1 == c0:
+            return mask
+        for i in range(r0 // TILE, (r1 - 1) // TILE + 1):
+            for j in range(c0 // TILE, (c1 - 1) // TILE + 1):
+                key = (self.key, i, j)
+                if key not in _LIVE:
+                    self._tile(i, j)
+                mask |= _LIVE[key]
+        return mask
 
     def __getitem__(self, key) -> np.ndarray:
         rows, cols = key if isinstance(key, tuple) else (key, slice(None))
         if not (isinstance(rows, slice) and isinstance(cols, slice)) or rows.step not in (None, 1) \
                 or cols.step not in (None, 1):
             raise TypeError("TiledLayers takes [rows, cols] slices")
-        r0, r1, _ = rows.indices(self.shape[0])
-        c0, c1, _ = cols.indices(self.shape[1])
-        r1, c1 = max(r0, r1), max(c0, c1)
+        r0, r1, c0, c1 = self._spans(rows, cols)
         if r1 == r0 or c1 == c0:
             return np.empty((r1 - r0, c1 - c0, self.shape[2]), np.uint8)
         i, j = r0 // TILE, c0 // TILE
