@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 import torch
-import zarr
 
+from capsprep.pipeline.store.readers import open_at
 from capsprep.train.config import ModelConfig
 from capsprep.train.data.stream import ShardStream, collate, load_split, loader
 from capsprep.train.models.capsules import squash
@@ -30,7 +30,7 @@ def _loader_rate(stream, workers: int, batch: int = 64) -> float:
 
 
 def _memory_rate(data, stream, batch: int = 64) -> float:
-    grp = zarr.open_group(data.path, mode="r")
+    grp = open_at(data.path)
     layers, states, target = grp["layers"][:], grp["states"][:], grp["target"][:]  # the in-memory copy
     rows = np.random.default_rng(0).permutation(stream.rows)
     t0 = time.perf_counter()
@@ -47,7 +47,7 @@ def _read_floor(data, stream) -> tuple[float, float]:
     zstd decode alone of the same layer chunks (numcodecs, no zarr), in samples/s."""
     from numcodecs import Zstd
 
-    grp = zarr.open_group(data.path, mode="r")
+    grp = open_at(data.path)
     n, s = int(grp.attrs["n"]), stream.s
     t0 = time.perf_counter()
     for lo in range(0, n, s):

@@ -118,7 +118,7 @@ def locked(reads: str):
                 dataset.check(out, kwargs["dataroot"], kwargs["version"])
             elif reads == "maps":
                 dataset.check(out, kwargs["dataroot"], None)
-            if location.is_remote(out):  # no flock there: a store's manifest is written conditionally instead
+            if location.is_remote(out):  # no flock there: a store's commit refuses a second writer instead
                 return f(*args, **kwargs)
             with output_lock(out, f"{f.__name__}-{kwargs.get('split', 'all')}"):
                 return f(*args, **kwargs)

@@ -1,5 +1,5 @@
-"""Paths built from what we read: a name taken from data or from the environment (a bucket's key, a manifest
-entry, a rank) is joined under its root by `join_under`, the one function that does it, and a number taken from
+"""Paths built from what we read: a name taken from data or from the environment (a bucket's key, a staging marker's
+prefix, a rank) is joined under its root by `join_under`, the one function that does it, and a number taken from
 the environment is read by `env_int`. Both refuse in one line what would leave the root or is not of its kind.
 """
 

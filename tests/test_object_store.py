@@ -18,7 +18,7 @@ import pytest
 import zarr
 
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import commit, location, readers
+from capsprep.pipeline.store import commit, location, readers, repository
 from tests.cli import capsprep, capstrain
 
 _BUCKETS = itertools.count()
@@ -89,12 +89,17 @@ def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(t
     got = readers.read_baselines(out, "val", gb.attrs["store_id"])
     for m in want:
         np.testing.assert_allclose(got[m], want[m])
-    # the published store is a version prefix named by one manifest; a rerun has nothing to do
-    manifest = commit.read_manifest(f"{out}/render/val.zarr")
-    assert manifest["store_id"] == gb.attrs["store_id"] and manifest["prefix"].startswith("v/")
+    # the published store is an Icechunk repository's main, read at its snapshot; its staging is gone; a rerun
+    # has nothing to do and commits nothing
+    store = f"{out}/render/val.zarr"
+    tip = repository.tip(store)
+    assert readers.version_of(out, "render", "val") == repository.pin(store, tip)
+    assert repository.open_repository(store).readonly_session(snapshot_id=tip).store is not None
+    fs, path = location.filesystem(store)
+    assert not fs.exists(path.replace(".zarr", ".staging")) or not fs.find(path.replace(".zarr", ".staging"))
     r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out)
     assert r.returncode == 0 and "(0 rendered now)" in r.stdout + r.stderr or "up to date" in r.stdout + r.stderr
-    assert commit.read_manifest(f"{out}/render/val.zarr") == manifest
+    assert repository.tip(store) == tip
 
 
 @pytest.mark.slow  # 5 s: forks; the fast suite keeps every stage to a bucket
@@ -112,35 +117,37 @@ def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_
 
 
 @pytest.mark.slow  # 10-12 s each: the fast suite keeps every stage to a bucket
-def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_and_the_rerun_resumes(
+def test_a_writer_killed_before_its_commit_leaves_readers_on_the_old_version_and_the_rerun_resumes(
         tiny_root, tiny_out, bucket):
     from capsprep.pipeline.config import RenderConfig
     from capsprep.pipeline.stages.render import run_render
 
     out, fresh = f"{bucket}/out", f"{bucket}/fresh"
+    store = f"{out}/render/val.zarr"
     _stages(tiny_root, out)
-    old = commit.read_manifest(f"{out}/render/val.zarr")
+    old = readers.version_of(out, "render", "val")
     n = len(readers.open_store(out, "val")[1])
     cfg = RenderConfig(shard_samples=32)  # another config: a new version, replacing the published one
     with pytest.raises(CapsprepError, match="other options or inputs"):
         run_render(tiny_root, out, "val", cfg, progress=False)
     res = run_render(tiny_root, out, "val", cfg, overwrite=True, progress=False, limit_shards=1)  # killed
     assert res["complete"] is False and res["written"] == 32
-    assert commit.read_manifest(f"{out}/render/val.zarr") == old  # readers still open the old version, whole
+    assert readers.version_of(out, "render", "val") == old  # main did not move: readers open the old version
     grp, _ = readers.open_store(out, "val")
-    assert grp.attrs["store_id"] == old["store_id"] and grp.attrs["shard_samples"] == 256
+    assert grp.attrs["shard_samples"] == 256
     killed = res["path"]
     res = run_render(tiny_root, out, "val", cfg, overwrite=True, progress=False)  # --overwrite starts anew
     assert res["complete"] and res["written"] == n
-    # garbage: the new version and the one it replaced stay (a reader of the old has a stage's time); the
-    # killed run's version is gone
-    fs, path = location.filesystem(f"{out}/render/val.zarr")
-    versions = {v.rsplit("/", 1)[-1] for v in fs.ls(f"{path}/v", detail=False, refresh=True)}
-    assert versions == {commit.read_manifest(f"{out}/render/val.zarr")["prefix"][2:], old["prefix"][2:]}
-    assert not fs.exists(location.filesystem(killed)[1]) and not fs.exists(f"{path}/{commit.PENDING}")
-    assert not fs.exists(f"{path}/{commit.MARKERS}") or not fs.ls(f"{path}/{commit.MARKERS}", refresh=True)
+    new = readers.version_of(out, "render", "val")
+    assert new != old and readers.open_at(new).attrs["shard_samples"] == 32
+    # the version it replaced stays readable at its snapshot, with its index; the killed run's staging is not
+    # this run's to delete
+    assert readers.open_at(old).attrs["shard_samples"] == 256
+    assert location.is_file(commit.index_object(f"{out}/render/val.index", dict(readers.open_at(old).attrs)))
+    fs, _ = location.filesystem(store)
+    assert fs.find(location.filesystem(killed)[1])
 
-    # a run killed where nothing was published yet: the rerun resumes its version, shard by shard
+    # a run killed where nothing was published yet: the rerun resumes its staging, shard by shard
     for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
                  ("states", "--split", "val")):
         assert capsprep(*args, "--dataroot", tiny_root, "--out", fresh).returncode == 0
@@ -150,6 +157,8 @@ def test_a_writer_killed_before_its_manifest_leaves_readers_on_the_old_version_a
     assert run_render(tiny_root, fresh, "val", cfg, progress=False, limit_shards=1)["written"] == 32
     assert run_render(tiny_root, fresh, "val", cfg, progress=False)["written"] == n - 64
     _same_store(out, fresh)
+    staging = location.filesystem(f"{fresh}/render/val.staging")[1]
+    assert not fs.exists(staging) or not fs.find(staging)  # published: its own staging deleted
 
 
 def _tiny_store(path: Path, store_id: str) -> None:
@@ -157,19 +166,25 @@ def _tiny_store(path: Path, store_id: str) -> None:
     grp.create_array("x", shape=(4,), dtype="int8", chunks=(4,))
 
 
-def test_two_writers_at_once_one_commits_and_the_other_refuses_in_one_line(bucket):
+@pytest.mark.parametrize("before", ["none", "published"])
+def test_two_writers_at_once_one_commits_and_the_other_refuses_in_one_line(bucket, before):
     store, index = f"{bucket}/o/render/val.zarr", f"{bucket}/o/render/val.index"
-    a, b = commit.ObjectCommit(store, index), commit.ObjectCommit(store, index)
-    assert not a.up_to_date("h", False) and not b.up_to_date("h", True)  # both start from no manifest
+    write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
+    if before == "published":  # a version both start from
+        c = commit.RepoCommit(store, index)
+        c.up_to_date("h0", False)
+        c.publish(c.open("h0", True, lambda p: _tiny_store(p, "ccc")), write)
+    a, b = commit.RepoCommit(store, index), commit.RepoCommit(store, index)
+    assert not a.up_to_date("h", before == "published") and not b.up_to_date("h", True)
     pa = a.open("h", True, lambda p: _tiny_store(p, "aaa"))
     pb = b.open("h", True, lambda p: _tiny_store(p, "bbb"))
-    assert pa.url != pb.url  # each run builds its own version
-    write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
+    assert pa.url != pb.url  # each run stages its own
     b.publish(pb, write)
     with pytest.raises(CapsprepError, match="committed by another writer") as e:
         a.publish(pa, write)
     assert "\n" not in str(e.value)
-    assert commit.read_manifest(store)["store_id"] == "bbb"  # the winner's, untouched
+    assert readers.open_at(repository.published(store)).attrs["store_id"] == "bbb"  # the winner's, untouched
+    assert len(list(repository.open_repository(store).ancestry(branch="main"))) == (3 if before == "published" else 2)
 
 
 def _closed_port() -> int:
@@ -228,23 +243,23 @@ def test_credentials_missing_or_refused_are_one_line_that_never_shows_the_secret
     assert "access denied" in err and "check the credentials" in err and "not-the-secret" not in err, err
 
 
-def test_a_store_is_not_published_where_the_manifest_cannot_be_written_conditionally(tiny_root, tiny_out):
-    """Two writers there could overwrite each other's commit unseen: refused in one line, before any shard."""
+def test_a_store_is_not_published_where_no_repository_is_built_and_says_so_in_one_line(tiny_root, tiny_out):
+    """A remote scheme with no Icechunk storage of ours: refused in one line, before any shard."""
     import fsspec
 
-    fs = fsspec.filesystem("memory")  # a remote scheme with no conditional write (in this process: the CLI's too)
-    fs.mkdir("/nocond")
-    out = "memory://nocond/out"
+    fs = fsspec.filesystem("memory")  # a remote scheme (in this process: the CLI's too)
+    fs.mkdir("/norepo")
+    out = "memory://norepo/out"
     for name in ("tracks", "states"):
-        fs.put(str(tiny_out / name), f"/nocond/out/{name}", recursive=True)
-    fs.pipe_file("/nocond/out/dataset.json", (tiny_out / "dataset.json").read_bytes())
+        fs.put(str(tiny_out / name), f"/norepo/out/{name}", recursive=True)
+    fs.pipe_file("/norepo/out/dataset.json", (tiny_out / "dataset.json").read_bytes())
     try:
         r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out)
         assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-        assert "conditional" in r.stderr and "s3://" in r.stderr
-        assert not fs.exists("/nocond/out/render")
+        assert "Icechunk repository" in r.stderr and "s3://" in r.stderr
+        assert not fs.exists("/norepo/out/render")
     finally:
-        fs.rm("/nocond", recursive=True)
+        fs.rm("/norepo", recursive=True)
 
 
 def _epoch_losses(run: Path) -> list:
@@ -347,12 +362,11 @@ def test_the_later_stages_and_the_tools_on_a_bucket_give_what_they_give_in_a_fol
 def test_verify_finds_a_damaged_shard_on_the_bucket_in_the_published_version(tiny_root, bucket):
     out = f"{bucket}/out"
     _stages(tiny_root, out)
-    fs, _ = location.filesystem(out)
-    version = readers.version_of(out, "render", "val")
-    shard = f"{version.split('://', 1)[1]}/layers/c/0/0/0/0/0"
-    data = bytearray(fs.cat_file(shard))
-    data[len(data) // 2] ^= 0xFF
-    fs.pipe_file(shard, bytes(data))
+    fs, path = location.filesystem(f"{out}/render/val.zarr")
+    for obj in fs.find(f"{path}/chunks"):  # the repository's chunk objects (the small ones live in its manifests)
+        data = bytearray(fs.cat_file(obj))
+        data[len(data) // 2] ^= 0xFF
+        fs.pipe_file(obj, bytes(data))
     r = capsprep("verify", "--split", "val", "--dataroot", tiny_root, "--out", out)
     assert r.returncode != 0 and "BAD" in r.stdout and "array layers, shard 0" in r.stdout, r.stdout + r.stderr
 
@@ -485,27 +499,17 @@ def test_a_rank_from_the_environment_must_be_an_integer(monkeypatch):
         mirror("s3://bucket/runs/r1")
 
 
-@pytest.mark.parametrize("point", [pytest.param("published", marks=pytest.mark.slow),
-                                   pytest.param("listed", marks=pytest.mark.slow), "markers"])
-def test_a_writer_that_starts_while_another_collects_keeps_its_version_and_commits(bucket, point):
-    """B starts building at each step of A's commit after A's manifest write (the old protocol read the single
-    pending marker, then listed the versions: a B between the two lost its version to A's collection)."""
+def test_a_reader_keeps_the_version_it_opened_while_another_is_committed(bucket):
+    """A reader pins the snapshot it opened: the next commit changes what a new reader opens, never what it reads."""
     store, index = f"{bucket}/o/render/val.zarr", f"{bucket}/o/render/val.index"
-    a, b = commit.ObjectCommit(store, index), commit.ObjectCommit(store, index)
     write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
-    assert not a.up_to_date("h", False)
-    pa = a.open("h", True, lambda p: _tiny_store(p, "aaa"))
-    opened = {}
-
-    def b_starts(at: str) -> None:
-        if at == point:
-            assert not b.up_to_date("h2", True)  # B reads the manifest A has just written
-            opened["pb"] = b.open("h2", True, lambda p: _tiny_store(p, "bbb"))
-
-    a._step = b_starts
-    a.publish(pa, write)
-    pb = opened["pb"]
-    assert zarr.open_group(pb.url, mode="r").attrs["store_id"] == "bbb"  # B's version survived A's collection
-    b.publish(pb, write)
-    assert commit.read_manifest(store)["store_id"] == "bbb"
-    assert zarr.open_group(readers.version_of(f"{bucket}/o", "render", "val"), mode="r")["x"].shape == (4,)
+    for store_id in ("aaa", "bbb"):
+        c = commit.RepoCommit(store, index)
+        c.up_to_date("h", True)
+        c.publish(c.open("h", True, lambda p, sid=store_id: _tiny_store(p, sid)), write)
+        if store_id == "aaa":
+            pinned = readers.version_of(f"{bucket}/o", "render", "val")
+            held = readers.open_at(pinned)
+    assert held.attrs["store_id"] == "aaa" and readers.open_at(pinned).attrs["store_id"] == "aaa"
+    assert readers.open_at(readers.version_of(f"{bucket}/o", "render", "val")).attrs["store_id"] == "bbb"
+    assert readers.current_store_id(f"{bucket}/o", "val") == "bbb"

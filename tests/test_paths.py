@@ -72,7 +72,10 @@ FROM_CODE = {
 # Environment variables read outside paths.env_int: roots the user names, and one that is no path
 ENV_ROOTS = {("pipeline/config.py", "CAPSPREP_DATAROOT"), ("pipeline/config.py", "CAPSPREP_OUT"),
              ("pipeline/config.py", "CAPSPREP_VERSION"), ("pipeline/store/layout.py", "CAPSPREP_CACHE"),
-             ("pipeline/progress.py", "TERM")}
+             ("pipeline/progress.py", "TERM"),
+             # the S3 endpoint and region, handed on to Icechunk's S3 client as botocore reads them for s3fs
+             *(("pipeline/store/repository.py", k) for k in ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL", "AWS_REGION",
+                                                            "AWS_DEFAULT_REGION"))}
 
 
 def _sources():

@@ -1,4 +1,4 @@
-"""How a sharded store becomes visible: one interface, a folder's renames or an object store's manifest.
+"""How a sharded store becomes visible: one interface, a folder's renames or an Icechunk repository's commit.
 
 Both keep the same guarantees: a reader sees the previous complete store or the new complete one, never
 a mix; a shard counts iff its marker exists (written after its shard), so a killed run resumes shard by
@@ -7,14 +7,10 @@ shard; a rerun of a shard writes the same bytes under the same names.
 - `LocalCommit` (a folder): the store is built in a hidden partial folder beside its final path, each
   shard's files renamed in, then its marker; the finished store and its index are renamed in together
   (`shards.py`'s helpers, as before).
-- `ObjectCommit` (s3://, gs://, ...: no rename there, and `mv` is copy + delete): each run writes under
-  a version prefix `<store>/v/<version>/` at the final keys, markers in `.committed/`, then the arrays'
-  and the group's metadata and the index; one object written last, `<store>/manifest.json`, is the commit.
-  Readers open through the manifest and never list. The manifest is written conditionally (If-Match on
-  the ETag it had when the run started, If-None-Match when there was none): a second writer that
-  committed meanwhile makes this write fail, and the run says so instead of overwriting. Versions that
-  neither the new nor the previous manifest names are deleted after the commit (a reader of the previous
-  version keeps it for a whole stage's time).
+- `RepoCommit` (s3://: no rename there, and `mv` is copy + delete): the store is an Icechunk repository
+  (`repository.py`), whose commit on `main` is the publish and whose conflict detection refuses a second
+  writer; the shards are staged as plain objects first, so that workers anywhere write them and a killed run
+  resumes them.
 """
 
 from __future__ import annotations
@@ -32,16 +28,10 @@ from pathlib import Path
 import zarr
 
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import atomic, location, shards
+from capsprep.pipeline.store import atomic, location, repository, shards
 
-MANIFEST = "manifest.json"
-# Schemes whose manifest write is conditional here (If-Match / If-None-Match, tested against an S3 endpoint).
-# GCS's equivalent is a generation match, which gcsfs's writes do not take (only "create if absent"): a store
-# published there could overwrite another writer's commit unseen, so publishing is refused instead.
-CONDITIONAL = ("s3", "s3a")
-PENDING = "pending.json"  # before markers were per run: one killed run's version, still read (and collected)
-# One marker per run that is building a version, `pending/<its version>.json`, written before the version's first
-# object: a killed run's successor resumes it, and a publishing run's collection keeps every version one names.
+# One marker per run that is staging a version, `<store>.staging/pending/<run>.json`, written before the staging's
+# first object: a killed run's successor resumes it.
 MARKERS = "pending"
 
 
@@ -116,7 +106,7 @@ class LocalPartial(Partial):
 
 @dataclass(frozen=True)
 class ObjectPartial(Partial):
-    url: str  # the version prefix, e.g. s3://bucket/out/render/train.zarr/v/<version>
+    url: str  # the run's staging prefix, e.g. s3://bucket/out/render/train.staging/<run>
 
     def scratch(self) -> Path:
         return Path(tempfile.gettempdir())
@@ -203,143 +193,122 @@ class LocalCommit(StoreCommit):
 
 
 @dataclass
-class ObjectCommit(StoreCommit):
-    store: str  # e.g. s3://bucket/out/render/train.zarr
+class RepoCommit(StoreCommit):
+    """An object store's sharded store: an Icechunk repository (`repository.py`), published by one commit.
+
+    The shards are staged first as plain objects under `<store>.staging/<run>/` (`ObjectPartial`: a worker
+    anywhere, forked or on Dask, puts its own shard files and marker, and a killed run's successor resumes them
+    by its marker `<store>.staging/pending/<run>.json`). The publish copies the staged objects into one session
+    on `main` and commits it: the commit is refused when `main` moved since this run started (a second writer
+    committed meanwhile), and nothing of this run is visible then. A run deletes only its own staging; the
+    versions and their indexes (`<index_dir>/<store_id>.parquet`) are all kept, each readable by its snapshot."""
+
+    store: str  # the repository, e.g. s3://bucket/out/render/train.zarr
     index_dir: str  # e.g. s3://bucket/out/render/train.index: one index object per version
-    _etag: str | None = None  # the manifest's, as this run found it
-    _marker: str | None = None  # this run's pending marker (a key under the store)
+    _tip: str | None = None  # main's snapshot as this run found it
+    _started: bool = False
+    _marker: str | None = None  # this run's pending marker (a key under the staging prefix)
+
+    @property
+    def staging(self) -> str:
+        return location.with_suffix(self.store, ".staging")
 
     def _fs(self):
-        return location.filesystem(self.store)
+        return location.filesystem(self.staging)
 
-    def _read(self, name: str) -> tuple[dict | None, str | None]:
-        fs, path = self._fs()
-        try:
-            info = fs.info(f"{path}/{name}", refresh=True)
-            return json.loads(fs.cat_file(f"{path}/{name}")), info.get("ETag")
-        except FileNotFoundError:
-            return None, None
-        except ValueError:
-            raise CapsprepError(f"{self.store}/{name} is not valid JSON: not ours to replace; remove it") from None
+    def _start(self) -> None:
+        if not self._started:
+            repository.storage(self.store)  # another scheme is refused before any work
+            self._tip, self._started = repository.tip(self.store), True
 
     def up_to_date(self, inputs_hash: str, overwrite: bool, config: dict | None = None) -> bool:
-        scheme = location.scheme(self.store)
-        if scheme not in CONDITIONAL:
-            raise CapsprepError(f"{self.store}: a sharded store is published on {scheme}:// only with a conditional "
-                                f"write of its manifest, built for {', '.join(s + '://' for s in CONDITIONAL)} (and "
-                                f"S3-compatible stores); write it to one of those or to a folder")
-        manifest, self._etag = self._read(MANIFEST)
-        if manifest is None or overwrite:
+        self._start()
+        where = repository.published(self.store)
+        if where is None or overwrite:
             return False
-        if manifest.get("inputs_hash") != inputs_hash:
-            raise shards.other_inputs(self.store, manifest, None)  # the manifest records no options
-        return True
+        attrs = dict(repository.open_pinned(where).attrs)
+        if attrs.get("inputs_hash") != inputs_hash:
+            raise shards.other_inputs(self.store, attrs, config)
+        return location.is_file(index_object(self.index_dir, attrs))
 
     def _markers(self) -> list[tuple[str, dict]]:
-        """(key, {"prefix", "inputs_hash"}) of every run's pending marker, the old single one's included."""
+        """(key, {"prefix", "inputs_hash"}) of every staging run's marker."""
         fs, path = self._fs()
         try:
-            keys = [k.rsplit("/", 1)[-1] for k in fs.ls(f"{path}/{MARKERS}", detail=False, refresh=True)]
+            keys = sorted(k.rsplit("/", 1)[-1] for k in fs.ls(f"{path}/{MARKERS}", detail=False, refresh=True))
         except FileNotFoundError:
             keys = []
         found = []
-        for key in [f"{MARKERS}/{k}" for k in sorted(keys) if k.endswith(".json")] + [PENDING]:
-            rec, _ = self._read(key)
-            if rec is not None:
-                location.join_read(self.store, str(rec.get("prefix", "")), f"the pending prefix in {self.store}/{key}")
+        for key in (f"{MARKERS}/{k}" for k in keys if k.endswith(".json")):
+            try:
+                rec = json.loads(fs.cat_file(f"{path}/{key}"))
+            except (FileNotFoundError, ValueError):
+                continue  # removed meanwhile, or not ours
+            if isinstance(rec, dict) and isinstance(rec.get("prefix"), str):
+                location.join_read(self.staging, rec["prefix"], f"the staging prefix in {self.staging}/{key}")
                 found.append((key, rec))
         return found
 
-    def _step(self, point: str) -> None:
-        """Where the collection's order matters (tests interleave a second writer here); nothing by default."""
-
     def open(self, inputs_hash: str, overwrite: bool, create: Callable[[Path], None]) -> Partial:
+        self._start()
         fs, path = self._fs()
-        markers = self._markers()
-        for key, rec in markers:
-            if rec.get("inputs_hash") == inputs_hash and not overwrite:
-                self._marker = key
-                return ObjectPartial(location.join(self.store, rec["prefix"]))  # resume the killed run's version
-        for key, _ in markers:  # a killed run's (a live one's commit is refused: the manifest it read will change)
-            fs.rm_file(f"{path}/{key}")
-        prefix = f"v/{uuid.uuid4().hex}"
-        part = ObjectPartial(location.join(self.store, prefix))
-        # the marker before the version's first object: a collection that lists the version lists the marker too
-        self._marker = f"{MARKERS}/{prefix[2:]}.json"
+        if not overwrite:
+            for key, rec in self._markers():
+                if rec.get("inputs_hash") == inputs_hash:
+                    self._marker = key
+                    return ObjectPartial(location.join(self.staging, rec["prefix"]))  # resume a killed run
+        prefix = uuid.uuid4().hex
+        # the marker before the staging's first object: a rerun finds whatever this run staged
+        self._marker = f"{MARKERS}/{prefix}.json"
         fs.pipe_file(f"{path}/{self._marker}", json.dumps({"prefix": prefix, "inputs_hash": inputs_hash}).encode())
         with tempfile.TemporaryDirectory(prefix="capsprep-meta-") as tmp:
             create(Path(tmp) / "store")
             local = Path(tmp) / "store"
             for f in sorted(p for p in local.rglob("*") if p.is_file()):  # the metadata: zarr.json files only
                 fs.put_file(str(f), f"{path}/{prefix}/{f.relative_to(local).as_posix()}")
-        return part
+        return ObjectPartial(location.join(self.staging, prefix))
 
     def publish(self, partial: Partial, write_index: Callable[[Path | str], None]) -> str:
+        import icechunk
+
         assert isinstance(partial, ObjectPartial)
-        fs, path = self._fs()
-        prefix = partial.url[len(self.store) + 1:]
-        if self._read(MANIFEST)[1] != self._etag:  # the conditional write below decides; this says it early
-            raise self._refused()
-        attrs = dict(partial.group().attrs)
-        index = location.join(self.index_dir, f"{attrs['store_id']}.parquet")
-        write_index(index)
-        manifest = {"store_id": attrs["store_id"], "prefix": prefix, "index": index.rsplit("/", 1)[-1],
-                    "schema_version": attrs.get("schema_version"), "inputs_hash": attrs.get("inputs_hash")}
-        previous, _ = self._read(MANIFEST)
-        cond = {"IfMatch": self._etag} if self._etag else {"IfNoneMatch": "*"}
+        self._start()
+        fs, _ = self._fs()
+        repo = repository.open_repository(self.store, create=True)
+        session = repo.writable_session(repository.BRANCH)
+        if self._tip is not None and session.snapshot_id != self._tip or \
+                self._tip is None and repository.published(self.store) is not None:
+            raise self._refused()  # the commit below would refuse too; this says it before the copy
+        root = location.filesystem(partial.url)[1]
+        keys = [k[len(root) + 1:] for k in fs.find(root) if not k[len(root) + 1:].startswith(shards.COMMITTED)]
+        zarr.open_group(session.store, mode="w")  # the previous version's arrays out of this one (kept in its own)
+        meta = sorted((k for k in keys if k.rsplit("/", 1)[-1] == "zarr.json"), key=lambda k: (k.count("/"), k))
+        chunks = sorted(set(keys) - set(meta))
+        for batch in [meta, *(chunks[lo:lo + STAGED_BATCH] for lo in range(0, len(chunks), STAGED_BATCH))]:
+            got = fs.cat([f"{root}/{k}" for k in batch])  # the group before its arrays, an array before its chunks
+            repository.put_objects(session, {k: got[f"{root}/{k}"] for k in batch})
+        attrs = dict(zarr.open_group(session.store, mode="r").attrs)
+        write_index(index_object(self.index_dir, attrs))
         try:
-            fs.pipe_file(f"{path}/{MANIFEST}", json.dumps(manifest, sort_keys=True).encode(), **cond)
-        except (FileExistsError, OSError) as e:
-            if "pre-condition" in str(e) or isinstance(e, FileExistsError):
-                raise self._refused() from None
-            raise
-        self._step("published")
-        # The versions first, then the markers: a version listed now had its marker written before it, so a run
-        # that started building meanwhile is named by a marker read after; one that starts later is not listed.
-        versions = self._versions()
-        self._step("listed")
-        building = {rec["prefix"] for key, rec in self._markers() if key != self._marker}
-        self._step("markers")
-        self._gc(versions, keep={prefix, (previous or {}).get("prefix"), *building},
-                 keep_index={manifest["index"], (previous or {}).get("index")})
-        if self._marker is not None and fs.exists(f"{path}/{self._marker}"):
-            fs.rm_file(f"{path}/{self._marker}")
+            session.commit(f"capsprep: store {attrs['store_id']} (inputs {str(attrs.get('inputs_hash'))[:16]})")
+        except icechunk.ConflictError:
+            raise self._refused() from None
+        fs.rm(root, recursive=True)
+        if self._marker is not None:
+            fs.rm_file(f"{self._fs()[1]}/{self._marker}")
         return self.store
 
     def _refused(self) -> CapsprepError:
         return CapsprepError(f"{self.store} was committed by another writer while this run built it: nothing of "
                              f"this run was published; rerun to build on theirs")
 
-    def _versions(self) -> list[str]:
-        fs, path = self._fs()
-        try:
-            return fs.ls(f"{path}/v", detail=False, refresh=True)
-        except FileNotFoundError:
-            return []
 
-    def _gc(self, versions: list[str], keep: set, keep_index: set) -> None:
-        """Of `versions`, those neither manifest nor a building run names: an older run's, or a killed run's."""
-        fs, path = self._fs()
-        for v in versions:
-            if f"v/{v.rsplit('/', 1)[-1]}" not in keep:
-                fs.rm(v, recursive=True)
-        ipath = location.filesystem(self.index_dir)[1]
-        try:
-            indexes = fs.ls(ipath, detail=False, refresh=True)
-        except FileNotFoundError:
-            indexes = []
-        for i in indexes:
-            if i.rsplit("/", 1)[-1] not in keep_index:
-                fs.rm_file(i)
+STAGED_BATCH = 64  # staged objects copied per request batch: a few shards' files in memory at a time
 
 
-def read_manifest(store: str) -> dict | None:
-    """The manifest of a store on an object store (None when there is none: never published)."""
-    fs, path = location.filesystem(store)
-    try:
-        return json.loads(fs.cat_file(f"{path}/{MANIFEST}"))
-    except FileNotFoundError:
-        return None
+def index_object(index_dir: str, attrs: dict) -> str:
+    """The index of the version whose group attributes are `attrs`, under `index_dir`."""
+    return location.join_read(index_dir, f"{attrs.get('store_id')}.parquet", f"the store_id of {index_dir}'s store")
 
 
 def commit_shard(partial: Partial, shard: int, lo: int, arrays: dict, order) -> None:

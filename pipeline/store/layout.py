@@ -2,8 +2,8 @@
 
 A store is built beside its final place (`.<split>.zarr.partial`) and swapped in whole, so a reader
 never sees a half-written one. OUT may be an object store's URL (`s3://bucket/prefix`): its paths are
-then URLs (strings), and a store is published by its manifest instead (`commit.py`): its index objects
-sit in `<split>.index/`, one per version, named by the manifest.
+then URLs (strings), and a store is an Icechunk repository published by a commit instead (`commit.py`): its
+index objects sit in `<split>.index/`, one per version, named by the version's store_id.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 fsspec's filesystems do all the talking (s3fs, gcsfs): credentials and the endpoint come the way each
 library takes them (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; GOOGLE_APPLICATION_CREDENTIALS), so
 MinIO, Ceph or any S3-compatible store works with no flag of ours, and no credential is ever in our
-arguments, outputs or logs. What the object side cannot do (rename, flock) the commit protocol
-(`commit.py`) does with one conditional write instead.
+arguments, outputs or logs. What the object side cannot do (rename, flock) a sharded store gets from
+its Icechunk repository's commits instead (`repository.py`, `commit.py`).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def join(out, *parts: str) -> str:
 
 
 def join_read(out, name: str, what: str) -> str:
-    """A key under a remote OUT for a `name` read from the bucket itself (a manifest's version prefix, an index's
+    """A key under a remote OUT for a `name` read from the bucket itself (a staging run's prefix, an index's
     name): a plain relative name, or one line (`paths.plain_name`)."""
     from capsprep.pipeline.paths import plain_name
 

@@ -18,7 +18,7 @@ import zarr
 
 from capsprep import schemas
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import advice, commit, layout, location, parquet, shards
+from capsprep.pipeline.store import advice, commit, layout, location, parquet, repository, shards
 
 BASELINE_MODELS = ("const_vel_heading", "physics_oracle")
 
@@ -39,19 +39,19 @@ def out_of(grp: zarr.Group):
 
 
 def _published(final):
-    """Where a published store is read: its folder, or on an object store the version its manifest names
-    (found through the manifest, never by listing: what lies beside it is not published)."""
+    """Where a published store is read: its folder, or on an object store `main`'s snapshot, pinned
+    (`repository.pin`: a reader that keeps it reads that version whatever is committed after)."""
     if not location.is_remote(final):
         return final
-    manifest = commit.read_manifest(str(final))
-    if manifest is None:
+    where = repository.published(str(final))
+    if where is None:
         raise FileNotFoundError(final)
-    return location.join_read(final, manifest["prefix"], f"the version prefix in {final}'s manifest")
+    return where
 
 
 def open_at(where) -> zarr.Group:
     """A store's group, read-only, at what `version_of` gave."""
-    return commit.open_group_url(str(where)) if location.is_remote(where) else zarr.open_group(where, mode="r")
+    return repository.open_pinned(str(where)) if location.is_remote(where) else zarr.open_group(where, mode="r")
 
 
 def open_group(final) -> zarr.Group:
@@ -71,17 +71,17 @@ def version_of(out, kind: str, split: str):
 
 def _exists(final) -> bool:
     if location.is_remote(final):
-        return commit.read_manifest(str(final)) is not None
+        return repository.published(str(final)) is not None
     return Path(final).exists()
 
 
 def index_of(out, kind: str, split: str):
-    """The index of a published store: beside it, or on an object store the one its manifest names."""
+    """The index of a published store: beside it, or on an object store its version's (by its store_id)."""
     index = layout.store_index(out, kind, split)
     if location.is_remote(out):
-        manifest = commit.read_manifest(str(layout.store(out, kind, split))) or {}
-        return location.join_read(index, manifest.get("index", "missing.parquet"), f"the index its manifest names "
-                                                                                   f"({kind} {split})")
+        where = repository.published(str(layout.store(out, kind, split)))
+        attrs = {} if where is None else dict(repository.open_pinned(where).attrs)
+        return commit.index_object(str(index), {"store_id": attrs.get("store_id", "missing")})
     return index
 
 
@@ -232,8 +232,9 @@ def current_store_id(out, split: str, kind: str = "render") -> str | None:
     """The store_id of a split's store as it is on disk now (None when it is missing or unreadable): what a long
     reader compares with the id it opened, to see that the store was not rendered again under it."""
     try:
-        if location.is_remote(out):  # the manifest names the published version's store_id
-            return (commit.read_manifest(str(layout.store(out, kind, split))) or {}).get("store_id")
+        if location.is_remote(out):  # the published version's
+            where = repository.published(str(layout.store(out, kind, split)))
+            return None if where is None else repository.open_pinned(where).attrs.get("store_id")
         meta = json.loads((layout.store(out, kind, split) / "zarr.json").read_text())
     except (OSError, ValueError):
         return None

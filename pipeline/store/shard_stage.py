@@ -15,8 +15,8 @@ from pathlib import Path
 
 import zarr
 
-from capsprep.pipeline.store import layout, location, parquet, shards
-from capsprep.pipeline.store.commit import LocalCommit, LocalPartial, ObjectCommit, Partial, StoreCommit, read_manifest
+from capsprep.pipeline.store import layout, location, parquet, repository, shards
+from capsprep.pipeline.store.commit import LocalCommit, LocalPartial, Partial, RepoCommit, StoreCommit
 
 
 @dataclass
@@ -30,7 +30,7 @@ class ShardStage:
 
     def __post_init__(self):
         if location.is_remote(self.out):
-            self.commit = ObjectCommit(str(self.final), layout.store_index(self.out, self.kind, self.split))
+            self.commit = RepoCommit(str(self.final), str(layout.store_index(self.out, self.kind, self.split)))
         else:
             self.commit = LocalCommit(Path(self.final), Path(self.partial), Path(self.index), Path(self.pending_index))
 
@@ -97,9 +97,8 @@ def run(stage: ShardStage, plan: Plan, workers: int = 1, progress: bool = True, 
 
 
 def store_bytes(store) -> int:
-    """Bytes of a published store: its folder, or its manifest's version on the object store."""
+    """Bytes of a published store: its folder, or on an object store its published version's chunks."""
     if not location.is_remote(store):
         return shards.du(Path(store))
-    fs, path = location.filesystem(str(store))
-    prefix = read_manifest(str(store))["prefix"]
-    return int(fs.du(f"{path}/{prefix}", total=True))
+    grp = repository.open_pinned(repository.published(str(store)))
+    return sum(int(grp[name].nbytes_stored()) for name in grp.array_keys())

@@ -13,12 +13,11 @@ import numpy as np
 from capsprep import schemas
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import advice, layout, location, parquet, readers, shards
+from capsprep.pipeline.store import advice, layout, location, parquet, readers
 from capsprep.pipeline.store.readers import open_store, read_baselines, read_rows
 
 ABSURD_Z = 1e3  # a standardised state this far out is no outlier: the statistics do not fit the split
 ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
-KEPT = (shards.COMMITTED,)  # a version on an object store keeps its shards' markers: nothing renames them away
 
 
 def _table(path: Path, schema: str, hint) -> tuple[object, list[str]]:
@@ -49,11 +48,12 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
 
 
 def _names(root) -> list[str]:
-    """What lies in a store's folder or version prefix (a checker lists; readers never do)."""
+    """What lies in a store's folder, or in its published snapshot (a checker lists; readers never do)."""
     if not location.is_remote(root):
         return [p.name for p in Path(root).iterdir()]
-    fs, path = location.filesystem(str(root))
-    return [n.rstrip("/").rsplit("/", 1)[-1] for n in fs.ls(path, detail=False, refresh=True)]
+    from capsprep.pipeline.store import repository
+
+    return list(repository.open_pinned(str(root)).keys()) + ["zarr.json"]
 
 
 def check_store(out, grp, index, split: str, root) -> list[str]:
@@ -77,7 +77,7 @@ def check_store(out, grp, index, split: str, root) -> list[str]:
         if parts is not None and name != "layers":
             arrays[name] = np.concatenate(parts)
     redo = f"rerun `{advice.capsprep('render', split=split, out=out, overwrite=True)}`"
-    stray = sorted(name for name in _names(root) if name not in ("zarr.json", *ARRAYS, *KEPT))
+    stray = sorted(name for name in _names(root) if name not in ("zarr.json", *ARRAYS))
     if stray:
         problems.append(f"{root} holds files that are not the store's: {', '.join(stray)} (a dead worker's "
                         f"temporaries): delete them, or {redo}")

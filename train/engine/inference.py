@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from capsprep.pipeline.store.readers import read_rows
+from capsprep.pipeline.store.readers import open_at, read_rows
 from capsprep.train.data.stream import ShardStream, SplitData, loader
 
 
@@ -68,7 +68,5 @@ def raw_states_of(data: SplitData, rows: np.ndarray) -> np.ndarray:
 
 
 def _array_rows(data: SplitData, name: str, rows: np.ndarray) -> np.ndarray:
-    import zarr
-
-    grp = zarr.open_group(data.path, mode="r")
+    grp = open_at(data.path)
     return read_rows(grp, name, 0, grp[name].shape[0])[rows]

@@ -15,7 +15,7 @@ from capsprep.pipeline.layers import composite
 from capsprep.pipeline.store import advice
 from capsprep.pipeline.store.atomic import write_text
 from capsprep.pipeline.store.location import save_figure
-from capsprep.pipeline.store.readers import read_baselines
+from capsprep.pipeline.store.readers import open_at, read_baselines
 from capsprep.train.data.selection import check_report_split, dataset_splits, run_record
 from capsprep.train.data.stream import ShardStream, load_split
 from capsprep.train.engine import device as devices
@@ -201,9 +201,8 @@ def plot_trajectories(data, rows: np.ndarray, preds: dict, true: np.ndarray, pat
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import zarr
 
-    grp = zarr.open_group(data.path, mode="r")
+    grp = open_at(data.path)
     dist = np.linalg.norm(true[:, -1], axis=1)
     pick = np.argsort(dist)[np.linspace(len(dist) // 3, len(dist) - 1, k).astype(int)]  # mostly moving cars
     fig, axes = plt.subplots(1, k, figsize=(2.6 * k, 2.9))

@@ -1,0 +1,113 @@
+"""A sharded store on an object store is an Icechunk repository (https://icechunk.io): its transactions, not ours.
+
+Icechunk keeps a Zarr 3 store on S3 (and GCS, Azure) as immutable snapshots, with a branch `main` that a commit
+moves only when nobody moved it first (a conflict otherwise). So:
+- **publishing** a store is one commit on `main` (`commit.RepoCommit`); a second writer that committed meanwhile
+  makes ours fail, and nothing of ours is visible;
+- **a reader pins** the snapshot it opened (`pin`: the store's URL and the snapshot id in one string, which
+  crosses forks and processes as the version to read), so what is published after never reaches it;
+- **older versions** stay readable by their snapshot id (`open_pinned(pin(url, id))`) until the repository's
+  snapshots are expired, which no stage of ours does.
+
+Credentials and the endpoint come from each cloud's own environment and files, as for fsspec (`location.py`):
+AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; none is ever in our arguments or outputs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+
+import zarr
+
+from capsprep.pipeline.errors import CapsprepError
+from capsprep.pipeline.store import location
+
+BRANCH = "main"
+PIN = "#snapshot="  # url + PIN + snapshot id: a published version, as `version_of` gives it to readers
+SCHEMES = ("s3", "s3a")  # the object stores whose repositories are built and tested here (moto's S3 server)
+
+
+def storage(url: str):
+    """The Icechunk storage of a repository URL (s3://bucket/prefix)."""
+    import icechunk
+
+    sch = location.scheme(url)
+    if sch not in SCHEMES:
+        raise CapsprepError(f"{url}: a sharded store on an object store is an Icechunk repository, built here for "
+                            f"{', '.join(s + '://' for s in SCHEMES)} (and S3-compatible stores); write it to one "
+                            f"of those or to a folder")
+    bucket, _, prefix = url.split("://", 1)[1].partition("/")
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
+    # an endpoint of one's own (MinIO, Ceph, moto) is addressed by path, as fsspec's s3fs does
+    return icechunk.s3_storage(bucket=bucket, prefix=prefix.strip("/"), from_env=True, endpoint_url=endpoint,
+                               region=region, allow_http=bool(endpoint and endpoint.startswith("http://")),
+                               force_path_style=endpoint is not None)
+
+
+def open_repository(url: str, create: bool = False):
+    """The repository at `url`; None when there is none and `create` is False (never published)."""
+    import icechunk
+
+    st = storage(url)
+    try:
+        if icechunk.Repository.exists(st):
+            return icechunk.Repository.open(st)
+        if not create:
+            return None
+        try:
+            return icechunk.Repository.create(st)
+        except icechunk.IcechunkError:  # another writer created it first: theirs is ours too
+            return icechunk.Repository.open(st)
+    except icechunk.IcechunkError as e:
+        raise CapsprepError(f"{url}: {location.describe(e)}") from None
+
+
+def tip(url: str) -> str | None:
+    """The snapshot `main` points at now (None: never published)."""
+    repo = open_repository(url)
+    return None if repo is None else repo.lookup_branch(BRANCH)
+
+
+def pin(url: str, snapshot: str) -> str:
+    return f"{url}{PIN}{snapshot}"
+
+
+def unpin(where: str) -> tuple[str, str]:
+    url, _, snapshot = str(where).partition(PIN)
+    if not snapshot:
+        raise ValueError(f"{where} names no snapshot")
+    return url, snapshot
+
+
+def published(url: str) -> str | None:
+    """`main`'s snapshot pinned (None when never published): what a reader keeps reading."""
+    repo = open_repository(url)
+    if repo is None:
+        return None
+    snap = repo.lookup_branch(BRANCH)
+    if len(list(repo.ancestry(snapshot_id=snap))) < 2:  # only the repository's first, empty snapshot
+        return None
+    return pin(url, snap)
+
+
+def open_pinned(where: str) -> zarr.Group:
+    """The store's group, read-only, as it was at the pinned snapshot."""
+    url, snapshot = unpin(where)
+    repo = open_repository(url)
+    if repo is None:
+        raise FileNotFoundError(url)
+    return zarr.open_group(repo.readonly_session(snapshot_id=snapshot).store, mode="r")
+
+
+def put_objects(session, objects: dict[str, bytes]) -> None:
+    """Each key's bytes into the session's store, as they are (metadata and whole shard files)."""
+    from zarr.core.buffer import default_buffer_prototype
+
+    proto = default_buffer_prototype()
+
+    async def put():
+        await asyncio.gather(*(session.store.set(k, proto.buffer.from_bytes(v)) for k, v in objects.items()))
+
+    asyncio.run(put())
