@@ -164,6 +164,37 @@ def test_the_recipes_small_data_rows_are_what_fit_and_eval_recorded():
                              f"{caps['ade'][-1] / oracle['ade'][-1]:.2f}"]
 
 
+def test_the_small_data_rows_at_the_default_are_what_fit_and_eval_recorded():
+    """Each row of real-data.md's small-data table at the default: its model's epochs (best, train loss, selection
+    ADE) from fit's metrics, its val scores and ratio to the oracle from eval's record, the map's gain over the
+    states-only twin for the capsule trained from scratch."""
+    import json
+
+    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at the default", 1)[1].split("\n## ")[0]
+    rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
+    models = {"capsule": ("s0", "s0", "capsule"), "states only": ("states-s0", "s0", "states"),
+              "capsule from the embedded run": ("init-s0", "init-s0", "capsule")}
+    assert len(rows) >= 6
+    for line in rows:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        share = cells[0].split()[0]
+        tag = {"10": "frac0.1-", "25": "frac0.25-", "100": ""}[share]
+        fit_of, record_of, key = models[cells[1]]
+        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-default-{tag}{fit_of}.metrics.jsonl")
+                  .read_text().splitlines()]
+        best = min(epochs, key=lambda e: e["val_ade"][-1])
+        record = _record(f"real-default-{tag}{record_of}.json")
+        m, oracle = record[key], record["physics_oracle"]
+        gain = "–"
+        if key == "capsule" and "states" in record:
+            gain = f"{100 * (record['states']['fde'][-1] - m['fde'][-1]) / record['states']['fde'][-1]:+.1f} %"
+        assert cells == [f"{share} % ({epochs[-1]['train_samples']:,})", cells[1], str(best["epoch"]),
+                         f"{epochs[0]['train_loss']:.1f} → {epochs[-1]['train_loss']:.1f}",
+                         f"{epochs[0]['val_ade'][-1]:.2f} → {best['val_ade'][-1]:.2f}",
+                         f"{m['ade'][-1]:.2f} / {m['fde'][-1]:.2f}", f"{m['ade'][-1] / oracle['ade'][-1]:.2f}",
+                         gain], line
+
+
 # A measured number: an error or a ratio with two or more decimals, a ratio (×, x), a percentage, a rate, a
 # duration in ms or min, a size. Versions (2.14.1) and the design's constants (2 Hz, 20 m, 0.5 m/px) are not.
 MEASURED = re.compile(r"(?<![\w.])(?:\d[\d,]*\.\d{2,}(?![\d.])|\d[\d,]*(?:\.\d+)?(?=\s?(?:[×x](?!\s?\d)\b|%|ms\b|min\b"
