@@ -57,11 +57,78 @@ def bucket(s3):
     return f"s3://{name}"
 
 
+AZURITE = "3.37.0"
+AZURE_ENV = ("AZURE_STORAGE_CONNECTION_STRING",)
+# Azurite's well-known development account (published in its README): not a secret
+DEV_ACCOUNT = "devstoreaccount1"
+DEV_KEY = "Eby8vdM02xNOcqFlqUwJPLlmEtlCDXJ1OUzFT50uSRZ6IFsuFq2UVErCz4I6tq/K1SZFPTOtr/KBHBeksoGMGw=="
+
+
+def _azurite() -> Path:
+    """Azurite's blob server from the npm registry, installed once into this user's cache; skipped, saying why,
+    where node or npm is missing or the registry cannot be reached."""
+    import shutil
+    import subprocess
+
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "capsprep-tests" / f"azurite-{AZURITE}"
+    exe = cache / "node_modules" / ".bin" / "azurite-blob"
+    if exe.is_file():
+        return exe
+    if not (shutil.which("node") and shutil.which("npm")):
+        pytest.skip("Azure's tests need node and npm (Azurite, the Azure Storage emulator, is an npm package)")
+    r = subprocess.run(["npm", "install", "--prefix", str(cache), "--no-audit", "--no-fund", "--silent",
+                        f"azurite@{AZURITE}"], capture_output=True, text=True, timeout=600)
+    if r.returncode != 0 or not exe.is_file():
+        pytest.skip(f"Azurite {AZURITE} could not be installed from the npm registry: {r.stderr.strip()[:120]}")
+    return exe
+
+
+@pytest.fixture(scope="module")
+def azure(tmp_path_factory):
+    """An Azure Blob endpoint for this module: Azurite on 127.0.0.1, its connection string in the environment."""
+    import subprocess
+    import time
+
+    exe = _azurite()
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = subprocess.Popen([str(exe), "--blobHost", "127.0.0.1", "--blobPort", str(port), "--location",
+                               str(tmp_path_factory.mktemp("azurite")), "--silent", "--skipApiVersionCheck", "--loose"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(200):
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.05)
+    saved = {k: os.environ.get(k) for k in AZURE_ENV}
+    os.environ["AZURE_STORAGE_CONNECTION_STRING"] = (f"DefaultEndpointsProtocol=http;AccountName={DEV_ACCOUNT};"
+                                                     f"AccountKey={DEV_KEY};"
+                                                     f"BlobEndpoint=http://127.0.0.1:{port}/{DEV_ACCOUNT};")
+    location._filesystem.cache_clear()
+    yield f"http://127.0.0.1:{port}"
+    server.kill()  # its data is a temporary folder: nothing to flush
+    server.wait()
+    for k, v in saved.items():
+        os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    location._filesystem.cache_clear()
+
+
+@pytest.fixture(params=["s3", "azure"])
+def remote(request):
+    """A new, empty bucket on S3 (moto) or container on Azure (Azurite): s3://… or az://…"""
+    name = f"capsprep-test-{next(_BUCKETS)}"
+    scheme = "s3" if request.param == "s3" else "az"
+    request.getfixturevalue("s3" if scheme == "s3" else "azure")
+    location.filesystem(f"{scheme}://{name}")[0].mkdir(name)
+    return f"{scheme}://{name}"
+
+
 def _stages(root, out, split="val"):
     for args in (("tracks", "--split", "train"), ("tracks", "--split", split), ("states", "--split", "train"),
                  ("states", "--split", split), ("render", "--split", split), ("baselines", "--split", split)):
         r = capsprep(*args, "--dataroot", root, "--out", out)
-        assert r.returncode == 0, r.stderr
+        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
 
 
 def _same_store(a_out, b_out, split="val"):
@@ -75,7 +142,8 @@ def _same_store(a_out, b_out, split="val"):
     return ga, gb
 
 
-def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(tiny_root, tiny_out, bucket):
+def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(tiny_root, tiny_out, remote):
+    bucket = remote
     out = f"{bucket}/out"
     _stages(tiny_root, out)
     ga, gb = _same_store(tiny_out, out)
@@ -103,8 +171,9 @@ def test_every_stage_to_a_bucket_gives_the_arrays_index_and_tables_of_a_folder(t
 
 
 @pytest.mark.slow  # 5 s: forks; the fast suite keeps every stage to a bucket
-def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_out, bucket):
+def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_out, remote):
     """Each forked worker makes its own connection (fsspec's asynchronous filesystems are not fork-safe)."""
+    bucket = remote
     out = f"{bucket}/out"
     for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
                  ("states", "--split", "val"), ("render", "--split", "val", "--workers", "2", "--shard-samples", "16")):
@@ -118,7 +187,8 @@ def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_
 
 @pytest.mark.slow  # 10-12 s each: the fast suite keeps every stage to a bucket
 def test_a_writer_killed_before_its_commit_leaves_readers_on_the_old_version_and_the_rerun_resumes(
-        tiny_root, tiny_out, bucket):
+        tiny_root, tiny_out, remote):
+    bucket = remote
     from capsprep.pipeline.config import RenderConfig
     from capsprep.pipeline.stages.render import run_render
 
@@ -167,7 +237,8 @@ def _tiny_store(path: Path, store_id: str) -> None:
 
 
 @pytest.mark.parametrize("before", ["none", "published"])
-def test_two_writers_at_once_one_commits_and_the_other_refuses_in_one_line(bucket, before):
+def test_two_writers_at_once_one_commits_and_the_other_refuses_in_one_line(remote, before):
+    bucket = remote
     store, index = f"{bucket}/o/render/val.zarr", f"{bucket}/o/render/val.index"
     write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
     if before == "published":  # a version both start from
@@ -207,6 +278,26 @@ def test_a_missing_bucket_or_an_endpoint_that_does_not_answer_is_one_line(tiny_r
     assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "endpoint does not answer" in r.stderr
     assert "testing" not in r.stderr  # no credential in what is said
+
+
+def test_on_azure_a_missing_container_or_a_refused_key_is_one_line_that_never_shows_the_secret(tiny_root, azure,
+                                                                                              monkeypatch):
+    r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", "az://no-such-container/out")
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "does not exist" in r.stderr
+    name = f"capsprep-test-{next(_BUCKETS)}"
+    location.filesystem(f"az://{name}")[0].mkdir(name)
+    wrong = os.environ["AZURE_STORAGE_CONNECTION_STRING"].replace(DEV_KEY, "bm90LXRoZS1zZWNyZXQ=")
+    monkeypatch.setenv("AZURE_STORAGE_CONNECTION_STRING", wrong)
+    location._filesystem.cache_clear()  # made with the environment it was first asked in
+    try:
+        r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", f"az://{name}/out")
+    finally:
+        monkeypatch.undo()
+        location._filesystem.cache_clear()
+    err = r.stderr.strip()
+    assert r.returncode != 0 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert "credentials were refused" in err and "bm90LXRoZS1zZWNyZXQ=" not in err and DEV_KEY not in err, err
 
 
 def test_credentials_missing_or_refused_are_one_line_that_never_shows_the_secret(tiny_root, bucket, s3, monkeypatch):
@@ -359,7 +450,8 @@ def test_the_later_stages_and_the_tools_on_a_bucket_give_what_they_give_in_a_fol
 
 
 @pytest.mark.slow  # 5 s; verify on a folder stays fast
-def test_verify_finds_a_damaged_shard_on_the_bucket_in_the_published_version(tiny_root, bucket):
+def test_verify_finds_a_damaged_shard_on_the_bucket_in_the_published_version(tiny_root, remote):
+    bucket = remote
     out = f"{bucket}/out"
     _stages(tiny_root, out)
     fs, path = location.filesystem(f"{out}/render/val.zarr")
@@ -499,8 +591,9 @@ def test_a_rank_from_the_environment_must_be_an_integer(monkeypatch):
         mirror("s3://bucket/runs/r1")
 
 
-def test_a_reader_keeps_the_version_it_opened_while_another_is_committed(bucket):
+def test_a_reader_keeps_the_version_it_opened_while_another_is_committed(remote):
     """A reader pins the snapshot it opened: the next commit changes what a new reader opens, never what it reads."""
+    bucket = remote
     store, index = f"{bucket}/o/render/val.zarr", f"{bucket}/o/render/val.index"
     write = lambda path: location.put_bytes(path, b"index")  # noqa: E731
     for store_id in ("aaa", "bbb"):

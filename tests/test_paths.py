@@ -73,9 +73,11 @@ FROM_CODE = {
 ENV_ROOTS = {("pipeline/config.py", "CAPSPREP_DATAROOT"), ("pipeline/config.py", "CAPSPREP_OUT"),
              ("pipeline/config.py", "CAPSPREP_VERSION"), ("pipeline/store/layout.py", "CAPSPREP_CACHE"),
              ("pipeline/progress.py", "TERM"),
-             # the S3 endpoint and region, handed on to Icechunk's S3 client as botocore reads them for s3fs
+             # the S3 endpoint and region, and Azure's account, handed on to Icechunk's clients as botocore and adlfs
+             # read them for fsspec
              *(("pipeline/store/repository.py", k) for k in ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL", "AWS_REGION",
-                                                            "AWS_DEFAULT_REGION"))}
+                                                            "AWS_DEFAULT_REGION", "AZURE_STORAGE_CONNECTION_STRING",
+                                                            "AZURE_STORAGE_ACCOUNT_NAME"))}
 
 
 def _sources():

@@ -1,7 +1,7 @@
 """Where OUT is: a local folder, or a prefix on an object store (s3://, gs://, any fsspec URL).
 
-fsspec's filesystems do all the talking (s3fs, gcsfs): credentials and the endpoint come the way each
-library takes them (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; GOOGLE_APPLICATION_CREDENTIALS), so
+fsspec's filesystems do all the talking (s3fs, adlfs): credentials and the endpoint come the way each
+library takes them (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; AZURE_STORAGE_CONNECTION_STRING), so
 MinIO, Ceph or any S3-compatible store works with no flag of ours, and no credential is ever in our
 arguments, outputs or logs. What the object side cannot do (rename, flock) a sharded store gets from
 its Icechunk repository's commits instead (`repository.py`, `commit.py`).
@@ -93,6 +93,8 @@ def describe(e: BaseException) -> str:
         return "no credentials found (set AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY or a profile)"
     if "InvalidAccessKeyId" in text or "SignatureDoesNotMatch" in text or "Forbidden" in text:
         return "the credentials were refused (InvalidAccessKeyId / SignatureDoesNotMatch)"
+    if "failed to authenticate" in text or "AuthenticationFailed" in text or "ClientAuthentication" in name:
+        return "the credentials were refused (Azure: AuthenticationFailed): check the account key or SAS token"
     if "Connect" in name or "connect" in text.lower() or "Endpoint" in name:
         return f"the endpoint does not answer ({text[:100]})"
     return f"{name}: {text[:120]}"

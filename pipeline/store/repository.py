@@ -10,7 +10,8 @@ moves only when nobody moved it first (a conflict otherwise). So:
   snapshots are expired, which no stage of ours does.
 
 Credentials and the endpoint come from each cloud's own environment and files, as for fsspec (`location.py`):
-AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; none is ever in our arguments or outputs.
+AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; AZURE_STORAGE_CONNECTION_STRING, or AZURE_STORAGE_ACCOUNT_NAME
+and its key; none is ever in our arguments or outputs.
 """
 
 from __future__ import annotations
@@ -25,25 +26,50 @@ from capsprep.pipeline.store import location
 
 BRANCH = "main"
 PIN = "#snapshot="  # url + PIN + snapshot id: a published version, as `version_of` gives it to readers
-SCHEMES = ("s3", "s3a")  # the object stores whose repositories are built and tested here (moto's S3 server)
+S3, AZURE = ("s3", "s3a"), ("az", "abfs", "abfss")
+SCHEMES = (*S3, *AZURE)  # built and tested here: S3 against moto's server, Azure against Azurite
 
 
 def storage(url: str):
-    """The Icechunk storage of a repository URL (s3://bucket/prefix)."""
-    import icechunk
-
+    """The Icechunk storage of a repository URL (s3://bucket/prefix, az://container/prefix)."""
     sch = location.scheme(url)
     if sch not in SCHEMES:
         raise CapsprepError(f"{url}: a sharded store on an object store is an Icechunk repository, built here for "
                             f"{', '.join(s + '://' for s in SCHEMES)} (and S3-compatible stores); write it to one "
                             f"of those or to a folder")
     bucket, _, prefix = url.split("://", 1)[1].partition("/")
+    return (_s3 if sch in S3 else _azure)(bucket, prefix.strip("/"))
+
+
+def _s3(bucket: str, prefix: str):
+    import icechunk
+
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
     region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION")
     # an endpoint of one's own (MinIO, Ceph, moto) is addressed by path, as fsspec's s3fs does
-    return icechunk.s3_storage(bucket=bucket, prefix=prefix.strip("/"), from_env=True, endpoint_url=endpoint,
-                               region=region, allow_http=bool(endpoint and endpoint.startswith("http://")),
+    return icechunk.s3_storage(bucket=bucket, prefix=prefix, from_env=True, endpoint_url=endpoint, region=region,
+                               allow_http=bool(endpoint and endpoint.startswith("http://")),
                                force_path_style=endpoint is not None)
+
+
+def _azure(container: str, prefix: str):
+    """Azure Blob storage, with the account and its credential as adlfs (fsspec) takes them: a connection string
+    (AZURE_STORAGE_CONNECTION_STRING: an emulator's or a storage account's), or AZURE_STORAGE_ACCOUNT_NAME with a
+    key, a SAS token or the environment's identity."""
+    import icechunk
+
+    conn = dict(part.split("=", 1) for part in os.environ.get("AZURE_STORAGE_CONNECTION_STRING", "").split(";")
+                if "=" in part)
+    account = conn.get("AccountName") or os.environ.get("AZURE_STORAGE_ACCOUNT_NAME")
+    if not account:
+        raise CapsprepError(f"az://{container}: no storage account named (set AZURE_STORAGE_ACCOUNT_NAME, or "
+                            f"AZURE_STORAGE_CONNECTION_STRING)")
+    config = {}
+    if endpoint := conn.get("BlobEndpoint"):  # an emulator's or a private endpoint
+        config = {"azure_endpoint": endpoint, "azure_allow_http": str(endpoint.startswith("http://")).lower()}
+    key, sas = conn.get("AccountKey"), conn.get("SharedAccessSignature")
+    return icechunk.azure_storage(account=account, container=container, prefix=prefix, access_key=key,
+                                  sas_token=sas, from_env=not (key or sas), config=config or None)
 
 
 def open_repository(url: str, create: bool = False):
