@@ -44,8 +44,13 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --disable-pip-version-check -e .
 	touch $(STAMP)
+# Azurite (the Azure Storage emulator, an npm package) for the Azure tests, beside the venv; without npm the
+# tests skip them and say why.
+AZURITE := 3.37.0
 $(DEV_STAMP): $(STAMP)
 	$(BIN)/pip install -q --disable-pip-version-check -e '.[dev]'
+	-command -v npm >/dev/null && npm install --prefix $(VENV)/azurite-$(AZURITE) --no-audit --no-fund --silent \
+		azurite@$(AZURITE)
 	touch $(DEV_STAMP)
 
 ifeq ($(IS_EMBEDDED),1)

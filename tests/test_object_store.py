@@ -57,7 +57,7 @@ def bucket(s3):
     return f"s3://{name}"
 
 
-AZURITE = "3.37.0"
+AZURITE = "3.37.0"  # the Makefile's AZURITE, which `make test` installs
 AZURE_ENV = ("AZURE_STORAGE_CONNECTION_STRING",)
 # Azurite's well-known development account (published in its README): not a secret
 DEV_ACCOUNT = "devstoreaccount1"
@@ -65,12 +65,14 @@ DEV_KEY = "Eby8vdM02xNOcqFlqUwJPLlmEtlCDXJ1OUzFT50uSRZ6IFsuFq2UVErCz4I6tq/K1SZFP
 
 
 def _azurite() -> Path:
-    """Azurite's blob server from the npm registry, installed once into this user's cache; skipped, saying why,
-    where node or npm is missing or the registry cannot be reached."""
+    """Azurite's blob server from the npm registry, beside the venv (`make test` installs it with the dev extra;
+    installed here otherwise); skipped, saying why, where node or npm is missing or the registry cannot be
+    reached."""
     import shutil
     import subprocess
+    import sys
 
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "capsprep-tests" / f"azurite-{AZURITE}"
+    cache = Path(sys.prefix) / f"azurite-{AZURITE}"
     exe = cache / "node_modules" / ".bin" / "azurite-blob"
     if exe.is_file():
         return exe
