@@ -5,6 +5,8 @@ for `latency` before passing it on (a cloud bucket answers in 10-50 ms; moto her
 written to the bucket by the stages themselves (tracks, states, render). Then one epoch of the trainer's
 stream (`ShardStream`, the order and samples of `capstrain fit`) is read from the folder and from the
 bucket at several latencies and read-ahead depths; each line is its samples/s as a ratio to the folder's.
+Before that, render writes the split again into each (`--overwrite`, twice in turns): the bucket's time (its
+staging and its Icechunk commit) as a ratio to the folder's.
 
     python -m bench.bucket [--dataroot D] [--split train] [--latencies 0,20,50] [--depths 0,1,3]
 """
@@ -98,6 +100,15 @@ def run(dataroot: Path, out: Path, split: str = "train", latencies=(0.0, 0.02, 0
             for where in (out, url):
                 subprocess.run([str(BIN / "capsprep"), stage, "--split", s, "--dataroot", str(dataroot),
                                 "--out", str(where)], check=True, stdout=subprocess.DEVNULL)
+    # render again into both, timed in turns (the map caches are built by now): what writing to the bucket costs
+    took = {"folder": [], "bucket": []}
+    for _ in range(2):
+        for where, key in ((out, "folder"), (url, "bucket")):
+            t = time.perf_counter()
+            subprocess.run([str(BIN / "capsprep"), "render", "--split", split, "--dataroot", str(dataroot), "--out",
+                            str(where), "--overwrite"], check=True, stdout=subprocess.DEVNULL)
+            took[key].append(time.perf_counter() - t)
+    folder_s, bucket_s = min(took["folder"]), min(took["bucket"])
     disk = epoch_rate(out, split, 0)
     rows = [("folder", 0.0, 0, disk)]
     for latency in latencies:
@@ -108,6 +119,8 @@ def run(dataroot: Path, out: Path, split: str = "train", latencies=(0.0, 0.02, 0
             rows.append(("bucket", latency, depth, epoch_rate(url, split, depth)))
     server.terminate()
     server.wait()
+    emit(f"bucket render {split}, a fresh process, --overwrite (faster of 2): folder {folder_s:6.2f} s | bucket "
+         f"{bucket_s:6.2f} s, {bucket_s / folder_s:.2f}x the folder's time")
     for where, latency, depth, rate in rows:
         what = "folder" if where == "folder" else f"bucket, +{latency * 1000:.0f} ms a request, {depth} shards ahead"
         emit(f"bucket epoch  {split}, the trainer's stream, {what:<38} {rate:7,.0f} samples/s | "
