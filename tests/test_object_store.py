@@ -116,6 +116,58 @@ def azure(tmp_path_factory):
     location._filesystem.cache_clear()
 
 
+@pytest.fixture(scope="module")
+def gcs(tmp_path_factory):
+    """A GCS endpoint for this module: gcp-storage-emulator (GCS's JSON API, which gcsfs speaks) on 127.0.0.1,
+    its address in STORAGE_EMULATOR_HOST (gcsfs's, and Google's SDKs', setting)."""
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = subprocess.Popen([str(Path(sys.executable).parent / "gcp-storage-emulator"), "start", "--host",
+                               "127.0.0.1", "--port", str(port), "--in-memory"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    for _ in range(200):
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.05)
+    saved = os.environ.get("STORAGE_EMULATOR_HOST")
+    os.environ["STORAGE_EMULATOR_HOST"] = f"http://127.0.0.1:{port}"
+    location._filesystem.cache_clear()
+    yield f"http://127.0.0.1:{port}"
+    server.kill()
+    server.wait()
+    os.environ.pop("STORAGE_EMULATOR_HOST") if saved is None else os.environ.__setitem__("STORAGE_EMULATOR_HOST", saved)
+    location._filesystem.cache_clear()
+
+
+def test_on_gcs_the_tables_are_the_folders_and_a_store_goes_to_icechunks_gcs_client(tiny_root, tiny_out, gcs):
+    """The most faithful test here: gcsfs against a JSON-API emulator for every single object (the tables, the
+    statistics), and the sharded store handed to Icechunk's GCS client, which talks GCS's XML API: no emulator on
+    the registry serves it, so its commit is not tested here (docs/object-storage.md)."""
+    from capsprep.pipeline.store import layout, parquet
+
+    name = f"capsprep-test-{next(_BUCKETS)}"
+    location.filesystem(f"gs://{name}")[0].mkdir(name)
+    out = f"gs://{name}/out"
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val")):
+        r = capsprep(*args, "--dataroot", tiny_root, "--out", out)
+        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    for stage in ("tracks", "states"):
+        a, _ = parquet.read_table(layout.table(tiny_out, stage, "val"), stage, "-")
+        b, _ = parquet.read_table(layout.table(out, stage, "val"), stage, "-")
+        assert a.equals(b), stage
+    assert "GcsObjectStoreBackend(bucket=" + name in repr(repository.storage(f"{out}/render/val.zarr"))
+    r = capsprep("render", "--split", "val", "--dataroot", tiny_root, "--out", out)  # the emulator has no XML API
+    assert r.returncode != 0 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not location.filesystem(out)[0].exists(f"{name}/out/render")  # refused before any shard
+
+
 @pytest.fixture(params=["s3", "azure"])
 def remote(request):
     """A new, empty bucket on S3 (moto) or container on Azure (Azurite): s3://… or az://…"""

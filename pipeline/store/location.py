@@ -1,10 +1,10 @@
-"""Where OUT is: a local folder, or a prefix on an object store (s3://, gs://, any fsspec URL).
+"""Where OUT is: a local folder, or a prefix on an object store (s3://, az://, gs://: an fsspec URL).
 
-fsspec's filesystems do all the talking (s3fs, adlfs): credentials and the endpoint come the way each
-library takes them (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; AZURE_STORAGE_CONNECTION_STRING), so
-MinIO, Ceph or any S3-compatible store works with no flag of ours, and no credential is ever in our
-arguments, outputs or logs. What the object side cannot do (rename, flock) a sharded store gets from
-its Icechunk repository's commits instead (`repository.py`, `commit.py`).
+fsspec's filesystems do all the talking (s3fs, adlfs, gcsfs): credentials and the endpoint come the way each
+library takes them (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, a profile; AZURE_STORAGE_CONNECTION_STRING;
+GOOGLE_APPLICATION_CREDENTIALS), so MinIO, Ceph or any S3-compatible store works with no flag of ours, and
+no credential is ever in our arguments, outputs or logs. What the object side cannot do (rename, flock) a
+sharded store gets from its Icechunk repository's commits instead (`repository.py`, `commit.py`).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """A sharded store on an object store is an Icechunk repository (https://icechunk.io): its transactions, not ours.
 
-Icechunk keeps a Zarr 3 store on S3 (and GCS, Azure) as immutable snapshots, with a branch `main` that a commit
+Icechunk keeps a Zarr 3 store on S3, Azure or GCS as immutable snapshots, with a branch `main` that a commit
 moves only when nobody moved it first (a conflict otherwise). So:
 - **publishing** a store is one commit on `main` (`commit.RepoCommit`); a second writer that committed meanwhile
   makes ours fail, and nothing of ours is visible;
@@ -26,19 +26,22 @@ from capsprep.pipeline.store import location
 
 BRANCH = "main"
 PIN = "#snapshot="  # url + PIN + snapshot id: a published version, as `version_of` gives it to readers
-S3, AZURE = ("s3", "s3a"), ("az", "abfs", "abfss")
-SCHEMES = (*S3, *AZURE)  # built and tested here: S3 against moto's server, Azure against Azurite
+S3, AZURE, GCS = ("s3", "s3a"), ("az", "abfs", "abfss"), ("gs", "gcs")
+# built here for each; tested against S3 (moto's server) and Azure (Azurite), GCS only up to Icechunk's own client
+# (no emulator on the registry serves the XML API that it talks: docs/object-storage.md)
+SCHEMES = (*S3, *AZURE, *GCS)
 
 
 def storage(url: str):
-    """The Icechunk storage of a repository URL (s3://bucket/prefix, az://container/prefix)."""
+    """The Icechunk storage of a repository URL (s3://bucket/prefix, az://container/prefix, gs://bucket/prefix)."""
     sch = location.scheme(url)
     if sch not in SCHEMES:
         raise CapsprepError(f"{url}: a sharded store on an object store is an Icechunk repository, built here for "
                             f"{', '.join(s + '://' for s in SCHEMES)} (and S3-compatible stores); write it to one "
                             f"of those or to a folder")
     bucket, _, prefix = url.split("://", 1)[1].partition("/")
-    return (_s3 if sch in S3 else _azure)(bucket, prefix.strip("/"))
+    make = _s3 if sch in S3 else _azure if sch in AZURE else _gcs
+    return make(bucket, prefix.strip("/"))
 
 
 def _s3(bucket: str, prefix: str):
@@ -50,6 +53,14 @@ def _s3(bucket: str, prefix: str):
     return icechunk.s3_storage(bucket=bucket, prefix=prefix, from_env=True, endpoint_url=endpoint, region=region,
                                allow_http=bool(endpoint and endpoint.startswith("http://")),
                                force_path_style=endpoint is not None)
+
+
+def _gcs(bucket: str, prefix: str):
+    """Google Cloud Storage, with the credentials as gcsfs (fsspec) and Google's SDKs take them:
+    GOOGLE_APPLICATION_CREDENTIALS, or the environment's identity (a VM's, a workload's)."""
+    import icechunk
+
+    return icechunk.gcs_storage(bucket=bucket, prefix=prefix, from_env=True)
 
 
 def _azure(container: str, prefix: str):
