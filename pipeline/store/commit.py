@@ -7,7 +7,7 @@ shard; a rerun of a shard writes the same bytes under the same names.
 - `LocalCommit` (a folder): the store is built in a hidden partial folder beside its final path, each
   shard's files renamed in, then its marker; the finished store and its index are renamed in together
   (`shards.py`'s helpers, as before).
-- `RepoCommit` (s3://: no rename there, and `mv` is copy + delete): the store is an Icechunk repository
+- `RepoCommit` (s3://, az://, gs://: no rename there, and `mv` is copy + delete): the store is an Icechunk repository
   (`repository.py`), whose commit on `main` is the publish and whose conflict detection refuses a second
   writer; the shards are staged as plain objects first, so that workers anywhere write them and a killed run
   resumes them.

@@ -141,10 +141,11 @@ def open_pinned(where: str) -> zarr.Group:
 def put_objects(session, objects: dict[str, bytes]) -> None:
     """Each key's bytes into the session's store, as they are (metadata and whole shard files)."""
     from zarr.core.buffer import default_buffer_prototype
+    from zarr.core.sync import sync
 
     proto = default_buffer_prototype()
 
     async def put():
         await asyncio.gather(*(session.store.set(k, proto.buffer.from_bytes(v)) for k, v in objects.items()))
 
-    asyncio.run(put())
+    sync(put())  # on zarr's own loop, as every zarr call on this store is (and inside a running loop too)
