@@ -145,6 +145,7 @@ def gcs(tmp_path_factory):
     location._filesystem.cache_clear()
 
 
+@pytest.mark.slow  # an emulator's start and four stages; the fast suite keeps every stage to S3
 def test_on_gcs_the_tables_are_the_folders_and_a_store_goes_to_icechunks_gcs_client(tiny_root, tiny_out, gcs):
     """The most faithful test here: gcsfs against a JSON-API emulator for every single object (the tables, the
     statistics), and the sharded store handed to Icechunk's GCS client, which talks GCS's XML API: no emulator on
@@ -168,7 +169,8 @@ def test_on_gcs_the_tables_are_the_folders_and_a_store_goes_to_icechunks_gcs_cli
     assert not location.filesystem(out)[0].exists(f"{name}/out/render")  # refused before any shard
 
 
-@pytest.fixture(params=["s3", "azure"])
+# Azure in the slow suite: the fast one keeps every test's S3 run (the same code but for the storage's client)
+@pytest.fixture(params=["s3", pytest.param("azure", marks=pytest.mark.slow)])
 def remote(request):
     """A new, empty bucket on S3 (moto) or container on Azure (Azurite): s3://… or az://…"""
     name = f"capsprep-test-{next(_BUCKETS)}"
@@ -334,6 +336,7 @@ def test_a_missing_bucket_or_an_endpoint_that_does_not_answer_is_one_line(tiny_r
     assert "testing" not in r.stderr  # no credential in what is said
 
 
+@pytest.mark.slow  # Azurite's start; the fast suite keeps S3's missing bucket and refused credentials
 def test_on_azure_a_missing_container_or_a_refused_key_is_one_line_that_never_shows_the_secret(tiny_root, azure,
                                                                                               monkeypatch):
     r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", "az://no-such-container/out")
