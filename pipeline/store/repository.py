@@ -17,6 +17,7 @@ and its key; none is ever in our arguments or outputs.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import os
 
 import zarr
@@ -124,8 +125,8 @@ def published(url: str) -> str | None:
     if repo is None:
         return None
     snap = repo.lookup_branch(BRANCH)
-    if len(list(repo.ancestry(snapshot_id=snap))) < 2:  # only the repository's first, empty snapshot
-        return None
+    if len(list(itertools.islice(repo.ancestry(snapshot_id=snap), 2))) < 2:  # only the first, empty snapshot
+        return None  # (two steps of the history, not all of it: a reader's cost stays flat as versions pile up)
     return pin(url, snap)
 
 
