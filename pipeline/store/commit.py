@@ -223,10 +223,9 @@ class RepoCommit(StoreCommit):
 
     def up_to_date(self, inputs_hash: str, overwrite: bool, config: dict | None = None) -> bool:
         self._start()
-        where = repository.published(self.store)
-        if where is None or overwrite:
+        attrs = repository.published_attrs(self.store)
+        if attrs is None or overwrite:
             return False
-        attrs = dict(repository.open_pinned(where).attrs)
         if attrs.get("inputs_hash") != inputs_hash:
             raise shards.other_inputs(self.store, attrs, config)
         return location.is_file(index_object(self.index_dir, attrs))

@@ -79,8 +79,7 @@ def index_of(out, kind: str, split: str):
     """The index of a published store: beside it, or on an object store its version's (by its store_id)."""
     index = layout.store_index(out, kind, split)
     if location.is_remote(out):
-        where = repository.published(str(layout.store(out, kind, split)))
-        attrs = {} if where is None else dict(repository.open_pinned(where).attrs)
+        attrs = repository.published_attrs(str(layout.store(out, kind, split))) or {}
         return commit.index_object(str(index), {"store_id": attrs.get("store_id", "missing")})
     return index
 
@@ -233,8 +232,7 @@ def current_store_id(out, split: str, kind: str = "render") -> str | None:
     reader compares with the id it opened, to see that the store was not rendered again under it."""
     try:
         if location.is_remote(out):  # the published version's
-            where = repository.published(str(layout.store(out, kind, split)))
-            return None if where is None else repository.open_pinned(where).attrs.get("store_id")
+            return (repository.published_attrs(str(layout.store(out, kind, split))) or {}).get("store_id")
         meta = json.loads((layout.store(out, kind, split) / "zarr.json").read_text())
     except (OSError, ValueError):
         return None

@@ -150,3 +150,9 @@ def put_objects(session, objects: dict[str, bytes]) -> None:
         await asyncio.gather(*(session.store.set(k, proto.buffer.from_bytes(v)) for k, v in objects.items()))
 
     sync(put())  # on zarr's own loop, as every zarr call on this store is (and inside a running loop too)
+
+
+def published_attrs(url: str) -> dict | None:
+    """The group attributes of `main`'s snapshot (None when never published): its store_id, inputs_hash, ..."""
+    where = published(url)
+    return None if where is None else dict(open_pinned(where).attrs)
