@@ -6,6 +6,7 @@ endpoint and credentials come from the environment, as a user's would (AWS_ENDPO
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -58,7 +59,6 @@ def bucket(s3):
 
 
 AZURITE = "3.37.0"  # the Makefile's AZURITE, which `make test` installs
-AZURE_ENV = ("AZURE_STORAGE_CONNECTION_STRING",)
 # Azurite's well-known development account (published in its README): not a secret
 DEV_ACCOUNT = "devstoreaccount1"
 DEV_KEY = "Eby8vdM02xNOcqFlqUwJPLlmEtlCDXJ1OUzFT50uSRZ6IFsuFq2UVErCz4I6tq/K1SZFPTOtr/KBHBeksoGMGw=="
@@ -85,64 +85,61 @@ def _azurite() -> Path:
     return exe
 
 
+def _free_port() -> int:
+    """A port that nothing on 127.0.0.1 listens on now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _emulator(argv, env):
+    """A cloud emulator's server on 127.0.0.1 (`argv(port)` starts it), up until the block ends, with `env(url)`'s
+    variables set meanwhile; the filesystems made before or during it are dropped on both sides."""
+    import subprocess
+    import time
+
+    port = _free_port()
+    server = subprocess.Popen(argv(port), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(200):
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            for k, v in env(url).items():
+                mp.setenv(k, v)
+            location._filesystem.cache_clear()  # made with the environment it was first asked in
+            yield url
+    finally:
+        server.kill()  # its data is in memory or a temporary folder: nothing to flush
+        server.wait()
+        location._filesystem.cache_clear()
+
+
 @pytest.fixture(scope="module")
 def azure(tmp_path_factory):
     """An Azure Blob endpoint for this module: Azurite on 127.0.0.1, its connection string in the environment."""
-    import subprocess
-    import time
-
-    exe = _azurite()
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = subprocess.Popen([str(exe), "--blobHost", "127.0.0.1", "--blobPort", str(port), "--location",
-                               str(tmp_path_factory.mktemp("azurite")), "--silent", "--skipApiVersionCheck", "--loose"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    for _ in range(200):
-        with socket.socket() as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        time.sleep(0.05)
-    saved = {k: os.environ.get(k) for k in AZURE_ENV}
-    os.environ["AZURE_STORAGE_CONNECTION_STRING"] = (f"DefaultEndpointsProtocol=http;AccountName={DEV_ACCOUNT};"
-                                                     f"AccountKey={DEV_KEY};"
-                                                     f"BlobEndpoint=http://127.0.0.1:{port}/{DEV_ACCOUNT};")
-    location._filesystem.cache_clear()
-    yield f"http://127.0.0.1:{port}"
-    server.kill()  # its data is a temporary folder: nothing to flush
-    server.wait()
-    for k, v in saved.items():
-        os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
-    location._filesystem.cache_clear()
+    exe, data = _azurite(), tmp_path_factory.mktemp("azurite")
+    with _emulator(lambda port: [str(exe), "--blobHost", "127.0.0.1", "--blobPort", str(port), "--location", str(data),
+                                 "--silent", "--skipApiVersionCheck", "--loose"],
+                   lambda url: {"AZURE_STORAGE_CONNECTION_STRING": f"DefaultEndpointsProtocol=http;AccountName="
+                                f"{DEV_ACCOUNT};AccountKey={DEV_KEY};BlobEndpoint={url}/{DEV_ACCOUNT};"}) as url:
+        yield url
 
 
 @pytest.fixture(scope="module")
-def gcs(tmp_path_factory):
+def gcs():
     """A GCS endpoint for this module: gcp-storage-emulator (GCS's JSON API, which gcsfs speaks) on 127.0.0.1,
     its address in STORAGE_EMULATOR_HOST (gcsfs's, and Google's SDKs', setting)."""
-    import subprocess
     import sys
-    import time
 
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    server = subprocess.Popen([str(Path(sys.executable).parent / "gcp-storage-emulator"), "start", "--host",
-                               "127.0.0.1", "--port", str(port), "--in-memory"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    for _ in range(200):
-        with socket.socket() as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        time.sleep(0.05)
-    saved = os.environ.get("STORAGE_EMULATOR_HOST")
-    os.environ["STORAGE_EMULATOR_HOST"] = f"http://127.0.0.1:{port}"
-    location._filesystem.cache_clear()
-    yield f"http://127.0.0.1:{port}"
-    server.kill()
-    server.wait()
-    os.environ.pop("STORAGE_EMULATOR_HOST") if saved is None else os.environ.__setitem__("STORAGE_EMULATOR_HOST", saved)
-    location._filesystem.cache_clear()
+    exe = Path(sys.executable).parent / "gcp-storage-emulator"
+    with _emulator(lambda port: [str(exe), "start", "--host", "127.0.0.1", "--port", str(port), "--in-memory"],
+                   lambda url: {"STORAGE_EMULATOR_HOST": url}) as url:
+        yield url
 
 
 @pytest.mark.slow  # an emulator's start and four stages; the fast suite keeps every stage to S3
@@ -314,17 +311,11 @@ def test_two_writers_at_once_one_commits_and_the_other_refuses_in_one_line(remot
     assert len(list(repository.open_repository(store).ancestry(branch="main"))) == (3 if before == "published" else 2)
 
 
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_missing_bucket_or_an_endpoint_that_does_not_answer_is_one_line(tiny_root, s3, monkeypatch):
     r = capsprep("tracks", "--split", "val", "--dataroot", tiny_root, "--out", "s3://no-such-bucket/out")
     assert r.returncode != 0 and "Traceback" not in r.stderr
     assert r.stderr.splitlines() == [r.stderr.strip()] and "bucket 'no-such-bucket' does not exist" in r.stderr
-    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_closed_port()}")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_free_port()}")
     monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
     location._filesystem.cache_clear()
     try:
@@ -468,10 +459,7 @@ def test_torchrun_two_ranks_train_an_epoch_from_the_bucket_into_a_run_dir_there(
             assert capsprep(stage, "--split", split, "--dataroot", synth_root, "--out", out).returncode == 0
     bin_ = Path(sys.executable).parent
     run = f"{bucket}/runs/ddp"  # each rank mirrors it apart; rank 0 puts the run there
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    r = subprocess.run([str(bin_ / "torchrun"), "--nproc-per-node", "2", "--master-port", str(port),
+    r = subprocess.run([str(bin_ / "torchrun"), "--nproc-per-node", "2", "--master-port", str(_free_port()),
                         str(bin_ / "capstrain"), "fit", "--out", out, "--run-dir", run, "--epochs", "1",
                         "--batch-size", "8", "--max-train-samples", "48", "--no-augment"],
                        capture_output=True, text=True, timeout=600)
