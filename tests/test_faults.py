@@ -256,6 +256,38 @@ def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_
         next(iter(ShardStream(load_split(out, "val"), shuffle=False)))
 
 
+def _rewrite_last_row(out: Path, name: str, change) -> None:
+    """The store's last row of one array changed through zarr: its checksums stay right, its content is wrong."""
+    import zarr
+
+    arr = zarr.open_array(out / "render" / "val.zarr" / name, mode="r+")
+    k = arr.shape[0] - 1
+    arr[k] = change(arr[k])
+
+
+@pytest.mark.parametrize("name, change, why", [
+    ("issue", lambda v: v + 1 if v == 0 else 0, "the index's map_ok disagrees with the store's issue codes"),
+    ("origin", lambda v: v + 1.0, "the index's x, y, yaw disagree with the store's origin"),
+    ("states", lambda v: v * np.nan, "array states has non-finite values in unflagged rows"),
+    ("states", lambda v: v * 0 + 1e9, "standardised states reach"),
+])
+def test_verify_finds_a_store_whose_content_contradicts_its_index_or_statistics_in_its_last_shard(
+        tiny_root, tiny_out, tmp_path, name, change, why):
+    # verify reads a shard at a time: what it finds in the last one is said as surely as in the first
+    out = _damaged_copy(tiny_out, tmp_path)
+    (out / "baselines" / "val.parquet").unlink()  # they belong to the store rendered again here
+    r = capsprep_here("render", "--split", "val", "--shard-samples", "32", "--overwrite", root=tiny_root, out=out)
+    assert r.returncode == 0, r.stderr
+    import zarr
+
+    issue = zarr.open_array(out / "render" / "val.zarr" / "issue", mode="r")
+    assert issue.shape[0] > 2 * 32  # three shards: the last row is in the last one
+    assert issue[issue.shape[0] - 1] == 0  # the last sample's map is whole: its states count
+    _rewrite_last_row(out, name, change)
+    r = capsprep_here("verify", "--split", "val", root=tiny_root, out=out)
+    assert r.returncode == 2 and why in r.stdout + r.stderr, r.stdout + r.stderr
+
+
 def test_a_parquet_file_cut_in_half_is_caught_by_verify_and_the_next_stage(tiny_root, tiny_out, tmp_path):
     out = _damaged_copy(tiny_out, tmp_path)
     states = out / "states" / "val.parquet"
