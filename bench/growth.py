@@ -62,13 +62,16 @@ def slope(xs: list[float], ys: list[float]) -> float:
 
 
 DEVKIT_LOAD = """
-import json, sys, time, psutil
+import json, resource, sys, time, psutil
 from pathlib import Path
 from capsprep.pipeline.devkit import door
 before = psutil.Process().memory_info().rss
 t = time.perf_counter()
 nusc = door.open_nuscenes(Path(sys.argv[1]), "v1.0-trainval")
 seconds, tables = time.perf_counter() - t, psutil.Process().memory_info().rss - before
+# the load's own peak, the process whole (as a stage's peak is): json.load holds the largest table's text beside
+# its records, which every process that opens the devkit pays once
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 from nuscenes.prediction import PredictHelper
 import tracemalloc
 tracemalloc.start()
@@ -76,7 +79,7 @@ helper_object = PredictHelper(nusc)  # the baselines stage's: the devkit's own i
 # traced, not RSS: right after the load the helper reuses the memory that parsing the JSON freed, so RSS
 # showed 3-5 MB where the helper holds 29 MB at 850 scenes, and baselines' growth looked like ours
 helper = tracemalloc.get_traced_memory()[0]
-print(json.dumps({"seconds": seconds, "rss": tables, "helper_rss": helper}))
+print(json.dumps({"seconds": seconds, "rss": tables, "peak_rss": peak, "helper_rss": helper}))
 """
 
 
@@ -215,7 +218,8 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
                          f"{x['seconds']:.1f} | {x['samples'] / x['seconds']:,.0f} | {x['peak_rss'] / 1e6:,.0f} | "
                          f"{x['bytes'] / max(1, x['samples']):,.0f} |")
     lines += ["", "| stage | split | slope of time vs entries | peak RSS, largest / smallest | "
-                  "beyond the devkit's tables | bytes/sample, largest / smallest |", "|---|---|---|---|---|---|"]
+                  "beyond the devkit's load (MB, smallest to largest) | bytes/sample, largest / smallest |",
+              "|---|---|---|---|---|---|"]
     first, last = recs[0], recs[-1]
     for x in first["rows"]:
         pts = [next(y for y in r["rows"] if (y["stage"], y["split"]) == (x["stage"], x["split"])) for r in recs]
@@ -224,19 +228,21 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
         lo, hi = pts[0], pts[-1]
         tables = x["stage"] in ("tracks", "baselines")
 
-        def devkit(r, stage=x["stage"]):  # the devkit's own memory in that stage: its tables (+ PredictHelper)
-            return r["devkit"]["rss"] + (r["devkit"].get("helper_rss", 0) if stage == "baselines" else 0)
+        def devkit(r, stage=x["stage"]):  # the devkit's own memory in that stage: its load's peak, the process
+            # whole (its tables, the text it parsed them from, the interpreter), + PredictHelper in baselines
+            return r["devkit"]["peak_rss"] + (r["devkit"].get("helper_rss", 0) if stage == "baselines" else 0)
 
-        beyond = ((hi["peak_rss"] - devkit(last)) / max(1, lo["peak_rss"] - devkit(first))
-                  if tables else hi["peak_rss"] / lo["peak_rss"])
+        if tables:
+            lo_mb, hi_mb = (lo["peak_rss"] - devkit(first)) / 1e6, (hi["peak_rss"] - devkit(last)) / 1e6
+            beyond = f"{hi_mb / max(1.0, lo_mb):.2f}x ({lo_mb:,.0f} to {hi_mb:,.0f} MB)"
+        else:
+            beyond = f"{hi['peak_rss'] / lo['peak_rss']:.2f}x"
         bps = [p["bytes"] / max(1, p["samples"]) for p in pts]
-        note = " (the devkit's taken off)" if tables else ""
-        lines.append(f"| {x['stage']} | {x['split']} | {ks} | {hi['peak_rss'] / lo['peak_rss']:.2f}x | "
-                     f"{beyond:.2f}x{note} | "
-                     f"{bps[-1] / bps[0]:.2f}x |" if bps[0] else f"| {x['stage']} | {x['split']} | {ks} | "
-                     f"{hi['peak_rss'] / lo['peak_rss']:.2f}x | {beyond:.2f}x | - |")
+        lines.append(f"| {x['stage']} | {x['split']} | {ks} | {hi['peak_rss'] / lo['peak_rss']:.2f}x | {beyond} | "
+                     + (f"{bps[-1] / bps[0]:.2f}x |" if bps[0] else "- |"))
     lines += ["", "The devkit's table load alone (no sensor tables), by size: " + ", ".join(
-        f"{r['scenes']} scenes {r['devkit']['seconds']:.1f} s, {r['devkit']['rss'] / 1e6:,.0f} MB"
+        f"{r['scenes']} scenes {r['devkit']['seconds']:.1f} s, {r['devkit']['rss'] / 1e6:,.0f} MB held, its "
+        f"process peaking at {r['devkit']['peak_rss'] / 1e6:,.0f} MB"
         + (f" (+ PredictHelper {r['devkit']['helper_rss'] / 1e6:,.0f} MB)" if "helper_rss" in r["devkit"] else "")
         for r in recs)]
     lines += ["", "| scenes | plan's own time (s) | time error, worst | disk error, worst | peak RSS error, worst |",
