@@ -232,9 +232,10 @@ def report(recs: list[dict], kill: dict | None, machine: str) -> str:
             # whole (its tables, the text it parsed them from, the interpreter), + PredictHelper in baselines
             return r["devkit"]["peak_rss"] + (r["devkit"].get("helper_rss", 0) if stage == "baselines" else 0)
 
-        if tables:
+        if tables:  # a ratio of a few MB says little, and one at or under the load none: both sizes in MB
             lo_mb, hi_mb = (lo["peak_rss"] - devkit(first)) / 1e6, (hi["peak_rss"] - devkit(last)) / 1e6
-            beyond = f"{hi_mb / max(1.0, lo_mb):.2f}x ({lo_mb:,.0f} to {hi_mb:,.0f} MB)"
+            ratio = f"{hi_mb / lo_mb:.2f}x" if lo_mb >= 1 and hi_mb >= 1 else "within the load"
+            beyond = f"{ratio} ({lo_mb:+,.0f} to {hi_mb:+,.0f} MB)"
         else:
             beyond = f"{hi['peak_rss'] / lo['peak_rss']:.2f}x"
         bps = [p["bytes"] / max(1, p["samples"]) for p in pts]
