@@ -406,28 +406,40 @@ def _epoch_losses(run: Path) -> list:
     return [(r["epoch"], r["train_loss"], r["val_ade"], r["val_fde"]) for r in rows]
 
 
-@pytest.mark.slow  # two fits: a minute
-def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(synth_root, bucket, tmp_path):
-    out, folder = f"{bucket}/out", tmp_path / "out"
-    for where in (folder, out):
-        for stage in ("tracks", "states", "render"):
-            for split in ("train", "train_val"):
-                r = capsprep(stage, "--split", split, "--dataroot", synth_root, "--out", where)
-                assert r.returncode == 0, r.stderr
-    losses = {}
-    for name, where in (("folder", folder), ("bucket", out)):
-        run = tmp_path / name
-        r = capstrain("fit", "--profile", "quick", "--epochs", "1", "--out", where, "--run-dir", run,
-                      "--max-train-samples", "128", "--seed", "0")
-        assert r.returncode == 0, r.stderr
-        losses[name] = _epoch_losses(run)
-    assert losses["bucket"] == losses["folder"]
+def _fit_quick(where, run: Path) -> list:
+    r = capstrain("fit", "--profile", "quick", "--epochs", "1", "--out", where, "--run-dir", run,
+                  "--max-train-samples", "128", "--seed", "0")
+    assert r.returncode == 0, r.stderr
+    return _epoch_losses(run)
+
+
+def _preprocess(root, where) -> None:
+    for stage in ("tracks", "states", "render"):
+        for split in ("train", "train_val"):
+            r = capsprep(stage, "--split", split, "--dataroot", root, "--out", where)
+            assert r.returncode == 0, r.stderr
+
+
+@pytest.fixture(scope="module")
+def folder_fit(synth_root, tmp_path_factory) -> list:
+    """The epoch of the folder run that every bucket's run must equal (one for all the buckets)."""
+    folder = tmp_path_factory.mktemp("folder-fit")
+    _preprocess(synth_root, folder / "out")
+    return _fit_quick(folder / "out", folder / "run")
+
+
+@pytest.mark.slow  # a fit: 20 s, and the folder's once
+def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(synth_root, remote, folder_fit, tmp_path):
+    out = f"{remote}/out"
+    _preprocess(synth_root, out)
+    assert _fit_quick(out, tmp_path / "bucket") == folder_fit
 
 
 @pytest.mark.slow  # a LocalCluster's start
-def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, tiny_out, bucket, tmp_path,
+def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, tiny_out, remote, tmp_path,
                                                                      monkeypatch):
     """The workers get their map cache from the bucket into a folder of their own, never the client's."""
+    bucket = remote
     from distributed import LocalCluster
 
     out = f"{bucket}/out"
@@ -449,7 +461,8 @@ def test_dask_workers_with_no_folder_in_common_render_to_the_bucket(tiny_root, t
 
 
 @pytest.mark.slow  # torchrun: two processes and their imports
-def test_torchrun_two_ranks_train_an_epoch_from_the_bucket_into_a_run_dir_there(synth_root, bucket, tmp_path):
+def test_torchrun_two_ranks_train_an_epoch_from_the_bucket_into_a_run_dir_there(synth_root, remote, tmp_path):
+    bucket = remote
     import subprocess
     import sys
 
@@ -538,7 +551,8 @@ FIT = ("fit", "--model", "states", "--train-split", "train", "--val-split", "val
 
 @pytest.mark.slow  # four fits, one in its own process: 20 s
 def test_a_fit_killed_on_one_host_resumes_from_the_bucket_on_another_and_ends_as_a_folder_run(
-        tiny_root, tiny_out, bucket, tmp_path, monkeypatch):
+        tiny_root, tiny_out, remote, tmp_path, monkeypatch):
+    bucket = remote
     import shutil
     import subprocess
     import sys
