@@ -1,6 +1,6 @@
 """Benchmark: map layers per chunk and the render stage, each against a reference in the same run.
 
-- map layers (4 per chunk): crops of the cached map raster (`map_cache.py`, the default) and the
+- map layers (the default's, per chunk): crops of the cached map raster (`map_cache.py`, the default) and the
   polygon path (STRtree + fillPoly, `--map-source polygons`), against the devkit's `get_map_mask`
   for the same chunks, with each layer's IoU against `get_map_mask`; on the embedded maps and on a
   city-sized map (thousands of lanes);
@@ -55,7 +55,7 @@ def _map_layers(dataroot: Path, out: Path, name: str, centres: np.ndarray, label
                                         10.0, 3.0, 60), centres[:200], repeat=1)
     n_ref = max(5, min(len(centres), int(3.0 / max(poly * 40, 1e-3))))
     ref = _time(lambda c: nmap.get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60)), centres[:n_ref], 1)
-    inter, union = np.zeros(4), np.zeros(4)
+    inter, union = np.zeros(len(LAYERS)), np.zeros(len(LAYERS))
     for c in centres[:n_ref]:
         c = (float(c[0]), float(c[1]))
         dk = nmap.get_map_mask((c[0], c[1], 20, 20), 0, list(LAYERS), (60, 60))[:, ::-1] > 0
