@@ -93,6 +93,27 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     assert by["train_val", "states"].seconds == 0.0
 
 
+def test_each_rendering_process_of_a_long_split_adds_the_map_tiles_that_sample_a_did_not_decode():
+    from capsprep.pipeline.maps.tiles import CACHE_TILES
+
+    tiles = {"tiles_a": 3, "tile_bytes": 1e6, "map_tiles": 10}  # sample A held 3 of its map's 10 tiles
+
+    def render_rss(maps: list[str], n: int, with_tiles: bool = True) -> float:
+        c = _cal(maps_cached=["m1", "m2"])
+        if with_tiles:
+            c["stages"]["render"].update(tiles)
+        costs = planner.estimate(c, {"val": n}, {"val": maps}, {"m1": 10, "m2": 20}, {})
+        return next(x.peak_rss_bytes for x in costs if x.stage == "render")
+
+    # one map of 10 tiles, one process (one shard): the 7 tiles that sample A did not hold
+    assert render_rss(["m1"], 50) - render_rss(["m1"], 50, False) == pytest.approx(7e6)
+    # two forked workers, each with its own cache, over a map twice the calibrated one's file: 20 tiles more
+    assert render_rss(["m1", "m2"], 1000) - render_rss(["m1", "m2"], 1000, False) == pytest.approx(2 * 27e6)
+    # however many maps, a process keeps at most the cache's tiles
+    tiles["map_tiles"] = 1000
+    assert render_rss(["m1"], 1000) - render_rss(["m1"], 1000, False) == pytest.approx(2 * (CACHE_TILES - 3) * 1e6)
+
+
 def test_a_run_that_does_not_fit_the_disk_is_refused_in_one_line_with_the_numbers():
     assert planner.disk_problem(10, 20, Path("out")) is None
     line = planner.disk_problem(3_000_000_000, 1_000_000_000, Path("out"))

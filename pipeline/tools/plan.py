@@ -93,6 +93,21 @@ def _render_rss(c: dict, cal: dict, n: int) -> float:
     return single + k * (per if shards > k else max(0.0, per - max(0.0, again - single)))
 
 
+def _tile_cache_rss(c: dict, cal: dict, n: int, maps: list[str], map_bytes: dict[str, int]) -> float:
+    """What a split's decoded map tiles add beyond the calibration's: each rendering process keeps up to
+    `tiles.CACHE_TILES` of them, and a split drives over more of its maps than sample A did (4 city maps at
+    850 scenes: 20 % of render's peak was missing without this). A map's tiles are the calibrated map's, scaled
+    by its file's size."""
+    from capsprep.pipeline.maps.tiles import CACHE_TILES
+
+    if "tile_bytes" not in c:
+        return 0.0
+    size = map_bytes.get(cal["map"], 1) or 1
+    touched = min(CACHE_TILES, sum(c["map_tiles"] * map_bytes.get(x, 0) / size for x in maps))
+    procs = max(1, _forked(cal["workers"], n, cal.get("shard_samples", 256)))
+    return procs * max(0.0, touched - c["tiles_a"]) * c["tile_bytes"]
+
+
 def makespan(jobs: list[float], workers: int) -> float:
     """How long jobs of these lengths take on `workers` (each to the least loaded worker, longest first)."""
     load = [0.0] * max(1, workers)
@@ -120,7 +135,7 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
             # tracks and states hold one row group: their memory grows with the entries up to a group's
             disk, rss = b.at(n), m.at(min(n, ROW_GROUP))
             if stage == "render":
-                rss = _render_rss(c, cal, n)
+                rss = _render_rss(c, cal, n) + _tile_cache_rss(c, cal, n, maps_of.get(split, []), map_bytes)
             if stage == "tracks" and i == 0:
                 disk += c["index_bytes"]
             if stage == "render":
@@ -218,6 +233,14 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
                 run(out)
                 res[f"t_{name}"] = time.perf_counter() - t
             res[f"rss_{name}"] = peak.peak
+            if stage == "render" and name == "a":  # sample A is one shard, rendered in this process
+                from capsprep.pipeline.maps import tiles
+                from capsprep.pipeline.stages import render
+
+                px = render.loaded_map(args["map"]).pixels
+                res["tiles_a"] = len(tiles._CACHE)
+                res["tile_bytes"] = tiles.TILE * tiles.TILE * px.shape[2]
+                res["map_tiles"] = -(-px.shape[0] // tiles.TILE) * -(-px.shape[1] // tiles.TILE)
         conn.send(res)
     except CapsprepError as e:
         conn.send({"error": str(e)})
@@ -352,6 +375,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
         stages["render"]["rss"] = {"fixed": max(rss["render"]), "per": 0.0}
         stages["render"]["rss_single"], stages["render"]["rss_forked"] = rss["render"]
         stages["render"]["rss_again"] = render_again_rss
+        stages["render"].update({k: r[k] for k in ("tiles_a", "tile_bytes", "map_tiles")})
         stages["render"]["build_rss"] = cold_rss
     return {"split": split, "n": [n1, n2], "n_render": [na, nb], "kept": nb, "workers": workers,
             "shard_samples": shard_samples, "stages": stages, "seconds": time.perf_counter() - t0}
