@@ -360,6 +360,30 @@ def test_a_store_of_other_windows_trains_predicts_its_own_future_and_reports_its
     assert not [p.name for p in (tmp_path / "other").iterdir() if p.name != ".locks"]  # no run file, only its lock
 
 
+def test_weight_decay_makes_the_optimiser_adamw_and_pulls_the_weights_towards_zero(stores, tmp_path):
+    from capsprep.train.engine.checkpoint import load as load_checkpoint
+    from tests.cli import capstrain
+
+    ck = {}
+    for wd in ("0", "0.5"):
+        run = tmp_path / f"wd{wd}"
+        r = capstrain("fit", "--out", stores, "--run-dir", run, "--epochs", "1", "--max-train-samples", "16",
+                      "--max-val-samples", "8", "--batch-size", "8", "--lr", "0.001", "--weight-decay", wd,
+                      "--model", "states", "--no-augment")
+        assert r.returncode == 0, r.stderr
+        ck[wd] = load_checkpoint(run / "last.pt")
+    assert "weight_decay" not in ck["0"]["optimizer"]["param_groups"][0] or \
+        ck["0"]["optimizer"]["param_groups"][0]["weight_decay"] == 0
+    assert ck["0.5"]["optimizer"]["param_groups"][0]["weight_decay"] == 0.5
+
+    def norm(c):
+        return sum(float((v.float() ** 2).sum()) for k, v in c["model"].items() if k.endswith("weight"))
+
+    assert norm(ck["0.5"]) < norm(ck["0"])  # same seed, same steps: only the decay differs
+    r = capstrain("fit", "--out", stores, "--run-dir", tmp_path / "bad", "--weight-decay", "nan")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
 def test_a_warm_up_raises_the_lr_linearly_to_the_profiles_then_leaves_the_schedule_alone(stores, tmp_path):
     from capsprep.train.engine.checkpoint import load as load_checkpoint
     from capsprep.train.engine.epoch import warmup_factor

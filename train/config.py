@@ -131,6 +131,9 @@ class TrainConfig:
     warmup_steps: int = field(default=0, metadata=doc(
         "[ours] Optimiser steps over which the lr rises linearly to --lr at the start (0: none).", min=0,
         max=1_000_000))
+    # [ours] decoupled weight decay (AdamW): a candidate against small data's memorising (real-data.md)
+    weight_decay: float = field(default=0.0, metadata=doc(
+        "[ours] AdamW's decoupled weight decay (0: Adam, the paper's).", min=0, max=1))
     batch_size: int = field(default=64, metadata=doc("Batch size (default: the profile's).",
         min=1, max=MAX_BATCH))  # not in the paper
     # the map encoder's input channels, chosen by name from the training store's layers (which a store may hold

@@ -98,3 +98,10 @@ def param_groups(model, cfg: TrainConfig) -> list[dict]:
     ids = {id(p) for p in enc.parameters()}
     return [{"params": [p for p in model.parameters() if id(p) not in ids]},
             {"params": list(enc.parameters()), "lr": cfg.lr * cfg.encoder_lr_scale}]
+
+
+def optimiser(groups: list[dict], cfg: TrainConfig) -> torch.optim.Optimizer:
+    """The paper's Adam; AdamW (the same steps, plus decoupled weight decay) when `weight_decay` is set."""
+    if cfg.weight_decay > 0:
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    return torch.optim.Adam(groups, lr=cfg.lr)

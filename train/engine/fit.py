@@ -26,7 +26,7 @@ from capsprep.train.engine import checkpoint, init_from
 from capsprep.train.engine import device as devices
 from capsprep.train.engine.checkpoint import check_trained_stores
 from capsprep.train.engine.distributed import World, gather, local_batch, setup, teardown, wrap
-from capsprep.train.engine.epoch import batch_loss, param_groups, train_one_epoch
+from capsprep.train.engine.epoch import batch_loss, optimiser, param_groups, train_one_epoch
 from capsprep.train.engine.health import dead_reason, format_health, health_batch, measure, no_gradient
 from capsprep.train.engine.inference import predict, raw_states_of, targets_of
 from capsprep.train.engine.pretrain_map import MARKER as PRETRAIN_MARKER
@@ -214,7 +214,7 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
     _seed(cfg.seed)
     extras = _also_train(cfg, train_data, val_data)
     model, train_stream, val_data = _model_and_stream(cfg, train_data, val_data, world, extras)
-    opt = torch.optim.Adam(param_groups(model, cfg), lr=cfg.lr)
+    opt = optimiser(param_groups(model, cfg), cfg)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=list(cfg.milestones), gamma=cfg.gamma)
     run = Run(cfg, world, run_dir, model, opt, sched, train_data, val_data, split_record, train_stream,
               out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch,
