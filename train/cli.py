@@ -54,8 +54,8 @@ def cli() -> None:
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
 @options(TrainConfig, "workers")
 @options(TrainConfig, "max_train_samples", "max_val_samples", "train_fraction", "lr", "warmup_steps", "weight_decay",
-         "milestones",
-         "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", "layers", override=True)
+         "milestones", "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", "layers",
+         override=True)
 @options(TrainConfig, "seed")
 @options(TrainConfig, "init_from", "init_parts", "keep_standardisation", "also_train", override=True)
 @options(RuntimeConfig, "device", "precision")

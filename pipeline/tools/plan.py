@@ -95,9 +95,8 @@ def _render_rss(c: dict, cal: dict, n: int) -> float:
 
 def _tile_cache_rss(c: dict, cal: dict, n: int, maps: list[str], map_bytes: dict[str, int]) -> float:
     """What a split's decoded map tiles add beyond the calibration's: each rendering process keeps up to
-    `tiles.CACHE_TILES` of them, and a split drives over more of its maps than sample A did (4 city maps at
-    850 scenes: 20 % of render's peak was missing without this). A map's tiles are the calibrated map's, scaled
-    by its file's size."""
+    `tiles.CACHE_TILES` of them, and a split drives over more of its maps than sample A did (at 850 scenes A
+    held 16 of the 32). A map's tiles are the calibrated map's, scaled by its file's size."""
     from capsprep.pipeline.maps.tiles import CACHE_TILES
 
     if "tile_bytes" not in c:
