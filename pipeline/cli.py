@@ -195,9 +195,13 @@ def cli() -> None:
                                            "train_val / 150 val) unless --scenes says fewer.")
 @click.option("--mini", is_flag=True, help="Write v1.0-mini as nuScenes ships it: the 10 mini scenes, whose "
                                            "prediction split has only mini_train and mini_val (ignores --scenes).")
+@click.option("--junctions", is_flag=True, help="[ours] Centre every scene on a junction, whose cars turn at 60 % of "
+                                                "junctions (37 % without): futures that turn as often as real "
+                                                "traffic's.")
 @click.option("--overwrite", is_flag=True, help="Replace an embedded dataroot that synth wrote before (never another "
                                                 "folder: OUT must be empty, missing or hold SYNTH.json).")
-def synth(out: Path, seed: int, scenes: int | None, city: bool, full: bool, mini: bool, overwrite: bool) -> None:
+def synth(out: Path, seed: int, scenes: int | None, city: bool, full: bool, mini: bool, junctions: bool,
+          overwrite: bool) -> None:
     """Write the embedded nuScenes-format dataroot to OUT (tables, map expansion, prediction split)."""
     from capsprep.pipeline.progress import bar as progress_bar
     from capsprep.pipeline.store.atomic import atomic_dir
@@ -207,7 +211,7 @@ def synth(out: Path, seed: int, scenes: int | None, city: bool, full: bool, mini
     if full and mini:
         raise CapsprepError("--full and --mini: choose one (the full trainval, or the mini download)")
     scenes = 10 if mini else scenes or (SynthConfig.FULL_SCENES if full else SynthConfig.scenes)
-    cfg = SynthConfig(seed=seed, scenes=scenes, city=city or full, four_cities=full, mini=mini)
+    cfg = SynthConfig(seed=seed, scenes=scenes, city=city or full, four_cities=full, mini=mini, junctions=junctions)
     t0 = time.perf_counter()
     with progress_bar(cfg.scenes, "synth scenes", "scene") as bar, \
             atomic_dir(out, overwrite=True) as tmp:

@@ -53,6 +53,9 @@ class SynthConfig:
     # of vehicles_per_scene keep v1.0-trainval's ~64 challenge entries per scene (32k train in 500 scenes).
     city_vehicles_per_scene: int = 40
     mini: bool = False  # write v1.0-mini as the download has it: the 10 mini scenes, mini splits only
+    # [ours] every scene centred on a junction, whose cars turn at 60 % of junctions (37 % by default): futures
+    # that turn as often as real traffic's (data/README.md); off, the embedded default as it has been
+    junctions: bool = False
     lane_width: float = 3.5
     lanes_per_direction: int = 2
     junction_half: float = 12.0  # half side of an intersection box (m)

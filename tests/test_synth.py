@@ -215,3 +215,50 @@ def test_the_full_preset_maps_are_city_sized_like_the_real_ones(tmp_path):
         assert 40e6 < path.stat().st_size < 90e6, name
     logs = json.loads((tmp_path / "v1.0-trainval" / "log.json").read_text())
     assert len({lg["location"] for lg in logs}) == 4 and len({lg["date_captured"] for lg in logs}) == 4
+
+
+# --- `synth --junctions`: futures that turn as often as real traffic's --------------------------------------
+
+def test_around_a_junction_every_car_starts_within_its_radius_and_the_default_is_drawn_as_before():
+    from capsprep.pipeline.synth import traffic
+
+    net = build_network(default_specs()[0])
+    junction = next(ln for ln in net.lanes if ln.kind == "connector").points.mean(axis=0)
+    cars = traffic._spawn_cars(net, np.random.default_rng(0), 22, junction, junction=True)
+    assert len(cars) == 22
+    for car in cars:
+        x, y, _ = net.lanes[car.lane].pose_at(car.s)
+        assert np.hypot(float(x) - junction[0], float(y) - junction[1]) < traffic.JUNCTION_RADIUS
+        assert car.turn_weight == traffic.JUNCTION_TURN_WEIGHT
+    # the default spends the generator's draws as it always has: the embedded default's bytes stay
+    a = traffic._spawn_cars(net, np.random.default_rng(1), 22, junction)
+    assert {c.turn_weight for c in a} == {0.35}
+
+
+def test_at_a_junction_a_junction_car_turns_as_often_as_its_weight_says():
+    from capsprep.pipeline.synth import traffic
+
+    net = build_network(default_specs()[0])
+    # a lane into a junction goes straight or turns (the near lane near, the far lane far)
+    lane = next(ln for ln in net.lanes if len(ln.successors) == 2)
+    rng = np.random.default_rng(0)
+    for weight in (0.35, traffic.JUNCTION_TURN_WEIGHT):
+        picks = [net.lanes[traffic._choose_successor(net, lane, rng, weight)].turn for _ in range(3000)]
+        turned = np.mean([p != "straight" for p in picks])
+        assert turned == pytest.approx(weight / (0.6 + weight), abs=0.03)
+
+
+@pytest.mark.dataset
+def test_junction_scenes_are_deterministic_per_seed_and_loaded_by_the_devkit(tmp_path):
+    from nuscenes import NuScenes
+
+    digests = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        write_dataroot(tmp_path / name, SynthConfig(seed=3, scenes=3, junctions=True))
+        digests.append(_digest(tmp_path / name))
+    (tmp_path / "default").mkdir()
+    write_dataroot(tmp_path / "default", SynthConfig(seed=3, scenes=3))
+    assert digests[0] == digests[1] != _digest(tmp_path / "default")
+    nusc = NuScenes("v1.0-trainval", str(tmp_path / "a"), verbose=False)
+    assert len(nusc.scene) == 3 and get_prediction_challenge_split("train", str(tmp_path / "a"))

@@ -147,7 +147,7 @@ def _traffic(net: RoadNetwork, rng: np.random.Generator, cfg: SynthConfig,
              duration: float) -> tuple[Track, list[Track]]:
     """(ego, the other tracks): vehicles, pedestrians, parked cars and now and then a ghost car."""
     n_cars = cfg.city_vehicles_per_scene if cfg.four_cities else cfg.vehicles_per_scene
-    vehicles, t_fine = simulate_vehicles(net, rng, n_cars, duration)
+    vehicles, t_fine = simulate_vehicles(net, rng, n_cars, duration, junctions=cfg.junctions)
     ego = vehicles[0]
     tracks: list[Track] = vehicles[1:]
     tracks += simulate_pedestrians(net, rng, cfg.pedestrians_per_scene, t_fine, ego.xy[0])

@@ -25,6 +25,8 @@ DT = 0.1
 A_MAX, B_COMF, A_LAT = 1.6, 2.2, 2.2  # m/s^2: IDM acceleration, comfortable braking, lateral bound
 GAP_MIN, HEADWAY = 2.5, 1.4  # m, s
 LANE_CHANGE_S = 4.0
+# `synth --junctions`: cars start this near the scene's junction, and a turn weighs this against going straight's 0.6
+JUNCTION_RADIUS, JUNCTION_TURN_WEIGHT = 100.0, 0.9
 
 VEHICLE_TYPES = (  # category, probability, (width, length, height) mean, spread
     ("vehicle.car", 0.84, (1.9, 4.6, 1.7), 0.1),
@@ -53,6 +55,7 @@ class _Car:
     length: float
     route: list[int]
     stops: bool  # whether it stops at the next stop line
+    turn_weight: float = 0.35  # a turning successor's weight at a junction, against 0.6 for going straight
     wait_until: float | None = None
     stopped_at: set = field(default_factory=set)
     lc: tuple | None = None  # (target lane, t0): a lane change in progress
@@ -67,9 +70,9 @@ def _vehicle_type(rng: np.random.Generator) -> tuple[str, tuple[float, float, fl
     return cat, (round(mean[0] * (1 + 0.3 * (scale - 1)), 3), round(mean[1] * scale, 3), round(mean[2], 3))
 
 
-def _choose_successor(net: RoadNetwork, lane: SimLane, rng: np.random.Generator) -> int:
+def _choose_successor(net: RoadNetwork, lane: SimLane, rng: np.random.Generator, turn_weight: float = 0.35) -> int:
     succ = lane.successors
-    weights = np.array([0.6 if net.lanes[s].turn == "straight" else 0.35 for s in succ])
+    weights = np.array([0.6 if net.lanes[s].turn == "straight" else turn_weight for s in succ])
     return int(succ[int(rng.choice(len(succ), p=weights / weights.sum()))])
 
 
@@ -78,7 +81,7 @@ def _extend_route(net: RoadNetwork, car: _Car, rng: np.random.Generator, ahead_m
     for lid in car.route[1:]:
         dist += net.lanes[lid].length
     while dist < ahead_m:
-        nxt = _choose_successor(net, net.lanes[car.route[-1]], rng)
+        nxt = _choose_successor(net, net.lanes[car.route[-1]], rng, car.turn_weight)
         car.route.append(nxt)
         dist += net.lanes[nxt].length
 
@@ -132,29 +135,59 @@ def _smoothstep(x: float) -> tuple[float, float]:
     return x * x * (3 - 2 * x), 6 * x * (1 - x)
 
 
-def _spawn_cars(net: RoadNetwork, rng: np.random.Generator, n: int, centre: np.ndarray) -> list[_Car]:
-    near = [ln for ln in net.lanes if ln.kind == "straight"
-            and np.linalg.norm(ln.points.mean(axis=0) - centre) < 110.0 and ln.length > 30]
+def _spawn_cars(net: RoadNetwork, rng: np.random.Generator, n: int, centre: np.ndarray,
+                junction: bool = False) -> list[_Car]:
+    """`n` cars on the straights around `centre`: whole straights whose middle is within 110 m (the default), or,
+    around a junction, the stretches of straights within JUNCTION_RADIUS of it (a straight's middle may lie a
+    block away from the junctions at its ends)."""
+    if junction:
+        near, spans = [], []
+        for ln in net.lanes:
+            if ln.kind == "straight" and (span := _span_within(ln, centre, JUNCTION_RADIUS)) is not None:
+                near.append(ln)
+                spans.append(span)
+    else:
+        near = [ln for ln in net.lanes if ln.kind == "straight"
+                and np.linalg.norm(ln.points.mean(axis=0) - centre) < 110.0 and ln.length > 30]
+        spans = [(5.0, ln.length - 5.0) for ln in near]
+    turn_weight = JUNCTION_TURN_WEIGHT if junction else 0.35
     cars: list[_Car] = []
     tries = 0
     while len(cars) < n and tries < 50 * n:
         tries += 1
-        lane = near[int(rng.integers(len(near)))]
-        s = float(rng.uniform(5.0, lane.length - 5.0))
+        k = int(rng.integers(len(near)))
+        lane = near[k]
+        s = float(rng.uniform(*spans[k]))
         if any(c.lane == lane.id and abs(c.s - s) < 14.0 for c in cars):
             continue
         v_des = float(rng.uniform(6.0, 14.5))
         cars.append(_Car(lane=lane.id, s=s, v=v_des * float(rng.uniform(0.3, 1.0)), v_des=v_des,
-                         length=0.0, route=[lane.id], stops=bool(rng.random() < 0.7)))
+                         length=0.0, route=[lane.id], stops=bool(rng.random() < 0.7), turn_weight=turn_weight))
     return cars
 
 
+def _span_within(lane: SimLane, centre: np.ndarray, radius: float) -> tuple[float, float] | None:
+    """(first, last) arc length of the lane within `radius` of `centre`, 5 m from either end; None if under 10 m."""
+    s = np.arange(5.0, lane.length - 5.0, 1.0)
+    if len(s) < 2:
+        return None
+    x, y, _ = lane.pose_at(s)
+    inside = s[np.hypot(np.asarray(x) - centre[0], np.asarray(y) - centre[1]) < radius]
+    return (float(inside.min()), float(inside.max())) if len(inside) and inside.max() - inside.min() >= 10.0 else None
+
+
 def simulate_vehicles(net: RoadNetwork, rng: np.random.Generator, n: int, duration: float,
-                      warmup: float = 6.0) -> tuple[list[Track], np.ndarray]:
-    """Simulate `n` lane-following cars; the first is the ego car. Returns tracks and the fine time grid."""
-    straight = [ln for ln in net.lanes if ln.kind == "straight" and ln.length > 30]
-    centre = straight[int(rng.integers(len(straight)))].points.mean(axis=0)
-    cars = _spawn_cars(net, rng, n, centre)
+                      warmup: float = 6.0, junctions: bool = False) -> tuple[list[Track], np.ndarray]:
+    """Simulate `n` lane-following cars; the first is the ego car. Returns tracks and the fine time grid.
+
+    junctions: the scene is centred on a junction, its cars start on the straights within JUNCTION_RADIUS of it,
+    and a turn weighs JUNCTION_TURN_WEIGHT against going straight's 0.6 (60 % of a lane's junctions turned, 37 % by
+    default): futures that turn as often as real traffic's (`python -m bench.traffic`). Off, the scene is centred
+    on a straight, as before."""
+    kind = "connector" if junctions else "straight"
+    around = [ln for ln in net.lanes if ln.kind == kind and (junctions or ln.length > 30)]
+    centre = around[int(rng.integers(len(around)))].points.mean(axis=0)
+    cars = _spawn_cars(net, rng, n, centre, junctions)
     types = [_vehicle_type(rng) for _ in cars]
     types[0] = ("vehicle.car", (1.73, 4.08, 1.56))  # the ego car (a Renault Zoe, as in nuScenes)
     for car, (_, size) in zip(cars, types):
