@@ -173,7 +173,8 @@ def test_the_small_data_rows_at_the_default_are_what_fit_and_eval_recorded():
     page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at the default", 1)[1].split("\n## ")[0]
     rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
     models = {"capsule": ("s0", "s0", "capsule"), "states only": ("states-s0", "s0", "states"),
-              "capsule from the embedded run": ("init-s0", "init-s0", "capsule")}
+              "capsule from the embedded run": ("init-s0", "init-s0", "capsule"),
+              "capsule, weight decay 1": ("wd1-s0", "wd1-s0", "capsule")}
     assert len(rows) >= 6
     for line in rows:
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
