@@ -66,6 +66,19 @@ def os_error_in(exc: BaseException | None) -> OSError | None:
     return None
 
 
+def interrupt_in(exc: BaseException | None) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM that `exc` was raised while unwinding from, if any (exc itself included): a signal
+    lands anywhere, and the cleanup it runs can fail in its turn (a descriptor the cut-off code had closed:
+    EBADF). The user asked to stop; that is what to say."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, KeyboardInterrupt):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def describe_os_error(e: OSError) -> str:
     """'disk full (ENOSPC) at /out/tracks/.train.parquet.tmp-12': the cause in words and the path."""
     cause = CAUSES.get(e.errno, e.strerror or "system error")
@@ -101,27 +114,39 @@ def run_cli(group, prog: str, args: list[str] | None = None) -> None:
         click.echo(f"{prog}: error: {message}", err=True)
         sys.exit(e.exit_code)
     except (click.exceptions.Abort, KeyboardInterrupt) as e:
-        # zarr's reads run on an asyncio loop in a background thread: tasks and coroutines cut off
-        # by the signal are reported at shutdown ("Task was destroyed but it is pending!",
-        # "coroutine ... was never awaited"). They hold nothing.
-        import logging
-        import warnings
-
-        logging.getLogger("asyncio").disabled = True
-        warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
-        warnings.filterwarnings("ignore", message="Enable tracemalloc", category=RuntimeWarning)
-        click.echo(f"{prog}: interrupted: rerun to continue", err=True)
-        cause = e.__cause__ or e.__context__  # click turns a KeyboardInterrupt into Abort
-        sys.exit(getattr(e, "status", getattr(cause, "status", 128 + signal.SIGINT)))
+        _interrupted(prog, e)
     except CapsprepError as e:
+        if interrupt_in(e) is not None:  # raised by the cleanup of an interrupt: the interrupt is the news
+            _interrupted(prog, e)
         click.echo(f"{prog}: error: {e}", err=True)
         sys.exit(2)
     except Exception as e:
+        if interrupt_in(e) is not None:
+            _interrupted(prog, e)
         ose = os_error_in(e)
         if ose is None:
             raise
         click.echo(f"{prog}: error: {describe_os_error(ose)}; earlier outputs are unchanged", err=True)
         sys.exit(1)
+
+
+def _interrupted(prog: str, e: BaseException) -> None:
+    """'interrupted: rerun to continue', and the signal's exit status (130 Ctrl-C, 143 SIGTERM)."""
+    import logging
+    import sys
+    import warnings
+
+    import click
+
+    # zarr's reads run on an asyncio loop in a background thread: tasks and coroutines cut off by the signal are
+    # reported at shutdown ("Task was destroyed but it is pending!", "coroutine ... was never awaited"). They
+    # hold nothing.
+    logging.getLogger("asyncio").disabled = True
+    warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
+    warnings.filterwarnings("ignore", message="Enable tracemalloc", category=RuntimeWarning)
+    click.echo(f"{prog}: interrupted: rerun to continue", err=True)
+    signalled = interrupt_in(e)  # e itself, or behind click's Abort or the error its cleanup raised
+    sys.exit(getattr(signalled, "status", 128 + signal.SIGINT))
 
 
 def spelled(command) -> str:

@@ -195,6 +195,34 @@ def test_a_lock_left_by_a_killed_run_does_not_block(tiny_root, tiny_out):
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.parametrize("then", [OSError(errno.EBADF, "Bad file descriptor"), ValueError("I/O on closed file"),
+                                  None])
+@pytest.mark.parametrize("signalled, status", [("term", 143), ("int", 130)])
+def test_an_error_raised_while_an_interrupt_unwinds_is_said_as_the_interrupt(signalled, status, then, capsys):
+    """A signal lands anywhere: the cleanup it runs may fail in its turn (CI once saw EBADF after a SIGTERM).
+    The user stopped the run, and that is the one line they get."""
+    import click
+
+    from capsprep.pipeline.errors import Interrupted, run_cli
+
+    @click.group()
+    def group():
+        pass
+
+    @group.command()
+    def work():
+        try:
+            raise Interrupted() if signalled == "term" else KeyboardInterrupt()
+        finally:
+            if then is not None:
+                raise then
+
+    with pytest.raises(SystemExit) as e:
+        run_cli(group, "capsprep", ["work"])
+    assert e.value.code == status
+    assert capsys.readouterr().err.strip().splitlines() == ["capsprep: interrupted: rerun to continue"]
+
+
 @pytest.mark.slow  # 7 s: a render in a subprocess, signalled; test_render's kill -9 and resume stays fast
 @pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, status, stores, synth_root,
