@@ -55,28 +55,27 @@ def located(e: OSError, path) -> OSError:
     return OSError(code, os.strerror(code), str(e.filename if e.filename is not None else path))
 
 
-def os_error_in(exc: BaseException | None) -> OSError | None:
-    """The first OSError in exc's chain of causes / contexts (exc itself included)."""
+def _in_chain(exc: BaseException | None, match) -> BaseException | None:
+    """The first exception in exc's chain of causes / contexts (exc itself included) that `match` accepts."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno is not None:
+        if match(exc):
             return exc
         exc = exc.__cause__ or exc.__context__
     return None
+
+
+def os_error_in(exc: BaseException | None) -> OSError | None:
+    """The first OSError with an errno in exc's chain of causes / contexts (exc itself included)."""
+    return _in_chain(exc, lambda x: isinstance(x, OSError) and x.errno is not None)
 
 
 def interrupt_in(exc: BaseException | None) -> KeyboardInterrupt | None:
     """The Ctrl-C or SIGTERM that `exc` was raised while unwinding from, if any (exc itself included): a signal
     lands anywhere, and the cleanup it runs can fail in its turn (a descriptor the cut-off code had closed:
     EBADF). The user asked to stop; that is what to say."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        if isinstance(exc, KeyboardInterrupt):
-            return exc
-        exc = exc.__cause__ or exc.__context__
-    return None
+    return _in_chain(exc, lambda x: isinstance(x, KeyboardInterrupt))
 
 
 def describe_os_error(e: OSError) -> str:
