@@ -25,6 +25,7 @@ DT = 0.1
 A_MAX, B_COMF, A_LAT = 1.6, 2.2, 2.2  # m/s^2: IDM acceleration, comfortable braking, lateral bound
 GAP_MIN, HEADWAY = 2.5, 1.4  # m, s
 LANE_CHANGE_S = 4.0
+TURN_WEIGHT = 0.35  # a turning successor's weight at a junction, against 0.6 for going straight
 # `synth --junctions`: cars start this near the scene's junction, and a turn weighs this against going straight's 0.6
 JUNCTION_RADIUS, JUNCTION_TURN_WEIGHT = 100.0, 0.9
 
@@ -55,7 +56,7 @@ class _Car:
     length: float
     route: list[int]
     stops: bool  # whether it stops at the next stop line
-    turn_weight: float = 0.35  # a turning successor's weight at a junction, against 0.6 for going straight
+    turn_weight: float = TURN_WEIGHT
     wait_until: float | None = None
     stopped_at: set = field(default_factory=set)
     lc: tuple | None = None  # (target lane, t0): a lane change in progress
@@ -70,7 +71,8 @@ def _vehicle_type(rng: np.random.Generator) -> tuple[str, tuple[float, float, fl
     return cat, (round(mean[0] * (1 + 0.3 * (scale - 1)), 3), round(mean[1] * scale, 3), round(mean[2], 3))
 
 
-def _choose_successor(net: RoadNetwork, lane: SimLane, rng: np.random.Generator, turn_weight: float = 0.35) -> int:
+def _choose_successor(net: RoadNetwork, lane: SimLane, rng: np.random.Generator,
+                      turn_weight: float = TURN_WEIGHT) -> int:
     succ = lane.successors
     weights = np.array([0.6 if net.lanes[s].turn == "straight" else turn_weight for s in succ])
     return int(succ[int(rng.choice(len(succ), p=weights / weights.sum()))])
@@ -150,7 +152,7 @@ def _spawn_cars(net: RoadNetwork, rng: np.random.Generator, n: int, centre: np.n
         near = [ln for ln in net.lanes if ln.kind == "straight"
                 and np.linalg.norm(ln.points.mean(axis=0) - centre) < 110.0 and ln.length > 30]
         spans = [(5.0, ln.length - 5.0) for ln in near]
-    turn_weight = JUNCTION_TURN_WEIGHT if junction else 0.35
+    turn_weight = JUNCTION_TURN_WEIGHT if junction else TURN_WEIGHT
     cars: list[_Car] = []
     tries = 0
     while len(cars) < n and tries < 50 * n:
