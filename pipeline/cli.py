@@ -195,9 +195,9 @@ def cli() -> None:
                                            "train_val / 150 val) unless --scenes says fewer.")
 @click.option("--mini", is_flag=True, help="Write v1.0-mini as nuScenes ships it: the 10 mini scenes, whose "
                                            "prediction split has only mini_train and mini_val (ignores --scenes).")
-@click.option("--junctions", is_flag=True, help="[ours] Centre every scene on a junction, whose cars turn at 60 % of "
-                                                "junctions (37 % without): futures that turn as often as real "
-                                                "traffic's.")
+@click.option("--junctions/--no-junctions", default=SynthConfig.junctions, show_default=True,
+              help="[ours] Centre every scene on a junction, whose cars turn at 60 % of junctions (37 % without): "
+                   "futures that turn as often as real traffic's.")
 @click.option("--overwrite", is_flag=True, help="Replace an embedded dataroot that synth wrote before (never another "
                                                 "folder: OUT must be empty, missing or hold SYNTH.json).")
 def synth(out: Path, seed: int, scenes: int | None, city: bool, full: bool, mini: bool, junctions: bool,

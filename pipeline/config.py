@@ -44,7 +44,7 @@ class SynthConfig:
     vehicles_per_scene: int = 22
     pedestrians_per_scene: int = 6
     parked_per_scene: int = 4
-    ghost_every: int = 4  # about one scene in k gets a car on unmapped ground (broken-map filter work)
+    ghost_every: int = 6  # about one scene in k gets a car on unmapped ground (broken-map filter work)
     entry_stride: int = 2  # challenge entries every k-th eligible sample of a track
     city: bool = False  # boston-seaport becomes a city-sized grid (thousands of lanes)
     # All four maps city-sized and driven on, in v1.0-trainval's shares (`synth --full`: with its 850 scenes).
@@ -53,9 +53,10 @@ class SynthConfig:
     # of vehicles_per_scene keep v1.0-trainval's ~64 challenge entries per scene (32k train in 500 scenes).
     city_vehicles_per_scene: int = 40
     mini: bool = False  # write v1.0-mini as the download has it: the 10 mini scenes, mini splits only
-    # [ours] every scene centred on a junction, whose cars turn at 60 % of junctions (37 % by default): futures
-    # that turn as often as real traffic's (data/README.md); off, the embedded default as it has been
-    junctions: bool = False
+    # [ours] every scene centred on a junction, whose cars turn at 60 % of junctions (37 % off): futures that
+    # turn as often as real traffic's, where the map explains them (data/README.md); off, the embedded data
+    # as it was until 2026-12-24, whose futures the states alone predict as well as the map
+    junctions: bool = True
     lane_width: float = 3.5
     lanes_per_direction: int = 2
     junction_half: float = 12.0  # half side of an intersection box (m)

@@ -88,9 +88,10 @@ def location_of(nusc, sample_token: str) -> str:
 
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
-    """A 3-scene dataroot to copy and break in bad-input tests."""
+    """A 3-scene dataroot to copy and break in bad-input tests: on straights (`--no-junctions`), whose cars stay
+    near the ego car longer, its one val scene has ~80 entries, three shards of 32 (a junction scene has ~20)."""
     root = tmp_path_factory.mktemp("tiny-synth")
-    write_dataroot(root, SynthConfig(scenes=3))
+    write_dataroot(root, SynthConfig(scenes=3, junctions=False))
     return root
 
 

@@ -166,7 +166,7 @@ def test_flagged_samples_stay_in_the_store_with_a_reason(processed, synth_root, 
 
 
 def test_killed_render_resumes_to_the_same_bytes_as_a_clean_run(processed, synth_root, tmp_path):
-    cfg = RenderConfig(shard_samples=16)
+    cfg = RenderConfig(shard_samples=8)  # mini_val's ~30 samples: four shards
     clean, resumed = tmp_path / "clean", tmp_path / "resumed"
     for d in (clean, resumed):
         shutil.copytree(processed / "states", d / "states")
@@ -176,7 +176,7 @@ def test_killed_render_resumes_to_the_same_bytes_as_a_clean_run(processed, synth
     assert part["complete"] is False and not (resumed / "render" / "mini_val.zarr").exists()
     (layout.store_partial(resumed, "render", "mini_val") / ".tmp-shard-5-999").mkdir()
     res = run_render(synth_root, resumed, "mini_val", cfg, workers=2, progress=False)
-    assert res["complete"] and res["written"] == res["samples"] - 32
+    assert res["complete"] and res["written"] == res["samples"] - 16
     a, b = zarr.open_group(clean / "render" / "mini_val.zarr"), zarr.open_group(resumed / "render" / "mini_val.zarr")
     for name in ("layers", "states", "target", "history_len", "origin", "issue"):
         np.testing.assert_array_equal(a[name][:], b[name][:])
@@ -261,15 +261,16 @@ def test_the_chunk_memo_gives_the_bytes_of_a_crop_made_afresh_and_saves_the_repe
 
     cfg = RenderConfig()
     table, _ = parquet.read_table(layout.table(processed, "states", "mini_val"), "states", "")
-    data = {k: parquet.column_array(table, k)[:64] for k in ("past_xy", "past_yaw", "size_wlh", "history_len",
-                                                             "states", "target_xy")}
-    data["map_name"] = table.column("map_name").to_numpy()[:64]
+    n = min(64, table.num_rows)
+    data = {k: parquet.column_array(table, k)[:n] for k in ("past_xy", "past_yaw", "size_wlh", "history_len",
+                                                            "states", "target_xy")}
+    data["map_name"] = table.column("map_name").to_numpy()[:n]
     render.load_maps(synth_root, sorted(set(data["map_name"])), cfg, processed, progress=False)
     crops = []
     monkeypatch.setattr(render, "crop_chunk", lambda *a, **k: crops.append(1) or raster.crop_chunk(*a, **k))
     memoised = render._render_rows(data, cfg)["layers"]
     with_memo, crops[:] = len(crops), []
-    for k in range(64):  # each sample alone, every chunk made afresh
+    for k in range(n):  # each sample alone, every chunk made afresh
         full = render.render_sample(render.loaded_map(data["map_name"][k]), data["past_xy"][k], data["past_yaw"][k],
                                     data["size_wlh"][k], cfg)
         assert np.array_equal(memoised[k], full[:, render.stored(cfg)])

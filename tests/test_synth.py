@@ -217,9 +217,9 @@ def test_the_full_preset_maps_are_city_sized_like_the_real_ones(tmp_path):
     assert len({lg["location"] for lg in logs}) == 4 and len({lg["date_captured"] for lg in logs}) == 4
 
 
-# --- `synth --junctions`: futures that turn as often as real traffic's --------------------------------------
+# --- junction scenes (the default): futures that turn as often as real traffic's --------------------------------------
 
-def test_around_a_junction_every_car_starts_within_its_radius_and_the_default_is_drawn_as_before():
+def test_around_a_junction_every_car_starts_within_its_radius_and_no_junctions_is_drawn_as_before():
     from capsprep.pipeline.synth import traffic
 
     net = build_network(default_specs()[0])
@@ -230,7 +230,7 @@ def test_around_a_junction_every_car_starts_within_its_radius_and_the_default_is
         x, y, _ = net.lanes[car.lane].pose_at(car.s)
         assert np.hypot(float(x) - junction[0], float(y) - junction[1]) < traffic.JUNCTION_RADIUS
         assert car.turn_weight == traffic.JUNCTION_TURN_WEIGHT
-    # the default spends the generator's draws as it always has: the embedded default's bytes stay
+    # --no-junctions spends the generator's draws as it always has: the earlier embedded data's bytes stay
     a = traffic._spawn_cars(net, np.random.default_rng(1), 22, junction)
     assert {c.turn_weight for c in a} == {0.35}
 
@@ -255,10 +255,10 @@ def test_junction_scenes_are_deterministic_per_seed_and_loaded_by_the_devkit(tmp
     digests = []
     for name in ("a", "b"):
         (tmp_path / name).mkdir()
-        write_dataroot(tmp_path / name, SynthConfig(seed=3, scenes=3, junctions=True))
+        write_dataroot(tmp_path / name, SynthConfig(seed=3, scenes=3))
         digests.append(_digest(tmp_path / name))
-    (tmp_path / "default").mkdir()
-    write_dataroot(tmp_path / "default", SynthConfig(seed=3, scenes=3))
-    assert digests[0] == digests[1] != _digest(tmp_path / "default")
+    (tmp_path / "straights").mkdir()
+    write_dataroot(tmp_path / "straights", SynthConfig(seed=3, scenes=3, junctions=False))
+    assert SynthConfig().junctions and digests[0] == digests[1] != _digest(tmp_path / "straights")
     nusc = NuScenes("v1.0-trainval", str(tmp_path / "a"), verbose=False)
     assert len(nusc.scene) == 3 and get_prediction_challenge_split("train", str(tmp_path / "a"))

@@ -25,8 +25,8 @@ DT = 0.1
 A_MAX, B_COMF, A_LAT = 1.6, 2.2, 2.2  # m/s^2: IDM acceleration, comfortable braking, lateral bound
 GAP_MIN, HEADWAY = 2.5, 1.4  # m, s
 LANE_CHANGE_S = 4.0
-TURN_WEIGHT = 0.35  # a turning successor's weight at a junction, against 0.6 for going straight
-# `synth --junctions`: cars start this near the scene's junction, and a turn weighs this against going straight's 0.6
+TURN_WEIGHT = 0.35  # a turning successor's weight at a junction, against 0.6 for going straight (`--no-junctions`)
+# junction scenes (the default): cars start this near the scene's junction, and a turn weighs this against 0.6
 JUNCTION_RADIUS, JUNCTION_TURN_WEIGHT = 100.0, 0.9
 
 VEHICLE_TYPES = (  # category, probability, (width, length, height) mean, spread
@@ -179,13 +179,13 @@ def _span_within(lane: SimLane, centre: np.ndarray, radius: float) -> tuple[floa
 
 
 def simulate_vehicles(net: RoadNetwork, rng: np.random.Generator, n: int, duration: float,
-                      warmup: float = 6.0, junctions: bool = False) -> tuple[list[Track], np.ndarray]:
+                      *, junctions: bool, warmup: float = 6.0) -> tuple[list[Track], np.ndarray]:
     """Simulate `n` lane-following cars; the first is the ego car. Returns tracks and the fine time grid.
 
     junctions: the scene is centred on a junction, its cars start on the straights within JUNCTION_RADIUS of it,
-    and a turn weighs JUNCTION_TURN_WEIGHT against going straight's 0.6 (60 % of a lane's junctions turned, 37 % by
-    default): futures that turn as often as real traffic's (`python -m bench.traffic`). Off, the scene is centred
-    on a straight, as before."""
+    and a turn weighs JUNCTION_TURN_WEIGHT against going straight's 0.6 (60 % of a lane's junctions turned, 37 %
+    off): futures that turn as often as real traffic's (`python -m bench.traffic`). Off, the scene is centred on a
+    straight, as the embedded data was until 2026-12-24."""
     kind = "connector" if junctions else "straight"
     around = [ln for ln in net.lanes if ln.kind == kind and (junctions or ln.length > 30)]
     centre = around[int(rng.integers(len(around)))].points.mean(axis=0)

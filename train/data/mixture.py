@@ -48,11 +48,17 @@ def parse_spec(spec: str) -> tuple[str, str, float]:
 
 def samples_of(n: int, weight: float, spec: str) -> int:
     """Samples an epoch of a store of n samples at `weight`: round(weight x n), refused when that is none."""
-    k = int(weight) * n + int(round((weight - int(weight)) * n))
+    k = int(weight) * n + _share(n, weight)
     if k == 0:
         raise CapsprepError(f"--also-train {spec}: weight {weight:g} of its {n} samples gives none an epoch: "
                             f"use a weight of at least {1 / n:.3g}")
     return k
+
+
+def _share(n: int, weight: float) -> int:
+    """The samples of the partial pass: round(weight x n) less the whole passes (rounding the fraction's share
+    alone gives one fewer at a half: 1.5 x 173 is 260, 173 + round(86.5) only 259)."""
+    return int(round(weight * n)) - int(weight) * n
 
 
 def check_compatible(primary: SplitData, other: SplitData, spec: str) -> None:
@@ -74,10 +80,8 @@ def standardised_with(data: SplitData, mean: np.ndarray, std: np.ndarray) -> Spl
 def pass_rows(rows: np.ndarray, weight: float, seed: int, epoch: int, store: int) -> list[np.ndarray]:
     """The rows of each pass of an epoch: floor(weight) whole passes, then a seeded share of the rest (its
     draw the same on every rank and worker, another each epoch)."""
-    whole, share = int(weight), weight - int(weight)
-    passes = [rows] * whole
-    k = int(round(share * len(rows)))
-    if k > 0:
+    passes = [rows] * int(weight)
+    if (k := _share(len(rows), weight)) > 0:
         pick = np.random.default_rng([seed, epoch, store, 3]).choice(len(rows), size=k, replace=False)
         passes.append(np.sort(rows[pick]))
     return passes
