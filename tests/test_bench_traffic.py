@@ -75,3 +75,14 @@ def test_a_split_is_read_from_its_tracks_table(tiny_out):
     assert s.entries == pq.read_metadata(tiny_out / "tracks" / "val.parquet").num_rows
     assert 0 < s.moving <= s.entries and 0 <= s.turning <= 1
     assert of_split(tiny_out, "no_such_split") is None
+
+
+@pytest.mark.slow  # 11 s: the 60-scene default (full_root), its tracks well under a second
+def test_every_split_of_the_embedded_default_turns_more_than_a_fifth_of_the_time(full_root, tmp_path):
+    # issue 45's bar, by its measure: the real recordings turn 29-34 %; the straights' val only 12 %
+    from capsprep.pipeline.config import TracksConfig
+    from capsprep.pipeline.stages.tracks import run_tracks
+
+    for split in ("train", "train_val", "val"):
+        run_tracks(full_root, "v1.0-trainval", tmp_path, split, TracksConfig())
+        assert of_split(tmp_path, split).turning > 0.2, split

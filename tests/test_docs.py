@@ -33,7 +33,7 @@ def test_no_page_names_an_internal_issue_or_a_folder_outside_the_repository():
 
 # The README's results table, row by row: the eval record (`capstrain eval --compare`'s results.json) it is read
 # from, kept in results/ (results/README.md: the command and commit of each).
-RESULT_ROWS = {"real drone recordings": "real-default-s0.json", "embedded": "embedded-default-s0.json"}
+RESULT_ROWS = {"real drone recordings": "real-default-s0.json", "embedded, junction scenes": "embedded-default-s0.json"}
 
 
 def _expected_cells(record: dict) -> list[str]:
@@ -132,7 +132,7 @@ def test_the_recipes_tables_are_what_eval_recorded():
             targets["gain"] = None
     assert targets == {"gain": None}, "a target row of real-data.md is missing"
     recipes = {"default": "default", "the paper's five": "five", "z floor alone": "zfloor", "layers alone": "layers"}
-    leads = [(line, re.match(rf"\| (real|embedded), ({'|'.join(recipes)}) \|", line))
+    leads = [(line, re.match(rf"\| (real|straights), ({'|'.join(recipes)}) \|", line))
              for line in page.split("## The leads, decided", 1)[1].splitlines()]
     leads = [(line, m) for line, m in leads if m]
     assert len(leads) >= 4
@@ -239,9 +239,9 @@ def _numbers_of(path: Path) -> set[str]:
 
 # The table rows that a test above computes from their records, cell by cell (means, spreads, ratios and gains
 # included), so the scan below need not find each of their numbers in a file.
-CHECKED_ROWS = {"README.md": r"\| (real drone recordings|embedded \(val|paper, real nuScenes)",
+CHECKED_ROWS = {"README.md": r"\| (real drone recordings|embedded, junction scenes \(val|paper, real nuScenes)",
                 "docs/real-data.md": r"\| (\*\*Capsule_1 \(quick: the default\)\*\*|States only, same profile|"
-                                     r"Const\. vel\. & heading|Physics oracle|real, |embedded, |\d+ % \(|"
+                                     r"Const\. vel\. & heading|Physics oracle|real, |straights, |\d+ % \(|"
                                      r"capsule ADE@6s ≤|the map beats states)"}
 
 
