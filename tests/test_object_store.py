@@ -238,6 +238,23 @@ def test_forked_render_workers_write_their_shards_to_the_bucket(tiny_root, tiny_
         np.testing.assert_array_equal(ga[name][:], gb[name][:], err_msg=name)
 
 
+def test_a_render_to_the_bucket_in_its_own_process_ends_without_a_word_from_its_clients(tiny_root, remote):
+    """What an interpreter's exit says counts too: adlfs's asynchronous client once printed a traceback there
+    (its finalizer had no loop to run on), after every command that wrote a store to Azure."""
+    import subprocess
+    import sys
+
+    out = f"{remote}/out"
+    for args in (("tracks", "--split", "train"), ("tracks", "--split", "val"), ("states", "--split", "train"),
+                 ("states", "--split", "val")):
+        assert capsprep(*args, "--dataroot", tiny_root, "--out", out).returncode == 0
+    r = subprocess.run([str(Path(sys.executable).parent / "capsprep"), "render", "--split", "val", "--dataroot",
+                        str(tiny_root), "--out", out, "--workers", "2", "--shard-samples", "32"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and r.stderr.strip() == "", r.stderr
+    assert int(readers.open_store(out, "val")[0].attrs["n"]) > 32
+
+
 @pytest.mark.slow  # 10-12 s each: the fast suite keeps every stage to a bucket
 def test_a_writer_killed_before_its_commit_leaves_readers_on_the_old_version_and_the_rerun_resumes(
         tiny_root, tiny_out, remote):

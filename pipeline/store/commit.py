@@ -148,11 +148,7 @@ class ObjectPartial(Partial):
 
 
 def open_group_url(url: str, mode: str = "r") -> zarr.Group:
-    from zarr.storage import FsspecStore
-
-    # zarr makes its own asynchronous filesystem, on its own event loop (one made for fsspec's loop fails there)
-    store = FsspecStore.from_url(url, read_only=mode == "r", storage_options={"use_listings_cache": False})
-    return zarr.open_group(store, mode=mode)
+    return zarr.open_group(location.zarr_store(url, read_only=mode == "r"), mode=mode)
 
 
 class StoreCommit(ABC):

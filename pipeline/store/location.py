@@ -16,6 +16,7 @@ from pathlib import Path
 from capsprep.pipeline.errors import CapsprepError
 
 LOCAL = ("", "file", "local")
+S3, AZURE, GCS = ("s3", "s3a"), ("az", "abfs", "abfss"), ("gs", "gcs")  # the object stores' URL schemes
 
 
 def scheme(out) -> str:
@@ -67,6 +68,22 @@ def filesystem(url: str):
     """(fsspec filesystem, path inside it) of a remote URL."""
     proto = scheme(url)
     return _filesystem(proto), str(url).split("://", 1)[1]
+
+
+def zarr_store(url: str, read_only: bool):
+    """A zarr store of a remote URL. zarr makes its own asynchronous filesystem, on its own event loop (one made
+    for fsspec's loop fails there), except on Azure: an asynchronous adlfs instance closes its client in a
+    finalizer with no loop to run on, a traceback at every exit (fsspec/adlfs#495). There zarr gets this module's
+    synchronous filesystem, its calls run in zarr's threads (fsspec's wrapper), and the finalizer on fsspec's
+    loop, which lives until the process ends."""
+    from zarr.storage import FsspecStore
+
+    if scheme(url) in AZURE:
+        from fsspec.implementations.asyn_wrapper import AsyncFileSystemWrapper
+
+        fs, path = filesystem(url)
+        return FsspecStore(AsyncFileSystemWrapper(fs, asynchronous=True), path=path, read_only=read_only)
+    return FsspecStore.from_url(url, read_only=read_only, storage_options={"use_listings_cache": False})
 
 
 def check_reachable(url: str) -> None:

@@ -27,7 +27,7 @@ from capsprep.pipeline.store import location
 
 BRANCH = "main"
 PIN = "#snapshot="  # url + PIN + snapshot id: a published version, as `version_of` gives it to readers
-S3, AZURE, GCS = ("s3", "s3a"), ("az", "abfs", "abfss"), ("gs", "gcs")
+S3, AZURE, GCS = location.S3, location.AZURE, location.GCS
 # built here for each; tested against S3 (moto's server) and Azure (Azurite), GCS only up to Icechunk's own client
 # (no emulator on the registry serves the XML API that it talks: docs/object-storage.md)
 SCHEMES = (*S3, *AZURE, *GCS)
