@@ -131,8 +131,9 @@ def test_the_recipes_tables_are_what_eval_recorded():
                                                 "met" if gain >= float(m[1]) else "not met"), line
             targets["gain"] = None
     assert targets == {"gain": None}, "a target row of real-data.md is missing"
-    recipes = {"default": "default", "the paper's five": "five", "z floor alone": "zfloor", "layers alone": "layers"}
-    leads = [(line, re.match(rf"\| (real|straights), ({'|'.join(recipes)}) \|", line))
+    recipes = {"default": "default", "the paper's five": "five", "z floor alone": "zfloor", "layers alone": "layers",
+               "warm-up 100 steps": "warmup", "40 m window": "w40"}
+    leads = [(line, re.match(rf"\| (real|straights|embedded), ({'|'.join(recipes)}) \|", line))
              for line in page.split("## The leads, decided", 1)[1].splitlines()]
     leads = [(line, m) for line, m in leads if m]
     assert len(leads) >= 4
@@ -241,7 +242,7 @@ def _numbers_of(path: Path) -> set[str]:
 # included), so the scan below need not find each of their numbers in a file.
 CHECKED_ROWS = {"README.md": r"\| (real drone recordings|embedded, junction scenes \(val|paper, real nuScenes)",
                 "docs/real-data.md": r"\| (\*\*Capsule_1 \(quick: the default\)\*\*|States only, same profile|"
-                                     r"Const\. vel\. & heading|Physics oracle|real, |straights, |\d+ % \(|"
+                                     r"Const\. vel\. & heading|Physics oracle|real, |straights, |embedded, |\d+ % \(|"
                                      r"capsule ADE@6s ≤|the map beats states)"}
 
 
