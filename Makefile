@@ -54,10 +54,11 @@ $(DEV_STAMP): $(STAMP)
 	touch $(DEV_STAMP)
 
 ifeq ($(IS_EMBEDDED),1)
-# The embedded nuScenes-format dataset (skipped when it is there and its generator has not changed since;
-# a new one keeps every table the stages read, so their outputs stay up to date).
+# The embedded nuScenes-format dataset (skipped when it is there and neither its generator nor its config,
+# SynthConfig, has changed since; a new one that keeps every table the stages read keeps their outputs up to
+# date, and one that does not, say a new default, makes them run again).
 synth: $(DATAROOT)/SYNTH.json
-$(DATAROOT)/SYNTH.json: $(wildcard pipeline/synth/*.py) | $(STAMP)
+$(DATAROOT)/SYNTH.json: $(wildcard pipeline/synth/*.py) pipeline/config.py | $(STAMP)
 	$(BIN)/capsprep synth $(DATAROOT) --overwrite
 else
 synth: | $(STAMP)
@@ -150,13 +151,16 @@ ablate: preprocess
 lint: $(DEV_STAMP)
 	$(BIN)/ruff check capsprep pipeline train schemas tests bench
 
-# Removes this dataset's outputs, and the dataroot when it is the embedded one: each only when it holds
-# our own marker (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json), so a
-# folder that the tool did not make is left alone, whatever OUT or DATAROOT name.
+# Removes this dataset's outputs, and when it is the embedded one the dataroot and `make train`'s two runs
+# (made from it: a new embedded dataroot would refuse to resume them): each only when it holds our own marker
+# (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json; a run: config.json, which
+# fit writes first), so a folder that the tool did not make is left alone, whatever OUT, RUN or DATAROOT name.
 clean:
 	@$(call remove_ours,$(OUT),dataset.json)
 ifeq ($(IS_EMBEDDED),1)
 	@$(call remove_ours,$(DATAROOT),SYNTH.json)
+	@$(call remove_ours,$(RUN),config.json)
+	@$(call remove_ours,$(STATES_RUN),config.json)
 endif
 	rm -rf .pytest_cache .ruff_cache
 remove_ours = if [ -f '$(1)/$(2)' ]; then echo "rm -rf '$(1)'"; rm -rf '$(1)'; \

@@ -86,6 +86,19 @@ def test_make_clean_removes_an_output_folder_of_ours(tmp_path):
     assert r.returncode == 0 and not ours.exists(), r.stderr
 
 
+def test_make_clean_of_the_embedded_data_removes_make_trains_runs_only_where_fit_made_them(tmp_path):
+    # a new embedded dataroot would refuse to resume runs trained on the old one: clean takes them with it
+    ours, theirs = tmp_path / "runs" / "quick", tmp_path / "runs" / "quick-states"
+    ours.mkdir(parents=True)
+    (ours / "config.json").write_text("{}")
+    theirs.mkdir()
+    (theirs / "notes.txt").write_text("mine")
+    r = subprocess.run(["make", "--no-print-directory", "-f", str(REPO / "Makefile"), "clean"], cwd=tmp_path,
+                       capture_output=True, text=True)  # here, data/nuscenes-synth is the embedded dataroot
+    assert r.returncode == 0 and not ours.exists(), r.stderr
+    assert (theirs / "notes.txt").read_text() == "mine" and "left alone" in r.stderr
+
+
 def test_a_symlinked_lock_is_refused_and_its_target_untouched(tiny_root, tmp_path):
     out, victim = tmp_path / "out", tmp_path / "victim"
     victim.write_text("precious")

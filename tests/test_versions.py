@@ -90,10 +90,10 @@ def test_an_outputs_dataset_is_its_tables_content_recorded_with_the_first_output
     root.rename(moved)
     run_tracks(moved, "v1.0-trainval", out, "val", TracksConfig(), overwrite=True)  # the same tables: accepted
     run_tracks(tiny_root, "v1.0-trainval", out, "train", TracksConfig())  # the original, byte for byte: too
-    moved.rename(root)  # back where the record says, and a table edited there: another dataset
+    moved.rename(root)  # back where the record says, and a table edited there: the outputs are of the old tables
     log = root / "v1.0-trainval" / "log.json"
     log.write_text(log.read_text().replace('"logfile"', '"logfile" ', 1))
-    with pytest.raises(CapsprepError, match="another dataset"):
+    with pytest.raises(CapsprepError, match="as they were before it was written again.*make clean"):
         run_tracks(root, "v1.0-trainval", out, "val", TracksConfig(), overwrite=True)
 
 

@@ -82,6 +82,13 @@ def check(out, dataroot, version: str | None) -> bool:
             same = False
     else:
         same = (have.get("dataroot"), have.get("version")) == (here, version)
+    if not same and have.get("dataroot") == here and version == have.get("version"):
+        # the same place, other tables: the dataroot was written again there (`make synth` after a change of the
+        # embedded data's generator or its config): every output in OUT is of the tables before
+        raise CapsprepError(
+            f"{out} holds outputs of {here}'s tables as they were before it was written again ({version}'s tables "
+            f"differ now): remove {out} (`make clean` for the embedded data) to make them anew, or pass --out "
+            f"data/processed-{slug(dataroot, version)}")
     if not same:
         raise CapsprepError(
             f"{out} holds outputs of another dataset ({have.get('dataroot')}, {have.get('version')}), not of "
