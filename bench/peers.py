@@ -116,9 +116,10 @@ def table(theirs: dict, ours: dict) -> str:
                  note="in-process: trajdata's agent extraction, our tracks + states stages"),
              row("... maps only", t["first_time_phases"]["maps_s"], o["full"]["maps_s"],
                  note="trajdata: map caching (4 maps); ours: render (map cache + 64 x 64 layers)")]
+    steps, layers = o.get("sample_steps_layers", (5, 5))  # a record made before it was kept: the paper's five
     for w in (0, 2):
         lines.append(row(f"loader, map patches, {w} workers", t["loader"][f"maps_w{w}"], o["loader"][f"maps_w{w}"],
-                         "samples/s", True, "trajdata 1 x 64 x 64 x 3 now; ours 5 steps x 5 layers"))
+                         "samples/s", True, f"trajdata 1 x 64 x 64 x 3 now; ours {steps} steps x {layers} layers"))
     for w in (0, 2):
         lines.append(row(f"loader, no maps, {w} workers", t["loader"][f"no_maps_w{w}"],
                          o["loader"][f"no_maps_w{w}"], "samples/s", True, "states + target only"))
@@ -168,6 +169,12 @@ def main(dataroot, version, peers_python, batches, record, ours_only, out):
         ours["disk"] = disk_bytes(tmp / "ours")
         ours["map_cache"] = disk_bytes(tmp / "ours" / "map_cache")
         maps, bare = ("layers", "states", "target"), ("states", "target")
+        import zarr
+
+        from capsprep.pipeline.store import layout
+
+        ours["sample_steps_layers"] = list(zarr.open_group(str(layout.store(tmp / "ours", "render", "train")),
+                                                           mode="r")["layers"].shape[1:3])
         ours["loader"] = {f"maps_w{w}": loader_rate(tmp / "ours", maps, w, batches) for w in (0, 2)}
         ours["loader"].update({f"no_maps_w{w}": loader_rate(tmp / "ours", bare, w, batches) for w in (0, 2)})
     click.echo(table(theirs, ours))
