@@ -189,9 +189,8 @@ def test_the_plan_is_within_a_quarter_of_the_real_run_on_the_embedded_data(plann
     # from one run to the next on a busy machine (CI: states planned 1.8 s against 2.46 s run, and 3.0 s
     # against 2.21 s), so its ±25 % is measured where it means something: at v1.0-trainval's size, in
     # docs/benchmarks.md (make bench-scale)
-    runs = {stage: [r for (s, st), r in real.items() if st == stage] for stage in planner.STAGES}
     est = {stage: sum(c["seconds"] for c in costs if c["stage"] == stage) for stage in planner.STAGES}
-    real_s = {stage: sum(r["seconds"] for r in runs[stage]) for stage in planner.STAGES}
+    real_s = {stage: sum(r["seconds"] for (_, st), r in real.items() if st == stage) for stage in planner.STAGES}
     spread = sum(r["spread"] for r in real.values())
     assert sum(est.values()) == pytest.approx(sum(real_s.values()), rel=0.25, abs=0.5 + spread), (est, real_s)
     for stage in planner.STAGES:
