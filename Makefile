@@ -7,7 +7,7 @@ DEV_STAMP := $(VENV)/.installed-dev
 # Where outputs go is chosen on the command line (`make demo DATAROOT=... OUT=...`), never by the
 # environment: OUT, RUN, DATAROOT and VERSION are generic names that shells and schedulers already set,
 # and `make clean` deletes what OUT names. An environment value of these is dropped here.
-PATH_VARS := DATAROOT VERSION OUT RUN STATES_RUN TABLES TABLES_RUNS IS_EMBEDDED
+PATH_VARS := DATAROOT VERSION OUT PAPER_OUT RUN STATES_RUN TABLES TABLES_RUNS IS_EMBEDDED
 $(foreach v,$(PATH_VARS),$(if $(filter environment,$(origin $v)),$(eval undefine $v)))
 # The embedded default; `make demo DATAROOT=/data/sets/nuscenes VERSION=v1.0-mini` runs on yours.
 EMBEDDED := data/nuscenes-synth
@@ -34,7 +34,12 @@ TRAIN_SPLIT = $$($(BIN)/capsprep splits --version $(VERSION) --role train)
 export CAPSPREP_DATAROOT := $(abspath $(DATAROOT))
 export CAPSPREP_VERSION := $(VERSION)
 # OUT may be an object store's URL (s3://bucket/prefix: docs/object-storage.md), which abspath would mangle.
-export CAPSPREP_OUT := $(if $(findstring ://,$(OUT)),$(OUT),$(abspath $(OUT)))
+out_url = $(if $(findstring ://,$(1)),$(1),$(abspath $(1)))
+export CAPSPREP_OUT := $(call out_url,$(OUT))
+# The tables reproduce the paper's setup, so they read a store rendered at its window (pipeline/config.py's
+# PAPER_WINDOW: a 20 m window at 3 px/m; the default is 40 m at 1.5), beside OUT.
+PAPER_OUT ?= $(OUT)-paper
+PAPER_WINDOW := --extent-m 10 --px-per-m 3
 
 .PHONY: install synth preprocess train eval tables demo test-fast test test-slow bench bench-scale bench-peers ablate lint clean
 
@@ -96,7 +101,9 @@ TABLES_PROFILE ?= cpu
 TABLES_ARGS ?=
 # The devkit's raster for MTP / CoverNet: 0.5 m/px (100x100) on CPU, the devkit's 0.1 (500x500) on a GPU.
 RASTER_RES ?= 0.5
-tables: preprocess
+tables: export CAPSPREP_OUT := $(call out_url,$(PAPER_OUT))
+tables: synth
+	$(BIN)/capsprep preprocess --workers 2 $(PAPER_WINDOW)
 	$(BIN)/capsprep baselines --split $(TEST_SPLIT)
 	@for s in $(SPLITS); do $(BIN)/capsprep input-representation --split $$s --resolution $(RASTER_RES) --workers 2 || exit 1; done
 	$(BIN)/capsprep trajectory-sets --split $(TRAIN_SPLIT)
@@ -151,12 +158,13 @@ ablate: preprocess
 lint: $(DEV_STAMP)
 	$(BIN)/ruff check capsprep pipeline train schemas tests bench
 
-# Removes this dataset's outputs, and when it is the embedded one the dataroot and `make train`'s two runs
+# Removes this dataset's outputs (OUT and the tables' PAPER_OUT), and when it is the embedded one the dataroot and `make train`'s two runs
 # (made from it: a new embedded dataroot would refuse to resume them): each only when it holds our own marker
 # (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json; a run: config.json, which
 # fit writes first), so a folder that the tool did not make is left alone, whatever OUT, RUN or DATAROOT name.
 clean:
 	@$(call remove_ours,$(OUT),dataset.json)
+	@$(call remove_ours,$(PAPER_OUT),dataset.json)
 ifeq ($(IS_EMBEDDED),1)
 	@$(call remove_ours,$(DATAROOT),SYNTH.json)
 	@$(call remove_ours,$(RUN),config.json)

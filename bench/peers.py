@@ -149,16 +149,18 @@ def main(dataroot, version, peers_python, batches, record, ours_only, out):
     if ours_only:  # the fresh process of one of our builds
         print(json.dumps(ours_build(str(dataroot), version, str(out), maps=ours_only == "full")))
         return
+    from capsprep.pipeline.config import RenderConfig
+
     from . import record as records
 
-    at = records.commit()
+    at, cfg = records.commit(), RenderConfig()  # trajdata's raster covers our window at 64 px
     if not Path(peers_python).is_file():
         raise click.ClickException(f"no trajdata venv at {peers_python}: `make bench-peers` installs it")
     with tempfile.TemporaryDirectory(prefix="capsprep-peers-") as tmp:
         tmp = Path(tmp)
         click.echo(f"trajdata on {dataroot} ...", err=True)
         theirs, _ = fresh([str(peers_python), str(HERE / "peers_trajdata.py"), str(dataroot), str(tmp / "trajdata"),
-                           "--batches", str(batches)])
+                           "--batches", str(batches), "--px-per-m", str(cfg.out_px / (2 * cfg.extent_m))])
         theirs["first_time_wall_s"] = theirs["import_s"] + theirs["first_time_s"]
         theirs["trajectories_only_wall_s"] = theirs["import_s"] + theirs["trajectories_only_s"]
         click.echo("capsprep ...", err=True)

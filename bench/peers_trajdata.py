@@ -4,7 +4,7 @@ It imports nothing of capsprep (trajdata's pins, numpy < 2, cannot live beside o
 JSON object: trajdata's build times (first-time, and trajectories only), its phases, its loader's
 samples/s with and without raster maps at 0 and 2 workers, and its cache's bytes on disk.
 
-    .venv-peers/bin/python bench/peers_trajdata.py DATAROOT CACHE_DIR [--batches N]
+    .venv-peers/bin/python bench/peers_trajdata.py DATAROOT CACHE_DIR [--batches N] [--px-per-m P]
 
 The phases are timed by wrapping trajdata's own methods (the devkit load, the map caching and the
 per-scene agent extraction); the wrappers only read the clock.
@@ -44,10 +44,11 @@ timed(NuscDataset, "load_dataset_obj", "devkit_load_s")
 timed(NuscDataset, "cache_maps", "maps_s")
 timed(NuscDataset, "get_agent_info", "trajectories_s")
 
-# The nearest equivalent of our 64 x 64 layers over 20 m around the agent: 3.2 px/m, centred. trajdata
-# rasterises its own 3 channels (lanes and roads, pedestrian areas, lane lines) of the current step only;
-# ours are 5 steps x (road_segment, drivable_area, lane, walkway, agent).
-RASTER = {"px_per_m": 3.2, "map_size_px": 64, "offset_frac_xy": (0.0, 0.0)}
+# The nearest equivalent of our 64 x 64 layers around the agent, centred: --px-per-m is 64 over our window
+# (bench/peers.py passes it from RenderConfig; 1.6 for the default 40 m). trajdata rasterises its own 3
+# channels (lanes and roads, pedestrian areas, lane lines) of the current step only; ours are 5 steps x the
+# store's layers.
+RASTER = {"px_per_m": 1.6, "map_size_px": 64, "offset_frac_xy": (0.0, 0.0)}
 
 
 def dataset(root: str, cache: Path, maps: bool, rebuild: bool, workers: int = 0) -> UnifiedDataset:
@@ -87,6 +88,8 @@ def loader_rate(ds: UnifiedDataset, workers: int, batches: int) -> float:
 def main() -> None:
     root, cache = sys.argv[1], Path(sys.argv[2])
     batches = int(sys.argv[sys.argv.index("--batches") + 1]) if "--batches" in sys.argv else 30
+    if "--px-per-m" in sys.argv:
+        RASTER["px_per_m"] = float(sys.argv[sys.argv.index("--px-per-m") + 1])
     torch.set_num_threads(1)
     out: dict = {"import_s": T_IMPORT}
     t = time.perf_counter()

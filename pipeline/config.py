@@ -140,9 +140,13 @@ MAX_WORKERS = 256  # worker processes on one machine (capped again at the number
 MAX_SEED = 2 ** 32 - 1  # what every generator takes (numpy's and torch's alike)
 
 
+# The paper's window (λ, px/m): what `make tables` renders its own store with (Table I is the paper's setup).
+PAPER_WINDOW = {"extent_m": 10.0, "px_per_m": 3.0}
+
+
 @dataclass(frozen=True)
 class RenderConfig:
-    """Stage 3. Paper: λ = 10 m offset, 3 px/m → 60×60 px over 20 m × 20 m, resized to 64×64."""
+    """Stage 3. Paper: λ = 10 m offset, 3 px/m → 60×60 px over 20 m × 20 m, resized to 64×64 (PAPER_WINDOW)."""
 
     # What the store holds, in its order (pipeline/layers.py: any map layer the devkit knows, and the agent);
     # the paper's five and the dividers by default (layers.DEFAULT: why).
@@ -152,11 +156,13 @@ class RenderConfig:
     line_width_m: float = field(default=maplayers.LINE_WIDTH_M, metadata=doc(
         "Width of a line layer (road_divider, lane_divider, lane_centerline) in metres.", min=0, min_open=True,
         max=MAX_EXTENT_M))
-    extent_m: float = field(default=10.0, metadata=doc(  # λ
-        "Half side of the chunk in metres (paper: lambda = 10, a 20 m x 20 m window).", min=0, max=MAX_EXTENT_M,
-        min_open=True))
-    px_per_m: float = field(default=3.0, metadata=doc(
-        "Map resolution before the resize to 64x64 (paper: 3; with --extent-m 20, 1.5 keeps 60 px).", min=0,
+    # [ours] λ = 20 m at 1.5 px/m: the paper's 60 px over a 40 m window. It won at the full budget on the real
+    # recordings and on the embedded data (docs/real-data.md: the next leads); the paper's 20 m is PAPER_WINDOW.
+    extent_m: float = field(default=20.0, metadata=doc(  # λ
+        "Half side of the chunk in metres (default: a 40 m x 40 m window; paper: lambda = 10, 20 m x 20 m).",
+        min=0, max=MAX_EXTENT_M, min_open=True))
+    px_per_m: float = field(default=1.5, metadata=doc(
+        "Map resolution before the resize to 64x64 (default 1.5: 60 px over 40 m; paper: 3 over 20 m).", min=0,
         min_open=True, max=MAX_RAW_PX))  # a chunk of any extent is bounded again by MAX_RAW_PX
     out_px: int = 64
     rotate_to_heading: bool = field(default=False, metadata=doc(  # [ours] rotation kept for the ablation

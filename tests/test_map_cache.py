@@ -25,12 +25,13 @@ from tests.conftest import WHOLE_OR_SAMPLE
 from tests.geometry import iou, rings
 
 LAYERS = RenderConfig().map_layers
+PPM = 3.0  # the module's caches: the paper's resolution, the finer of the two windows'
 
 
 @pytest.fixture(scope="module")
 def cached(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("cache")
-    return out, {m: map_cache.open_map_raster(synth_root, out, m, LAYERS, 3.0, progress=False)
+    return out, {m: map_cache.open_map_raster(synth_root, out, m, LAYERS, PPM, progress=False)
                  for m in ("boston-seaport", "singapore-onenorth")}
 
 
@@ -258,7 +259,7 @@ def test_with_workers_to_spare_the_missing_caches_are_built_in_parallel_and_equa
 
     names = ["boston-seaport", "singapore-onenorth"]
     monkeypatch.setattr(render, "_MAPS", {})
-    render.load_maps(synth_root, names, RenderConfig(), tmp_path, progress=True, workers=2)
+    render.load_maps(synth_root, names, RenderConfig(px_per_m=PPM), tmp_path, progress=True, workers=2)
     out = capsys.readouterr().out
     assert "map caches: 2 built on 2 workers" in out and "map raster" not in out  # none was built again after
     sequential, _ = cached
@@ -270,5 +271,5 @@ def test_with_workers_to_spare_the_missing_caches_are_built_in_parallel_and_equa
         assert files and all((a[0] / f).read_bytes() == (b[0] / f).read_bytes() for f in files)
     # built already: nothing is forked again
     monkeypatch.setattr(render, "_MAPS", {})
-    render.load_maps(synth_root, names, RenderConfig(), tmp_path, progress=True, workers=2)
+    render.load_maps(synth_root, names, RenderConfig(px_per_m=PPM), tmp_path, progress=True, workers=2)
     assert "map caches:" not in capsys.readouterr().out

@@ -96,7 +96,9 @@ def test_each_input_moves_the_prediction(name, few):
                                                states),
                                "states": (layers, torch.zeros_like(states))}.items():
             moved = float((model(l2, s2) - p).norm(dim=-1).mean())
-            assert moved > 1e-4, f"zeroing the {name} moved the prediction by only {moved:.1e} m"
+            # untrained, a car's box (~7 x 3 px at the default 40 m window) moves it by ~5e-5 m; a path that
+            # carries nothing moves it by exactly 0
+            assert moved > 1e-5, f"zeroing the {name} moved the prediction by only {moved:.1e} m"
     assert map_effect(model, layers, states) > 1e-4
 
 

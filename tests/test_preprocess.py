@@ -12,6 +12,7 @@ import pytest
 import zarr
 
 from capsprep.pipeline.cli import cli as capsprep_cli
+from capsprep.pipeline.config import RenderConfig
 from capsprep.train.cli import cli as capstrain_cli
 from tests.cli import capsprep, capstrain
 
@@ -54,10 +55,10 @@ def test_preprocess_refuses_a_config_before_any_work(tiny_root, tmp_path):
 def test_preprocess_stops_at_a_stage_that_fails(tiny_root, tmp_path):
     out = tmp_path / "out"
     assert capsprep("preprocess", "--dataroot", tiny_root, "--out", out, "--split", "val", "--no-plan").returncode == 0
-    # render's store was made with 10 m: another extent without --overwrite is refused by render, which stops it
+    # render's store was made with the default extent: another without --overwrite is refused by render, which stops it
     r = capsprep("preprocess", "--dataroot", tiny_root, "--out", out, "--split", "val", "--no-plan", "--extent-m", "15")
     assert r.returncode != 0
-    assert zarr.open_group(out / "render" / "val.zarr", mode="r").attrs["config"]["extent_m"] == 10.0
+    assert zarr.open_group(out / "render" / "val.zarr", mode="r").attrs["config"]["extent_m"] == RenderConfig().extent_m
 
 
 @pytest.mark.parametrize("main, line", [

@@ -9,7 +9,9 @@ import pickle
 import numpy as np
 import pytest
 
+from capsprep.pipeline.config import PAPER_WINDOW, RenderConfig
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.config import PROFILES, window_note
 from capsprep.train.data.stream import load_split
 from capsprep.train.experiments.tables import TablesConfig, all_rows, row_config, run_tables, worse_than_cv
 
@@ -35,6 +37,17 @@ def test_the_rows_are_table_one_then_cross_map_per_map_then_low_data():
                                                             "covernet_eps2"]
     assert {(r.model, r.modes) for r in rows if r.table == "challenge"} == {("capsule", 5), ("capsule", 10),
                                                                            ("mtp", 5), ("mtp", 10)}
+
+
+def test_the_tables_profiles_stand_for_the_papers_window_and_fit_says_when_a_store_has_another():
+    paper, default = RenderConfig(**PAPER_WINDOW), RenderConfig()
+    for name in ("paper", "cpu"):
+        assert window_note(PROFILES[name], {"extent_m": paper.extent_m}) is None
+        note = window_note(PROFILES[name], {"extent_m": default.extent_m})
+        assert f"a {2 * paper.extent_m:g} m window; this store's is {2 * default.extent_m:g} m" in note
+        assert all(row_config(r, TablesConfig(profile=name)).window_extent_m == paper.extent_m
+                   for r in all_rows(["boston-seaport"]) if r.table == "table1")
+    assert window_note(PROFILES["quick"], {"extent_m": paper.extent_m}) is None  # the quick profile takes any
 
 
 def test_table_two_rows_read_the_raster_unaugmented_and_covernet_takes_its_set(tmp_path):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -13,6 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from capsprep.pipeline.config import PAPER_WINDOW, RenderConfig
 
 from . import cli
 from .test_faults import capsprep_here, digest, one_line
@@ -60,7 +63,7 @@ def _make(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, env={**os.environ, **(env or {})})
 
 
-@pytest.mark.parametrize("var", ["OUT", "RUN", "DATAROOT", "VERSION", "IS_EMBEDDED"])
+@pytest.mark.parametrize("var", ["OUT", "PAPER_OUT", "RUN", "DATAROOT", "VERSION", "IS_EMBEDDED"])
 def test_make_clean_never_takes_what_it_deletes_from_the_environment(var, tmp_path):
     victim = str(tmp_path / "home")
     r = _make("-n", "clean", env={var: victim})
@@ -77,13 +80,26 @@ def test_make_clean_leaves_a_folder_without_our_marker_alone(tmp_path):
     assert digest(theirs) == before
 
 
-def test_make_clean_removes_an_output_folder_of_ours(tmp_path):
-    ours = tmp_path / "processed"
-    (ours / "tracks").mkdir(parents=True)
-    (ours / "dataset.json").write_text("{}")
+def test_make_clean_removes_an_output_folder_of_ours_and_the_tables_one_beside_it(tmp_path):
+    ours, paper = tmp_path / "processed", tmp_path / "processed-paper"
+    for d in (ours, paper):
+        (d / "tracks").mkdir(parents=True)
+        (d / "dataset.json").write_text("{}")
     r = subprocess.run(["make", "--no-print-directory", "-f", str(REPO / "Makefile"), "clean", f"OUT={ours}",
                         f"DATAROOT={tmp_path / 'elsewhere'}"], cwd=tmp_path, capture_output=True, text=True)
-    assert r.returncode == 0 and not ours.exists(), r.stderr
+    assert r.returncode == 0 and not ours.exists() and not paper.exists(), r.stderr
+
+
+def test_make_tables_renders_the_papers_window_into_a_store_of_its_own():
+    # Table I is the paper's setup: its store is PAPER_WINDOW's, not the default 40 m one that demo trains on
+    r = _make("-n", "tables")
+    assert r.returncode == 0, r.stderr
+    w = RenderConfig(**PAPER_WINDOW)
+    line = next(x for x in r.stdout.splitlines() if "capsprep preprocess" in x)
+    assert f"--extent-m {w.extent_m:g} --px-per-m {w.px_per_m:g}" in line
+    assert (w.extent_m, w.px_per_m) != (RenderConfig().extent_m, RenderConfig().px_per_m)
+    r = _make("-n", "-p", "tables")
+    assert re.search(r"^tables: (export )?CAPSPREP_OUT := .*data/processed-paper$", r.stdout, re.M), "its own OUT"
 
 
 def test_make_clean_of_the_embedded_data_removes_make_trains_runs_only_where_fit_made_them(tmp_path):
@@ -166,7 +182,7 @@ def test_a_store_made_with_other_options_is_refused_naming_each_option_and_left_
     r = capsprep_here("render", "--split", "val", "--extent-m", "12", "--line-width-m", "2", root=tiny_root,
                       out=tiny_out)
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1
-    assert "--extent-m 10.0 in the store, 12.0 now" in r.stderr and "--line-width-m" in r.stderr
+    assert f"--extent-m {RenderConfig().extent_m} in the store, 12.0 now" in r.stderr and "--line-width-m" in r.stderr
     assert "--overwrite" in r.stderr and "--layers" not in r.stderr  # only what differs
     assert {p: p.read_bytes() for p in store.rglob("*") if p.is_file()} == before
 

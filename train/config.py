@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from capsprep.pipeline.config import MAX_CROPS, MAX_ROWS, MAX_SEED, MAX_WORKERS, SPLITS
+from capsprep.pipeline.config import MAX_CROPS, MAX_ROWS, MAX_SEED, MAX_WORKERS, PAPER_WINDOW, SPLITS
 from capsprep.pipeline.layers import PAPER as PAPER_LAYERS
 from capsprep.pipeline.options import doc
 
@@ -142,6 +142,8 @@ class TrainConfig:
         "The store's layers the map encoder reads, by name and in this order, e.g. "
         "road_segment,drivable_area,lane,walkway,agent (default: the profile's: the paper's five for paper and cpu, "
         "every layer of the training store for quick)."))
+    # the render window (λ, m) the profile stands for; fit says so when the store's is another (None: any)
+    window_extent_m: float | None = None
     alpha: float = 1.0
     beta: float = 1.0
     seed: int = field(default=0, metadata=doc("Seed of the weights, the shuffles and the subsets.",
@@ -242,7 +244,8 @@ class TablesConfig:
 
 
 PROFILES = {
-    "paper": TrainConfig(layers=PAPER_LAYERS),  # the paper's five of the store's layers
+    # the paper's five of the store's layers, at the paper's window (`make tables` renders that store)
+    "paper": TrainConfig(layers=PAPER_LAYERS, window_extent_m=PAPER_WINDOW["extent_m"]),
     # CPU demo (the embedded dataset: 48 min on one shared core, less alone): Capsule_1 (the map of the current step)
     # trains ~8x faster than Capsule_rho; lr 1e-3 beat 5e-4 at every horizon in 10 epochs, and 14
     # epochs beat 10. The [ours] options were chosen on real recordings (docs/real-data.md: drone
@@ -266,8 +269,18 @@ PROFILES = {
     # few epochs for every row, so that ResNet-50_rho (~10 samples/s, 18 min) fits with the other rows:
     # 36 rows in ~2.7 h (Table II's ResNet-50 rows ~9 min each). The rows set the model; a GPU takes `--profile paper`.
     "cpu": TrainConfig(profile="cpu", epochs=4, lr=1e-3, milestones=(3,), batch_size=32, augment=True,
-                       layers=PAPER_LAYERS, model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
+                       layers=PAPER_LAYERS, window_extent_m=PAPER_WINDOW["extent_m"],
+                       model=ModelConfig(maps_of="last", z_norm="batch", prior="cv")),
 }
+
+
+def window_note(cfg: TrainConfig, attrs: dict) -> str | None:
+    """One line when the store's window is not the one the profile stands for (the paper's, for paper and cpu)."""
+    have = attrs.get("extent_m")
+    if cfg.window_extent_m is None or have is None or float(have) == cfg.window_extent_m:
+        return None
+    return (f"note: profile {cfg.profile} is the paper's setup, a {2 * cfg.window_extent_m:g} m window; this store's "
+            f"is {2 * float(have):g} m (`make tables` renders the paper's into a store of its own, PAPER_OUT)")
 
 
 def config_from_dict(d: dict) -> TrainConfig:

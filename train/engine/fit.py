@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import random
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import append_text, write_text
 from capsprep.pipeline.store.readers import current_store_id, read_json
-from capsprep.train.config import RuntimeConfig, TrainConfig, config_from_dict
+from capsprep.train.config import RuntimeConfig, TrainConfig, config_from_dict, window_note
 from capsprep.train.data import mixture
 from capsprep.train.data.selection import resolve as resolve_splits
 from capsprep.train.data.stream import ShardStream, SplitData, load_split
@@ -220,6 +221,9 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
               out=location.as_out(out), allow_changed_stores=allow_changed_stores, after_epoch=after_epoch,
               extras=extras, precision=precision, scaler=devices.grad_scaler(world.device, precision))
     start, best, rng = _start(run, resume, progress)
+    note = window_note(cfg, train_data.attrs)
+    if note and progress and world.main:
+        print(note, file=sys.stderr, flush=True)
     if progress:
         rt = run.runtime_record()
         print(f"fit on {rt['device_name']}" + (f" x {world.size} processes" if world.on else "")
