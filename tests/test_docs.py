@@ -132,7 +132,7 @@ def test_the_recipes_tables_are_what_eval_recorded():
             targets["gain"] = None
     assert targets == {"gain": None}, "a target row of real-data.md is missing"
     recipes = {"default": "default", "the paper's five": "five", "z floor alone": "zfloor", "layers alone": "layers",
-               "warm-up 100 steps": "warmup", "40 m window": "w40"}
+               "warm-up 100 steps": "warmup", "default at 20 m": "w20", "40 m window, now the default": "default"}
     leads = [(line, re.match(rf"\| (real|straights|embedded), ({'|'.join(recipes)}) \|", line))
              for line in page.split("## The leads, decided", 1)[1].splitlines()]
     leads = [(line, m) for line, m in leads if m]
@@ -165,13 +165,13 @@ def test_the_recipes_small_data_rows_are_what_fit_and_eval_recorded():
                              f"{caps['ade'][-1] / oracle['ade'][-1]:.2f}"]
 
 
-def test_the_small_data_rows_at_the_default_are_what_fit_and_eval_recorded():
+def test_the_small_data_rows_at_the_20_m_default_are_what_fit_and_eval_recorded():
     """Each row of real-data.md's small-data table at the default: its model's epochs (best, train loss, selection
     ADE) from fit's metrics, its val scores and ratio to the oracle from eval's record, the map's gain over the
     states-only twin for the capsule trained from scratch."""
     import json
 
-    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at the default", 1)[1].split("\n## ")[0]
+    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at the 20 m default", 1)[1].split("\n## ")[0]
     rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
     models = {"capsule": ("s0", "s0", "capsule"), "states only": ("states-s0", "s0", "states"),
               "capsule from the embedded run": ("init-s0", "init-s0", "capsule"),
@@ -182,10 +182,10 @@ def test_the_small_data_rows_at_the_default_are_what_fit_and_eval_recorded():
         share = cells[0].split()[0]
         tag = {"10": "frac0.1-", "25": "frac0.25-", "100": ""}[share]
         fit_of, record_of, key = models[cells[1]]
-        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-default-{tag}{fit_of}.metrics.jsonl")
+        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-w20-{tag}{fit_of}.metrics.jsonl")
                   .read_text().splitlines()]
         best = min(epochs, key=lambda e: e["val_ade"][-1])
-        record = _record(f"real-default-{tag}{record_of}.json")
+        record = _record(f"real-w20-{tag}{record_of}.json")
         m, oracle = record[key], record["physics_oracle"]
         gain = "–"
         if key == "capsule" and "states" in record:
