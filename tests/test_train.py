@@ -14,6 +14,7 @@ import zarr
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.train.config import PROFILES, ModelConfig
 from capsprep.train.data.stream import ShardStream, load_split, loader
+from capsprep.train.engine import checkpoint
 from capsprep.train.engine.fit import fit
 from capsprep.train.metrics import ade_fde
 
@@ -114,6 +115,42 @@ def test_resume_with_another_config_is_refused(stores, tmp_path):
         fit(stores, tmp_path / "r", dataclasses.replace(TINY, epochs=1), progress=False)
 
 
+def test_patience_counts_the_epochs_since_the_best_and_zero_never_stops():
+    from capsprep.train.engine.fit import patience_spent
+
+    assert not patience_spent(0, 50, 0)
+    assert [patience_spent(2, done, best_epoch=3) for done in (3, 4, 5)] == [False, False, True]
+
+
+def test_with_patience_a_run_that_stops_improving_ends_early_and_its_resume_trains_no_more(stores, tmp_path, capsys):
+    # the quick profile's untrained model is constant velocity, epoch 0's candidate; at lr 1e-12 no epoch betters it
+    cfg = dataclasses.replace(TINY, epochs=4, lr=1e-12, patience=2, model=PROFILES["quick"].model,
+                              check_map_path=False)  # at this lr the map path cannot come alive
+    fit(stores, tmp_path / "r", cfg)
+    epochs = [json.loads(x)["epoch"] for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert epochs == [1, 2] and "stopped early after epoch 2" in capsys.readouterr().out
+    assert checkpoint.load(tmp_path / "r" / "best.pt")["epoch"] == 0  # the candidate, never bettered
+    fit(stores, tmp_path / "r", cfg, resume=True)
+    assert "stopped early after epoch 2" in capsys.readouterr().out
+    assert len((tmp_path / "r" / "metrics.jsonl").read_text().splitlines()) == 2
+
+
+@pytest.mark.slow  # two 4-epoch runs
+def test_a_run_with_patience_is_the_run_without_it_cut_where_the_replay_of_its_epochs_says(stores, tmp_path):
+    from bench.patience import replay
+
+    cfg = dataclasses.replace(TINY, epochs=4, milestones=(3,), model=PROFILES["quick"].model)
+    fit(stores, tmp_path / "all", cfg, progress=False)
+    full = (tmp_path / "all" / "metrics.jsonl").read_text().splitlines()
+    stop, best = replay([json.loads(x)["val_ade"][-1] for x in full], patience=1)
+    fit(stores, tmp_path / "cut", dataclasses.replace(cfg, patience=1), progress=False)
+    cut = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    drop = {"seconds", "train_samples_per_s"}  # the clock's, not the run's
+    assert [{k: v for k, v in json.loads(x).items() if k not in drop} for x in cut] == \
+        [{k: v for k, v in json.loads(x).items() if k not in drop} for x in full[:stop]]
+    assert checkpoint.load(tmp_path / "cut" / "best.pt")["epoch"] == best
+
+
 def test_evaluation_writes_the_table_and_results_beside_the_baselines(stores, runs, tmp_path):
     from capsprep.train.eval.report import evaluate
 
@@ -138,7 +175,6 @@ def test_a_model_that_starts_at_constant_velocity_keeps_it_when_training_only_hu
     """Zero decoder + cv prior: the untrained model is constant velocity and the first candidate for
     best.pt. An epoch at an absurd learning rate validates worse, so best.pt stays epoch 0, and it
     predicts the last observed velocity times t."""
-    from capsprep.train.engine import checkpoint
     from capsprep.train.engine.checkpoint import load_model
     from capsprep.train.engine.inference import predict, raw_states_of
 
@@ -207,7 +243,6 @@ def test_an_empty_split_after_filtering_is_refused(stores, tmp_path):
 
 
 def test_a_checkpoint_whose_weights_are_another_models_is_refused(runs, tmp_path):
-    from capsprep.train.engine import checkpoint
     from capsprep.train.engine.checkpoint import load_model
 
     ck = checkpoint.load(runs / "states" / "best.pt")
@@ -298,7 +333,6 @@ def test_a_damaged_best_checkpoint_is_refused_by_eval_predict_and_summary(stores
 
 
 def test_a_checkpoint_written_before_checksums_still_loads(runs, tmp_path):
-    from capsprep.train.engine import checkpoint
     from capsprep.train.engine.checkpoint import load_model
 
     ck = checkpoint.load(runs / "states" / "best.pt")

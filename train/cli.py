@@ -53,7 +53,8 @@ def cli() -> None:
 @click.option("--trajectory-set", type=location.click_type(), default=None,
               help="covernet: a trajectory-set file instead (e.g. a published epsilon_*.pkl: a list of [12, 2]).")
 @options(TrainConfig, "workers")
-@options(TrainConfig, "max_train_samples", "max_val_samples", "train_fraction", "lr", "warmup_steps", "weight_decay",
+@options(TrainConfig, "max_train_samples", "max_val_samples", "train_fraction", "lr", "warmup_steps", "patience",
+         "weight_decay",
          "milestones", "encoder_lr_scale", "train_split", "val_split", "augment", "augment_group", "layers",
          override=True)
 @options(TrainConfig, "seed")

@@ -131,6 +131,11 @@ class TrainConfig:
     warmup_steps: int = field(default=0, metadata=doc(
         "[ours] Optimiser steps over which the lr rises linearly to --lr at the start (0: none).", min=0,
         max=1_000_000))
+    # [ours] early stopping: the run ends once this many epochs in a row have not bettered the selection ADE@6s
+    # (best.pt is what it would have been at that epoch); a candidate against small data's memorising
+    patience: int = field(default=0, metadata=doc(
+        "[ours] Stop after this many epochs in a row without a better selection ADE@6s (0: every epoch).", min=0,
+        max=MAX_EPOCHS))
     # [ours] decoupled weight decay (AdamW): a candidate against small data's memorising (real-data.md)
     weight_decay: float = field(default=0.0, metadata=doc(
         "[ours] AdamW's decoupled weight decay (0: Adam, the paper's).", min=0, max=1))

@@ -142,6 +142,7 @@ class Run:
     extras: list = field(default_factory=list)  # --also-train: (spec, OUT, split, weight, SplitData) each
     precision: str = "32"
     scaler: torch.amp.GradScaler | None = None  # fp16's loss scaler (a pass-through otherwise)
+    best_epoch: int = 0  # best.pt's epoch (0: the start or the constant-velocity candidate): --patience counts from it
 
     @property
     def writes(self) -> bool:  # under torchrun only rank 0 writes
@@ -150,7 +151,7 @@ class Run:
     def checkpoint(self, epoch: int, best: float) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "scheduler": self.sched.state_dict(), "epoch": epoch, "config": self.cfg.to_dict(),
-                "rng": _rng_state(), "best_ade6": best,
+                "rng": _rng_state(), "best_ade6": best, "best_epoch": self.best_epoch,
                 "store_ids": self.store_ids(), "init_from": self.init_record,
                 # what the states were standardised with: a run started from this one may keep it
                 "standardisation": {"mean": self.train_stream.mean.tolist(), "std": self.train_stream.std.tolist()},
@@ -249,12 +250,23 @@ def _fit(out, run_dir: Path, cfg: TrainConfig, resume: bool, progress: bool, sto
         _set_rng(rng)
     history = []
     for epoch in range(start, end):
+        if patience_spent(cfg.patience, epoch, run.best_epoch):
+            if progress:
+                print(f"stopped early after epoch {epoch}: no better val ADE@6s in {cfg.patience} epochs "
+                      f"(--patience; the best is epoch {run.best_epoch})", flush=True)
+            break
         rec, best, improved = _epoch(run, epoch, best, step, progress)
         history.append(rec)
         if progress:
             print(_epoch_line(rec, cfg.epochs, improved), flush=True)
     return {"history": history, "best_ade6": best, "model": model,
             "horizon_s": int(cfg.model.future_steps / cfg.model.hz)}
+
+
+def patience_spent(patience: int, done: int, best_epoch: int) -> bool:
+    """Whether early stopping ends the run before its next epoch: `done` epochs run, the best after `best_epoch`
+    of them (0: the start, or the constant-velocity candidate), `patience` 0 never."""
+    return patience > 0 and done - best_epoch >= patience
 
 
 def _also_train(cfg: TrainConfig, train_data: SplitData, val_data: SplitData) -> list:
@@ -408,6 +420,8 @@ def _epoch(run: Run, epoch: int, best: float, step, progress: bool) -> tuple[dic
     run.check_stores(f"during epoch {epoch + 1}")  # before anything of the epoch is written
     improved = ade[-1] < best
     best = min(best, float(ade[-1]))
+    if improved:
+        run.best_epoch = epoch + 1
     ck = run.checkpoint(epoch + 1, best)
     # Metrics, then best, then last: a kill between any two leaves last.pt one epoch behind,
     # and the resumed run redoes that epoch (deterministically) and rewrites the others.
@@ -446,6 +460,7 @@ def _restore(last: Path, run: Run, progress: bool) -> tuple[int, float, dict]:
     if progress and ck.get("world_size", 1) != run.world.size:
         print(f"resuming a run of {ck.get('world_size', 1)} process(es) on {run.world.size}: the same global batch, "
               f"the shards dealt anew", flush=True)
+    run.best_epoch = int(ck.get("best_epoch", ck["epoch"]))  # a checkpoint of before --patience: now
     return ck["epoch"], ck["best_ade6"], ck["rng"]
 
 
