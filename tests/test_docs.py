@@ -171,7 +171,8 @@ def test_the_small_data_rows_at_the_20_m_default_are_what_fit_and_eval_recorded(
     states-only twin for the capsule trained from scratch."""
     import json
 
-    page = (ROOT / "docs" / "real-data.md").read_text().split("## Small data, at the 20 m default", 1)[1].split("\n## ")[0]
+    page = (ROOT / "docs" / "real-data.md").read_text()
+    page = page.split("## Small data, at the 20 m default", 1)[1].split("\n## ")[0]
     rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
     models = {"capsule": ("s0", "s0", "capsule"), "states only": ("states-s0", "s0", "states"),
               "capsule from the embedded run": ("init-s0", "init-s0", "capsule"),

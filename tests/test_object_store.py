@@ -450,6 +450,12 @@ def test_the_trainer_streams_a_bucket_and_trains_as_from_the_folder(synth_root, 
     out = f"{remote}/out"
     _preprocess(synth_root, out)
     assert _fit_quick(out, tmp_path / "bucket") == folder_fit
+    # the run names the versions it read by their snapshots (a commit is a new one), and eval checks them
+    from capsprep.train.engine import checkpoint
+
+    read = checkpoint.load(tmp_path / "bucket" / "best.pt")["store_ids"]
+    assert read == {role: repository.tip(f"{out}/render/{split}.zarr")
+                    for role, split in (("train", "train"), ("val", "train_val"))}
 
 
 @pytest.mark.slow  # a LocalCluster's start
@@ -681,4 +687,7 @@ def test_a_reader_keeps_the_version_it_opened_while_another_is_committed(remote)
             held = readers.open_at(pinned)
     assert held.attrs["store_id"] == "aaa" and readers.open_at(pinned).attrs["store_id"] == "aaa"
     assert readers.open_at(readers.version_of(f"{bucket}/o", "render", "val")).attrs["store_id"] == "bbb"
-    assert readers.current_store_id(f"{bucket}/o", "val") == "bbb"
+    # what a run compares is the snapshot: the one it opened, and main's now
+    now = readers.current_version_id(f"{bucket}/o", "val")
+    assert readers.version_id(pinned, "aaa") != now == readers.version_id(
+        readers.version_of(f"{bucket}/o", "render", "val"), "bbb") == repository.tip(store)

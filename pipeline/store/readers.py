@@ -227,12 +227,21 @@ def read_json(path, redo: str, kind=dict):
     return obj
 
 
-def current_store_id(out, split: str, kind: str = "render") -> str | None:
-    """The store_id of a split's store as it is on disk now (None when it is missing or unreadable): what a long
-    reader compares with the id it opened, to see that the store was not rendered again under it."""
+def version_id(where, store_id: str) -> str:
+    """What names the version of a store that a reader opened at `where` (what `version_of` gave): in a folder
+    the store_id that its stage wrote; on an object store the Icechunk snapshot that the reader pinned (a commit
+    is a new snapshot, whatever its attributes say)."""
+    return repository.unpin(str(where))[1] if location.is_remote(where) else store_id
+
+
+def current_version_id(out, split: str, kind: str = "render") -> str | None:
+    """The version of a split's store as it is now, named as `version_id` names it (None when it is missing or
+    unreadable): what a long reader compares with the one it opened, to see that it was not written again under
+    it, and what a run's checkpoint is checked against."""
     try:
-        if location.is_remote(out):  # the published version's
-            return (repository.published_attrs(str(layout.store(out, kind, split))) or {}).get("store_id")
+        if location.is_remote(out):  # main's snapshot
+            where = repository.published(str(layout.store(out, kind, split)))
+            return None if where is None else repository.unpin(where)[1]
         meta = json.loads((layout.store(out, kind, split) / "zarr.json").read_text())
     except (OSError, ValueError):
         return None

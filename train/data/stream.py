@@ -40,6 +40,9 @@ class SplitData:
     out: object = None  # the OUT it was read from: what a message's suggested command names
     # the store's layers a model reads, by position in its layer axis (`with_layers`); None: all, in its order
     layer_index: tuple[int, ...] | None = None
+    # the version of each store it reads, by kind (readers.version_id: a folder's store_id, a bucket's snapshot):
+    # what a run records and compares to see that none was written again under it
+    versions: dict = dataclasses.field(default_factory=dict)
 
 
 def with_layers(data: SplitData, names) -> SplitData:
@@ -73,8 +76,9 @@ def load_split(out, split: str, include_flagged: bool = False, source: str = "re
     states = StatesConfig()
     scale = stats.get("scale", states.scale(stats["std"]))  # stores written before the scale was recorded
     mean, scale = states.checked(stats["mean"], scale, f"the {split} store")
-    return SplitData(readers.version_of(out, "render", split), index, rows, int(grp.attrs["shard_samples"]),
-                     mean, scale, dict(grp.attrs), out=out)
+    where = readers.version_of(out, "render", split)
+    return SplitData(where, index, rows, int(grp.attrs["shard_samples"]), mean, scale, dict(grp.attrs), out=out,
+                     versions={"render": readers.version_id(where, grp.attrs["store_id"])})
 
 
 def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
@@ -84,9 +88,11 @@ def _raster_split(out, split: str, include_flagged: bool) -> SplitData:
     grp, index, render = readers.open_raster(out, split)
     ok = np.ones(len(index), bool) if include_flagged else index.map_ok.to_numpy()
     attrs = {**dict(grp.attrs), "raster_store_id": grp.attrs["store_id"], "store_id": render.attrs["store_id"]}
-    return SplitData(readers.version_of(out, "raster", split), index, np.flatnonzero(ok),
-                     int(grp.attrs["shard_samples"]), np.zeros(4, np.float32), np.ones(4, np.float32),
-                     attrs, source="raster", out=out)
+    where = readers.version_of(out, "raster", split)
+    versions = {"render": readers.version_id(readers.version_of(out, "render", split), render.attrs["store_id"]),
+                "raster": readers.version_id(where, grp.attrs["store_id"])}
+    return SplitData(where, index, np.flatnonzero(ok), int(grp.attrs["shard_samples"]), np.zeros(4, np.float32),
+                     np.ones(4, np.float32), attrs, source="raster", out=out, versions=versions)
 
 
 def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -31,7 +31,7 @@ from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.splits import HOLDOUT
 from capsprep.pipeline.store.atomic import write_bytes
-from capsprep.pipeline.store.readers import current_store_id
+from capsprep.pipeline.store.readers import current_version_id
 from capsprep.train.config import config_from_dict
 from capsprep.train.models.registry import get_model
 
@@ -142,7 +142,8 @@ def resume_from(last: Path) -> dict:
 
 def check_trained_stores(trained: dict, today: dict, path: Path, allow: bool) -> None:
     """Refuse a checkpoint whose run read other stores than today's (rendered again since), unless allowed:
-    its weights, statistics and selection describe the stores it read. `today`: role -> store_id (None: gone)."""
+    its weights, statistics and selection describe the stores it read. `today`: role -> the version now
+    (`readers.current_version_id`: a folder's store_id, a bucket's snapshot; None: gone)."""
     changed = [f"{role} ({trained[role]} -> {today[role]})" for role in ("train", "val")
                if role in trained and today.get(role) is not None and today[role] != trained[role]]
     changed += [f"--also-train store {k + 1} ({a} -> {b})"  # the same specs (the configs match): rendered again
@@ -191,6 +192,6 @@ def load_model(path: Path, out=None, allow_changed_stores: bool = False, check=N
         check(model, cfg)
     if out is not None:
         roles = {"train": cfg.train_split, "val": cfg.train_split if cfg.val_split == HOLDOUT else cfg.val_split}
-        today = {role: current_store_id(out, split) for role, split in roles.items() if split}
+        today = {role: current_version_id(out, split) for role, split in roles.items() if split}
         check_trained_stores(ck.get("store_ids", {}), today, path, allow_changed_stores)
     return model, cfg

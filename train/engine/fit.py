@@ -18,7 +18,7 @@ import torch
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import location
 from capsprep.pipeline.store.atomic import append_text, write_text
-from capsprep.pipeline.store.readers import current_store_id, read_json
+from capsprep.pipeline.store.readers import current_version_id, read_json
 from capsprep.train.config import RuntimeConfig, TrainConfig, config_from_dict, window_note
 from capsprep.train.data import mixture
 from capsprep.train.data.selection import resolve as resolve_splits
@@ -164,9 +164,10 @@ class Run:
                 "precision": self.precision, "workers": _workers(self.cfg, self.world), "world_size": self.world.size}
 
     def store_ids(self) -> dict:
-        ids = {"train": self.train_data.attrs["store_id"], "val": self.val_data.attrs["store_id"]}
+        """The version of the render store each role read (readers.version_id): what a resume and eval compare."""
+        ids = {"train": self.train_data.versions["render"], "val": self.val_data.versions["render"]}
         if self.extras:
-            ids["also_train"] = [data.attrs["store_id"] for *_, data in self.extras]
+            ids["also_train"] = [data.versions["render"] for *_, data in self.extras]
         return ids
 
     def check_stores(self, when: str) -> None:
@@ -176,11 +177,8 @@ class Run:
                   *((f"--also-train {spec}", out, data) for spec, out, _, _, data in self.extras)]
         for role, out, data in stores:
             split = data.attrs["split"]
-            ids = [(data.attrs["store_id"], "render")]
-            if data.source == "raster":
-                ids.append((data.attrs["raster_store_id"], "raster"))
-            for opened, kind in ids:
-                now = current_store_id(out, split, kind)
+            for kind, opened in data.versions.items():
+                now = current_version_id(out, split, kind)
                 if now != opened:
                     stage = "render" if kind == "render" else "input-representation"
                     raise CapsprepError(
