@@ -158,10 +158,11 @@ ablate: preprocess
 lint: $(DEV_STAMP)
 	$(BIN)/ruff check capsprep pipeline train schemas tests bench
 
-# Removes this dataset's outputs (OUT and the tables' PAPER_OUT), and when it is the embedded one the dataroot and `make train`'s two runs
-# (made from it: a new embedded dataroot would refuse to resume them): each only when it holds our own marker
-# (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json; a run: config.json, which
-# fit writes first), so a folder that the tool did not make is left alone, whatever OUT, RUN or DATAROOT name.
+# Removes this dataset's outputs (OUT and the tables' PAPER_OUT), and when it is the embedded one the dataroot and
+# `make train`'s two runs (made from it: a new embedded dataroot would refuse to resume them): each only when it
+# holds our own marker (OUT: dataset.json, which the first stage writes; the embedded dataroot: SYNTH.json; a run:
+# config.json, which fit writes first), so a folder that the tool did not make is left alone, whatever OUT, RUN or
+# DATAROOT name.
 clean:
 	@$(call remove_ours,$(OUT),dataset.json)
 	@$(call remove_ours,$(PAPER_OUT),dataset.json)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", ROOT / "data" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
@@ -165,14 +167,15 @@ def test_the_recipes_small_data_rows_are_what_fit_and_eval_recorded():
                              f"{caps['ade'][-1] / oracle['ade'][-1]:.2f}"]
 
 
-def test_the_small_data_rows_at_the_20_m_default_are_what_fit_and_eval_recorded():
-    """Each row of real-data.md's small-data table at the default: its model's epochs (best, train loss, selection
+@pytest.mark.parametrize("window, prefix", [("40 m", "real-default-"), ("20 m", "real-w20-")])
+def test_the_small_data_rows_at_each_default_are_what_fit_and_eval_recorded(window, prefix):
+    """Each row of real-data.md's small-data table at a default: its model's epochs (best, train loss, selection
     ADE) from fit's metrics, its val scores and ratio to the oracle from eval's record, the map's gain over the
     states-only twin for the capsule trained from scratch."""
     import json
 
     page = (ROOT / "docs" / "real-data.md").read_text()
-    page = page.split("## Small data, at the 20 m default", 1)[1].split("\n## ")[0]
+    page = page.split(f"## Small data, at the {window} default", 1)[1].split("\n## ")[0]
     rows = [line for line in page.splitlines() if re.match(r"\| \d+ % \(", line)]
     models = {"capsule": ("s0", "s0", "capsule"), "states only": ("states-s0", "s0", "states"),
               "capsule from the embedded run": ("init-s0", "init-s0", "capsule"),
@@ -183,10 +186,10 @@ def test_the_small_data_rows_at_the_20_m_default_are_what_fit_and_eval_recorded(
         share = cells[0].split()[0]
         tag = {"10": "frac0.1-", "25": "frac0.25-", "100": ""}[share]
         fit_of, record_of, key = models[cells[1]]
-        epochs = [json.loads(x) for x in (ROOT / "results" / f"real-w20-{tag}{fit_of}.metrics.jsonl")
+        epochs = [json.loads(x) for x in (ROOT / "results" / f"{prefix}{tag}{fit_of}.metrics.jsonl")
                   .read_text().splitlines()]
         best = min(epochs, key=lambda e: e["val_ade"][-1])
-        record = _record(f"real-w20-{tag}{record_of}.json")
+        record = _record(f"{prefix}{tag}{record_of}.json")
         m, oracle = record[key], record["physics_oracle"]
         gain = "–"
         if key == "capsule" and "states" in record:

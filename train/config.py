@@ -211,6 +211,7 @@ class TrainConfig:
         follow the device), so that a run resumes, or a table row is reused, on another machine."""
         d = self.to_dict()
         d.pop("workers")
+        d.pop("window_extent_m")  # what a note compares, not how the run learns
         return d
 
 
