@@ -62,8 +62,19 @@ def main(metrics, patiences, record):
             out[name]["patience"][p] = {"stop": stop, "best_epoch": best, "ade6_over_full": loss}
             cells.append(f"P {p}: stop {stop:>2}, best {best:>2} ({loss:+.3f} m)")
         click.echo(" | ".join(cells))
+    summary = {}
+    for p in ps:
+        runs = [r["patience"][p] for r in out.values()]
+        changed = [r["ade6_over_full"] for r in runs if r["ade6_over_full"] != 0]  # nan (the start kept) counts
+        summary[p] = {"runs": len(runs), "best_changed": len(changed),
+                      "worst_ade6_over_full": max((x for x in changed if x == x), default=0.0),
+                      "kept_the_start": sum(x != x for x in changed),
+                      "epochs_run_pct": 100 * sum(r["stop"] for r in runs) / sum(r["epochs"] for r in out.values())}
+        click.echo(f"P {p}: best.pt another epoch's in {len(changed)} of {len(runs)} runs (worst +"
+                   f"{summary[p]['worst_ade6_over_full']:.3f} m selection ADE@6s), "
+                   f"{summary[p]['epochs_run_pct']:.0f} % of the epochs run")
     if record is not None:
-        record.write_text(json.dumps(out, indent=1) + "\n")
+        record.write_text(json.dumps({"runs": out, "summary": summary}, indent=1) + "\n")
 
 
 if __name__ == "__main__":
