@@ -131,6 +131,7 @@ def run_cli(group, prog: str, args: list[str] | None = None) -> None:
 
 def _interrupted(prog: str, e: BaseException) -> None:
     """'interrupted: rerun to continue', and the signal's exit status (130 Ctrl-C, 143 SIGTERM)."""
+    import atexit
     import logging
     import sys
     import warnings
@@ -143,6 +144,13 @@ def _interrupted(prog: str, e: BaseException) -> None:
     logging.getLogger("asyncio").disabled = True
     warnings.filterwarnings("ignore", message="coroutine .* was never awaited", category=RuntimeWarning)
     warnings.filterwarnings("ignore", message="Enable tracemalloc", category=RuntimeWarning)
+    # zarr's exit hook stops that loop, waits 0.2 s for its thread, then closes it: a read that the signal cut
+    # off can keep the loop running past the wait, and closing a running loop raises a traceback at exit (CI
+    # saw it after a SIGTERM mid-epoch). The loop's thread is a daemon, and an interrupted run keeps nothing of
+    # what it was reading: let the interpreter's exit end it.
+    zarr_sync = sys.modules.get("zarr.core.sync")
+    if zarr_sync is not None:
+        atexit.unregister(zarr_sync.cleanup_resources)
     click.echo(f"{prog}: interrupted: rerun to continue", err=True)
     signalled = interrupt_in(e)  # e itself, or behind click's Abort or the error its cleanup raised
     sys.exit(getattr(signalled, "status", 128 + signal.SIGINT))

@@ -223,6 +223,35 @@ def test_an_error_raised_while_an_interrupt_unwinds_is_said_as_the_interrupt(sig
     assert capsys.readouterr().err.strip().splitlines() == ["capsprep: interrupted: rerun to continue"]
 
 
+def test_an_interrupt_while_zarrs_loop_is_busy_is_still_one_line_at_exit():
+    """zarr's exit hook closes its event loop after a 0.2 s wait; a read cut off by the signal can keep the loop
+    running past it, and closing a running loop prints a traceback at exit (CI saw it after a SIGTERM)."""
+    code = """if True:
+        import asyncio, time
+        import click
+        from zarr.core.sync import _get_loop
+        from capsprep.pipeline.errors import Interrupted, run_cli
+
+        async def busy():  # the loop's thread held, as a decode or a request in flight holds it
+            time.sleep(2)
+
+        @click.group()
+        def group():
+            pass
+
+        @group.command()
+        def work():
+            asyncio.run_coroutine_threadsafe(busy(), _get_loop())
+            time.sleep(0.1)
+            raise Interrupted()
+
+        run_cli(group, "capsprep", ["work"])
+    """
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 143 and r.stderr.strip().splitlines() == ["capsprep: interrupted: rerun to continue"], \
+        r.stderr
+
+
 @pytest.mark.slow  # 7 s: a render in a subprocess, signalled; test_render's kill -9 and resume stays fast
 @pytest.mark.parametrize("sig, status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_an_interrupted_render_says_rerun_and_the_rerun_equals_a_clean_run(sig, status, stores, synth_root,

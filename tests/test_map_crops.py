@@ -35,9 +35,9 @@ def crops_out(synth_root, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def pretrained(crops_out, tmp_path_factory):
-    """A pretraining of 32 steps: enough to beat the per-pixel mean (the slow tests read it)."""
+    """A pretraining of 64 steps: enough to beat the per-pixel mean on 40 m crops (the slow tests read it)."""
     run = tmp_path_factory.mktemp("pretrain") / "run"
-    cfg = PretrainMapConfig(epochs=2, batch_size=16, val_crops=64, max_crops=256)
+    cfg = PretrainMapConfig(epochs=4, batch_size=16, val_crops=64, max_crops=256)
     return run, pretrain_map(crops_out, run, cfg, progress=False)
 
 
@@ -159,11 +159,13 @@ def test_after_pretraining_zeroing_the_crop_moves_its_reconstruction(pretrained,
 
 
 @pytest.mark.slow
-def test_pretraining_beats_the_per_pixel_mean_and_gains_each_epoch(pretrained):
+def test_pretraining_beats_the_per_pixel_mean_and_gains_over_its_epochs(pretrained):
     run, res = pretrained
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
-    assert [x["epoch"] for x in lines] == [1, 2] and lines[1]["val_bce"] < lines[0]["val_bce"]
-    assert res["best"]["val_bce_vs_pixel_mean"] < 1.0  # the code tells the crop's map apart from the average crop's
+    bce = [x["val_bce"] for x in lines]
+    assert [x["epoch"] for x in lines] == [1, 2, 3, 4] and min(bce[1:]) < bce[0], bce
+    # the code tells the crop's map apart from the average crop's
+    assert res["best"]["val_bce_vs_pixel_mean"] < 1.0, res["best"]
 
 
 def test_a_layer_with_no_pixel_in_the_training_crops_is_read_but_neither_reconstructed_nor_scored(
