@@ -275,3 +275,23 @@ def _restore_thread_limits():
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+# What the tools under test put in the system temp folder (a LocalCluster's dask-scratch-space, torchrun's
+# error files, a child's tempfile) goes into this session's basetemp instead, so a passing run leaves
+# nothing behind in /tmp: CI shares its disk with the session that ran before it.
+@pytest.fixture(scope="session", autouse=True)
+def _temp_under_basetemp(tmp_path_factory):
+    import tempfile
+
+    scratch = tmp_path_factory.mktemp("system-tmp")
+    saved = {k: os.environ.get(k) for k in ("TMPDIR",)}
+    os.environ["TMPDIR"] = str(scratch)
+    tempfile.tempdir = None  # gettempdir() reads TMPDIR again
+    yield
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    tempfile.tempdir = None
