@@ -98,6 +98,14 @@ def test_nearest_resize_and_agent_boxes_match_what_they_replace():
     img = (rng.random((5, 60, 60)) > 0.5).astype(np.uint8) * 255
     ref = np.stack([cv2.resize(m, (64, 64), interpolation=cv2.INTER_NEAREST) for m in img])
     np.testing.assert_array_equal(to_out_px(img, 64), ref)
+    # a shard's block at once (the images stacked in one column) is each image resized alone, up or down,
+    # to a power of two or not
+    for raw, out in ((60, 64), (63, 64), (61, 64), (200, 64), (30, 64), (64, 60), (60, 100), (99, 32)):
+        block = (rng.random((7, 5, 3, raw, raw)) > 0.5).astype(np.uint8)
+        alone = np.stack([cv2.resize(m, (out, out), interpolation=cv2.INTER_NEAREST)
+                          for m in block.reshape(-1, raw, raw)]).reshape(7, 5, 3, out, out)
+        np.testing.assert_array_equal(to_out_px(block, out), alone)
+        np.testing.assert_array_equal(to_out_px(block[:, ::2], out), alone[:, ::2])  # a strided view
     xy, yaw = rng.uniform(-50, 50, (6, 2)), rng.uniform(-3, 3, 6)
     xy[2] = np.nan  # a non-finite pose draws nothing
     boxes = agent_boxes(xy, yaw, (4.5, 1.9), 10.0, 3.0)

@@ -17,7 +17,7 @@ from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.devkit import door
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.layers import DEFAULT
-from capsprep.pipeline.maps.mapcheck import map_issue
+from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue, map_issues
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import render_chunk
 from capsprep.pipeline.stages.render import run_render
@@ -122,6 +122,30 @@ def test_empty_map_regions_give_empty_layers_and_no_drivable_issue():
     assert map_issue(t, DEFAULT, xy, np.zeros(5), np.ones(5, bool), 5) == "no_drivable_area"
     assert map_issue(t, DEFAULT, xy, np.zeros(5), np.array([1, 1, 1, 1, 0], bool), 5) == "off_map_extent"
     assert map_issue(t, DEFAULT, xy * np.nan, np.zeros(5), np.ones(5, bool), 5) == "nonfinite_pose"
+
+
+def test_a_shard_judged_at_once_gives_each_sample_the_code_it_gets_alone():
+    """Every rule, and the first that fires winning, on samples that break one, several or none of them."""
+    rng = np.random.default_rng(0)
+    n, t_n, d = 400, 5, list(DEFAULT).index("drivable_area")
+    layers = np.zeros((n, t_n, len(DEFAULT), 16, 16), np.uint8)
+    drivable = rng.random((n, t_n)) < 0.9
+    layers[:, :, d][drivable] = 255
+    layers[rng.random(n) < 0.2, -1, d, 6:10, 6:10] = 0  # centres off the drivable area
+    xy = np.zeros((n, t_n, 2))
+    xy[rng.random(n) < 0.05, 0, 0] = np.nan
+    yaw = np.where(rng.random((n, t_n)) < 0.01, np.inf, 0.0)
+    inside = rng.random((n, t_n)) < 0.95
+    hist = rng.integers(1, t_n + 1, n)
+    codes = map_issues(layers, DEFAULT, xy, yaw, inside, hist, 0.0)
+    alone = [map_issue(layers[k], DEFAULT, xy[k], yaw[k], inside[k], int(hist[k])) for k in range(n)]
+    assert [MAP_ISSUES[c] for c in codes] == alone
+    assert set(alone) == set(MAP_ISSUES)  # every code is drawn, none by default
+    # a padded (unreal) step is never judged: the oldest steps of a one-step history may be off the map
+    k = int(np.flatnonzero(np.array(alone) == "")[0])
+    inside[k, :-1] = False
+    assert map_issue(layers[k], DEFAULT, xy[k], yaw[k], inside[k], 1) == ""
+    assert map_issue(layers[k], DEFAULT, xy[k], yaw[k], inside[k], 2) == "off_map_extent"
 
 
 def test_store_reads_back_with_documented_shapes_dtypes_and_columns(rendered):

@@ -12,6 +12,7 @@ when the chunk's pixels fall on that lattice, else a bilinear warp thresholded b
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -108,7 +109,22 @@ def to_out_px(layers: np.ndarray, out_px: int) -> np.ndarray:
     if raw == out_px:
         return layers
     idx = _nearest(raw, out_px)
-    return np.take(np.take(layers, idx, axis=-2), idx, axis=-1)  # whatever leads them (1.3x advanced indexing)
+    rows = np.take(layers, idx, axis=-2)  # whole rows copied: cheap
+    if layers.dtype == np.uint8 and rows.size and _cv2_columns_agree(raw, out_px):
+        # the columns by cv2, every image's rows stacked into one (1.3x numpy's take of them)
+        column = rows.reshape(-1, raw)
+        return cv2.resize(column, (out_px, column.shape[0]),
+                          interpolation=cv2.INTER_NEAREST).reshape(*layers.shape[:-2], out_px, out_px)
+    return np.take(rows, idx, axis=-1)  # whatever leads them (1.3x advanced indexing)
+
+
+@functools.cache
+def _cv2_columns_agree(raw: int, out_px: int) -> bool:
+    """Whether cv2's nearest resize takes `_nearest`'s columns for this size (it computes the scale as 1 / (out /
+    raw), which may round the other way at an exact integer): checked once per size, never assumed."""
+    probe = np.arange(raw, dtype=np.uint16)[None]
+    return bool(np.array_equal(cv2.resize(probe, (out_px, 1), interpolation=cv2.INTER_NEAREST)[0],
+                               _nearest(raw, out_px)))
 
 
 def _nearest(raw: int, out_px: int) -> np.ndarray:

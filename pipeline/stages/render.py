@@ -23,7 +23,7 @@ from capsprep.pipeline import layers as maplayers
 from capsprep.pipeline.config import RenderConfig
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.maps import map_cache
-from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issue
+from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issues
 from capsprep.pipeline.maps.mapindex import build_map_index
 from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_chunk, render_chunk, to_out_px
 from capsprep.pipeline.store import advice, cluster, dataset, layout, location, parquet, readers, shard_stage, shards
@@ -204,10 +204,9 @@ def _render_rows(data: dict, cfg: RenderConfig) -> dict[str, np.ndarray]:
     else:
         full = np.stack([render_sample(m, data["past_xy"][k], data["past_yaw"][k], data["size_wlh"][k], cfg)
                          for k, m in enumerate(maps)])
-    issue = np.array([MAP_ISSUES.index(map_issue(full[k], names, data["past_xy"][k], data["past_yaw"][k],
-                                                 maps[k].inside_extent(data["past_xy"][k]),
-                                                 int(data["history_len"][k]), cfg.min_drivable_frac))
-                      for k in range(n)], np.int8).reshape(n)
+    inside = np.stack([m.inside_extent(xy) for m, xy in zip(maps, data["past_xy"])]).reshape(n, t_n)
+    issue = map_issues(full, names, data["past_xy"], data["past_yaw"], inside, data["history_len"],
+                       cfg.min_drivable_frac)
     origin = np.concatenate([data["past_xy"][:, -1], data["past_yaw"][:, -1:]], axis=1)
     layers = full if keep == list(range(len(names))) else np.ascontiguousarray(full[:, :, keep])
     return {"layers": layers, "issue": issue, "origin": origin,
