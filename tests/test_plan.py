@@ -93,6 +93,24 @@ def test_the_first_split_pays_the_index_and_each_map_once_and_done_stages_cost_n
     assert by["train_val", "states"].seconds == 0.0
 
 
+def test_the_split_s_rows_weigh_in_the_parent_and_again_in_each_process_it_forks():
+    cal = _cal(maps_cached=["m1"])
+    cal["stages"]["render"]["rows_bytes"] = 1000.0  # per row of the states table
+    entries = {"train": 2000, "val": 150}  # 1000 and 75 rows kept; sample B had 150, sample A 50
+    by = {c.split: c for c in planner.estimate(cal, entries, {"train": ["m1"], "val": ["m1"]}, {"m1": 10}, {})
+          if c.stage == "render"}
+    plain = {c.split: c for c in planner.estimate(_cal(maps_cached=["m1"]), entries, {"train": ["m1"], "val": ["m1"]},
+                                                  {"m1": 10}, {}) if c.stage == "render"}
+    # 1000 rows on 2 forked workers: 850 more than B's, held by 3 processes; 75 rows is one shard, in the process
+    assert by["train"].peak_rss_bytes - plain["train"].peak_rss_bytes == pytest.approx(1000.0 * 850 * 3)
+    assert by["val"].peak_rss_bytes - plain["val"].peak_rss_bytes == pytest.approx(1000.0 * (75 - 50))
+    # a split that draws maps on the workers: the parent holds its rows when it forks the builders
+    draws = planner.estimate(cal | {"maps_cached": []}, {"train": 2000}, {"train": ["m1", "m2"]},
+                             {"m1": 10, "m2": 10}, {})
+    built, = [c for c in draws if c.stage == "render"]
+    assert built.peak_rss_bytes == pytest.approx(0.5e8 * 2 + 1000.0 * 1000 * 3 + 0.5e8 * 2)
+
+
 def test_each_rendering_process_of_a_long_split_adds_the_map_tiles_that_sample_a_did_not_decode():
     from capsprep.pipeline.maps.tiles import CACHE_TILES
 

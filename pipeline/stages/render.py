@@ -256,6 +256,18 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
                            **schemas.array_meta("render_store", name))
 
 
+ROW_ARRAYS = ("past_xy", "past_yaw", "size_wlh", "history_len", "states", "target_xy")  # what a shard is drawn from
+ROW_NAMES = ("entry", "instance_token", "sample_token", "scene_name", "map_name")  # what the index says of each row
+
+
+def read_rows(src, split: str, out) -> tuple[dict[str, np.ndarray], object, dict]:
+    """(arrays, names as a DataFrame, the table's metadata): what render keeps of the split's states table for the
+    whole run. Its forked workers inherit it, so it weighs once per process (`capsprep plan` calibrates it)."""
+    table, smeta = parquet.read_table(src, "states", advice.later("states", split=split, out=out))
+    return ({name: parquet.column_array(table, name) for name in ROW_ARRAYS},
+            table.select(list(ROW_NAMES)).to_pandas(), smeta)
+
+
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
                limit_shards: int | None = None, progress: bool = True, scheduler: str | None = None,
                scheduler_timeout_s: float = cluster.TIMEOUT_S) -> dict:
@@ -267,7 +279,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     if scheduler is not None:
         cluster.parse(scheduler)  # a malformed address fails before any work
     src = layout.table(out, "states", split)
-    table, smeta = parquet.read_table(src, "states", advice.later("states", split=split, out=out))
+    cols, meta_cols, smeta = read_rows(src, split, out)
     tracks_meta = smeta.get("tracks_meta", {})
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
@@ -276,9 +288,6 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     if stage.up_to_date(overwrite):
         return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
 
-    cols = {name: parquet.column_array(table, name) for name in
-            ("past_xy", "past_yaw", "size_wlh", "history_len", "states", "target_xy")}
-    meta_cols = table.select(["entry", "instance_token", "sample_token", "scene_name", "map_name"]).to_pandas()
     n = len(meta_cols)
     if n == 0:
         raise CapsprepError(f"split {split} has no samples to render")

@@ -93,6 +93,13 @@ def _render_rss(c: dict, cal: dict, n: int) -> float:
     return single + k * (per if shards > k else max(0.0, per - max(0.0, again - single)))
 
 
+def _rows_rss(c: dict, cal: dict, n: int) -> float:
+    """What the split's rows add beyond the calibrated sample's (fewer rows take off): the process that reads them
+    holds them, and every worker it forks counts them again."""
+    k = _forked(cal["workers"], n, cal.get("shard_samples", 256))
+    return c.get("rows_bytes", 0.0) * (n - cal["n_render"][1 if k else 0]) * (1 + k)
+
+
 def _tile_cache_rss(c: dict, cal: dict, n: int, maps: list[str], map_bytes: dict[str, int]) -> float:
     """What a split's decoded map tiles add beyond the calibration's: each rendering process keeps up to
     `tiles.CACHE_TILES` of them, and a split drives over more of its maps than sample A did (at 850 scenes A
@@ -134,7 +141,8 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
             # tracks and states hold one row group: their memory grows with the entries up to a group's
             disk, rss = b.at(n), m.at(min(n, ROW_GROUP))
             if stage == "render":
-                rss = _render_rss(c, cal, n) + _tile_cache_rss(c, cal, n, maps_of.get(split, []), map_bytes)
+                rss = (_render_rss(c, cal, n) + _tile_cache_rss(c, cal, n, maps_of.get(split, []), map_bytes)
+                       + _rows_rss(c, cal, n))
             if stage == "tracks" and i == 0:
                 disk += c["index_bytes"]
             if stage == "render":
@@ -153,12 +161,14 @@ def estimate(cal: dict, entries: dict[str, int], maps_of: dict[str, list[str]], 
                 # Drawn in parallel, each map in a forked worker, the parent keeps none of it: the peak is that
                 # of the builders at once, or of the render after them. A builder weighs what the calibration's
                 # process did to draw its map (it and the map API; the parent, which has not imported that API,
-                # adds little: 716 MB planned, 705 MB measured, for two maps on the embedded data)
+                # adds little), and the split's rows, which the parent holds when it forks them, count in it and
+                # again in each builder. Measured on 2026-12-24, the first split on 2 workers: 673 MB planned,
+                # 682 MB run on the embedded data's four maps; 1,898 MB planned, 2,081 MB run at 850 scenes
                 if new and par == 1:
                     rss += max(0.0, c["build_rss"] - rss) * share[0]
-                elif new:
-                    base = c["rss_before_draw"]
-                    rss = max(rss, base * par + max(0.0, c["rss_draw"] - base) * sum(share[:par]))
+                elif new:  # the parent holds the split's rows when it forks: it and each builder count them
+                    base, rows = c["rss_before_draw"], c.get("rows_bytes", 0.0) * n * (par + 1)
+                    rss = max(rss, base * par + rows + max(0.0, c["rss_draw"] - base) * sum(share[:par]))
             is_done = done.get((split, stage), False)
             costs.append(Cost(split, stage, e, 0 if is_done else round(disk), round(rss),
                               0.0 if is_done else round(seconds, 1), is_done))
@@ -209,6 +219,9 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
             t = time.perf_counter()
             door.map_api()
             res["map_import_s"] = time.perf_counter() - t
+        if "rows" in runs:  # in a process of its own: what reading them leaves in the allocator stays there
+            res["rows_bytes"] = _rows_bytes(b, split)
+            runs = tuple(r for r in runs if r != "rows")
         if stage == "tracks":  # the devkit's own load, timed and weighed alone: ours to tell, not to shrink
             t, before = time.perf_counter(), psutil.Process().memory_info().rss
             door.open_nuscenes(dataroot, version)
@@ -230,8 +243,10 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
                         render.load_maps(dataroot, [args["map"]], RenderConfig(), out, progress=False)
                     res["rss_draw"] = draw.peak
                 run(out)
-                res[f"t_{name}"] = time.perf_counter() - t
-            res[f"rss_{name}"] = peak.peak
+                took = time.perf_counter() - t
+            # a run repeated: its fastest time (the others waited on something else), its largest peak
+            res[f"t_{name}"] = min(took, res.get(f"t_{name}", took))
+            res[f"rss_{name}"] = max(peak.peak, res.get(f"rss_{name}", 0))
             if stage == "render" and name == "a":  # sample A is one shard, rendered in this process
                 from capsprep.pipeline.maps import tiles
                 from capsprep.pipeline.stages import render
@@ -247,6 +262,39 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
         conn.send({"error": f"{stage} calibration failed: {type(e).__name__}: {e}"})
     finally:
         conn.close()
+
+
+ROWS_WEIGHED = 32_768  # rows of the states table whose weight in render's process is measured
+
+
+def _rows_bytes(b: Path, split: str) -> float:
+    """What render's process holds per row of its states table (`render.read_rows`: the arrays, the names, and
+    what reading the file leaves in the allocator), in bytes: sample B's table repeated to ROWS_WEIGHED rows,
+    read as a run reads its split, its RSS before and after. Forked workers count it again, so a whole split
+    weighs it once per process."""
+    import gc
+
+    import psutil
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from capsprep.pipeline.stages import render
+    from capsprep.pipeline.store import layout
+
+    src = layout.table(b, "states", split)
+    table = pq.read_table(src)
+    big = b / "rows-weighed" / src.name
+    big.parent.mkdir()
+    pq.write_table(pa.concat_tables([table] * -(-ROWS_WEIGHED // max(1, table.num_rows))), big)
+    n = pq.read_metadata(big).num_rows
+    del table
+    gc.collect()
+    before = psutil.Process().memory_info().rss
+    rows = render.read_rows(big, split, b)
+    grown = psutil.Process().memory_info().rss - before
+    del rows
+    shutil.rmtree(big.parent)
+    return max(0.0, grown / n)
 
 
 def _run_child(stage: str, runs: tuple[str, ...], args: dict) -> dict:
@@ -329,6 +377,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 # nothing yet (they inherit what it holds); A, then A again, in another
                 r = {**_run_child(stage, ("a", "a2"), args), "rss_cold": cold["rss_cold_b"]}
                 warm_b = _run_child(stage, ("b",), args)
+                r["rows_bytes"] = _run_child(stage, ("rows",), args)["rows_bytes"]
                 # a process's first render pays its lazy imports and first calls (A, then A again): each
                 # split's, not the map's; what the cold run takes beyond that and B is drawing the map
                 first = max(0.0, r["t_a"] - r["t_a2"])
@@ -338,7 +387,8 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 r["t_a"] = r["t_a2"]
                 r["t_cold"] = r["t_a"] + max(0.0, cold["t_cold_b"] - r["t_b"] - first)
             else:
-                r = _run_child(stage, ("cold", "a", "b"), args)
+                # states takes milliseconds on a sample: its slope is timed thrice, the fastest kept
+                r = _run_child(stage, ("cold", *(("a", "b") * (3 if stage == "states" else 1))), args)
             rss[stage] = (r["rss_a"], r["rss_b"])
             cold_rss = r["rss_cold"]
             if stage == "tracks":
@@ -374,7 +424,7 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
         stages["render"]["rss"] = {"fixed": max(rss["render"]), "per": 0.0}
         stages["render"]["rss_single"], stages["render"]["rss_forked"] = rss["render"]
         stages["render"]["rss_again"] = render_again_rss
-        stages["render"].update({k: r[k] for k in ("tiles_a", "tile_bytes", "map_tiles")})
+        stages["render"].update({k: r[k] for k in ("tiles_a", "tile_bytes", "map_tiles", "rows_bytes")})
         stages["render"]["build_rss"] = cold_rss
     return {"split": split, "n": [n1, n2], "n_render": [na, nb], "kept": nb, "workers": workers,
             "shard_samples": shard_samples, "stages": stages, "seconds": time.perf_counter() - t0}
