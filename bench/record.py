@@ -86,7 +86,8 @@ def _peers(rec: dict) -> str:
     return table(rec["data"]["trajdata"], rec["data"]["capsprep"])
 
 
-RENDER = {"make-bench": _lines, "bench-scale": _growth, "bench-peers": _peers}  # by the name's first two words
+# by the name's first two words
+RENDER = {"make-bench": _lines, "render-profile": _lines, "bench-scale": _growth, "bench-peers": _peers}
 BLOCK = re.compile(r"<!-- record: (?P<name>[\w-]+) -->\n(?:.*?\n)??<!-- end of record -->", re.S)
 
 
