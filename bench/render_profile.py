@@ -24,11 +24,11 @@ import zarr
 # (label, file suffix, function name): cumulative times, none of them inside another (the warps and the tiles are
 # inside the crops, and are given as shares of them)
 PARTS = (("crops from the map cache", "stages/render.py", "crop"),
-         ("  of which cv2 warps", "~", "<built-in method cv2.warpAffine>"),
+         ("  of which cv2 warps", "~", "<warpAffine>"),
          ("  of which tiles decoded", "maps/tiles.py", "_tile"),
          ("resize to 64 px", "maps/raster.py", "to_out_px"),
          ("agent boxes", "maps/raster.py", "agent_boxes"),
-         ("broken-map check", "maps/mapcheck.py", "map_issue"),
+         ("broken-map check", "maps/mapcheck.py", "map_issues"),
          ("shard commit (zarr encode, files)", "store/commit.py", "commit_shard"),
          ("maps loaded", "stages/render.py", "load_maps"))
 TOTAL = ("stages/render.py", "run_render")

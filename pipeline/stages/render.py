@@ -262,10 +262,25 @@ ROW_NAMES = ("entry", "instance_token", "sample_token", "scene_name", "map_name"
 
 def read_rows(src, split: str, out) -> tuple[dict[str, np.ndarray], object, dict]:
     """(arrays, names as a DataFrame, the table's metadata): what render keeps of the split's states table for the
-    whole run. Its forked workers inherit it, so it weighs once per process (`capsprep plan` calibrates it)."""
-    table, smeta = parquet.read_table(src, "states", advice.later("states", split=split, out=out))
-    return ({name: parquet.column_array(table, name) for name in ROW_ARRAYS},
-            table.select(list(ROW_NAMES)).to_pandas(), smeta)
+    whole run. Its forked workers inherit it, so it weighs once per process (`capsprep plan` calibrates it).
+
+    Only these columns, a row group at a time: what decoding the whole table leaves in Arrow's allocator stayed
+    in the process and in every worker (2.5 kB a row, 137 MB of RSS at 55k rows, against the 44 MB kept)."""
+    import pandas as pd
+
+    hint = advice.later("states", split=split, out=out)
+    smeta, parts = parquet.read_groups(src, "states", hint, parquet.ROW_GROUP, [*ROW_ARRAYS, *ROW_NAMES])
+    arrays: dict[str, list[np.ndarray]] = {name: [] for name in ROW_ARRAYS}
+    names = []
+    for part in parts:
+        for name in ROW_ARRAYS:
+            arrays[name].append(parquet.column_array(part, name))
+        names.append(part.select(list(ROW_NAMES)).to_pandas())
+    if not names:  # no row: the table as it is (its columns' shapes from the schema)
+        table, smeta = parquet.read_table(src, "states", hint)
+        return ({name: parquet.column_array(table, name) for name in ROW_ARRAYS},
+                table.select(list(ROW_NAMES)).to_pandas(), smeta)
+    return ({name: np.concatenate(a) for name, a in arrays.items()}, pd.concat(names, ignore_index=True), smeta)
 
 
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
