@@ -7,6 +7,7 @@ default's cost. What needs the full size (`make demo`'s dataset) uses `full_root
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import numpy as np
@@ -266,15 +267,24 @@ def pytest_collection_modifyitems(config, items):
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")
 
 
+@contextlib.contextmanager
+def _env_restored(names):
+    """Each of these variables as it was on entry again on exit, whoever changed it meanwhile."""
+    saved = {k: os.environ.get(k) for k in names}
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 @pytest.fixture(autouse=True)
 def _restore_thread_limits():
-    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    yield
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    with _env_restored(_THREAD_VARS):
+        yield
 
 
 # What the tools under test put in the system temp folder (a LocalCluster's dask-scratch-space, torchrun's
@@ -284,14 +294,8 @@ def _restore_thread_limits():
 def _temp_under_basetemp(tmp_path_factory):
     import tempfile
 
-    scratch = tmp_path_factory.mktemp("system-tmp")
-    saved = {k: os.environ.get(k) for k in ("TMPDIR",)}
-    os.environ["TMPDIR"] = str(scratch)
-    tempfile.tempdir = None  # gettempdir() reads TMPDIR again
-    yield
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
+    with _env_restored(("TMPDIR",)):
+        os.environ["TMPDIR"] = str(tmp_path_factory.mktemp("system-tmp"))
+        tempfile.tempdir = None  # gettempdir() reads TMPDIR again
+        yield
     tempfile.tempdir = None
