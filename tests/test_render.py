@@ -241,6 +241,29 @@ def test_a_broken_map_json_stops_render_with_one_line_and_keeps_the_store(proces
     np.testing.assert_array_equal(open_store(out, "mini_val")[0]["layers"][:], before)
 
 
+def test_a_states_table_rewritten_while_render_runs_is_refused_and_the_store_kept(processed, synth_root, tmp_path,
+                                                                                  monkeypatch):
+    """The index's names are read once the shards are in: from the table the shards were drawn from, or not at all."""
+    from capsprep.pipeline.stages import render
+
+    out = tmp_path / "out"
+    shutil.copytree(processed / "states", out / "states")
+    run_render(synth_root, out, "mini_val", RenderConfig(), progress=False)
+    before = open_store(out, "mini_val")[1]
+    table = layout.table(out, "states", "mini_val")
+    drawn = render._render_rows
+
+    def rewrite_then_draw(data, cfg):  # another states run lands mid-render: fewer rows, in another order
+        t = pq.read_table(table)
+        pq.write_table(t.take(list(range(t.num_rows - 1, 0, -1))).replace_schema_metadata(t.schema.metadata), table)
+        return drawn(data, cfg)
+
+    monkeypatch.setattr(render, "_render_rows", rewrite_then_draw)
+    with pytest.raises(CapsprepError, match="changed while render mini_val ran"):
+        run_render(synth_root, out, "mini_val", RenderConfig(), overwrite=True, progress=False)
+    assert open_store(out, "mini_val")[1].equals(before)
+
+
 def test_map_json_missing_is_a_clear_error(tmp_path):
     with pytest.raises(CapsprepError, match="missing"):
         door.open_map(tmp_path, "boston-seaport")

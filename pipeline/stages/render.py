@@ -258,29 +258,53 @@ def _create_store(path: Path, n: int, dims: dict, cfg: RenderConfig, attrs: dict
 
 ROW_ARRAYS = ("past_xy", "past_yaw", "size_wlh", "history_len", "states", "target_xy")  # what a shard is drawn from
 ROW_NAMES = ("entry", "instance_token", "sample_token", "scene_name", "map_name")  # what the index says of each row
+# stored as float32 and int8 (`_render_rows`): held so from the start, the same bytes in half the memory
+ROW_DTYPES = {"states": np.float32, "target_xy": np.float32, "history_len": np.int8}
 
 
-def read_rows(src, split: str, out) -> tuple[dict[str, np.ndarray], object, dict]:
-    """(arrays, names as a DataFrame, the table's metadata): what render keeps of the split's states table for the
-    whole run. Its forked workers inherit it, so it weighs once per process (`capsprep plan` calibrates it).
+def read_rows(src, split: str, out) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, the table's metadata): what render keeps of the split's states table for the whole run, ROW_ARRAYS
+    and each row's map_name. Its forked workers inherit it, so it weighs once per process (`capsprep plan`
+    calibrates it).
 
     Only these columns, a row group at a time: what decoding the whole table leaves in Arrow's allocator stayed
-    in the process and in every worker (2.5 kB a row, 137 MB of RSS at 55k rows, against the 44 MB kept)."""
-    import pandas as pd
+    in the process and in every worker (2.5 kB a row, 137 MB of RSS at 55k rows). The index's names are read
+    only once the shards are in (`read_names`): 0.9 kB a row of Python strings, held through the run and
+    counted again in each forked worker, for a table written at the end."""
+    import pyarrow.compute as pc
 
     hint = advice.later("states", split=split, out=out)
-    smeta, parts = parquet.read_groups(src, "states", hint, parquet.ROW_GROUP, [*ROW_ARRAYS, *ROW_NAMES])
-    arrays: dict[str, list[np.ndarray]] = {name: [] for name in ROW_ARRAYS}
-    names = []
+    smeta, parts = parquet.read_groups(src, "states", hint, parquet.ROW_GROUP, [*ROW_ARRAYS, "map_name"])
+    arrays: dict[str, list[np.ndarray]] = {name: [] for name in (*ROW_ARRAYS, "map_name")}
     for part in parts:
         for name in ROW_ARRAYS:
-            arrays[name].append(parquet.column_array(part, name))
-        names.append(part.select(list(ROW_NAMES)).to_pandas())
-    if not names:  # no row: the table as it is (its columns' shapes from the schema)
+            arrays[name].append(_row_array(part, name))
+        coded = pc.dictionary_encode(part.column("map_name")).combine_chunks()  # one str object per map
+        arrays["map_name"].append(np.asarray(coded.dictionary.to_pylist(), object)[coded.indices.to_numpy()])
+    if not arrays["map_name"]:  # no row: the table as it is (its columns' shapes from the schema)
         table, smeta = parquet.read_table(src, "states", hint)
-        return ({name: parquet.column_array(table, name) for name in ROW_ARRAYS},
-                table.select(list(ROW_NAMES)).to_pandas(), smeta)
-    return ({name: np.concatenate(a) for name, a in arrays.items()}, pd.concat(names, ignore_index=True), smeta)
+        return {name: _row_array(table, name) for name in ROW_ARRAYS} | {"map_name": np.array([], object)}, smeta
+    return {name: np.concatenate(a) for name, a in arrays.items()}, smeta
+
+
+def _row_array(table, name: str) -> np.ndarray:
+    a = parquet.column_array(table, name)
+    return a.astype(ROW_DTYPES[name], copy=False) if name in ROW_DTYPES else a
+
+
+def read_names(src, split: str, out, digest: str, extra: dict) -> object:
+    """The index's ROW_NAMES of the split's states table, as a DataFrame, read when the shards are in: refused in
+    one line when the table is no longer the one render started from (`digest`, its `parquet.file_digest` with
+    `extra`), whose names would not be the store's rows."""
+    hint = advice.later("states", split=split, out=out)
+    if parquet.file_digest(src, extra=extra) != digest:
+        raise CapsprepError(f"{src} changed while render {split} ran (the states stage rerun beside it?): its rows "
+                            f"may not be the store's; rerun `capsprep render --split {split}`")
+    import pandas as pd
+
+    _, parts = parquet.read_groups(src, "states", hint, parquet.ROW_GROUP, list(ROW_NAMES))
+    frames = [part.to_pandas() for part in parts]
+    return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame({k: [] for k in ROW_NAMES})
 
 
 def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, overwrite: bool = False,
@@ -294,24 +318,24 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
     if scheduler is not None:
         cluster.parse(scheduler)  # a malformed address fails before any work
     src = layout.table(out, "states", split)
-    cols, meta_cols, smeta = read_rows(src, split, out)
+    cols, smeta = read_rows(src, split, out)
+    mnames = cols.pop("map_name")
     tracks_meta = smeta.get("tracks_meta", {})
     dataset.claim(out, dataroot, tracks_meta.get("version", ""))
     df_meta = {k: smeta[k] for k in ("inputs_hash", "stats", "dims")}
-    inputs_hash = parquet.file_digest(src, extra={"config": cfg.to_dict(), "code": __version__})
+    extra = {"config": cfg.to_dict(), "code": __version__}
+    inputs_hash = parquet.file_digest(src, extra=extra)
     stage = ShardStage("render", out, split, inputs_hash, cfg.to_dict())
     if stage.up_to_date(overwrite):
         return {"split": split, "written": None, "path": stage.final, "elapsed": time.perf_counter() - t0}
 
-    n = len(meta_cols)
+    n = len(mnames)
     if n == 0:
         raise CapsprepError(f"split {split} has no samples to render")
-    load_maps(dataroot, sorted(meta_cols.map_name.unique()), cfg, out, progress, workers=workers)
+    load_maps(dataroot, sorted(set(mnames)), cfg, out, progress, workers=workers)
 
     s = cfg.shard_samples
     attrs = _store_attrs(cfg, split, n, df_meta, inputs_hash)
-    mnames = meta_cols.map_name.to_numpy()
-
     where = str(out) if location.is_remote(out) else Path(out).resolve()
     # a worker with a bucket for OUT may have no dataroot either: it gets each map's cache key with its task
     keys = ({n: map_cache.key_of(dataroot, n, cfg.drawn, cfg.px_per_m, cfg.line_width_m) for n in sorted(set(mnames))}
@@ -324,6 +348,7 @@ def run_render(dataroot, out, split: str, cfg: RenderConfig, workers: int = 1, o
 
     def index(grp) -> tuple[dict, dict]:
         issue, origin = grp["issue"][:], grp["origin"][:]
+        meta_cols = read_names(src, split, out, inputs_hash, extra)
         return ({"entry": meta_cols.entry.tolist(), "instance_token": meta_cols.instance_token.tolist(),
                  "sample_token": meta_cols.sample_token.tolist(), "scene_name": meta_cols.scene_name.tolist(),
                  "map_name": meta_cols.map_name.tolist(), "split": [split] * n,

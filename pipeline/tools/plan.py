@@ -268,8 +268,8 @@ ROWS_WEIGHED = 32_768  # rows of the states table whose weight in render's proce
 
 
 def _rows_bytes(b: Path, split: str) -> float:
-    """What render's process holds per row of its states table (`render.read_rows`: the arrays, the names, and
-    what reading the file leaves in the allocator), in bytes: sample B's table repeated to ROWS_WEIGHED rows,
+    """What render's process holds per row of its states table (`render.read_rows`: the arrays, each row's map name,
+    and what reading the file leaves in the allocator), in bytes: sample B's table repeated to ROWS_WEIGHED rows,
     read as a run reads its split, its RSS before and after. Forked workers count it again, so a whole split
     weighs it once per process."""
     import gc
