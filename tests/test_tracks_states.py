@@ -102,6 +102,38 @@ def test_statistics_come_from_the_named_split_exactly_as_numpy_computes_them(pro
     assert stats["rows"] == len(rows)
 
 
+def test_statistics_read_a_row_group_at_a_time_are_numpys_of_the_whole_split(processed, tmp_path, monkeypatch):
+    """compute_stats holds one row group: merged over 40-row groups, mean and std are numpy's of all the rows."""
+    out = tmp_path / "out"
+    shutil.copytree(processed / "tracks", out / "tracks")
+    monkeypatch.setattr(parquet, "ROW_GROUP", 40)  # train_val: several groups, the last one short
+    run_states(out, "train_val", stats_split="train_val")
+    stats = json.loads((out / "states" / "stats-train_val.json").read_text())
+    ref = _frame(processed, "states", "train_val")
+    assert len(ref) > 3 * 40 and len(ref) % 40
+    rows = np.concatenate([np.stack(s)[5 - h:] for s, h in zip(ref.states, ref.history_len)])
+    np.testing.assert_allclose(stats["mean"], rows.mean(axis=0), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(stats["std"], rows.std(axis=0), rtol=1e-12, atol=1e-12)
+    assert stats["rows"] == len(rows)
+
+
+@given(st.lists(st.integers(0, 40), min_size=1, max_size=6), st.integers(0, 2**31))
+@settings(max_examples=50, deadline=None)
+def test_merged_parts_give_the_mean_and_std_of_all_their_rows(sizes, seed):
+    from capsprep.pipeline.stages.states import merged
+
+    rng = np.random.default_rng(seed)
+    parts = [rng.normal(rng.uniform(-50, 50), rng.uniform(0, 20), (k, 5)) for k in sizes]
+    total = (np.zeros(5), np.zeros(5), 0)
+    for x in parts:
+        total = merged(total, (x.mean(axis=0), x.std(axis=0), len(x)) if len(x) else (np.zeros(5), np.zeros(5), 0))
+    rows = np.concatenate(parts)
+    assert total[2] == len(rows)
+    if len(rows):
+        np.testing.assert_allclose(total[0], rows.mean(axis=0), rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(total[1], rows.std(axis=0), rtol=1e-10, atol=1e-9)
+
+
 def _times(n=5, dt=0.5, jitter=None):
     t = np.arange(n) * dt + (0 if jitter is None else jitter)
     return (t * 1e6).round().astype(np.int64)[None, :]

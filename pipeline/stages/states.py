@@ -61,6 +61,18 @@ def standardisation(states: np.ndarray, history_len: np.ndarray) -> tuple[np.nda
     return rows.mean(axis=0), rows.std(axis=0), int(rows.shape[0])
 
 
+def merged(a: tuple[np.ndarray, np.ndarray, int], b: tuple[np.ndarray, np.ndarray, int]):
+    """The (mean, std, n) of two parts' rows together, from each part's (Chan et al.'s pairwise update): a split
+    standardised a row group at a time holds one group, not the split. One part is returned as it is, so a split
+    of one group gets numpy's own figures."""
+    (ma, sa, na), (mb, sb, nb) = a, b
+    if not na or not nb:
+        return a if na else b
+    n, delta = na + nb, mb - ma
+    m2 = sa ** 2 * na + sb ** 2 * nb + delta ** 2 * (na * nb / n)
+    return ma + delta * (nb / n), np.sqrt(m2 / n), n
+
+
 def standardise(states: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """(states - mean) / scale, with the statistics' `scale` (StatesConfig.scale: the std, or 1 for no spread)."""
     return (states - mean) / scale
@@ -108,16 +120,17 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
                 return old
         except ValueError:
             pass  # a damaged statistics file is recomputed
-    import pyarrow as pa
-
     _, parts = parquet.read_groups(src, "tracks", advice.later("tracks", split=stats_split, out=out),
                                    parquet.ROW_GROUP, list(STATE_INPUTS))  # only what a state row is made of
-    cols, raw = _raw_states(pa.concat_tables(list(parts)), parquet, STATE_INPUTS)
-    if len(raw) == 0:
+    total = (np.zeros(5), np.zeros(5), 0)
+    for part in parts:  # a group at a time
+        cols, raw = _raw_states(part, parquet, STATE_INPUTS)
+        if not np.isfinite(raw).all():
+            raise CapsprepError(f"non-finite states in {stats_split}: check the tracks in {src}")
+        total = merged(total, standardisation(raw, cols["history_len"]))
+    mean, std, n = total
+    if n == 0:
         raise CapsprepError(f"statistics split {stats_split!r} has no entries: cannot standardise with it")
-    if not np.isfinite(raw).all():
-        raise CapsprepError(f"non-finite states in {stats_split}: check the tracks in {src}")
-    mean, std, n = standardisation(raw, cols["history_len"])
     scale = cfg.scale(std)
     stats = {"features": list(cfg.features), "mean": mean.tolist(), "std": std.tolist(), "scale": scale.tolist(),
              "unscaled": [f for f, s, x in zip(cfg.features, std, scale) if x != s], "rows": n,

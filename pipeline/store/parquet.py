@@ -31,6 +31,18 @@ META_KEY = b"capsprep"
 ROW_GROUP = 8192
 
 
+def _system_pool() -> None:
+    """Arrow allocates from the C library's heap, unless ARROW_DEFAULT_MEMORY_POOL says otherwise. Its bundled
+    allocator kept what each row group freed: a stage that streams a 57k-row table a group at a time grew 4 MB a
+    group (states: 145 MB at 3k rows, 203 MB at 57k); on the system's heap, trimmed after each group
+    (`release_unused`, malloc_trim), the same run stays at one group's memory."""
+    if not os.environ.get("ARROW_DEFAULT_MEMORY_POOL"):
+        pa.set_memory_pool(pa.system_memory_pool())
+
+
+_system_pool()
+
+
 def file_digest(*paths: Path, extra: object = None) -> str:
     """sha256 over file contents (and a JSON-able extra), as a short hex string."""
     h = hashlib.sha256()
@@ -224,6 +236,8 @@ def read_groups(path: Path, schema_name: str, missing_hint, rows: int, columns: 
             with _open(path) as f:
                 for batch in pq.ParquetFile(f, page_checksum_verification=True).iter_batches(rows, columns=columns):
                     yield pa.Table.from_batches([batch])
+                    del batch
+                    pa.default_memory_pool().release_unused()  # the group before is freed: its pages go back
         except (OSError, pa.ArrowException) as e:
             raise _damaged(path, missing_hint, e) from None
 

@@ -222,6 +222,13 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
         if "rows" in runs:  # in a process of its own: what reading them leaves in the allocator stays there
             res["rows_bytes"] = _rows_bytes(b, split)
             runs = tuple(r for r in runs if r != "rows")
+        if "group" in runs:  # states on a whole row group, what it holds at any larger size: weighed, not timed
+            g = _repeated_tracks(b, split, ROW_GROUP)
+            with PeakRSS(os.getpid()) as peak:
+                run_states(g, split, StatesConfig(), overwrite=True, stats_split=split)
+            res["rss_group"], res["n_group"] = peak.peak, ROW_GROUP
+            shutil.rmtree(g)
+            runs = tuple(r for r in runs if r != "group")
         if stage == "tracks":  # the devkit's own load, timed and weighed alone: ours to tell, not to shrink
             t, before = time.perf_counter(), psutil.Process().memory_info().rss
             door.open_nuscenes(dataroot, version)
@@ -265,6 +272,23 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
 
 
 ROWS_WEIGHED = 32_768  # rows of the states table whose weight in render's process is measured
+
+
+def _repeated_tracks(b: Path, split: str, rows: int) -> Path:
+    """An OUT beside B whose tracks table is B's repeated to `rows` rows (states streams its input a row group at
+    a time: one whole group is what it holds at any size)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from capsprep.pipeline.store import layout
+
+    table = pq.read_table(layout.table(b, "tracks", split))
+    g = b.parent / "group"
+    dst = layout.table(g, "tracks", split)
+    dst.parent.mkdir(parents=True)
+    whole = pa.concat_tables([table] * -(-rows // max(1, table.num_rows))).slice(0, rows)
+    pq.write_table(whole, dst, row_group_size=rows)
+    return g
 
 
 def _rows_bytes(b: Path, split: str) -> float:
@@ -388,7 +412,8 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 r["t_cold"] = r["t_a"] + max(0.0, cold["t_cold_b"] - r["t_b"] - first)
             else:
                 # states takes milliseconds on a sample: its slope is timed thrice, the fastest kept
-                r = _run_child(stage, ("cold", *(("a", "b") * (3 if stage == "states" else 1))), args)
+                r = _run_child(stage, ("cold", *(("a", "b") * (3 if stage == "states" else 1)),
+                                       *(("group",) if stage == "states" else ())), args)
             rss[stage] = (r["rss_a"], r["rss_b"])
             cold_rss = r["rss_cold"]
             if stage == "tracks":
@@ -405,7 +430,9 @@ def calibrate(dataroot: Path, version: str, split: str, sample: list[str], worke
                 "import_s": startup + r["import_s"], "load_s": r.get("load_s", 0.0), "load_rss": r.get("load_rss", 0),
                 "seconds": dataclasses.asdict(Line.through(xa, r["t_a"], xb, r["t_b"])),
                 "bytes": dataclasses.asdict(Line.through(xa, size_a, xb, size_b)),
-                "rss": dataclasses.asdict(Line.through(xa, r["rss_a"], xb, r["rss_b"])),
+                # states' memory: through A and a whole row group (B's rows repeated), the most it holds
+                "rss": dataclasses.asdict(Line.through(xa, r["rss_a"], r["n_group"], r["rss_group"]) if "n_group" in r
+                                          else Line.through(xa, r["rss_a"], xb, r["rss_b"])),
                 "once_s": max(0.0, r["t_cold"] - r["t_a"])}
         # states: the cost per entry from its runs timed inside one process; what a process pays beyond them
         # (start-up, imports, the first run's lazy ones, exit) from the command run whole on sample A
