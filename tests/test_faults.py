@@ -345,6 +345,21 @@ def test_verify_finds_a_store_whose_content_contradicts_its_index_or_statistics_
     assert r.returncode == 2 and why in r.stdout + r.stderr, r.stdout + r.stderr
 
 
+@pytest.mark.parametrize("change, why", [
+    (lambda t: t.take(list(range(t.num_rows))[::-1]), "the render store's entries are not the states' entries"),
+    (lambda t: t.slice(1), "states has"),
+])
+def test_verify_finds_a_states_table_whose_entries_are_not_the_stores(tiny_root, tiny_out, tmp_path, change, why):
+    import pyarrow.parquet as pq
+
+    out = _damaged_copy(tiny_out, tmp_path)
+    path = out / "states" / "val.parquet"
+    t = pq.read_table(path)
+    pq.write_table(change(t).replace_schema_metadata(t.schema.metadata), path)  # the same rows, reordered / one less
+    r = capsprep_here("verify", "--split", "val", root=tiny_root, out=out)
+    assert r.returncode == 2 and why in r.stdout + r.stderr, r.stdout + r.stderr
+
+
 def test_a_parquet_file_cut_in_half_is_caught_by_verify_and_the_next_stage(tiny_root, tiny_out, tmp_path):
     out = _damaged_copy(tiny_out, tmp_path)
     states = out / "states" / "val.parquet"

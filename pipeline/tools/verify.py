@@ -6,6 +6,7 @@ shard and rows for the store) and the command that rewrites it.
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -22,15 +23,15 @@ ARRAYS = tuple(a["name"] for a in schemas.load_doc("render_store")["arrays"])
 
 def check_parquet(out, split: str) -> tuple[dict, list[str]]:
     """tracks / states: schema, page checksums, finite values, read a row group at a time (verify holds one
-    group, never the split). Returns each table's rows and entries (what the store is checked against)."""
+    group, never the split). Returns each table's `Entries` (what the store is checked against)."""
     found, problems = {}, []
     for stage in ("tracks", "states"):
         path = layout.table(out, stage, split)
         try:
             _, parts = parquet.read_groups(path, stage, advice.later(stage, split=split, out=out), parquet.ROW_GROUP)
-            entries, bad = [], set()
+            entries, bad = Entries(), set()
             for part in parts:
-                entries += part.column("entry").to_pylist()
+                entries.add(part.column("entry").to_pylist())
                 if stage == "states":
                     bad |= {col for col in ("states", "target_xy")
                             if not np.isfinite(parquet.column_array(part, col)).all()}
@@ -42,6 +43,26 @@ def check_parquet(out, split: str) -> tuple[dict, list[str]]:
             problems.append(f"{path}: column {col} has non-finite values: rerun "
                             f"`{advice.capsprep('states', split=split, out=out, overwrite=True)}`")
     return found, problems
+
+
+class Entries:
+    """A table's entries, in order, as their count and a digest: what verify compares with the index (a split's
+    entries held as Python strings were 0.25 kB a row of its memory)."""
+
+    def __init__(self, entries=()):
+        self.n, self._h = 0, hashlib.sha256()
+        self.add(entries)
+
+    def add(self, entries) -> None:
+        for e in entries:
+            self._h.update(e.encode() + b"\0")
+            self.n += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Entries) and (self.n, self._h.digest()) == (other.n, other._h.digest())
 
 
 def _names(root) -> list[str]:
@@ -133,7 +154,7 @@ def verify(out, split: str) -> tuple[list[str], list[str]]:
     redo = f"rerun `{advice.capsprep('render', split=split, out=out, overwrite=True)}`"
     if "states" in tables and len(tables["states"]) != len(index):
         problems.append(f"states has {len(tables['states'])} rows, the render store {len(index)}: {redo}")
-    elif "states" in tables and tables["states"] != index.entry.tolist():
+    elif "states" in tables and tables["states"] != Entries(index.entry):
         problems.append(f"the render store's entries are not the states' entries: {redo}")
     if location.is_file(layout.table(out, "baselines", split)):
         try:
