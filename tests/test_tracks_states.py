@@ -102,6 +102,19 @@ def test_statistics_come_from_the_named_split_exactly_as_numpy_computes_them(pro
     assert stats["rows"] == len(rows)
 
 
+def test_the_statistics_are_computed_once_and_reused_by_every_later_split(processed, tmp_path, monkeypatch):
+    from capsprep.pipeline.stages import states
+
+    out = tmp_path / "out"
+    shutil.copytree(processed / "tracks", out / "tracks")
+    run_states(out, "train")
+    calls = []
+    monkeypatch.setattr(states, "standardisation", lambda *a: calls.append(1) or (_ for _ in ()).throw(AssertionError))
+    run_states(out, "val")
+    run_states(out, "train", overwrite=True)
+    assert not calls  # train's statistics came from states/stats-train.json both times
+
+
 def test_statistics_read_a_row_group_at_a_time_are_numpys_of_the_whole_split(processed, tmp_path, monkeypatch):
     """compute_stats holds one row group: merged over 40-row groups, mean and std are numpy's of all the rows."""
     out = tmp_path / "out"

@@ -116,7 +116,8 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
     if location.is_file(path):
         try:
             old = json.loads(location.read_text(path))
-            if old.get("tracks_hash") == tracks_hash and old.get("config") == cfg.to_dict():
+            # as the file has it: JSON's lists where the config has tuples (compared as they were, it never matched)
+            if old.get("tracks_hash") == tracks_hash and old.get("config") == json.loads(json.dumps(cfg.to_dict())):
                 return old
         except ValueError:
             pass  # a damaged statistics file is recomputed
