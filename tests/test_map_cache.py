@@ -235,7 +235,8 @@ def test_decoded_tiles_share_one_budget_per_process_over_every_map(tmp_path, mon
 
 def test_a_crop_warps_only_the_layers_its_tiles_draw_and_gives_the_same_bytes(tmp_path, monkeypatch):
     """A layer with no pixel in the tiles under a crop (the embedded maps draw no dividers) is not warped: its
-    chunk is zeros, as the warp would give. Six layers then cost one warp of four, not two."""
+    chunk is zeros, as the warp would give. Each layer is warped alone: six layers of which the tiles draw four
+    cost four warps, not six."""
     from capsprep.pipeline.maps import tiles
 
     t = tiles.TILE
@@ -251,14 +252,16 @@ def test_a_crop_warps_only_the_layers_its_tiles_draw_and_gives_the_same_bytes(tm
     assert pixels.live(slice(t, t + 60), slice(t, t + 60)) == 0b010001
     warps = []
     real_warp = cv2.warpAffine
-    monkeypatch.setattr(cv2, "warpAffine", lambda src, *a, **k: warps.append(src.shape[2]) or real_warp(src, *a, **k))
+    monkeypatch.setattr(cv2, "warpAffine", lambda src, *a, **k: warps.append(src.ndim) or real_warp(src, *a, **k))
     lat = Lattice(3.0, 0, 2 * t, 2 * t, 2 * t)
     for centre in ((40.0, 2 * t / 3 - 60), (t / 3 + 20, t / 3 - 20), (90.0, 250.0)):
         for angle in (0.3, -1.2):
             warps.clear()
-            np.testing.assert_array_equal(crop_chunk(pixels, lat, centre, 10.0, angle),
-                                          crop_chunk(raw, lat, centre, 10.0, angle))
-            assert sum(warps[:len(warps) // 2]) < 6 and sum(warps[len(warps) // 2:]) == 6  # tiled, then raw
+            tiled = crop_chunk(pixels, lat, centre, 10.0, angle)
+            n_tiled = len(warps)
+            whole = crop_chunk(raw, lat, centre, 10.0, angle)
+            np.testing.assert_array_equal(tiled, whole)
+            assert n_tiled < 6 and len(warps) - n_tiled == 6 and set(warps) == {2}  # one layer a warp
 
 
 def test_with_workers_to_spare_the_missing_caches_are_built_in_parallel_and_equal_the_sequential_ones(

@@ -314,7 +314,7 @@ def test_the_chunk_memo_gives_the_bytes_of_a_crop_made_afresh_and_saves_the_repe
     data["map_name"] = table.column("map_name").to_numpy()[:n]
     render.load_maps(synth_root, sorted(set(data["map_name"])), cfg, processed, progress=False)
     crops = []
-    monkeypatch.setattr(render, "crop_chunk", lambda *a, **k: crops.append(1) or raster.crop_chunk(*a, **k))
+    monkeypatch.setattr(render, "crop_layers", lambda *a, **k: crops.append(1) or raster.crop_layers(*a, **k))
     memoised = render._render_rows(data, cfg)["layers"]
     with_memo, crops[:] = len(crops), []
     for k in range(n):  # each sample alone, every chunk made afresh

@@ -6,7 +6,7 @@ index grows with +y: our row 0 is the north edge (max y), column 0 the west edge
 Vertices keep sub-pixel precision (cv2.fillPoly with `shift`), where the devkit rounds them.
 
 Two ways to a chunk, same convention: fill the polygons near it (`render_chunk`, the reference), or
-cut it out of a whole-map raster drawn once on a global lattice (`Lattice`, `crop_chunk`): a slice
+cut it out of a whole-map raster drawn once on a global lattice (`Lattice`, `crop_layers`): a slice
 when the chunk's pixels fall on that lattice, else a bilinear warp thresholded back to binary.
 """
 
@@ -183,45 +183,54 @@ def _transform(lat: Lattice, centre, extent: float, angle: float) -> tuple[tuple
     return (co, si, tx), (-si, co, ty)
 
 
-def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], extent: float,
-               angle: float = 0.0) -> np.ndarray:
-    """[raw, raw, L] uint8 (0 / 255) chunk of a whole-map coverage raster [H, W, L].
+def crop_layers(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], extent: float,
+                angle: float = 0.0) -> np.ndarray:
+    """[L, raw, raw] uint8 (0 / 255) chunk of a whole-map coverage raster [H, W, L], layers first.
 
     North-up with the chunk's pixels on the lattice: a slice, thresholded at half. Otherwise a
     bilinear warp of the few pixels under the chunk, thresholded at half. Outside the raster is
     empty (the lattice covers every polygon).
+
+    Each layer is warped alone, straight into its plane of the chunk: cv2 warps up to 4 interleaved
+    channels a call, but gathering them, joining the parts and turning them layers-first cost more than
+    the calls it saves (measured on one chunk of six layers: 140 against 95 us, the same bytes).
     """
     raw = int(round(2 * extent * lat.ppm))
+    n = raster.shape[2]
     (a, b, tx), (c, d, ty) = _transform(lat, centre, extent, angle)
     ix, iy = round(tx), round(ty)
     if (angle == 0.0 and abs(tx - ix) < 1e-6 and abs(ty - iy) < 1e-6
             and 0 <= ix <= lat.width - raw and 0 <= iy <= lat.height - raw):
-        return _binary(raster[iy:iy + raw, ix:ix + raw], raster.shape[2])
+        return _binary(np.array(_planes(raster, slice(iy, iy + raw), slice(ix, ix + raw)), order="C"))  # a copy
+    out = np.zeros((n, raw, raw), np.uint8)
     # Only the pixels under the chunk are handed to cv2 (its remap indexes with 16-bit ints).
     x0 = max(math.floor(tx + min(0.0, a * raw) + min(0.0, b * raw)) - 1, 0)
     y0 = max(math.floor(ty + min(0.0, c * raw) + min(0.0, d * raw)) - 1, 0)
     x1 = min(math.ceil(tx + max(0.0, a * raw) + max(0.0, b * raw)) + 2, lat.width)
     y1 = min(math.ceil(ty + max(0.0, c * raw) + max(0.0, d * raw)) + 2, lat.height)
-    n = raster.shape[2]
     live = _live_layers(raster, slice(y0, y1), slice(x0, x1)) if x0 < x1 and y0 < y1 else 0
     if not live:
-        return np.zeros((raw, raw, n), np.uint8)
+        return out
     m = np.array([[a, b, tx - x0], [c, d, ty - y0]])
-    win = raster[y0:y1, x0:x1]
-    some = live != (1 << n) - 1
-    if some:  # an empty layer warps to zeros: only the others are warped (the same bytes, fewer warps)
-        idx = [k for k in range(n) if live >> k & 1]
-        win = win[:, :, idx]
-    k_n = win.shape[2]
-    parts = [cv2.warpAffine(win[:, :, k:k + 4], m, (raw, raw), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0).reshape(raw, raw, -1)
-             for k in range(0, k_n, 4)]  # cv2 warps up to 4 channels at once
-    chunk = _binary(parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2), k_n)
-    if not some:
-        return chunk
-    out = np.zeros((raw, raw, n), np.uint8)
-    out[:, :, idx] = chunk
-    return out
+    planes = _planes(raster, slice(y0, y1), slice(x0, x1))
+    for k in range(n):
+        if live >> k & 1:  # an empty layer warps to zeros: its plane stays as it is (the same bytes, fewer warps)
+            cv2.warpAffine(planes[k], m, (raw, raw), dst=out[k], flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return _binary(out)
+
+
+def crop_chunk(raster: np.ndarray, lat: Lattice, centre: tuple[float, float], extent: float,
+               angle: float = 0.0) -> np.ndarray:
+    """`crop_layers`' chunk as [raw, raw, L] (a view of it)."""
+    return np.moveaxis(crop_layers(raster, lat, centre, extent, angle), 0, 2)
+
+
+def _planes(raster, rows: slice, cols: slice) -> np.ndarray:
+    """[L, h, w] layers of a window of the raster: the tiles' own (a view inside one tile, whose rows cv2 reads
+    strided) when it is tiled (`tiles.TiledLayers.planes`), else a layers-first copy of the array's window."""
+    planes = getattr(raster, "planes", None)
+    return planes(rows, cols) if planes is not None else np.ascontiguousarray(np.moveaxis(raster[rows, cols], 2, 0))
 
 
 def _live_layers(raster, rows: slice, cols: slice) -> int:
@@ -231,10 +240,11 @@ def _live_layers(raster, rows: slice, cols: slice) -> int:
     return live(rows, cols) if live is not None else (1 << raster.shape[2]) - 1
 
 
-def _binary(coverage: np.ndarray, n: int) -> np.ndarray:
-    """Coverage above half -> 255 (cv2 drops a single channel; put it back)."""
-    out = cv2.threshold(coverage, 127, 255, cv2.THRESH_BINARY)[1]
-    return out.reshape(*out.shape[:2], n)
+def _binary(coverage: np.ndarray) -> np.ndarray:
+    """[L, raw, raw] coverage (a C-contiguous array of ours) above half -> 255, in place, all layers in one call."""
+    flat = coverage.reshape(-1, coverage.shape[-1])
+    cv2.threshold(flat, 127, 255, cv2.THRESH_BINARY, dst=flat)
+    return coverage
 
 
 def centre_index(extent: float, ppm: float, out_px: int) -> tuple[float, float]:

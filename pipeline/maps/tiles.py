@@ -2,8 +2,10 @@
 
 The layers are mostly empty or full (91 % and 8 % of the embedded maps' pixels), so zstd packs a
 512 x 512 tile of 4 layers (1 MB) into a few kB: ~300x smaller than the raw raster.
-`TiledLayers` answers a 2-D slice as the [h, w, L] uint8 window a raw array would, from a bounded
-cache of decoded tiles (zarr's per-read overhead, ~4 ms, is paid once per tile, not per crop).
+`TiledLayers` answers a 2-D slice as the [h, w, L] uint8 window a raw array would, and `planes` as its
+[L, h, w] layers, from a bounded cache of decoded tiles (zarr's per-read overhead, ~4 ms, is paid once per
+tile, not per crop). A decoded tile is kept layers first: a crop warps each layer alone, and a layer of a
+window inside one tile is then a view that cv2 reads in place (its rows strided), with no copy.
 """
 
 from __future__ import annotations
@@ -49,16 +51,17 @@ class TiledLayers:
         self.dtype = np.dtype(np.uint8)
 
     def _tile(self, i: int, j: int) -> np.ndarray:
+        """Tile (i, j), decoded, as [L, h, w] (layers first)."""
         key = (self.key, i, j)
         t = _CACHE.get(key)
         if t is None:
-            t = self.array[i * TILE:(i + 1) * TILE, j * TILE:(j + 1) * TILE]
+            t = np.ascontiguousarray(np.moveaxis(self.array[i * TILE:(i + 1) * TILE, j * TILE:(j + 1) * TILE], 2, 0))
             t.flags.writeable = False
             _CACHE[key] = t
             while len(_CACHE) > CACHE_TILES:
                 _CACHE.popitem(last=False)
-            if key not in _LIVE:  # layers-first copy: any() along a row is 8x faster than down a column
-                has = np.ascontiguousarray(t.reshape(-1, t.shape[2]).T).any(axis=1)
+            if key not in _LIVE:  # along each layer's row: 8x faster than down the interleaved columns
+                has = t.reshape(t.shape[0], -1).any(axis=1)
                 _LIVE[key] = sum(1 << k for k in np.flatnonzero(has).tolist())
         else:
             _CACHE.move_to_end(key)
@@ -84,25 +87,31 @@ class TiledLayers:
                 mask |= _LIVE[key]
         return mask
 
-    def __getitem__(self, key) -> np.ndarray:
-        rows, cols = key if isinstance(key, tuple) else (key, slice(None))
-        if not (isinstance(rows, slice) and isinstance(cols, slice)) or rows.step not in (None, 1) \
-                or cols.step not in (None, 1):
-            raise TypeError("TiledLayers takes [rows, cols] slices")
+    def planes(self, rows: slice, cols: slice) -> np.ndarray:
+        """The [L, h, w] layers of this window: within one tile (most crops) a view of it, else a copy."""
         r0, r1, c0, c1 = self._spans(rows, cols)
         if r1 == r0 or c1 == c0:
-            return np.empty((r1 - r0, c1 - c0, self.shape[2]), np.uint8)
+            return np.empty((self.shape[2], r1 - r0, c1 - c0), np.uint8)
         i, j = r0 // TILE, c0 // TILE
-        if (r1 - 1) // TILE == i and (c1 - 1) // TILE == j:  # within one tile (most crops): a view, no copy
-            return self._tile(i, j)[r0 - i * TILE:r1 - i * TILE, c0 - j * TILE:c1 - j * TILE]
-        out = np.empty((r1 - r0, c1 - c0, self.shape[2]), np.uint8)
+        if (r1 - 1) // TILE == i and (c1 - 1) // TILE == j:
+            return self._tile(i, j)[:, r0 - i * TILE:r1 - i * TILE, c0 - j * TILE:c1 - j * TILE]
+        out = np.empty((self.shape[2], r1 - r0, c1 - c0), np.uint8)
         for i in range(r0 // TILE, (r1 - 1) // TILE + 1):
             for j in range(c0 // TILE, (c1 - 1) // TILE + 1):
                 t = self._tile(i, j)
                 y0, y1 = max(r0, i * TILE), min(r1, (i + 1) * TILE)
                 x0, x1 = max(c0, j * TILE), min(c1, (j + 1) * TILE)
-                out[y0 - r0:y1 - r0, x0 - c0:x1 - c0] = t[y0 - i * TILE:y1 - i * TILE, x0 - j * TILE:x1 - j * TILE]
+                out[:, y0 - r0:y1 - r0, x0 - c0:x1 - c0] = t[:, y0 - i * TILE:y1 - i * TILE,
+                                                             x0 - j * TILE:x1 - j * TILE]
         return out
+
+    def __getitem__(self, key) -> np.ndarray:
+        """[h, w, L], as a raw array's slice (a view of `planes`' layers: read it, never write it)."""
+        rows, cols = key if isinstance(key, tuple) else (key, slice(None))
+        if not (isinstance(rows, slice) and isinstance(cols, slice)) or rows.step not in (None, 1) \
+                or cols.step not in (None, 1):
+            raise TypeError("TiledLayers takes [rows, cols] slices")
+        return np.moveaxis(self.planes(rows, cols), 0, 2)
 
     def __array__(self, dtype=None, copy=None):
         out = self[:, :]

@@ -25,7 +25,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.maps import map_cache
 from capsprep.pipeline.maps.mapcheck import MAP_ISSUES, map_issues
 from capsprep.pipeline.maps.mapindex import build_map_index
-from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_chunk, render_chunk, to_out_px
+from capsprep.pipeline.maps.raster import agent_boxes, centre_index, crop_layers, render_chunk, to_out_px
 from capsprep.pipeline.store import advice, cluster, dataset, layout, location, parquet, readers, shard_stage, shards
 from capsprep.pipeline.store.commit import Partial, commit_shard
 from capsprep.pipeline.store.shard_stage import Plan, ShardStage
@@ -122,13 +122,13 @@ class ChunkMemo:
         self.max_bytes, self.bytes = max_bytes, 0
 
     def crop(self, m, centre: tuple[float, float], extent: float, angle: float) -> np.ndarray:
-        """`crop_chunk`'s chunk, layers first: [D, raw, raw]."""
+        """`crop_layers`' chunk: [D, raw, raw]."""
         key = (id(m), centre, angle)
         chunk = self.chunks.get(key)
         if chunk is not None:
             self.chunks.move_to_end(key)
             return chunk
-        chunk = np.ascontiguousarray(crop_chunk(m.pixels, m.lattice, centre, extent, angle).transpose(2, 0, 1))
+        chunk = crop_layers(m.pixels, m.lattice, centre, extent, angle)
         self.chunks[key] = chunk
         self.bytes += chunk.nbytes
         while self.bytes > self.max_bytes and len(self.chunks) > 1:
