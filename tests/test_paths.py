@@ -73,6 +73,8 @@ FROM_CODE = {
 ENV_ROOTS = {("pipeline/config.py", "CAPSPREP_DATAROOT"), ("pipeline/config.py", "CAPSPREP_OUT"),
              ("pipeline/config.py", "CAPSPREP_VERSION"), ("pipeline/store/layout.py", "CAPSPREP_CACHE"),
              ("pipeline/progress.py", "TERM"),
+             # Arrow's own choice of allocator: only whether it is set is read (Arrow reads the value)
+             ("pipeline/store/parquet.py", "ARROW_DEFAULT_MEMORY_POOL"),
              # the S3 endpoint and region, and Azure's account, handed on to Icechunk's clients as botocore and adlfs
              # read them for fsspec
              *(("pipeline/store/repository.py", k) for k in ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL", "AWS_REGION",

@@ -299,7 +299,7 @@ def read_names(src, split: str, out, digest: str, extra: dict) -> object:
     hint = advice.later("states", split=split, out=out)
     if parquet.file_digest(src, extra=extra) != digest:
         raise CapsprepError(f"{src} changed while render {split} ran (the states stage rerun beside it?): its rows "
-                            f"may not be the store's; rerun `capsprep render --split {split}`")
+                            f"may not be the store's; rerun `{advice.capsprep('render', split=split, out=out)}`")
     import pandas as pd
 
     _, parts = parquet.read_groups(src, "states", hint, parquet.ROW_GROUP, list(ROW_NAMES))
