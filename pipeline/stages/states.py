@@ -123,7 +123,7 @@ def compute_stats(out, stats_split: str, cfg) -> dict:
             pass  # a damaged statistics file is recomputed
     _, parts = parquet.read_groups(src, "tracks", advice.later("tracks", split=stats_split, out=out),
                                    parquet.ROW_GROUP, list(STATE_INPUTS))  # only what a state row is made of
-    total = (np.zeros(5), np.zeros(5), 0)
+    total = (0.0, 0.0, 0)  # no rows yet: the first group's figures replace it
     for part in parts:  # a group at a time
         cols, raw = _raw_states(part, parquet, STATE_INPUTS)
         if not np.isfinite(raw).all():

@@ -274,20 +274,26 @@ def _child(stage: str, runs: tuple[str, ...], args: dict, conn) -> None:
 ROWS_WEIGHED = 32_768  # rows of the states table whose weight in render's process is measured
 
 
-def _repeated_tracks(b: Path, split: str, rows: int) -> Path:
-    """An OUT beside B whose tracks table is B's repeated to `rows` rows (states streams its input a row group at
-    a time: one whole group is what it holds at any size)."""
+def _repeated(src: Path, dst: Path, rows: int) -> int:
+    """Write the table at `src` repeated to `rows` rows at `dst` (a new folder), in row groups as a stage writes
+    them: a sample's table grown to the size whose cost is weighed. Returns the rows written."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from capsprep.pipeline.store import layout
-
-    table = pq.read_table(layout.table(b, "tracks", split))
-    g = b.parent / "group"
-    dst = layout.table(g, "tracks", split)
+    table = pq.read_table(src)
     dst.parent.mkdir(parents=True)
     whole = pa.concat_tables([table] * -(-rows // max(1, table.num_rows))).slice(0, rows)
-    pq.write_table(whole, dst, row_group_size=rows)
+    pq.write_table(whole, dst, row_group_size=ROW_GROUP)
+    return whole.num_rows
+
+
+def _repeated_tracks(b: Path, split: str, rows: int) -> Path:
+    """An OUT beside B whose tracks table is B's repeated to `rows` rows (states streams its input a row group at
+    a time: one whole group is what it holds at any size)."""
+    from capsprep.pipeline.store import layout
+
+    g = b.parent / "group"
+    _repeated(layout.table(b, "tracks", split), layout.table(g, "tracks", split), rows)
     return g
 
 
@@ -299,19 +305,13 @@ def _rows_bytes(b: Path, split: str) -> float:
     import gc
 
     import psutil
-    import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from capsprep.pipeline.stages import render
     from capsprep.pipeline.store import layout
 
     src = layout.table(b, "states", split)
-    table = pq.read_table(src)
     big = b / "rows-weighed" / src.name
-    big.parent.mkdir()
-    pq.write_table(pa.concat_tables([table] * -(-ROWS_WEIGHED // max(1, table.num_rows))), big)
-    n = pq.read_metadata(big).num_rows
-    del table
+    n = _repeated(src, big, ROWS_WEIGHED)
     gc.collect()
     before = psutil.Process().memory_info().rss
     rows = render.read_rows(big, split, b)
