@@ -24,6 +24,8 @@ from pathlib import Path
 
 import click
 
+from . import windows
+
 SPLITS = ("train", "val")
 HERE = Path(__file__).resolve().parent
 
@@ -78,21 +80,16 @@ def fresh(args: list[str]) -> tuple[dict, float]:
     return json.loads(res.stdout.strip().splitlines()[-1]), wall
 
 
-def loader_rate(out: Path, fields: tuple, workers: int, batches: int) -> float:
+def loader_rate(out: Path, fields: tuple, workers: int, batches: int, seconds: float) -> dict:
+    """Our loader's samples/s after its first batch, over the span `windows.rate` reads (its dict)."""
     import torch
 
     from capsprep.train.data.batches import batches as make
 
     torch.set_num_threads(1)
     it = iter(make(out, "train", fields=fields, batch_size=32, workers=workers))
-    next(it)
-    t, n = time.perf_counter(), 0
-    for _ in range(batches):
-        try:
-            n += len(next(it).rows)
-        except StopIteration:
-            break
-    return n / (time.perf_counter() - t)
+    next(it)  # workers started, first batch out: not part of the rate (the same on trajdata's side)
+    return windows.rate((len(b.rows) for b in it), batches, seconds)
 
 
 def table(theirs: dict, ours: dict) -> str:
@@ -116,13 +113,22 @@ def table(theirs: dict, ours: dict) -> str:
                  note="in-process: trajdata's agent extraction, our tracks + states stages"),
              row("... maps only", t["first_time_phases"]["maps_s"], o["full"]["maps_s"],
                  note="trajdata: map caching (4 maps); ours: render (map cache + 64 x 64 layers)")]
+    def span(key):  # how steady each side's windows were; a record made before windows were kept has none
+        if "loader_windows" not in t or "loader_windows" not in o:
+            return ""
+        a, b = t["loader_windows"][key], o["loader_windows"][key]
+        return (f"; read {a['seconds']:.0f} s / {b['seconds']:.0f} s in {len(a['windows'])} / {len(b['windows'])} "
+                f"windows, their spread {a['spread']:.0%} / {b['spread']:.0%}")
+
     steps, layers = o.get("sample_steps_layers", (5, 5))  # a record made before it was kept: the paper's five
     for w in (0, 2):
         lines.append(row(f"loader, map patches, {w} workers", t["loader"][f"maps_w{w}"], o["loader"][f"maps_w{w}"],
-                         "samples/s", True, f"trajdata 1 x 64 x 64 x 3 now; ours {steps} steps x {layers} layers"))
+                         "samples/s", True, f"trajdata 1 x 64 x 64 x 3 now; ours {steps} steps x {layers} layers"
+                         + span(f"maps_w{w}")))
     for w in (0, 2):
         lines.append(row(f"loader, no maps, {w} workers", t["loader"][f"no_maps_w{w}"],
-                         o["loader"][f"no_maps_w{w}"], "samples/s", True, "states + target only"))
+                         o["loader"][f"no_maps_w{w}"], "samples/s", True,
+                         "states + target only" + span(f"no_maps_w{w}")))
     for name, a, b in (("on disk, real", t["cache_bytes"][0], o["disk"][0]),
                        ("on disk, apparent", t["cache_bytes"][1], o["disk"][1]),
                        ("map cache, real", t["map_cache_bytes"][0], o["map_cache"][0]),
@@ -137,12 +143,14 @@ def table(theirs: dict, ours: dict) -> str:
 @click.option("--version", default="v1.0-trainval", show_default=True)
 @click.option("--peers-python", type=click.Path(path_type=Path), default=Path(".venv-peers/bin/python"),
               show_default=True)
-@click.option("--batches", default=30, show_default=True, help="Batches timed per loader setting.")
+@click.option("--batches", default=30, show_default=True, help="Batches in one timed window of a loader setting.")
+@click.option("--seconds", default=20.0, show_default=True,
+              help="Each loader setting is read for at least this long (and at least 3 windows), on both sides.")
 @click.option("--record", default=None, help="Also save the measurements as results/bench/NAME.json and rewrite "
                                             "docs/benchmarks.md's block of it (make bench-peers: bench-peers).")
 @click.option("--ours", "ours_only", type=click.Choice(["full", "traj"]), default=None, hidden=True)
 @click.option("--out", type=click.Path(path_type=Path), default=None, hidden=True)
-def main(dataroot, version, peers_python, batches, record, ours_only, out):
+def main(dataroot, version, peers_python, batches, seconds, record, ours_only, out):
     from capsprep.pipeline.config import DEFAULT_DATAROOT
 
     dataroot = Path(dataroot or os.environ.get("CAPSPREP_DATAROOT", DEFAULT_DATAROOT))
@@ -160,7 +168,8 @@ def main(dataroot, version, peers_python, batches, record, ours_only, out):
         tmp = Path(tmp)
         click.echo(f"trajdata on {dataroot} ...", err=True)
         theirs, _ = fresh([str(peers_python), str(HERE / "peers_trajdata.py"), str(dataroot), str(tmp / "trajdata"),
-                           "--batches", str(batches), "--px-per-m", str(cfg.out_px / (2 * cfg.extent_m))])
+                           "--batches", str(batches), "--seconds", str(seconds),
+                           "--px-per-m", str(cfg.out_px / (2 * cfg.extent_m))])
         theirs["first_time_wall_s"] = theirs["import_s"] + theirs["first_time_s"]
         theirs["trajectories_only_wall_s"] = theirs["import_s"] + theirs["trajectories_only_s"]
         click.echo("capsprep ...", err=True)
@@ -177,8 +186,9 @@ def main(dataroot, version, peers_python, batches, record, ours_only, out):
 
         ours["sample_steps_layers"] = list(zarr.open_group(str(layout.store(tmp / "ours", "render", "train")),
                                                            mode="r")["layers"].shape[1:3])
-        ours["loader"] = {f"maps_w{w}": loader_rate(tmp / "ours", maps, w, batches) for w in (0, 2)}
-        ours["loader"].update({f"no_maps_w{w}": loader_rate(tmp / "ours", bare, w, batches) for w in (0, 2)})
+        ours["loader_windows"] = {f"{name}_w{w}": loader_rate(tmp / "ours", fields, w, batches, seconds)
+                                  for name, fields in (("maps", maps), ("no_maps", bare)) for w in (0, 2)}
+        ours["loader"] = {k: v["samples_per_s"] for k, v in ours["loader_windows"].items()}
     click.echo(table(theirs, ours))
     if record:
         command = "python -m bench.peers " + " ".join(sys.argv[1:])

@@ -4,7 +4,7 @@ It imports nothing of capsprep (trajdata's pins, numpy < 2, cannot live beside o
 JSON object: trajdata's build times (first-time, and trajectories only), its phases, its loader's
 samples/s with and without raster maps at 0 and 2 workers, and its cache's bytes on disk.
 
-    .venv-peers/bin/python bench/peers_trajdata.py DATAROOT CACHE_DIR [--batches N] [--px-per-m P]
+    .venv-peers/bin/python bench/peers_trajdata.py DATAROOT CACHE_DIR [--batches N] [--seconds S] [--px-per-m P]
 
 The phases are timed by wrapping trajdata's own methods (the devkit load, the map caching and the
 per-scene agent extraction); the wrappers only read the clock.
@@ -17,6 +17,8 @@ import os
 import sys
 import time
 from pathlib import Path
+
+import windows  # bench/windows.py (standard library only): this script's folder is on sys.path
 
 T0 = time.perf_counter()
 import torch  # noqa: E402 - the import is part of what is timed
@@ -71,23 +73,18 @@ def disk_bytes(path: Path) -> tuple[int, int]:
     return real, apparent
 
 
-def loader_rate(ds: UnifiedDataset, workers: int, batches: int) -> float:
+def loader_rate(ds: UnifiedDataset, workers: int, batches: int, seconds: float) -> dict:
     loader = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=True, collate_fn=ds.get_collate_fn(),
                                          num_workers=workers, generator=torch.Generator().manual_seed(0))
     it = iter(loader)
     next(it)  # workers started, first batch out: not part of the rate
-    t, n = time.perf_counter(), 0
-    for _ in range(batches):
-        try:
-            n += len(next(it).agent_name)
-        except StopIteration:
-            break
-    return n / (time.perf_counter() - t)
+    return windows.rate((len(b.agent_name) for b in it), batches, seconds)
 
 
 def main() -> None:
     root, cache = sys.argv[1], Path(sys.argv[2])
     batches = int(sys.argv[sys.argv.index("--batches") + 1]) if "--batches" in sys.argv else 30
+    seconds = float(sys.argv[sys.argv.index("--seconds") + 1]) if "--seconds" in sys.argv else 20.0
     if "--px-per-m" in sys.argv:
         RASTER["px_per_m"] = float(sys.argv[sys.argv.index("--px-per-m") + 1])
     torch.set_num_threads(1)
@@ -106,8 +103,9 @@ def main() -> None:
     out["trajectories_only_phases"] = dict(PHASES)
     warm = dataset(root, cache / "full", maps=True, rebuild=False)
     bare = dataset(root, cache / "full", maps=False, rebuild=False)
-    out["loader"] = {f"maps_w{w}": loader_rate(warm, w, batches) for w in (0, 2)}
-    out["loader"].update({f"no_maps_w{w}": loader_rate(bare, w, batches) for w in (0, 2)})
+    out["loader_windows"] = {f"{name}_w{w}": loader_rate(ds_, w, batches, seconds)
+                             for name, ds_ in (("maps", warm), ("no_maps", bare)) for w in (0, 2)}
+    out["loader"] = {k: v["samples_per_s"] for k, v in out["loader_windows"].items()}
     out["raster"] = RASTER
     out["trajdata"] = __import__("trajdata").__version__ if hasattr(__import__("trajdata"), "__version__") else "1.4.0"
     print(json.dumps(out))
