@@ -12,11 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import zarr
 
 from capsprep import StoreDataset, batches
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.layers import DEFAULT
-from capsprep.train.data.stream import ShardStream, load_split
+from capsprep.train.data import stream as stream_module
+from capsprep.train.data.stream import ShardStream, load_split, rows_per_read
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 TRAINING = README.parent / "docs" / "training.md"  # the Lightning example, beside the trainer's docs
@@ -143,6 +145,30 @@ def test_a_shuffled_sample_owns_its_pixels_so_memory_is_the_buffer_not_the_split
     for _, layers, _, target in stream:
         assert layers.untyped_storage().nbytes() == layers.numel()
         assert target.untyped_storage().nbytes() == target.numel() * target.element_size()
+
+
+def test_reading_a_shard_in_pieces_changes_nothing_but_how_much_one_read_decodes(stores, monkeypatch):
+    """A read is held under glibc's mmap ceiling (`READ_BYTES`); one inner chunk a read yields the same stream."""
+    data = load_split(stores, "train")
+    whole = [(r, layers) for r, layers, _, _ in ShardStream(data, buffer=64, seed=3)]
+    monkeypatch.setattr(stream_module, "READ_BYTES", 1)  # no chunk fits: one chunk a read
+    reads = []
+    inner = stream_module.read_inputs
+    monkeypatch.setattr(stream_module, "read_inputs", lambda grp, source, lo, hi, images=True:
+                        reads.append(hi - lo) or inner(grp, source, lo, hi, images))
+    pieces = [(r, layers) for r, layers, _, _ in ShardStream(data, buffer=64, seed=3)]
+    chunk = zarr.open_group(str(data.path), mode="r")["layers"].chunks[0]
+    assert max(reads) <= chunk < data.shard_samples  # the shards were read a chunk at a time
+    assert [r for r, _ in whole] == [r for r, _ in pieces]
+    assert all(torch.equal(a, b) for (_, a), (_, b) in zip(whole, pieces, strict=True))
+
+
+def test_a_read_is_whole_chunks_a_divisor_of_the_shard_under_the_byte_budget():
+    assert rows_per_read(256, 32, 143_360, 24 << 20) == 128  # 7 layers x 5 steps x 64 x 64: half a shard
+    assert rows_per_read(256, 32, 100, 24 << 20) == 256  # small rows: the whole shard
+    assert rows_per_read(256, 32, 0, 24 << 20) == 256  # no pixels read (states only)
+    assert rows_per_read(256, 32, 10**9, 24 << 20) == 32  # not even a chunk fits: one chunk, never less
+    assert rows_per_read(96, 32, 1, 64) == 32  # 64 rows would fit, but 64 does not divide a shard of 96
 
 
 def test_reading_shards_ahead_changes_nothing_but_when_they_are_read(stores):
