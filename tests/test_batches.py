@@ -17,8 +17,10 @@ import zarr
 from capsprep import StoreDataset, batches
 from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.layers import DEFAULT
+from capsprep.pipeline.store import shards
+from capsprep.pipeline.store.shards import rows_per_read
 from capsprep.train.data import stream as stream_module
-from capsprep.train.data.stream import ShardStream, load_split, rows_per_read
+from capsprep.train.data.stream import ShardStream, load_split
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 TRAINING = README.parent / "docs" / "training.md"  # the Lightning example, beside the trainer's docs
@@ -151,7 +153,7 @@ def test_reading_a_shard_in_pieces_changes_nothing_but_how_much_one_read_decodes
     """A read is held under glibc's mmap ceiling (`READ_BYTES`); one inner chunk a read yields the same stream."""
     data = load_split(stores, "train")
     whole = [(r, layers) for r, layers, _, _ in ShardStream(data, buffer=64, seed=3)]
-    monkeypatch.setattr(stream_module, "READ_BYTES", 1)  # no chunk fits: one chunk a read
+    monkeypatch.setattr(shards, "READ_BYTES", 1)  # no chunk fits: one chunk a read
     reads = []
     inner = stream_module.read_inputs
     monkeypatch.setattr(stream_module, "read_inputs", lambda grp, source, lo, hi, images=True:

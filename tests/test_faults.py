@@ -313,6 +313,28 @@ def test_a_flipped_byte_in_a_shard_is_caught_by_verify_and_by_every_reader(tiny_
         next(iter(ShardStream(load_split(out, "val"), shuffle=False)))
 
 
+def test_verify_reading_a_shards_layers_a_chunk_at_a_time_still_names_the_damaged_shard(
+        tiny_out, tmp_path, monkeypatch):
+    """verify decodes the layers in pieces held under the heap's mmap ceiling (`shards.per_read`): with one
+    chunk a read, a flipped byte in the first chunk is still found and its shard named."""
+    from capsprep.pipeline.store import readers, shards
+    from capsprep.pipeline.tools.verify import check_store
+
+    out = _damaged_copy(tiny_out, tmp_path)
+    grp, index = readers.open_store(out, "val")
+    assert check_store(out, grp, index, "val", readers.version_of(out, "render", "val")) == []
+    shard = next((out / "render" / "val.zarr" / "layers" / "c").rglob("*"))
+    while shard.is_dir():
+        shard = next(shard.iterdir())
+    data = bytearray(shard.read_bytes())
+    data[10] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    monkeypatch.setattr(shards, "READ_BYTES", 1)
+    assert shards.per_read(grp["layers"], int(grp.attrs["shard_samples"])) < int(grp.attrs["shard_samples"])
+    problems = check_store(out, grp, index, "val", readers.version_of(out, "render", "val"))
+    assert len(problems) == 1 and "array layers, shard 0 (rows 0-" in problems[0]
+
+
 def _rewrite_last_row(out: Path, name: str, change) -> None:
     """The store's last row of one array changed through zarr: its checksums stay right, its content is wrong."""
     import zarr

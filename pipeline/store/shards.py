@@ -170,6 +170,27 @@ def du(path: Path) -> int:
     return sum(p.stat().st_size for p in Path(path).rglob("*") if p.is_file())
 
 
+# The most decoded bytes one read takes. glibc serves an allocation from its heap, reused, below an adaptive
+# threshold that stops growing at 32 MB, and maps anything larger fresh from the kernel, page faults and all. A
+# whole 7-layer shard (256 x 143 kB = 37 MB) was mapped anew at every read, and its faults were half the read:
+# 42-47 ms a shard whole, 23-25 ms read in halves (850 scenes' train, 2026-12-25).
+READ_BYTES = 24 << 20
+
+
+def rows_per_read(shard_samples: int, chunk_rows: int, row_bytes: int, budget: int | None = None) -> int:
+    """The rows one read takes: whole inner chunks (none decoded twice), a divisor of the shard (a read never
+    straddles two), and at most `budget` decoded bytes (READ_BYTES) where one chunk allows it."""
+    budget = READ_BYTES if budget is None else budget
+    fits = [k for k in range(chunk_rows, shard_samples + 1, chunk_rows)
+            if shard_samples % k == 0 and k * row_bytes <= budget]
+    return max(fits, default=min(chunk_rows, shard_samples))
+
+
+def per_read(arr: zarr.Array, shard_samples: int) -> int:
+    """The rows one read of `arr` takes: `rows_per_read` of its inner chunks and its row's decoded bytes."""
+    return rows_per_read(shard_samples, arr.chunks[0], arr.nbytes // max(1, arr.shape[0]))
+
+
 def read_rows(grp: zarr.Group, name: str, lo: int, hi: int, redo) -> np.ndarray:
     """Rows lo:hi of one array of a sharded store. Every chunk carries a CRC32C (and so does every
     shard index): damaged bytes raise here, named by array, shard and rows, never read as data.

@@ -14,7 +14,7 @@ import numpy as np
 from capsprep import schemas
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import advice, layout, location, parquet, readers
+from capsprep.pipeline.store import advice, layout, location, parquet, readers, shards
 from capsprep.pipeline.store.readers import open_store, read_baselines, read_rows
 
 ABSURD_Z = 1e3  # a standardised state this far out is no outlier: the statistics do not fit the split
@@ -99,6 +99,7 @@ def check_store(out, grp, index, split: str, root) -> list[str]:
     scale = np.asarray(stats.get("scale", StatesConfig().scale(std))) if stats_ok else None
     damaged, disagree, z_max, z_feature = set(), set(), 0.0, 0
     map_ok, origin = index.map_ok.to_numpy(), index[["x", "y", "yaw"]].to_numpy()
+    per = shards.per_read(grp["layers"], s)
     for lo in range(0, n, s):
         hi = min(n, lo + s)
         rows = {}
@@ -106,7 +107,11 @@ def check_store(out, grp, index, split: str, root) -> list[str]:
             if name in damaged:
                 continue
             try:
-                rows[name] = read_rows(grp, name, lo, hi)  # the layers are only decoded: their checksums
+                if name == "layers":  # only decoded (their checksums), a read's piece at a time (shards.per_read)
+                    for a in range(lo, hi, per):
+                        read_rows(grp, name, a, min(hi, a + per))
+                else:
+                    rows[name] = read_rows(grp, name, lo, hi)
             except CapsprepError as e:
                 problems.append(str(e))
                 damaged.add(name)  # its first damaged shard is said; the other arrays are read on

@@ -20,7 +20,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from capsprep.pipeline.config import StatesConfig
 from capsprep.pipeline.errors import CapsprepError
-from capsprep.pipeline.store import advice, location, readers
+from capsprep.pipeline.store import advice, location, readers, shards
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.train.data import augment as augment_module
 
@@ -99,8 +99,8 @@ def read_inputs(grp, source: str, lo: int, hi: int, images: bool = True) -> tupl
     """(inputs, states, targets) of rows lo:hi: layers [n, T, 5, P, P] and states [n, T, 5], or the devkit's
     images [n, 3, H, W] and [velocity, acceleration, heading change rate, yaw] [n, 4]. images=False reads
     no pixels (inputs: [n, 0]): the layers are ~99 % of what a shard holds."""
-    # One read per run (a shard, or a piece of one: `rows_per_read`). zarr decodes inner chunks one at a time
-    # by default; batches of 16 made a shard read ~3x faster (0.24 s -> 0.07 s for 256 one-sample chunks).
+    # One read per run (a shard, or a piece of one: `shards.per_read`). zarr decodes inner chunks one at a time by
+    # default; batches of 16 made a shard read ~3x faster (0.24 s -> 0.07 s for 256 one-sample chunks).
     with zarr.config.set({"codec_pipeline.batch_size": 16, "async.concurrency": 64}):
         x = np.zeros((hi - lo, 0), np.uint8)
         if source == "raster":
@@ -148,24 +148,9 @@ def epoch_sequence(rows: np.ndarray, shard_samples: int, seed: int, epoch: int, 
     return rows[np.argsort(place[shard], kind="stable")]
 
 
-# The most decoded bytes one read takes. glibc serves an allocation from its heap, reused, below an adaptive
-# threshold that stops growing at 32 MB, and maps anything larger fresh from the kernel, page faults and all. A
-# whole 7-layer shard (256 x 143 kB = 37 MB) was mapped anew at every read, and its faults were half the read:
-# 42-47 ms a shard whole, 23-25 ms read in halves (850 scenes' train, 2026-12-25).
-READ_BYTES = 24 << 20
-
-
-def rows_per_read(shard_samples: int, chunk_rows: int, row_bytes: int, budget: int = READ_BYTES) -> int:
-    """The rows one read takes: whole inner chunks (none decoded twice), a divisor of the shard (a read never
-    straddles two), and at most `budget` decoded bytes where one chunk allows it."""
-    fits = [k for k in range(chunk_rows, shard_samples + 1, chunk_rows)
-            if shard_samples % k == 0 and k * row_bytes <= budget]
-    return max(fits, default=min(chunk_rows, shard_samples))
-
-
 def runs(rows: np.ndarray, per_read: int) -> list[np.ndarray]:
-    """`rows` cut where a read's span of `per_read` rows (a shard, or a piece of one: `rows_per_read`) changes or
-    the order goes back (the padding's wrap): each run is one read."""
+    """`rows` cut where a read's span of `per_read` rows (a shard, or a piece of one: `shards.per_read`) changes
+    or the order goes back (the padding's wrap): each run is one read."""
     if len(rows) == 0:
         return []
     cut = np.flatnonzero((np.diff(rows // per_read) != 0) | (np.diff(rows) <= 0)) + 1
@@ -290,9 +275,8 @@ class ShardStream(IterableDataset):
         grp = readers.open_at(self.path)  # opened per worker: handles do not cross forks
         rng = np.random.default_rng([*key, 1])
         aug_rng = np.random.default_rng([*key, 2])
-        pixels = grp["layers" if self.source == "render" else "raster"]
-        row_bytes = pixels.nbytes // max(1, pixels.shape[0]) if self.images else 0
-        parts = runs(rows, rows_per_read(self.s, pixels.chunks[0], row_bytes, READ_BYTES))
+        per = shards.per_read(grp["layers" if self.source == "render" else "raster"], self.s) if self.images else self.s
+        parts = runs(rows, per)
         spans = [(int(r[0]), int(r[-1]) + 1) for r in parts]
         buf: list = []
         for run, (lo, _), (L, S, Y) in zip(parts, spans, _read_ahead(grp, self.source, spans, self.images,
