@@ -28,6 +28,7 @@ from dataclasses import fields as dataclass_fields
 import torch
 
 from capsprep.pipeline.errors import CapsprepError
+from capsprep.train.data import transfer
 from capsprep.train.data.stream import ShardStream, load_split
 
 FIELDS = ("layers", "raster", "states", "target")
@@ -123,9 +124,12 @@ class StoreDataset(torch.utils.data.IterableDataset):
 
     @staticmethod
     def collate(items: list[dict]) -> Batch:
-        """A list of samples -> one `Batch` (pass it as the DataLoader's collate_fn)."""
-        return Batch(**{k: torch.tensor([it[k] for it in items]) if k == "rows" else
-                        torch.stack([it[k] for it in items]) for k in items[0]})
+        """A list of samples -> one `Batch` (pass it as the DataLoader's collate_fn). In a DataLoader worker the
+        fields cross to the main process by value, binary pixels bit-packed, and arrive as the same tensors
+        (`transfer.for_main`): read a batch's fields in the main process, not inside a worker's collate_fn."""
+        return Batch(**{k: transfer.for_main(torch.tensor([it[k] for it in items]) if k == "rows" else
+                                             torch.stack([it[k] for it in items]), pixels=k in ("layers", "raster"))
+                        for k in items[0]})
 
 
 def batches(out, split: str, fields=("layers", "states", "target"), batch_size: int = 32, shuffle: bool = True,

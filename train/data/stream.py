@@ -23,6 +23,7 @@ from capsprep.pipeline.errors import CapsprepError
 from capsprep.pipeline.store import advice, location, readers, shards
 from capsprep.pipeline.store.readers import open_store, read_rows
 from capsprep.train.data import augment as augment_module
+from capsprep.train.data import transfer
 
 
 @dataclass
@@ -332,10 +333,11 @@ def collate(batch):
     """(rows, layers, states, target) tensors of a list of samples. numpy stacks them: 2.2x torch.stack on uint8
     layers (0.35 against 0.79 ms for 32 samples). Stacking into shared memory in a DataLoader worker, as torch's
     default_collate does, was slower here (a new segment per batch: 2.6-2.7k against 2.9-3.2k samples/s on 2
-    workers)."""
+    workers). In a worker they cross to the main process by value, the layers bit-packed (`transfer.for_main`)."""
     rows, layers, states, target = zip(*batch)
-    return (torch.tensor(rows), *(torch.from_numpy(np.stack([t.numpy() for t in part]))
-                                  for part in (layers, states, target)))
+    layers, states, target = (torch.from_numpy(np.stack([t.numpy() for t in p])) for p in (layers, states, target))
+    return (transfer.for_main(torch.tensor(rows)), transfer.for_main(layers, pixels=True), transfer.for_main(states),
+            transfer.for_main(target))
 
 
 def loader(stream: ShardStream, batch_size: int, workers: int = 0, pin_memory: bool = False):
